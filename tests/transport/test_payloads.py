@@ -1,0 +1,260 @@
+"""Payloads: sizes, round trips, validation, and fuzzing (any bytes -> message or PayloadError)."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from flockctl.errors import FrameError, PayloadError
+from flockctl.transport.payloads import (
+    MAX_PAYLOAD_BYTES,
+    AgentState,
+    Codec,
+    Command,
+    CommandKind,
+    DatumMismatch,
+    InitialPosition,
+    Lifecycle,
+    StartEpoch,
+    SwarmMismatch,
+)
+
+TAG = 0x67426EA3
+C3 = Codec("alpha", TAG, 3)
+C2 = Codec("alpha", TAG, 2)
+
+coord = st.floats(-99_000, 99_000, allow_nan=False)
+vel = st.floats(-49, 49, allow_nan=False)
+
+
+def vec(dims, elem=coord):
+    return st.tuples(*([elem] * dims))
+
+
+def states(dims):
+    return st.builds(
+        AgentState,
+        agent_id=st.integers(0, 0xFFFE),
+        seq=st.integers(0, 2**32 - 1),
+        t_s=st.floats(-1e9, 1e10, allow_nan=False),
+        pos_enu_m=vec(dims),
+        lifecycle=st.sampled_from(Lifecycle),
+        ref_enu_m=st.none() | vec(dims),
+    )
+
+
+def messages(dims):
+    return st.one_of(
+        states(dims),
+        st.builds(
+            InitialPosition,
+            agent_id=st.integers(0, 0xFFFE),
+            epoch_id=st.integers(0, 2**32 - 1),
+            pos0_enu_m=vec(dims),
+        ),
+        st.builds(
+            StartEpoch,
+            epoch_id=st.integers(0, 2**32 - 1),
+            t0_unix_s=st.floats(1.0, 1e10),
+            migration_vel_enu_m_s=st.none() | vec(dims, vel),
+        ),
+        st.builds(
+            Command,
+            kind=st.sampled_from([k for k in CommandKind if k is not CommandKind.MIGRATE]),
+            command_id=st.integers(0, 2**32 - 1),
+            target=st.none() | st.integers(0, 0xFFFE),
+            vel_enu_m_s=st.none() | vec(dims, vel),
+        ),
+        st.builds(
+            Command,
+            kind=st.just(CommandKind.MIGRATE),
+            command_id=st.integers(0, 2**32 - 1),
+            target=st.none() | st.integers(0, 0xFFFE),
+            vel_enu_m_s=vec(dims, vel),
+        ),
+    )
+
+
+def f32(values):
+    return None if values is None else tuple(float(np.float32(v)) for v in values)
+
+
+def assert_same(sent, got):
+    """Equal up to the documented float32 rounding of state positions and velocities."""
+    assert type(got) is type(sent)
+    if isinstance(sent, AgentState):
+        expect = AgentState(
+            agent_id=sent.agent_id, seq=sent.seq, t_s=sent.t_s, pos_enu_m=f32(sent.pos_enu_m),
+            lifecycle=sent.lifecycle, ref_enu_m=f32(sent.ref_enu_m),
+        )
+    elif isinstance(sent, StartEpoch):
+        expect = StartEpoch(
+            epoch_id=sent.epoch_id, t0_unix_s=sent.t0_unix_s,
+            migration_vel_enu_m_s=f32(sent.migration_vel_enu_m_s),
+        )
+    elif isinstance(sent, Command):
+        expect = Command(
+            kind=sent.kind, command_id=sent.command_id, target=sent.target,
+            vel_enu_m_s=f32(sent.vel_enu_m_s),
+        )
+    else:
+        expect = sent
+    assert got == expect
+
+
+@settings(max_examples=300, deadline=None)
+@given(msg=messages(3))
+def test_round_trip_3d(msg):
+    data = C3.encode(msg)
+    assert len(data) <= 50
+    assert_same(msg, C3.decode(data))
+
+
+@settings(max_examples=150, deadline=None)
+@given(msg=messages(2))
+def test_round_trip_2d(msg):
+    assert_same(msg, C2.decode(C2.encode(msg)))
+
+
+def test_sizes_are_compact():
+    s = AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3), ref_enu_m=(1, 2, 3))
+    assert len(C3.encode(s)) == 50 < 64
+    assert len(C3.encode(AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3)))) == 38
+    assert len(C2.encode(AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2)))) == 34
+    assert len(C3.encode(InitialPosition(agent_id=1, epoch_id=1, pos0_enu_m=(1, 2, 3)))) == 42
+    assert len(C3.encode(StartEpoch(epoch_id=1, t0_unix_s=1e9))) == 24
+    assert len(C3.encode(Command(kind=CommandKind.LAND, command_id=1))) == 18
+
+
+def test_numpy_inputs_are_accepted():
+    s = AgentState(agent_id=np.int64(4), seq=9, t_s=np.float64(2.5), pos_enu_m=np.array([1.0, 2.0, 3.0]))
+    got = C3.decode(C3.encode(s))
+    assert got.agent_id == 4 and got.pos_enu_m == (1.0, 2.0, 3.0)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        AgentState(agent_id=1, seq=1, t_s=math.nan, pos_enu_m=(0, 0, 0)),
+        AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(0, math.nan, 0)),
+        AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(0, math.inf, 0)),
+        AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(0, 0)),  # 2D on a 3D swarm
+        AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(0, 2e5, 0)),  # out of range
+        AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(0, 0, 0), ref_enu_m=(0, 0, math.nan)),
+        AgentState(agent_id=0xFFFF, seq=1, t_s=1.0, pos_enu_m=(0, 0, 0)),
+        AgentState(agent_id=-1, seq=1, t_s=1.0, pos_enu_m=(0, 0, 0)),
+        AgentState(agent_id=1.5, seq=1, t_s=1.0, pos_enu_m=(0, 0, 0)),
+        AgentState(agent_id=1, seq=2**32, t_s=1.0, pos_enu_m=(0, 0, 0)),
+        AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(0, 0, 0), lifecycle=42),
+        AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m="abc"),
+        InitialPosition(agent_id=1, epoch_id=1, pos0_enu_m=(0, 0, math.nan)),
+        StartEpoch(epoch_id=1, t0_unix_s=-5.0),
+        StartEpoch(epoch_id=1, t0_unix_s=1e9, migration_vel_enu_m_s=(100.0, 0, 0)),
+        Command(kind=CommandKind.MIGRATE, command_id=1),  # no velocity
+        Command(kind=99, command_id=1),
+        Command(kind=CommandKind.HOLD, command_id=1, target=0xFFFF),
+        "not a message",
+    ],
+)
+def test_encode_rejects_invalid_messages(bad):
+    with pytest.raises(PayloadError):
+        C3.encode(bad)
+
+
+def _state_bytes(**over):
+    s = AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3))
+    return bytearray(C3.encode(s))
+
+
+def test_decode_rejects_wrong_version_kind_flags_length():
+    good = _state_bytes()
+    for offset, value in [(0, 2), (1, 9), (2, 0x81), (3, 200)]:
+        bad = bytearray(good)
+        bad[offset] = value
+        with pytest.raises(PayloadError):
+            C3.decode(bytes(bad))
+    with pytest.raises(PayloadError, match="expected"):
+        C3.decode(bytes(good) + b"\0")
+    with pytest.raises(PayloadError, match="shorter"):
+        C3.decode(bytes(good[:5]))
+    with pytest.raises(PayloadError, match="exceeds"):
+        C3.decode(bytes(MAX_PAYLOAD_BYTES + 1))
+    with pytest.raises(PayloadError, match="2D payload on a 3D"):
+        C3.decode(C2.encode(AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2))))
+
+
+def test_decode_rejects_nan_written_on_the_wire():
+    good = _state_bytes()
+    bad = bytearray(good)
+    struct.pack_into("<f", bad, 12 + 14, math.nan)  # pos x
+    with pytest.raises(PayloadError, match="not finite"):
+        C3.decode(bytes(bad))
+    bad = bytearray(good)
+    struct.pack_into("<d", bad, 12 + 6, math.inf)  # t_s
+    with pytest.raises(PayloadError, match="t_s"):
+        C3.decode(bytes(bad))
+
+
+def test_datum_and_swarm_mismatch_are_named():
+    data = Codec("alpha", TAG ^ 1, 3).encode(AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3)))
+    with pytest.raises(DatumMismatch) as info:
+        C3.decode(data)
+    assert isinstance(info.value, PayloadError) and isinstance(info.value, FrameError)
+    assert info.value.expected == TAG and info.value.got == TAG ^ 1
+    assert "datum" in str(info.value)
+    data = Codec("beta", TAG, 3).encode(AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3)))
+    with pytest.raises(SwarmMismatch):
+        C3.decode(data)
+
+
+def test_bad_codec_config():
+    with pytest.raises(PayloadError):
+        Codec("a", TAG, 4)
+    with pytest.raises(PayloadError):
+        Codec("a", -1, 3)
+
+
+@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.binary(max_size=200))
+def test_fuzz_any_bytes_decode_or_payload_error(data):
+    try:
+        msg = C3.decode(data)
+    except PayloadError:
+        return
+    # Whatever decodes is a valid message: it re-encodes to the very same bytes.
+    assert C3.encode(msg) == data
+
+
+@settings(max_examples=1500, deadline=None)
+@given(msg=messages(3), flips=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 255)), min_size=1, max_size=4))
+def test_fuzz_mutated_valid_payloads(msg, flips):
+    data = bytearray(C3.encode(msg))
+    for pos, value in flips:
+        data[pos % len(data)] = value
+    try:
+        got = C3.decode(bytes(data))
+    except PayloadError:
+        return
+    assert C3.encode(got) == bytes(data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(prefix=st.binary(min_size=0, max_size=12), rest=st.binary(max_size=60))
+def test_fuzz_valid_header_garbage_body(prefix, rest):
+    header = bytearray(C3.encode(Command(kind=CommandKind.LAND, command_id=1))[:12])
+    header[: len(prefix)] = prefix
+    try:
+        C3.decode(bytes(header[:12]) + rest)
+    except PayloadError:
+        pass
+
+
+def test_decode_non_bytes_is_payload_error():
+    for junk in (None, 12, object()):
+        with pytest.raises(PayloadError):
+            C3.decode(junk)  # type: ignore[arg-type]
