@@ -1,0 +1,343 @@
+"""The flocking kernels of the paper (Jond, SWARM 2025), batch and per-agent forms. Pure numpy.
+
+Acceleration of agent i (``d_ij = p_j - p_i``, ``c_i = |N_i|``, ``N_i = {j : |d_ij| <= r}``):
+
+- ``position`` (paper eq. 2)::
+
+      a_i = sum_j (psi_ij + w_i) d_ij - sum_j w_i (p_j(0) - p_i(0)),
+      psi_ij = 1 - c_i / |d_ij|,   w_i = max(c_i / t, k c_i)
+
+- ``nothreshold``: the same with ``w_i = c_i / t``;
+- ``posvel`` (paper eq. 1, the baseline)::
+
+      a_i = sum_j psi_ij d_ij + sum_j (1 / c_i) (v_j - v_i)
+
+Rewritten as per-agent sums (what the code evaluates; ``u_ij = d_ij / |d_ij|``)::
+
+      a_i = S1_i - c_i S2_i + w_i (S1_i - S0_i),  S1 = sum d_ij, S2 = sum u_ij, S0 = sum d0_ij
+
+Guards: ``t`` is floored at ``dt`` (bounded weight at t -> 0); a coincident pair (``|d| < 1e-9``)
+contributes no unit vector (no NaN); agents with a non-finite position take part in no pair and get
+zero acceleration; a pair with a non-finite reference ``p(0)`` contributes no alignment term; the
+result is clipped to ``|a| <= s``. Finite in, finite out.
+
+The discrete update (DESIGN.md, the form that reproduces the paper)::
+
+      v <- v_max tanh(|v + a dt| / v_max) (v + a dt) / |v + a dt|,   p <- p + v dt
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flockctl.model.neighbors import VerletList, find_pairs
+from flockctl.model.params import ModelParams
+
+COINCIDENT_M = 1e-9
+
+
+@dataclass(frozen=True)
+class AccelResult:
+    """Acceleration ``accel`` (N, m) in m/s^2 and neighbourhood size ``n_neighbors`` (N,)."""
+
+    accel: np.ndarray
+    n_neighbors: np.ndarray
+
+
+def _alignment_weight(counts: np.ndarray, t_s: float | np.ndarray, params: ModelParams) -> np.ndarray:
+    """w_i of the position-based models (zero for posvel)."""
+    t = np.maximum(t_s, params.dt_s)
+    if params.model == "position":
+        return np.maximum(counts / t, params.threshold_k * counts)
+    if params.model == "nothreshold":
+        return counts / t
+    return np.zeros_like(counts, dtype=np.float64)
+
+
+def clip_norm(vec: np.ndarray, limit: float) -> np.ndarray:
+    """Scale rows of ``vec`` (..., m) so that each norm is <= ``limit``; non-finite rows -> 0."""
+    vec = np.where(np.isfinite(vec), vec, 0.0)
+    norm = np.sqrt(np.add.reduce(vec * vec, axis=-1))
+    return vec * np.minimum(1.0, limit / np.maximum(norm, 1e-300))[..., None]
+
+
+class PairSet:
+    """Candidate unordered pairs ``I < J`` (a superset of the true neighbours).
+
+    The kernel multiplies by a distance mask instead of compressing, so a ``PairSet`` stays valid
+    for every step until the candidate list is rebuilt (see ``VerletList``).
+    """
+
+    __slots__ = ("I", "J", "n")
+
+    def __init__(self, I: np.ndarray, J: np.ndarray, n: int):
+        self.I = np.ascontiguousarray(I, dtype=np.intp)
+        self.J = np.ascontiguousarray(J, dtype=np.intp)
+        self.n = int(n)
+
+    def antisym_sum(self, x: np.ndarray) -> np.ndarray:
+        """Per agent: sum of +x over pairs where it is I and -x where it is J.
+
+        ``x`` is (k, P) (one row per quantity); returns (n, k).
+        """
+        out = np.empty((self.n, x.shape[0]))
+        for r in range(x.shape[0]):
+            out[:, r] = np.bincount(self.I, x[r], minlength=self.n)
+            out[:, r] -= np.bincount(self.J, x[r], minlength=self.n)
+        return out
+
+    def sym_count(self, mask: np.ndarray) -> np.ndarray:
+        """Per agent: number of pairs (with ``mask`` true) it belongs to."""
+        out = np.bincount(self.I, mask, minlength=self.n).astype(np.float64, copy=False)
+        out += np.bincount(self.J, mask, minlength=self.n)
+        return out
+
+
+def accel_batch(
+    pos_m: np.ndarray,
+    t_s: float,
+    params: ModelParams,
+    *,
+    pos0_m: np.ndarray | None = None,
+    vel_m_s: np.ndarray | None = None,
+    pairs: "PairSet | tuple[np.ndarray, np.ndarray] | None" = None,
+    pair_d0_m: np.ndarray | None = None,
+    pair_t_s: np.ndarray | None = None,
+) -> AccelResult:
+    """Acceleration of every agent (batch form).
+
+    Args:
+        pos_m: positions (N, m), metres, any common frame.
+        t_s: time since the flock's start epoch, seconds.
+        params: model parameters (``params.model`` selects the law).
+        pos0_m: positions at the epoch (N, m); needed by ``position`` / ``nothreshold`` unless
+            ``pair_d0_m`` is given.
+        vel_m_s: velocities (N, m); needed by ``posvel``.
+        pairs: candidate unordered pairs (a ``PairSet`` or ``(I, J)`` with ``I < J``, a superset
+            of the true ones, e.g. from a ``VerletList``); found here when omitted.
+        pair_d0_m: per-candidate-pair reference offset (P, m), used instead of
+            ``p_J(0) - p_I(0)`` (a cache of it, or the ``pair`` reference); NaN: no reference.
+        pair_t_s: per-candidate-pair time since its reference was taken (P,), used instead of
+            ``t`` in the weight (the ``pair`` reference).
+
+    Returns:
+        AccelResult with ``accel`` (N, m), clipped to ``s``, and ``n_neighbors`` (N,).
+    """
+    pos = np.asarray(pos_m, dtype=np.float64)
+    n, m = pos.shape
+    if pairs is None:
+        pairs = find_pairs(pos, params.radius_m)
+    ps = pairs if isinstance(pairs, PairSet) else PairSet(pairs[0], pairs[1], n)
+    I, J = ps.I, ps.J
+    P = I.size
+    # Structure of arrays: one contiguous (P,) row per component (fast on long arrays).
+    posT = np.ascontiguousarray(pos.T)
+    rows = np.empty((3 * m, P))
+    d2 = np.zeros(P)
+    for c in range(m):
+        np.subtract(posT[c].take(J), posT[c].take(I), out=rows[c])
+        d2 += rows[c] * rows[c]
+    mask = d2 <= params.radius_m**2  # NaN compares False: a non-finite agent has no neighbour
+    maskf = mask.astype(np.float64)
+    finite = bool(np.isfinite(d2).all())
+    if finite:
+        rows[:m] *= maskf
+    else:
+        np.copyto(rows[:m], 0.0, where=~mask)
+    counts = ps.sym_count(maskf)
+    # |d| / max(|d|, eps) <= 1: a coincident pair gets a bounded, never a NaN, direction.
+    inv = np.divide(1.0, np.sqrt(np.maximum(d2, COINCIDENT_M**2)), out=np.zeros(P), where=mask)
+    np.multiply(rows[:m], inv, out=rows[m : 2 * m])
+
+    if params.model == "posvel":
+        if vel_m_s is None:
+            raise ValueError("posvel needs vel_m_s")
+        velT = np.ascontiguousarray(np.where(np.isfinite(vel_m_s), vel_m_s, 0.0).T)
+        for c in range(m):
+            np.subtract(velT[c].take(J), velT[c].take(I), out=rows[2 * m + c])
+        rows[2 * m :] *= maskf
+    else:
+        if pair_d0_m is not None:
+            d0 = np.asarray(pair_d0_m, dtype=np.float64).T  # (m, P) view
+        elif pos0_m is not None:
+            p0T = np.asarray(pos0_m, dtype=np.float64).T
+            d0 = np.stack([p0T[c].take(J) - p0T[c].take(I) for c in range(m)])
+        else:
+            raise ValueError(f"{params.model} needs pos0_m or pair_d0_m")
+        np.subtract(rows[:m], d0, out=rows[2 * m :])
+        if bool(np.isfinite(rows[2 * m :]).all()):
+            rows[2 * m :] *= maskf
+        else:
+            keep = mask & np.isfinite(d0).all(axis=0)  # no reference, no alignment term
+            np.copyto(rows[2 * m :], 0.0, where=~keep)
+
+    if params.model == "posvel" or pair_t_s is None:
+        sums = ps.antisym_sum(rows)
+        if params.model == "posvel":
+            w = np.divide(1.0, counts, out=np.zeros_like(counts), where=counts > 0)
+        else:
+            w = _alignment_weight(counts, t_s, params)
+        acc = sums[:, :m] - counts[:, None] * sums[:, m : 2 * m] + w[:, None] * sums[:, 2 * m :]
+    else:
+        # Pair reference: the weight depends on the pair's own time origin, so the alignment sum
+        # is not antisymmetric; each side is weighted with its own |N|.
+        sums = ps.antisym_sum(rows[: 2 * m])
+        tp = np.asarray(pair_t_s, dtype=np.float64)
+        wi = _alignment_weight(counts[I], tp, params)
+        wj = _alignment_weight(counts[J], tp, params)
+        align = np.empty((n, m))
+        for c in range(m):
+            e = rows[2 * m + c]
+            align[:, c] = np.bincount(I, wi * e, minlength=n)
+            align[:, c] -= np.bincount(J, wj * e, minlength=n)
+        acc = sums[:, :m] - counts[:, None] * sums[:, m:] + align
+
+    return AccelResult(clip_norm(acc, params.accel_limit_m_s2), counts.astype(np.int64))
+
+
+def accel_agent(
+    own_pos_m: np.ndarray,
+    nbr_pos_m: np.ndarray,
+    t_s: float,
+    params: ModelParams,
+    *,
+    own_pos0_m: np.ndarray | None = None,
+    nbr_pos0_m: np.ndarray | None = None,
+    own_vel_m_s: np.ndarray | None = None,
+    nbr_vel_m_s: np.ndarray | None = None,
+    nbr_d0_m: np.ndarray | None = None,
+    nbr_t_s: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
+    """Acceleration of one agent from its own neighbour table (per-agent form).
+
+    Args:
+        own_pos_m: own position (m,).
+        nbr_pos_m: positions of the agents it knows of (K, m); those beyond ``r`` or non-finite
+            are ignored, so the whole table may be passed.
+        own_pos0_m, nbr_pos0_m: positions at the epoch (m,), (K, m) (global reference).
+        own_vel_m_s, nbr_vel_m_s: velocities, only for ``posvel``.
+        nbr_d0_m, nbr_t_s: per-neighbour reference offset (K, m) and its age (K,) (pair reference).
+
+    Returns:
+        ``(accel (m,), |N_i|)``; the same numbers as ``accel_batch`` for that agent.
+    """
+    p = np.asarray(own_pos_m, dtype=np.float64)
+    m = p.shape[0]
+    if not np.isfinite(p).all():
+        return np.zeros(m), 0
+    q = np.asarray(nbr_pos_m, dtype=np.float64).reshape(-1, m)
+    diff = q - p
+    with np.errstate(invalid="ignore"):
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        inr = d2 <= params.radius_m**2
+    diff = diff[inr]
+    c = int(inr.sum())
+    if c == 0:
+        return np.zeros(m), 0
+    dist = np.sqrt(d2[inr])
+    unit = diff / np.maximum(dist, COINCIDENT_M)[:, None]
+    unit[dist < COINCIDENT_M] = 0.0
+    acc = diff.sum(axis=0) - c * unit.sum(axis=0)
+    if params.model == "posvel":
+        dv = np.asarray(nbr_vel_m_s, dtype=np.float64).reshape(-1, m)[inr] - own_vel_m_s
+        dv = np.where(np.isfinite(dv), dv, 0.0)
+        acc = acc + dv.sum(axis=0) / c
+    else:
+        if nbr_d0_m is not None:
+            d0 = np.asarray(nbr_d0_m, dtype=np.float64).reshape(-1, m)[inr]
+            tp = (
+                np.asarray(nbr_t_s, dtype=np.float64)[inr]
+                if nbr_t_s is not None
+                else np.full(c, float(t_s))
+            )
+        else:
+            d0 = np.asarray(nbr_pos0_m, dtype=np.float64).reshape(-1, m)[inr] - own_pos0_m
+            tp = np.full(c, float(t_s))
+        err = diff - d0
+        err[~np.isfinite(err).all(axis=1)] = 0.0
+        w = _alignment_weight(np.full(c, float(c)), tp, params)
+        acc = acc + (w[:, None] * err).sum(axis=0)
+    return clip_norm(acc, params.accel_limit_m_s2), c
+
+
+def integrate(
+    pos_m: np.ndarray, vel_m_s: np.ndarray, accel_m_s2: np.ndarray, params: ModelParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """One model step: per-step tanh velocity constraint, then position. Returns new arrays."""
+    v = saturate_speed(vel_m_s + accel_m_s2 * params.dt_s, params.max_speed_m_s)
+    return pos_m + v * params.dt_s, v
+
+
+def saturate_speed(vel_m_s: np.ndarray, max_speed_m_s: float) -> np.ndarray:
+    """``v_max tanh(|v|/v_max) v/|v|`` row-wise (the paper's smooth speed constraint)."""
+    v = np.where(np.isfinite(vel_m_s), vel_m_s, 0.0)
+    speed = np.maximum(np.sqrt(np.add.reduce(v * v, axis=-1)), 1e-12)
+    # tanh(x)/x -> 1 as x -> 0; at |v| <= 1e-12 the scale is 1 - O(1e-26): no special case.
+    return v * (max_speed_m_s * np.tanh(speed / max_speed_m_s) / speed)[..., None]
+
+
+class Flock:
+    """Stateful batch integrator over the pure kernels (filterpy pattern).
+
+    Attributes ``pos``, ``vel``, ``pos0`` (N, m) and ``t`` (s); ``step()`` advances one model step
+    with ``accel_batch`` + ``integrate``, exactly as calling them by hand would (a test pins it).
+    The candidate pairs come from a ``VerletList`` whose rebuilds are scheduled by the exact bound
+    ``sum_k max_i |v_i| dt`` on how far any agent moved; the global reference offsets
+    ``p_J(0) - p_I(0)`` are cached per candidate list. ``groups`` (N,) labels independent flocks
+    stepped together (an ensemble of seeds): no agent sees another group's.
+    """
+
+    def __init__(
+        self,
+        pos0_m: np.ndarray,
+        vel0_m_s: np.ndarray,
+        params: ModelParams,
+        *,
+        skin_m: float = 1.0,
+        neighbor_method: str = "auto",
+        groups: np.ndarray | None = None,
+    ):
+        self.params = params
+        self.pos0 = np.array(pos0_m, dtype=np.float64)
+        self.pos = self.pos0.copy()
+        self.vel = np.array(vel0_m_s, dtype=np.float64)
+        if self.pos.ndim != 2 or self.pos.shape != self.vel.shape or self.pos.shape[1] not in (2, 3):
+            raise ValueError("pos0 and vel0 must both be (N, 2) or (N, 3)")
+        if not (np.isfinite(self.pos).all() and np.isfinite(self.vel).all()):
+            raise ValueError("initial positions and velocities must be finite")
+        self.t = 0.0
+        self.steps = 0
+        self.verlet = VerletList(params.radius_m, skin_m, neighbor_method, groups)
+        self._moved_m: float | None = None
+        self._d0_version = -1
+        self._d0: np.ndarray | None = None
+        self.last = AccelResult(np.zeros_like(self.pos), np.zeros(self.pos.shape[0], dtype=np.int64))
+
+    def pairs(self) -> "PairSet":
+        return self.verlet.pairs(self.pos, self._moved_m)
+
+    def accel(self) -> AccelResult:
+        ps = self.pairs()
+        d0 = None
+        if self.params.model != "posvel":
+            if self._d0_version != self.verlet.version:
+                p0T = self.pos0.T
+                # (P, m) view of a contiguous (m, P) array: the kernel reads it row-wise.
+                self._d0 = np.stack([p0T[c].take(ps.J) - p0T[c].take(ps.I) for c in range(p0T.shape[0])]).T
+                self._d0_version = self.verlet.version
+            d0 = self._d0
+        return accel_batch(
+            self.pos, self.t, self.params, vel_m_s=self.vel, pairs=ps, pair_d0_m=d0
+        )
+
+    def step(self) -> AccelResult:
+        res = self.accel()
+        self.pos, self.vel = integrate(self.pos, self.vel, res.accel, self.params)
+        # |v| <= v_max tanh(.) < v_max; the exact max speed bounds every agent's displacement.
+        self._moved_m = float(np.sqrt(np.add.reduce(self.vel * self.vel, axis=1).max())) * self.params.dt_s
+        self.steps += 1
+        self.t = self.steps * self.params.dt_s
+        self.last = res
+        return res

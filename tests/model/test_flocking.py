@@ -1,0 +1,207 @@
+"""Properties of the flocking kernels: invariances, bounds, guards, batch == per-agent."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from flockctl.errors import ParameterError
+from flockctl.model import Flock, ModelParams, accel_agent, accel_batch, find_pairs, integrate
+
+MODELS = ["position", "nothreshold", "posvel"]
+coord = st.floats(-30, 30, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def flock_state(draw, min_n=2, max_n=14):
+    n = draw(st.integers(min_n, max_n))
+    m = draw(st.sampled_from([2, 3]))
+    pos = draw(arrays(np.float64, (n, m), elements=st.floats(-12, 12)))
+    pos0 = draw(arrays(np.float64, (n, m), elements=st.floats(-12, 12)))
+    vel = draw(arrays(np.float64, (n, m), elements=st.floats(-5, 5)))
+    t = draw(st.floats(0, 500))
+    model = draw(st.sampled_from(MODELS))
+    return pos, pos0, vel, t, ModelParams(model=model)
+
+
+def well_separated(pos, r):
+    """No pair sits within 1e-6 of the radius boundary (where rounding flips membership)."""
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    iu = np.triu_indices(len(pos), 1)
+    return np.all(np.abs(d[iu] - r) > 1e-6) and np.all(d[iu] > 1e-6)
+
+
+def random_rotation(rng, m):
+    q, r = np.linalg.qr(rng.normal(size=(m, m)))
+    q = q * np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+def batch(pos, pos0, vel, t, p):
+    return accel_batch(pos, t, p, pos0_m=pos0, vel_m_s=vel)
+
+
+@given(flock_state(), st.integers(0, 2**31 - 1))
+def test_translation_and_rotation_invariance(state, seed):
+    pos, pos0, vel, t, p = state
+    assume(well_separated(pos, p.radius_m))
+    rng = np.random.default_rng(seed)
+    m = pos.shape[1]
+    shift = rng.uniform(-100, 100, m)
+    R = random_rotation(rng, m)
+    a = batch(pos, pos0, vel, t, p).accel
+    a_shift = batch(pos + shift, pos0 + rng.uniform(-50, 50, m), vel, t, p).accel
+    a_rot = batch(pos @ R.T, pos0 @ R.T, vel @ R.T, t, p).accel
+    np.testing.assert_allclose(a_shift, a, atol=1e-7)
+    np.testing.assert_allclose(a_rot, a @ R.T, atol=1e-7)
+
+
+@given(flock_state(), st.integers(0, 2**31 - 1))
+def test_permutation_equivariance(state, seed):
+    pos, pos0, vel, t, p = state
+    perm = np.random.default_rng(seed).permutation(len(pos))
+    a = batch(pos, pos0, vel, t, p)
+    b = batch(pos[perm], pos0[perm], vel[perm], t, p)
+    np.testing.assert_allclose(b.accel, a.accel[perm], atol=1e-9)
+    np.testing.assert_array_equal(b.n_neighbors, a.n_neighbors[perm])
+
+
+@given(flock_state())
+def test_per_agent_equals_batch(state):
+    pos, pos0, vel, t, p = state
+    res = batch(pos, pos0, vel, t, p)
+    for i in range(len(pos)):
+        others = np.arange(len(pos)) != i
+        a_i, c_i = accel_agent(
+            pos[i], pos[others], t, p,
+            own_pos0_m=pos0[i], nbr_pos0_m=pos0[others],
+            own_vel_m_s=vel[i], nbr_vel_m_s=vel[others],
+        )
+        assert c_i == res.n_neighbors[i]
+        np.testing.assert_allclose(a_i, res.accel[i], atol=1e-9)
+
+
+@given(flock_state(), st.integers(1, 30))
+def test_bounds_hold_along_a_trajectory(state, steps):
+    pos, pos0, vel, t, p = state
+    vel = vel * 0.9  # a valid state: |v| < v_max
+    for _ in range(steps):
+        res = batch(pos, pos0, vel, t, p)
+        assert np.all(np.linalg.norm(res.accel, axis=1) <= p.accel_limit_m_s2 * (1 + 1e-12))
+        pos, vel = integrate(pos, vel, res.accel, p)
+        assert np.all(np.linalg.norm(vel, axis=1) <= p.max_speed_m_s)
+        assert np.isfinite(pos).all() and np.isfinite(vel).all()
+        t += p.dt_s
+
+
+@given(
+    arrays(np.float64, st.tuples(st.integers(2, 10), st.sampled_from([2, 3])),
+           elements=st.floats(-1e6, 1e6)),
+    st.floats(0, 1e9),
+    st.sampled_from(MODELS),
+)
+def test_finite_output_for_any_finite_input(pos, t, model):
+    p = ModelParams(model=model)
+    # Coincident agents included: duplicate a row on purpose.
+    pos = np.vstack([pos, pos[:1]])
+    res = accel_batch(pos, t, p, pos0_m=pos[::-1].copy(), vel_m_s=pos * 0.001)
+    assert np.isfinite(res.accel).all()
+    assert np.all(np.linalg.norm(res.accel, axis=1) <= p.accel_limit_m_s2 * (1 + 1e-12))
+
+
+def test_coincident_agents_finite_and_bounded():
+    p = ModelParams()
+    pos = np.zeros((3, 2))
+    res = accel_batch(pos, 0.0, p, pos0_m=pos, vel_m_s=pos)
+    assert np.isfinite(res.accel).all()
+    assert list(res.n_neighbors) == [2, 2, 2]
+
+
+def test_no_neighbours_zero_accel_and_t0_bounded():
+    p = ModelParams()
+    pos = np.array([[0.0, 0.0], [100.0, 0.0]])
+    res = accel_batch(pos, 0.0, p, pos0_m=pos)
+    np.testing.assert_array_equal(res.accel, 0.0)
+    assert list(res.n_neighbors) == [0, 0]
+    a, c = accel_agent(pos[0], np.empty((0, 2)), 0.0, p, own_pos0_m=pos[0], nbr_pos0_m=np.empty((0, 2)))
+    assert c == 0 and np.all(a == 0)
+
+
+def test_non_finite_agent_is_isolated_and_gets_zero():
+    p = ModelParams()
+    pos = np.array([[0.0, 0.0], [2.0, 0.0], [np.nan, 1.0]])
+    res = accel_batch(pos, 5.0, p, pos0_m=np.zeros((3, 2)), pairs=(np.array([0, 0, 1]), np.array([1, 2, 2])))
+    assert np.isfinite(res.accel).all()
+    assert list(res.n_neighbors) == [1, 1, 0]
+    np.testing.assert_array_equal(res.accel[2], 0.0)
+    # per-agent: a NaN neighbour in the table is ignored
+    a, c = accel_agent(pos[0], pos[1:], 5.0, p, own_pos0_m=np.zeros(2), nbr_pos0_m=np.zeros((2, 2)))
+    assert c == 1 and np.allclose(a, res.accel[0])
+
+
+def test_unknown_reference_contributes_no_alignment():
+    p = ModelParams()
+    pos = np.array([[0.0, 0.0], [3.0, 0.0]])
+    known = accel_agent(pos[0], pos[1:], 50.0, p, own_pos0_m=np.zeros(2), nbr_pos0_m=np.array([[3.0, 0.0]]))[0]
+    unknown = accel_agent(pos[0], pos[1:], 50.0, p, own_pos0_m=np.zeros(2), nbr_pos0_m=np.array([[np.nan, np.nan]]))[0]
+    np.testing.assert_allclose(known, unknown)  # reference equals current offset: no error term
+    moved = accel_agent(pos[0], pos[1:], 50.0, p, own_pos0_m=np.zeros(2), nbr_pos0_m=np.array([[5.0, 0.0]]))[0]
+    assert not np.allclose(moved, known)
+
+
+def test_hand_computed_pair():
+    """Two agents 3 m apart, t = 20 s: a_0 = (psi + w) d - w d0 with psi = 1 - 1/3, w = max(1/20, 0.1)."""
+    p = ModelParams()
+    pos = np.array([[0.0, 0.0], [3.0, 0.0]])
+    pos0 = np.array([[0.0, 0.0], [2.0, 1.0]])
+    a = accel_batch(pos, 20.0, p, pos0_m=pos0).accel
+    psi, w = 1 - 1 / 3, 0.1
+    expected0 = (psi + w) * np.array([3.0, 0.0]) - w * np.array([2.0, 1.0])
+    np.testing.assert_allclose(a[0], expected0)
+    np.testing.assert_allclose(a[1], -expected0)
+
+
+def test_flock_step_matches_pure_functions_step_by_step():
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0, 25, (40, 2))
+    vel = rng.uniform(-1, 1, (40, 2))
+    for model in MODELS:
+        p = ModelParams(model=model)
+        flock = Flock(pos, vel, p)
+        x, v, t = pos.copy(), vel.copy(), 0.0
+        for _ in range(150):
+            flock.step()
+            res = accel_batch(x, t, p, pos0_m=pos, vel_m_s=v, pairs=find_pairs(x, p.radius_m))
+            x, v = integrate(x, v, res.accel, p)
+            t += p.dt_s
+        np.testing.assert_allclose(flock.pos, x, atol=1e-9)
+        np.testing.assert_allclose(flock.vel, v, atol=1e-9)
+        assert math.isclose(flock.t, t)
+
+
+def test_ensemble_groups_do_not_interact():
+    rng = np.random.default_rng(4)
+    a_pos, b_pos = rng.uniform(0, 25, (30, 2)), rng.uniform(0, 25, (30, 2))
+    a_vel, b_vel = rng.uniform(-1, 1, (30, 2)), rng.uniform(-1, 1, (30, 2))
+    p = ModelParams()
+    alone = Flock(a_pos, a_vel, p)
+    both = Flock(np.vstack([a_pos, b_pos]), np.vstack([a_vel, b_vel]), p, groups=np.repeat([0, 1], 30))
+    for _ in range(200):
+        alone.step()
+        both.step()
+    np.testing.assert_allclose(both.pos[:30], alone.pos, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("radius_m", 0), ("radius_m", float("nan")), ("max_speed_m_s", -1), ("threshold_k", 0),
+     ("dt_s", 0.5), ("time_to_max_speed_s", float("inf")), ("model", "bogus"), ("radius_m", "7")],
+)
+def test_invalid_parameters_named(field, value):
+    with pytest.raises(ParameterError, match=field if field != "model" else "model"):
+        ModelParams(**{field: value})
