@@ -1,0 +1,152 @@
+"""The ``flockctl`` command line: a thin layer over the library.
+
+    flockctl sim       batch simulation of the paper's scenario (or a config)
+    flockctl compare   every law on the same seeds: the paper's Table 1, measured
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from flockctl.errors import FlockctlError
+
+log = logging.getLogger("flockctl")
+
+
+def _progress(enabled: bool, description: str):
+    """A rich progress bar (stderr) or a no-op; returns (callback, context manager)."""
+    import contextlib
+
+    if not enabled:
+        return (lambda *a: None), contextlib.nullcontext()
+    from rich.progress import BarColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
+
+    prog = Progress(
+        "[progress.description]{task.description}", BarColumn(),
+        "[progress.percentage]{task.percentage:>3.0f}%", TimeElapsedColumn(), TimeRemainingColumn(),
+        transient=True,
+    )
+    task = prog.add_task(description, total=1.0)
+
+    def cb(done: int, total: int, label: str | None = None) -> None:
+        if label:
+            prog.update(task, description=f"{description} [{label}]")
+        prog.update(task, completed=done / max(total, 1))
+
+    return cb, prog
+
+
+def _add_sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="TOML file ([model], [sim]); see configs/paper.toml")
+    p.add_argument("--model", dest="model_name", choices=["position", "posvel", "nothreshold"],
+                   help="flocking law (default: the config's, else position)")
+    p.add_argument("--agents", type=int, help="number of agents (default 50)")
+    p.add_argument("--dim", type=int, choices=[2, 3], help="space dimension (default 2)")
+    p.add_argument("--duration", dest="duration_s", type=float, help="seconds (default 100)")
+    p.add_argument("--dt", dest="dt_s", type=float, help="model step, s (default 0.01)")
+    p.add_argument("--sample", dest="sample_period_s", type=float,
+                   help="sampling period of the outputs, s (default 0.1)")
+    p.add_argument("--square", dest="square_side_m", type=float,
+                   help="side of the initial square, m (default 25 x sqrt(N/50))")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from flockctl.config import load_sim_config
+    from flockctl.sim import run, write_outputs
+
+    cfg = load_sim_config(
+        args.config, model_name=args.model_name, agents=args.agents, dim=args.dim,
+        duration_s=args.duration_s, dt_s=args.dt_s, sample_period_s=args.sample_period_s,
+        square_side_m=args.square_side_m, seed=args.seed,
+    )
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    show = not args.no_progress and cfg.agents * cfg.steps > 2_000_000
+    cb, ctx = _progress(show, f"sim {cfg.model.model} n={cfg.agents}")
+    with ctx:
+        result = run(cfg, progress=cb)
+    summary = write_outputs(result, out, plots=not args.no_plots)
+    r = summary["results"]
+    print(f"flockctl sim: {cfg.model.model} law, {cfg.agents} agents, {cfg.duration_s:g} s, "
+          f"seed {cfg.seed} ({time.perf_counter() - t0:.1f} s wall)")
+    print(f"  alignment gamma (mean after 20 s) {r['gamma_mean_after_20s']:.3f}   "
+          f"final {r['gamma_final']:.3f}")
+    print(f"  min separation {r['min_separation_m']:.2f} m (after 20 s: "
+          f"{r['min_separation_after_20s_m']:.2f} m, median {r['min_separation_median_after_20s_m']:.2f} m)")
+    print(f"  velocity dispersion after 30 s {r['velocity_dispersion_after_30s_m_s']:.3f} m/s   "
+          f"collisions (max pairs < {cfg.collision_m} m) {r['collisions_max']}")
+    print(f"  outputs in {out}/ (metrics.csv, trajectory.npz, summary.json"
+          f"{', figures' if not args.no_plots else ''})")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from flockctl.compare import run_comparison, write_comparison
+    from flockctl.config import load_sim_config
+
+    base = load_sim_config(
+        args.config, agents=args.agents, dim=args.dim, duration_s=args.duration_s, dt_s=args.dt_s,
+        sample_period_s=args.sample_period_s, square_side_m=args.square_side_m,
+    )
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    show = not args.no_progress
+    cb, ctx = _progress(show, "compare")
+    with ctx:
+        results = run_comparison(base, seeds, progress=lambda lab, i, n: cb(i, n, lab))
+    md = write_comparison(results, seeds, Path(args.out), plots=not args.no_plots,
+                          title=f"n = {base.agents}, {base.duration_s:g} s")
+    print(md)
+    print(f"outputs in {args.out}/ (table.md, table.csv, table.json, overlay figures)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from flockctl import __version__
+
+    parser = argparse.ArgumentParser(prog="flockctl", description=__doc__.split("\n")[0])
+    parser.add_argument("--version", action="version", version=f"flockctl {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("sim", help="batch simulation (the paper's scenario by default)")
+    _add_sim_args(p)
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--out", default="out/sim", help="output directory (default out/sim)")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("compare", help="all laws on the same seeds: the paper's Table 1, measured")
+    _add_sim_args(p)
+    p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--out", default="out/compare", help="output directory (default out/compare)")
+    p.set_defaults(func=cmd_compare)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args) or 0)
+    except FlockctlError as exc:
+        print(f"flockctl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("flockctl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
