@@ -62,6 +62,8 @@ __all__ = [
     "DatumMismatch",
     "SwarmMismatch",
     "swarm_tag",
+    "kind_of",
+    "new_command_id",
 ]
 
 PAYLOAD_VERSION: Final = 1
@@ -222,6 +224,17 @@ class SwarmMismatch(PayloadError):
         self.expected = expected
         self.got = got
         super().__init__(f"swarm tag 0x{got:08x} differs from this swarm's 0x{expected:08x}")
+
+
+def new_command_id() -> int:
+    """A fresh u32 command id for a ground station: milliseconds of UNIX time, mod 2**32.
+
+    Unique across restarts of the issuer (it wraps after ~49 days, far beyond the
+    de-duplication window); resending a command must reuse its id.
+    """
+    import time
+
+    return int(time.time() * 1000.0) & 0xFFFFFFFF
 
 
 def swarm_tag(swarm: str) -> int:

@@ -1,0 +1,406 @@
+"""Semantics shared by every NeighborBus adapter (validation, caches, de-duplication, events).
+
+An adapter subclasses :class:`BusBase` and supplies four transport primitives:
+``_open_transport``, ``_close_transport``, ``_put`` and ``_query``; it hands every received
+payload to ``_decode_for_key`` (pure, any thread) and then ``_handle_decoded`` (loop thread), and
+liveliness changes to ``_handle_alive`` (loop thread). Everything else lives here, once, so that
+both adapters behave alike.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterator, Callable
+from types import TracebackType
+from typing import Self
+
+from flockctl.errors import BusError, PayloadError
+from flockctl.frames import Datum
+from flockctl.transport.keys import KeySpace
+from flockctl.transport.payloads import (
+    MAX_AGENT_ID,
+    AgentState,
+    Codec,
+    Command,
+    DatumMismatch,
+    InitialPosition,
+    Message,
+    MessageKind,
+    StartEpoch,
+    kind_of,
+)
+from flockctl.transport.port import (
+    COMMAND_DEDUP_WINDOW_S,
+    BusCounters,
+    BusEvent,
+    MemberJoined,
+    MemberLeft,
+)
+
+logger = logging.getLogger(__name__)
+
+#: Interval of the rate-limited log lines (per reason), seconds of the bus clock.
+LOG_INTERVAL_S = 5.0
+
+
+class _RateLimitedLog:
+    """At most one line per reason per interval; the next line says how many were suppressed."""
+
+    def __init__(self, log: logging.Logger, clock: Callable[[], float], interval_s: float):
+        self._log = log
+        self._clock = clock
+        self._interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, reason: str, msg: str, *args: object) -> None:
+        now = self._clock()
+        last = self._last.get(reason)
+        if last is not None and now - last < self._interval_s:
+            self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+            return
+        self._last[reason] = now
+        n = self._suppressed.pop(reason, 0)
+        suffix = f" ({n} similar suppressed in the last {self._interval_s:g} s)" if n else ""
+        self._log.warning(msg + suffix, *args)
+
+
+class BusBase:
+    """Common part of NeighborBus adapters. Not used directly.
+
+    Args:
+        swarm: swarm name, [A-Za-z0-9_-]{1,64}.
+        agent_id: this agent's id (0..65534), or None for an observer (ground station).
+        datum: the swarm's Datum (or its u32 tag).
+        dims: 2 or 3, dimension of positions on this swarm's bus.
+        max_queued_states: states beyond this many pending events are dropped (counted).
+        clock: monotonic seconds, for de-duplication windows and log rate limits.
+    """
+
+    def __init__(
+        self,
+        swarm: str,
+        agent_id: int | None,
+        datum: Datum | int,
+        *,
+        dims: int = 3,
+        max_queued_states: int = 4096,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._keys = KeySpace(swarm)
+        if agent_id is not None and (
+            isinstance(agent_id, bool) or not isinstance(agent_id, int) or not 0 <= agent_id <= MAX_AGENT_ID
+        ):
+            raise BusError(f"agent_id must be None or an integer in [0, {MAX_AGENT_ID}], got {agent_id!r}")
+        self._agent_id = agent_id
+        tag = datum.tag if isinstance(datum, Datum) else datum
+        self._codec = Codec(swarm, tag, dims)
+        self._max_queued_states = max_queued_states
+        self._clock = clock
+        self._rlog = _RateLimitedLog(logger, clock, LOG_INTERVAL_S)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._events: asyncio.Queue[BusEvent] | None = None
+        self._open = False
+        self._members: set[int] = set()
+        self._initials: dict[int, InitialPosition] = {}
+        self._epoch: StartEpoch | None = None
+        # Immutable snapshots, replaced (never mutated) on the loop thread, read by queryables
+        # on foreign threads.
+        self._init_snapshot: tuple[tuple[str, bytes], ...] = ()
+        self._epoch_snapshot: tuple[str, bytes] | None = None
+        self._cmd_seen: dict[int, float] = {}
+        self._received = {k: 0 for k in MessageKind}
+        self._invalid = {k: 0 for k in MessageKind}
+        self._published = {k: 0 for k in MessageKind}
+        self._datum_mismatch = 0
+        self._duplicates = 0
+        self._overflow = 0
+
+    # ------------------------------------------------------------------ adapter hooks
+    async def _open_transport(self) -> None:
+        raise NotImplementedError
+
+    async def _close_transport(self) -> None:
+        raise NotImplementedError
+
+    def _put(self, key: str, data: bytes, *, reliable: bool) -> None:
+        """Send ``data`` on ``key``. Raise BusError on failure."""
+        raise NotImplementedError
+
+    async def _query(self, selector: str, timeout_s: float) -> list[tuple[str, bytes]]:
+        """Ask every other bus of the swarm; return raw (key, payload) replies."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def swarm(self) -> str:
+        return self._keys.swarm
+
+    @property
+    def agent_id(self) -> int | None:
+        return self._agent_id
+
+    @property
+    def keys(self) -> KeySpace:
+        return self._keys
+
+    @property
+    def codec(self) -> Codec:
+        return self._codec
+
+    @property
+    def is_open(self) -> bool:
+        return self._open
+
+    # ------------------------------------------------------------------ lifecycle
+    async def __aenter__(self) -> Self:
+        if self._open:
+            raise BusError("bus is already open")
+        self._loop = asyncio.get_running_loop()
+        self._events = asyncio.Queue()
+        await self._open_transport()
+        self._open = True
+        logger.info(
+            "bus open: swarm=%s agent_id=%s datum_tag=0x%08x dims=%d adapter=%s",
+            self.swarm, self._agent_id, self._codec.datum_tag, self._codec.dims, type(self).__name__,
+        )
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if not self._open:
+            return
+        self._open = False
+        try:
+            await self._close_transport()
+        except Exception:  # noqa: BLE001 - closing never raises
+            logger.exception("bus close failed (swarm=%s agent_id=%s)", self.swarm, self._agent_id)
+        logger.info("bus closed: swarm=%s agent_id=%s", self.swarm, self._agent_id)
+
+    def _require_open(self) -> None:
+        if not self._open:
+            raise BusError("bus is not open (use 'async with bus:')")
+
+    # ------------------------------------------------------------------ publish
+    def publish_state(self, state: AgentState) -> bool:
+        if not self._open:
+            self._rlog.warning("state-closed", "state not published: bus is not open")
+            return False
+        try:
+            if not isinstance(state, AgentState):
+                raise PayloadError(f"publish_state needs an AgentState, got {type(state).__name__}")
+            if self._agent_id is not None and state.agent_id != self._agent_id:
+                raise PayloadError(f"state of agent {state.agent_id} published by agent {self._agent_id}")
+            data = self._codec.encode(state)
+            self._put(self._keys.state(state.agent_id), data, reliable=False)
+        except (PayloadError, BusError) as exc:
+            self._rlog.warning("state-publish", "state not published: %s", exc)
+            return False
+        self._published[MessageKind.STATE] += 1
+        return True
+
+    def _publish(self, msg: Message, key: str) -> bytes:
+        self._require_open()
+        data = self._codec.encode(msg)
+        self._put(key, data, reliable=True)
+        self._published[kind_of(msg)] += 1
+        return data
+
+    def publish_initial(self, initial: InitialPosition) -> None:
+        if not isinstance(initial, InitialPosition):
+            raise PayloadError(f"publish_initial needs an InitialPosition, got {type(initial).__name__}")
+        self._publish(initial, self._keys.init(initial.agent_id))
+        self._store_initial(initial)
+
+    def publish_start(self, epoch: StartEpoch) -> None:
+        if not isinstance(epoch, StartEpoch):
+            raise PayloadError(f"publish_start needs a StartEpoch, got {type(epoch).__name__}")
+        self._publish(epoch, self._keys.epoch)
+        if self._epoch is None or epoch.epoch_id >= self._epoch.epoch_id:
+            self._store_epoch(epoch)
+
+    def publish_command(self, command: Command) -> None:
+        if not isinstance(command, Command):
+            raise PayloadError(f"publish_command needs a Command, got {type(command).__name__}")
+        self._publish(command, self._keys.cmd)
+
+    # ------------------------------------------------------------------ caches
+    def _store_initial(self, initial: InitialPosition) -> None:
+        self._initials[initial.agent_id] = initial
+        self._init_snapshot = tuple(
+            (self._keys.init(aid), self._codec.encode(p)) for aid, p in sorted(self._initials.items())
+        )
+
+    def _store_epoch(self, epoch: StartEpoch) -> None:
+        self._epoch = epoch
+        self._epoch_snapshot = (self._keys.epoch, self._codec.encode(epoch))
+
+    # ------------------------------------------------------------------ receive path
+    def _decode_for_key(self, key: str, data: bytes) -> tuple[MessageKind | None, Message | PayloadError]:
+        """Pure and thread-safe: (kind from the key, decoded message or the error)."""
+        try:
+            kind, key_id = self._keys.parse(key)
+        except PayloadError as exc:
+            return self._keys.segment_kind(key), exc
+        try:
+            msg = self._codec.decode(data)
+            if kind_of(msg) is not kind:
+                raise PayloadError(f"a {kind_of(msg).name.lower()} payload on a {kind.name.lower()} key")
+            if key_id is not None and msg.agent_id != key_id:  # type: ignore[union-attr]
+                raise PayloadError(f"payload of agent {msg.agent_id} on the key of agent {key_id}")  # type: ignore[union-attr]
+        except PayloadError as exc:
+            return kind, exc
+        return kind, msg
+
+    def _handle_raw(self, key: str, data: bytes) -> None:
+        kind, result = self._decode_for_key(key, data)
+        self._handle_decoded(key, kind, result)
+
+    def _handle_decoded(self, key: str, kind: MessageKind | None, result: Message | PayloadError) -> None:
+        """Loop thread: count, validate against state, de-duplicate, deliver."""
+        if not self._open or self._events is None:
+            return
+        if isinstance(result, PayloadError):
+            if kind is None:
+                # Not a data key (e.g. flock/<swarm>/foo): nothing of ours, not counted.
+                logger.debug("ignored key %s: %s", key, result)
+                return
+            self._invalid[kind] += 1
+            if isinstance(result, DatumMismatch):
+                self._datum_mismatch += 1
+                self._rlog.warning(
+                    "datum", "REJECTED %s on %s: %s", kind.name.lower(), key, result
+                )
+            else:
+                self._rlog.warning(
+                    f"invalid-{kind.name}", "dropped invalid %s payload on %s: %s",
+                    kind.name.lower(), key, result,
+                )
+            return
+        self._received[kind] += 1
+        msg = result
+        if isinstance(msg, AgentState):
+            if msg.agent_id == self._agent_id:
+                self._rlog.warning(
+                    "own-id", "state with this agent's own id %d from another bus on %s: "
+                    "duplicate agent id in the swarm?", msg.agent_id, key,
+                )
+                return
+            if self._events.qsize() >= self._max_queued_states:
+                self._overflow += 1
+                self._rlog.warning("overflow", "event queue full: dropped a state of agent %d", msg.agent_id)
+                return
+            self._events.put_nowait(msg)
+        elif isinstance(msg, InitialPosition):
+            self._accept_initial(msg)
+        elif isinstance(msg, StartEpoch):
+            self._accept_epoch(msg)
+        elif isinstance(msg, Command):
+            if not msg.applies_to(self._agent_id):
+                return
+            now = self._clock()
+            for cid, seen in list(self._cmd_seen.items()):
+                if now - seen > COMMAND_DEDUP_WINDOW_S:
+                    del self._cmd_seen[cid]
+            if msg.command_id in self._cmd_seen:
+                self._duplicates += 1
+                return
+            self._cmd_seen[msg.command_id] = now
+            logger.info("command %s (id %d, target %s) received", msg.kind.name, msg.command_id, msg.target)
+            self._events.put_nowait(msg)
+
+    def _accept_initial(self, msg: InitialPosition) -> bool:
+        known = self._initials.get(msg.agent_id)
+        if known is not None and (known == msg or known.epoch_id > msg.epoch_id):
+            self._duplicates += 1
+            return False
+        self._store_initial(msg)
+        if self._events is not None:
+            self._events.put_nowait(msg)
+        return True
+
+    def _accept_epoch(self, msg: StartEpoch) -> bool:
+        known = self._epoch
+        if known is not None and msg.epoch_id <= known.epoch_id:
+            if msg.epoch_id == known.epoch_id and msg != known:
+                self._rlog.warning(
+                    "epoch-conflict", "conflicting announcements of epoch %d: kept t0=%.3f, ignored t0=%.3f",
+                    msg.epoch_id, known.t0_unix_s, msg.t0_unix_s,
+                )
+            self._duplicates += 1
+            return False
+        self._store_epoch(msg)
+        logger.info("start epoch %d at t0=%.3f", msg.epoch_id, msg.t0_unix_s)
+        if self._events is not None:
+            self._events.put_nowait(msg)
+        return True
+
+    def _handle_alive(self, agent_id: int, alive: bool) -> None:
+        """Loop thread: a liveliness token appeared (alive) or vanished."""
+        if not self._open or self._events is None or agent_id == self._agent_id:
+            return
+        if alive and agent_id not in self._members:
+            self._members.add(agent_id)
+            logger.info("member %d joined swarm %s", agent_id, self.swarm)
+            self._events.put_nowait(MemberJoined(agent_id))
+        elif not alive and agent_id in self._members:
+            self._members.discard(agent_id)
+            logger.info("member %d left swarm %s", agent_id, self.swarm)
+            self._events.put_nowait(MemberLeft(agent_id))
+
+    # ------------------------------------------------------------------ consume
+    async def next_event(self) -> BusEvent:
+        self._require_open()
+        assert self._events is not None
+        return await self._events.get()
+
+    def poll_events(self, max_events: int | None = None) -> list[BusEvent]:
+        out: list[BusEvent] = []
+        if self._events is None:
+            return out
+        while not self._events.empty() and (max_events is None or len(out) < max_events):
+            out.append(self._events.get_nowait())
+        return out
+
+    async def events(self) -> AsyncIterator[BusEvent]:
+        while True:
+            yield await self.next_event()
+
+    def members(self) -> frozenset[int]:
+        return frozenset(self._members)
+
+    # ------------------------------------------------------------------ late joiners
+    async def query_initial(
+        self, timeout_s: float = 1.0, epoch_id: int | None = None
+    ) -> dict[int, InitialPosition]:
+        self._require_open()
+        for key, data in await self._query(self._keys.init_all, timeout_s):
+            kind, result = self._decode_for_key(key, data)
+            self._handle_decoded(key, kind, result)
+        if epoch_id is None:
+            return dict(self._initials)
+        return {aid: p for aid, p in self._initials.items() if p.epoch_id == epoch_id}
+
+    async def query_epoch(self, timeout_s: float = 1.0) -> StartEpoch | None:
+        self._require_open()
+        for key, data in await self._query(self._keys.epoch, timeout_s):
+            kind, result = self._decode_for_key(key, data)
+            self._handle_decoded(key, kind, result)
+        return self._epoch
+
+    # ------------------------------------------------------------------ counters
+    def counters(self) -> BusCounters:
+        return BusCounters(
+            received=dict(self._received),
+            invalid=dict(self._invalid),
+            datum_mismatch=self._datum_mismatch,
+            duplicates=self._duplicates,
+            overflow=self._overflow,
+            published=dict(self._published),
+        )

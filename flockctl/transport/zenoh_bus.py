@@ -1,0 +1,245 @@
+"""Zenoh adapter of the NeighborBus port (eclipse-zenoh 1.x). The only module importing zenoh.
+
+One Zenoh session per bus, declaring:
+    subscriber   flock/<swarm>/**          (remote origin only: a bus never hears itself)
+    queryables   flock/<swarm>/init/*, flock/<swarm>/epoch   served from immutable snapshots
+    liveliness   token flock/<swarm>/alive/<id>; subscriber flock/<swarm>/alive/* with history
+    publisher    flock/<swarm>/state/<id>  best effort: congestion DROP, express
+
+Threading: Zenoh runs callbacks on its own threads. They only decode (pure) and hand off to the
+bus's event loop with ``loop.call_soon_threadsafe``; queryables reply from a snapshot tuple that
+the loop replaces atomically. No callback blocks, touches loop state, or calls other Zenoh API.
+Opening and closing run in a worker thread, bounded by ``ZenohConfig.open_timeout_s`` /
+``close_timeout_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from flockctl.errors import BusError
+from flockctl.frames import Datum
+from flockctl.transport._base import BusBase
+from flockctl.transport.config import ZenohConfig
+
+__all__ = ["ZenohBus", "zenoh_config"]
+
+logger = logging.getLogger(__name__)
+
+
+def zenoh_config(config: ZenohConfig) -> zenoh.Config:
+    """ZenohConfig -> zenoh.Config. Raises BusError if Zenoh refuses a setting."""
+    zc = zenoh.Config()
+    for key, value in config.json5_items():
+        try:
+            zc.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh rejected setting {key}={value}: {exc}") from None
+    return zc
+
+
+class ZenohBus(BusBase):
+    """NeighborBus over Zenoh.
+
+    Args:
+        swarm, agent_id, datum, dims, max_queued_states, clock: as :class:`BusBase`.
+        config: the Zenoh session settings (peer + multicast scouting by default).
+    """
+
+    def __init__(
+        self,
+        swarm: str,
+        agent_id: int | None,
+        datum: Datum | int,
+        *,
+        config: ZenohConfig | None = None,
+        dims: int = 3,
+        max_queued_states: int = 4096,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states, clock=clock)
+        self._config = config if config is not None else ZenohConfig()
+        self._session: zenoh.Session | None = None
+        self._state_pub: zenoh.Publisher | None = None
+        self._declared: list[Any] = []
+
+    @property
+    def config(self) -> ZenohConfig:
+        return self._config
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The underlying session (for diagnostics only)."""
+        return self._session
+
+    # ------------------------------------------------------------------ open / close
+    async def _open_transport(self) -> None:
+        zc = zenoh_config(self._config)
+        try:
+            async with asyncio.timeout(self._config.open_timeout_s):
+                session = await asyncio.to_thread(zenoh.open, zc)
+        except TimeoutError:
+            raise BusError(f"zenoh session did not open within {self._config.open_timeout_s} s") from None
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh session failed to open ({self._config.mode}): {exc}") from None
+        self._session = session
+        try:
+            self._declare(session)
+        except zenoh.ZError as exc:
+            await self._close_transport()
+            raise BusError(f"zenoh declarations failed: {exc}") from None
+
+    def _declare(self, s: zenoh.Session) -> None:
+        keys = self.keys
+        remote = zenoh.Locality.REMOTE
+        self._declared.append(
+            s.declare_subscriber(keys.all, zenoh.handlers.Callback(self._on_sample), allowed_origin=remote)
+        )
+        self._declared.append(
+            s.declare_queryable(keys.init_all, zenoh.handlers.Callback(self._on_query_init), allowed_origin=remote)
+        )
+        self._declared.append(
+            s.declare_queryable(keys.epoch, zenoh.handlers.Callback(self._on_query_epoch), allowed_origin=remote)
+        )
+        liveliness = s.liveliness()
+        self._declared.append(
+            liveliness.declare_subscriber(keys.alive_all, zenoh.handlers.Callback(self._on_alive), history=True)
+        )
+        if self.agent_id is not None:
+            self._declared.append(liveliness.declare_token(keys.alive(self.agent_id)))
+            self._state_pub = s.declare_publisher(
+                keys.state(self.agent_id),
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.BEST_EFFORT,
+                express=True,
+            )
+            self._declared.append(self._state_pub)
+
+    async def _close_transport(self) -> None:
+        session, self._session = self._session, None
+        declared, self._declared = self._declared, []
+        self._state_pub = None
+        if session is None:
+            return
+
+        def close() -> None:
+            for obj in reversed(declared):  # token first: peers see us leave at once
+                try:
+                    obj.undeclare()
+                except Exception:  # noqa: BLE001 - best effort
+                    pass
+            session.close()
+
+        try:
+            async with asyncio.timeout(self._config.close_timeout_s):
+                await asyncio.to_thread(close)
+        except TimeoutError:
+            logger.warning("zenoh session did not close within %s s; abandoned", self._config.close_timeout_s)
+
+    # ------------------------------------------------------------------ send
+    def _put(self, key: str, data: bytes, *, reliable: bool) -> None:
+        session = self._session
+        if session is None:
+            raise BusError("zenoh session is closed")
+        try:
+            if not reliable and self._state_pub is not None and key == self.keys.state(self.agent_id):
+                self._state_pub.put(data)
+            elif reliable:
+                session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+            else:
+                session.put(key, data, congestion_control=zenoh.CongestionControl.DROP, express=True)
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh put on {key} failed: {exc}") from None
+
+    async def _query(self, selector: str, timeout_s: float) -> list[tuple[str, bytes]]:
+        session = self._session
+        if session is None:
+            raise BusError("zenoh session is closed")
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+        replies: list[tuple[str, bytes]] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:  # foreign thread: copy out, hand off
+            sample = reply.ok
+            if sample is None:
+                return
+            item = (str(sample.key_expr), sample.payload.to_bytes())
+            _call_soon(loop, replies.append, item)
+
+        def on_done() -> None:  # foreign thread
+            _call_soon(loop, _resolve, done)
+
+        try:
+            session.get(
+                selector,
+                zenoh.handlers.Callback(on_reply, on_done),
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout_s,
+            )
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh query {selector} failed: {exc}") from None
+        try:
+            async with asyncio.timeout(timeout_s + 1.0):
+                await done
+        except TimeoutError:
+            logger.warning("query %s did not finish within %.1f s; using %d replies", selector,
+                           timeout_s + 1.0, len(replies))
+        return list(replies)
+
+    # ------------------------------------------------------------------ callbacks (foreign threads)
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        loop = self._loop
+        if loop is None or sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            key = str(sample.key_expr)
+            data = sample.payload.to_bytes()
+        except Exception:  # noqa: BLE001 - never raise into zenoh
+            return
+        kind, result = self._decode_for_key(key, data)
+        _call_soon(loop, self._handle_decoded, key, kind, result)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        loop = self._loop
+        if loop is None:
+            return
+        agent_id = self.keys.parse_alive(str(sample.key_expr))
+        if agent_id is not None:
+            _call_soon(loop, self._handle_alive, agent_id, sample.kind == zenoh.SampleKind.PUT)
+
+    def _reply_from(self, query: zenoh.Query, items: tuple[tuple[str, bytes], ...]) -> None:
+        try:
+            with query:
+                wanted = query.key_expr
+                for key, data in items:
+                    if wanted.intersects(key):
+                        query.reply(key, data)
+        except Exception:  # noqa: BLE001 - never raise into zenoh
+            logger.debug("reply to %s failed", query, exc_info=True)
+
+    def _on_query_init(self, query: zenoh.Query) -> None:
+        self._reply_from(query, self._init_snapshot)
+
+    def _on_query_epoch(self, query: zenoh.Query) -> None:
+        snap = self._epoch_snapshot
+        self._reply_from(query, (snap,) if snap is not None else ())
+
+
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+def _call_soon(loop: asyncio.AbstractEventLoop, fn: Callable[..., Any], *args: Any) -> None:
+    """Hand off to the loop from a foreign thread; a closed loop is ignored (shutdown)."""
+    try:
+        loop.call_soon_threadsafe(fn, *args)
+    except RuntimeError:
+        pass

@@ -1,0 +1,106 @@
+"""Networks for the NeighborBus contract suite: one per adapter, same interface.
+
+A ``Net`` makes buses that can all reach each other and can inject raw bytes on a key (a foreign,
+possibly hostile, publisher). The Zenoh net runs real sessions: peer mode, multicast scouting
+off, each bus listening on its own free tcp/127.0.0.1 port and connecting explicitly to every
+bus made before it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+import pytest
+
+from flockctl.frames import Datum
+from flockctl.transport import MemoryBus, MemoryHub, ZenohConfig
+from flockctl.transport._base import BusBase
+
+DATUM = Datum(47.397742, 8.545594, 488.0)
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0, poll_s: float = 0.01) -> None:
+    """Wait until ``predicate()`` is true; fail the test after ``timeout_s``."""
+    async with asyncio.timeout(timeout_s):
+        while not predicate():
+            await asyncio.sleep(poll_s)
+
+
+class MemoryNet:
+    name = "memory"
+
+    def __init__(self) -> None:
+        self.hub = MemoryHub()
+
+    def make(self, agent_id: int | None, *, swarm: str = "alpha", datum: Datum | int = DATUM,
+             dims: int = 3, **kw: Any) -> BusBase:
+        return MemoryBus(self.hub, swarm, agent_id, datum, dims=dims, **kw)
+
+    async def inject_raw(self, key: str, data: bytes) -> None:
+        self.hub.put(key, data)
+
+    async def aclose(self) -> None:
+        pass
+
+
+class ZenohNet:
+    name = "zenoh"
+
+    def __init__(self) -> None:
+        self.endpoints: list[str] = []
+        self._raw: Any = None
+
+    def config(self, **over: Any) -> ZenohConfig:
+        port = free_tcp_port()
+        cfg = ZenohConfig(
+            mode="peer",
+            listen=(f"tcp/127.0.0.1:{port}",),
+            connect=tuple(self.endpoints),
+            multicast_scouting=False,
+            gossip_scouting=False,
+            lease_ms=2000,
+            **over,
+        )
+        self.endpoints.append(f"tcp/127.0.0.1:{port}")
+        return cfg
+
+    def make(self, agent_id: int | None, *, swarm: str = "alpha", datum: Datum | int = DATUM,
+             dims: int = 3, **kw: Any) -> BusBase:
+        from flockctl.transport import ZenohBus
+
+        return ZenohBus(swarm, agent_id, datum, dims=dims, config=self.config(), **kw)
+
+    async def inject_raw(self, key: str, data: bytes) -> None:
+        """Publish raw bytes from a plain zenoh session (not a bus), connected to every bus."""
+        import zenoh
+
+        from flockctl.transport.zenoh_bus import zenoh_config
+
+        if self._raw is None:
+            cfg = ZenohConfig(mode="peer", connect=tuple(self.endpoints), multicast_scouting=False,
+                              gossip_scouting=False, listen=(f"tcp/127.0.0.1:{free_tcp_port()}",))
+            self._raw = await asyncio.to_thread(zenoh.open, zenoh_config(cfg))
+            await wait_for(lambda: len(self._raw.info.peers_zid()) >= len(self.endpoints))
+        self._raw.put(key, data)
+
+    async def aclose(self) -> None:
+        if self._raw is not None:
+            await asyncio.to_thread(self._raw.close)
+
+
+@contextlib.asynccontextmanager
+async def opened(*buses: BusBase) -> AsyncIterator[tuple[BusBase, ...]]:
+    async with contextlib.AsyncExitStack() as stack:
+        for b in buses:
+            await stack.enter_async_context(b)
+        yield buses
