@@ -128,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--out", default="out/compare", help="output directory (default out/compare)")
     p.set_defaults(func=cmd_compare)
+
+    from flockctl import cli_fleet  # agent, swarm, ground station: the flying side
+
+    cli_fleet.add_commands(sub)
     return parser
 
 
