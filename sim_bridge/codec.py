@@ -1,0 +1,123 @@
+"""MAVLink 2 codec for one link: pymavlink's generated ``common`` dialect used as a codec only.
+
+pymavlink's per-message ``pack`` computes the X.25 CRC in pure Python, which is too slow for
+hundreds of telemetry messages per vehicle per second. :class:`LinkCodec.pack_fast` builds the
+same bytes from the dialect's own struct layout and ``crc_extra``, with the CRC done in C
+(``binascii.crc_hqx`` on bit-reversed bytes == CRC-16/MCRF4XX). A test pins both paths to
+identical bytes. When signing is on, every message goes through pymavlink (which signs).
+"""
+
+from __future__ import annotations
+
+import binascii
+import hashlib
+import logging
+import os
+import struct
+import time
+from typing import Any, Callable, Iterable
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+__all__ = ["mavlink2", "LinkCodec", "crc_mcrf4xx", "UNSIGNED_EXEMPT_MSGIDS"]
+
+_REV8 = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
+_HDR = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_SIG = struct.Struct("<BQ")
+
+# PX4 accepts these unsigned even when signing is required (mavlink_sign_control.cpp).
+UNSIGNED_EXEMPT_MSGIDS = frozenset({109, 246, 247})
+
+
+def crc_mcrf4xx(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25) computed in C via a bit-reflection identity."""
+    r = binascii.crc_hqx(data.translate(_REV8), _rev16(crc))
+    return _rev16(r)
+
+
+def _rev16(x: int) -> int:
+    return (_REV8[x & 0xFF] << 8) | _REV8[x >> 8]
+
+
+class LinkCodec:
+    """One MAVLink 2 protocol state (sequence numbers, signing) per link, as PX4 keeps."""
+
+    def __init__(
+        self,
+        sysid: int,
+        compid: int = 1,
+        signing_key: bytes | None = None,
+        accept_unsigned: Callable[[int], bool] | None = None,
+        link_id: int = 0,
+    ) -> None:
+        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.sysid = sysid
+        self.compid = compid
+        self.rx_bad = 0
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("MAVLink signing key must be 32 bytes")
+            self.mav.signing.secret_key = bytes(signing_key)
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = link_id & 0xFF
+            # 10 us units since 2015-01-01, as pymavlink/PX4 expect (replay protection)
+            self.mav.signing.timestamp = int((time.time() - 1420070400.0) * 1e5)
+            policy = accept_unsigned or (lambda _msgid: True)
+            self.mav.signing.allow_unsigned_callback = lambda _mav, msgid: bool(
+                policy(msgid) or msgid in UNSIGNED_EXEMPT_MSGIDS
+            )
+
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.sign_outgoing
+
+    def pack(self, msg: Any) -> bytes:
+        """Encode a pymavlink message object (slow path; signs when configured)."""
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
+
+    def pack_fast(self, cls: Any, values: Iterable[Any]) -> bytes:
+        """Encode message class ``cls`` from values in ``cls.ordered_fieldnames`` order."""
+        payload = cls.unpacker.pack(*values)
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:
+            plen -= 1
+        payload = payload[:plen]
+        msgid = cls.id
+        seq = self.mav.seq
+        self.mav.seq = (seq + 1) % 256
+        signing = self.mav.signing
+        flags = 1 if signing.sign_outgoing else 0
+        hdr = _HDR.pack(0xFD, plen, flags, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
+        frame = hdr + payload + _CRC.pack(crc_mcrf4xx(hdr[1:] + payload + bytes((cls.crc_extra,))))
+        if not flags:
+            return frame
+        frame += _SIG.pack(signing.link_id, signing.timestamp)[:7]
+        signing.timestamp += 1
+        return frame + hashlib.sha256(signing.secret_key + frame).digest()[:6]
+
+    def decode(self, data: bytes) -> list[Any]:
+        """Parse one datagram into messages; bad CRC, bad signature, junk are dropped."""
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input even when robust
+            log.debug("undecodable datagram dropped (%d bytes)", len(data))
+            self.rx_bad += 1
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            return []
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.rx_bad += 1
+                continue
+            good.append(m)
+        return good
+

@@ -1,0 +1,351 @@
+"""MAVLink over UDP: one :class:`Link` per (vehicle, link kind), telemetry streams and builders.
+
+Like PX4's mavlink module each link has its own codec (sequence numbers, signing state), its
+own stream-interval table (SET_MESSAGE_INTERVAL is per link), and latches its partner from the
+first datagram it receives; before that it sends to ``127.0.0.1:<remote port>``. Messages
+produced during one loop tick are packed into as few datagrams as possible (as PX4 does),
+after passing one by one through the link's :class:`~sim_bridge.faults.FaultyChannel`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from .codec import LinkCodec, mavlink2
+from .faults import FaultyChannel
+from .geo import ned_to_geodetic
+from .vehicle import attitude_from_accel
+
+if TYPE_CHECKING:
+    from .px4 import Commander
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Link", "ONBOARD_RATES_HZ", "NORMAL_RATES_HZ", "STREAM_IDS", "Snapshot", "build_message"]
+
+M = mavlink2
+MAX_DATAGRAM = 1400  # MAVSDK reads 2 kB datagrams; stay below a typical MTU
+
+# PX4 Mavlink::configure_streams_to_default(), ONBOARD and NORMAL modes (msg name -> Hz)
+ONBOARD_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ATTITUDE": 100.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "GPS_RAW_INT": 10.0,
+    "HOME_POSITION": 0.5,
+    "ALTITUDE": 10.0,
+    "BATTERY_STATUS": 0.5,
+    "VFR_HUD": 10.0,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "SYSTEM_TIME": 1.0,
+    "POSITION_TARGET_LOCAL_NED": 10.0,
+}
+NORMAL_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "LOCAL_POSITION_NED": 1.0,
+    "ATTITUDE": 15.0,
+    "ATTITUDE_QUATERNION": 10.0,
+    "GPS_RAW_INT": 5.0,
+    "HOME_POSITION": 0.5,
+    "ALTITUDE": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "VFR_HUD": 4.0,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "POSITION_TARGET_LOCAL_NED": 1.5,
+}
+_CLASSES = {
+    "HEARTBEAT": M.MAVLink_heartbeat_message,
+    "SYS_STATUS": M.MAVLink_sys_status_message,
+    "EXTENDED_SYS_STATE": M.MAVLink_extended_sys_state_message,
+    "GLOBAL_POSITION_INT": M.MAVLink_global_position_int_message,
+    "LOCAL_POSITION_NED": M.MAVLink_local_position_ned_message,
+    "ATTITUDE": M.MAVLink_attitude_message,
+    "ATTITUDE_QUATERNION": M.MAVLink_attitude_quaternion_message,
+    "GPS_RAW_INT": M.MAVLink_gps_raw_int_message,
+    "HOME_POSITION": M.MAVLink_home_position_message,
+    "ALTITUDE": M.MAVLink_altitude_message,
+    "BATTERY_STATUS": M.MAVLink_battery_status_message,
+    "VFR_HUD": M.MAVLink_vfr_hud_message,
+    "GPS_GLOBAL_ORIGIN": M.MAVLink_gps_global_origin_message,
+    "SYSTEM_TIME": M.MAVLink_system_time_message,
+    "POSITION_TARGET_LOCAL_NED": M.MAVLink_position_target_local_ned_message,
+}
+STREAM_IDS: dict[str, int] = {name: cls.id for name, cls in _CLASSES.items()}
+_CLASS_BY_ID = {cls.id: cls for cls in _CLASSES.values()}
+NAME_BY_ID = {v: k for k, v in STREAM_IDS.items()}
+
+# SYS_STATUS sensor bits
+_GYRO, _ACCEL, _MAG, _BARO, _GPS = 0x1, 0x2, 0x4, 0x8, 0x20
+_RATE_CTL, _ATT_CTL, _YAW_CTL, _Z_CTL, _XY_CTL, _MOTORS = 0x400, 0x800, 0x1000, 0x2000, 0x4000, 0x8000
+_AHRS, _BATTERY, _PREARM, _EXT = 0x200000, 0x2000000, 0x10000000, 0x80000000
+_SENSORS = _GYRO | _ACCEL | _MAG | _BARO | _GPS | _AHRS | _BATTERY
+_CONTROLS = _RATE_CTL | _ATT_CTL | _YAW_CTL | _Z_CTL | _XY_CTL | _MOTORS
+_NAN = math.nan
+
+
+@dataclass
+class Snapshot:
+    """Telemetry view of all vehicles at one instant, as Python lists (cheap to index)."""
+
+    t_s: float
+    time_boot_ms: int
+    time_usec: int
+    unix_usec: int
+    lat_e7: list[int]
+    lon_e7: list[int]
+    alt_mm: list[int]
+    rel_alt_mm: list[int]
+    local: list[list[float]]  # x, y, z, vx, vy, vz (vehicle's own origin)
+    vel_cm: list[list[int]]
+    hdg_cdeg: list[int]
+    att: list[list[float]]  # roll, pitch, yaw, yawrate
+    quat: list[list[float]]
+    groundspeed: list[float]
+    cog_cdeg: list[int]
+    alt_amsl_m: list[float]
+    battery_frac: list[float]
+    sp_local: list[list[float]]
+
+
+def make_snapshot(bridge: Any) -> Snapshot:
+    """Vectorised conversion of the reported (noisy) state of every vehicle to wire units."""
+    st = bridge.dyn.state
+    lat0, lon0, alt0 = bridge.cfg.home
+    pos = st.pos_ned_m + bridge.gps_noise_m
+    vel = st.vel_ned_m_s
+    lat, lon = ned_to_geodetic(pos[:, 0], pos[:, 1], lat0, lon0)
+    alt = alt0 - pos[:, 2]
+    rel = -(pos[:, 2] - bridge.home_z_m)
+    local = np.concatenate([pos - bridge.spawn_ned_m, vel], axis=1)
+    roll, pitch = attitude_from_accel(st.acc_ned_m_s2, st.yaw_rad)
+    yaw = st.yaw_rad
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    quat = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=1)
+    gs = np.hypot(vel[:, 0], vel[:, 1])
+    cog = np.where(gs > 0.1, np.rad2deg(np.arctan2(vel[:, 1], vel[:, 0])) % 360.0, 0.0)
+    hdg = np.rad2deg(yaw) % 360.0
+    sp_local = bridge.dyn.setpoints.pos_sp_ned_m - bridge.spawn_ned_m
+    t = bridge.sim_t_s
+    return Snapshot(
+        t_s=t,
+        time_boot_ms=int(t * 1000.0) & 0xFFFFFFFF,
+        time_usec=int(t * 1e6),
+        unix_usec=int(time.time() * 1e6),
+        lat_e7=np.round(lat * 1e7).astype(np.int64).tolist(),
+        lon_e7=np.round(lon * 1e7).astype(np.int64).tolist(),
+        alt_mm=np.round(alt * 1000.0).astype(np.int64).tolist(),
+        rel_alt_mm=np.round(rel * 1000.0).astype(np.int64).tolist(),
+        local=local.tolist(),
+        vel_cm=np.clip(np.round(vel * 100.0), -32767, 32767).astype(np.int64).tolist(),
+        hdg_cdeg=(np.round(hdg * 100.0).astype(np.int64) % 36000).tolist(),
+        att=np.stack([roll, pitch, yaw, st.yaw_rate_rad_s], axis=1).tolist(),
+        quat=quat.tolist(),
+        groundspeed=gs.tolist(),
+        cog_cdeg=(np.round(cog * 100.0).astype(np.int64) % 36000).tolist(),
+        alt_amsl_m=alt.tolist(),
+        battery_frac=st.battery_frac.tolist(),
+        sp_local=sp_local.tolist(),
+    )
+
+
+def build_message(msgid: int, snap: Snapshot, i: int, cmd: "Commander", bridge: Any) -> tuple[Any, list[Any]] | None:
+    """(message class, values in wire order) for stream ``msgid`` of vehicle ``i``, or None to skip."""
+    cls = _CLASS_BY_ID.get(msgid)
+    gps_ok = cmd.gps_ok
+    if msgid == 0:
+        return cls, [cmd.custom_mode, 2, 12, cmd.base_mode, cmd.system_status, 3]
+    if msgid == 1:
+        health = _SENSORS | _CONTROLS | _EXT
+        if not gps_ok:
+            health &= ~_GPS
+        if cmd.armable():
+            health |= _PREARM
+        present = _SENSORS | _CONTROLS | _EXT | _PREARM
+        enabled = (_SENSORS | _EXT) | (_CONTROLS if cmd.armed else 0)
+        v_mv, cur_ca, rem = bridge.battery_wire(i)
+        return cls, [present, enabled, health, 250, v_mv, cur_ca, 0, 0, 0, 0, 0, 0, rem, 0, 0, 0]
+    if msgid == 245:
+        return cls, [0, cmd.landed_state]
+    if msgid == 33:
+        if not gps_ok:
+            return None
+        vc = snap.vel_cm[i]
+        return cls, [snap.time_boot_ms, snap.lat_e7[i], snap.lon_e7[i], snap.alt_mm[i], snap.rel_alt_mm[i],
+                     vc[0], vc[1], vc[2], snap.hdg_cdeg[i]]
+    if msgid == 32:
+        if not gps_ok:
+            return None
+        return cls, [snap.time_boot_ms, *snap.local[i]]
+    if msgid == 30:
+        a = snap.att[i]
+        return cls, [snap.time_boot_ms, a[0], a[1], a[2], 0.0, 0.0, a[3]]
+    if msgid == 31:
+        q = snap.quat[i]
+        return cls, [snap.time_boot_ms, q[0], q[1], q[2], q[3], 0.0, 0.0, snap.att[i][3], 0.0, 0.0, 0.0, 0.0]
+    if msgid == 24:
+        mode = bridge.gps_mode(i)
+        fix, sats, eph = (3, 12, 70) if mode == "ok" else (2, 5, 450) if mode == "degraded" else (0, 0, 65535)
+        if mode == "lost":
+            return cls, [snap.time_usec, 0, 0, 0, eph, eph, 65535, 65535, fix, sats, 0, 0, 0, 0, 0, 0]
+        return cls, [snap.time_usec, snap.lat_e7[i], snap.lon_e7[i], snap.alt_mm[i], eph, eph + 30,
+                     int(snap.groundspeed[i] * 100.0), snap.cog_cdeg[i], fix, sats, snap.alt_mm[i],
+                     eph * 10, (eph + 30) * 10, 30, 0, 0]
+    if msgid == 242:
+        h = bridge.home_wire(i)
+        return cls, [h[0], h[1], h[2], h[3], h[4], h[5], 1.0, 0.0, 0.0, 0.0, _NAN, _NAN, _NAN, snap.time_usec]
+    if msgid == 141:
+        amsl = snap.alt_amsl_m[i]
+        local_up = -snap.local[i][2]
+        rel = snap.rel_alt_mm[i] / 1000.0
+        return cls, [snap.time_usec, amsl, amsl, local_up, rel, _NAN, rel]
+    if msgid == 147:
+        v_mv, cur_ca, rem = bridge.battery_wire(i)
+        cell = v_mv // 4
+        level = cmd.battery_level
+        return cls, [int((1.0 - snap.battery_frac[i]) * 5000), -1, 32767, cell, cell, cell, cell,
+                     65535, 65535, 65535, 65535, 65535, 65535, cur_ca, 0, 0, 1, rem, 0, 1 + level,
+                     0, 0, 0, 0, 0, 0]
+    if msgid == 74:
+        loc = snap.local[i]
+        hdg = int(snap.hdg_cdeg[i] // 100)
+        throttle = 50 if cmd.armed and not cmd.motor_failed else 0
+        return cls, [snap.groundspeed[i], snap.groundspeed[i], snap.alt_amsl_m[i], -loc[5], hdg, throttle]
+    if msgid == 49:
+        o = bridge.origin_wire(i)
+        return cls, [o[0], o[1], o[2], snap.time_usec]
+    if msgid == 2:
+        return cls, [snap.unix_usec, snap.time_boot_ms]
+    if msgid == 85:
+        sp = snap.sp_local[i]
+        vs = bridge.dyn.setpoints.vel_sp_ned_m_s[i]
+        vals = [0.0 if not math.isfinite(x) else x for x in sp] + [0.0 if not math.isfinite(x) else float(x) for x in vs]
+        mask = (0 if math.isfinite(sp[0]) else 0b111) | (0 if math.isfinite(vs[0]) else 0b111000) | 0b111000000
+        return cls, [snap.time_boot_ms, *vals, 0.0, 0.0, 0.0, float(cmd.dyn.state.yaw_rad[i]), 0.0, mask | 0x800, 1]
+    return None
+
+
+class Link:
+    """One MAVLink link of one vehicle (API or GCS), over one UDP socket."""
+
+    def __init__(self, bridge: Any, vehicle: int, kind: str, remote: tuple[str, int],
+                 default_rates_hz: dict[str, float], rng: np.random.Generator, codec: LinkCodec) -> None:
+        self.bridge = bridge
+        self.vehicle = vehicle
+        self.kind = kind
+        self.remote = remote
+        self.latched = False
+        self.index = -1  # position in the bridge's link list
+        self.codec = codec
+        self.transport: asyncio.DatagramTransport | None = None
+        self.local_port = 0
+        self._buf: list[bytes] = []
+        self._buf_len = 0
+        self.tx_datagrams = 0
+        self.rx_datagrams = 0
+        self.rx_messages = 0
+        self.default_interval_s: dict[int, float] = {}
+        for name, hz in default_rates_hz.items():
+            self.default_interval_s[STREAM_IDS[name]] = 1.0 / hz if hz > 0 else -1.0
+        self.interval_s: dict[int, float] = dict(self.default_interval_s)  # -1 = off
+        self.gen: dict[int, int] = {msgid: 0 for msgid in STREAM_IDS.values()}
+        clock = bridge.clock_now
+        self.tx = FaultyChannel(self._enqueue, rng, clock)
+        self.rx = FaultyChannel(bridge.dispatch_item, rng, clock)
+
+    # ---------------------------------------------------------------- sending
+    def send_msg(self, msg: Any) -> None:
+        self.tx.send(self.codec.pack(msg))
+
+    def send_fast(self, cls: Any, values: list[Any]) -> None:
+        self.tx.send(self.codec.pack_fast(cls, values))
+
+    def _enqueue(self, frame: bytes) -> None:
+        if self._buf_len + len(frame) > MAX_DATAGRAM:
+            self.flush()
+        self._buf.append(frame)
+        self._buf_len += len(frame)
+        self.bridge.dirty_links.add(self)
+
+    def flush(self) -> None:
+        if not self._buf:
+            return
+        data = b"".join(self._buf)
+        self._buf.clear()
+        self._buf_len = 0
+        if self.transport is None or self.transport.is_closing():
+            return
+        try:
+            self.transport.sendto(data, self.remote)
+            self.tx_datagrams += 1
+        except OSError as exc:  # e.g. nobody listening yet: harmless
+            log.debug("link %s/%d send failed: %s", self.kind, self.vehicle, exc)
+
+    # ---------------------------------------------------------------- receiving
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        if not self.latched:  # PX4 latches its partner from the first datagram
+            self.remote = (addr[0], addr[1])
+            self.latched = True
+            log.info("vehicle %d %s link: partner %s:%d", self.vehicle + 1, self.kind, addr[0], addr[1])
+        self.rx_datagrams += 1
+        for msg in self.codec.decode(data):
+            self.rx_messages += 1
+            self.rx.send((self, msg))
+
+    # ---------------------------------------------------------------- intervals
+    def set_interval(self, msgid: int, interval_us: float) -> bool:
+        """SET_MESSAGE_INTERVAL semantics: -1 off, 0 default, > 0 interval (us)."""
+        if msgid not in self.default_interval_s:
+            return False
+        if not math.isfinite(interval_us):
+            return False
+        if interval_us < 0:
+            new = -1.0
+        elif interval_us == 0:
+            new = self.default_interval_s[msgid]
+        else:
+            new = max(interval_us * 1e-6, 0.001)
+        self.interval_s[msgid] = new
+        self.gen[msgid] += 1
+        if new > 0:
+            self.bridge.schedule_stream(self, msgid, self.bridge.sim_t_s)
+        return True
+
+    def interval_us(self, msgid: int) -> int:
+        iv = self.interval_s.get(msgid)
+        if iv is None:
+            return 0
+        return -1 if iv < 0 else int(iv * 1e6)
+
+
+class LinkProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: Link) -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self.link.bridge.on_datagram(self.link, data, addr)
+        except Exception:  # a datagram must never take the bridge down
+            log.exception("error handling datagram on vehicle %d %s link", self.link.vehicle + 1, self.link.kind)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.
+        log.debug("link %s/%d: %s", self.link.kind, self.link.vehicle, exc)
+
+
+Dispatch = Callable[[Link, Any], None]

@@ -1,0 +1,774 @@
+"""Per-vehicle PX4 v1.16 commander/navigator emulation (modes, arming, offboard rules).
+
+One :class:`Commander` per vehicle. It owns the vehicle's flight state machine, its
+parameters and its rows of the shared :class:`~sim_bridge.vehicle.Setpoints`; the
+dynamics (all vehicles at once) live in :mod:`sim_bridge.vehicle`. It never touches
+sockets: replies go out through an :class:`Outbox` (the link the request came in on, or all
+links of the vehicle). Behaviour follows /work/shared/PX4_CONFORMANCE.md: PX4 custom_mode
+encoding, base_mode flags, COMMAND_ACK results, STATUSTEXT strings, offboard gating on a
+live setpoint stream and the offboard-loss failsafe.
+
+Nothing on this path raises into the bridge loop: bad commands get a result code.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from .codec import mavlink2
+from .vehicle import Dynamics, wrap_pi
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "Mode",
+    "MODE_MAIN_SUB",
+    "custom_mode_of",
+    "mode_from_main_sub",
+    "ParamStore",
+    "DEFAULT_PARAMS",
+    "Commander",
+    "Outbox",
+    "MAV_RESULT",
+]
+
+
+class Mode(enum.Enum):
+    """PX4 navigation states a sim vehicle can be in."""
+
+    MANUAL = "MANUAL"
+    ALTCTL = "ALTCTL"
+    POSCTL = "POSCTL"
+    AUTO_READY = "AUTO_READY"
+    AUTO_TAKEOFF = "AUTO_TAKEOFF"
+    AUTO_LOITER = "AUTO_LOITER"
+    AUTO_MISSION = "AUTO_MISSION"
+    AUTO_RTL = "AUTO_RTL"
+    AUTO_LAND = "AUTO_LAND"
+    ACRO = "ACRO"
+    OFFBOARD = "OFFBOARD"
+    STABILIZED = "STABILIZED"
+    TERMINATION = "TERMINATION"
+
+
+# px4_custom_mode.h: custom_mode = main << 16 | sub << 24
+MODE_MAIN_SUB: dict[Mode, tuple[int, int]] = {
+    Mode.MANUAL: (1, 0),
+    Mode.ALTCTL: (2, 0),
+    Mode.POSCTL: (3, 0),
+    Mode.AUTO_READY: (4, 1),
+    Mode.AUTO_TAKEOFF: (4, 2),
+    Mode.AUTO_LOITER: (4, 3),
+    Mode.AUTO_MISSION: (4, 4),
+    Mode.AUTO_RTL: (4, 5),
+    Mode.AUTO_LAND: (4, 6),
+    Mode.ACRO: (5, 0),
+    Mode.OFFBOARD: (6, 0),
+    Mode.STABILIZED: (7, 0),
+    Mode.TERMINATION: (10, 0),  # newer PX4: PX4_CUSTOM_MAIN_MODE_TERMINATION
+}
+_LABEL = {
+    Mode.MANUAL: "Manual",
+    Mode.ALTCTL: "Altitude",
+    Mode.POSCTL: "Position",
+    Mode.AUTO_TAKEOFF: "Takeoff",
+    Mode.AUTO_LOITER: "Hold",
+    Mode.AUTO_MISSION: "Mission",
+    Mode.AUTO_RTL: "Return",
+    Mode.AUTO_LAND: "Land",
+    Mode.ACRO: "Acro",
+    Mode.OFFBOARD: "Offboard",
+    Mode.STABILIZED: "Stabilized",
+    Mode.AUTO_READY: "Ready",
+    Mode.TERMINATION: "Termination",
+}
+_MANUAL_MODES = {Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.ACRO, Mode.STABILIZED}
+
+
+def custom_mode_of(mode: Mode) -> int:
+    main, sub = MODE_MAIN_SUB[mode]
+    return (main << 16) | (sub << 24)
+
+
+_AUTO_SUBS = {1: Mode.AUTO_READY, 2: Mode.AUTO_TAKEOFF, 3: Mode.AUTO_LOITER, 4: Mode.AUTO_MISSION,
+              5: Mode.AUTO_RTL, 6: Mode.AUTO_LAND}
+_MAINS = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 5: Mode.ACRO, 6: Mode.OFFBOARD,
+          7: Mode.STABILIZED}
+
+
+def mode_from_main_sub(main: int, sub: int) -> Mode | None:
+    """Decode DO_SET_MODE p2/p3 as PX4 Commander does (AUTO sub 0 = MISSION); None if unknown."""
+    if main == 4:
+        return Mode.AUTO_MISSION if sub == 0 else _AUTO_SUBS.get(sub)
+    if main == 3 and sub == 1:
+        return None  # ORBIT: not emulated
+    return _MAINS.get(main)
+
+
+class MAV_RESULT:
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+
+
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+FORCE_MAGIC = 21196
+
+# name -> (default, type). Defaults are PX4 v1.16's.
+DEFAULT_PARAMS: dict[str, tuple[float, int]] = {
+    "MIS_TAKEOFF_ALT": (2.5, MAV_PARAM_TYPE_REAL32),
+    "RTL_RETURN_ALT": (60.0, MAV_PARAM_TYPE_REAL32),
+    "COM_OF_LOSS_T": (1.0, MAV_PARAM_TYPE_REAL32),
+    "COM_OBL_RC_ACT": (0, MAV_PARAM_TYPE_INT32),
+    "COM_DISARM_LAND": (2.0, MAV_PARAM_TYPE_REAL32),
+    "COM_DISARM_PRFLT": (10.0, MAV_PARAM_TYPE_REAL32),
+    "COM_LOW_BAT_ACT": (0, MAV_PARAM_TYPE_INT32),
+    "COM_RC_IN_MODE": (1, MAV_PARAM_TYPE_INT32),
+    "COM_DL_LOSS_T": (10, MAV_PARAM_TYPE_INT32),
+    "NAV_DLL_ACT": (0, MAV_PARAM_TYPE_INT32),
+    "NAV_RCL_ACT": (2, MAV_PARAM_TYPE_INT32),
+    "BAT_LOW_THR": (0.15, MAV_PARAM_TYPE_REAL32),
+    "BAT_CRIT_THR": (0.07, MAV_PARAM_TYPE_REAL32),
+    "BAT_EMERGEN_THR": (0.05, MAV_PARAM_TYPE_REAL32),
+    "MPC_XY_CRUISE": (5.0, MAV_PARAM_TYPE_REAL32),
+    "MPC_XY_VEL_MAX": (12.0, MAV_PARAM_TYPE_REAL32),
+    "MPC_Z_VEL_MAX_UP": (3.0, MAV_PARAM_TYPE_REAL32),
+    "MPC_Z_VEL_MAX_DN": (1.5, MAV_PARAM_TYPE_REAL32),
+    "MPC_TKO_SPEED": (1.5, MAV_PARAM_TYPE_REAL32),
+    "MPC_LAND_SPEED": (0.7, MAV_PARAM_TYPE_REAL32),
+    "MPC_LAND_ALT1": (10.0, MAV_PARAM_TYPE_REAL32),
+    "MPC_LAND_ALT2": (5.0, MAV_PARAM_TYPE_REAL32),
+    "MPC_XY_VEL_P_ACC": (1.8, MAV_PARAM_TYPE_REAL32),
+    "MPC_XY_VEL_I_ACC": (0.4, MAV_PARAM_TYPE_REAL32),
+    "MAV_SYS_ID": (1, MAV_PARAM_TYPE_INT32),
+    "MAV_TYPE": (2, MAV_PARAM_TYPE_INT32),
+    "MAV_SIGN_CFG": (0, MAV_PARAM_TYPE_INT32),
+    "SYS_AUTOSTART": (10040, MAV_PARAM_TYPE_INT32),
+}
+
+
+def _int_bytewise_to_float(value: int) -> float:
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def _float_bytewise_to_int(value: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", float(value)))[0]
+
+
+class ParamStore:
+    """PX4-style parameters of one vehicle (ordered, INT32 sent bytewise in PARAM_VALUE)."""
+
+    def __init__(self, overrides: dict[str, float] | None = None, sysid: int = 1) -> None:
+        self._types = {k: t for k, (_, t) in DEFAULT_PARAMS.items()}
+        self._values: dict[str, float] = {k: v for k, (v, _) in DEFAULT_PARAMS.items()}
+        self._values["MAV_SYS_ID"] = sysid
+        self._names = list(self._values)
+        for k, v in (overrides or {}).items():
+            if k not in self._values:
+                raise KeyError(f"unknown parameter {k!r} in params override")
+            self.set(k, v)
+
+    def __getitem__(self, name: str) -> float:
+        return self._values[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._values
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def set(self, name: str, value: float) -> None:
+        if not math.isfinite(float(value)):
+            raise ValueError(f"parameter {name} must be finite")
+        self._values[name] = int(round(value)) if self._types[name] == MAV_PARAM_TYPE_INT32 else float(value)
+
+    def name_at(self, index: int) -> str | None:
+        return self._names[index] if 0 <= index < len(self._names) else None
+
+    def value_msg(self, name: str) -> Any:
+        t = self._types[name]
+        v = self._values[name]
+        wire = _int_bytewise_to_float(int(v)) if t == MAV_PARAM_TYPE_INT32 else float(v)
+        return mavlink2.MAVLink_param_value_message(
+            name.encode(), wire, t, len(self._names), self._names.index(name)
+        )
+
+    def set_from_wire(self, name: str, wire_value: float, wire_type: int) -> bool:
+        """PARAM_SET: INT32 values come bytewise (PX4/MAVSDK). Returns False if rejected."""
+        if name not in self._types:
+            return False
+        if self._types[name] == MAV_PARAM_TYPE_INT32:
+            value = _float_bytewise_to_int(wire_value) if wire_type != MAV_PARAM_TYPE_REAL32 else round(wire_value)
+        else:
+            value = float(wire_value)
+        if not math.isfinite(float(value)):
+            return False
+        self.set(name, value)
+        return True
+
+
+class Outbox(Protocol):
+    def reply(self, msg: Any) -> None: ...  # to the link the current request came from
+    def broadcast(self, msg: Any) -> None: ...  # to every link of this vehicle
+
+
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_INFO = 6
+
+
+def statustext(text: str, severity: int = MAV_SEVERITY_INFO) -> Any:
+    return mavlink2.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+
+
+@dataclass
+class VehicleGeo:
+    """Where a vehicle lives: its spawn (= EKF origin and home) in the world NED frame."""
+
+    spawn_ned_m: np.ndarray  # (3,) world NED of the spawn point (z = 0)
+    home_alt_amsl_m: float
+
+
+# MAV_STATE
+STANDBY, ACTIVE, CRITICAL, EMERGENCY, FLIGHT_TERMINATION = 3, 4, 5, 6, 8
+# MAV_LANDED_STATE
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+
+
+class Commander:
+    """PX4 commander + navigator for vehicle ``index`` of a shared :class:`Dynamics`."""
+
+    def __init__(self, index: int, sysid: int, dyn: Dynamics, geo: VehicleGeo, params: ParamStore) -> None:
+        self.i = index
+        self.sysid = sysid
+        self.dyn = dyn
+        self.geo = geo
+        self.params = params
+        self.mode = Mode.AUTO_LOITER
+        self.armed = False
+        self.failsafe = False
+        self.terminated = False
+        self.motor_failed = False
+        self.gps_ok = True
+        self.has_rc = False
+        self.mode_at_arm = Mode.AUTO_LOITER
+        self.home_ned_m = geo.spawn_ned_m.astype(float).copy()
+        self.armed_at_s = 0.0
+        self.took_off = False
+        self.landed_since_s: float | None = None
+        self.last_pol_s = -math.inf  # offboard proof of life
+        self.ob_pos_ned_m = np.full(3, np.nan)  # world NED
+        self.ob_vel_ned_m_s = np.full(3, np.nan)
+        self.ob_yaw_rad = math.nan
+        self.ob_yaw_rate_rad_s = math.nan
+        self.takeoff_z_m = math.nan  # world NED z target
+        self.hold_pos_ned_m = geo.spawn_ned_m.astype(float).copy()
+        self.rtl_phase = 0
+        self.rtl_target_z = 0.0
+        self.cruise_m_s = float(params["MPC_XY_CRUISE"])
+        self.battery_level = 0  # 0 ok, 1 low, 2 critical, 3 emergency
+        self.landed_state = LANDED_ON_GROUND
+        self._apply_outputs_needed = True
+
+    # ------------------------------------------------------------------ state queries
+    @property
+    def custom_mode(self) -> int:
+        return custom_mode_of(self.mode)
+
+    @property
+    def base_mode(self) -> int:
+        b = 1  # CUSTOM_MODE_ENABLED
+        if self.armed:
+            b |= 128
+        if self.mode in (Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.ACRO, Mode.STABILIZED):
+            b |= 64 | 16
+        elif self.mode.name.startswith("AUTO"):
+            b |= 4 | 8 | 16
+        elif self.mode == Mode.OFFBOARD:
+            b |= 16
+        return b
+
+    @property
+    def system_status(self) -> int:
+        if self.terminated:
+            return FLIGHT_TERMINATION
+        if not self.armed:
+            return STANDBY
+        return CRITICAL if self.failsafe else ACTIVE
+
+    def _pos(self) -> np.ndarray:
+        return self.dyn.state.pos_ned_m[self.i]
+
+    def _vel(self) -> np.ndarray:
+        return self.dyn.state.vel_ned_m_s[self.i]
+
+    def _on_ground(self) -> bool:
+        return bool(self.dyn.state.on_ground[self.i])
+
+    def armable(self) -> bool:
+        """SYS_STATUS PREARM_CHECK health: the preflight checks pass."""
+        return self.gps_ok and not self.terminated and not self.motor_failed and self.battery_level < 2
+
+    def offboard_available(self, now_s: float) -> bool:
+        return self.gps_ok and (now_s - self.last_pol_s) <= float(self.params["COM_OF_LOSS_T"])
+
+    def can_run(self, mode: Mode, now_s: float) -> tuple[bool, str]:
+        label = _LABEL.get(mode, mode.value)
+        if mode == Mode.OFFBOARD:
+            ok = self.offboard_available(now_s)
+            return ok, "" if ok else "Switching to Offboard is currently not available"
+        if mode in _MANUAL_MODES:
+            return (self.has_rc, "" if self.has_rc else "No manual control input")
+        if mode in (Mode.AUTO_MISSION, Mode.AUTO_READY):
+            return False, f"Switching to {label} is currently not available"
+        if mode == Mode.TERMINATION:
+            return True, ""
+        ok = self.gps_ok
+        return ok, "" if ok else f"Switching to {label} is currently not available"
+
+    # ------------------------------------------------------------------ commands
+    def handle_command(self, cmd: int, p: list[float], now_s: float, out: Outbox) -> int | None:
+        """Handle a routed COMMAND_LONG/INT (p = 7 params, NaN = unset). Returns MAV_RESULT.
+
+        None means the result was already sent (DO_SET_MODE sends two ACKs itself).
+        """
+        try:
+            return self._handle_command(cmd, p, now_s, out)
+        except Exception:  # never raise into the loop; a command bug is a FAILED result
+            log.exception("vehicle %d: command %d failed", self.sysid, cmd)
+            return MAV_RESULT.FAILED
+
+    def _handle_command(self, cmd: int, p: list[float], now_s: float, out: Outbox) -> int | None:
+        if cmd == 400:  # COMPONENT_ARM_DISARM
+            return self._cmd_arm(p, now_s, out)
+        if cmd == 22:  # NAV_TAKEOFF
+            return self._cmd_takeoff(p, now_s, out)
+        if cmd == 21:  # NAV_LAND
+            ok, why = self.can_run(Mode.AUTO_LAND, now_s)
+            if not ok:
+                out.broadcast(statustext(why, MAV_SEVERITY_CRITICAL))
+                return MAV_RESULT.TEMPORARILY_REJECTED
+            self.set_mode(Mode.AUTO_LAND, now_s, out)
+            return MAV_RESULT.ACCEPTED
+        if cmd == 20:  # NAV_RETURN_TO_LAUNCH
+            ok, why = self.can_run(Mode.AUTO_RTL, now_s)
+            if not ok:
+                out.broadcast(statustext(why, MAV_SEVERITY_CRITICAL))
+                return MAV_RESULT.TEMPORARILY_REJECTED
+            self.set_mode(Mode.AUTO_RTL, now_s, out)
+            return MAV_RESULT.ACCEPTED
+        if cmd == 17:  # NAV_LOITER_UNLIM
+            return self._user_mode(Mode.AUTO_LOITER, now_s, out)
+        if cmd == 176:  # DO_SET_MODE: receiver ACCEPTED, then the commander's result
+            out.reply(self._ack(176, MAV_RESULT.ACCEPTED))
+            out.reply(self._ack(176, self.do_set_mode(p[0], p[1], p[2], now_s, out)))
+            return None
+        if cmd == 185:  # DO_FLIGHTTERMINATION
+            if not (p[0] > 0.5):
+                return MAV_RESULT.ACCEPTED
+            if not self.armed:
+                return MAV_RESULT.DENIED
+            self.terminate(now_s, out)
+            return MAV_RESULT.ACCEPTED
+        if cmd == 192:  # DO_REPOSITION (lat/lon in p5/p6 degrees, alt AMSL p7)
+            return self._cmd_reposition(p, now_s, out)
+        if cmd == 178:  # DO_CHANGE_SPEED
+            if math.isfinite(p[1]) and p[1] > 0:
+                self.cruise_m_s = min(float(p[1]), float(self.params["MPC_XY_VEL_MAX"]))
+            return MAV_RESULT.ACCEPTED
+        return MAV_RESULT.UNSUPPORTED
+
+    def _ack(self, cmd: int, result: int) -> Any:
+        # target ids are filled in by the endpoint (the requester's)
+        return mavlink2.MAVLink_command_ack_message(cmd, result, 0, 0, 0, 0)
+
+    def _cmd_arm(self, p: list[float], now_s: float, out: Outbox) -> int:
+        if not math.isfinite(p[0]):
+            return MAV_RESULT.UNSUPPORTED
+        arm = round(p[0])
+        forced = math.isfinite(p[1]) and round(p[1]) == FORCE_MAGIC
+        if arm not in (0, 1):
+            out.broadcast(statustext("Unsupported ARM_DISARM param", MAV_SEVERITY_CRITICAL))
+            return MAV_RESULT.UNSUPPORTED
+        if arm == 1:
+            if self.armed:
+                return MAV_RESULT.ACCEPTED
+            if self.terminated or self.motor_failed:
+                out.broadcast(statustext("Arming denied: flight termination active", MAV_SEVERITY_CRITICAL))
+                return MAV_RESULT.TEMPORARILY_REJECTED
+            reason = self._preflight_failure(now_s)
+            if reason and not forced:
+                out.broadcast(statustext("Arming denied: Resolve system health failures first", MAV_SEVERITY_CRITICAL))
+                out.broadcast(statustext(f"Preflight Fail: {reason}", MAV_SEVERITY_CRITICAL))
+                return MAV_RESULT.TEMPORARILY_REJECTED
+            self.arm(now_s, out)
+            return MAV_RESULT.ACCEPTED
+        if not self.armed:
+            return MAV_RESULT.ACCEPTED
+        if not forced and not self._on_ground():
+            out.broadcast(statustext("Disarming denied: not landed", MAV_SEVERITY_CRITICAL))
+            return MAV_RESULT.TEMPORARILY_REJECTED
+        self.disarm("Disarmed by external command", out)
+        return MAV_RESULT.ACCEPTED
+
+    def _preflight_failure(self, now_s: float) -> str:
+        if not self.gps_ok:
+            return "No valid global position"
+        if self.battery_level >= 2:
+            return "Battery critically low"
+        ok, _ = self.can_run(self.mode, now_s)
+        if not ok:
+            return f"mode {_LABEL.get(self.mode, self.mode.value)} not available"
+        return ""
+
+    def arm(self, now_s: float, out: Outbox) -> None:
+        self.armed = True
+        self.armed_at_s = now_s
+        self.took_off = not self._on_ground()
+        self.landed_since_s = None
+        self.mode_at_arm = self.mode
+        if self._on_ground():  # COM_HOME_EN: home is updated on arming
+            self.home_ned_m = self._pos().copy()
+            self.home_ned_m[2] = 0.0
+        out.broadcast(statustext("Armed by external command"))
+        self._enter_mode_outputs(self.mode, now_s)
+
+    def disarm(self, reason: str, out: Outbox) -> None:
+        self.armed = False
+        self.failsafe = False
+        self.took_off = False
+        out.broadcast(statustext(reason))
+
+    def terminate(self, now_s: float, out: Outbox) -> None:
+        self.terminated = True
+        self.armed = False
+        self.mode = Mode.TERMINATION
+        out.broadcast(statustext("Flight termination active", MAV_SEVERITY_CRITICAL))
+
+    def _cmd_takeoff(self, p: list[float], now_s: float, out: Outbox) -> int:
+        ok, why = self.can_run(Mode.AUTO_TAKEOFF, now_s)
+        if not ok:
+            out.broadcast(statustext(why, MAV_SEVERITY_CRITICAL))
+            return MAV_RESULT.TEMPORARILY_REJECTED
+        home_alt = self.geo.home_alt_amsl_m - self.home_ned_m[2]
+        min_alt = home_alt + float(self.params["MIS_TAKEOFF_ALT"])
+        target = p[6]
+        if not math.isfinite(target) or target < min_alt:
+            target = min_alt
+            out.broadcast(statustext(f"Using minimum takeoff altitude: {float(self.params['MIS_TAKEOFF_ALT']):.2f} m"))
+        cur_alt = self.geo.home_alt_amsl_m - self._pos()[2]
+        if cur_alt > target:
+            out.broadcast(statustext("Already higher than takeoff altitude"))
+            target = cur_alt
+        self.takeoff_z_m = self.geo.home_alt_amsl_m - target
+        self.hold_pos_ned_m = self._pos().copy()
+        if math.isfinite(p[3]):
+            self.ob_yaw_rad = float(p[3])
+        self.set_mode(Mode.AUTO_TAKEOFF, now_s, out)
+        return MAV_RESULT.ACCEPTED
+
+    def _cmd_reposition(self, p: list[float], now_s: float, out: Outbox) -> int:
+        if not math.isfinite(p[1]) or not (int(p[1]) & 1):
+            return MAV_RESULT.UNSUPPORTED
+        ok, why = self.can_run(Mode.AUTO_LOITER, now_s)
+        if not ok:
+            out.broadcast(statustext(why, MAV_SEVERITY_CRITICAL))
+            return MAV_RESULT.TEMPORARILY_REJECTED
+        from .geo import geodetic_to_ned
+
+        target = self._pos().copy()
+        if math.isfinite(p[4]) and math.isfinite(p[5]):
+            n, e = geodetic_to_ned(p[4], p[5], self.world_lat0, self.world_lon0)
+            target[0], target[1] = float(n), float(e)
+        if math.isfinite(p[6]):
+            target[2] = self.geo.home_alt_amsl_m - p[6]
+        self.set_mode(Mode.AUTO_LOITER, now_s, out)
+        self.hold_pos_ned_m = target
+        return MAV_RESULT.ACCEPTED
+
+    world_lat0 = 0.0  # set by the bridge (shared world datum)
+    world_lon0 = 0.0
+
+    def do_set_mode(self, base: float, main: float, sub: float, now_s: float, out: Outbox) -> int:
+        """DO_SET_MODE / SET_MODE semantics (PX4 Commander). Returns the commander's MAV_RESULT."""
+        if not math.isfinite(base):
+            return MAV_RESULT.DENIED
+        if int(base) & 1:
+            m = int(main) if math.isfinite(main) else 0
+            s = int(sub) if math.isfinite(sub) else 0
+            mode = mode_from_main_sub(m, s)
+            if mode is None:
+                out.broadcast(statustext("Unsupported auto mode" if m == 4 else "Unsupported mode", MAV_SEVERITY_CRITICAL))
+                return MAV_RESULT.TEMPORARILY_REJECTED
+        else:
+            b = int(base)
+            if b & 4:
+                mode = Mode.AUTO_MISSION
+            elif b & 8:
+                mode = Mode.POSCTL
+            elif b & 16:
+                mode = Mode.STABILIZED
+            elif b & 64:
+                mode = Mode.MANUAL
+            else:
+                return MAV_RESULT.ACCEPTED  # only arming flags: nothing to change
+        return self._user_mode(mode, now_s, out)
+
+    def _user_mode(self, mode: Mode, now_s: float, out: Outbox) -> int:
+        ok, why = self.can_run(mode, now_s)
+        if not ok:
+            out.broadcast(statustext(why, MAV_SEVERITY_CRITICAL))
+            return MAV_RESULT.TEMPORARILY_REJECTED
+        self.failsafe = False
+        self.set_mode(mode, now_s, out)
+        return MAV_RESULT.ACCEPTED
+
+    def set_mode(self, mode: Mode, now_s: float, out: Outbox | None) -> None:
+        if mode == Mode.AUTO_LAND and out is not None and self.mode != Mode.AUTO_LAND:
+            out.broadcast(statustext("Landing at current position"))
+        if mode == Mode.AUTO_RTL and out is not None and self.mode != Mode.AUTO_RTL:
+            out.broadcast(statustext("RTL: start return at %d m" % round(self._rtl_alt_m())))
+        prev = self.mode
+        self.mode = mode
+        if mode != prev or mode == Mode.AUTO_LOITER:
+            self._enter_mode_outputs(mode, now_s)
+
+    def _rtl_alt_m(self) -> float:
+        return max(-self._pos()[2], float(self.params["RTL_RETURN_ALT"]))
+
+    def _enter_mode_outputs(self, mode: Mode, now_s: float) -> None:
+        pos, vel = self._pos(), self._vel()
+        if mode == Mode.AUTO_LOITER:
+            if self._on_ground():
+                self.hold_pos_ned_m = pos.copy()
+                self.hold_pos_ned_m[2] = 0.0
+            elif self.mode != Mode.AUTO_LOITER or not np.all(np.isfinite(self.hold_pos_ned_m)):
+                self.hold_pos_ned_m = pos + vel * 0.8  # PX4 brakes to a stop point
+        elif mode == Mode.AUTO_LAND:
+            self.hold_pos_ned_m = pos.copy()
+        elif mode == Mode.AUTO_RTL:
+            self.rtl_phase = 0
+            self.hold_pos_ned_m = pos.copy()
+        elif mode == Mode.AUTO_TAKEOFF:
+            if not np.all(np.isfinite(self.hold_pos_ned_m)):
+                self.hold_pos_ned_m = pos.copy()
+
+    # ------------------------------------------------------------------ setpoint stream
+    def handle_local_setpoint(self, frame: int, mask: int, xyz: tuple, vxyz: tuple, axyz: tuple,
+                              yaw: float, yaw_rate: float, now_s: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED (already routed). True if it was a valid setpoint."""
+        if frame not in (1, 8):
+            log.debug("vehicle %d: SET_POSITION_TARGET_LOCAL_NED coordinate frame %d unsupported", self.sysid, frame)
+            return False
+        def pick(vals: tuple, bit0: int) -> np.ndarray:
+            return np.array([np.nan if mask & (1 << (bit0 + k)) else float(vals[k]) for k in range(3)])
+        pos = pick(xyz, 0)
+        vel = pick(vxyz, 3)
+        acc = pick(axyz, 6)
+        if mask & (1 << 9) and np.any(np.isfinite(acc)):
+            return False  # FORCE setpoints are rejected
+        pos[~np.isfinite(pos)] = np.nan
+        vel[~np.isfinite(vel)] = np.nan
+        acc[~np.isfinite(acc)] = np.nan
+        if not (np.any(np.isfinite(pos)) or np.any(np.isfinite(vel)) or np.any(np.isfinite(acc))):
+            log.debug("vehicle %d: SET_POSITION_TARGET_LOCAL_NED invalid", self.sysid)
+            return False
+        yaw_v = math.nan if mask & (1 << 10) else float(yaw)
+        rate_v = math.nan if mask & (1 << 11) else float(yaw_rate)
+        if frame == 8:  # BODY_NED: rotate by yaw only; position ignored
+            psi = float(self.dyn.state.yaw_rad[self.i])
+            c, s = math.cos(psi), math.sin(psi)
+            vel = np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
+            pos = np.full(3, np.nan)
+        self.last_pol_s = now_s
+        self.ob_pos_ned_m = pos + self.geo.spawn_ned_m  # local frame origin = spawn
+        self.ob_vel_ned_m_s = vel
+        self.ob_yaw_rad = yaw_v if math.isfinite(yaw_v) else math.nan
+        self.ob_yaw_rate_rad_s = rate_v if math.isfinite(rate_v) else math.nan
+        return True
+
+    # ------------------------------------------------------------------ periodic update
+    def update(self, now_s: float, out: Outbox) -> None:
+        """Run the state machine (PX4's commander/navigator/land detector) and write setpoints."""
+        on_ground = self._on_ground()
+        pos = self._pos()
+        # offboard loss failsafe
+        if self.mode == Mode.OFFBOARD and self.armed and not self.offboard_available(now_s):
+            out.broadcast(statustext("Failsafe activated", MAV_SEVERITY_CRITICAL))
+            self.failsafe = True
+            self._offboard_loss_action(now_s, out)
+        # position loss
+        if not self.gps_ok and self.armed and self.mode not in (Mode.AUTO_LAND, Mode.TERMINATION) and not on_ground:
+            out.broadcast(statustext("Failsafe activated", MAV_SEVERITY_CRITICAL))
+            self.failsafe = True
+            self.set_mode(Mode.AUTO_LAND, now_s, None)
+        self._battery_checks(now_s, out)
+        # land detector and auto-disarm
+        if self.armed:
+            if not on_ground and not self.took_off:
+                self.took_off = True
+                out.broadcast(statustext("Takeoff detected"))
+            if on_ground:
+                if self.landed_since_s is None:
+                    self.landed_since_s = now_s
+                    if self.took_off:
+                        out.broadcast(statustext("Landing detected"))
+                climbing = self.mode in (Mode.AUTO_TAKEOFF, Mode.OFFBOARD) or (
+                    self.mode == Mode.AUTO_LOITER and self.hold_pos_ned_m[2] < -0.3)
+                limit = float(self.params["COM_DISARM_LAND"] if self.took_off else self.params["COM_DISARM_PRFLT"])
+                if not self.took_off and self.mode == Mode.AUTO_TAKEOFF:
+                    limit = math.inf
+                if self.took_off and climbing and self.mode != Mode.AUTO_LAND:
+                    limit = max(limit, 5.0)
+                if limit > 0 and now_s - (self.landed_since_s if self.took_off else self.armed_at_s) >= limit:
+                    self.disarm("Disarmed by landing" if self.took_off else "Disarmed by auto preflight disarming", out)
+                    self.mode = Mode.AUTO_LOITER if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL) else self.mode
+                    self.hold_pos_ned_m = pos.copy()
+                    self.hold_pos_ned_m[2] = 0.0
+            else:
+                self.landed_since_s = None
+        # navigator
+        if self.mode == Mode.AUTO_TAKEOFF and self.armed and math.isfinite(self.takeoff_z_m):
+            if abs(pos[2] - self.takeoff_z_m) < 0.15:
+                self.hold_pos_ned_m = np.array([self.hold_pos_ned_m[0], self.hold_pos_ned_m[1], self.takeoff_z_m])
+                self.mode = Mode.AUTO_LOITER
+        if self.mode == Mode.AUTO_RTL and self.armed:
+            self._rtl_step(now_s, out)
+        self._landed_state(on_ground)
+        self._write_setpoints(now_s)
+
+    def _offboard_loss_action(self, now_s: float, out: Outbox) -> None:
+        act = int(self.params["COM_OBL_RC_ACT"])
+        # 0 Position, 1 Altitude, 2 Stabilized need RC; without it PX4 falls through to Hold
+        chain = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.STABILIZED, 3: Mode.AUTO_RTL, 4: Mode.AUTO_LAND,
+                 5: Mode.AUTO_LOITER}
+        if act == 6:
+            self.terminate(now_s, out)
+            return
+        if act == 7:
+            self.disarm("Disarmed by failsafe", out)
+            self.armed = False
+            return
+        mode = chain.get(act, Mode.AUTO_LOITER)
+        if mode in _MANUAL_MODES and not self.has_rc:
+            mode = Mode.AUTO_LOITER
+        if not self.can_run(mode, now_s)[0]:
+            mode = Mode.AUTO_LAND
+        self.set_mode(mode, now_s, out)
+
+    def _battery_checks(self, now_s: float, out: Outbox) -> None:
+        frac = float(self.dyn.state.battery_frac[self.i])
+        level = 0
+        if frac < float(self.params["BAT_EMERGEN_THR"]):
+            level = 3
+        elif frac < float(self.params["BAT_CRIT_THR"]):
+            level = 2
+        elif frac < float(self.params["BAT_LOW_THR"]):
+            level = 1
+        if level <= self.battery_level:
+            if level < self.battery_level:
+                self.battery_level = level
+            return
+        self.battery_level = level
+        text = {1: "Low battery level! Return advised", 2: "Critical battery level! Land or return",
+                3: "Emergency battery level! Landing"}[level]
+        out.broadcast(statustext(text, MAV_SEVERITY_CRITICAL if level > 1 else MAV_SEVERITY_WARNING))
+        act = int(self.params["COM_LOW_BAT_ACT"])
+        if not self.armed or self._on_ground() or act == 0:
+            return
+        if level == 3 or (level == 2 and act == 2):
+            self.failsafe = True
+            self.set_mode(Mode.AUTO_LAND, now_s, out)
+        elif level == 2 and act == 3:
+            self.failsafe = True
+            self.set_mode(Mode.AUTO_RTL, now_s, out)
+
+    def _rtl_step(self, now_s: float, out: Outbox) -> None:
+        pos = self._pos()
+        if self.rtl_phase == 0:
+            self.rtl_target_z = min(pos[2], -float(self.params["RTL_RETURN_ALT"]))
+            self.rtl_phase = 1
+        if self.rtl_phase == 1 and abs(pos[2] - self.rtl_target_z) < 0.3:
+            self.rtl_phase = 2
+        if self.rtl_phase == 2 and math.hypot(*(pos[:2] - self.home_ned_m[:2])) < 0.5:
+            self.rtl_phase = 3
+            out.broadcast(statustext("RTL: land at home"))
+
+    def _landed_state(self, on_ground: bool) -> None:
+        if on_ground:
+            self.landed_state = LANDED_ON_GROUND
+        elif self.mode == Mode.AUTO_TAKEOFF:
+            self.landed_state = LANDED_TAKEOFF
+        elif self.mode == Mode.AUTO_LAND or (self.mode == Mode.AUTO_RTL and self.rtl_phase == 3):
+            self.landed_state = LANDED_LANDING
+        else:
+            self.landed_state = LANDED_IN_AIR
+
+    def _write_setpoints(self, now_s: float) -> None:
+        sp = self.dyn.setpoints
+        i = self.i
+        thrust = self.armed and not self.motor_failed and not self.terminated
+        sp.armed[i] = self.armed
+        sp.thrust_on[i] = thrust
+        nan3 = (math.nan, math.nan, math.nan)
+        pos_sp, vel_sp = nan3, nan3
+        yaw_sp, yaw_rate_sp = math.nan, math.nan
+        max_xy = math.inf
+        pos = self._pos()
+        if not thrust:
+            pass
+        elif self.mode == Mode.OFFBOARD:
+            pos_sp, vel_sp = tuple(self.ob_pos_ned_m), tuple(self.ob_vel_ned_m_s)
+            yaw_sp, yaw_rate_sp = self.ob_yaw_rad, self.ob_yaw_rate_rad_s
+        elif self.mode == Mode.AUTO_TAKEOFF:
+            h = self.hold_pos_ned_m
+            if not math.isfinite(self.takeoff_z_m):
+                pos_sp = (h[0], h[1], 0.0)
+            elif pos[2] - self.takeoff_z_m > 1.0:
+                pos_sp, vel_sp = (h[0], h[1], math.nan), (0.0, 0.0, -float(self.params["MPC_TKO_SPEED"]))
+            else:
+                pos_sp = (h[0], h[1], self.takeoff_z_m)
+            yaw_sp = self.ob_yaw_rad if math.isfinite(self.ob_yaw_rad) else math.nan
+        elif self.mode == Mode.AUTO_LAND or (self.mode == Mode.AUTO_RTL and self.rtl_phase == 3):
+            alt = -pos[2]
+            lo, hi = float(self.params["MPC_LAND_ALT2"]), float(self.params["MPC_LAND_ALT1"])
+            v_land, v_max = float(self.params["MPC_LAND_SPEED"]), float(self.params["MPC_Z_VEL_MAX_DN"])
+            v = v_land if alt <= lo else v_max if alt >= hi else v_land + (v_max - v_land) * (alt - lo) / max(hi - lo, 1e-6)
+            h = self.hold_pos_ned_m if self.mode == Mode.AUTO_LAND else self.home_ned_m
+            if self.gps_ok:
+                pos_sp, vel_sp = (h[0], h[1], math.nan), (0.0, 0.0, v)
+            else:
+                vel_sp = (0.0, 0.0, v)
+        elif self.mode == Mode.AUTO_RTL:
+            max_xy = self.cruise_m_s
+            if self.rtl_phase <= 1:
+                h = self.hold_pos_ned_m
+                pos_sp = (h[0], h[1], self.rtl_target_z)
+            else:
+                pos_sp = (self.home_ned_m[0], self.home_ned_m[1], self.rtl_target_z)
+        elif self.mode == Mode.AUTO_LOITER:
+            h = self.hold_pos_ned_m
+            pos_sp = (h[0], h[1], h[2])
+            max_xy = self.cruise_m_s
+        else:  # manual modes without RC (only reachable with has_rc): hold position
+            pos_sp = tuple(pos)
+        sp.pos_sp_ned_m[i] = pos_sp
+        sp.vel_sp_ned_m_s[i] = vel_sp
+        sp.yaw_sp_rad[i] = yaw_sp
+        sp.yaw_rate_sp_rad_s[i] = yaw_rate_sp
+        sp.max_speed_xy_m_s[i] = max_xy
+
+
+def wrap_yaw(yaw_rad: float) -> float:
+    return float(wrap_pi(np.array(yaw_rad)))

@@ -1,0 +1,286 @@
+"""Vectorised multicopter dynamics for every simulated vehicle (pure numpy, no I/O).
+
+Frames and units: positions are world NED metres about the shared home datum
+(``pos_ned_m[:, 2]`` is negative above the ground, the ground is the plane ``z = 0``),
+velocities NED m/s, accelerations NED m/s^2, yaw radians (0 = north, clockwise positive).
+All arrays have a leading vehicle axis ``N``.
+
+Model (PX4-like, fitted to a real PX4 v1.16 SIH quadrotor, see docs/sim_bridge.md):
+
+* a position P loop (``MPC_XY_P``/``MPC_Z_P``) turns a position setpoint into a velocity
+  setpoint (plus feed-forward), clamped to the speed limits;
+* a velocity PI loop (effective gains fitted to PX4's measured step response) gives an
+  acceleration command, clamped to the acceleration limit, followed by a first-order lag
+  (attitude/thrust response);
+* linear aerodynamic drag works against the integrator, which is what produces PX4's slow
+  creep to the setpoint and the slow tail when stopping;
+* a vertical disturbance proportional to the horizontal acceleration (tilt/thrust coupling)
+  moves the altitude 0.3-1.3 m when a horizontal acceleration starts;
+* gravity acts when the motors are off (disarmed, killed, failed motor); the ground stops
+  the fall and friction stops sliding.
+
+``step`` is a pure function (returns a new state); ``Dynamics`` is a thin stateful wrapper
+used by the bridge. A test pins the two together.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+GRAVITY_M_S2 = 9.80665
+
+__all__ = [
+    "GRAVITY_M_S2",
+    "DynamicsParams",
+    "VehicleState",
+    "Setpoints",
+    "Dynamics",
+    "step",
+    "initial_state",
+    "empty_setpoints",
+    "gps_noise_step",
+    "wrap_pi",
+]
+
+
+def wrap_pi(angle_rad: np.ndarray) -> np.ndarray:
+    """Wrap angles to [-pi, pi)."""
+    return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class DynamicsParams:
+    """Per-vehicle dynamics parameters; every field is a scalar or an (N,) array.
+
+    The defaults reproduce PX4's measured velocity step response (see module docstring).
+    ``ideal`` makes a vehicle track its velocity setpoint instantly; lower ``vel_p_acc`` /
+    ``vel_i_acc`` and a longer ``accel_tau_s`` make it laggier.
+    """
+
+    vel_p_acc: float | np.ndarray = 1.52  # horizontal velocity P gain, (m/s^2)/(m/s)
+    vel_i_acc: float | np.ndarray = 0.325  # horizontal velocity I gain, (m/s^2)/m
+    drag_1_s: float | np.ndarray = 0.734  # linear drag, (m/s^2)/(m/s)
+    accel_tau_s: float | np.ndarray = 0.01  # attitude/thrust lag
+    z_vel_p_acc: float | np.ndarray = 4.0  # MPC_Z_VEL_P_ACC
+    z_vel_i_acc: float | np.ndarray = 2.0  # MPC_Z_VEL_I_ACC
+    xy_pos_p: float | np.ndarray = 0.95  # MPC_XY_P, (m/s)/m
+    z_pos_p: float | np.ndarray = 1.0  # MPC_Z_P
+    max_speed_xy_m_s: float | np.ndarray = 12.0  # MPC_XY_VEL_MAX
+    max_speed_up_m_s: float | np.ndarray = 3.0  # MPC_Z_VEL_MAX_UP
+    max_speed_down_m_s: float | np.ndarray = 1.5  # MPC_Z_VEL_MAX_DN
+    accel_limit_xy_m_s2: float | np.ndarray = 5.0  # MPC_ACC_HOR_MAX
+    accel_limit_z_m_s2: float | np.ndarray = 4.0  # MPC_ACC_UP_MAX-like
+    tilt_coupling: float | np.ndarray = 2.0  # vertical accel (down) per horizontal accel; effective, fitted
+    yaw_p: float | np.ndarray = 2.8  # MC_YAW_P-like, (rad/s)/rad
+    max_yaw_rate_rad_s: float | np.ndarray = np.deg2rad(60.0)
+    ideal: bool | np.ndarray = False
+    battery_drain_armed_1_s: float | np.ndarray = 1.0 / 1200.0  # 20 min endurance
+    battery_drain_idle_1_s: float | np.ndarray = 1.0 / 36000.0
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """True state of N vehicles. Shapes: (N,3) vectors, (N,) scalars."""
+
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    acc_ned_m_s2: np.ndarray  # actual (lagged) acceleration produced by thrust, gravity excluded
+    vel_int_m_s2: np.ndarray  # velocity-loop integrator (acceleration units)
+    yaw_rad: np.ndarray
+    yaw_rate_rad_s: np.ndarray
+    battery_frac: np.ndarray
+    on_ground: np.ndarray  # bool
+
+    def replace(self, **changes: np.ndarray) -> "VehicleState":
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class Setpoints:
+    """What the flight controller asks of each vehicle (mutable, written by the commanders).
+
+    NaN in ``pos_sp_ned_m`` means "that axis is not position-controlled"; NaN in
+    ``vel_sp_ned_m_s`` means zero velocity feed-forward. ``thrust_on`` is False when the
+    motors are off (disarmed, killed, failed). ``yaw_sp_rad`` NaN: use ``yaw_rate_sp_rad_s``
+    (NaN = hold heading).
+    """
+
+    pos_sp_ned_m: np.ndarray
+    vel_sp_ned_m_s: np.ndarray
+    yaw_sp_rad: np.ndarray
+    yaw_rate_sp_rad_s: np.ndarray
+    thrust_on: np.ndarray
+    armed: np.ndarray
+    max_speed_xy_m_s: np.ndarray  # per-vehicle cruise limit (DO_CHANGE_SPEED / auto modes)
+
+
+def initial_state(spawn_ned_m: np.ndarray, yaw_rad: np.ndarray | None = None) -> VehicleState:
+    """Vehicles at rest on the ground at ``spawn_ned_m`` (N,3); z is forced to 0."""
+    pos = np.array(spawn_ned_m, dtype=float).reshape(-1, 3).copy()
+    n = pos.shape[0]
+    pos[:, 2] = 0.0
+    zeros = np.zeros((n, 3))
+    return VehicleState(
+        pos_ned_m=pos,
+        vel_ned_m_s=zeros.copy(),
+        acc_ned_m_s2=zeros.copy(),
+        vel_int_m_s2=zeros.copy(),
+        yaw_rad=np.zeros(n) if yaw_rad is None else np.asarray(yaw_rad, float).copy(),
+        yaw_rate_rad_s=np.zeros(n),
+        battery_frac=np.ones(n),
+        on_ground=np.ones(n, dtype=bool),
+    )
+
+
+def empty_setpoints(n: int) -> Setpoints:
+    nan3 = np.full((n, 3), np.nan)
+    return Setpoints(
+        pos_sp_ned_m=nan3.copy(),
+        vel_sp_ned_m_s=nan3.copy(),
+        yaw_sp_rad=np.full(n, np.nan),
+        yaw_rate_sp_rad_s=np.full(n, np.nan),
+        thrust_on=np.zeros(n, dtype=bool),
+        armed=np.zeros(n, dtype=bool),
+        max_speed_xy_m_s=np.full(n, np.inf),
+    )
+
+
+def _clamp_norm_xy(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    norm = np.hypot(v[:, 0], v[:, 1])
+    scale = np.where(norm > limit, limit / np.maximum(norm, 1e-12), 1.0)
+    out = v.copy()
+    out[:, 0] *= scale
+    out[:, 1] *= scale
+    return out
+
+
+def _col(x: float | np.ndarray, n: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(x, dtype=float), (n,))
+
+
+def step(
+    state: VehicleState, sp: Setpoints, params: DynamicsParams, dt_s: float
+) -> VehicleState:
+    """Advance every vehicle by ``dt_s`` seconds. Pure: returns a new state.
+
+    Non-finite setpoints never reach the dynamics (treated as "not set").
+    """
+    n = state.pos_ned_m.shape[0]
+    pos, vel = state.pos_ned_m, state.vel_ned_m_s
+    kp, ki = _col(params.vel_p_acc, n), _col(params.vel_i_acc, n)
+    drag, tau = _col(params.drag_1_s, n), np.maximum(_col(params.accel_tau_s, n), dt_s)
+    vmax_xy = np.minimum(_col(params.max_speed_xy_m_s, n), sp.max_speed_xy_m_s)
+    ideal = np.broadcast_to(np.asarray(params.ideal, dtype=bool), (n,))
+    thrust = sp.thrust_on
+
+    # --- position loop -> velocity setpoint
+    pos_sp = sp.pos_sp_ned_m
+    ff = np.nan_to_num(sp.vel_sp_ned_m_s, nan=0.0, posinf=0.0, neginf=0.0)
+    gains = np.stack([_col(params.xy_pos_p, n), _col(params.xy_pos_p, n), _col(params.z_pos_p, n)], 1)
+    pos_err = pos_sp - pos
+    vel_sp = np.where(np.isfinite(pos_err), gains * np.nan_to_num(pos_err) + ff, ff)
+    vel_sp = _clamp_norm_xy(vel_sp, vmax_xy)
+    vel_sp[:, 2] = np.clip(vel_sp[:, 2], -_col(params.max_speed_up_m_s, n), _col(params.max_speed_down_m_s, n))
+
+    # --- velocity PI loop -> acceleration command
+    err = vel_sp - vel
+    kz_p, kz_i = _col(params.z_vel_p_acc, n), _col(params.z_vel_i_acc, n)
+    kpv = np.stack([kp, kp, kz_p], 1)
+    kiv = np.stack([ki, ki, kz_i], 1)
+    vel_int = state.vel_int_m_s2 + kiv * err * dt_s
+    a_cmd = kpv * err + vel_int
+    # vertical: the thrust also has to cancel drag; horizontal: the integrator does it
+    a_lim_xy = _col(params.accel_limit_xy_m_s2, n)
+    a_cmd = _clamp_norm_xy(a_cmd, a_lim_xy)
+    a_cmd[:, 2] = np.clip(a_cmd[:, 2], -_col(params.accel_limit_z_m_s2, n), GRAVITY_M_S2)
+    # anti-windup: keep the integrator inside the acceleration limits
+    vel_int = _clamp_norm_xy(vel_int, a_lim_xy)
+    vel_int[:, 2] = np.clip(vel_int[:, 2], -_col(params.accel_limit_z_m_s2, n), GRAVITY_M_S2)
+
+    acc = state.acc_ned_m_s2 + (a_cmd - state.acc_ned_m_s2) * (dt_s / tau)[:, None]
+    acc = np.where(thrust[:, None], acc, 0.0)
+
+    # tilt coupling: horizontal acceleration costs lift -> altitude dips
+    acc_h = np.hypot(acc[:, 0], acc[:, 1])
+    dist_z = _col(params.tilt_coupling, n) * acc_h
+
+    # --- integrate
+    total = acc.copy()
+    total[:, :2] -= drag[:, None] * vel[:, :2]
+    total[:, 2] += np.where(thrust, dist_z, GRAVITY_M_S2 - 0.3 * vel[:, 2])
+    new_vel = vel + total * dt_s
+    new_vel = np.where(ideal[:, None] & thrust[:, None], vel_sp, new_vel)
+    new_pos = pos + 0.5 * (vel + new_vel) * dt_s
+
+    # --- ground contact
+    below = new_pos[:, 2] >= 0.0
+    new_pos[:, 2] = np.minimum(new_pos[:, 2], 0.0)
+    landed = below & (new_vel[:, 2] >= 0.0)
+    new_vel[:, 2] = np.where(landed, 0.0, new_vel[:, 2])
+    grounded = landed & ~(thrust & (vel_sp[:, 2] < -0.05))
+    new_vel[:, :2] = np.where(grounded[:, None], 0.0, new_vel[:, :2])
+    vel_int = np.where((grounded | ~thrust)[:, None], 0.0, vel_int)
+    acc = np.where(grounded[:, None], 0.0, acc)
+
+    # --- yaw
+    yaw_err = wrap_pi(np.nan_to_num(sp.yaw_sp_rad - state.yaw_rad))
+    rate_cmd = np.where(
+        np.isfinite(sp.yaw_sp_rad),
+        _col(params.yaw_p, n) * yaw_err,
+        np.nan_to_num(sp.yaw_rate_sp_rad_s, nan=0.0, posinf=0.0, neginf=0.0),
+    )
+    max_rate = _col(params.max_yaw_rate_rad_s, n)
+    yaw_rate = np.where(thrust & ~grounded, np.clip(rate_cmd, -max_rate, max_rate), 0.0)
+    yaw = wrap_pi(state.yaw_rad + yaw_rate * dt_s)
+
+    drain = np.where(sp.armed, _col(params.battery_drain_armed_1_s, n), _col(params.battery_drain_idle_1_s, n))
+    battery = np.maximum(state.battery_frac - drain * dt_s, 0.0)
+
+    return VehicleState(
+        pos_ned_m=new_pos,
+        vel_ned_m_s=new_vel,
+        acc_ned_m_s2=acc,
+        vel_int_m_s2=vel_int,
+        yaw_rad=yaw,
+        yaw_rate_rad_s=yaw_rate,
+        battery_frac=battery,
+        on_ground=grounded,
+    )
+
+
+def gps_noise_step(
+    noise_m: np.ndarray, sigma_m: np.ndarray, corr_time_s: float, dt_s: float, rng: np.random.Generator
+) -> np.ndarray:
+    """First-order Gauss-Markov GPS position error, (N,3) metres; stationary std = sigma_m (N,)."""
+    a = np.exp(-dt_s / corr_time_s)
+    drive = np.sqrt(1.0 - a * a) * np.asarray(sigma_m, float).reshape(-1, 1)
+    return a * noise_m + drive * rng.standard_normal(noise_m.shape)
+
+
+def attitude_from_accel(acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll and pitch (rad) a multicopter needs to produce a horizontal acceleration."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    a_fwd = c * acc_ned_m_s2[:, 0] + s * acc_ned_m_s2[:, 1]
+    a_right = -s * acc_ned_m_s2[:, 0] + c * acc_ned_m_s2[:, 1]
+    pitch = np.arctan2(-a_fwd, GRAVITY_M_S2)
+    roll = np.arctan2(a_right, GRAVITY_M_S2)
+    return roll, pitch
+
+
+class Dynamics:
+    """Thin stateful wrapper over :func:`step` (the bridge owns one for all vehicles)."""
+
+    def __init__(self, state: VehicleState, params: DynamicsParams) -> None:
+        self.state = state
+        self.params = params
+        self.setpoints = empty_setpoints(state.pos_ned_m.shape[0])
+
+    @property
+    def n(self) -> int:
+        return self.state.pos_ned_m.shape[0]
+
+    def step(self, dt_s: float) -> None:
+        self.state = step(self.state, self.setpoints, self.params, dt_s)
