@@ -150,7 +150,7 @@ class PymavlinkLink(LinkCore):
         self._locks: dict[int | str, asyncio.Lock] = defaultdict(asyncio.Lock)
         self._stream_on = asyncio.Event()
         self._stream_started_s = NAN
-        self._last_sp_sent_s = NAN
+        self._last_sp_loop_s = -math.inf
         self._starting_offboard = False
         self._armed_at_s = NAN
         self._boot_s = self._clock()
@@ -347,29 +347,37 @@ class PymavlinkLink(LinkCore):
         )
         if self._send(msg):
             self.setpoints_sent += 1
-            self._last_sp_sent_s = self._clock()
+        self._last_sp_loop_s = asyncio.get_running_loop().time()
 
     async def _stream_loop(self) -> None:
-        """Re-send the latest setpoint so that the stream never drops below the rate."""
+        """Re-send the latest setpoint whenever nothing was sent for one period.
+
+        Scheduling uses the event loop's clock. With an agent that updates at the stream rate
+        the total rate stays at the stream rate (no doubling); see ``_apply_setpoint``.
+        """
+        loop = asyncio.get_running_loop()
         period = 1.0 / self.options.setpoint_rate_hz
         while True:
             await self._stream_on.wait()
-            due = self._last_sp_sent_s + period - self._clock()
-            if math.isfinite(due) and due > 0:
+            due = self._last_sp_loop_s + period - loop.time()
+            if due > 0:
                 await asyncio.sleep(due)
                 continue
-            if self._stream_on.is_set():
-                self._send_setpoint(self._setpoint)
-            await asyncio.sleep(period)
+            self._send_setpoint(self._setpoint)
 
     def _stream_active(self) -> bool:
         return self._stream_on.is_set()
 
     async def _apply_setpoint(self, sp: VelocitySetpoint) -> None:
+        """New setpoint: send now unless the stream sent one less than half a period ago
+        (then the stream loop sends it within half a period)."""
         if not self._stream_on.is_set():
             self._stream_started_s = self._clock()
             self._stream_on.set()
-        self._send_setpoint(sp)
+            self._send_setpoint(sp)
+            return
+        if asyncio.get_running_loop().time() - self._last_sp_loop_s >= 0.5 / self.options.setpoint_rate_hz:
+            self._send_setpoint(sp)
 
     def _stop_stream(self) -> None:
         self._stream_on.clear()

@@ -77,7 +77,7 @@ def parse_url(url: str) -> MavlinkUrl:
             port = int(port_s)
         except ValueError:
             raise _bad(url, f"port {port_s!r} is not an integer") from None
-        if not 1 <= port <= 65535:
+        if not (0 if scheme == "udpin" else 1) <= port <= 65535:  # udpin port 0 = any free port
             raise _bad(url, f"port {port} out of range 1..65535")
         if any(c.isspace() or c in "/@" for c in host):
             raise _bad(url, f"bad host {host!r}")
