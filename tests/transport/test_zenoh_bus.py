@@ -1,0 +1,162 @@
+"""Zenoh-specific behaviour: topologies (client to a router), config, failures, crashes."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from flockctl.errors import BusError, ConfigError
+from flockctl.transport import (
+    AgentState,
+    Command,
+    CommandKind,
+    InitialPosition,
+    MemberLeft,
+    StartEpoch,
+    ZenohBus,
+    ZenohConfig,
+)
+from flockctl.transport.zenoh_bus import zenoh_config
+
+from ._nets import DATUM, free_tcp_port, opened, wait_for
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def st(agent_id: int, seq: int = 0) -> AgentState:
+    return AgentState(agent_id=agent_id, seq=seq, t_s=float(seq), pos_enu_m=(float(agent_id), 0.0, 5.0))
+
+
+async def test_clients_through_an_in_process_router():
+    """Ground station = a bus in router mode; agents are clients of it and of nothing else."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router_cfg = ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False)
+    client_cfg = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
+    gcs = ZenohBus("alpha", None, DATUM, config=router_cfg)
+    a = ZenohBus("alpha", 1, DATUM, config=client_cfg)
+    b = ZenohBus("alpha", 2, DATUM, config=client_cfg)
+    async with opened(gcs, a, b):
+        await wait_for(lambda: {1, 2} <= gcs.members() and a.members() == {2} and b.members() == {1})
+        # client -> router -> client
+        got: list = []
+        async with asyncio.timeout(5):
+            seq = 0
+            while not got:
+                a.publish_state(st(1, seq))
+                seq += 1
+                got = [e for e in b.poll_events() if isinstance(e, AgentState)]
+                await asyncio.sleep(0.02)
+        assert got[0].agent_id == 1
+        # router's own publications reach clients; clients' p(0) is served to a late client
+        gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=1.8e9))
+        a.publish_initial(InitialPosition(agent_id=1, epoch_id=1, pos0_enu_m=(1.0, 0.0, 5.0)))
+        gcs.publish_command(Command(kind=CommandKind.HOLD, command_id=9))
+        await wait_for(lambda: any(isinstance(e, Command) for e in a.poll_events()))
+        late = ZenohBus("alpha", 3, DATUM, config=client_cfg)
+        async with late:
+            async with asyncio.timeout(5):
+                while 1 not in await late.query_initial(timeout_s=0.5):
+                    await asyncio.sleep(0.05)
+            assert (await late.query_epoch(timeout_s=0.5)).epoch_id == 1
+    assert gcs.session is None and a.session is None
+
+
+async def test_client_without_router_fails_with_bus_error():
+    cfg = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{free_tcp_port()}",), multicast_scouting=False)
+    bus = ZenohBus("alpha", 1, DATUM, config=cfg)
+    with pytest.raises(BusError, match="failed to open"):
+        async with asyncio.timeout(15):
+            await bus.__aenter__()
+    assert not bus.is_open
+
+
+CRASHER = textwrap.dedent(
+    """
+    import asyncio, sys
+    from flockctl.frames import Datum
+    from flockctl.transport import ZenohBus, ZenohConfig
+    async def main():
+        cfg = ZenohConfig(connect=(sys.argv[1],), listen=(sys.argv[2],), multicast_scouting=False,
+                          gossip_scouting=False, lease_ms=1000)
+        async with ZenohBus("alpha", 7, Datum(47.397742, 8.545594, 488.0), config=cfg):
+            print("up", flush=True)
+            await asyncio.sleep(60)
+    asyncio.run(main())
+    """
+)
+
+
+async def test_killed_process_is_seen_leaving():
+    """SIGKILL (no clean undeclare): the others see the member leave within the lease."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = ZenohConfig(listen=(ep,), multicast_scouting=False, gossip_scouting=False, lease_ms=1000)
+    async with ZenohBus("alpha", 1, DATUM, config=cfg) as a:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", CRASHER, ep, f"tcp/127.0.0.1:{free_tcp_port()}"],
+            stdout=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        try:
+            await wait_for(lambda: 7 in a.members(), timeout_s=20)
+            t_kill = time.monotonic()
+            proc.send_signal(signal.SIGKILL)
+            async with asyncio.timeout(5):
+                while MemberLeft(7) not in a.poll_events():
+                    await asyncio.sleep(0.01)
+            assert time.monotonic() - t_kill < 3.0
+            assert 7 not in a.members()
+        finally:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def test_config_is_accepted_by_zenoh():
+    for cfg in (
+        ZenohConfig(),
+        ZenohConfig(multicast_scouting=False, listen=("tcp/0.0.0.0:7447",), connect=("tcp/10.0.0.2:7447",)),
+        ZenohConfig(mode="client", connect=("tcp/10.0.0.1:7447",)),
+        ZenohConfig(mode="router", listen=("tcp/0.0.0.0:7447",), lease_ms=3000),
+    ):
+        zc = zenoh_config(cfg)
+        assert json.loads(zc.get_json("mode")) == cfg.mode
+        assert json.loads(zc.get_json("scouting/multicast/enabled")) == cfg.multicast_scouting
+        assert json.loads(zc.get_json("connect/endpoints")) == list(cfg.connect)
+        assert json.loads(zc.get_json("transport/link/tx/lease")) == cfg.lease_ms
+
+
+@pytest.mark.parametrize(
+    "kwargs, key",
+    [
+        ({"mode": "mesh"}, "mode"),
+        ({"connect": ("10.0.0.1:7447",)}, "connect"),
+        ({"listen": ("tcp/ 1",)}, "listen"),
+        ({"multicast_scouting": "yes"}, "multicast_scouting"),
+        ({"lease_ms": 0}, "lease_ms"),
+        ({"close_timeout_s": -1}, "close_timeout_s"),
+        ({"mode": "client", "multicast_scouting": False}, "connect"),
+    ],
+)
+def test_bad_config_names_the_key(kwargs, key):
+    with pytest.raises(ConfigError) as info:
+        ZenohConfig(**kwargs)
+    assert info.value.key == key
+
+
+def test_config_from_mapping():
+    cfg = ZenohConfig.from_mapping(
+        {"mode": "peer", "connect": ["tcp/10.0.0.2:7447"], "multicast_scouting": False}, file="swarm.toml"
+    )
+    assert cfg.connect == ("tcp/10.0.0.2:7447",) and not cfg.multicast_scouting
+    with pytest.raises(ConfigError) as info:
+        ZenohConfig.from_mapping({"mode": "peer", "conect": []}, file="swarm.toml")
+    assert info.value.key == "zenoh.conect" and "swarm.toml" in str(info.value)
+    with pytest.raises(ConfigError) as info:
+        ZenohConfig.from_mapping({"lease_ms": "long"}, file="swarm.toml")
+    assert info.value.key == "zenoh.lease_ms"
