@@ -18,7 +18,7 @@ import itertools
 
 import numpy as np
 
-DENSE_MAX_N = 384  # below this, the dense method is faster (measured in benchmarks/)
+DENSE_MAX_N = 128  # at or below this, the dense method is faster (benchmarks/bench_model.py)
 
 
 def _finite_rows(pos: np.ndarray) -> np.ndarray:
