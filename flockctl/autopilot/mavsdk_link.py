@@ -68,6 +68,26 @@ _MODES = {
     MsFlightMode.STABILIZED: FlightMode.STABILIZED,
 }
 _LINK_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
+_lib_log = logging.getLogger(__name__ + ".libmavsdk")
+_lib_log_routed = False
+
+
+def _route_libmavsdk_logs() -> None:
+    """Send libmavsdk's console output to Python logging (once per process: MAVSDK's log
+    subscription is global). The callback runs on MAVSDK's thread; logging is thread-safe."""
+    global _lib_log_routed
+    if _lib_log_routed:
+        return
+    from mavsdk.logging import log_subscribe
+
+    levels = {0: logging.DEBUG, 1: logging.INFO, 2: logging.WARNING, 3: logging.ERROR}
+
+    def handler(level: Any, message: str, file: str | None, line: int) -> bool:
+        _lib_log.log(levels.get(int(level), logging.INFO), "%s (%s:%s)", message, file, line)
+        return True  # suppress libmavsdk's own printing
+
+    log_subscribe(handler)
+    _lib_log_routed = True
 
 
 def _finite(x: float) -> float:
@@ -99,6 +119,7 @@ class MavsdkLink(LinkCore):
     # ------------------------------------------------------------------ lifecycle
     async def _open(self) -> None:
         self._loop = asyncio.get_running_loop()
+        _route_libmavsdk_logs()
         o = self.options
         cfg = Configuration.create_manual(o.source_system, o.source_component, True)
         self._mavsdk = Mavsdk(cfg)
@@ -185,6 +206,7 @@ class MavsdkLink(LinkCore):
         self._offboard = Offboard(raw)
         self._param = Param(raw)
         self._subscribe_all(raw)
+        await self._poll_initial()
         self._connected = True
         self._heartbeat_seen()
         for setter, hz in (("set_rate_position", 20.0), ("set_rate_landed_state", 5.0)):
@@ -193,6 +215,23 @@ class MavsdkLink(LinkCore):
             except TelemetryError as e:
                 log.info("%s: %s(%g) failed: %s", self.kind, setter, hz, e)
         log.info("%s: connected to sysid %s via %s", self.kind, self._state.system_id, self.url.mavsdk())
+
+    async def _poll_initial(self) -> None:
+        """MAVSDK subscriptions fire on change: read the cached values once after subscribing."""
+        t = self._telemetry
+        s = self._state
+        for getter, apply in (
+            (t.flight_mode, lambda m: setattr(s, "mode", _MODES.get(m, FlightMode.UNKNOWN))),
+            (t.armed, lambda a: setattr(s, "armed", bool(a))),
+            (t.landed_state, lambda ls: setattr(s, "landed_state", LandedState(int(ls)))),
+            (t.gps_info, lambda g: (setattr(s, "gps_fix_type", int(g.fix_type)),
+                                    setattr(s, "gps_satellites", int(g.num_satellites)))),
+        ):
+            try:
+                apply(await self._call(getter))
+            except (TelemetryError, ValueError) as e:
+                log.debug("%s: initial %s unavailable: %s", self.kind, getattr(getter, "__name__", getter), e)
+        self._notify()
 
     def _subscribe_all(self, raw_system: Any) -> None:
         t = self._telemetry
@@ -240,7 +279,8 @@ class MavsdkLink(LinkCore):
             self._heartbeat_seen()  # MAVSDK fires health on every HEARTBEAT
 
         def on_text(st: Any) -> None:
-            self._log_statustext(int(getattr(st.type, "value", 6)), str(st.text))
+            # StatusTextType DEBUG..EMERGENCY = 0..7 is MAV_SEVERITY 7..0
+            self._log_statustext(7 - int(getattr(st.type, "value", 1)), str(st.text))
 
         def on_connected(c: bool) -> None:
             if not c:
