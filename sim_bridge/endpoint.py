@@ -331,7 +331,7 @@ class Link:
         iv = self.interval_s.get(msgid)
         if iv is None:
             return 0
-        return -1 if iv < 0 else int(iv * 1e6)
+        return -1 if iv < 0 else int(round(iv * 1e6))
 
 
 class LinkProtocol(asyncio.DatagramProtocol):

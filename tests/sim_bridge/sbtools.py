@@ -1,0 +1,151 @@
+"""Helpers for sim_bridge tests: free UDP ports and a raw pymavlink client over real UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import socket
+from typing import Any, Callable
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+M = mavlink2
+
+
+def free_udp_ports(count: int) -> int:
+    """Base of ``count`` consecutive free UDP ports on loopback (checked by binding them)."""
+    for _ in range(200):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        base = s.getsockname()[1]
+        s.close()
+        if base + count >= 65000:
+            continue
+        socks = []
+        try:
+            for k in range(count):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no free UDP port range")
+
+
+class RawClient:
+    """A GCS/offboard client speaking raw MAVLink 2 over its own UDP socket (sysid 255/190)."""
+
+    def __init__(self, port: int, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.setblocking(False)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self._loop = asyncio.get_running_loop()
+        self._event = asyncio.Event()
+        self._loop.add_reader(self.sock.fileno(), self._on_readable)
+        self.mav = M.MAVLink(None, sysid, compid)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            import time as _t
+            self.mav.signing.timestamp = int((_t.time() - 1420070400) * 1e5)
+        self.vehicle_addr: tuple[str, int] | None = None
+        self.inbox: list[Any] = []
+        self.statustexts: list[str] = []
+        self.received = 0
+
+    def close(self) -> None:
+        try:
+            self._loop.remove_reader(self.sock.fileno())
+        except (ValueError, RuntimeError):
+            pass
+        self.sock.close()
+
+    def _on_readable(self) -> None:
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            if self.vehicle_addr is None:
+                self.vehicle_addr = addr
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                self.received += 1
+                if m.get_type() == "STATUSTEXT":
+                    self.statustexts.append(m.text)
+                self.inbox.append(m)
+        self._event.set()
+
+    async def _recv_some(self, timeout_s: float) -> None:
+        self._event.clear()
+        if self.inbox:
+            return
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._event.wait()
+        except TimeoutError:
+            return
+
+    async def wait(self, pred: Callable[[Any], bool], timeout_s: float = 5.0) -> Any:
+        """Return the first (new) message satisfying ``pred``."""
+        async with asyncio.timeout(timeout_s):
+            while True:
+                while self.inbox:
+                    m = self.inbox.pop(0)
+                    if pred(m):
+                        return m
+                await self._recv_some(0.2)
+
+    async def wait_type(self, name: str, timeout_s: float = 5.0, **fields: Any) -> Any:
+        return await self.wait(lambda m: m.get_type() == name and all(getattr(m, k) == v for k, v in fields.items()),
+                               timeout_s)
+
+    async def drain(self, duration_s: float) -> list[Any]:
+        """Collect every message for ``duration_s`` (wall) seconds."""
+        self.inbox.clear()
+        await asyncio.sleep(duration_s)
+        self._on_readable()
+        out = list(self.inbox)
+        self.inbox.clear()
+        return out
+
+    def send(self, msg: Any, addr: tuple[str, int] | None = None) -> None:
+        self.sock.sendto(msg.pack(self.mav), addr or self.vehicle_addr)
+
+    def send_raw(self, data: bytes, addr: tuple[str, int] | None = None) -> None:
+        self.sock.sendto(data, addr or self.vehicle_addr)
+
+    async def command(self, target: int, cmd: int, *params: float, timeout_s: float = 3.0) -> Any:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(M.MAVLink_command_long_message(target, 1, cmd, 0, *p))
+        return await self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd, timeout_s)
+
+    async def heartbeat_of(self, sysid: int, timeout_s: float = 5.0) -> Any:
+        return await self.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid, timeout_s)
+
+    async def wait_mode(self, sysid: int, custom_mode: int, timeout_s: float = 10.0) -> Any:
+        return await self.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid
+                               and m.custom_mode == custom_mode, timeout_s)
+
+    def velocity_setpoint(self, target: int, vn: float, ve: float, vd: float, mask: int = 3527, frame: int = 1) -> Any:
+        return M.MAVLink_set_position_target_local_ned_message(0, target, 1, frame, mask, 0, 0, 0, vn, ve, vd,
+                                                               0, 0, 0, 0, 0)
+
+
+HOLD = (4 << 16) | (3 << 24)
+TAKEOFF = (4 << 16) | (2 << 24)
+LAND = (4 << 16) | (6 << 24)
+RTL = (4 << 16) | (5 << 24)
+OFFBOARD = 6 << 16
+NAN = math.nan
