@@ -445,9 +445,14 @@ class Commander:
         self._enter_mode_outputs(self.mode, now_s)
 
     def disarm(self, reason: str, out: Outbox) -> None:
+        """Disarm; like PX4 the vehicle returns to the mode it was armed in."""
         self.armed = False
         self.failsafe = False
         self.took_off = False
+        if not self.terminated:
+            self.mode = self.mode_at_arm
+            pos = self._pos()
+            self.hold_pos_ned_m = np.array([pos[0], pos[1], 0.0])
         out.broadcast(statustext(reason))
 
     def terminate(self, now_s: float, out: Outbox) -> None:
@@ -633,9 +638,6 @@ class Commander:
                     limit = max(limit, 5.0)
                 if limit > 0 and now_s - (self.landed_since_s if self.took_off else self.armed_at_s) >= limit:
                     self.disarm("Disarmed by landing" if self.took_off else "Disarmed by auto preflight disarming", out)
-                    self.mode = Mode.AUTO_LOITER if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL) else self.mode
-                    self.hold_pos_ned_m = pos.copy()
-                    self.hold_pos_ned_m[2] = 0.0
             else:
                 self.landed_since_s = None
         # navigator

@@ -73,7 +73,7 @@ class DynamicsParams:
     max_speed_down_m_s: float | np.ndarray = 1.5  # MPC_Z_VEL_MAX_DN
     accel_limit_xy_m_s2: float | np.ndarray = 5.0  # MPC_ACC_HOR_MAX
     accel_limit_z_m_s2: float | np.ndarray = 4.0  # MPC_ACC_UP_MAX-like
-    tilt_coupling: float | np.ndarray = 2.0  # vertical accel (down) per horizontal accel; effective, fitted
+    tilt_coupling: float | np.ndarray = 1.0  # vertical accel (down) per horizontal accel; effective, fitted
     yaw_p: float | np.ndarray = 2.8  # MC_YAW_P-like, (rad/s)/rad
     max_yaw_rate_rad_s: float | np.ndarray = np.deg2rad(60.0)
     ideal: bool | np.ndarray = False
