@@ -20,12 +20,17 @@ from typing import Callable, Sequence
 import numpy as np
 
 from flockctl.errors import ParameterError
-from flockctl.model import Flock, ModelParams, flock_metrics
+from flockctl.model import Flock, ModelParams, VerletList, accel_batch, flock_metrics, saturate_speed
+from flockctl.model.field import FieldParams, check_field_model, field_batch_step
 from flockctl.model.metrics import METRIC_COLUMNS
+from flockctl.model.plant import NoiseParams, PlantParams, PlantState, advance_bias, measure, plant_step
 
 PAPER_SQUARE_M = 25.0
 PAPER_N = 50
 CSV_COLUMNS = ("t",) + METRIC_COLUMNS
+LAWS: tuple[str, ...] = ("paper", "field")
+#: extra metric columns of plant runs (field law: reference tracking)
+PLANT_COLUMNS = ("tracking_error_mean", "tracking_error_max", "tether_active", "guard_active")
 
 
 @dataclass(frozen=True)
@@ -42,8 +47,44 @@ class SimConfig:
     square_side_m: float | None = None
     init_speed_max_m_s: float = 1.0
     collision_m: float = 0.5
+    #: "paper": the law ``model.model`` flies the vehicle directly (its integrator state is the
+    #: velocity setpoint); "field": reference-model flocking (flockctl.model.field)
+    law: str = "paper"
+    plant: PlantParams = field(default_factory=PlantParams)
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    field: FieldParams = field(default_factory=FieldParams)
+    #: rate of the control loop (Hz); None = every model step. Measurements are taken at each
+    #: tick and held; the command is held between ticks; the model is sub-stepped at dt.
+    control_rate_hz: float | None = None
+    #: common migration velocity (m/s), one value per axis; None = no migration
+    migrate_m_s: tuple[float, ...] | None = None
+    #: minimum spacing of the initial placement (m); None = the paper's plain uniform square
+    min_spacing_m: float | None = None
 
     def __post_init__(self) -> None:
+        if self.law not in LAWS:
+            raise ParameterError("law", f"must be one of {', '.join(LAWS)}, got {self.law!r}")
+        if self.law == "field":
+            check_field_model(self.model)
+        if self.control_rate_hz is not None:
+            r = self.control_rate_hz
+            if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r <= 0:
+                raise ParameterError("control_rate_hz", f"must be > 0, got {r!r}")
+            if 1.0 / r < self.model.dt_s * (1 - 1e-9):
+                raise ParameterError("control_rate_hz", f"must be <= 1 / dt = {1 / self.model.dt_s:g} Hz")
+        if self.migrate_m_s is not None:
+            mig = self.migrate_m_s
+            if not isinstance(mig, tuple) or len(mig) != self.dim or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in mig
+            ):
+                raise ParameterError("migrate_m_s", f"must be {self.dim} finite numbers, got {mig!r}")
+        if self.min_spacing_m is not None:
+            ms = self.min_spacing_m
+            if isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms < 0:
+                raise ParameterError("min_spacing_m", f"must be >= 0, got {ms!r}")
+            if ms > 0 and ms ** self.dim * self.agents > 0.5 * self.side_m ** self.dim:
+                raise ParameterError("min_spacing_m", f"{ms} m is too large for {self.agents} agents "
+                                     f"in a {self.side_m:g} m square")
         if isinstance(self.agents, bool) or not isinstance(self.agents, int) or self.agents < 2:
             raise ParameterError("agents", f"must be an integer >= 2, got {self.agents!r}")
         if self.dim not in (2, 3):
@@ -72,6 +113,32 @@ class SimConfig:
         return PAPER_SQUARE_M * math.sqrt(self.agents / PAPER_N)
 
     @property
+    def uses_plant(self) -> bool:
+        """True when the run needs the vehicle-model path (any non-ideal setting, or the field law)."""
+        return (
+            self.law == "field" or not self.plant.ideal or not self.noise.zero
+            or self.control_rate_hz is not None or self.migration is not None
+        )
+
+    @property
+    def migration(self) -> np.ndarray | None:
+        if self.migrate_m_s is None or not any(self.migrate_m_s):
+            return None
+        return np.asarray(self.migrate_m_s, dtype=np.float64)
+
+    @property
+    def substeps(self) -> int:
+        """Model steps per control tick."""
+        if self.control_rate_hz is None:
+            return 1
+        return max(1, int(round(1.0 / (self.control_rate_hz * self.model.dt_s))))
+
+    @property
+    def label(self) -> str:
+        """Short name of the law: ``position``, ``field``, ..."""
+        return "field" if self.law == "field" else self.model.model
+
+    @property
     def steps(self) -> int:
         return int(round(self.duration_s / self.model.dt_s))
 
@@ -88,6 +155,8 @@ def initial_conditions(cfg: SimConfig, rng: np.random.Generator) -> tuple[np.nda
     [0, init_speed_max] with uniformly random headings (directions on the sphere in 3D)."""
     n, m = cfg.agents, cfg.dim
     pos = rng.uniform(0.0, cfg.side_m, size=(n, m))
+    if cfg.min_spacing_m:
+        pos = _spread(pos, cfg.min_spacing_m, cfg.side_m, np.random.default_rng([cfg.seed, 7]))
     speed = rng.uniform(0.0, cfg.init_speed_max_m_s, size=n)
     if m == 2:
         heading = rng.uniform(0.0, 2 * math.pi, size=n)
@@ -96,6 +165,22 @@ def initial_conditions(cfg: SimConfig, rng: np.random.Generator) -> tuple[np.nda
         g = rng.normal(size=(n, 3))
         direction = g / np.linalg.norm(g, axis=1, keepdims=True)
     return pos, direction * speed[:, None]
+
+
+def _spread(pos: np.ndarray, spacing_m: float, side_m: float, rng: np.random.Generator) -> np.ndarray:
+    """Re-draw (uniformly in the square) agents closer than ``spacing_m`` to an earlier one, until
+    none is: the paper's uniform placement, minus the spawns on top of each other. A separate rng
+    keeps the velocities (and the untouched positions) those of the paper's placement."""
+    from flockctl.model import find_pairs
+
+    pos = pos.copy()
+    for _ in range(10_000):
+        I, J = find_pairs(pos, spacing_m)
+        close = np.unique(J[np.linalg.norm(pos[J] - pos[I], axis=1) < spacing_m])
+        if close.size == 0:
+            return pos
+        pos[close] = rng.uniform(0.0, side_m, size=(close.size, pos.shape[1]))
+    raise ParameterError("min_spacing_m", f"could not place agents {spacing_m} m apart")
 
 
 @dataclass
@@ -121,16 +206,24 @@ def run(cfg: SimConfig, progress: ProgressFn | None = None) -> SimResult:
     return run_many([cfg], progress)[0]
 
 
-def run_many(cfgs: Sequence[SimConfig], progress: ProgressFn | None = None) -> list[SimResult]:
-    """Integrate independent flocks (same law, size and duration) in one ensemble."""
+def run_many(
+    cfgs: Sequence[SimConfig], progress: ProgressFn | None = None, *, plant_path: bool = False
+) -> list[SimResult]:
+    """Integrate independent flocks (same law, size and duration) in one ensemble.
+
+    Runs with an ideal plant, exact measurements, no migration and the paper's law take the
+    ``Flock`` path; anything else (or ``plant_path=True``) the vehicle-model path, which also
+    tracks the minimum separation at every model step (``extra["min_separation_steps_m"]``).
+    """
     if not cfgs:
         return []
     base = cfgs[0]
-    for c in cfgs[1:]:
-        if (c.model, c.agents, c.dim, c.duration_s, c.sample_period_s) != (
-            base.model, base.agents, base.dim, base.duration_s, base.sample_period_s
-        ):
-            raise ValueError("run_many needs configs that differ only in seed / initial square")
+    key = lambda c: (c.model, c.agents, c.dim, c.duration_s, c.sample_period_s, c.law, c.plant,
+                     c.noise, c.field, c.control_rate_hz, c.migrate_m_s)
+    if any(key(c) != key(base) for c in cfgs[1:]):
+        raise ValueError("run_many needs configs that differ only in seed / initial placement")
+    if base.uses_plant or plant_path:
+        return _run_plant(cfgs, progress)
     k, n, m = len(cfgs), base.agents, base.dim
     inits = [initial_conditions(c, np.random.default_rng(c.seed)) for c in cfgs]
     pos0 = np.concatenate([p for p, _ in inits])
@@ -166,6 +259,144 @@ def run_many(cfgs: Sequence[SimConfig], progress: ProgressFn | None = None) -> l
         SimResult(c, t.copy(), pos[g], vel[g], {name: col[g] for name, col in metrics.items()})
         for g, c in enumerate(cfgs)
     ]
+
+
+def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[SimResult]:
+    """The vehicle-model path: law -> (held) command -> plant -> actual state -> measurement.
+
+    Per control tick (every ``substeps`` model steps), at time ``t``:
+      1. every vehicle's position is measured (actual + GNSS-like bias + white noise);
+      2. the law advances ``substeps`` model steps on the held measurements:
+         - paper law: ``a`` from the measured positions (and, for posvel, the vehicles' actual
+           velocities), the integrator ``v <- tanh-sat(v + a dt)`` per step; command ``v + v_mig``;
+         - field law: ``field_batch_step`` per step, each agent seeing the others' references as
+           published at the tick; the command is the last step's;
+      3. the plant advances ``substeps`` model steps with that command held.
+    Metrics, ``pos`` and ``vel`` are the vehicles' actual state. With the ideal plant, exact
+    measurements, no migration and one step per tick, the paper's law gives exactly the ``Flock``
+    path's numbers (a test pins it).
+    """
+    base = cfgs[0]
+    k, n, m = len(cfgs), base.agents, base.dim
+    dt = base.model.dt_s
+    inits = [initial_conditions(c, np.random.default_rng(c.seed)) for c in cfgs]
+    pos0 = np.concatenate([p for p, _ in inits])
+    vel0 = np.concatenate([v for _, v in inits])
+    N = k * n
+    groups = np.repeat(np.arange(k), n) if k > 1 else None
+    gidx = np.repeat(np.arange(k), n)
+    noise_rngs = [np.random.default_rng([c.seed, 1]) for c in cfgs]
+    noise = base.noise
+
+    def draw(fn):
+        return np.concatenate([fn(r) for r in noise_rngs]) if k > 1 else fn(noise_rngs[0])
+
+    state = PlantState.start(pos0, vel0, base.plant, NoiseParams())
+    if noise.walk_m > 0:
+        state.bias_m = draw(lambda r: r.normal(0.0, noise.walk_m, size=(n, m)))
+
+    def measure_all(st: PlantState, tick_s: float) -> np.ndarray:
+        if noise.zero:
+            return st.pos_m.copy()
+        if noise.walk_m > 0 and tick_s > 0:
+            st.bias_m = np.concatenate([
+                advance_bias(st.bias_m[g * n:(g + 1) * n], tick_s, noise, noise_rngs[g]) for g in range(k)])
+        return np.concatenate([
+            measure(st.pos_m[g * n:(g + 1) * n], st.bias_m[g * n:(g + 1) * n], noise, noise_rngs[g])
+            for g in range(k)])
+
+    mig = base.migration
+    mig_vec = np.zeros(m) if mig is None else mig
+    sub = base.substeps
+    tick_s = sub * dt
+    law_field = base.law == "field"
+    meas = measure_all(state, 0.0)
+    p0 = meas.copy()  # each agent's own p(0): its measured position at the epoch
+    # The law's state.
+    v_int = vel0.copy()
+    ref_pos, ref_vel = meas.copy(), vel0.copy()
+    fp = base.field
+    r = base.model.radius_m
+    skin = 1.0 + 2.0 * (4.0 * noise.white_m + 2.0 * noise.walk_m)
+    vl_law = VerletList(r + (base.model.max_speed_m_s + float(np.linalg.norm(mig_vec))) * tick_s
+                        if law_field else r, skin, "auto", groups)
+    vl_guard = VerletList(max(fp.guard_distance_m, 1e-6), skin, "auto", groups)
+    close_m = max(1.0, 2 * base.collision_m)
+    vl_close = VerletList(close_m, 1.0, "auto", groups)
+    min_sep_steps = np.full(k, np.inf)
+
+    steps, every = base.steps, base.sample_every
+    n_samples = steps // every + 1
+    t = np.empty(n_samples)
+    pos = np.empty((k, n_samples, n, m))
+    vel = np.empty((k, n_samples, n, m))
+    metrics = {c: np.empty((k, n_samples)) for c in METRIC_COLUMNS + (PLANT_COLUMNS if law_field else ())}
+    last_info = None
+
+    def sample(s: int, time_s: float) -> None:
+        t[s] = time_s
+        for g in range(k):
+            sl = slice(g * n, (g + 1) * n)
+            pos[g, s], vel[g, s] = state.pos_m[sl], state.vel_m_s[sl]
+            fm = flock_metrics(state.pos_m[sl], state.vel_m_s[sl], r, collision_m=cfgs[g].collision_m)
+            for name, value in fm.as_dict().items():
+                metrics[name][g, s] = value
+            if law_field:
+                if last_info is None:
+                    err, teth, guard = np.zeros(n), np.zeros(n), np.zeros(n)
+                else:
+                    err = last_info.tracking_error_m[sl]
+                    teth, guard = last_info.tether_active[sl], last_info.guard_active[sl]
+                metrics["tracking_error_mean"][g, s] = float(err.mean())
+                metrics["tracking_error_max"][g, s] = float(err.max())
+                metrics["tether_active"][g, s] = float(np.count_nonzero(teth))
+                metrics["guard_active"][g, s] = float(np.count_nonzero(guard))
+
+    def track_close() -> None:
+        ps = vl_close.pairs(state.pos_m)
+        if ps.I.size:
+            d = state.pos_m[ps.J] - state.pos_m[ps.I]
+            d2 = np.einsum("ij,ij->i", d, d)
+            np.minimum.at(min_sep_steps, gidx[ps.I], d2)
+
+    sample(0, 0.0)
+    track_close()
+    step = 0
+    tick = 0
+    while step < steps:
+        t_tick = step * dt
+        if tick > 0:
+            meas = measure_all(state, tick_s)
+        if law_field:
+            held = ref_pos.copy()
+            ps = vl_law.pairs(ref_pos)
+            gps = vl_guard.pairs(meas) if fp.guard_distance_m > 0 else None
+            for j in range(sub):
+                ref_pos, ref_vel, cmd, last_info = field_batch_step(
+                    ref_pos, ref_vel, meas, p0, t_tick + j * dt, base.model, fp,
+                    migrate_m_s=mig, held_ref_pos_m=held, guard_pos_m=meas, pairs=ps, guard_pairs=gps)
+        else:
+            res = accel_batch(meas, t_tick, base.model, pos0_m=p0, vel_m_s=state.vel_m_s,
+                              pairs=vl_law.pairs(meas))
+            for j in range(sub):
+                v_int = saturate_speed(v_int + res.accel * dt, base.model.max_speed_m_s)
+            cmd = v_int + mig_vec
+        for j in range(min(sub, steps - step)):
+            state = plant_step(state, cmd, dt, base.plant)
+            step += 1
+            track_close()
+            if step % every == 0:
+                sample(step // every, step * dt)
+                if progress is not None:
+                    progress(step, steps)
+        tick += 1
+    out = []
+    for g, c in enumerate(cfgs):
+        ms = float(np.sqrt(min_sep_steps[g])) if np.isfinite(min_sep_steps[g]) else float("nan")
+        extra = {"min_separation_steps_m": ms}
+        out.append(SimResult(c, t.copy(), pos[g], vel[g], {name: col[g] for name, col in metrics.items()},
+                             extra))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -204,6 +435,11 @@ def summarize(result: SimResult) -> dict:
         "gamma_mean_after_30s": float(np.nanmean(mt["gamma"][s30])),
         "gamma_final": float(mt["gamma"][-1]),
         "min_separation_m": float(np.nanmin(mt["min_separation"])),
+        # at every model step (plant path), else the sampled minimum
+        "min_separation_all_steps_m": float(np.nanmin([
+            np.nanmin(mt["min_separation"]),
+            result.extra.get("min_separation_steps_m", np.nan)])),
+        "min_separation_after_5s_m": float(np.nanmin(mt["min_separation"][_after(result, 5.0)])),
         "min_separation_after_20s_m": float(np.nanmin(mt["min_separation"][s20])),
         "min_separation_median_after_20s_m": float(np.nanmedian(mt["min_separation"][s20])),
         "velocity_dispersion_after_30s_m_s": float(np.nanmean(mt["velocity_dispersion"][s30])),
@@ -214,6 +450,11 @@ def summarize(result: SimResult) -> dict:
         "cohesion_radius_final_m": float(mt["cohesion_radius"][-1]),
         "speed_mean_final_m_s": float(mt["speed_mean"][-1]),
         "formation_rigidity_m": formation_rigidity(result),
+        **({"tracking_error_max_m": float(np.nanmax(mt["tracking_error_max"])),
+            "tracking_error_mean_after_30s_m": float(np.nanmean(mt["tracking_error_mean"][s30])),
+            "tether_active_samples": int(np.count_nonzero(mt["tether_active"] > 0)),
+            "guard_active_samples": int(np.count_nonzero(mt["guard_active"] > 0))}
+           if "tracking_error_max" in mt else {}),
     }
 
 
