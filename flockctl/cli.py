@@ -44,8 +44,9 @@ def _progress(enabled: bool, description: str):
 
 def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="TOML file ([model], [sim]); see configs/paper.toml")
-    p.add_argument("--model", dest="model_name", choices=["position", "posvel", "nothreshold"],
-                   help="flocking law (default: the config's, else position)")
+    p.add_argument("--model", dest="model_name", choices=["position", "posvel", "nothreshold", "field"],
+                   help="flocking law (default: the config's, else position); field = reference-model "
+                        "flocking around the position model (the law for real vehicles)")
     p.add_argument("--agents", type=int, help="number of agents (default 50)")
     p.add_argument("--dim", type=int, choices=[2, 3], help="space dimension (default 2)")
     p.add_argument("--duration", dest="duration_s", type=float, help="seconds (default 100)")
@@ -54,8 +55,44 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
                    help="sampling period of the outputs, s (default 0.1)")
     p.add_argument("--square", dest="square_side_m", type=float,
                    help="side of the initial square, m (default 25 x sqrt(N/50))")
+    g = p.add_argument_group("vehicle model and field law")
+    g.add_argument("--plant-lag", dest="plant_lag_s", type=float,
+                   help="first-order velocity tracking time constant, s (0 = ideal agents, default)")
+    g.add_argument("--plant", dest="plant_kind", choices=["lag", "px4"],
+                   help="velocity tracking: lag (first order) or px4 (PI + accel limit fitted to PX4 SIH)")
+    g.add_argument("--position-noise", dest="noise_white_m", type=float,
+                   help="white position measurement noise, m (std per axis)")
+    g.add_argument("--noise-walk", dest="noise_walk_m", type=float,
+                   help="GNSS-like wandering bias, m (stationary std; correlation time [noise] walk_tau_s)")
+    g.add_argument("--control-rate", dest="control_rate_hz", type=float,
+                   help="control loop rate, Hz (default: every model step)")
+    g.add_argument("--migrate", dest="migrate", type=_vector,
+                   help="common migration velocity VX,VY[,VZ], m/s (default 0)")
+    g.add_argument("--min-spacing", dest="min_spacing_m", type=float,
+                   help="minimum spacing of the initial placement, m (default: the paper's uniform)")
+    g.add_argument("--kp", dest="field_kp_s", type=float, help="field law tracking gain, 1/s (default 1)")
+    g.add_argument("--tether", dest="field_tether_m", type=float, help="field law tether, m (default 3)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _vector(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers like 1,0 got {text!r}") from None
+    if len(vals) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"expected 2 or 3 components, got {text!r}")
+    return vals
+
+
+def _plant_overrides(args: argparse.Namespace) -> dict:
+    return dict(
+        plant_lag_s=args.plant_lag_s, plant_kind=args.plant_kind, noise_white_m=args.noise_white_m,
+        noise_walk_m=args.noise_walk_m, control_rate_hz=args.control_rate_hz,
+        migrate_m_s=args.migrate, min_spacing_m=args.min_spacing_m, field_kp_s=args.field_kp_s,
+        field_tether_m=args.field_tether_m,
+    )
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -65,21 +102,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
     cfg = load_sim_config(
         args.config, model_name=args.model_name, agents=args.agents, dim=args.dim,
         duration_s=args.duration_s, dt_s=args.dt_s, sample_period_s=args.sample_period_s,
-        square_side_m=args.square_side_m, seed=args.seed,
+        square_side_m=args.square_side_m, seed=args.seed, **_plant_overrides(args),
     )
     out = Path(args.out)
     t0 = time.perf_counter()
     show = not args.no_progress and cfg.agents * cfg.steps > 2_000_000
-    cb, ctx = _progress(show, f"sim {cfg.model.model} n={cfg.agents}")
+    cb, ctx = _progress(show, f"sim {cfg.label} n={cfg.agents}")
     with ctx:
         result = run(cfg, progress=cb)
     summary = write_outputs(result, out, plots=not args.no_plots)
     r = summary["results"]
-    print(f"flockctl sim: {cfg.model.model} law, {cfg.agents} agents, {cfg.duration_s:g} s, "
+    print(f"flockctl sim: {cfg.label} law, {cfg.agents} agents, {cfg.duration_s:g} s, "
           f"seed {cfg.seed} ({time.perf_counter() - t0:.1f} s wall)")
+    if cfg.uses_plant:
+        print(f"  plant: {_plant_text(cfg)}")
     print(f"  alignment gamma (mean after 20 s) {r['gamma_mean_after_20s']:.3f}   "
           f"final {r['gamma_final']:.3f}")
-    print(f"  min separation {r['min_separation_m']:.2f} m (after 20 s: "
+    print(f"  min separation {r['min_separation_all_steps_m']:.2f} m (after 20 s: "
           f"{r['min_separation_after_20s_m']:.2f} m, median {r['min_separation_median_after_20s_m']:.2f} m)")
     print(f"  velocity dispersion after 30 s {r['velocity_dispersion_after_30s_m_s']:.3f} m/s   "
           f"collisions (max pairs < {cfg.collision_m} m) {r['collisions_max']}")
@@ -88,19 +127,34 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plant_text(cfg) -> str:
+    pl = cfg.plant
+    txt = "ideal" if pl.ideal else (f"lag {pl.lag_s:g} s" if pl.kind == "lag" else "px4 velocity PI")
+    if not cfg.noise.zero:
+        txt += f", noise {cfg.noise.white_m:g} m (+ walk {cfg.noise.walk_m:g} m)"
+    if cfg.control_rate_hz:
+        txt += f", control {cfg.control_rate_hz:g} Hz"
+    if cfg.migration is not None:
+        txt += f", migrate {','.join(f'{v:g}' for v in cfg.migrate_m_s)} m/s"
+    return txt
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
-    from flockctl.compare import run_comparison, write_comparison
+    from flockctl.compare import compare_plants, run_comparison, write_comparison
     from flockctl.config import load_sim_config
 
     base = load_sim_config(
         args.config, agents=args.agents, dim=args.dim, duration_s=args.duration_s, dt_s=args.dt_s,
         sample_period_s=args.sample_period_s, square_side_m=args.square_side_m,
+        **_plant_overrides(args),
     )
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     show = not args.no_progress
     cb, ctx = _progress(show, "compare")
+    lag = args.compare_lag_s if args.compare_lag_s is not None else (base.plant.lag_s or 1.0)
     with ctx:
-        results = run_comparison(base, seeds, progress=lambda lab, i, n: cb(i, n, lab))
+        results = run_comparison(base, seeds, progress=lambda lab, i, n: cb(i, n, lab),
+                                 plants=compare_plants(base, lag))
     md = write_comparison(results, seeds, Path(args.out), plots=not args.no_plots,
                           title=f"n = {base.agents}, {base.duration_s:g} s")
     print(md)
@@ -126,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_args(p)
     p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--compare-lag", dest="compare_lag_s", type=float,
+                   help="lag of the lagged plant column, s (default: --plant-lag, else 1.0)")
     p.add_argument("--out", default="out/compare", help="output directory (default out/compare)")
     p.set_defaults(func=cmd_compare)
 

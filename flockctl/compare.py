@@ -1,4 +1,10 @@
-"""``flockctl compare``: every law on the same seeds; the paper's Table 1 with measured numbers."""
+"""``flockctl compare``: every law on the same seeds; the paper's Table 1 with measured numbers.
+
+The columns are the paper's three models plus the field law (reference-model flocking), each on
+every plant of ``plants`` (default for the CLI: the ideal agents of the paper and a first-order
+lag, so that the table shows both the paper's claims and what a lagging autopilot does to them).
+A column label is ``law`` or ``law [plant]``.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +16,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from flockctl.model.plant import PlantParams
 from flockctl.sim import SimConfig, SimResult, run_many
 
 OVERLAY_METRICS = {
@@ -26,6 +33,7 @@ TABLE_ROWS = (
     ("Velocity dispersion after 30 s (m/s)", "velocity_dispersion_after_30s_m_s", "{:.3f}"),
     ("Separation (median min separation after 20 s, m)", "min_separation_median_after_20s_m", "{:.2f}"),
     ("Separation (lowest min separation after 20 s, m)", "min_separation_after_20s_m", "{:.2f}"),
+    ("Lowest separation over the whole run (m)", "min_separation_all_steps_m", "{:.2f}"),
     ("Collisions (max pairs < 0.5 m)", "collisions_max", "{:.0f}"),
 )
 
@@ -40,9 +48,27 @@ class Variant:
 
 def paper_variants() -> list[Variant]:
     return [
-        Variant("posvel", lambda c: c.with_(model=c.model.with_(model="posvel"))),
-        Variant("position", lambda c: c.with_(model=c.model.with_(model="position"))),
-        Variant("nothreshold", lambda c: c.with_(model=c.model.with_(model="nothreshold"))),
+        Variant("posvel", lambda c: c.with_(law="paper", model=c.model.with_(model="posvel"))),
+        Variant("position", lambda c: c.with_(law="paper", model=c.model.with_(model="position"))),
+        Variant("nothreshold", lambda c: c.with_(law="paper", model=c.model.with_(model="nothreshold"))),
+    ]
+
+
+def field_variant() -> Variant:
+    return Variant("field", lambda c: c.with_(law="field", model=c.model.with_(model="position")))
+
+
+def all_variants() -> list[Variant]:
+    """The paper's three models and the field law."""
+    return paper_variants() + [field_variant()]
+
+
+def compare_plants(base: SimConfig, lag_s: float = 1.0) -> list[Variant]:
+    """The two plants of ``flockctl compare``: ideal agents, and a first-order lag ``lag_s``
+    (the rest of ``base``'s vehicle model, noise and migration kept)."""
+    return [
+        Variant("ideal", lambda c: c.with_(plant=PlantParams())),
+        Variant(f"lag {lag_s:g} s", lambda c, _l=lag_s: c.with_(plant=PlantParams(lag_s=_l))),
     ]
 
 
@@ -51,14 +77,28 @@ def run_comparison(
     seeds: Sequence[int],
     variants: Sequence[Variant] | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    plants: Sequence[Variant] | None = None,
 ) -> dict[str, list[SimResult]]:
-    variants = list(variants or paper_variants())
+    """Every variant (default: the paper's three and the field law) on every plant, same seeds.
+
+    Without ``plants`` the base config's own plant is used and labels are the variants' labels.
+    Runs with a plant are all integrated on the vehicle-model path (per-step separation).
+    """
+    variants = list(variants or all_variants())
     out: dict[str, list[SimResult]] = {}
-    for v in variants:
-        cfgs = [v.make(base.with_(seed=s)) for s in seeds]
-        cb = (lambda i, n, _l=v.label: progress(_l, i, n)) if progress else None
-        out[v.label] = run_many(cfgs, cb)
+    for pl in plants or [None]:
+        for v in variants:
+            label = v.label if pl is None else f"{v.label} [{pl.label}]"
+            cfgs = [v.make(base.with_(seed=s)) for s in seeds]
+            if pl is not None:
+                cfgs = [pl.make(c) for c in cfgs]
+            cb = (lambda i, n, _l=label: progress(_l, i, n)) if progress else None
+            out[label] = run_many(cfgs, cb, plant_path=pl is not None)
     return out
+
+
+def _plant_of(label: str) -> str:
+    return label.split(" [", 1)[1].rstrip("]") if " [" in label else ""
 
 
 def table(results: dict[str, list[SimResult]]) -> dict[str, dict[str, dict[str, float]]]:
@@ -78,11 +118,22 @@ def table(results: dict[str, list[SimResult]]) -> dict[str, dict[str, dict[str, 
 
 
 def format_markdown(tab: dict, seeds: Sequence[int], title: str = "") -> str:
+    """One table per plant (columns: the laws)."""
+    plants = list(dict.fromkeys(_plant_of(lab) for lab in tab))
+    parts = []
+    for pl in plants:
+        sub = {lab.split(" [", 1)[0]: tab[lab] for lab in tab if _plant_of(lab) == pl}
+        head = " - ".join(x for x in (title, f"plant: {pl}" if pl else "") if x)
+        parts.append(_format_one(sub, seeds, head))
+    return "\n".join(parts)
+
+
+def _format_one(tab: dict, seeds: Sequence[int], title: str = "") -> str:
     labels = list(tab)
     lines = []
     if title:
         lines += [f"### {title}", ""]
-    lines.append(f"Median over {len(seeds)} seeds ({', '.join(map(str, seeds))}), [min, max] below.")
+    lines.append(f"Median over {len(seeds)} seeds ({', '.join(map(str, seeds))}), [min, max] in brackets.")
     lines.append("")
     lines.append("| characteristic | " + " | ".join(labels) + " |")
     lines.append("|---|" + "---|" * len(labels))
@@ -113,7 +164,14 @@ def write_comparison(
     if plots:
         from flockctl import plots as plotting
 
+        plants = list(dict.fromkeys(_plant_of(lab) for lab in results))
         for metric, ylabel in OVERLAY_METRICS.items():
-            series = {lab: [(r.t, r.metrics[metric]) for r in runs] for lab, runs in results.items()}
-            plotting.overlay(series, out / f"{metric}.png", ylabel=ylabel, title=title)
+            panels = {
+                (f"plant: {pl}" if pl else title): {
+                    lab.split(" [", 1)[0]: [(r.t, r.metrics[metric]) for r in runs]
+                    for lab, runs in results.items() if _plant_of(lab) == pl
+                }
+                for pl in plants
+            }
+            plotting.overlay_panels(panels, out / f"{metric}.png", ylabel=ylabel, title=title)
     return md

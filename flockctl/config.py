@@ -4,13 +4,20 @@ Every default lives in the dataclass it configures (``ModelParams``, ``SimConfig
 file only overrides. Errors name the key and the file (``ConfigError``): unknown keys, wrong types
 and out-of-range values alike.
 
-Simulation file layout (``configs/paper.toml``)::
+Simulation file layout (``configs/paper.toml``, ``configs/field.toml``)::
 
-    [model]          # flockctl.model.ModelParams fields
+    [model]          # flockctl.model.ModelParams fields ("field": the field law around "position")
     model = "position"
     radius_m = 7.5
-    [sim]            # flockctl.sim.SimConfig fields (except model)
+    [sim]            # flockctl.sim.SimConfig fields (except model, plant, noise, field)
     agents = 50
+    migrate_m_s = [1.0, 0.0]
+    [plant]          # flockctl.model.plant.PlantParams (vehicle velocity tracking)
+    lag_s = 1.0
+    [noise]          # flockctl.model.plant.NoiseParams (position measurement noise)
+    white_m = 0.02
+    [field]          # flockctl.model.field.FieldParams (the field law's gains and limits)
+    kp_s = 1.0
 """
 
 from __future__ import annotations
@@ -26,6 +33,14 @@ from typing import Any, Mapping, TypeVar
 from flockctl.errors import ConfigError, ParameterError
 
 T = TypeVar("T")
+SECTIONS = ("model", "sim", "plant", "noise", "field")
+
+
+def _replace(cfg, key: str, **changes):
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ParameterError as exc:
+        raise ConfigError(str(exc), key=key) from None
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -137,6 +152,8 @@ def load_sim_config(path: str | Path | None = None, **overrides: Any):
     are ignored.
     """
     from flockctl.model import ModelParams
+    from flockctl.model.field import FieldParams
+    from flockctl.model.plant import NoiseParams, PlantParams
     from flockctl.sim import SimConfig
 
     data: dict[str, Any] = {}
@@ -144,21 +161,54 @@ def load_sim_config(path: str | Path | None = None, **overrides: Any):
     if path is not None:
         file = str(path)
         data = load_toml(path)
-        unknown = sorted(set(data) - {"model", "sim", "plant", "field"})
+        unknown = sorted(set(data) - set(SECTIONS))
         if unknown:
-            raise ConfigError("unknown section (expected [model], [sim])", key=unknown[0], file=file)
+            raise ConfigError(f"unknown section (expected {', '.join('[' + s + ']' for s in SECTIONS)})",
+                              key=unknown[0], file=file)
+        for sec in SECTIONS:
+            if sec in data and not isinstance(data[sec], Mapping):
+                raise ConfigError("expected a table", key=sec, file=file)
     model_table = dict(data.get("model", {}))
     model_name = overrides.pop("model_name", None)
+    # ``model = "field"`` (file or --model) selects the field law around the position model.
+    law = None
+    if model_table.get("model") == "field":
+        model_table.pop("model")
+        law = "field"
+    if model_name == "field":
+        law, model_name = "field", "position"
+    elif model_name is not None:
+        law = "paper"
     model = build(ModelParams, model_table, section="model", file=file)
     if model_name is not None:
         try:
             model = model.with_(model=model_name)
         except ParameterError as exc:
             raise ConfigError(str(exc), key="--model") from None
+    plant = build(PlantParams, dict(data.get("plant", {})), section="plant", file=file)
+    noise = build(NoiseParams, dict(data.get("noise", {})), section="noise", file=file)
+    fieldp = build(FieldParams, dict(data.get("field", {})), section="field", file=file)
     sim_table = dict(data.get("sim", {}))
-    cfg = build(SimConfig, sim_table, section="sim", file=file, skip=("model",))
-    cfg = dataclasses.replace(cfg, model=model)
+    if law is not None and "law" not in sim_table:
+        sim_table["law"] = law
+    try:
+        cfg = build(SimConfig, sim_table, section="sim", file=file,
+                    skip=("model", "plant", "noise", "field"),
+                    base=SimConfig(model=model, plant=plant, noise=noise, field=fieldp))
+    except ConfigError:
+        raise
+    if law is not None and model_name is not None and cfg.law != law:
+        cfg = _replace(cfg, "--model", law=law)
     changes = {k: v for k, v in overrides.items() if v is not None}
+    # Plant / noise / field-law overrides from the command line.
+    for group, cls_field, prefix in (("plant", "plant", "plant_"), ("noise", "noise", "noise_"),
+                                     ("field", "field", "field_")):
+        sub = {k[len(prefix):]: changes.pop(k) for k in list(changes) if k.startswith(prefix)}
+        if sub:
+            try:
+                cfg = dataclasses.replace(cfg, **{cls_field: dataclasses.replace(getattr(cfg, cls_field), **sub)})
+            except ParameterError as exc:
+                raise ConfigError(str(exc), key="--" + (prefix + exc.name).replace("_", "-")) from None
     if "dt_s" in changes:
         try:
             cfg = dataclasses.replace(cfg, model=cfg.model.with_(dt_s=changes.pop("dt_s")))

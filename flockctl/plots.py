@@ -127,3 +127,33 @@ def overlay(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def overlay_panels(
+    panels: Mapping[str, Mapping[str, Sequence[tuple[np.ndarray, np.ndarray]]]],
+    path: Path,
+    *,
+    ylabel: str,
+    title: str = "",
+) -> Path:
+    """Side-by-side panels (e.g. one per plant), each with one line per label (median, min-max band)."""
+    k = max(1, len(panels))
+    fig, axes = plt.subplots(1, k, figsize=(7 * k, 4), sharey=True, squeeze=False)
+    for ax, (name, series) in zip(axes[0], panels.items()):
+        for label, runs in series.items():
+            t = runs[0][0]
+            ys = np.vstack([y for _, y in runs])
+            ax.plot(t, np.nanmedian(ys, axis=0), label=label)
+            ax.fill_between(t, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), alpha=0.15)
+        ax.set_xlabel("t (s)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        if name:
+            ax.set_title(name)
+    axes[0][0].set_ylabel(ylabel)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -59,9 +59,9 @@ class FieldParams:
     #: L, the reference never runs further than this from the measured vehicle (m)
     tether_m: float = 3.0
     #: d_g, the guard acts on measured neighbours closer than this (m); 0 disables it
-    guard_distance_m: float = 1.0
+    guard_distance_m: float = 1.2
     #: k_g, guard gain (1/s): push of k_g (d_g - d) m/s away from each too-close neighbour
-    guard_gain_s: float = 2.0
+    guard_gain_s: float = 3.0
     #: bound on |v_cmd| (m/s)
     max_cmd_speed_m_s: float = 5.0
 
