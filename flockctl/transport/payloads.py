@@ -37,7 +37,7 @@ import math
 import operator
 import struct
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Final, TypeAlias
 
 import msgspec
@@ -83,6 +83,15 @@ _FLAG_3D: Final = 0x01
 _FLAG_VEC: Final = 0x02
 
 _HEADER = struct.Struct("<BBBBII")
+# Whole-message layouts of a state, for the fast path: dims -> total length -> (Struct, has_ref).
+_STATE_FAST: dict[int, dict[int, tuple[struct.Struct, bool]]] = {
+    d: {
+        s.size: (s, has_ref)
+        for has_ref in (False, True)
+        for s in [struct.Struct(f"<BBBBIIHId{d * (2 if has_ref else 1)}f")]
+    }
+    for d in (2, 3)
+}
 _STATE = struct.Struct("<HId")
 _INITIAL = struct.Struct("<HI")
 _EPOCH = struct.Struct("<Id")
@@ -188,6 +197,9 @@ class Command(msgspec.Struct, frozen=True, kw_only=True):
 
 
 Message: TypeAlias = AgentState | InitialPosition | StartEpoch | Command
+
+_LIFECYCLE_BY_VALUE: dict[int, Lifecycle] = {int(v): v for v in Lifecycle}
+_NUMBER_TYPES = (int, float)
 
 _KIND_OF: dict[type, MessageKind] = {
     AgentState: MessageKind.STATE,
@@ -295,16 +307,20 @@ class Codec:
     swarm: str
     datum_tag: int
     dims: int = 3
+    _swarm_tag: int = field(init=False, repr=False, compare=False, default=0)
 
     def __post_init__(self) -> None:
         if self.dims not in (2, 3):
             raise PayloadError(f"dims must be 2 or 3, got {self.dims!r}")
         if not isinstance(self.datum_tag, int) or not 0 <= self.datum_tag <= 0xFFFFFFFF:
             raise PayloadError(f"datum_tag must be a u32, got {self.datum_tag!r}")
+        if not isinstance(self.swarm, str):
+            raise PayloadError(f"swarm must be a string, got {self.swarm!r}")
+        object.__setattr__(self, "_swarm_tag", swarm_tag(self.swarm))
 
     @property
     def swarm_tag(self) -> int:
-        return swarm_tag(self.swarm)
+        return self._swarm_tag
 
     # ------------------------------------------------------------------ encode
     def _header(self, kind: MessageKind, has_vec: bool, aux: int) -> bytes:
@@ -314,6 +330,10 @@ class Codec:
     def encode(self, msg: Message) -> bytes:
         """Message -> bytes. Raises PayloadError if the message is invalid."""
         d = self.dims
+        if type(msg) is AgentState:
+            fast = self._encode_state_fast(msg)
+            if fast is not None:
+                return fast
         if isinstance(msg, AgentState):
             aid = _check_int("agent_id", msg.agent_id, 0, MAX_AGENT_ID)
             seq = _check_int("seq", msg.seq, 0, 0xFFFFFFFF)
@@ -374,13 +394,68 @@ class Codec:
             )
         raise PayloadError(f"not a bus message: {type(msg).__name__}")
 
+    def _encode_state_fast(self, msg: AgentState) -> bytes | None:
+        """Plain-Python-typed valid state -> bytes; None sends it down the checking path."""
+        pos, ref, aid, seq, t = msg.pos_enu_m, msg.ref_enu_m, msg.agent_id, msg.seq, msg.t_s
+        d, lim = self.dims, MAX_ABS_POS_M
+        if not (
+            type(aid) is int and 0 <= aid <= MAX_AGENT_ID
+            and type(seq) is int and 0 <= seq <= 0xFFFFFFFF
+            and type(t) is float and -MAX_ABS_TIME_S <= t <= MAX_ABS_TIME_S
+            and msg.lifecycle in _LIFECYCLE_BY_VALUE
+            and type(pos) is tuple and len(pos) == d
+            and all(type(x) in _NUMBER_TYPES and -lim <= x <= lim for x in pos)
+        ):
+            return None
+        has_ref = ref is not None
+        if has_ref and not (
+            type(ref) is tuple and len(ref) == d
+            and all(type(x) in _NUMBER_TYPES and -lim <= x <= lim for x in ref)
+        ):
+            return None
+        layout = _STATE_FAST[d][_HEADER.size + _STATE.size + 4 * d * (2 if has_ref else 1)][0]
+        flags = (_FLAG_3D if d == 3 else 0) | (_FLAG_VEC if has_ref else 0)
+        return layout.pack(
+            PAYLOAD_VERSION, MessageKind.STATE, flags, msg.lifecycle, self._swarm_tag,
+            self.datum_tag, aid, seq, t, *pos, *(ref if has_ref else ()),
+        )
+
+    def _decode_state_fast(self, buf: bytes) -> AgentState | None:
+        """A valid state of this swarm -> AgentState; None: let the checking path explain."""
+        entry = _STATE_FAST[self.dims].get(len(buf))
+        if entry is None or buf[0] != PAYLOAD_VERSION or buf[1] != MessageKind.STATE:
+            return None
+        layout, has_ref = entry
+        _, _, flags, aux, s_tag, d_tag, aid, seq, t, *xs = layout.unpack(buf)
+        lim = MAX_ABS_POS_M
+        want_flags = (_FLAG_3D if self.dims == 3 else 0) | (_FLAG_VEC if has_ref else 0)
+        life = _LIFECYCLE_BY_VALUE.get(aux)
+        if (
+            flags != want_flags or life is None or s_tag != self._swarm_tag
+            or d_tag != self.datum_tag or aid > MAX_AGENT_ID
+            or not -MAX_ABS_TIME_S <= t <= MAX_ABS_TIME_S  # also false for NaN
+            or not all(-lim <= x <= lim for x in xs)
+        ):
+            return None
+        d = self.dims
+        return AgentState(
+            agent_id=aid, seq=seq, t_s=t, pos_enu_m=tuple(xs[:d]), lifecycle=life,
+            ref_enu_m=tuple(xs[d:]) if has_ref else None,
+        )
+
     # ------------------------------------------------------------------ decode
     def decode(self, data: bytes | bytearray | memoryview) -> Message:
         """bytes -> validated Message. Raises PayloadError (only) on anything invalid."""
-        try:
-            buf = bytes(data)
-        except Exception:  # noqa: BLE001 - anything not bytes-like is a bad payload
-            raise PayloadError(f"payload is not bytes: {type(data).__name__}") from None
+        if type(data) is bytes:
+            buf = data
+            fast = self._decode_state_fast(buf)
+            if fast is not None:
+                return fast
+        else:
+            try:
+                buf = bytes(data)
+            except Exception:  # noqa: BLE001 - anything not bytes-like is a bad payload
+                raise PayloadError(f"payload is not bytes: {type(data).__name__}") from None
         n = len(buf)
         if n > MAX_PAYLOAD_BYTES:
             raise PayloadError(f"payload of {n} bytes exceeds {MAX_PAYLOAD_BYTES}")

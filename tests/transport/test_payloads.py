@@ -258,3 +258,27 @@ def test_decode_non_bytes_is_payload_error():
     for junk in (None, 12, object()):
         with pytest.raises(PayloadError):
             C3.decode(junk)  # type: ignore[arg-type]
+
+
+@settings(max_examples=300, deadline=None)
+@given(msg=states(3), flips=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 255)), max_size=3))
+def test_state_fast_path_agrees_with_checking_path(msg, flips):
+    """bytes take a fast path; bytearray and list-typed fields take the checking path."""
+    fast = C3.encode(msg)
+    slow = C3.encode(AgentState(
+        agent_id=msg.agent_id, seq=msg.seq, t_s=msg.t_s, pos_enu_m=list(msg.pos_enu_m),
+        lifecycle=msg.lifecycle, ref_enu_m=None if msg.ref_enu_m is None else list(msg.ref_enu_m),
+    ))
+    assert fast == slow
+    data = bytearray(fast)
+    for pos, value in flips:
+        data[pos % len(data)] = value
+    try:
+        via_slow = C3.decode(bytearray(data))
+    except PayloadError:
+        via_slow = None
+    try:
+        via_fast = C3.decode(bytes(data))
+    except PayloadError:
+        via_fast = None
+    assert via_fast == via_slow

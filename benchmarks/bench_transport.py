@@ -1,0 +1,235 @@
+"""Neighbour-bus benchmark: payload sizes, codec speed, Zenoh loopback latency and fan-in.
+
+    /work/venv/bin/python benchmarks/bench_transport.py [--samples 2000] [--quick]
+
+Baselines measured in the same run:
+- codec: msgspec msgpack (array_like) of the very same Structs;
+- latency: a raw zenoh put -> subscriber callback (no bus, no decode, no loop hand-off),
+  and the in-memory bus on one loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import socket
+import statistics
+import threading
+import time
+from collections.abc import Callable
+
+import msgspec
+
+from flockctl.frames import Datum
+from flockctl.transport import (
+    AgentState,
+    Codec,
+    Command,
+    CommandKind,
+    InitialPosition,
+    Lifecycle,
+    MemoryBus,
+    MemoryHub,
+    StartEpoch,
+    ZenohBus,
+    ZenohConfig,
+)
+
+DATUM = Datum(47.397742, 8.545594, 488.0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def samples(dims: int) -> dict[str, object]:
+    p = (12.25, -7.5, 10.0)[:dims]
+    return {
+        "state": AgentState(agent_id=17, seq=123456, t_s=1.8e9, pos_enu_m=p, lifecycle=Lifecycle.FLOCKING),
+        "state+ref": AgentState(agent_id=17, seq=123456, t_s=1.8e9, pos_enu_m=p, ref_enu_m=p,
+                                lifecycle=Lifecycle.FLOCKING),
+        "initial": InitialPosition(agent_id=17, epoch_id=3, pos0_enu_m=p),
+        "epoch": StartEpoch(epoch_id=3, t0_unix_s=1.8e9),
+        "epoch+vel": StartEpoch(epoch_id=3, t0_unix_s=1.8e9, migration_vel_enu_m_s=(1.0, 0.0, 0.0)[:dims]),
+        "command": Command(kind=CommandKind.HOLD, command_id=4242),
+        "migrate": Command(kind=CommandKind.MIGRATE, command_id=4242, vel_enu_m_s=(1.0, 0.0, 0.0)[:dims]),
+    }
+
+
+def rate(fn: Callable[[], object], min_time_s: float = 0.3) -> float:
+    n, t0 = 0, time.perf_counter()
+    while True:
+        for _ in range(500):
+            fn()
+        n += 500
+        dt = time.perf_counter() - t0
+        if dt >= min_time_s:
+            return n / dt
+
+
+def bench_codec(quick: bool) -> None:
+    t = 0.1 if quick else 0.3
+    print("== payload size (bytes) and codec speed (messages/s) ==")
+    print(f"{'kind':<12}{'dims':>5}{'size':>6}{'msgpack':>9}{'encode/s':>12}{'decode/s':>12}"
+          f"{'msgpack enc/s':>15}{'msgpack dec/s':>15}{'dec ratio':>10}")
+    for dims in (2, 3):
+        codec = Codec("alpha", DATUM.tag, dims)
+        for name, msg in samples(dims).items():
+            data = codec.encode(msg)
+            mp_enc = msgspec.msgpack.Encoder()
+            mp_dec = msgspec.msgpack.Decoder(type(msg))
+            mp = mp_enc.encode(msg)
+            enc = rate(lambda: codec.encode(msg), t)
+            dec = rate(lambda: codec.decode(data), t)
+            menc = rate(lambda: mp_enc.encode(msg), t)
+            mdec = rate(lambda: mp_dec.decode(mp), t)
+            print(f"{name:<12}{dims:>5}{len(data):>6}{len(mp):>9}{enc:>12,.0f}{dec:>12,.0f}"
+                  f"{menc:>15,.0f}{mdec:>15,.0f}{dec / mdec:>10.2f}")
+    print("(msgpack = msgspec.msgpack of the same Struct, dict form, no validation: size/speed baseline)")
+
+
+def pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))]
+
+
+def zcfg(listen: str, connect: tuple[str, ...] = ()) -> ZenohConfig:
+    return ZenohConfig(listen=(listen,), connect=connect, multicast_scouting=False, gossip_scouting=False)
+
+
+async def bus_latency(make_pair, n: int, period_s: float) -> list[float]:
+    """publish_state -> next_event latency, seconds (t_s carries perf_counter at publish)."""
+    a, b = make_pair()
+    async with a, b:
+        async with asyncio.timeout(10):
+            while 2 not in a.members():
+                await asyncio.sleep(0.01)
+        lat: list[float] = []
+
+        async def receive() -> None:
+            while len(lat) < n:
+                ev = await a.next_event()
+                if isinstance(ev, AgentState):
+                    lat.append(time.perf_counter() - ev.t_s)
+
+        async with asyncio.timeout(60):
+            rx = asyncio.create_task(receive())
+            # warm-up until the first state arrives
+            while not lat:
+                b.publish_state(AgentState(agent_id=2, seq=0, t_s=time.perf_counter(), pos_enu_m=(0, 0, 0)))
+                await asyncio.sleep(0.01)
+            lat.clear()
+            seq = 1
+            while not rx.done():
+                b.publish_state(AgentState(agent_id=2, seq=seq, t_s=time.perf_counter(), pos_enu_m=(1, 2, 3)))
+                seq += 1
+                await asyncio.sleep(period_s)
+            await rx
+        return lat
+
+
+def raw_zenoh_latency(n: int, period_s: float) -> list[float]:
+    import zenoh
+
+    from flockctl.transport.zenoh_bus import zenoh_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    s1 = zenoh.open(zenoh_config(zcfg(ep)))
+    s2 = zenoh.open(zenoh_config(zcfg(f"tcp/127.0.0.1:{free_port()}", (ep,))))
+    lat: list[float] = []
+    done = threading.Event()
+
+    def cb(sample) -> None:
+        t = float(sample.payload.to_bytes())
+        if t > 0:
+            lat.append(time.perf_counter() - t)
+            if len(lat) >= n:
+                done.set()
+
+    sub = s1.declare_subscriber("bench/raw", cb)
+    pub = s2.declare_publisher("bench/raw", express=True)
+    deadline = time.monotonic() + 10
+    while not lat and time.monotonic() < deadline:
+        pub.put(repr(time.perf_counter()).encode())
+        time.sleep(0.01)
+    lat.clear()
+    while not done.is_set() and time.monotonic() < deadline + 60:
+        pub.put(repr(time.perf_counter()).encode())
+        time.sleep(period_s)
+    sub.undeclare()
+    s1.close()
+    s2.close()
+    return lat[:n]
+
+
+async def fan_in(rate_hz: float, duration_s: float, agents: int) -> tuple[int, int]:
+    """One observer publishes states of ``agents`` ids at ``rate_hz`` total; one bus receives."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rx = ZenohBus("alpha", 1, DATUM, config=zcfg(ep))
+    tx = ZenohBus("alpha", None, DATUM, config=zcfg(f"tcp/127.0.0.1:{free_port()}", (ep,)))
+    async with rx, tx:
+        async with asyncio.timeout(10):
+            while not tx.session.info.peers_zid():
+                await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)
+        sent = 0
+        t0 = time.perf_counter()
+        batch = max(1, int(rate_hz * 0.01))
+        while time.perf_counter() - t0 < duration_s:
+            for _ in range(batch):
+                aid = 2 + sent % agents
+                tx.publish_state(AgentState(agent_id=aid, seq=sent, t_s=0.0, pos_enu_m=(1, 2, 3)))
+                sent += 1
+            rx.poll_events()
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.3)
+        rx.poll_events()
+        got = rx.counters().received
+        from flockctl.transport import MessageKind
+
+        return sent, got[MessageKind.STATE]
+
+
+async def bench_latency(n: int, quick: bool) -> None:
+    period = 0.005
+    print(f"\n== publish -> receive latency, {n} states at {1 / period:.0f} Hz, loopback ==")
+
+    def zenoh_pair():
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        return (ZenohBus("alpha", 1, DATUM, config=zcfg(ep)),
+                ZenohBus("alpha", 2, DATUM, config=zcfg(f"tcp/127.0.0.1:{free_port()}", (ep,))))
+
+    def memory_pair():
+        hub = MemoryHub()
+        return MemoryBus(hub, "alpha", 1, DATUM), MemoryBus(hub, "alpha", 2, DATUM)
+
+    raw = await asyncio.to_thread(raw_zenoh_latency, n, period)
+    zb = await bus_latency(zenoh_pair, n, period)
+    mem = await bus_latency(memory_pair, n, period)
+    base50 = statistics.median(raw)
+    print(f"{'path':<34}{'p50 us':>10}{'p99 us':>10}{'max us':>10}{'p50 ratio':>11}")
+    for name, xs in (("raw zenoh put->callback (baseline)", raw), ("ZenohBus publish->event", zb),
+                     ("MemoryBus publish->event", mem)):
+        print(f"{name:<34}{statistics.median(xs) * 1e6:>10.0f}{pct(xs, 0.99) * 1e6:>10.0f}"
+              f"{max(xs) * 1e6:>10.0f}{statistics.median(xs) / base50:>11.2f}")
+
+    print("\n== fan-in: states/s into one ZenohBus (one publisher session, many agent ids) ==")
+    print(f"{'offered/s':>10}{'agents':>8}{'sent':>8}{'received':>10}{'loss %':>8}")
+    for hz, agents in ((1000, 50), (4000, 200)) if not quick else ((1000, 50),):
+        sent, got = await fan_in(hz, 1.0 if quick else 3.0, agents)
+        print(f"{hz:>10}{agents:>8}{sent:>8}{got:>10}{100 * (1 - got / sent):>8.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=int, default=2000, help="latency samples per path")
+    ap.add_argument("--quick", action="store_true", help="shorter run")
+    args = ap.parse_args()
+    bench_codec(args.quick)
+    asyncio.run(bench_latency(args.samples if not args.quick else 300, args.quick))
+
+
+if __name__ == "__main__":
+    main()
