@@ -72,8 +72,9 @@ class Relay:
         class FromVehicle(asyncio.DatagramProtocol):
             def datagram_received(self, data, addr):
                 relay.vehicle_addr = addr
-                relay.datagrams += 1
-                if 33 in frame_ids(data):
+                ids = list(frame_ids(data))
+                relay.datagrams += len(ids)  # frames, not datagrams (PX4 packs several per datagram)
+                if 33 in ids:
                     relay.last_pos_fwd_s = time.monotonic()
                 relay.to_client.sendto(data, relay.client_addr)
 
@@ -159,6 +160,7 @@ async def bench(kind: str, seconds: float) -> dict:
 
                 # telemetry -> notification latency
                 state_lat, wake_lat = [], []
+                seq0 = link.telemetry().position_seq
                 end = time.monotonic() + seconds
                 while time.monotonic() < end:
                     t = await link.wait_position(2.0)
@@ -168,7 +170,7 @@ async def bench(kind: str, seconds: float) -> dict:
                     wake_lat.append((now - fwd) * 1e3)
                 out["pos_state_ms"] = state_lat
                 out["pos_wake_ms"] = wake_lat
-                out["pos_rate_hz"] = len(state_lat) / seconds
+                out["pos_rate_hz"] = (link.telemetry().position_seq - seq0) / seconds  # a waiter may skip some
                 d0 = relay.datagrams
                 out["cpu_idle_pct"] = await cpu_over(seconds)
                 out["vehicle_datagrams_s"] = (relay.datagrams - d0) / seconds
@@ -220,7 +222,7 @@ async def main() -> int:
     logging.basicConfig(level=logging.ERROR)
     base = await baseline(a.seconds)
     print(f"baseline (raw socket behind the relay, no MAVLink): wake latency ms {summary(base['latency_ms'])}; "
-          f"CPU {base['cpu_pct']:.1f}% of a core; vehicle output {base['datagrams']:.0f} datagrams/s (PX4 default streams)")
+          f"CPU {base['cpu_pct']:.1f}% of a core; vehicle output {base['datagrams']:.0f} msgs/s (PX4 default streams)")
     b50 = pct(base["latency_ms"], 0.5)
     for kind in a.kinds.split(","):
         r = await bench(kind, a.seconds)
@@ -234,7 +236,7 @@ async def main() -> int:
               f"{r['sp_rate_5hz_agent']:.1f} Hz with a 5 Hz agent")
         print(f"CPU (link+relay)         idle {r['cpu_idle_pct']:.1f}%  streaming {r['cpu_stream_20hz_pct']:.1f}% "
               f"of a core ({r['cpu_idle_pct'] / base['cpu_pct']:.2f}x the relay-only baseline); vehicle output "
-              f"{r['vehicle_datagrams_s']:.0f} datagrams/s ({r['vehicle_datagrams_s'] / base['datagrams']:.2f}x default)")
+              f"{r['vehicle_datagrams_s']:.0f} msgs/s ({r['vehicle_datagrams_s'] / base['datagrams']:.2f}x default)")
     return 0
 
 
