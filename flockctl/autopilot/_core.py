@@ -212,11 +212,16 @@ class LinkCore:
         if not self._alive:
             self._alive = True
             log.info("%s: autopilot link up (sysid %s)", self.kind, self._state.system_id)
+            if self._connected:
+                self._link_restored()
         if self._link_timer is not None:
             self._link_timer.cancel()
         loop = asyncio.get_running_loop()
         self._link_timer = loop.call_later(self.options.heartbeat_timeout_s, self._link_lost)
         self._changed.fire()
+
+    def _link_restored(self) -> None:
+        """Hook: the HEARTBEAT came back after a loss (the vehicle may have rebooted)."""
 
     def _link_lost(self) -> None:
         self._link_timer = None

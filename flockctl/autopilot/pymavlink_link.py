@@ -193,6 +193,11 @@ class PymavlinkLink(LinkCore):
         self._spawn(self._setup_streams(), "stream-setup")
         log.info("%s: connected to sysid %d via %s", self.kind, self._target_system, self.url)
 
+    def _link_restored(self) -> None:
+        # a rebooted PX4 is back at its default stream rates: ask again
+        if not self._closed:
+            self._spawn(self._setup_streams(), "stream-setup")
+
     # ------------------------------------------------------------------ receive path
     def _reset_parser(self) -> None:
         m = self._mav

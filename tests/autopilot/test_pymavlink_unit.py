@@ -329,9 +329,12 @@ async def test_link_loss_and_recovery(peer):
         await link.wait_for(lambda t: not t.link_alive, 1.0)
         assert 0.35 < time.monotonic() - t0 < 0.7
         assert link.heartbeat_age_s >= 0.4
+        n511 = len([c for c in peer.of_type("COMMAND_LONG") if c.command == 511])
         peer.send(peer.heartbeat())
         t = await link.wait_for(lambda t: t.link_alive, 1.0)
         assert t.heartbeat_age_s < 0.2
+        # a vehicle that comes back may have rebooted: the stream rates are requested again
+        await peer.wait_for(lambda: len([c for c in peer.of_type("COMMAND_LONG") if c.command == 511]) >= 2 * n511)
     finally:
         await link.close()
 
