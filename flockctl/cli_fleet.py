@@ -1,9 +1,190 @@
-"""CLI commands of the flying side (``agent``, ``swarm``, ground station)."""
+"""CLI commands of the flying side.
+
+    flockctl agent --id ID [--config FILE] [--mavlink URL] [--link pymavlink|mavsdk]
+    flockctl swarm [--vehicles N] [--config FILE] [--duration S] [--out DIR] [--link ...]
+    flockctl gcs   status|start|hold|resume|land|rtl|kill|migrate VX,VY  [--config FILE]
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
+import signal
+import sys
+from pathlib import Path
+
+log = logging.getLogger("flockctl")
+
+
+def _vec2(text: str) -> tuple[float, float]:
+    try:
+        vx, vy = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected VX,VY (m/s, east and north)") from None
+    return vx, vy
+
+
+def _zenoh_overrides(cfg, args):
+    """Apply --zenoh-* command line overrides to the config's ZenohConfig."""
+    from dataclasses import replace
+
+    z = cfg.zenoh
+    changes = {}
+    if getattr(args, "zenoh_mode", None):
+        changes["mode"] = args.zenoh_mode
+    if getattr(args, "zenoh_connect", None):
+        changes["connect"] = tuple(args.zenoh_connect)
+    if getattr(args, "zenoh_listen", None):
+        changes["listen"] = tuple(args.zenoh_listen)
+    if getattr(args, "no_multicast", False):
+        changes["multicast_scouting"] = False
+    return cfg.with_(zenoh=replace(z, **changes)) if changes else cfg
+
+
+def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
+    p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable)")
+    p.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT")
+    p.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+
+
+# ---------------------------------------------------------------------------------- agent
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from flockctl.agent import load_agent_config
+
+    cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
+                            state_dir=args.state_dir)
+    cfg = _zenoh_overrides(cfg, args)
+    return asyncio.run(_run_agent(args.id, cfg, args.mavlink, args.link))
+
+
+async def _run_agent(agent_id: int, cfg, url: str, kind: str) -> int:
+    from flockctl.agent import Agent
+    from flockctl.autopilot import open_link
+    from flockctl.transport import ZenohBus
+
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, task.cancel)
+    link = open_link(url, kind, options=cfg.link)
+    bus = ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3)
+    try:
+        async with link, bus:
+            code = await Agent(agent_id, cfg, link, bus).run()
+    except asyncio.CancelledError:
+        log.warning("agent %d: stopped by signal", agent_id)
+        return 130
+    log.info("agent %d: exit %s", agent_id, code.name)
+    return int(code)
+
+
+# ---------------------------------------------------------------------------------- swarm
+
+
+def cmd_swarm(args: argparse.Namespace) -> int:
+    from flockctl.swarm import SwarmOptions, print_summary, run_swarm
+
+    opts = SwarmOptions(
+        vehicles=args.vehicles, duration_s=args.duration, out_dir=Path(args.out), link=args.link,
+        config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
+        faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
+    )
+    summary = asyncio.run(run_swarm(opts))
+    print_summary(summary)
+    return 0 if summary["ok"] else 1
+
+
+# ---------------------------------------------------------------------------------- gcs
+
+
+def cmd_gcs(args: argparse.Namespace) -> int:
+    from flockctl.agent import load_agent_config
+
+    cfg = _zenoh_overrides(load_agent_config(args.config), args)
+    return asyncio.run(_gcs(cfg, args))
+
+
+async def _gcs(cfg, args) -> int:
+    import time
+
+    from flockctl.transport import AgentState, Command, CommandKind, StartEpoch, ZenohBus, new_command_id
+
+    async with ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3) as bus:
+        if args.action == "status":
+            seen: dict[int, AgentState] = {}
+            end = time.monotonic() + args.wait
+            while time.monotonic() < end:
+                for ev in bus.poll_events():
+                    if isinstance(ev, AgentState):
+                        seen[ev.agent_id] = ev
+                await asyncio.sleep(0.1)
+            epoch = await bus.query_epoch(timeout_s=1.0)
+            print(f"swarm {cfg.swarm.name}: {len(seen)} agents heard, members {sorted(bus.members())}, "
+                  f"epoch {epoch.epoch_id if epoch else '-'}")
+            for i, st in sorted(seen.items()):
+                p = ", ".join(f"{x:7.1f}" for x in st.pos_enu_m)
+                print(f"  agent {i:3d}  {st.lifecycle.name:9s}  pos ENU [{p}] m")
+            return 0
+        if args.action == "epoch":
+            ep = StartEpoch(epoch_id=args.epoch_id, t0_unix_s=time.time() + args.delay)
+            bus.publish_start(ep)
+            print(f"announced epoch {ep.epoch_id} at t0 = {ep.t0_unix_s:.3f}")
+        else:
+            kind = CommandKind[args.action.upper()]
+            vel = tuple(args.velocity) if kind is CommandKind.MIGRATE else None
+            target = args.target if args.target is not None else None
+            cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel)
+            for _ in range(3):  # reliable put, resent: agents de-duplicate by command id
+                bus.publish_command(cmd)
+                await asyncio.sleep(0.2)
+            print(f"sent {kind.name} to {'all' if target is None else f'agent {target}'}")
+        await asyncio.sleep(0.5)
+    return 0
 
 
 def add_commands(sub: "argparse._SubParsersAction") -> None:
     """Register the flying-side subcommands on the ``flockctl`` parser."""
+    p = sub.add_parser("agent", help="the onboard agent: fly one drone in the flock")
+    p.add_argument("--id", type=int, required=True, help="agent id (0..65534), unique in the swarm")
+    p.add_argument("--config", type=Path, help="swarm TOML (default: embedded defaults)")
+    p.add_argument("--mavlink", default="udpin:0.0.0.0:14540",
+                   help="autopilot URL: udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/ttyX:BAUD")
+    p.add_argument("--link", choices=["pymavlink", "mavsdk"], default="pymavlink")
+    p.add_argument("--law", choices=["field", "position", "nothreshold"],
+                   help="flocking law (default: the config's, else field)")
+    p.add_argument("--record-dir", help="write the flight record here")
+    p.add_argument("--state-dir", help="where p(0) is persisted for restarts")
+    _add_zenoh_args(p)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("swarm", help="SITL swarm: sim_bridge vehicles flown by real agent processes")
+    p.add_argument("--vehicles", "-n", type=int, default=10)
+    p.add_argument("--config", type=Path, help="swarm TOML (default: embedded defaults)")
+    p.add_argument("--duration", type=float, default=100.0, help="flocking time, s (default 100)")
+    p.add_argument("--out", default="out/swarm")
+    p.add_argument("--link", choices=["pymavlink", "mavsdk"], default="pymavlink")
+    p.add_argument("--law", choices=["field", "position", "nothreshold"])
+    p.add_argument("--migrate", type=_vec2, help="migration velocity VX,VY (m/s, east, north)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--faults", help="sim_bridge fault script (TOML/JSON)")
+    p.add_argument("--packet-loss", type=float, default=0.0,
+                   help="loss ratio on every MAVLink link, both ways (0..1)")
+    p.add_argument("--no-plots", action="store_true")
+    p.set_defaults(func=cmd_swarm)
+
+    p = sub.add_parser("gcs", help="ground station: watch and command a swarm over Zenoh")
+    p.add_argument("action", choices=["status", "start", "hold", "resume", "land", "rtl", "kill",
+                                      "migrate", "epoch"])
+    p.add_argument("velocity", nargs="?", type=_vec2, help="for migrate: VX,VY m/s")
+    p.add_argument("--config", type=Path)
+    p.add_argument("--target", type=int, help="one agent id (default: all)")
+    p.add_argument("--wait", type=float, default=2.0, help="status: listen this long, s")
+    p.add_argument("--epoch-id", type=int, default=1)
+    p.add_argument("--delay", type=float, default=2.0, help="epoch: t0 = now + delay")
+    _add_zenoh_args(p)
+    p.set_defaults(func=cmd_gcs)

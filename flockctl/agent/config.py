@@ -1,0 +1,218 @@
+"""Agent configuration: one TOML file per swarm (every agent reads the same), typed and validated.
+
+Layout (see ``configs/swarm.toml``)::
+
+    [swarm]    name, datum_lat_deg, datum_lon_deg, datum_alt_m     the shared frame
+    [agent]    AgentParams: altitude, rates, law, timeouts
+    [model]    flockctl.model.ModelParams (the paper's law)
+    [field]    flockctl.model.field.FieldParams (the field-stable law)
+    [safety]   SafetyParams
+    [zenoh]    flockctl.transport.ZenohConfig
+    [link]     flockctl.autopilot.LinkOptions (ids, rates, setpoint bounds)
+
+The frame is ENU (x east, y north, z up) about the datum; the flocking is horizontal (2D) at
+``agent.altitude_m`` above the datum unless ``agent.dim = 3``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from flockctl.errors import ConfigError, ParameterError
+from flockctl.frames import Datum
+from flockctl.model import ModelParams
+
+LAWS = ("field", "position", "nothreshold")
+
+
+def _positive(obj: Any, *names: str, allow_zero: bool = False) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ParameterError(name, f"must be a finite number, got {v!r}")
+        if v < 0 or (v == 0 and not allow_zero):
+            raise ParameterError(name, f"must be {'>=' if allow_zero else '>'} 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class SwarmParams:
+    """The swarm's name (Zenoh key space ``flock/<name>/...``) and the shared frame's datum."""
+
+    name: str = "demo"
+    datum_lat_deg: float = 47.397742  # PX4 SITL's default home (Zurich)
+    datum_lon_deg: float = 8.545594
+    datum_alt_m: float = 488.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name or any(c in self.name for c in "/*$?#"):
+            raise ParameterError("name", f"must be a non-empty key segment, got {self.name!r}")
+        try:
+            self.datum
+        except (ValueError, TypeError) as exc:
+            raise ParameterError("datum_lat_deg", str(exc)) from None
+
+    @property
+    def datum(self) -> Datum:
+        return Datum(self.datum_lat_deg, self.datum_lon_deg, self.datum_alt_m)
+
+
+@dataclass(frozen=True)
+class AgentParams:
+    """How one agent flies (shared by the swarm)."""
+
+    law: str = "field"  # field | position | nothreshold (the paper's laws, for research)
+    dim: int = 2  # 2: horizontal flocking at altitude_m; 3: full 3D
+    altitude_m: float = 10.0  # flocking altitude above the datum altitude (ENU z)
+    altitude_gain_s: float = 0.8  # vertical velocity = gain x altitude error (1/s)
+    control_rate_hz: float = 20.0
+    publish_rate_hz: float = 20.0  # own state on the bus
+    neighbor_timeout_s: float = 1.5  # a neighbour not heard of for this long is dropped
+    fix_timeout_s: float = 1.0  # own position older than this -> brake (zero velocity)
+    fix_lost_hold_s: float = 3.0  # ... and still lost after this -> PX4 Hold
+    link_timeout_s: float = 3.0  # autopilot heartbeat older than this -> the agent exits safely
+    stale_neighbors_hold_s: float = 3.0  # flocking with neighbours known, then none for this long -> hold
+    takeoff_timeout_s: float = 40.0
+    hover_gain_s: float = 0.8  # position hold before the epoch: v = gain x (p_hold - p)
+    connect_timeout_s: float = 30.0
+    migrate_east_m_s: float = 0.0
+    migrate_north_m_s: float = 0.0
+    state_dir: str = ""  # where p(0) is persisted ("" = ~/.local/state/flockctl)
+    record_dir: str = ""  # flight records ("" = no record)
+    set_px4_params: bool = True  # set COM_OBL_RC_ACT=5 (offboard loss -> Hold) if not so
+
+    def __post_init__(self) -> None:
+        if self.law not in LAWS:
+            raise ParameterError("law", f"must be one of {', '.join(LAWS)}, got {self.law!r}")
+        if self.dim not in (2, 3):
+            raise ParameterError("dim", f"must be 2 or 3, got {self.dim!r}")
+        _positive(self, "altitude_m", "altitude_gain_s", "control_rate_hz", "publish_rate_hz",
+                  "neighbor_timeout_s", "fix_timeout_s", "fix_lost_hold_s", "link_timeout_s", "stale_neighbors_hold_s",
+                  "takeoff_timeout_s", "hover_gain_s", "connect_timeout_s")
+        if self.control_rate_hz < 2 or self.control_rate_hz > 200:
+            raise ParameterError("control_rate_hz", "must be within 2..200 Hz")
+        for name in ("migrate_east_m_s", "migrate_north_m_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 10:
+                raise ParameterError(name, f"must be finite and within +-10 m/s, got {v!r}")
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """The safety layer, separate from the flocking law (all on measured positions)."""
+
+    max_speed_m_s: float = 3.0  # horizontal setpoint bound
+    max_vertical_speed_m_s: float = 1.0
+    max_accel_m_s2: float = 2.5  # setpoint rate limit
+    min_altitude_m: float = 3.0  # above the datum altitude, while flocking
+    max_altitude_m: float = 60.0
+    geofence_radius_m: float = 300.0  # horizontal circle about the datum
+    geofence_margin_m: float = 15.0  # soft zone: outward velocity braked to 0 at the edge
+    geofence_action: str = "hold"  # past the edge (hard): hold | rtl | land
+    guard_distance_m: float = 1.2  # last-resort separation guard: repel inside this distance
+    guard_gain_s: float = 2.0  # repulsion speed per metre of intrusion (1/s)
+    breach_distance_m: float = 0.6  # closer than this: drop the law's command, only repel
+
+    def __post_init__(self) -> None:
+        _positive(self, "max_speed_m_s", "max_vertical_speed_m_s", "max_accel_m_s2",
+                  "geofence_radius_m", "guard_distance_m", "guard_gain_s", "breach_distance_m")
+        _positive(self, "min_altitude_m", "geofence_margin_m", allow_zero=True)
+        if self.max_altitude_m <= self.min_altitude_m:
+            raise ParameterError("max_altitude_m", "must be above min_altitude_m")
+        if self.geofence_action not in ("hold", "rtl", "land"):
+            raise ParameterError("geofence_action", f"must be hold, rtl or land, got {self.geofence_action!r}")
+        if self.geofence_margin_m >= self.geofence_radius_m:
+            raise ParameterError("geofence_margin_m", "must be smaller than geofence_radius_m")
+        if self.breach_distance_m >= self.guard_distance_m:
+            raise ParameterError("breach_distance_m", "must be smaller than guard_distance_m")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything an agent needs; ``agent_id`` and the MAVLink URL come from the command line."""
+
+    swarm: SwarmParams = field(default_factory=SwarmParams)
+    agent: AgentParams = field(default_factory=AgentParams)
+    model: ModelParams = field(default_factory=ModelParams)
+    field_: Any = None  # FieldParams (set in __post_init__; TOML section [field])
+    safety: SafetyParams = field(default_factory=SafetyParams)
+    zenoh: Any = None  # ZenohConfig
+    link: Any = None  # LinkOptions
+
+    def __post_init__(self) -> None:
+        from flockctl.autopilot import LinkOptions
+        from flockctl.model.field import FieldParams
+        from flockctl.transport import ZenohConfig
+
+        if self.field_ is None:
+            object.__setattr__(self, "field_", FieldParams())
+        if self.zenoh is None:
+            object.__setattr__(self, "zenoh", ZenohConfig())
+        if self.link is None:
+            object.__setattr__(self, "link", LinkOptions(
+                max_horizontal_speed_m_s=self.safety.max_speed_m_s,
+                max_vertical_speed_m_s=self.safety.max_vertical_speed_m_s))
+
+    @property
+    def model_params(self) -> ModelParams:
+        """The law the flocking model runs (``field`` runs the paper's position law inside)."""
+        law = "position" if self.agent.law == "field" else self.agent.law
+        return self.model.with_(model=law)
+
+    def with_(self, **changes: Any) -> "AgentConfig":
+        return replace(self, **changes)
+
+
+SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link")
+
+
+def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentConfig:
+    """Load and validate a swarm/agent TOML file (None: embedded defaults)."""
+    from flockctl.autopilot import LinkOptions
+    from flockctl.config import build, load_toml
+    from flockctl.model.field import FieldParams
+    from flockctl.transport import ZenohConfig
+
+    data: dict[str, Any] = {}
+    file = None
+    if path is not None:
+        file = str(path)
+        data = load_toml(path)
+        unknown = sorted(set(data) - set(SECTIONS))
+        if unknown:
+            raise ConfigError(f"unknown section (expected one of: {', '.join(SECTIONS)})",
+                              key=unknown[0], file=file)
+    swarm = build(SwarmParams, data.get("swarm", {}), section="swarm", file=file)
+    agent = build(AgentParams, data.get("agent", {}), section="agent", file=file)
+    if agent_overrides:
+        try:
+            agent = replace(agent, **{k: v for k, v in agent_overrides.items() if v is not None})
+        except ParameterError as exc:
+            raise ConfigError(str(exc), key="agent." + exc.name) from None
+    model = build(ModelParams, data.get("model", {}), section="model", file=file)
+    fld = build(FieldParams, data.get("field", {}), section="field", file=file)
+    safety = build(SafetyParams, data.get("safety", {}), section="safety", file=file)
+    zen = _build_foreign(ZenohConfig, data.get("zenoh", {}), "zenoh", file)
+    link_tab = dict(data.get("link", {}))
+    link_tab.setdefault("max_horizontal_speed_m_s", safety.max_speed_m_s)
+    link_tab.setdefault("max_vertical_speed_m_s", safety.max_vertical_speed_m_s)
+    link = _build_foreign(LinkOptions, link_tab, "link", file, skip=("clock", "message_rates_hz"))
+    return AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
+                       zenoh=zen, link=link)
+
+
+def _build_foreign(cls: type, table: dict, section: str, file: str | None, skip: tuple = ()) -> Any:
+    """Build a dataclass whose own validation raises ConfigError(key=...): re-key it."""
+    names = {f.name for f in fields(cls) if f.name not in skip}
+    for key in table:
+        if key not in names:
+            raise ConfigError(f"unknown key (expected one of: {', '.join(sorted(names))})",
+                              key=f"{section}.{key}", file=file)
+    try:
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items()})
+    except ConfigError as exc:
+        raise ConfigError(str(exc).split(": ", 1)[-1], key=f"{section}.{exc.key}", file=file) from None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(str(exc), key=section, file=file) from None

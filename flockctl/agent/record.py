@@ -1,0 +1,92 @@
+"""Flight record: one CSV row per control tick, per agent (format in docs/agent.md).
+
+Columns (ENU metres / m/s in the swarm's shared frame; NaN where not applicable)::
+
+    wall_s        UNIX time of the tick
+    t_model_s     time since the flock's start epoch (NaN before it)
+    state         lifecycle state name
+    pos_e,pos_n,pos_u      own measured position
+    ref_e,ref_n            the law's reference position (field law), else NaN
+    n_neighbors            neighbours inside the interaction radius
+    n_known                neighbours in the table (heard within the timeout)
+    nbr_age_max_s          oldest neighbour age in the table
+    acc_e,acc_n            the model's acceleration this tick
+    cmd_e,cmd_n,cmd_u      the velocity setpoint sent (ENU; PX4 gets it as NED)
+    action                 safety verdict: continue | hold | land | rtl
+    flags                  '|'-joined reasons (guard, tether, breach, geofence, ...)
+
+Rows are buffered and flushed about once a second; the file is closed on exit, whatever the
+exit. ``read_record`` loads a file back as a dict of numpy arrays / lists.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+COLUMNS = (
+    "wall_s", "t_model_s", "state", "pos_e", "pos_n", "pos_u", "ref_e", "ref_n", "n_neighbors",
+    "n_known", "nbr_age_max_s", "acc_e", "acc_n", "cmd_e", "cmd_n", "cmd_u", "action", "flags",
+)
+_TEXT = {"state", "action", "flags"}
+
+
+class FlightRecorder:
+    def __init__(self, path: Path | None, flush_every: int = 20):
+        self.path = path
+        self._fh: io.TextIOBase | None = None
+        self._w: Any = None
+        self._pending = 0
+        self._flush_every = flush_every
+        self.rows = 0
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(path, "w", newline="")
+            self._w = csv.writer(self._fh)
+            self._w.writerow(COLUMNS)
+
+    def write(self, **row: Any) -> None:
+        if self._w is None:
+            return
+        out = []
+        for c in COLUMNS:
+            v = row.get(c, "" if c in _TEXT else math.nan)
+            if c == "wall_s":
+                v = f"{float(v):.3f}"
+            elif c not in _TEXT:
+                v = f"{float(v):.6g}" if v is not None else "nan"
+            out.append(v)
+        self._w.writerow(out)
+        self.rows += 1
+        self._pending += 1
+        if self._pending >= self._flush_every:
+            self._fh.flush()
+            self._pending = 0
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.flush()
+            self._fh.close()
+            self._fh = None
+            self._w = None
+
+    def __enter__(self) -> "FlightRecorder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    out: dict[str, Any] = {}
+    for c in COLUMNS:
+        vals = [r[c] for r in rows]
+        out[c] = vals if c in _TEXT else np.array([float(v) for v in vals])
+    return out

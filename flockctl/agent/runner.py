@@ -1,0 +1,545 @@
+"""The onboard agent: lifecycle, control loop and failsafes over the two ports.
+
+    connect -> heartbeat and fix -> wait for start -> arm -> take off -> pre-stream setpoints
+    -> OFFBOARD (position-held hover) -> epoch: record p(0), flock -> hold / land / RTL
+
+The agent knows only the ports (``AutopilotLink``, ``NeighborBus``) and a clock. Decisions are
+pure functions (``control_tick`` here, ``safety.check``, the law); the coroutines only move data.
+Every path out of the flight loop - an operator command, a failsafe, an internal fault,
+cancellation - leaves the vehicle commanded to something safe (hold, land, RTL or kill) before
+the agent exits: never a stale velocity left running.
+
+Time: ``clock.time()`` is the swarm clock (UNIX seconds; agents on different computers need it
+synchronised, e.g. by GNSS-disciplined chrony); ``clock.monotonic()`` measures ages and rates.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from flockctl.agent import safety
+from flockctl.agent.config import AgentConfig
+from flockctl.agent.law import make_law
+from flockctl.agent.record import FlightRecorder
+from flockctl.agent.table import NeighbourTable
+from flockctl.errors import CommandRejected, FlockctlError, LinkError
+from flockctl.frames import enu_to_ned, fix_to_enu
+from flockctl.transport import (
+    AgentState,
+    Command,
+    CommandKind,
+    InitialPosition,
+    Lifecycle,
+    MemberLeft,
+    StartEpoch,
+)
+
+log = logging.getLogger(__name__)
+
+
+class Clock(Protocol):
+    def time(self) -> float: ...
+    def monotonic(self) -> float: ...
+
+
+class SystemClock:
+    def time(self) -> float:
+        return time.time()
+
+    def monotonic(self) -> float:
+        return time.monotonic()
+
+
+class ExitCode(enum.IntEnum):
+    LANDED = 0  # landed after LAND / RTL (or ended on the ground)
+    KILLED = 3
+    LINK_LOST = 4
+    FAULT = 5
+    HELD = 6  # left the vehicle holding (operator hold at shutdown, or a failsafe hold)
+
+
+@dataclass
+class Shared:
+    """State shared between the agent's tasks (only the event loop thread touches it)."""
+
+    epoch: StartEpoch | None = None
+    start_requested: bool = False
+    command: Command | None = None  # latest operator command not yet acted upon
+    migrate_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    lifecycle: Lifecycle = Lifecycle.IDLE
+    own_pos_m: np.ndarray | None = None  # (3,) ENU, measured
+    ref_pos_m: np.ndarray | None = None  # law's reference (m,)
+    members_left: set[int] = field(default_factory=set)
+
+
+def own_position(cfg: AgentConfig, tel) -> np.ndarray | None:
+    """Own WGS84 fix -> shared ENU frame (3,), or None without a valid fix."""
+    if not tel.has_position or tel.gps_fix_type < 3:
+        return None
+    return fix_to_enu(tel.lat_deg, tel.lon_deg, tel.alt_amsl_m, cfg.swarm.datum)
+
+
+class Agent:
+    def __init__(self, agent_id: int, cfg: AgentConfig, link, bus, clock: Clock | None = None):
+        self.id = agent_id
+        self.cfg = cfg
+        self.link = link
+        self.bus = bus
+        self.clock = clock or SystemClock()
+        self.s = Shared()
+        a = cfg.agent
+        self.s.migrate_m_s = np.array([a.migrate_east_m_s, a.migrate_north_m_s, 0.0])
+        self.dim = a.dim
+        self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s)
+        self.law = make_law(a.law, cfg.model_params, cfg.field_)
+        self.pos0: np.ndarray | None = None
+        self.prev_cmd = np.zeros(3)
+        self._seq = 0
+        self._event = asyncio.Event()
+        self.exit_code: ExitCode | None = None
+        rec = Path(a.record_dir) / f"agent_{agent_id}.csv" if a.record_dir else None
+        self.recorder = FlightRecorder(rec)
+        self.counters = {"ticks": 0, "overruns": 0, "holds": 0, "guard": 0, "breach": 0, "clamped": 0}
+
+    # ------------------------------------------------------------------ persistence of p(0)
+    def _state_file(self, epoch_id: int) -> Path:
+        base = Path(self.cfg.agent.state_dir or Path.home() / ".local" / "state" / "flockctl")
+        return base / f"{self.cfg.swarm.name}-agent{self.id}-epoch{epoch_id}.json"
+
+    def _persist_p0(self, epoch_id: int, p0: np.ndarray) -> None:
+        path = self._state_file(epoch_id)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"epoch_id": epoch_id, "pos0_enu_m": list(map(float, p0)),
+                                       "datum_tag": self.cfg.swarm.datum.tag}))
+            os.replace(tmp, path)  # atomic: a crash never leaves half a file
+        except OSError as exc:
+            log.warning("agent %d: cannot persist p(0) to %s: %s", self.id, path, exc)
+
+    def _load_p0(self, epoch_id: int) -> np.ndarray | None:
+        path = self._state_file(epoch_id)
+        try:
+            d = json.loads(path.read_text())
+            if d.get("epoch_id") != epoch_id or d.get("datum_tag") != self.cfg.swarm.datum.tag:
+                return None
+            p = np.asarray(d["pos0_enu_m"], dtype=float)
+            return p if np.isfinite(p).all() else None
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    # ------------------------------------------------------------------ bus side
+    def _on_event(self, ev: Any) -> None:
+        now = self.clock.monotonic()
+        if isinstance(ev, AgentState):
+            self.table.update_state(ev, now)
+        elif isinstance(ev, InitialPosition):
+            if self.s.epoch is not None and ev.epoch_id == self.s.epoch.epoch_id:
+                self.table.update_initial(ev)
+        elif isinstance(ev, StartEpoch):
+            if self.s.epoch is None or ev.epoch_id > self.s.epoch.epoch_id:
+                self._set_epoch(ev)
+        elif isinstance(ev, Command):
+            self._on_command(ev)
+        elif isinstance(ev, MemberLeft):
+            self.table.remove(ev.agent_id)
+        self._event.set()
+
+    def _set_epoch(self, ev: StartEpoch) -> None:
+        self.s.epoch = ev
+        self.table.set_epoch(ev.epoch_id)
+        if ev.migration_vel_enu_m_s is not None:
+            v = np.zeros(3)
+            mv = np.asarray(ev.migration_vel_enu_m_s, dtype=float)
+            v[: mv.size] = mv
+            self.s.migrate_m_s = v
+        log.info("agent %d: epoch %d at t0 = %.3f", self.id, ev.epoch_id, ev.t0_unix_s)
+
+    def _on_command(self, cmd: Command) -> None:
+        log.info("agent %d: command %s", self.id, cmd.kind.name)
+        if cmd.kind is CommandKind.START:
+            self.s.start_requested = True
+        elif cmd.kind is CommandKind.MIGRATE:
+            v = np.zeros(3)
+            if cmd.vel_enu_m_s is not None:
+                mv = np.asarray(cmd.vel_enu_m_s, dtype=float)
+                v[: mv.size] = mv
+            self.s.migrate_m_s = v
+        else:
+            self.s.command = cmd
+
+    async def _pump(self) -> None:
+        async for ev in self.bus.events():
+            self._on_event(ev)
+
+    def _publish(self) -> None:
+        pos = self.s.own_pos_m
+        if pos is None:
+            return
+        ref = None
+        if self.s.ref_pos_m is not None and self.law.publishes_reference:
+            r = np.array(pos, dtype=float)
+            r[: self.s.ref_pos_m.size] = self.s.ref_pos_m
+            ref = tuple(float(x) for x in r)
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self.bus.publish_state(AgentState(
+            agent_id=self.id, seq=self._seq, t_s=self.clock.time(),
+            pos_enu_m=tuple(float(x) for x in pos), lifecycle=self.s.lifecycle, ref_enu_m=ref,
+        ))
+
+    async def _publisher(self) -> None:
+        period = 1.0 / self.cfg.agent.publish_rate_hz
+        while True:
+            self._publish()
+            await asyncio.sleep(period)
+
+    # ------------------------------------------------------------------ helpers
+    def _state(self, lc: Lifecycle) -> None:
+        if lc is not self.s.lifecycle:
+            log.info("agent %d: %s -> %s", self.id, self.s.lifecycle.name, lc.name)
+            self.s.lifecycle = lc
+            self._publish()
+
+    def _update_own(self) -> tuple[np.ndarray | None, float]:
+        tel = self.link.telemetry()
+        pos = own_position(self.cfg, tel)
+        age = self.clock.monotonic() - tel.position_monotonic_s if pos is not None else math.inf
+        if pos is not None:
+            self.s.own_pos_m = pos
+        return pos, age
+
+    def _t_model(self) -> float:
+        if self.s.epoch is None:
+            return math.nan
+        return self.clock.time() - self.s.epoch.t0_unix_s
+
+    async def _send(self, v_enu: np.ndarray) -> None:
+        ned = enu_to_ned(v_enu)
+        verdict = await self.link.set_velocity_ned(float(ned[0]), float(ned[1]), float(ned[2]))
+        if getattr(verdict, "name", "") == "CLAMPED":
+            self.counters["clamped"] += 1
+
+    # ------------------------------------------------------------------ the run
+    async def run(self) -> ExitCode:
+        """Fly until landed / killed / a failsafe; returns the exit code. Never leaves a stale
+        velocity setpoint running."""
+        try:
+            async with asyncio.TaskGroup() as tg:
+                pump = tg.create_task(self._pump(), name=f"agent{self.id}-bus")
+                pub = tg.create_task(self._publisher(), name=f"agent{self.id}-publish")
+                try:
+                    self.exit_code = await self._fly()
+                finally:
+                    pump.cancel()
+                    pub.cancel()
+        except* asyncio.CancelledError:
+            await self._safe_stop("cancelled")
+            raise
+        except* Exception as eg:  # an internal fault: hold before exiting
+            log.error("agent %d: fault: %r", self.id, eg.exceptions[0], exc_info=eg.exceptions[0])
+            await self._safe_stop("internal fault")
+            self.exit_code = ExitCode.FAULT
+        finally:
+            self.recorder.close()
+            with contextlib.suppress(Exception):
+                self._state(self.s.lifecycle)
+        return self.exit_code if self.exit_code is not None else ExitCode.FAULT
+
+    async def _safe_stop(self, why: str) -> None:
+        """Best effort, bounded: command Hold if the vehicle is in the air under our control."""
+        try:
+            tel = self.link.telemetry()
+            if tel.link_alive and tel.armed and tel.in_air and tel.mode.name == "OFFBOARD":
+                log.warning("agent %d: %s -> commanding HOLD", self.id, why)
+                async with asyncio.timeout(5.0):
+                    await self.link.hold()
+        except BaseException as exc:  # noqa: BLE001 - shutting down: log, never raise
+            log.error("agent %d: hold on %s failed: %r", self.id, why, exc)
+        self.s.lifecycle = Lifecycle.FAULT if why != "cancelled" else Lifecycle.HOLD
+
+    async def _fly(self) -> ExitCode:
+        a = self.cfg.agent
+        await self.link.connect(timeout_s=a.connect_timeout_s)
+        tel = await self.link.wait_for(lambda t: own_position(self.cfg, t) is not None, a.connect_timeout_s)
+        self._update_own()
+        log.info("agent %d: link up (sysid %s), fix at %s", self.id, tel.system_id,
+                 np.round(self.s.own_pos_m, 2))
+        if a.set_px4_params:
+            await self._check_px4_params()
+
+        # A running flock (late join / restart)?
+        epoch = await self.bus.query_epoch(timeout_s=1.0)
+        if epoch is not None and (self.s.epoch is None or epoch.epoch_id > self.s.epoch.epoch_id):
+            self._set_epoch(epoch)
+        joining = self.s.epoch is not None
+        if not joining:
+            self._state(Lifecycle.IDLE)
+            while not self.s.start_requested and self.s.epoch is None:
+                if (code := await self._idle_command()) is not None:
+                    return code
+                await self._wait_event(0.5)
+                self._update_own()
+        # Take off unless already flying (a restarted agent over a vehicle in the air).
+        tel = self.link.telemetry()
+        if not (tel.armed and tel.in_air):
+            self._state(Lifecycle.ARMING)
+            await self.link.arm()
+            self._state(Lifecycle.TAKEOFF)
+            home_alt = tel.home.alt_amsl_m if tel.home else self.cfg.swarm.datum_alt_m
+            climb = a.altitude_m + self.cfg.swarm.datum_alt_m - home_alt
+            await self.link.takeoff(max(climb, 1.0))
+            # Climbing ends in Hold at the target (PX4 clamps it to >= MIS_TAKEOFF_ALT).
+            target = max(min(climb - 1.0, 0.8 * climb), 0.5)
+            await self.link.wait_for(lambda t: t.rel_alt_m >= target, a.takeoff_timeout_s)
+        # OFFBOARD hover at the current point, then flock from the epoch.
+        pos, _ = self._update_own()
+        hold_point = pos.copy() if pos is not None else np.zeros(3)
+        hold_point[2] = a.altitude_m
+        await self._send(np.zeros(3))
+        await self.link.start_offboard()
+        self._state(Lifecycle.READY)
+        return await self._control_loop(hold_point)
+
+    async def _check_px4_params(self) -> None:
+        """Offboard loss must end in Hold (COM_OBL_RC_ACT = 5), not PX4's default Position mode,
+        which without RC descends (PX4_CONFORMANCE.md)."""
+        try:
+            v = await self.link.get_param("COM_OBL_RC_ACT")
+            if int(v) != 5:
+                await self.link.set_param("COM_OBL_RC_ACT", 5)
+                log.warning("agent %d: set COM_OBL_RC_ACT 5 (was %s): offboard loss -> Hold", self.id, v)
+        except (FlockctlError, TimeoutError) as exc:
+            log.warning("agent %d: cannot check COM_OBL_RC_ACT: %s", self.id, exc)
+
+    async def _wait_event(self, timeout_s: float) -> None:
+        self._event.clear()
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(timeout_s):
+                await self._event.wait()
+
+    async def _idle_command(self) -> ExitCode | None:
+        cmd, self.s.command = self.s.command, None
+        if cmd is not None and cmd.kind is CommandKind.KILL:
+            return ExitCode.KILLED
+        return None
+
+    def _start_flocking(self, pos: np.ndarray) -> None:
+        """At the epoch (or on joining a running one): p(0), the law's initial state."""
+        ep = self.s.epoch
+        assert ep is not None
+        m = self.dim
+        p0 = None
+        if self.clock.time() - ep.t0_unix_s > 1.0:  # late: the p(0) recorded then, if any
+            p0 = self._load_p0(ep.epoch_id)
+            if p0 is None:
+                kept = self.table.pos0.get(self.id)
+                p0 = kept if kept is not None else None
+        if p0 is None:
+            p0 = pos[:m].copy()
+            log.info("agent %d: p(0) = %s (epoch %d)", self.id, np.round(p0, 2), ep.epoch_id)
+        else:
+            log.info("agent %d: rejoining epoch %d with p(0) = %s", self.id, ep.epoch_id, np.round(p0, 2))
+        self.pos0 = np.asarray(p0, dtype=float)[:m]
+        self._persist_p0(ep.epoch_id, self.pos0)
+        self.table.pos0[self.id] = self.pos0
+        with contextlib.suppress(FlockctlError):
+            self.bus.publish_initial(InitialPosition(
+                agent_id=self.id, epoch_id=ep.epoch_id, pos0_enu_m=tuple(map(float, self.pos0))))
+        self.law.reset(pos[:m], t_s=self._t_model())
+
+    async def _fetch_pos0(self) -> None:
+        if self.s.epoch is None:
+            return
+        with contextlib.suppress(FlockctlError, TimeoutError):
+            got = await self.bus.query_initial(timeout_s=1.0, epoch_id=self.s.epoch.epoch_id)
+            for init in got.values():
+                self.table.update_initial(init)
+
+    async def _control_loop(self, hold_point: np.ndarray) -> ExitCode:
+        a = self.cfg.agent
+        period = 1.0 / a.control_rate_hz
+        next_tick = self.clock.monotonic()
+        flocking = False
+        stale_since: float | None = None
+        had_neighbours = False
+        fetched_pos0 = False
+        while True:
+            # Operator commands and link health first.
+            tel = self.link.telemetry()
+            if not tel.link_alive or tel.heartbeat_age_s > a.link_timeout_s:
+                log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
+                self._state(Lifecycle.FAULT)
+                return ExitCode.LINK_LOST
+            cmd, self.s.command = self.s.command, None
+            if cmd is not None:
+                code = await self._operator(cmd)
+                if code is not None:
+                    return code
+                if cmd.kind is CommandKind.RESUME:
+                    flocking = False  # re-initialise the law from where the vehicle is
+            if self.s.lifecycle is Lifecycle.HOLD:
+                await self._wait_event(period)
+                continue
+            if not tel.armed or tel.mode.name != "OFFBOARD":
+                # PX4 left offboard on its own (failsafe, RC, another GCS): do not fight it.
+                log.warning("agent %d: vehicle left OFFBOARD (mode %s, armed %s): holding",
+                            self.id, tel.mode.name, tel.armed)
+                if not tel.armed:
+                    self._state(Lifecycle.FAULT)
+                    return ExitCode.FAULT
+                await self._do_hold(f"vehicle left OFFBOARD ({tel.mode.name})")
+                continue
+
+            pos, fix_age = self._update_own()
+            now_wall = self.clock.time()
+            ep = self.s.epoch
+            nbrs = self.table.arrays(self.clock.monotonic())
+            flags: list[str] = []
+            acc = np.zeros(self.dim)
+            n_in = 0
+            if ep is not None and now_wall >= ep.t0_unix_s and pos is not None:
+                if not fetched_pos0:
+                    await self._fetch_pos0()
+                    fetched_pos0 = True
+                    nbrs = self.table.arrays(self.clock.monotonic())
+                if not flocking:
+                    self._start_flocking(pos)
+                    flocking = True
+                    self._state(Lifecycle.FLOCKING)
+                t_model = now_wall - ep.t0_unix_s
+                out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, period,
+                                    self.s.migrate_m_s[: self.dim])
+                self.s.ref_pos_m = out.ref_pos_m
+                acc, n_in, flags = out.accel_m_s2, out.n_neighbors, list(out.flags)
+                cmd_v = np.zeros(3)
+                cmd_v[: self.dim] = out.vel_cmd_m_s
+                if self.dim == 2:
+                    cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
+                # All neighbours gone for a while (bus lost, everyone else down): hold.
+                if len(nbrs.ids):
+                    had_neighbours, stale_since = True, None
+                elif had_neighbours:
+                    stale_since = stale_since if stale_since is not None else self.clock.monotonic()
+                    if self.clock.monotonic() - stale_since > a.stale_neighbors_hold_s:
+                        log.warning("agent %d: no neighbour for %.1f s: holding", self.id,
+                                    a.stale_neighbors_hold_s)
+                        await self._do_hold("all neighbours stale")
+                        continue
+            else:  # hover at the hold point until the epoch
+                cmd_v = np.zeros(3)
+                if pos is not None:
+                    cmd_v = a.hover_gain_s * (hold_point - pos)
+                    cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
+            own = pos if pos is not None else np.full(3, np.nan)
+            verdict = safety.check(cmd_v, own, self.prev_cmd, nbrs.pos3_m, period, self.cfg.safety,
+                                   fix_age_s=fix_age, fix_timeout_s=a.fix_timeout_s,
+                                   fix_lost_hold_s=a.fix_lost_hold_s, check_altitude=flocking)
+            flags += list(verdict.reasons)
+            if verdict.guard_active:
+                self.counters["guard"] += 1
+            if verdict.breach:
+                self.counters["breach"] += 1
+            if verdict.action in (safety.Action.CONTINUE, safety.Action.BRAKE):
+                await self._send(verdict.vel_enu_m_s)
+                self.prev_cmd = verdict.vel_enu_m_s
+            else:
+                log.warning("agent %d: safety %s: %s", self.id, verdict.action.value, "; ".join(verdict.reasons))
+                code = await self._failsafe(verdict.action, "; ".join(verdict.reasons))
+                if code is not None:
+                    return code
+            self.recorder.write(
+                wall_s=now_wall, t_model_s=self._t_model(), state=self.s.lifecycle.name,
+                pos_e=own[0], pos_n=own[1], pos_u=own[2],
+                ref_e=(self.s.ref_pos_m[0] if self.s.ref_pos_m is not None else math.nan),
+                ref_n=(self.s.ref_pos_m[1] if self.s.ref_pos_m is not None else math.nan),
+                n_neighbors=n_in, n_known=len(nbrs.ids),
+                nbr_age_max_s=float(nbrs.age_s.max()) if len(nbrs.ids) else math.nan,
+                acc_e=acc[0], acc_n=acc[1], cmd_e=self.prev_cmd[0], cmd_n=self.prev_cmd[1],
+                cmd_u=self.prev_cmd[2], action=verdict.action.value, flags="|".join(flags),
+            )
+            self.counters["ticks"] += 1
+            next_tick += period
+            delay = next_tick - self.clock.monotonic()
+            if delay < -period:  # overrun: do not try to catch up with a burst
+                self.counters["overruns"] += 1
+                next_tick = self.clock.monotonic()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+    async def _do_hold(self, why: str) -> None:
+        self.counters["holds"] += 1
+        with contextlib.suppress(FlockctlError, TimeoutError):
+            await self.link.hold()
+        self.prev_cmd = np.zeros(3)
+        self._state(Lifecycle.HOLD)
+        log.warning("agent %d: HOLD (%s)", self.id, why)
+
+    async def _failsafe(self, action: safety.Action, why: str) -> ExitCode | None:
+        if action is safety.Action.HOLD:
+            await self._do_hold(why)
+            return None
+        if action is safety.Action.LAND:
+            return await self._land()
+        return await self._rtl()
+
+    async def _operator(self, cmd: Command) -> ExitCode | None:
+        k = cmd.kind
+        if k is CommandKind.HOLD:
+            await self._do_hold("operator")
+        elif k is CommandKind.RESUME and self.s.lifecycle is Lifecycle.HOLD:
+            await self._send(np.zeros(3))
+            self.prev_cmd = np.zeros(3)
+            await self.link.start_offboard()
+            self._state(Lifecycle.FLOCKING if self.s.epoch else Lifecycle.READY)
+        elif k is CommandKind.LAND:
+            return await self._land()
+        elif k is CommandKind.RTL:
+            return await self._rtl()
+        elif k is CommandKind.KILL:
+            log.critical("agent %d: KILL by operator", self.id)
+            with contextlib.suppress(FlockctlError, TimeoutError):
+                await self.link.kill()
+            self._state(Lifecycle.FAULT)
+            return ExitCode.KILLED
+        return None
+
+    async def _land(self) -> ExitCode:
+        self._state(Lifecycle.LANDING)
+        await self.link.land()
+        return await self._until_landed()
+
+    async def _rtl(self) -> ExitCode:
+        self._state(Lifecycle.RTL)
+        await self.link.return_to_launch()
+        return await self._until_landed()
+
+    async def _until_landed(self) -> ExitCode:
+        """Wait for touchdown and disarm; keep publishing; a KILL still applies."""
+        while True:
+            tel = self.link.telemetry()
+            self._update_own()
+            if not tel.armed and not tel.in_air:
+                self._state(Lifecycle.LANDED)
+                return ExitCode.LANDED
+            if not tel.link_alive:
+                self._state(Lifecycle.FAULT)
+                return ExitCode.LINK_LOST
+            cmd, self.s.command = self.s.command, None
+            if cmd is not None and cmd.kind is CommandKind.KILL:
+                with contextlib.suppress(FlockctlError, TimeoutError):
+                    await self.link.kill()
+                self._state(Lifecycle.FAULT)
+                return ExitCode.KILLED
+            await self._wait_event(0.5)

@@ -1,0 +1,153 @@
+"""The safety layer between the flocking law and the autopilot. Pure: arrays in, a verdict out.
+
+Order of the checks (each sees the output of the previous):
+
+1. Non-finite command or own position -> HOLD (never a NaN setpoint).
+2. Own fix stale -> BRAKE (zero velocity); stale for longer than ``fix_lost_hold_s`` -> HOLD.
+3. Hard geofence (outside the circle or the altitude band) -> the configured action.
+4. Separation guard on measured positions: inside ``guard_distance_m`` of a neighbour the
+   command's approaching component is removed and a repulsion added; inside
+   ``breach_distance_m`` the law's command is dropped and only the repulsion remains.
+5. Soft geofence: within ``geofence_margin_m`` of the edge the outward component is braked,
+   linearly to zero at the edge.
+6. Speed bounds (horizontal, vertical), then an acceleration bound on the setpoint change.
+
+Frames: ENU metres about the datum, velocities ENU m/s; the altitude is ENU z.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flockctl.agent.config import SafetyParams
+
+
+class Action(enum.Enum):
+    CONTINUE = "continue"  # send the (possibly modified) setpoint
+    BRAKE = "brake"  # send zero velocity, stay in OFFBOARD (a short telemetry gap)
+    HOLD = "hold"
+    LAND = "land"
+    RTL = "rtl"
+
+
+@dataclass(frozen=True)
+class Verdict:
+    action: Action
+    vel_enu_m_s: np.ndarray  # (3,), finite, bounded; zeros unless CONTINUE
+    reasons: tuple[str, ...] = ()
+    guard_active: bool = False
+    breach: bool = False
+    nearest_m: float = math.inf
+
+
+def _zero() -> np.ndarray:
+    return np.zeros(3)
+
+
+def _bound(v: np.ndarray, params: SafetyParams) -> np.ndarray:
+    """Horizontal speed and vertical speed bounds (direction kept)."""
+    out = v.copy()
+    h = math.hypot(out[0], out[1])
+    if h > params.max_speed_m_s:
+        out[:2] *= params.max_speed_m_s / h
+    out[2] = min(max(out[2], -params.max_vertical_speed_m_s), params.max_vertical_speed_m_s)
+    return out
+
+
+def check(
+    cmd_enu_m_s: np.ndarray,
+    own_pos_enu_m: np.ndarray,
+    prev_cmd_enu_m_s: np.ndarray,
+    nbr_pos_enu_m: np.ndarray,
+    dt_s: float,
+    params: SafetyParams,
+    *,
+    fix_age_s: float = 0.0,
+    fix_timeout_s: float = 1.0,
+    fix_lost_hold_s: float = 3.0,
+    check_altitude: bool = True,
+) -> Verdict:
+    """Bound and guard one velocity command (3,) given own position (3,) and neighbours (K, 2|3)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
+                      fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude)
+
+
+def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
+           fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude) -> Verdict:
+    cmd = np.asarray(cmd_enu_m_s, dtype=np.float64).reshape(3)
+    own = np.asarray(own_pos_enu_m, dtype=np.float64).reshape(3)
+    prev = np.asarray(prev_cmd_enu_m_s, dtype=np.float64).reshape(3)
+    if not np.isfinite(prev).all():
+        prev = _zero()
+    if not np.isfinite(own).all():
+        return Verdict(Action.HOLD, _zero(), ("own position not finite",))
+    if not math.isfinite(fix_age_s) or fix_age_s > fix_lost_hold_s:
+        return Verdict(Action.HOLD, _zero(), (f"own fix lost ({fix_age_s:.1f} s)",))
+    if fix_age_s > fix_timeout_s:
+        return Verdict(Action.BRAKE, _zero(), (f"own fix stale ({fix_age_s:.1f} s)",))
+    if not np.isfinite(cmd).all() or np.abs(cmd).max() > 1e3:
+        return Verdict(Action.HOLD, _zero(), ("law command not finite or absurd",))
+    if np.abs(own).max() > 1e7:
+        return Verdict(Action.HOLD, _zero(), ("own position absurd",))
+
+    # 3. hard geofence
+    r = math.hypot(own[0], own[1])
+    if r > params.geofence_radius_m:
+        return Verdict(Action(params.geofence_action), _zero(),
+                       (f"outside geofence ({r:.0f} m > {params.geofence_radius_m:.0f} m)",))
+    if check_altitude and own[2] > params.max_altitude_m:
+        return Verdict(Action.HOLD, _zero(), (f"above max altitude ({own[2]:.1f} m)",))
+
+    reasons: list[str] = []
+    v = cmd.copy()
+    # 4. separation guard (horizontal distances; vehicles fly at one altitude)
+    nbr = np.asarray(nbr_pos_enu_m, dtype=np.float64)
+    guard = breach = False
+    nearest = math.inf
+    if nbr.size:
+        nbr = nbr.reshape(nbr.shape[0], -1)
+        ok = np.isfinite(nbr).all(axis=1)
+        d = own[None, :2] - nbr[ok, :2]  # from neighbour to me
+        dist = np.linalg.norm(d, axis=1)
+        if dist.size:
+            nearest = float(dist.min())
+        close = dist < params.guard_distance_m
+        if close.any():
+            guard = True
+            away = d[close] / np.maximum(dist[close], 1e-6)[:, None]
+            if bool((dist[close] < params.breach_distance_m).any()):
+                breach = True
+                v[:2] = 0.0
+                reasons.append(f"separation breached ({nearest:.2f} m)")
+            else:
+                for u in away:  # remove the component toward each close neighbour
+                    toward = -float(v[:2] @ u)
+                    if toward > 0:
+                        v[:2] += toward * u
+            push = (params.guard_distance_m - dist[close])[:, None] * away
+            v[:2] += params.guard_gain_s * push.sum(axis=0)
+    # 5. soft geofence
+    inner = params.geofence_radius_m - params.geofence_margin_m
+    if r > inner and r > 0:
+        out = own[:2] / r
+        radial = float(v[:2] @ out)
+        if radial > 0:
+            scale = max(0.0, (params.geofence_radius_m - r) / max(params.geofence_margin_m, 1e-9))
+            v[:2] -= (1.0 - scale) * radial * out
+            reasons.append("geofence braking")
+    if check_altitude and own[2] < params.min_altitude_m and v[2] < 0:
+        v[2] = 0.0
+        reasons.append("at min altitude")
+    # 6. bounds; the acceleration bound moves from the previous (bounded) setpoint
+    v = _bound(v, params)
+    dv = v - _bound(prev, params)
+    step = params.max_accel_m_s2 * dt_s
+    n = float(np.linalg.norm(dv))
+    if n > step:
+        v = _bound(_bound(prev, params) + dv * (step / n), params)
+    return Verdict(Action.CONTINUE, v, tuple(reasons), guard, breach, nearest)

@@ -1,0 +1,126 @@
+"""The neighbour table: last-known positions of the other agents, with ages; p(0)s by id.
+
+Fed from bus events (decoded, validated payloads); read by the control step as arrays. Time is
+the caller's monotonic clock (seconds). A neighbour not heard of for ``timeout_s`` is expired; a
+state older than the one held (lower sequence number from the same agent, wrap-aware) is ignored.
+Pure Python + numpy; no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flockctl.transport import AgentState, InitialPosition, Lifecycle
+
+FLYING = (Lifecycle.FLOCKING, Lifecycle.READY, Lifecycle.HOLD, Lifecycle.TAKEOFF, Lifecycle.RTL)
+
+
+@dataclass
+class Entry:
+    agent_id: int
+    seq: int
+    t_s: float  # sender's swarm-clock stamp
+    pos_m: np.ndarray  # measured, shared ENU frame, (3,) (z = 0 if the sender is 2D)
+    ref_m: np.ndarray | None  # the law's reference position, if the sender has one
+    lifecycle: Lifecycle
+    received_s: float  # our monotonic clock
+
+
+@dataclass(frozen=True)
+class NeighbourArrays:
+    """Arrays for the control step; K = number of live neighbours. Dimension m."""
+
+    ids: np.ndarray  # (K,)
+    pos_m: np.ndarray  # (K, m) measured
+    pos3_m: np.ndarray  # (K, 3) measured, full 3D (for the separation guard)
+    ref_m: np.ndarray  # (K, m) reference (measured where none)
+    pos0_m: np.ndarray  # (K, m) p(0); NaN where unknown
+    age_s: np.ndarray  # (K,)
+
+
+def _seq_newer(new: int, old: int) -> bool:
+    """u32 sequence comparison with wrap-around."""
+    return 0 < ((new - old) & 0xFFFFFFFF) < 0x80000000
+
+
+class NeighbourTable:
+    def __init__(self, own_id: int, dim: int, timeout_s: float):
+        self.own_id = own_id
+        self.dim = dim
+        self.timeout_s = timeout_s
+        self.entries: dict[int, Entry] = {}
+        self.pos0: dict[int, np.ndarray] = {}
+        self.epoch_id: int | None = None
+        self.stale_dropped = 0
+        self.out_of_order = 0
+
+    def _vec(self, v, dim: int | None = None) -> np.ndarray:
+        dim = self.dim if dim is None else dim
+        a = np.asarray(v, dtype=np.float64)
+        if a.shape[0] >= dim:
+            return a[:dim].copy()
+        out = np.zeros(dim)
+        out[: a.shape[0]] = a
+        return out
+
+    def update_state(self, st: AgentState, now_s: float) -> bool:
+        if st.agent_id == self.own_id:
+            return False
+        old = self.entries.get(st.agent_id)
+        if old is not None and not _seq_newer(st.seq, old.seq):
+            # A restarted sender starts again from a low sequence: accept if the old one is stale.
+            if now_s - old.received_s < self.timeout_s:
+                self.out_of_order += 1
+                return False
+        self.entries[st.agent_id] = Entry(
+            st.agent_id, st.seq, st.t_s, self._vec(st.pos_enu_m, 3),
+            None if st.ref_enu_m is None else self._vec(st.ref_enu_m),
+            st.lifecycle, now_s,
+        )
+        return True
+
+    def update_initial(self, init: InitialPosition) -> bool:
+        if self.epoch_id is not None and init.epoch_id != self.epoch_id:
+            return False
+        self.pos0[init.agent_id] = self._vec(init.pos0_enu_m)
+        return True
+
+    def set_epoch(self, epoch_id: int) -> None:
+        if epoch_id != self.epoch_id:
+            self.epoch_id = epoch_id
+            self.pos0.clear()
+
+    def remove(self, agent_id: int) -> None:
+        self.entries.pop(agent_id, None)
+
+    def expire(self, now_s: float) -> list[int]:
+        gone = [i for i, e in self.entries.items() if now_s - e.received_s > self.timeout_s]
+        for i in gone:
+            del self.entries[i]
+        self.stale_dropped += len(gone)
+        return gone
+
+    def arrays(self, now_s: float, flying_only: bool = True) -> NeighbourArrays:
+        """Live neighbours (expired ones dropped first). ``flying_only``: only agents in the air
+        (a landed or faulted agent is not part of the flock)."""
+        self.expire(now_s)
+        es = [e for e in self.entries.values() if not flying_only or e.lifecycle in FLYING]
+        k, m = len(es), self.dim
+        ids = np.fromiter((e.agent_id for e in es), dtype=np.int64, count=k)
+        pos3 = np.empty((k, 3))
+        ref = np.empty((k, m))
+        pos0 = np.full((k, m), np.nan)
+        age = np.empty(k)
+        for r, e in enumerate(es):
+            pos3[r] = e.pos_m
+            ref[r] = e.ref_m if e.ref_m is not None else e.pos_m[:m]
+            p0 = self.pos0.get(e.agent_id)
+            if p0 is not None:
+                pos0[r] = p0
+            age[r] = now_s - e.received_s
+        return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, pos0, age)
+
+    def __len__(self) -> int:
+        return len(self.entries)

@@ -1,0 +1,492 @@
+"""``flockctl swarm``: a SITL swarm - ``sim_bridge`` vehicles flown by real agent processes.
+
+One ``sim_bridge`` process with N vehicles on the ground (spawned in the paper's initial square,
+scaled to N), N ``flockctl agent`` processes (each its own Zenoh session, client of a router the
+runner hosts, and its own MAVLink link over UDP), a ground station (start, epoch, land over Zenoh)
+and a recorder of ``sim_bridge``'s ground truth (its documented side channel, not the agents'
+reports). The run writes what ``flockctl sim`` writes, computed from the vehicles' true states:
+``metrics.csv``, ``trajectory.npz``, ``summary.json`` and the figures, plus per-agent flight
+records (``records/``) and logs (``logs/``).
+
+``Swarm`` is the programmable form used by the fault tests (kill/restart an agent, fail a
+motor, lossy links, a garbage publisher); ``run_swarm`` is the default script.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import random
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from flockctl.agent import load_agent_config
+from flockctl.model import flock_metrics
+from flockctl.model.metrics import METRIC_COLUMNS
+from flockctl.sim import SimConfig, SimResult, summarize, write_outputs
+from flockctl.transport import (
+    AgentState,
+    Command,
+    CommandKind,
+    Lifecycle,
+    StartEpoch,
+    ZenohBus,
+    ZenohConfig,
+    new_command_id,
+)
+
+log = logging.getLogger(__name__)
+
+ON_GROUND = 1
+
+
+@dataclass(frozen=True)
+class SwarmOptions:
+    vehicles: int = 10
+    duration_s: float = 100.0
+    out_dir: Path = Path("out/swarm")
+    link: str = "pymavlink"
+    config: Path | None = None
+    law: str | None = None
+    migrate_m_s: tuple[float, float] | None = None
+    seed: int = 0
+    faults: str | None = None
+    plots: bool = True
+    packet_loss: float = 0.0
+    min_spawn_spacing_m: float = 2.5
+    sample_period_s: float = 0.1
+    join_timeout_s: float = 60.0
+    ready_timeout_s: float = 120.0
+    land_timeout_s: float = 120.0
+    epoch_delay_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.vehicles, int) or self.vehicles < 1:
+            raise ValueError("vehicles must be an integer >= 1")
+        if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
+            raise ValueError("duration must be > 0")
+        if not 0.0 <= self.packet_loss < 1.0:
+            raise ValueError("packet loss must be in [0, 1)")
+
+
+def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.ndarray:
+    """Positions (n, 2) uniform in the paper's square (25 m x sqrt(n/50)), at least
+    ``min_spacing_m`` apart (vehicles on the ground cannot overlap)."""
+    side = max(25.0 * math.sqrt(n / 50.0), min_spacing_m * math.sqrt(n) * 1.6)
+    pts: list[np.ndarray] = []
+    tries = 0
+    while len(pts) < n:
+        p = rng.uniform(0.0, side, 2)
+        tries += 1
+        if all(np.linalg.norm(p - q) >= min_spacing_m for q in pts):
+            pts.append(p)
+        if tries > 200 * n:  # too dense: grow the square
+            side *= 1.1
+            tries = 0
+    out = np.array(pts)
+    return out - out.mean(axis=0)
+
+
+def free_udp_ports(count: int) -> int:
+    """A base port such that base..base+count-1 are free UDP ports on loopback."""
+    rnd = random.Random()
+    for _ in range(200):
+        base = rnd.randrange(20000, 60000 - count)
+        socks = []
+        try:
+            for k in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no block of free UDP ports")
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _TruthDecoder(msgspec.Struct):
+    type: str = ""
+    seq: int = 0
+    t_s: float = 0.0
+    part: int = 0
+    parts: int = 1
+    vehicles: list[dict] = []
+
+
+class TruthRecorder(asyncio.DatagramProtocol):
+    """Collects sim_bridge ground-truth datagrams into arrays (wall time of receipt)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.wall: list[float] = []
+        self.pos: list[np.ndarray] = []
+        self.vel: list[np.ndarray] = []
+        self.armed: list[np.ndarray] = []
+        self.landed: list[np.ndarray] = []
+        self.failed: list[np.ndarray] = []
+        self.modes: list[list[str]] = []
+        self._partial: dict[int, dict[int, dict]] = {}
+        self._dec = msgspec.json.Decoder(_TruthDecoder)
+        self.transport: asyncio.DatagramTransport | None = None
+        self.bad = 0
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        try:
+            msg = self._dec.decode(data)
+        except msgspec.DecodeError:
+            self.bad += 1
+            return
+        if msg.type != "truth":
+            return
+        got = self._partial.setdefault(msg.seq, {})
+        for v in msg.vehicles:
+            got[int(v["id"])] = v
+        if len(got) < self.n:
+            if len(self._partial) > 8:  # a lost part: forget old incomplete samples
+                for k in sorted(self._partial)[:-4]:
+                    self._partial.pop(k, None)
+            return
+        del self._partial[msg.seq]
+        vs = [got[i] for i in range(self.n)]
+        self.wall.append(time.time())
+        self.pos.append(np.array([v["pos_enu_m"] for v in vs], dtype=float))
+        self.vel.append(np.array([v["vel_enu_m_s"] for v in vs], dtype=float))
+        self.armed.append(np.array([bool(v["armed"]) for v in vs]))
+        self.landed.append(np.array([int(v["landed_state"]) for v in vs]))
+        self.failed.append(np.array([bool(v.get("motor_failed", False)) for v in vs]))
+        self.modes.append([str(v["mode"]) for v in vs])
+
+    def latest(self) -> dict[str, Any] | None:
+        if not self.wall:
+            return None
+        return {"pos": self.pos[-1], "armed": self.armed[-1], "landed": self.landed[-1],
+                "failed": self.failed[-1], "modes": self.modes[-1]}
+
+
+class Swarm:
+    """A running SITL swarm. ``async with Swarm(opts) as sw: await sw.start(); await sw.fly(30)``."""
+
+    def __init__(self, opts: SwarmOptions):
+        self.opts = opts
+        self.out = Path(opts.out_dir)
+        overrides = {"law": opts.law}
+        if opts.migrate_m_s is not None:
+            overrides.update(migrate_east_m_s=opts.migrate_m_s[0], migrate_north_m_s=opts.migrate_m_s[1])
+        self.cfg = load_agent_config(opts.config, **overrides)
+        self.n = opts.vehicles
+        self.states: dict[int, AgentState] = {}
+        self.procs: dict[int, asyncio.subprocess.Process] = {}
+        self.exit_codes: dict[int, list[int]] = {}
+        self.epoch: StartEpoch | None = None
+        self.events_log: list[tuple[float, str]] = []
+        self._stack = contextlib.AsyncExitStack()
+        self.bus: ZenohBus | None = None
+        self.truth = TruthRecorder(self.n)
+        self.bridge = None
+        self._log_files: list[Any] = []
+
+    # ---------------------------------------------------------------- set-up
+    async def __aenter__(self) -> "Swarm":
+        from sim_bridge.process import BridgeProcess
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        for d in ("logs", "records", "state"):
+            (self.out / d).mkdir(exist_ok=True)
+        rng = np.random.default_rng(self.opts.seed)
+        spawn = spawn_square(self.n, rng, self.opts.min_spawn_spacing_m)
+        (self.out / "spawn.json").write_text(json.dumps(spawn.round(3).tolist()))
+        self.base_port = free_udp_ports(self.n)
+        self.zenoh_port = free_tcp_port()
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(lambda: self.truth, local_addr=("127.0.0.1", 0))
+        self._stack.callback(transport.close)
+        truth_port = transport.get_extra_info("sockname")[1]
+        sw = self.cfg.swarm
+        args = [
+            "--vehicles", str(self.n), "--base-port", str(self.base_port), "--api-bind-base", "0",
+            "--gcs-port", "0", "--spawn", str(self.out / "spawn.json"),
+            "--home", f"{sw.datum_lat_deg},{sw.datum_lon_deg},{sw.datum_alt_m}",
+            "--truth-port", str(truth_port), "--truth-rate", str(1.0 / self.opts.sample_period_s),
+            "--seed", str(self.opts.seed), "--log-level", "WARNING",
+        ]
+        if self.opts.faults:
+            args += ["--faults", str(self.opts.faults)]
+        self.bridge = await self._stack.enter_async_context(BridgeProcess(args, startup_timeout_s=60.0))
+        self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
+        if self.opts.packet_loss > 0:
+            await self.bridge_request({"cmd": "fault", "vehicles": "all",
+                                       "set": {"api_loss": self.opts.packet_loss}})
+        zc = ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{self.zenoh_port}",),
+                         multicast_scouting=False, gossip_scouting=False)
+        self.bus = await self._stack.enter_async_context(
+            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3))
+        self._stack.push_async_callback(self._stop_agents)
+        for i in range(self.n):
+            await self.start_agent(i)
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self._stack.aclose()
+        for f in self._log_files:
+            f.close()
+
+    async def bridge_request(self, obj: dict) -> dict:
+        """One request to sim_bridge's ground-truth control socket (faults, snapshots)."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future = loop.create_future()
+
+        class P(asyncio.DatagramProtocol):
+            def datagram_received(self, data, addr):
+                if not fut.done():
+                    fut.set_result(json.loads(data))
+
+        tr, _ = await loop.create_datagram_endpoint(P, remote_addr=self.truth_control)
+        try:
+            tr.sendto(json.dumps(obj).encode())
+            async with asyncio.timeout(3.0):
+                return await fut
+        finally:
+            tr.close()
+
+    # ---------------------------------------------------------------- agents
+    async def start_agent(self, i: int) -> None:
+        cmd = [
+            sys.executable, "-m", "flockctl", "-v", "agent", "--id", str(i),
+            "--mavlink", f"udpin:127.0.0.1:{self.base_port + i}", "--link", self.opts.link,
+            "--record-dir", str(self.out / "records"), "--state-dir", str(self.out / "state"),
+            "--zenoh-mode", "client", "--zenoh-connect", f"tcp/127.0.0.1:{self.zenoh_port}",
+            "--no-multicast",
+        ]
+        if self.opts.config is not None:
+            cmd += ["--config", str(self.opts.config)]
+        if self.opts.law is not None:
+            cmd += ["--law", self.opts.law]
+        logf = open(self.out / "logs" / f"agent_{i}.log", "ab")
+        self._log_files.append(logf)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.procs[i] = await asyncio.create_subprocess_exec(
+            *cmd, stdout=logf, stderr=logf, stdin=asyncio.subprocess.DEVNULL, env=env)
+        self.note(f"agent {i} started (pid {self.procs[i].pid})")
+
+    def kill_agent(self, i: int, sig: int = signal.SIGKILL) -> None:
+        """Kill an agent process (SIGKILL: a crash; no chance to hold)."""
+        p = self.procs.get(i)
+        if p is not None and p.returncode is None:
+            p.send_signal(sig)
+            self.note(f"agent {i} killed with signal {sig}")
+
+    async def _stop_agents(self) -> None:
+        for i, p in self.procs.items():
+            if p.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+        for i, p in self.procs.items():
+            try:
+                async with asyncio.timeout(10.0):
+                    await p.wait()
+            except TimeoutError:
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
+                await p.wait()
+            self.exit_codes.setdefault(i, []).append(p.returncode)
+
+    def note(self, text: str) -> None:
+        t = time.time() - self.epoch.t0_unix_s if self.epoch else math.nan
+        self.events_log.append((t, text))
+        log.info("swarm [t=%.1f]: %s", t, text)
+
+    # ---------------------------------------------------------------- ground station
+    def _drain(self) -> None:
+        assert self.bus is not None
+        for ev in self.bus.poll_events():
+            if isinstance(ev, AgentState):
+                self.states[ev.agent_id] = ev
+
+    async def _wait(self, what: str, pred, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            self._drain()
+            if pred():
+                return True
+            for i, p in self.procs.items():
+                if p.returncode is not None and i not in self.exit_codes:
+                    self.exit_codes[i] = [p.returncode]
+                    self.note(f"agent {i} exited with {p.returncode}")
+            await asyncio.sleep(0.1)
+        self.note(f"timeout waiting for {what}")
+        return False
+
+    def lifecycle_count(self, *states: Lifecycle) -> int:
+        return sum(1 for s in self.states.values() if s.lifecycle in states)
+
+    def command(self, kind: CommandKind, target: int | None = None, vel=None) -> None:
+        assert self.bus is not None
+        self.bus.publish_command(Command(kind=kind, command_id=new_command_id(), target=target,
+                                         vel_enu_m_s=vel))
+        self.note(f"command {kind.name} -> {'all' if target is None else target}")
+
+    async def start(self) -> bool:
+        """All agents up -> START -> all hovering in OFFBOARD -> announce the epoch."""
+        ok = await self._wait("agents", lambda: len(self.states) >= self.n, self.opts.join_timeout_s)
+        self.command(CommandKind.START)
+        ready = (Lifecycle.READY, Lifecycle.FLOCKING)
+        ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n,
+                               self.opts.ready_timeout_s)
+        mig = None
+        if self.opts.migrate_m_s is not None:
+            mig = (float(self.opts.migrate_m_s[0]), float(self.opts.migrate_m_s[1]), 0.0)
+        self.epoch = StartEpoch(epoch_id=1, t0_unix_s=time.time() + self.opts.epoch_delay_s,
+                                migration_vel_enu_m_s=mig)
+        assert self.bus is not None
+        self.bus.publish_start(self.epoch)
+        self.note(f"epoch 1 announced, t0 in {self.opts.epoch_delay_s:.1f} s")
+        await asyncio.sleep(self.opts.epoch_delay_s)
+        return ok
+
+    async def fly(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        await self._wait("flight", lambda: time.monotonic() >= end, seconds + 1.0)
+
+    async def land(self) -> bool:
+        for _ in range(3):
+            self.command(CommandKind.LAND)
+            await asyncio.sleep(0.3)
+
+        def all_down() -> bool:
+            t = self.truth.latest()
+            return t is not None and bool(np.all(~t["armed"] & (t["landed"] == ON_GROUND) | t["failed"]))
+
+        ok = await self._wait("landing", all_down, self.opts.land_timeout_s)
+        await self._wait("agents exit", lambda: all(p.returncode is not None for p in self.procs.values()),
+                         15.0)
+        return ok
+
+    # ---------------------------------------------------------------- results
+    def result(self) -> tuple[SimResult, dict]:
+        """Metrics from ground truth over [t0, t0 + duration] on the flock's airborne vehicles."""
+        if self.epoch is None or not self.truth.wall:
+            raise RuntimeError("no flight to evaluate")
+        wall = np.asarray(self.truth.wall)
+        t_all = wall - self.epoch.t0_unix_s
+        pos_all = np.stack(self.truth.pos)
+        vel_all = np.stack(self.truth.vel)
+        airborne_all = (np.stack(self.truth.landed) != ON_GROUND) & ~np.stack(self.truth.failed)
+        dur = self.opts.duration_s
+        grid = np.arange(0.0, dur + 1e-9, self.opts.sample_period_s)
+        idx = np.clip(np.searchsorted(t_all, grid), 0, len(t_all) - 1)
+        valid = (np.abs(t_all[idx] - grid) <= 2 * self.opts.sample_period_s)
+        idx, grid = idx[valid], grid[valid]
+        pos, vel, air = pos_all[idx], vel_all[idx], airborne_all[idx]
+        model = self.cfg.model_params
+        cols = {c: np.full(len(grid), np.nan) for c in METRIC_COLUMNS}
+        for s in range(len(grid)):
+            a = air[s]
+            if a.sum() < 2:
+                continue
+            fm = flock_metrics(pos[s][a, :2], vel[s][a, :2], model.radius_m)
+            for k, v in fm.as_dict().items():
+                cols[k][s] = v
+        cfg = SimConfig(model=model, agents=max(self.n, 2), duration_s=dur,
+                        sample_period_s=self.opts.sample_period_s, seed=self.opts.seed)
+        res = SimResult(cfg, grid, pos[:, :, :2], vel[:, :, :2], cols)
+        # Whole-flight safety figures (take-off and landing included), 3D true distances.
+        min3d = math.inf
+        for s in range(0, len(pos_all), 2):
+            a = airborne_all[s]
+            p = pos_all[s][a]
+            if len(p) >= 2:
+                d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+                min3d = min(min3d, float(d[np.triu_indices(len(p), 1)].min()))
+        last = self.truth.latest()
+        landed = [int(i) for i in np.flatnonzero(~last["armed"] & (last["landed"] == ON_GROUND))] if last else []
+        extra = {
+            "vehicles": self.n,
+            "link": self.opts.link,
+            "law": self.cfg.agent.law,
+            "migrate_m_s": self.opts.migrate_m_s,
+            "packet_loss": self.opts.packet_loss,
+            "min_separation_3d_whole_flight_m": min3d,
+            "landed": landed,
+            "all_landed": len(landed) == self.n,
+            "motor_failed": [int(i) for i in np.flatnonzero(last["failed"])] if last else [],
+            "agent_exit_codes": {str(k): v for k, v in self.exit_codes.items()},
+            "events": [[round(t, 2) if math.isfinite(t) else None, e] for t, e in self.events_log],
+            "bus_counters": _counters(self.bus),
+            "truth_samples": len(self.truth.wall),
+        }
+        res.extra = extra
+        return res, extra
+
+
+def _counters(bus) -> dict:
+    if bus is None:
+        return {}
+    c = bus.counters()
+    return {"received": {k.name: v for k, v in c.received.items()},
+            "invalid": {k.name: v for k, v in c.invalid.items()}, "duplicates": c.duplicates}
+
+
+async def run_swarm(opts: SwarmOptions) -> dict:
+    """The default script: take off, start, flock ``duration_s``, land; write the outputs."""
+    t0 = time.monotonic()
+    async with Swarm(opts) as sw:
+        started = await sw.start()
+        await sw.fly(opts.duration_s)
+        landed = await sw.land()
+    res, extra = sw.result()
+    summary = write_outputs(res, sw.out, plots=opts.plots)
+    crashed = {k: v for k, v in sw.exit_codes.items() if any(c not in (0,) for c in v)}
+    summary["ok"] = bool(started and landed and extra["all_landed"] and not crashed)
+    summary["wall_s"] = time.monotonic() - t0
+    summary["out_dir"] = str(sw.out)
+    (sw.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
+    return summary
+
+
+def _json(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def print_summary(summary: dict) -> None:
+    r, x = summary["results"], summary.get("extra", {})
+    print(f"flockctl swarm: {x.get('vehicles')} vehicles, {x.get('law')} law, link {x.get('link')}, "
+          f"{summary['config']['duration_s']:g} s flocking ({summary.get('wall_s', 0):.0f} s wall)")
+    print(f"  alignment gamma (mean after 30 s)   {r['gamma_mean_after_30s']:.3f}")
+    print(f"  velocity dispersion after 30 s      {r['velocity_dispersion_after_30s_m_s']:.3f} m/s")
+    print(f"  min separation while flocking       {r['min_separation_m']:.2f} m   "
+          f"(whole flight, 3D: {x.get('min_separation_3d_whole_flight_m', float('nan')):.2f} m)")
+    print(f"  collisions (pairs < 0.5 m)          {r['collisions_max']}")
+    print(f"  landed                              {len(x.get('landed', []))}/{x.get('vehicles')}")
+    codes = x.get("agent_exit_codes", {})
+    bad = {k: v for k, v in codes.items() if any(c != 0 for c in v)}
+    print(f"  agents exited cleanly               {len(codes) - len(bad)}/{len(codes)}"
+          + (f"   (others: {bad})" if bad else ""))
+    print(f"  result: {'OK' if summary['ok'] else 'NOT OK'}   outputs in {summary.get('out_dir')}/")
