@@ -149,7 +149,7 @@ def raw_zenoh_latency(n: int, period_s: float) -> list[float]:
                 done.set()
 
     sub = s1.declare_subscriber("bench/raw", cb)
-    pub = s2.declare_publisher("bench/raw", express=True)
+    pub = s2.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.DROP)
     deadline = time.monotonic() + 10
     while not lat and time.monotonic() < deadline:
         pub.put(repr(time.perf_counter()).encode())
@@ -222,13 +222,123 @@ async def bench_latency(n: int, quick: bool) -> None:
         print(f"{hz:>10}{agents:>8}{sent:>8}{got:>10}{100 * (1 - got / sent):>8.2f}")
 
 
+SWARM_AGENT = r"""
+import asyncio, json, sys, time
+from flockctl.frames import Datum
+from flockctl.transport import AgentState, ZenohBus, ZenohConfig
+agent_id, n, duration_s, cfg = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), json.loads(sys.argv[4])
+cfg["connect"], cfg["listen"] = tuple(cfg["connect"]), tuple(cfg["listen"])
+async def main():
+    async with ZenohBus("bench", agent_id, Datum(47.397742, 8.545594, 488.0), config=ZenohConfig(**cfg)) as bus:
+        t_join = time.monotonic()
+        async with asyncio.timeout(60):
+            while len(bus.members()) < n - 1:
+                bus.poll_events(); await asyncio.sleep(0.05)
+        joined_s = time.monotonic() - t_join
+        print("READY", flush=True)
+        sys.stdin.readline()  # go
+        import resource
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
+        t0 = time.monotonic(); seq = 0; got = 0
+        while time.monotonic() - t0 < duration_s:
+            bus.publish_state(AgentState(agent_id=agent_id, seq=seq, t_s=time.time(), pos_enu_m=(1.0 * agent_id, 0.0, 10.0)))
+            seq += 1
+            got += sum(isinstance(e, AgentState) for e in bus.poll_events())
+            await asyncio.sleep(0.05)
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        cpu_run_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        rss_kb = int([l for l in open("/proc/self/status") if l.startswith("VmRSS")][0].split()[1])
+        print(json.dumps({"sent": seq, "got": got, "joined_s": joined_s, "rss_mb": rss_kb / 1024, "cpu_run_s": cpu_run_s}), flush=True)
+asyncio.run(main())
+"""
+
+
+def swarm_run(n: int, topology: str, duration_s: float) -> dict[str, float]:
+    """N agent processes at 20 Hz; topology "mesh" (peers, explicit endpoints) or "router"."""
+    import json
+    import resource
+    import subprocess
+    import sys
+
+    router = None
+    cfgs = []
+    if topology == "router":
+        import zenoh
+
+        from flockctl.transport.zenoh_bus import zenoh_config
+
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        router = zenoh.open(zenoh_config(ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False)))
+        cfgs = [dict(mode="client", connect=[ep], listen=[], multicast_scouting=False) for _ in range(n)]
+    else:
+        eps = [f"tcp/127.0.0.1:{free_port()}" for _ in range(n)]
+        cfgs = [dict(mode="peer", connect=eps[:i], listen=[eps[i]], multicast_scouting=False,
+                     gossip_scouting=False) for i in range(n)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t_start = time.monotonic()
+    procs = [subprocess.Popen([sys.executable, "-c", SWARM_AGENT, str(i), str(n), str(duration_s),
+                               json.dumps(cfgs[i])], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for i in range(n)]
+    try:
+        for p in procs:
+            assert p.stdout is not None
+            if p.stdout.readline().strip() != "READY":
+                raise RuntimeError("agent process failed to join")
+        ready_s = time.monotonic() - t_start
+        mid = resource.getrusage(resource.RUSAGE_SELF)
+        for p in procs:
+            assert p.stdin is not None
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        results = [json.loads(p.stdout.readline()) for p in procs]  # type: ignore[union-attr]
+        for p in procs:
+            p.wait(timeout=30)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        if router is not None:
+            router.close()
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    del mid
+    cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    sent = sum(r["sent"] for r in results)
+    got = sum(r["got"] for r in results)
+    return {
+        "ready_s": ready_s,
+        "cpu_s_per_agent": cpu_s / n,
+        "delivery": got / max(1, sent * (n - 1)),
+        "rss_mb": statistics.mean(r["rss_mb"] for r in results),
+        "cpu_pct_per_agent": 100 * statistics.mean(r["cpu_run_s"] for r in results) / duration_s,
+        "rate_hz": sent / n / duration_s,
+    }
+
+
+def bench_swarm(sizes: list[int], duration_s: float) -> None:
+    print(f"\n== swarm: N agent processes at 20 Hz for {duration_s:g} s, loopback ==")
+    print("(ready = all processes started and saw N-1 members; cpu % = one agent's CPU during the run,"
+          " 100 % = one core;\n delivery = states received / (sent x (N-1)); total cpu s/agent includes start-up)")
+    print(f"{'N':>4}{'topology':>10}{'ready s':>9}{'pub Hz':>8}{'delivery':>10}{'cpu %/agent':>13}"
+          f"{'total cpu s/agent':>19}{'RSS MB':>8}")
+    for n in sizes:
+        for topo in ("mesh", "router"):
+            r = swarm_run(n, topo, duration_s)
+            print(f"{n:>4}{topo:>10}{r['ready_s']:>9.1f}{r['rate_hz']:>8.1f}{r['delivery']:>10.3f}"
+                  f"{r['cpu_pct_per_agent']:>13.1f}{r['cpu_s_per_agent']:>19.2f}{r['rss_mb']:>8.0f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=2000, help="latency samples per path")
     ap.add_argument("--quick", action="store_true", help="shorter run")
+    ap.add_argument("--swarm", type=int, nargs="*", default=None, metavar="N",
+                    help="also run N agent processes (e.g. --swarm 10 50): mesh vs router topology")
+    ap.add_argument("--swarm-duration", type=float, default=10.0)
     args = ap.parse_args()
     bench_codec(args.quick)
     asyncio.run(bench_latency(args.samples if not args.quick else 300, args.quick))
+    if args.swarm:
+        bench_swarm(args.swarm, args.swarm_duration)
 
 
 if __name__ == "__main__":

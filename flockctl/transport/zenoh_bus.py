@@ -4,11 +4,13 @@ One Zenoh session per bus, declaring:
     subscriber   flock/<swarm>/**          (remote origin only: a bus never hears itself)
     queryables   flock/<swarm>/init/*, flock/<swarm>/epoch   served from immutable snapshots
     liveliness   token flock/<swarm>/alive/<id>; subscriber flock/<swarm>/alive/* with history
-    publisher    flock/<swarm>/state/<id>  best effort: congestion DROP, express
+    publisher    flock/<swarm>/state/<id>  best effort, congestion DROP, batched (not express:
+                 express = one write per sample; measured to drop 60 % at N = 30 via a router)
 
 Threading: Zenoh runs callbacks on its own threads. They only decode (pure) and hand off to the
 bus's event loop with ``loop.call_soon_threadsafe``; queryables reply from a snapshot tuple that
-the loop replaces atomically. No callback blocks, touches loop state, or calls other Zenoh API.
+the loop replaces atomically. No callback blocks or touches loop state; the only Zenoh call made
+in a callback is a queryable answering its own query.
 Opening and closing run in a worker thread, bounded by ``ZenohConfig.open_timeout_s`` /
 ``close_timeout_s``.
 """
@@ -117,7 +119,6 @@ class ZenohBus(BusBase):
                 keys.state(self.agent_id),
                 congestion_control=zenoh.CongestionControl.DROP,
                 reliability=zenoh.Reliability.BEST_EFFORT,
-                express=True,
             )
             self._declared.append(self._state_pub)
 
@@ -153,7 +154,7 @@ class ZenohBus(BusBase):
             elif reliable:
                 session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
             else:
-                session.put(key, data, congestion_control=zenoh.CongestionControl.DROP, express=True)
+                session.put(key, data, congestion_control=zenoh.CongestionControl.DROP)
         except zenoh.ZError as exc:
             raise BusError(f"zenoh put on {key} failed: {exc}") from None
 
