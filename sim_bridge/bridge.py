@@ -29,7 +29,7 @@ from .endpoint import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, STREAM_IDS, Link, LinkP
 from .faults import FaultScript, FaultyChannel, VehicleFaults, load_fault_script, validate_fault_fields
 from .geo import geodetic_to_ned, ned_to_geodetic
 from .groundtruth import TruthServer, Truth
-from .px4 import MAV_RESULT, Commander, ParamStore, VehicleGeo, statustext
+from .px4 import MAV_RESULT, Commander, ParamStore, VehicleGeo, statustext_chunks
 from .vehicle import Dynamics, DynamicsParams, gps_noise_step, initial_state
 
 log = logging.getLogger(__name__)
@@ -49,15 +49,26 @@ class Clock(Protocol):
 
 
 class ScaledClock:
-    """Wall clock (asyncio loop time) scaled by ``time_scale``; starts at 0 when created."""
+    """Wall clock (asyncio loop time) scaled by ``time_scale``; starts at 0 when created.
+
+    Elastic: when the host stalls the process (overload), :meth:`skip` takes the lost wall
+    time out of simulated time instead of letting it jump, so a starved bridge slows down
+    rather than firing spurious timeouts (offboard loss, auto-disarm).
+    """
 
     def __init__(self, time_scale: float = 1.0) -> None:
         self.scale = float(time_scale)
         self._loop = asyncio.get_running_loop()
         self._t0 = self._loop.time()
+        self.skipped_s = 0.0
 
     def now(self) -> float:
         return (self._loop.time() - self._t0) * self.scale
+
+    def skip(self, sim_s: float) -> None:
+        """Remove ``sim_s`` simulated seconds (the stall) from the timeline."""
+        self._t0 += sim_s / self.scale
+        self.skipped_s += sim_s
 
     async def sleep_until(self, t_s: float) -> None:
         dt = (t_s - self.now()) / self.scale
@@ -82,8 +93,10 @@ class _VehicleOutbox:
     def broadcast(self, msg: Any) -> None:
         if self.bridge.silent(self.i):
             return
+        msgs = statustext_chunks(msg) if msg.get_msgId() == 253 else [msg]
         for link in self.bridge.vehicle_links[self.i]:
-            link.send_msg(msg)
+            for m in msgs:
+                link.send_msg(m)
 
 
 class SimBridge:
@@ -106,6 +119,7 @@ class SimBridge:
         self.gps_noise_m = np.zeros((n, 3))
         self.gps_sigma_m = np.full(n, cfg.gps_noise_m)
         self._gps_rng = np.random.default_rng([cfg.seed, 1])
+        self._gps_noise_on = cfg.gps_noise_m > 0
         self.faults = [VehicleFaults() for _ in range(n)]
         lat0, lon0, alt0 = cfg.home
         self.spawn_lat, self.spawn_lon = ned_to_geodetic(self.spawn_ned_m[:, 0], self.spawn_ned_m[:, 1], lat0, lon0)
@@ -272,13 +286,20 @@ class SimBridge:
         dt = cfg.physics_dt_s
         tick = 1.0 / cfg.tick_rate_hz
         next_tick = self.sim_t_s
+        max_lag = max(self.cfg.max_lag_s, 2 * tick)
         while True:
             next_tick += tick
             await self._clock.sleep_until(next_tick)
             now = self._clock.now()
-            if now - next_tick > 0.5:  # fell far behind (overload / suspended): skip ahead
+            lag = now - next_tick
+            if lag > max_lag:  # the host stalled us: stretch simulated time (elastic clock)
                 self.overruns += 1
-                next_tick = now
+                skip = getattr(self._clock, "skip", None)
+                if skip is not None:
+                    skip(lag)
+                    now = self._clock.now()
+                else:
+                    next_tick = now
             try:
                 self._tick(now, dt)
             except Exception:  # never let one bad tick kill all vehicles
@@ -287,15 +308,16 @@ class SimBridge:
     def _tick(self, now: float, dt: float) -> None:
         self.ticks += 1
         steps = 0
-        while self.sim_t_s + dt <= now + 1e-9 and steps < 200:
+        while self.sim_t_s + dt <= now + 1e-9 and steps < 100:
             self.dyn.step(dt)
-            if self.cfg.gps_noise_m > 0 or np.any(self.gps_sigma_m > 0):
-                self.gps_noise_m = gps_noise_step(self.gps_noise_m, self.gps_sigma_m, self.cfg.gps_noise_corr_s,
-                                                  dt, self._gps_rng)
             self.sim_t_s += dt
             steps += 1
-        if steps == 200:
+        if steps == 100:  # cannot keep up: let simulated time jump rather than spiral
+            self.overruns += 1
             self.sim_t_s = now
+        if steps and self._gps_noise_on:
+            self.gps_noise_m = gps_noise_step(self.gps_noise_m, self.gps_sigma_m, self.cfg.gps_noise_corr_s,
+                                              steps * dt, self._gps_rng)
         if self.script is not None:
             for ev in self.script.due(now):
                 for i in (range(self.n) if ev.vehicles is None else ev.vehicles):
@@ -597,6 +619,7 @@ class SimBridge:
         c.gps_ok = f.gps != "lost"
         base = self.cfg.gps_noise_m if f.gps_noise_m is None else f.gps_noise_m
         self.gps_sigma_m[vehicle] = base * (10.0 if f.gps == "degraded" else 1.0)
+        self._gps_noise_on = bool(np.any(self.gps_sigma_m > 0))
         if f.battery is not None and "battery" in norm:
             self.dyn.state.battery_frac[vehicle] = f.battery
         if f.motor_failure and not c.motor_failed:

@@ -51,6 +51,7 @@ class BridgeConfig:
     rate_scale: float = 1.0  # multiplies every default telemetry rate except HEARTBEAT
     stream_rates_hz: dict[str, float] = field(default_factory=dict)  # e.g. {"ATTITUDE": 50}
     time_scale: float = 1.0  # simulated seconds per wall-clock second
+    max_lag_s: float = 0.25  # if the loop wakes later than this (host overload), simulated time stalls
     params: dict[str, float] = field(default_factory=dict)  # PX4 parameter overrides (all vehicles)
     dynamics: dict[str, Any] = field(default_factory=dict)  # DynamicsParams overrides (all vehicles)
     vehicle_dynamics: dict[int, dict[str, Any]] = field(default_factory=dict)  # per-vehicle overrides
@@ -79,7 +80,7 @@ class BridgeConfig:
         need(len(self.home) == 3 and all(math.isfinite(float(x)) for x in self.home), "home", "LAT,LON,ALT finite")
         need(-90 <= self.home[0] <= 90 and -180 <= self.home[1] <= 180, "home", "lat/lon out of range")
         for key in ("spacing_m", "physics_rate_hz", "tick_rate_hz", "commander_rate_hz", "rate_scale",
-                    "time_scale", "truth_rate_hz", "gps_noise_corr_s"):
+                    "time_scale", "truth_rate_hz", "gps_noise_corr_s", "max_lag_s"):
             v = float(getattr(self, key))
             need(math.isfinite(v) and v > 0, key, "must be a positive number")
         need(math.isfinite(self.gps_noise_m) and self.gps_noise_m >= 0, "gps_noise_m", "must be >= 0")

@@ -229,7 +229,24 @@ MAV_SEVERITY_INFO = 6
 
 
 def statustext(text: str, severity: int = MAV_SEVERITY_INFO) -> Any:
-    return mavlink2.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+    """A STATUSTEXT; texts over 50 bytes are split into chunks by the outbox (MAVLink 2 id/chunk_seq)."""
+    msg = mavlink2.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+    msg.full_text = text
+    return msg
+
+
+_chunk_id = [0]
+
+
+def statustext_chunks(msg: Any) -> list[Any]:
+    """Split a long STATUSTEXT into MAVLink 2 chunks (same id, chunk_seq 0..k)."""
+    full = getattr(msg, "full_text", None)
+    raw = full.encode() if full is not None else b""
+    if len(raw) <= 50:
+        return [msg]
+    _chunk_id[0] = _chunk_id[0] % 65535 + 1
+    parts = [raw[k:k + 50] for k in range(0, len(raw), 50)]
+    return [mavlink2.MAVLink_statustext_message(msg.severity, part, _chunk_id[0], seq) for seq, part in enumerate(parts)]
 
 
 @dataclass
@@ -453,6 +470,7 @@ class Commander:
             self.mode = self.mode_at_arm
             pos = self._pos()
             self.hold_pos_ned_m = np.array([pos[0], pos[1], 0.0])
+        log.info("vehicle %d: %s", self.sysid, reason)
         out.broadcast(statustext(reason))
 
     def terminate(self, now_s: float, out: Outbox) -> None:
@@ -546,6 +564,8 @@ class Commander:
             out.broadcast(statustext("RTL: start return at %d m" % round(self._rtl_alt_m())))
         prev = self.mode
         self.mode = mode
+        if mode != prev:
+            log.info("vehicle %d: %s -> %s at t=%.2f", self.sysid, prev.value, mode.value, now_s)
         if mode != prev or mode == Mode.AUTO_LOITER:
             self._enter_mode_outputs(mode, now_s)
 
@@ -610,6 +630,7 @@ class Commander:
         pos = self._pos()
         # offboard loss failsafe
         if self.mode == Mode.OFFBOARD and self.armed and not self.offboard_available(now_s):
+            log.info("vehicle %d: offboard lost (last setpoint %.2f s ago)", self.sysid, now_s - self.last_pol_s)
             out.broadcast(statustext("Failsafe activated", MAV_SEVERITY_CRITICAL))
             self.failsafe = True
             self._offboard_loss_action(now_s, out)

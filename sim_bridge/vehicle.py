@@ -42,6 +42,7 @@ __all__ = [
     "initial_state",
     "empty_setpoints",
     "gps_noise_step",
+    "prepare",
     "wrap_pi",
 ]
 
@@ -149,94 +150,127 @@ def empty_setpoints(n: int) -> Setpoints:
 
 
 def _clamp_norm_xy(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """Scale the horizontal part of (N,3) ``v`` down to norm <= ``limit`` (N,); in place."""
     norm = np.hypot(v[:, 0], v[:, 1])
-    scale = np.where(norm > limit, limit / np.maximum(norm, 1e-12), 1.0)
-    out = v.copy()
-    out[:, 0] *= scale
-    out[:, 1] *= scale
-    return out
+    over = norm > limit
+    if over.any():
+        scale = np.where(over, limit / np.maximum(norm, 1e-12), 1.0)
+        v[:, 0] *= scale
+        v[:, 1] *= scale
+    return v
 
 
-def _col(x: float | np.ndarray, n: int) -> np.ndarray:
-    return np.broadcast_to(np.asarray(x, dtype=float), (n,))
+def _finite_or(x: np.ndarray, fill: float = 0.0) -> np.ndarray:
+    return np.where(np.isfinite(x), x, fill)
+
+
+@dataclass(frozen=True)
+class _Cols:
+    """DynamicsParams broadcast to arrays once (the hot loop must not re-broadcast)."""
+
+    kpv: np.ndarray  # (N,3) velocity P gains
+    kiv: np.ndarray  # (N,3) velocity I gains
+    pos_p: np.ndarray  # (N,3) position P gains
+    drag: np.ndarray
+    tau: np.ndarray
+    vmax_xy: np.ndarray
+    vmax_up: np.ndarray
+    vmax_dn: np.ndarray
+    a_lim_xy: np.ndarray
+    a_lim_z: np.ndarray
+    tilt: np.ndarray
+    yaw_p: np.ndarray
+    max_yaw_rate: np.ndarray
+    ideal: np.ndarray
+    drain_armed: np.ndarray
+    drain_idle: np.ndarray
+
+
+def prepare(params: DynamicsParams, n: int) -> _Cols:
+    """Broadcast ``params`` to per-vehicle arrays for :func:`step`."""
+    def col(x: float | np.ndarray) -> np.ndarray:
+        return np.array(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
+
+    kp, ki = col(params.vel_p_acc), col(params.vel_i_acc)
+    return _Cols(
+        kpv=np.stack([kp, kp, col(params.z_vel_p_acc)], 1),
+        kiv=np.stack([ki, ki, col(params.z_vel_i_acc)], 1),
+        pos_p=np.stack([col(params.xy_pos_p), col(params.xy_pos_p), col(params.z_pos_p)], 1),
+        drag=col(params.drag_1_s), tau=col(params.accel_tau_s),
+        vmax_xy=col(params.max_speed_xy_m_s), vmax_up=col(params.max_speed_up_m_s),
+        vmax_dn=col(params.max_speed_down_m_s), a_lim_xy=col(params.accel_limit_xy_m_s2),
+        a_lim_z=col(params.accel_limit_z_m_s2), tilt=col(params.tilt_coupling), yaw_p=col(params.yaw_p),
+        max_yaw_rate=col(params.max_yaw_rate_rad_s),
+        ideal=np.array(np.broadcast_to(np.asarray(params.ideal, dtype=bool), (n,))),
+        drain_armed=col(params.battery_drain_armed_1_s), drain_idle=col(params.battery_drain_idle_1_s),
+    )
 
 
 def step(
-    state: VehicleState, sp: Setpoints, params: DynamicsParams, dt_s: float
+    state: VehicleState, sp: Setpoints, params: DynamicsParams | _Cols, dt_s: float
 ) -> VehicleState:
     """Advance every vehicle by ``dt_s`` seconds. Pure: returns a new state.
 
+    ``params`` may be a :class:`DynamicsParams` or its :func:`prepare`-d form (faster).
     Non-finite setpoints never reach the dynamics (treated as "not set").
     """
     n = state.pos_ned_m.shape[0]
+    c = params if isinstance(params, _Cols) else prepare(params, n)
     pos, vel = state.pos_ned_m, state.vel_ned_m_s
-    kp, ki = _col(params.vel_p_acc, n), _col(params.vel_i_acc, n)
-    drag, tau = _col(params.drag_1_s, n), np.maximum(_col(params.accel_tau_s, n), dt_s)
-    vmax_xy = np.minimum(_col(params.max_speed_xy_m_s, n), sp.max_speed_xy_m_s)
-    ideal = np.broadcast_to(np.asarray(params.ideal, dtype=bool), (n,))
     thrust = sp.thrust_on
 
-    # --- position loop -> velocity setpoint
-    pos_sp = sp.pos_sp_ned_m
-    ff = np.nan_to_num(sp.vel_sp_ned_m_s, nan=0.0, posinf=0.0, neginf=0.0)
-    gains = np.stack([_col(params.xy_pos_p, n), _col(params.xy_pos_p, n), _col(params.z_pos_p, n)], 1)
-    pos_err = pos_sp - pos
-    vel_sp = np.where(np.isfinite(pos_err), gains * np.nan_to_num(pos_err) + ff, ff)
-    vel_sp = _clamp_norm_xy(vel_sp, vmax_xy)
-    vel_sp[:, 2] = np.clip(vel_sp[:, 2], -_col(params.max_speed_up_m_s, n), _col(params.max_speed_down_m_s, n))
+    # --- position loop -> velocity setpoint (clamped to the speed limits)
+    ff = _finite_or(sp.vel_sp_ned_m_s)
+    pos_err = sp.pos_sp_ned_m - pos
+    fin = np.isfinite(pos_err)
+    vel_sp = np.where(fin, c.pos_p * np.where(fin, pos_err, 0.0) + ff, ff)
+    _clamp_norm_xy(vel_sp, np.minimum(c.vmax_xy, sp.max_speed_xy_m_s))
+    np.clip(vel_sp[:, 2], -c.vmax_up, c.vmax_dn, out=vel_sp[:, 2])
 
-    # --- velocity PI loop -> acceleration command
+    # --- velocity PI loop -> acceleration command (clamped), anti-windup on the integrator
     err = vel_sp - vel
-    kz_p, kz_i = _col(params.z_vel_p_acc, n), _col(params.z_vel_i_acc, n)
-    kpv = np.stack([kp, kp, kz_p], 1)
-    kiv = np.stack([ki, ki, kz_i], 1)
-    vel_int = state.vel_int_m_s2 + kiv * err * dt_s
-    a_cmd = kpv * err + vel_int
-    # vertical: the thrust also has to cancel drag; horizontal: the integrator does it
-    a_lim_xy = _col(params.accel_limit_xy_m_s2, n)
-    a_cmd = _clamp_norm_xy(a_cmd, a_lim_xy)
-    a_cmd[:, 2] = np.clip(a_cmd[:, 2], -_col(params.accel_limit_z_m_s2, n), GRAVITY_M_S2)
-    # anti-windup: keep the integrator inside the acceleration limits
-    vel_int = _clamp_norm_xy(vel_int, a_lim_xy)
-    vel_int[:, 2] = np.clip(vel_int[:, 2], -_col(params.accel_limit_z_m_s2, n), GRAVITY_M_S2)
+    vel_int = state.vel_int_m_s2 + c.kiv * err * dt_s
+    _clamp_norm_xy(vel_int, c.a_lim_xy)
+    np.clip(vel_int[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=vel_int[:, 2])
+    a_cmd = c.kpv * err + vel_int
+    _clamp_norm_xy(a_cmd, c.a_lim_xy)
+    np.clip(a_cmd[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=a_cmd[:, 2])
 
-    acc = state.acc_ned_m_s2 + (a_cmd - state.acc_ned_m_s2) * (dt_s / tau)[:, None]
-    acc = np.where(thrust[:, None], acc, 0.0)
+    # --- thrust/attitude lag; motors off -> no thrust acceleration
+    k = np.minimum(dt_s / np.maximum(c.tau, 1e-6), 1.0)[:, None]
+    acc = state.acc_ned_m_s2 + (a_cmd - state.acc_ned_m_s2) * k
+    acc[~thrust] = 0.0
 
-    # tilt coupling: horizontal acceleration costs lift -> altitude dips
-    acc_h = np.hypot(acc[:, 0], acc[:, 1])
-    dist_z = _col(params.tilt_coupling, n) * acc_h
-
-    # --- integrate
+    # --- forces: drag, tilt coupling (horizontal acceleration costs lift), gravity when off
     total = acc.copy()
-    total[:, :2] -= drag[:, None] * vel[:, :2]
-    total[:, 2] += np.where(thrust, dist_z, GRAVITY_M_S2 - 0.3 * vel[:, 2])
+    total[:, 0] -= c.drag * vel[:, 0]
+    total[:, 1] -= c.drag * vel[:, 1]
+    total[:, 2] += np.where(thrust, c.tilt * np.hypot(acc[:, 0], acc[:, 1]), GRAVITY_M_S2 - 0.3 * vel[:, 2])
     new_vel = vel + total * dt_s
-    new_vel = np.where(ideal[:, None] & thrust[:, None], vel_sp, new_vel)
+    ideal = c.ideal & thrust
+    if ideal.any():
+        new_vel[ideal] = vel_sp[ideal]
     new_pos = pos + 0.5 * (vel + new_vel) * dt_s
 
-    # --- ground contact
+    # --- ground contact and friction
     below = new_pos[:, 2] >= 0.0
-    new_pos[:, 2] = np.minimum(new_pos[:, 2], 0.0)
+    np.minimum(new_pos[:, 2], 0.0, out=new_pos[:, 2])
     landed = below & (new_vel[:, 2] >= 0.0)
-    new_vel[:, 2] = np.where(landed, 0.0, new_vel[:, 2])
+    new_vel[landed, 2] = 0.0
     grounded = landed & ~(thrust & (vel_sp[:, 2] < -0.05))
-    new_vel[:, :2] = np.where(grounded[:, None], 0.0, new_vel[:, :2])
-    vel_int = np.where((grounded | ~thrust)[:, None], 0.0, vel_int)
-    acc = np.where(grounded[:, None], 0.0, acc)
+    new_vel[grounded, :2] = 0.0
+    vel_int[grounded | ~thrust] = 0.0
+    acc[grounded] = 0.0
 
     # --- yaw
-    yaw_err = wrap_pi(np.nan_to_num(sp.yaw_sp_rad - state.yaw_rad))
-    rate_cmd = np.where(
-        np.isfinite(sp.yaw_sp_rad),
-        _col(params.yaw_p, n) * yaw_err,
-        np.nan_to_num(sp.yaw_rate_sp_rad_s, nan=0.0, posinf=0.0, neginf=0.0),
-    )
-    max_rate = _col(params.max_yaw_rate_rad_s, n)
-    yaw_rate = np.where(thrust & ~grounded, np.clip(rate_cmd, -max_rate, max_rate), 0.0)
+    yaw_sp = sp.yaw_sp_rad
+    has_yaw = np.isfinite(yaw_sp)
+    rate_cmd = np.where(has_yaw, c.yaw_p * wrap_pi(np.where(has_yaw, yaw_sp, 0.0) - state.yaw_rad),
+                        _finite_or(sp.yaw_rate_sp_rad_s))
+    yaw_rate = np.where(thrust & ~grounded, np.clip(rate_cmd, -c.max_yaw_rate, c.max_yaw_rate), 0.0)
     yaw = wrap_pi(state.yaw_rad + yaw_rate * dt_s)
 
-    drain = np.where(sp.armed, _col(params.battery_drain_armed_1_s, n), _col(params.battery_drain_idle_1_s, n))
+    drain = np.where(sp.armed, c.drain_armed, c.drain_idle)
     battery = np.maximum(state.battery_frac - drain * dt_s, 0.0)
 
     return VehicleState(
@@ -277,10 +311,11 @@ class Dynamics:
         self.state = state
         self.params = params
         self.setpoints = empty_setpoints(state.pos_ned_m.shape[0])
+        self._cols = prepare(params, state.pos_ned_m.shape[0])
 
     @property
     def n(self) -> int:
         return self.state.pos_ned_m.shape[0]
 
     def step(self, dt_s: float) -> None:
-        self.state = step(self.state, self.setpoints, self.params, dt_s)
+        self.state = step(self.state, self.setpoints, self._cols, dt_s)

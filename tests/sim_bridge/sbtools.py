@@ -59,6 +59,7 @@ class RawClient:
         self.vehicle_addr: tuple[str, int] | None = None
         self.inbox: list[Any] = []
         self.statustexts: list[str] = []
+        self._chunks: dict[int, list[str]] = {}
         self.received = 0
 
     def close(self) -> None:
@@ -83,9 +84,19 @@ class RawClient:
                     continue
                 self.received += 1
                 if m.get_type() == "STATUSTEXT":
-                    self.statustexts.append(m.text)
+                    self._statustext(m)
                 self.inbox.append(m)
         self._event.set()
+
+    def _statustext(self, m: Any) -> None:
+        """Reassemble MAVLink 2 STATUSTEXT chunks (id != 0)."""
+        if m.id == 0:
+            self.statustexts.append(m.text)
+            return
+        parts = self._chunks.setdefault(m.id, [])
+        parts.append(m.text)
+        if len(m.text) < 50:
+            self.statustexts.append("".join(self._chunks.pop(m.id)))
 
     async def _recv_some(self, timeout_s: float) -> None:
         self._event.clear()
@@ -149,3 +160,17 @@ LAND = (4 << 16) | (6 << 24)
 RTL = (4 << 16) | (5 << 24)
 OFFBOARD = 6 << 16
 NAN = math.nan
+
+
+def sim_span_s(msgs: list[Any]) -> float:
+    """Simulated time covered by ``msgs``, from their time_boot_ms / time_usec stamps (load-proof)."""
+    ts = [m.time_boot_ms / 1000.0 for m in msgs if hasattr(m, "time_boot_ms")]
+    ts += [m.time_usec / 1e6 for m in msgs if hasattr(m, "time_usec") and m.get_type() != "SYSTEM_TIME"
+           and m.get_type() != "PING"]
+    return (max(ts) - min(ts)) if len(ts) > 1 else 0.0
+
+
+def rate_hz(msgs: list[Any], name: str) -> float:
+    """Messages of type ``name`` per simulated second over ``msgs``."""
+    span = sim_span_s(msgs)
+    return sum(m.get_type() == name for m in msgs) / span if span > 0 else 0.0

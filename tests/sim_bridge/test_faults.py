@@ -12,7 +12,7 @@ import pytest
 from sim_bridge import BridgeConfig, FaultError, SimBridge
 from sim_bridge.faults import FaultyChannel, load_fault_script
 
-from sbtools import HOLD, LAND, NAN, OFFBOARD, M
+from sbtools import HOLD, LAND, NAN, OFFBOARD, M, rate_hz
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -70,23 +70,23 @@ async def test_api_loss_ratio_seen_by_client_and_other_vehicle_unaffected(ports,
         await c0.heartbeat_of(1)
         await c1.heartbeat_of(2)
         bridge.set_fault(0, api_loss=0.5)
-        m0 = await c0.drain(2.0)
-        m1 = await c1.drain(0.05)
-        n0 = sum(m.get_type() == "GLOBAL_POSITION_INT" for m in m0) / 2.0
-        assert n0 == pytest.approx(25.0, rel=0.2)  # 50 Hz stream, half lost
+        await c0.drain(0.05)
+        m0 = await c0.drain(3.0)
+        assert rate_hz(m0, "GLOBAL_POSITION_INT") == pytest.approx(25.0, rel=0.15)  # 50 Hz stream, half lost
         m1 = await c1.drain(1.0)
-        assert sum(m.get_type() == "GLOBAL_POSITION_INT" for m in m1) == pytest.approx(50, rel=0.15)
+        assert rate_hz(m1, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.15)
         bridge.set_fault(0, api_loss=0.0)
+        await c0.drain(0.05)
         m0 = await c0.drain(1.0)
-        assert sum(m.get_type() == "GLOBAL_POSITION_INT" for m in m0) == pytest.approx(50, rel=0.15)
+        assert rate_hz(m0, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.15)
 
 
-async def _ping_rtt(cl, seq: int) -> float:
-    loop = asyncio.get_running_loop()
-    t0 = loop.time()
+async def _ping_rtt(cl, seq: int, clock) -> float:
+    """Round trip in simulated seconds (the delay fault is in simulated time)."""
+    t0 = clock()
     cl.send(M.MAVLink_ping_message(seq, seq, 0, 0))
     await cl.wait(lambda m: m.get_type() == "PING" and m.seq == seq, timeout_s=5)
-    return loop.time() - t0
+    return clock() - t0
 
 
 async def test_api_delay_shows_in_round_trip(ports, raw_client_factory):
@@ -94,13 +94,13 @@ async def test_api_delay_shows_in_round_trip(ports, raw_client_factory):
     async with SimBridge(_cfg(base, n=1)) as bridge:
         cl = raw_client_factory(base)
         await cl.heartbeat_of(1)
-        assert await _ping_rtt(cl, 1) < 0.1
+        assert await _ping_rtt(cl, 1, bridge.clock_now) < 0.1
         bridge.set_fault(0, api_delay_s=0.25)  # each direction
-        rtt = await _ping_rtt(cl, 2)
-        assert 0.48 <= rtt <= 0.7
+        rtt = await _ping_rtt(cl, 2, bridge.clock_now)
+        assert 0.49 <= rtt <= 0.65
         bridge.set_fault(0, api_delay_s=0.0)
         await asyncio.sleep(0.3)
-        assert await _ping_rtt(cl, 3) < 0.1
+        assert await _ping_rtt(cl, 3, bridge.clock_now) < 0.1
 
 
 async def _airborne(cl, sysid: int = 1):

@@ -9,7 +9,7 @@ import pytest
 
 from sim_bridge import BridgeConfig, SimBridge
 
-from sbtools import HOLD, LAND, NAN, OFFBOARD, TAKEOFF, M
+from sbtools import HOLD, LAND, NAN, OFFBOARD, TAKEOFF, M, rate_hz
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -190,17 +190,16 @@ async def test_request_message_and_intervals_per_link(ports, raw_client_factory)
         assert (await cl.command(1, 511, 9999, 1000)).result == 4  # unknown stream: FAILED
         msgs = await cl.drain(2.0)
         gmsgs = await g.drain(0.1)
-        n_gpi = sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs)
-        n_att = sum(m.get_type() == "ATTITUDE" for m in msgs)
-        assert 7 <= n_gpi <= 13 and n_att == 0
+        assert rate_hz(msgs, "GLOBAL_POSITION_INT") == pytest.approx(5.0, rel=0.25)
+        assert rate_hz(msgs, "ATTITUDE") == 0
         gmsgs = await g.drain(2.0)
-        assert sum(m.get_type() == "ATTITUDE" for m in gmsgs) >= 20  # GCS link untouched (15 Hz)
+        assert rate_hz(gmsgs, "ATTITUDE") == pytest.approx(15.0, rel=0.25)  # GCS link untouched (NORMAL)
         cl.send(M.MAVLink_command_long_message(1, 1, 510, 0, 33, 0, 0, 0, 0, 0, 0))
         mi = await cl.wait_type("MESSAGE_INTERVAL")
         assert mi.message_id == 33 and mi.interval_us == 200000
         assert (await cl.command(1, 511, 33, 0)).result == 0  # back to default 50 Hz
         msgs = await cl.drain(1.0)
-        assert sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs) >= 40
+        assert rate_hz(msgs, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.2)
 
 
 async def test_default_onboard_rates(ports, raw_client_factory):
@@ -208,11 +207,8 @@ async def test_default_onboard_rates(ports, raw_client_factory):
     async with SimBridge(_cfg(base, n=1, time_scale=1.0)):
         cl = raw_client_factory(base)
         await cl.heartbeat_of(1)
-        msgs = await cl.drain(3.0)
-        counts: dict[str, int] = {}
-        for m in msgs:
-            counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
-        per_s = {k: v / 3.0 for k, v in counts.items()}
+        msgs = await cl.drain(4.0)
         for name, hz in {"HEARTBEAT": 1, "SYS_STATUS": 5, "EXTENDED_SYS_STATE": 5, "GLOBAL_POSITION_INT": 50,
                          "LOCAL_POSITION_NED": 30, "ATTITUDE": 100, "ATTITUDE_QUATERNION": 50, "ALTITUDE": 10}.items():
-            assert per_s.get(name, 0) == pytest.approx(hz, rel=0.25, abs=0.7), (name, per_s.get(name))
+            got = rate_hz(msgs, name)
+            assert got == pytest.approx(hz, rel=0.2, abs=0.6), (name, got)
