@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import subprocess
 import sys
 
@@ -10,7 +11,16 @@ import pytest
 
 import flockctl.transport as transport
 from flockctl.errors import ConfigError, PayloadError
-from flockctl.transport import KeySpace, MemberLeft, MemoryBus, MemoryHub, MessageKind
+from flockctl.transport import (
+    COMMAND_DEDUP_WINDOW_S,
+    Command,
+    CommandKind,
+    KeySpace,
+    MemberLeft,
+    MemoryBus,
+    MemoryHub,
+    MessageKind,
+)
 
 from ._nets import DATUM, wait_for
 
@@ -69,3 +79,43 @@ def test_zenoh_is_imported_only_by_its_adapter():
         "flockctl.transport.ZenohBus; assert 'zenoh' in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+async def test_invalid_payload_log_is_rate_limited(caplog):
+    clock = FakeClock()
+    hub = MemoryHub()
+    caplog.set_level(logging.WARNING, logger="flockctl.transport")
+    async with MemoryBus(hub, "alpha", 1, DATUM, clock=clock) as a:
+        for _ in range(100):
+            hub.put("flock/alpha/state/3", b"junk")
+        await wait_for(lambda: a.counters().invalid[MessageKind.STATE] == 100)
+        lines = [r for r in caplog.records if "dropped invalid" in r.getMessage()]
+        assert len(lines) == 1
+        clock.t += 6.0
+        hub.put("flock/alpha/state/3", b"junk")
+        await wait_for(lambda: a.counters().invalid[MessageKind.STATE] == 101)
+        lines = [r.getMessage() for r in caplog.records if "dropped invalid" in r.getMessage()]
+        assert len(lines) == 2 and "99 similar suppressed" in lines[1]
+
+
+async def test_command_dedup_window_expires():
+    clock = FakeClock()
+    hub = MemoryHub()
+    cmd = Command(kind=CommandKind.HOLD, command_id=77)
+    async with MemoryBus(hub, "alpha", None, DATUM) as gcs, MemoryBus(hub, "alpha", 1, DATUM, clock=clock) as a:
+        gcs.publish_command(cmd)
+        gcs.publish_command(cmd)
+        await wait_for(lambda: a.counters().received[MessageKind.COMMAND] == 2)
+        assert [e for e in a.poll_events() if isinstance(e, Command)] == [cmd]
+        clock.t += COMMAND_DEDUP_WINDOW_S + 1.0
+        gcs.publish_command(cmd)  # same id, long after: a new command (e.g. a restarted GCS)
+        await wait_for(lambda: a.counters().received[MessageKind.COMMAND] == 3)
+        assert [e for e in a.poll_events() if isinstance(e, Command)] == [cmd]
