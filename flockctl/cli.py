@@ -140,7 +140,7 @@ def _plant_text(cfg) -> str:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from flockctl.compare import compare_plants, run_comparison, write_comparison
+    from flockctl.compare import all_variants, compare_plants, run_comparison, write_comparison
     from flockctl.config import load_sim_config
 
     base = load_sim_config(
@@ -153,7 +153,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     cb, ctx = _progress(show, "compare")
     lag = args.compare_lag_s if args.compare_lag_s is not None else (base.plant.lag_s or 1.0)
     with ctx:
-        results = run_comparison(base, seeds, progress=lambda lab, i, n: cb(i, n, lab),
+        results = run_comparison(base, seeds, all_variants(), lambda lab, i, n: cb(i, n, lab),
                                  plants=compare_plants(base, lag))
     md = write_comparison(results, seeds, Path(args.out), plots=not args.no_plots,
                           title=f"n = {base.agents}, {base.duration_s:g} s")

@@ -79,12 +79,13 @@ def run_comparison(
     progress: Callable[[str, int, int], None] | None = None,
     plants: Sequence[Variant] | None = None,
 ) -> dict[str, list[SimResult]]:
-    """Every variant (default: the paper's three and the field law) on every plant, same seeds.
+    """Every variant (default: the paper's three; ``all_variants()`` adds the field law) on every
+    plant, same seeds.
 
     Without ``plants`` the base config's own plant is used and labels are the variants' labels.
     Runs with a plant are all integrated on the vehicle-model path (per-step separation).
     """
-    variants = list(variants or all_variants())
+    variants = list(variants or paper_variants())
     out: dict[str, list[SimResult]] = {}
     for pl in plants or [None]:
         for v in variants:

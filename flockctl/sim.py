@@ -60,6 +60,8 @@ class SimConfig:
     migrate_m_s: tuple[float, ...] | None = None
     #: minimum spacing of the initial placement (m); None = the paper's plain uniform square
     min_spacing_m: float | None = None
+    #: p(0) is the mean of the measurements over this hover before the start (s; plant path)
+    p0_average_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
@@ -78,6 +80,9 @@ class SimConfig:
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in mig
             ):
                 raise ParameterError("migrate_m_s", f"must be {self.dim} finite numbers, got {mig!r}")
+        if not isinstance(self.p0_average_s, (int, float)) or not math.isfinite(self.p0_average_s) \
+                or self.p0_average_s < 0:
+            raise ParameterError("p0_average_s", f"must be >= 0, got {self.p0_average_s!r}")
         if self.min_spacing_m is not None:
             ms = self.min_spacing_m
             if isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms < 0:
@@ -311,10 +316,16 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
     tick_s = sub * dt
     law_field = base.law == "field"
     meas = measure_all(state, 0.0)
-    p0 = meas.copy()  # each agent's own p(0): its measured position at the epoch
+    # Each agent's p(0) (and its reference's start) is its position averaged over the hover that
+    # precedes the start (DESIGN.md): ``p0_average_s`` of measurements at the control rate, so the
+    # white noise is divided by sqrt(samples); the wandering bias is not averaged out.
+    n_avg = max(1, int(round(base.p0_average_s / (base.substeps * dt))))
+    p0 = state.pos_m + state.bias_m
+    if noise.white_m > 0:
+        p0 = p0 + draw(lambda rg: rg.normal(0.0, noise.white_m / math.sqrt(n_avg), size=(n, m)))
     # The law's state.
     v_int = vel0.copy()
-    ref_pos, ref_vel = meas.copy(), vel0.copy()
+    ref_pos, ref_vel = p0.copy(), vel0.copy()
     fp = base.field
     r = base.model.radius_m
     skin = 1.0 + 2.0 * (4.0 * noise.white_m + 2.0 * noise.walk_m)

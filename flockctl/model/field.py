@@ -247,7 +247,8 @@ def _directed_accel(
             d2 = np.einsum("ij,ij->i", d, d)
             mask = d2 <= r2
         d = np.where(mask[:, None], d, 0.0)
-        inv = np.divide(1.0, np.sqrt(np.maximum(d2, COINCIDENT_M ** 2)), out=np.zeros_like(d2), where=mask)
+        # As accel_agent: a coincident pair contributes no direction (no NaN).
+        inv = np.divide(1.0, np.sqrt(d2), out=np.zeros_like(d2), where=mask & (d2 >= COINCIDENT_M ** 2))
         e = d - (pos0[b] - pos0[a])
         e = np.where((mask & np.isfinite(e).all(axis=1))[:, None], e, 0.0)
         out.append((a, d, d * inv[:, None], e, mask))
