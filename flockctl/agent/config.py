@@ -72,7 +72,9 @@ class AgentParams:
     neighbor_timeout_s: float = 1.5  # a neighbour not heard of for this long is dropped
     fix_timeout_s: float = 1.0  # own position older than this -> brake (zero velocity)
     fix_lost_hold_s: float = 3.0  # ... and still lost after this -> PX4 Hold
-    link_timeout_s: float = 3.0  # autopilot heartbeat older than this -> the agent exits safely
+    link_timeout_s: float = 5.0  # no autopilot HEARTBEAT for this long -> link lost: passive
+    link_lost_exit_s: float = 30.0  # ... and not back after this long -> the agent exits
+    max_auto_resumes: int = 3  # re-enter OFFBOARD after *our own* stream gap, at most this often
     stale_neighbors_hold_s: float = 3.0  # flocking with neighbours known, then none for this long -> hold
     takeoff_timeout_s: float = 40.0
     hover_gain_s: float = 0.8  # position hold before the epoch: v = gain x (p_hold - p)
@@ -89,8 +91,11 @@ class AgentParams:
         if self.dim not in (2, 3):
             raise ParameterError("dim", f"must be 2 or 3, got {self.dim!r}")
         _positive(self, "altitude_m", "altitude_gain_s", "control_rate_hz", "publish_rate_hz",
-                  "neighbor_timeout_s", "fix_timeout_s", "fix_lost_hold_s", "link_timeout_s", "stale_neighbors_hold_s",
+                  "neighbor_timeout_s", "fix_timeout_s", "fix_lost_hold_s", "link_timeout_s", "link_lost_exit_s", "stale_neighbors_hold_s",
                   "takeoff_timeout_s", "hover_gain_s", "connect_timeout_s")
+        if isinstance(self.max_auto_resumes, bool) or not isinstance(self.max_auto_resumes, int) \
+                or not 0 <= self.max_auto_resumes <= 100:
+            raise ParameterError("max_auto_resumes", f"must be an integer 0..100, got {self.max_auto_resumes!r}")
         if self.control_rate_hz < 2 or self.control_rate_hz > 200:
             raise ParameterError("control_rate_hz", "must be within 2..200 Hz")
         for name in ("migrate_east_m_s", "migrate_north_m_s"):
@@ -151,7 +156,7 @@ class AgentConfig:
         if self.zenoh is None:
             object.__setattr__(self, "zenoh", ZenohConfig())
         if self.link is None:
-            object.__setattr__(self, "link", LinkOptions(
+            object.__setattr__(self, "link", LinkOptions(**LINK_DEFAULTS,
                 max_horizontal_speed_m_s=self.safety.max_speed_m_s,
                 max_vertical_speed_m_s=self.safety.max_vertical_speed_m_s))
 
@@ -164,6 +169,10 @@ class AgentConfig:
     def with_(self, **changes: Any) -> "AgentConfig":
         return replace(self, **changes)
 
+
+# The agent's own link defaults (on top of LinkOptions'): a stream gap shorter than PX4's
+# COM_OF_LOSS_T (1 s) re-sends the last setpoint rather than switching to Hold.
+LINK_DEFAULTS = {"setpoint_timeout_s": 1.0}
 
 SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link")
 
@@ -195,7 +204,7 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     fld = build(FieldParams, data.get("field", {}), section="field", file=file)
     safety = build(SafetyParams, data.get("safety", {}), section="safety", file=file)
     zen = _build_foreign(ZenohConfig, data.get("zenoh", {}), "zenoh", file)
-    link_tab = dict(data.get("link", {}))
+    link_tab = {**LINK_DEFAULTS, **data.get("link", {})}
     link_tab.setdefault("max_horizontal_speed_m_s", safety.max_speed_m_s)
     link_tab.setdefault("max_vertical_speed_m_s", safety.max_vertical_speed_m_s)
     link = _build_foreign(LinkOptions, link_tab, "link", file, skip=("clock", "message_rates_hz"))

@@ -84,7 +84,7 @@ class PaperLaw:
         self.clock.t_s = t_s
 
     def step(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
-             migrate_m_s: np.ndarray | None = None) -> LawOutput:
+             migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None) -> LawOutput:
         p = self.params
         if self.vel is None:
             self.reset(own_pos_m, t_s=t_s)
@@ -120,7 +120,9 @@ class FieldLaw:
         self._last_cmd = None
 
     def step(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
-             migrate_m_s: np.ndarray | None = None) -> LawOutput:
+             migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None) -> LawOutput:
+        """``t0_swarm_s``: the epoch's swarm-clock time; given, neighbours' references are
+        extrapolated to each model step's time (``NeighbourArrays.ref_at``)."""
         p = self.params
         if self.ref is None or not np.isfinite(self.ref.pos_m).all():
             self.reset(own_pos_m, t_s=t_s)
@@ -128,8 +130,9 @@ class FieldLaw:
         info = None
         v_cmd = self._last_cmd
         for tk in self.clock.steps_to(t_s):
+            nbr_ref = nbrs.ref_m if t0_swarm_s is None else nbrs.ref_at(t0_swarm_s + tk)
             self.ref, v_cmd, info = field_agent_step(
-                self.ref, own_pos_m, own_pos0_m, nbrs.ref_m, nbrs.pos0_m, tk, p,
+                self.ref, own_pos_m, own_pos0_m, nbr_ref, nbrs.pos0_m, tk, p,
                 self.fparams, migrate_m_s=migrate_m_s, nbr_meas_pos_m=nbrs.pos_m,
             )
             if info.tether_active:

@@ -107,11 +107,13 @@ class Agent:
         self.pos0: np.ndarray | None = None
         self.prev_cmd = np.zeros(3)
         self._seq = 0
+        self._last_pub = -math.inf
         self._event = asyncio.Event()
         self.exit_code: ExitCode | None = None
         rec = Path(a.record_dir) / f"agent_{agent_id}.csv" if a.record_dir else None
         self.recorder = FlightRecorder(rec)
-        self.counters = {"ticks": 0, "overruns": 0, "holds": 0, "guard": 0, "breach": 0, "clamped": 0}
+        self.counters = {"ticks": 0, "overruns": 0, "holds": 0, "guard": 0, "breach": 0, "clamped": 0,
+                         "auto_resumes": 0}
 
     # ------------------------------------------------------------------ persistence of p(0)
     def _state_file(self, epoch_id: int) -> Path:
@@ -185,24 +187,34 @@ class Agent:
             self._on_event(ev)
 
     def _publish(self) -> None:
+        """Own state on the bus. While flocking with a reference, the time stamp is the swarm
+        time the reference belongs to (t0 + the law's model time), so that receivers can
+        compensate the delay exactly."""
         pos = self.s.own_pos_m
         if pos is None:
             return
         ref = None
-        if self.s.ref_pos_m is not None and self.law.publishes_reference:
+        t_stamp = self.clock.time()
+        if self.s.ref_pos_m is not None and self.law.publishes_reference and self.s.epoch is not None:
             r = np.array(pos, dtype=float)
             r[: self.s.ref_pos_m.size] = self.s.ref_pos_m
             ref = tuple(float(x) for x in r)
+            t_law = getattr(self.law, "clock", None)
+            if t_law is not None and t_law.t_s is not None:
+                t_stamp = self.s.epoch.t0_unix_s + t_law.t_s
         self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self._last_pub = self.clock.monotonic()
         self.bus.publish_state(AgentState(
-            agent_id=self.id, seq=self._seq, t_s=self.clock.time(),
+            agent_id=self.id, seq=self._seq, t_s=t_stamp,
             pos_enu_m=tuple(float(x) for x in pos), lifecycle=self.s.lifecycle, ref_enu_m=ref,
         ))
 
     async def _publisher(self) -> None:
+        """Publishes when the control loop does not (before take-off, in hold, landing)."""
         period = 1.0 / self.cfg.agent.publish_rate_hz
         while True:
-            self._publish()
+            if self.clock.monotonic() - self._last_pub >= 0.9 * period:
+                self._publish()
             await asyncio.sleep(period)
 
     # ------------------------------------------------------------------ helpers
@@ -375,33 +387,67 @@ class Agent:
         stale_since: float | None = None
         had_neighbours = False
         fetched_pos0 = False
+        last_tick = self.clock.monotonic()
+        link_lost_since: float | None = None
+        stale_seen = getattr(self.link, "stale_events", 0)
+        interrupted_at = -math.inf
+        operator_hold = False
         while True:
-            # Operator commands and link health first.
+            now_m = self.clock.monotonic()
+            if now_m - last_tick > 0.8:  # this process stalled: the setpoint stream had a gap
+                interrupted_at = now_m
+            last_tick = now_m
+            stale_now = getattr(self.link, "stale_events", 0)
+            if stale_now != stale_seen:  # the link's own guard stopped our stream
+                stale_seen, interrupted_at = stale_now, now_m
+            # Link health first: lost -> passive; back -> resume if the loss was ours.
             tel = self.link.telemetry()
-            if not tel.link_alive or tel.heartbeat_age_s > a.link_timeout_s:
-                log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
-                self._state(Lifecycle.FAULT)
-                return ExitCode.LINK_LOST
+            if tel.heartbeat_age_s > a.link_timeout_s:
+                if link_lost_since is None:
+                    link_lost_since = now_m
+                    log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
+                    self._state(Lifecycle.HOLD)
+                if now_m - link_lost_since > a.link_lost_exit_s:
+                    self._state(Lifecycle.FAULT)
+                    return ExitCode.LINK_LOST
+                await asyncio.sleep(period)
+                continue
+            if link_lost_since is not None:
+                log.warning("agent %d: autopilot link back after %.1f s", self.id, now_m - link_lost_since)
+                link_lost_since, interrupted_at = None, now_m
             cmd, self.s.command = self.s.command, None
             if cmd is not None:
                 code = await self._operator(cmd)
                 if code is not None:
                     return code
-                if cmd.kind is CommandKind.RESUME:
-                    flocking = False  # re-initialise the law from where the vehicle is
-            if self.s.lifecycle is Lifecycle.HOLD:
-                await self._wait_event(period)
-                continue
-            if not tel.armed or tel.mode.name != "OFFBOARD":
-                # PX4 left offboard on its own (failsafe, RC, another GCS): do not fight it.
-                log.warning("agent %d: vehicle left OFFBOARD (mode %s, armed %s): holding",
-                            self.id, tel.mode.name, tel.armed)
+                operator_hold = self.s.lifecycle is Lifecycle.HOLD
+            if self.s.lifecycle is Lifecycle.HOLD or not tel.armed or tel.mode.name != "OFFBOARD":
                 if not tel.armed:
+                    log.error("agent %d: vehicle disarmed in flight phase (mode %s)", self.id, tel.mode.name)
                     self._state(Lifecycle.FAULT)
                     return ExitCode.FAULT
-                await self._do_hold(f"vehicle left OFFBOARD ({tel.mode.name})")
+                ours = now_m - interrupted_at < 10.0
+                if (tel.mode.name in ("HOLD", "OFFBOARD") and ours and not operator_hold
+                        and self.counters["auto_resumes"] < a.max_auto_resumes):
+                    # PX4 (or our link's guard) left OFFBOARD because *our* stream stopped:
+                    # the cause is gone, so fly on (the reference kept running, tethered).
+                    log.warning("agent %d: stream was interrupted; re-entering OFFBOARD", self.id)
+                    self.counters["auto_resumes"] += 1
+                    interrupted_at = -math.inf
+                    with contextlib.suppress(FlockctlError, TimeoutError):
+                        self.prev_cmd = np.zeros(3)
+                        await self._send(np.zeros(3))
+                        await self.link.start_offboard()
+                        self._state(Lifecycle.FLOCKING if flocking else Lifecycle.READY)
+                    continue
+                if self.s.lifecycle is not Lifecycle.HOLD:
+                    # Someone else (RC, another GCS, a PX4 failsafe) changed the mode: do not fight.
+                    log.warning("agent %d: vehicle left OFFBOARD (mode %s): passive until RESUME",
+                                self.id, tel.mode.name)
+                    self.counters["holds"] += 1
+                    self._state(Lifecycle.HOLD)
+                await self._wait_event(period)
                 continue
-
             pos, fix_age = self._update_own()
             now_wall = self.clock.time()
             ep = self.s.epoch
@@ -420,7 +466,7 @@ class Agent:
                     self._state(Lifecycle.FLOCKING)
                 t_model = now_wall - ep.t0_unix_s
                 out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, period,
-                                    self.s.migrate_m_s[: self.dim])
+                                    self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s)
                 self.s.ref_pos_m = out.ref_pos_m
                 acc, n_in, flags = out.accel_m_s2, out.n_neighbors, list(out.flags)
                 cmd_v = np.zeros(3)
@@ -459,6 +505,8 @@ class Agent:
                 code = await self._failsafe(verdict.action, "; ".join(verdict.reasons))
                 if code is not None:
                     return code
+            if flocking and self.clock.monotonic() - self._last_pub >= 0.9 / a.publish_rate_hz:
+                self._publish()
             self.recorder.write(
                 wall_s=now_wall, t_model_s=self._t_model(), state=self.s.lifecycle.name,
                 pos_e=own[0], pos_n=own[1], pos_u=own[2],
@@ -499,6 +547,7 @@ class Agent:
         if k is CommandKind.HOLD:
             await self._do_hold("operator")
         elif k is CommandKind.RESUME and self.s.lifecycle is Lifecycle.HOLD:
+            self.counters["auto_resumes"] = 0
             await self._send(np.zeros(3))
             self.prev_cmd = np.zeros(3)
             await self.link.start_offboard()

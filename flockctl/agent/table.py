@@ -26,6 +26,7 @@ class Entry:
     ref_m: np.ndarray | None  # the law's reference position, if the sender has one
     lifecycle: Lifecycle
     received_s: float  # our monotonic clock
+    ref_vel_m_s: np.ndarray | None = None  # rate of the reference, from its last two samples
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,20 @@ class NeighbourArrays:
     ref_m: np.ndarray  # (K, m) reference (measured where none)
     pos0_m: np.ndarray  # (K, m) p(0); NaN where unknown
     age_s: np.ndarray  # (K,)
+    ref_t_s: np.ndarray  # (K,) swarm-clock time of each reference sample
+    ref_vel_m_s: np.ndarray  # (K, m) rate of each reference (0 where unknown)
+
+    def ref_at(self, t_swarm_s: float, max_horizon_s: float = 0.5) -> np.ndarray:
+        """References extrapolated to swarm time ``t_swarm_s`` (delay compensation).
+
+        The bus delivers a reference some tens of ms after its time stamp and the agent uses it
+        until the next one arrives; the paper's law has no damping, so that delay alone makes a
+        reference flock oscillate (docs/agent.md). Extrapolating each reference along its own
+        recent rate (a difference of two published *positions*; no velocity is exchanged)
+        removes the first-order effect. The horizon is bounded.
+        """
+        dt = np.clip(t_swarm_s - self.ref_t_s, 0.0, max_horizon_s)
+        return self.ref_m + self.ref_vel_m_s * dt[:, None]
 
 
 def _seq_newer(new: int, old: int) -> bool:
@@ -46,8 +61,9 @@ def _seq_newer(new: int, old: int) -> bool:
 
 
 class NeighbourTable:
-    def __init__(self, own_id: int, dim: int, timeout_s: float):
+    def __init__(self, own_id: int, dim: int, timeout_s: float, max_ref_speed_m_s: float = 10.0):
         self.own_id = own_id
+        self.max_ref_speed_m_s = max_ref_speed_m_s
         self.dim = dim
         self.timeout_s = timeout_s
         self.entries: dict[int, Entry] = {}
@@ -74,10 +90,18 @@ class NeighbourTable:
             if now_s - old.received_s < self.timeout_s:
                 self.out_of_order += 1
                 return False
+            old = None
+        ref = None if st.ref_enu_m is None else self._vec(st.ref_enu_m)
+        rate = None
+        if ref is not None and old is not None and old.ref_m is not None:
+            gap = st.t_s - old.t_s
+            if 0.005 <= gap <= 1.0:
+                rate = (ref - old.ref_m) / gap
+                speed = float(np.linalg.norm(rate))
+                if not np.isfinite(speed) or speed > self.max_ref_speed_m_s:
+                    rate = None
         self.entries[st.agent_id] = Entry(
-            st.agent_id, st.seq, st.t_s, self._vec(st.pos_enu_m, 3),
-            None if st.ref_enu_m is None else self._vec(st.ref_enu_m),
-            st.lifecycle, now_s,
+            st.agent_id, st.seq, st.t_s, self._vec(st.pos_enu_m, 3), ref, st.lifecycle, now_s, rate,
         )
         return True
 
@@ -113,6 +137,8 @@ class NeighbourTable:
         ref = np.empty((k, m))
         pos0 = np.full((k, m), np.nan)
         age = np.empty(k)
+        ref_t = np.empty(k)
+        ref_v = np.zeros((k, m))
         for r, e in enumerate(es):
             pos3[r] = e.pos_m
             ref[r] = e.ref_m if e.ref_m is not None else e.pos_m[:m]
@@ -120,7 +146,10 @@ class NeighbourTable:
             if p0 is not None:
                 pos0[r] = p0
             age[r] = now_s - e.received_s
-        return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, pos0, age)
+            ref_t[r] = e.t_s
+            if e.ref_vel_m_s is not None and e.ref_m is not None:
+                ref_v[r] = e.ref_vel_m_s
+        return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, pos0, age, ref_t, ref_v)
 
     def __len__(self) -> int:
         return len(self.entries)
