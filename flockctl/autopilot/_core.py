@@ -98,7 +98,6 @@ class LinkCore:
         self._setpoint_set_s = NAN
         self._stale_timer: asyncio.TimerHandle | None = None
         self._offboard_wanted = False
-        self._guard_task: asyncio.Task[None] | None = None
         self.stale_events = 0  # how often the staleness guard fired (for tests/monitoring)
         self.rejected_setpoints = 0
 

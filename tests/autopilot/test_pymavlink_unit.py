@@ -414,3 +414,33 @@ async def test_serial_over_a_pty():
         loop.remove_reader(master)
         os.close(master)
         os.close(slave)
+
+
+# ---------------------------------------------------------------- package surface
+def test_public_names_are_pinned():
+    import flockctl.autopilot as ap
+
+    assert sorted(ap.__all__) == sorted([
+        "ADAPTERS", "DEFAULT_MESSAGE_RATES_HZ", "AutopilotLink", "FlightMode", "HomePosition", "LandedState",
+        "LinkOptions", "MavlinkUrl", "SetpointVerdict", "Telemetry", "VelocitySetpoint", "clamp_velocity_ned",
+        "decode_px4_custom_mode", "open_link", "parse_url", "px4_main_sub_mode",
+    ])
+    assert all(hasattr(ap, n) for n in ap.__all__)
+    assert set(ap.ADAPTERS) == {"pymavlink", "mavsdk"}
+
+
+def test_heavy_libraries_stay_in_their_adapter():
+    import subprocess
+    import sys
+
+    code = ("import sys, flockctl.autopilot; "
+            "print(any(m.startswith(('pymavlink', 'mavsdk')) for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_both_adapters_satisfy_the_protocol():
+    from flockctl.autopilot import AutopilotLink
+
+    for kind in ("pymavlink", "mavsdk"):
+        assert isinstance(open_link("udpin:127.0.0.1:0", kind), AutopilotLink)
