@@ -29,6 +29,9 @@ _REV8 = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
 _HDR = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 _SIG = struct.Struct("<BQ")
+_EXTRA: dict[int, bytes] = {}
+# crc_hqx result r (bit-reflected domain) -> little-endian CRC bytes: low byte = rev8(r >> 8)
+_CRC_REV = [bytes((_REV8[b],)) for b in range(256)]
 
 # PX4 accepts these unsigned even when signing is required (mavlink_sign_control.cpp).
 UNSIGNED_EXEMPT_MSGIDS = frozenset({109, 246, 247})
@@ -89,14 +92,20 @@ class LinkCodec:
         plen = len(payload)
         while plen > 1 and payload[plen - 1] == 0:
             plen -= 1
-        payload = payload[:plen]
-        msgid = cls.id
+        if plen != len(payload):
+            payload = payload[:plen]
         seq = self.mav.seq
-        self.mav.seq = (seq + 1) % 256
+        self.mav.seq = (seq + 1) & 0xFF
         signing = self.mav.signing
         flags = 1 if signing.sign_outgoing else 0
+        msgid = cls.id
         hdr = _HDR.pack(0xFD, plen, flags, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
-        frame = hdr + payload + _CRC.pack(crc_mcrf4xx(hdr[1:] + payload + bytes((cls.crc_extra,))))
+        extra = _EXTRA.get(msgid)
+        if extra is None:
+            extra = _EXTRA[msgid] = bytes((cls.crc_extra,))
+        body = hdr + payload
+        crc = binascii.crc_hqx((body[1:] + extra).translate(_REV8), 0xFFFF)
+        frame = body + _CRC_REV[crc >> 8] + _CRC_REV[crc & 0xFF]
         if not flags:
             return frame
         frame += _SIG.pack(signing.link_id, signing.timestamp)[:7]

@@ -47,7 +47,7 @@ class BridgeConfig:
     seed: int = 0
     physics_rate_hz: float = 250.0
     tick_rate_hz: float = 100.0  # loop wake-ups (telemetry resolution); physics sub-steps in between
-    commander_rate_hz: float = 50.0
+    commander_rate_hz: float = 20.0  # PX4 commander/navigator rate order; failsafe timing resolution
     rate_scale: float = 1.0  # multiplies every default telemetry rate except HEARTBEAT
     stream_rates_hz: dict[str, float] = field(default_factory=dict)  # e.g. {"ATTITUDE": 50}
     time_scale: float = 1.0  # simulated seconds per wall-clock second
