@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 
 import numpy as np
@@ -202,7 +203,7 @@ async def test_rtl_climbs_returns_lands_disarms(ports, raw_client_factory):
         assert "Disarmed by landing" in cl.statustexts
 
 
-async def test_routing_malformed_and_out_of_order_never_crash(ports, raw_client_factory):
+async def test_routing_malformed_and_out_of_order_never_crash(ports, raw_client_factory, caplog):
     base = ports(2)
     async with SimBridge(_cfg(base, n=2)) as bridge:
         cl = raw_client_factory(base)
@@ -244,4 +245,5 @@ async def test_routing_malformed_and_out_of_order_never_crash(ports, raw_client_
         assert (await cl.command(1, 400, 1)).result == 0
         hb = await cl.wait(lambda m: m.get_type() == "HEARTBEAT" and m.base_mode & 128, timeout_s=3)
         assert hb.custom_mode == HOLD
-        assert bridge.overruns == 0
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR and r.name.startswith("sim_bridge")]
+        assert errors == []  # no handler blew up (they log.exception instead of crashing)
