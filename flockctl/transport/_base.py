@@ -41,6 +41,8 @@ from flockctl.transport.port import (
 
 logger = logging.getLogger(__name__)
 
+#: Parsed keys remembered (one per agent and kind in practice).
+_KEY_CACHE_SIZE = 4096
 #: Interval of the rate-limited log lines (per reason), seconds of the bus clock.
 LOG_INTERVAL_S = 5.0
 
@@ -111,6 +113,7 @@ class BusBase:
         self._init_snapshot: tuple[tuple[str, bytes], ...] = ()
         self._epoch_snapshot: tuple[str, bytes] | None = None
         self._cmd_seen: dict[int, float] = {}
+        self._key_cache: dict[str, tuple[MessageKind, int | None]] = {}
         self._received = {k: 0 for k in MessageKind}
         self._invalid = {k: 0 for k in MessageKind}
         self._published = {k: 0 for k in MessageKind}
@@ -244,10 +247,15 @@ class BusBase:
     # ------------------------------------------------------------------ receive path
     def _decode_for_key(self, key: str, data: bytes) -> tuple[MessageKind | None, Message | PayloadError]:
         """Pure and thread-safe: (kind from the key, decoded message or the error)."""
-        try:
-            kind, key_id = self._keys.parse(key)
-        except PayloadError as exc:
-            return self._keys.segment_kind(key), exc
+        parsed = self._key_cache.get(key)
+        if parsed is None:
+            try:
+                parsed = self._keys.parse(key)
+            except PayloadError as exc:
+                return self._keys.segment_kind(key), exc
+            if len(self._key_cache) < _KEY_CACHE_SIZE:  # bounded: garbage keys cannot grow it
+                self._key_cache[key] = parsed
+        kind, key_id = parsed
         try:
             msg = self._codec.decode(data)
             if kind_of(msg) is not kind:

@@ -18,7 +18,9 @@ Opening and closing run in a worker thread, bounded by ``ZenohConfig.open_timeou
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -52,6 +54,9 @@ class ZenohBus(BusBase):
     Args:
         swarm, agent_id, datum, dims, max_queued_states, clock: as :class:`BusBase`.
         config: the Zenoh session settings (peer + multicast scouting by default).
+        handoff_window_s: received samples are handed to the loop in batches, at most one loop
+            wake-up per this window (0: one per burst). Bounds the bus's CPU when many
+            neighbours publish; adds at most this much latency.
     """
 
     def __init__(
@@ -61,15 +66,24 @@ class ZenohBus(BusBase):
         datum: Datum | int,
         *,
         config: ZenohConfig | None = None,
+        handoff_window_s: float = 0.005,
         dims: int = 3,
         max_queued_states: int = 4096,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states, clock=clock)
         self._config = config if config is not None else ZenohConfig()
+        if not isinstance(handoff_window_s, (int, float)) or not 0.0 <= handoff_window_s <= 0.1:
+            raise BusError(f"handoff_window_s must be in [0, 0.1] s, got {handoff_window_s!r}")
+        self._handoff_window_s = float(handoff_window_s)
         self._session: zenoh.Session | None = None
         self._state_pub: zenoh.Publisher | None = None
         self._declared: list[Any] = []
+        # Hand-off from Zenoh's threads to the loop: decoded samples queue here, and one
+        # call_soon_threadsafe per burst (not per sample) wakes the loop to handle them.
+        self._inbox: collections.deque[tuple[str, Any, Any]] = collections.deque()
+        self._inbox_lock = threading.Lock()
+        self._flush_scheduled = False
 
     @property
     def config(self) -> ZenohConfig:
@@ -205,7 +219,23 @@ class ZenohBus(BusBase):
         except Exception:  # noqa: BLE001 - never raise into zenoh
             return
         kind, result = self._decode_for_key(key, data)
-        _call_soon(loop, self._handle_decoded, key, kind, result)
+        self._inbox.append((key, kind, result))  # deque.append is atomic
+        with self._inbox_lock:
+            if self._flush_scheduled:
+                return  # a flush is already on its way: one loop wake-up serves a burst
+            self._flush_scheduled = True
+        if self._handoff_window_s > 0.0:
+            _call_soon(loop, loop.call_later, self._handoff_window_s, self._flush_inbox)
+        else:
+            _call_soon(loop, self._flush_inbox)
+
+    def _flush_inbox(self) -> None:
+        """Loop thread: handle everything the callbacks handed off since the last flush."""
+        with self._inbox_lock:
+            self._flush_scheduled = False
+        inbox = self._inbox
+        while inbox:
+            self._handle_decoded(*inbox.popleft())
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         loop = self._loop
