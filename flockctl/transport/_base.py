@@ -47,6 +47,9 @@ _KEY_CACHE_SIZE = 4096
 LOG_INTERVAL_S = 5.0
 
 
+_CLOSED = object()  # sentinel put in the event queue when the bus closes
+
+
 class _RateLimitedLog:
     """At most one line per reason per interval; the next line says how many were suppressed."""
 
@@ -180,6 +183,8 @@ class BusBase:
         if not self._open:
             return
         self._open = False
+        if self._events is not None:
+            self._events.put_nowait(_CLOSED)  # type: ignore[arg-type]  # wakes next_event()
         try:
             await self._close_transport()
         except Exception:  # noqa: BLE001 - closing never raises
@@ -364,21 +369,36 @@ class BusBase:
 
     # ------------------------------------------------------------------ consume
     async def next_event(self) -> BusEvent:
-        self._require_open()
-        assert self._events is not None
-        return await self._events.get()
+        """The next event; BusError if the bus is (or gets) closed."""
+        if self._events is None:
+            raise BusError("bus is not open (use 'async with bus:')")
+        ev = await self._events.get()
+        if ev is _CLOSED:
+            self._events.put_nowait(ev)  # every other waiter sees it too
+            raise BusError("bus closed")
+        return ev
 
     def poll_events(self, max_events: int | None = None) -> list[BusEvent]:
         out: list[BusEvent] = []
-        if self._events is None:
+        q = self._events
+        if q is None:
             return out
-        while not self._events.empty() and (max_events is None or len(out) < max_events):
-            out.append(self._events.get_nowait())
+        while not q.empty() and (max_events is None or len(out) < max_events):
+            ev = q.get_nowait()
+            if ev is _CLOSED:
+                q.put_nowait(ev)
+                break
+            out.append(ev)
         return out
 
     async def events(self) -> AsyncIterator[BusEvent]:
+        """Every event until the bus closes (then the iteration ends)."""
         while True:
-            yield await self.next_event()
+            try:
+                ev = await self.next_event()
+            except BusError:
+                return
+            yield ev
 
     def members(self) -> frozenset[int]:
         return frozenset(self._members)

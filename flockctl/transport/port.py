@@ -139,7 +139,9 @@ class NeighborBus(Protocol):
         ...
 
     async def next_event(self) -> BusEvent:
-        """Wait for the next event (wrap in asyncio.timeout to bound it)."""
+        """Wait for the next event (wrap in asyncio.timeout to bound it).
+
+        Raises BusError once the bus is closed (also in a task already waiting)."""
         ...
 
     def poll_events(self, max_events: int | None = None) -> list[BusEvent]:
@@ -147,7 +149,7 @@ class NeighborBus(Protocol):
         ...
 
     def events(self) -> AsyncIterator[BusEvent]:
-        """``async for event in bus.events():`` forever (until cancelled)."""
+        """``async for event in bus.events():`` until the bus closes (or the task is cancelled)."""
         ...
 
     def members(self) -> frozenset[int]:

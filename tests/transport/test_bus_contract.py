@@ -351,6 +351,24 @@ async def test_events_iterator_and_next_event(net):
         assert (await task).agent_id == 2
 
 
+async def test_closing_ends_event_iteration(net):
+    a, b = net.make(1), net.make(2)
+    seen: list = []
+
+    async def pump():
+        async for ev in a.events():
+            seen.append(ev)
+
+    async with b:
+        async with a:
+            task = asyncio.create_task(pump())
+            await wait_for(lambda: MemberJoined(2) in seen)
+        async with asyncio.timeout(5):
+            await task  # the iteration ended by itself when the bus closed
+        with pytest.raises(BusError):
+            await a.next_event()
+
+
 async def test_close_is_bounded_and_idempotent(net):
     a = net.make(1)
     async with asyncio.timeout(10):
