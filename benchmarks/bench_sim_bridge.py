@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pymavlink.dialects.v20 import common as M  # noqa: E402
 
-from sim_bridge import BridgeConfig, SimBridge  # noqa: E402
+from sim_bridge import AutojumpClock, BridgeConfig, SimBridge  # noqa: E402
 from sim_bridge.codec import LinkCodec  # noqa: E402
 
 TICKS = os.sysconf("SC_CLK_TCK")
@@ -86,10 +86,26 @@ async def bench_scale(n: int, seconds: float, extra: list[str]) -> dict:
         await proc.wait()
 
 
-async def bench_latency(n: int, samples: int) -> dict:
+async def bench_lockstep(n: int, sim_s: float, rate_scale: float, gcs: bool) -> dict:
+    """CPU per simulated second with every tick's full work (autojump clock): load-independent."""
+    base = free_base(n + 1)
+    cfg = BridgeConfig(vehicles=n, base_port=base, gcs_port=(base + n) if gcs else 0, api_bind_base=0,
+                       gcs_bind_base=0, rate_scale=rate_scale)
+    bridge = SimBridge(cfg, clock=AutojumpClock())
+    async with bridge:
+        while bridge.clock_now() < 0.5:
+            await asyncio.sleep(0)
+        c0, s0, m0 = time.process_time(), bridge.clock_now(), sum(l.tx.sent for l in bridge.links)
+        while bridge.clock_now() < 0.5 + sim_s:
+            await asyncio.sleep(0)
+        c1, s1, m1 = time.process_time(), bridge.clock_now(), sum(l.tx.sent for l in bridge.links)
+    return {"n": n, "core_per_sim_s": (c1 - c0) / (s1 - s0), "msgs_per_sim_s": (m1 - m0) / (s1 - s0)}
+
+
+async def bench_latency(n: int, samples: int, rate_scale: float = 1.0) -> dict:
     """PING round trip through the bridge (client -> vehicle 0 -> client), wall ms, with N vehicles running."""
     base = free_base(n)
-    cfg = BridgeConfig(vehicles=n, base_port=base, gcs_port=0, api_bind_base=0)
+    cfg = BridgeConfig(vehicles=n, base_port=base, gcs_port=0, api_bind_base=0, rate_scale=rate_scale)
     loop = asyncio.get_running_loop()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", base))
@@ -165,13 +181,26 @@ async def main() -> None:
     print(f"\nstart-up N=100 (API + GCS links, 200 sockets): construct {s['construct_s'] * 1000:.0f} ms, "
           f"bind+start {s['sockets_and_start_s'] * 1000:.0f} ms, total {s['total_s'] * 1000:.0f} ms")
 
+    print("\ncapacity, lockstep (autojump clock: every tick fully worked; CPU per simulated second)")
+    print(f"{'N':>5} {'streams':>30} {'core-s/sim-s':>13} {'msgs/sim-s':>11} {'us/msg':>7} {'x N=1':>6} "
+          f"{'N at real time on 1 core':>25}")
+    for title, scale, gcs in (("ONBOARD rates, API only", 1.0, False), ("rate-scale 0.2, API only", 0.2, False),
+                              ("ONBOARD + GCS NORMAL", 1.0, True)):
+        one = None
+        for n in sizes:
+            r = await bench_lockstep(n, 2.0 if a.quick else 4.0, scale, gcs)
+            one = one or r["core_per_sim_s"]
+            per_msg = 1e6 * r["core_per_sim_s"] / max(r["msgs_per_sim_s"], 1)
+            fit = n / r["core_per_sim_s"]
+            print(f"{n:>5} {title:>30} {r['core_per_sim_s']:>13.3f} {r['msgs_per_sim_s']:>11.0f} {per_msg:>7.1f} "
+                  f"{r['core_per_sim_s'] / one:>6.1f} {fit:>25.0f}")
+
     configs = [
         ("PX4 ONBOARD rates, API link only", ["--gcs-port", "0"]),
         ("rate-scale 0.2 (client-like rates), API link only", ["--gcs-port", "0", "--rate-scale", "0.2"]),
-        ("PX4 ONBOARD + GCS NORMAL rates", ["--gcs-port", str(free_base(1))]),
     ]
     for title, extra in configs:
-        print(f"\nvehicles vs CPU: {title} ({secs:.0f} s windows)")
+        print(f"\nreal time, subprocess: {title} ({secs:.0f} s windows; a loaded host lowers the RT factor)")
         print(f"{'N':>5} {'CPU % core':>11} {'real-time factor':>17} {'core-s per sim-s':>17} "
               f"{'per vehicle %':>14} {'x 1-vehicle':>12} {'proc start s':>13}")
         base_cost = None
@@ -184,10 +213,10 @@ async def main() -> None:
         print("  (core-s per sim-s < 1.0 means that N runs at real time on one free core)")
     print("(real PX4 SITL: 7-20 % of a core per instance, PX4_CONFORMANCE.md)")
 
-    print("\nPING round trip through the bridge (wall ms)")
-    for n in [1, min(200, a.max_vehicles)]:
-        r = await bench_latency(n, 100 if a.quick else 300)
-        print(f"  N={n:>3}: median {r['median_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms")
+    print("\nPING round trip through the bridge (wall ms; client in the same process and loop)")
+    for n, scale in [(1, 1.0), (min(200, a.max_vehicles), 0.2), (min(200, a.max_vehicles), 1.0)]:
+        r = await bench_latency(n, 100 if a.quick else 300, scale)
+        print(f"  N={n:>3}, rate-scale {scale}: median {r['median_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms")
     print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
 
 

@@ -12,7 +12,7 @@ Public API::
 
 __version__ = "0.1.0"
 
-from .bridge import ScaledClock, SimBridge  # noqa: E402
+from .bridge import AutojumpClock, ScaledClock, SimBridge  # noqa: E402
 from .config import BridgeConfig, ConfigError, spawn_positions_enu  # noqa: E402
 from .faults import FaultError, VehicleFaults  # noqa: E402
 from .groundtruth import Truth  # noqa: E402
@@ -26,6 +26,7 @@ __all__ = [
     "VehicleFaults",
     "Truth",
     "ScaledClock",
+    "AutojumpClock",
     "BridgeProcess",
     "spawn_positions_enu",
 ]

@@ -18,8 +18,8 @@ import heapq
 import logging
 import math
 import socket
-from dataclasses import dataclass, fields as dc_fields, replace
-from typing import Any, Callable, Protocol
+from dataclasses import fields as dc_fields, replace
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -34,7 +34,7 @@ from .vehicle import Dynamics, DynamicsParams, gps_noise_step, initial_state
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SimBridge", "Clock", "ScaledClock"]
+__all__ = ["SimBridge", "Clock", "ScaledClock", "AutojumpClock"]
 
 M = mavlink2
 _LINK_LEVEL_CMDS = {510, 511, 512, 519, 520, 410}
@@ -73,6 +73,24 @@ class ScaledClock:
     async def sleep_until(self, t_s: float) -> None:
         dt = (t_s - self.now()) / self.scale
         await asyncio.sleep(max(dt, 0.0))
+
+
+class AutojumpClock:
+    """Virtual clock that jumps straight to the next wake-up (trio's autojump idea).
+
+    The bridge then runs as fast as the CPU allows, doing every tick's full work: use it for
+    benchmarks (CPU per simulated second) and for tests without a wall-clock peer.
+    """
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self.t = float(start_s)
+
+    def now(self) -> float:
+        return self.t
+
+    async def sleep_until(self, t_s: float) -> None:
+        self.t = max(self.t, t_s)
+        await asyncio.sleep(0)
 
 
 class _VehicleOutbox:

@@ -88,12 +88,8 @@ class LinkCodec:
 
     def pack_fast(self, cls: Any, values: Iterable[Any]) -> bytes:
         """Encode message class ``cls`` from values in ``cls.ordered_fieldnames`` order."""
-        payload = cls.unpacker.pack(*values)
+        payload = cls.unpacker.pack(*values).rstrip(b"\x00") or b"\x00"  # MAVLink 2 truncation
         plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:
-            plen -= 1
-        if plen != len(payload):
-            payload = payload[:plen]
         seq = self.mav.seq
         self.mav.seq = (seq + 1) & 0xFF
         signing = self.mav.signing
@@ -104,7 +100,7 @@ class LinkCodec:
         if extra is None:
             extra = _EXTRA[msgid] = bytes((cls.crc_extra,))
         body = hdr + payload
-        crc = binascii.crc_hqx((body[1:] + extra).translate(_REV8), 0xFFFF)
+        crc = binascii.crc_hqx(memoryview((body + extra).translate(_REV8))[1:], 0xFFFF)
         frame = body + _CRC_REV[crc >> 8] + _CRC_REV[crc & 0xFF]
         if not flags:
             return frame

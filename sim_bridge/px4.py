@@ -23,7 +23,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from .codec import mavlink2
-from .vehicle import Dynamics, wrap_pi
+from .geo import geodetic_to_ned
+from .vehicle import Dynamics
 
 log = logging.getLogger(__name__)
 
@@ -508,8 +509,6 @@ class Commander:
         if not ok:
             out.broadcast(statustext(why, MAV_SEVERITY_CRITICAL))
             return MAV_RESULT.TEMPORARILY_REJECTED
-        from .geo import geodetic_to_ned
-
         target = self._pos().copy()
         if math.isfinite(p[4]) and math.isfinite(p[5]):
             n, e = geodetic_to_ned(p[4], p[5], self.world_lat0, self.world_lon0)
@@ -792,6 +791,3 @@ class Commander:
         sp.yaw_rate_sp_rad_s[i] = yaw_rate_sp
         sp.max_speed_xy_m_s[i] = max_xy
 
-
-def wrap_yaw(yaw_rad: float) -> float:
-    return float(wrap_pi(np.array(yaw_rad)))

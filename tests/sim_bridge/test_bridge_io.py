@@ -9,7 +9,7 @@ import socket
 import numpy as np
 import pytest
 
-from sim_bridge import BridgeConfig, BridgeProcess, ConfigError, SimBridge, spawn_positions_enu
+from sim_bridge import AutojumpClock, BridgeConfig, BridgeProcess, ConfigError, SimBridge, spawn_positions_enu
 from sim_bridge.geo import geodetic_to_ned, ned_to_geodetic
 
 from sbtools import HOLD, M, free_udp_ports
@@ -49,6 +49,11 @@ async def test_each_vehicle_own_port_and_gcs_link_shared(ports, raw_client_facto
         assert bridge.api_links[2].remote[1] == base + 2  # latched on the first datagram only
         clients[1].send(M.MAVLink_ping_message(1, 1, 0, 0))
         assert (await clients[1].wait_type("PING")).target_system == 255
+        # MAVLink 1 input is accepted too
+        v1 = M.MAVLink_command_long_message(2, 1, 512, 0, 242, 0, 0, 0, 0, 0, 0).pack(clients[1].mav, force_mavlink1=True)
+        assert v1[0] == 0xFE
+        clients[1].send_raw(v1)
+        assert (await clients[1].wait_type("COMMAND_ACK", command=512)).result == 0
 
 
 async def test_ground_truth_stream_and_subscribe(ports):
@@ -182,7 +187,7 @@ def test_public_api_is_pinned():
     import sim_bridge
 
     assert sorted(sim_bridge.__all__) == sorted(
-        ["SimBridge", "BridgeConfig", "ConfigError", "FaultError", "VehicleFaults", "Truth", "ScaledClock",
+        ["SimBridge", "BridgeConfig", "ConfigError", "FaultError", "VehicleFaults", "Truth", "ScaledClock", "AutojumpClock",
          "BridgeProcess", "spawn_positions_enu"])
 
 
@@ -193,3 +198,24 @@ def test_sim_bridge_never_imports_flockctl():
     for f in root.glob("*.py"):
         text = f.read_text()
         assert "import flockctl" not in text and "from flockctl" not in text, f
+
+
+async def test_autojump_clock_runs_faster_than_real_time_with_full_work(ports):
+    """Simulated time runs as fast as the CPU allows; every tick still does its work."""
+    base = ports(2)
+    cfg = BridgeConfig(vehicles=2, base_port=base, gcs_port=0, api_bind_base=0, params={"COM_DISARM_PRFLT": 3.0})
+    bridge = SimBridge(cfg, clock=AutojumpClock())
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    async with bridge:
+        from sim_bridge.bridge import _VehicleOutbox
+
+        c = bridge.commanders[0]
+        c.arm(bridge.clock_now(), _VehicleOutbox(bridge, 0))
+        async with asyncio.timeout(20):
+            while bridge.clock_now() < 20.0:
+                await asyncio.sleep(0)
+    assert loop.time() - t0 < 15.0
+    assert bridge.ticks >= 20.0 * cfg.tick_rate_hz * 0.99
+    assert not c.armed  # preflight auto-disarm fired on simulated time
+    assert bridge.api_links[0].tx_datagrams >= bridge.ticks * 0.9  # telemetry every tick

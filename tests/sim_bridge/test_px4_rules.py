@@ -12,7 +12,7 @@ import pytest
 from sim_bridge import BridgeConfig, SimBridge
 from sim_bridge.px4 import Mode, custom_mode_of, mode_from_main_sub
 
-from sbtools import HOLD, LAND, NAN, OFFBOARD, RTL, TAKEOFF, M
+from sbtools import HOLD, NAN, OFFBOARD, RTL, TAKEOFF, M
 
 pytestmark = pytest.mark.timeout(120)
 HOME_ALT = 488.0
