@@ -186,7 +186,8 @@ class PymavlinkLink(LinkCore):
             raise LinkError(
                 f"{self.url}: no HEARTBEAT from an autopilot (compid {self.options.target_component}"
                 f"{', sysid ' + str(self.options.target_system) if self.options.target_system else ''})"
-                f" within {timeout_s:g} s"
+                f" within {timeout_s:g} s (received {self._transport.bytes_in} bytes, {self.rx_bad} bad,"
+                f" {self.rx_foreign} frames from other systems)"
             ) from None
         self._connected = True
         self._send_gcs_heartbeat()

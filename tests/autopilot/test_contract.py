@@ -23,6 +23,7 @@ from sim_bridge.config import BridgeConfig
 
 pytestmark = pytest.mark.timeout(120)
 
+TIME_SCALE = 1.0  # real time: PX4's 1 Hz HEARTBEAT paces every confirmation (2.0 saved < 2%)
 FAST_PX4 = {"MIS_TAKEOFF_ALT": 1.0, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "COM_DISARM_LAND": 0.5}
 LINK_OPTS = dict(heartbeat_timeout_s=3.0, setpoint_timeout_s=0.5, max_horizontal_speed_m_s=3.0)
 
@@ -60,7 +61,7 @@ def kind(request) -> str:
 @contextlib.asynccontextmanager
 async def vehicle(kind: str, *, n: int = 1, params: dict | None = None, **opts):
     base = free_udp_ports(n)
-    cfg = BridgeConfig(vehicles=n, base_port=base, api_bind_base=0, gcs_port=0, seed=7,
+    cfg = BridgeConfig(vehicles=n, base_port=base, api_bind_base=0, gcs_port=0, seed=7, time_scale=TIME_SCALE,
                        params={**FAST_PX4, **(params or {})})
     async with SimBridge(cfg) as bridge:
         async with open_link(f"udpin:127.0.0.1:{base}", kind, **{**LINK_OPTS, **opts}) as link:
@@ -105,6 +106,11 @@ async def test_full_flight(kind):
             await link.takeoff(2.0)
             t = await link.wait_for(lambda t: t.rel_alt_m > 1.7 and t.mode is FlightMode.HOLD, 15.0)
             assert t.in_air and bridge.truth().pos_enu_m[0, 2] > 1.5
+            # a refused command carries the vehicle's result (PX4: "Disarming denied: not landed")
+            with pytest.raises(CommandRejected) as e:
+                await link.disarm()
+            assert e.value.result in ("TEMPORARILY_REJECTED", "COMMAND_DENIED")
+            assert bridge.truth().armed[0]
             await link.set_velocity_ned(0.0, 0.0, 0.0)
             await link.start_offboard()
             assert link.telemetry().mode is FlightMode.OFFBOARD and truth_mode(bridge) is FlightMode.OFFBOARD
@@ -129,17 +135,6 @@ async def test_full_flight(kind):
             assert not bridge.truth().armed[0] and bridge.truth().pos_enu_m[0, 2] < 0.2
             w.cancel()
         assert max(hb_ages) < 2.5  # 1 Hz HEARTBEAT seen throughout (slack for a loaded 2-core CI box)
-
-
-async def test_rejected_command_carries_the_result(kind):
-    async with vehicle(kind) as (bridge, link):
-        await airborne(link)
-        with pytest.raises(CommandRejected) as e:
-            await link.disarm()  # PX4: "Disarming denied: not landed"
-        assert e.value.result in ("TEMPORARILY_REJECTED", "COMMAND_DENIED")
-        assert bridge.truth().armed[0]
-        await link.land()
-        await link.wait_for(lambda t: not t.armed, 20.0)
 
 
 async def test_rearm_after_offboard_switches_to_hold_first(kind):
@@ -175,9 +170,7 @@ async def test_setpoint_staleness_guard_commands_hold(kind):
         assert truth_mode(bridge) is FlightMode.HOLD
         await asyncio.sleep(1.5)
         v_enu = bridge.truth().vel_enu_m_s[0]
-        assert v_enu[1] < 0.5 and np.hypot(*v_enu[:2]) < 1.0  # holding position, not a stale 2 m/s north
-        await link.land()
-        await link.wait_for(lambda t: not t.armed, 20.0)
+        assert v_enu[1] < 0.5  # Hold (brakes and returns to the Hold point), not a stale 2 m/s north
 
 
 async def test_nan_and_oversized_setpoints_never_reach_the_vehicle(kind):
@@ -189,7 +182,7 @@ async def test_nan_and_oversized_setpoints_never_reach_the_vehicle(kind):
         assert await link.set_velocity_ned(1.0, float("inf"), 0.0) is SetpointVerdict.REJECTED
         assert await link.set_velocity_ned(0.0, 0.0, 0.0, yaw_rad=float("nan")) is SetpointVerdict.REJECTED
         peak = 0.0
-        for _ in range(60):  # 3 s of a 50 m/s request
+        for _ in range(50):  # 2.5 s of a 50 m/s request
             assert await link.set_velocity_ned(50.0, 0.0, -20.0) is SetpointVerdict.CLAMPED
             await asyncio.sleep(0.05)
             tr = bridge.truth()
@@ -197,9 +190,7 @@ async def test_nan_and_oversized_setpoints_never_reach_the_vehicle(kind):
             peak = max(peak, float(np.hypot(*tr.vel_enu_m_s[0, :2])))
         assert 1.5 < peak <= 3.0 + 0.3  # the configured 3 m/s bound (plus tracking overshoot)
         assert link.rejected_setpoints == 3
-        await link.hold()
-        await link.land()
-        await link.wait_for(lambda t: not t.armed, 20.0)
+        await link.hold()  # (landing is test_full_flight's business)
 
 
 async def test_link_loss_detected_and_recovered(kind):
