@@ -227,8 +227,8 @@ async def test_two_vehicles_two_links(kind):
     cfg = BridgeConfig(vehicles=2, base_port=base, api_bind_base=0, gcs_port=0, params=FAST_PX4)
     async with SimBridge(cfg) as bridge:
         async with (
-            open_link(f"udpin:127.0.0.1:{base}", kind, **LINK_OPTS) as l1,
-            open_link(f"udpin:127.0.0.1:{base + 1}", kind, **LINK_OPTS) as l2,
+            open_link(f"udpin:127.0.0.1:{base}", kind, target_system=1, **LINK_OPTS) as l1,
+            open_link(f"udpin:127.0.0.1:{base + 1}", kind, target_system=2, **LINK_OPTS) as l2,
         ):
             await asyncio.gather(l1.connect(10.0), l2.connect(10.0))
             t1, t2 = await asyncio.gather(*(lk.wait_for(lambda t: t.has_position, 5.0) for lk in (l1, l2)))
