@@ -29,6 +29,7 @@ PAPER_SQUARE_M = 25.0
 PAPER_N = 50
 CSV_COLUMNS = ("t",) + METRIC_COLUMNS
 LAWS: tuple[str, ...] = ("paper", "field")
+SCENARIOS: tuple[str, ...] = ("paper", "merge")
 #: extra metric columns of plant runs (field law: reference tracking)
 PLANT_COLUMNS = ("tracking_error_mean", "tracking_error_max", "tether_active", "guard_active")
 
@@ -62,8 +63,25 @@ class SimConfig:
     min_spacing_m: float | None = None
     #: p(0) is the mean of the measurements over this hover before the start (s; plant path)
     p0_average_s: float = 1.0
+    #: "paper": one flock in the square; "merge": two half-flocks, each in a square at the
+    #: paper's density, a gap wider than r apart along x, heading towards each other at
+    #: ``merge_speed_m_s`` (plus the paper's random velocities): a late-join scenario
+    scenario: str = "paper"
+    merge_gap_m: float = 10.0
+    merge_speed_m_s: float = 1.0
+    #: pair reference (``model.reference = "pair"``): a pair out of range longer than this
+    #: re-takes its reference when it meets again (s)
+    pair_gap_s: float = 1.0
 
     def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise ParameterError("scenario", f"must be one of {', '.join(SCENARIOS)}, got {self.scenario!r}")
+        for name in ("merge_gap_m", "merge_speed_m_s", "pair_gap_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ParameterError(name, f"must be a finite number >= 0, got {v!r}")
+        if self.law == "field" and self.model.reference == "pair":
+            raise ParameterError("reference", "the field law uses the global reference")
         if self.law not in LAWS:
             raise ParameterError("law", f"must be one of {', '.join(LAWS)}, got {self.law!r}")
         if self.law == "field":
@@ -123,6 +141,7 @@ class SimConfig:
         return (
             self.law == "field" or not self.plant.ideal or not self.noise.zero
             or self.control_rate_hz is not None or self.migration is not None
+            or self.model.reference == "pair" or self.scenario != "paper"
         )
 
     @property
@@ -159,6 +178,8 @@ def initial_conditions(cfg: SimConfig, rng: np.random.Generator) -> tuple[np.nda
     """Paper's initial state: positions uniform in the square (cube in 3D), speeds uniform in
     [0, init_speed_max] with uniformly random headings (directions on the sphere in 3D)."""
     n, m = cfg.agents, cfg.dim
+    if cfg.scenario == "merge":
+        return _merge_conditions(cfg, rng)
     pos = rng.uniform(0.0, cfg.side_m, size=(n, m))
     if cfg.min_spacing_m:
         pos = _spread(pos, cfg.min_spacing_m, cfg.side_m, np.random.default_rng([cfg.seed, 7]))
@@ -170,6 +191,24 @@ def initial_conditions(cfg: SimConfig, rng: np.random.Generator) -> tuple[np.nda
         g = rng.normal(size=(n, 3))
         direction = g / np.linalg.norm(g, axis=1, keepdims=True)
     return pos, direction * speed[:, None]
+
+
+def _merge_conditions(cfg: "SimConfig", rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Two half-flocks (paper density) ``merge_gap_m`` apart along x, closing at ``merge_speed_m_s``."""
+    n, m = cfg.agents, cfg.dim
+    na = n // 2
+    out_p, out_v = [], []
+    for k, count in enumerate((na, n - na)):
+        side = PAPER_SQUARE_M * math.sqrt(count / PAPER_N)
+        sub = replace(cfg, agents=max(count, 2), square_side_m=side, scenario="paper")
+        p, v = initial_conditions(sub, rng)
+        p, v = p[:count], v[:count]
+        if k == 1:
+            p[:, 0] += side + cfg.merge_gap_m
+        v[:, 0] += cfg.merge_speed_m_s * (1.0 if k == 0 else -1.0)
+        out_p.append(p)
+        out_v.append(v)
+    return np.concatenate(out_p), np.concatenate(out_v)
 
 
 def _spread(pos: np.ndarray, spacing_m: float, side_m: float, rng: np.random.Generator) -> np.ndarray:
@@ -266,6 +305,52 @@ def run_many(
     ]
 
 
+class _PairReference:
+    """The ``pair`` reference: each candidate pair's offset and time origin, taken when the pair
+    comes within r (at t = 0: the initial offset, as the global reference), and re-taken when it
+    meets again after more than ``gap_s`` out of range (or after it left the candidate list).
+
+    ``update(pairs, pos, t)`` returns ``(pair_d0_m (P, m), pair_t_s (P,))`` for ``accel_batch``.
+    """
+
+    def __init__(self, radius_m: float, gap_s: float, n: int):
+        self.r2 = radius_m ** 2
+        self.gap_s = gap_s
+        self.n = n
+        self.version = None
+        self.keys = np.empty(0, dtype=np.int64)
+        self.d0 = np.empty((0, 0))
+        self.t0 = np.empty(0)
+        self.last_in = np.empty(0)
+
+    def update(self, ps, pos: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        m = pos.shape[1]
+        keys = ps.I.astype(np.int64) * self.n + ps.J
+        if self.keys.size == 0 or keys.size != self.keys.size or not np.array_equal(keys, self.keys):
+            order = np.argsort(self.keys)
+            sk = self.keys[order]
+            idx = np.searchsorted(sk, keys)
+            idx_c = np.minimum(idx, max(sk.size - 1, 0))
+            found = (sk.size > 0) & (sk[idx_c] == keys) if sk.size else np.zeros(keys.size, dtype=bool)
+            src = order[idx_c] if sk.size else idx_c
+            d0 = np.full((keys.size, m), np.nan)
+            t0 = np.full(keys.size, np.nan)
+            last = np.full(keys.size, -np.inf)
+            if sk.size:
+                d0[found] = self.d0[src[found]]
+                t0[found] = self.t0[src[found]]
+                last[found] = self.last_in[src[found]]
+            self.keys, self.d0, self.t0, self.last_in = keys, d0, t0, last
+        d = pos[ps.J] - pos[ps.I]
+        inr = np.einsum("ij,ij->i", d, d) <= self.r2
+        enter = inr & (np.isnan(self.t0) | (t_s - self.last_in > self.gap_s + 1e-9))
+        self.d0[enter] = d[enter]
+        self.t0[enter] = t_s
+        self.last_in[inr] = t_s
+        tp = np.where(np.isnan(self.t0), t_s, t_s - self.t0)
+        return self.d0, tp
+
+
 def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[SimResult]:
     """The vehicle-model path: law -> (held) command -> plant -> actual state -> measurement.
 
@@ -335,6 +420,8 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
     close_m = max(1.0, 2 * base.collision_m)
     vl_close = VerletList(close_m, 1.0, "auto", groups)
     min_sep_steps = np.full(k, np.inf)
+    pair_ref = (_PairReference(r, base.pair_gap_s, N)
+                if base.model.reference == "pair" and base.model.model != "posvel" else None)
 
     steps, every = base.steps, base.sample_every
     n_samples = steps // every + 1
@@ -387,8 +474,13 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
                     ref_pos, ref_vel, meas, p0, t_tick + j * dt, base.model, fp,
                     migrate_m_s=mig, held_ref_pos_m=held, guard_pos_m=meas, pairs=ps, guard_pairs=gps)
         else:
-            res = accel_batch(meas, t_tick, base.model, pos0_m=p0, vel_m_s=state.vel_m_s,
-                              pairs=vl_law.pairs(meas))
+            if pair_ref is not None:
+                ps = vl_law.pairs(meas)
+                d0, tp = pair_ref.update(ps, meas, t_tick)
+                res = accel_batch(meas, t_tick, base.model, pairs=ps, pair_d0_m=d0, pair_t_s=tp)
+            else:
+                res = accel_batch(meas, t_tick, base.model, pos0_m=p0, vel_m_s=state.vel_m_s,
+                                  pairs=vl_law.pairs(meas))
             for j in range(sub):
                 v_int = saturate_speed(v_int + res.accel * dt, base.model.max_speed_m_s)
             cmd = v_int + mig_vec

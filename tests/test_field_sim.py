@@ -13,6 +13,7 @@ from flockctl.config import load_sim_config
 from flockctl.errors import ConfigError, ParameterError
 from flockctl.model.field import FieldParams
 from flockctl.model.plant import NoiseParams, PlantParams
+from flockctl.model import ModelParams
 from flockctl.sim import SimConfig, run, run_many
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,3 +165,33 @@ def test_compare_cli_has_field_law_on_both_plants(tmp_path, capsys):
     for label in ("position", "posvel", "nothreshold", "field"):
         assert md.count(f" {label} |") == 2, label
     assert (tmp_path / "velocity_dispersion.png").exists()
+
+
+def test_pair_reference_taken_on_entry_and_retaken_after_a_gap():
+    from flockctl.model import PairSet
+    from flockctl.sim import _PairReference
+
+    pr = _PairReference(7.5, 1.0, 3)
+    ps = PairSet(np.array([0, 0, 1]), np.array([1, 2, 2]), 3)
+    pos = np.array([[0.0, 0.0], [2.0, 0.0], [20.0, 0.0]])
+    d0, tp = pr.update(ps, pos, 0.0)
+    np.testing.assert_array_equal(d0[0], [2.0, 0.0])  # in range at t = 0: the initial offset
+    assert np.isnan(d0[1]).all() and np.isnan(d0[2]).all()  # out of range: no reference yet
+    for t in (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5):  # ticks: the pair (0, 1) stays in range
+        pr.update(ps, pos, t)
+    pos2 = np.array([[0.0, 0.0], [3.0, 0.0], [5.0, 1.0]])  # agent 2 joins at t = 4 s
+    d0, tp = pr.update(ps, pos2, 4.0)
+    np.testing.assert_array_equal(d0[0], [2.0, 0.0])  # kept
+    np.testing.assert_array_equal(d0[1], [5.0, 1.0])  # taken on entry
+    assert tp[0] == 4.0 and tp[1] == 0.0
+    far = np.array([[0.0, 0.0], [30.0, 0.0], [5.0, 1.0]])
+    pr.update(ps, far, 4.5)
+    d0, tp = pr.update(ps, pos2, 6.0)  # back after 2 s > gap: re-taken
+    np.testing.assert_array_equal(d0[0], [3.0, 0.0])
+    assert tp[0] == 0.0
+
+
+def test_pair_reference_on_the_paper_scenario_aligns():
+    cfg = SimConfig(duration_s=30.0, model=ModelParams(reference="pair"))
+    runs = summaries(cfg, seeds=[0, 1])
+    assert np.median([s["gamma_mean_after_20s"] for s in runs]) >= 0.95
