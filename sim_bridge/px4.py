@@ -644,19 +644,18 @@ class Commander:
             if not on_ground and not self.took_off:
                 self.took_off = True
                 out.broadcast(statustext("Takeoff detected"))
-            if on_ground:
+            sp = self.dyn.setpoints
+            wants_up = bool(sp.vel_sp_ned_m_s[self.i, 2] < -0.05) or bool(sp.pos_sp_ned_m[self.i, 2] < -0.3)
+            if on_ground and not wants_up:  # PX4's land detector needs low thrust, i.e. no climb demand
                 if self.landed_since_s is None:
                     self.landed_since_s = now_s
                     if self.took_off:
                         out.broadcast(statustext("Landing detected"))
-                climbing = self.mode in (Mode.AUTO_TAKEOFF, Mode.OFFBOARD) or (
-                    self.mode == Mode.AUTO_LOITER and self.hold_pos_ned_m[2] < -0.3)
-                limit = float(self.params["COM_DISARM_LAND"] if self.took_off else self.params["COM_DISARM_PRFLT"])
-                if not self.took_off and self.mode == Mode.AUTO_TAKEOFF:
-                    limit = math.inf
-                if self.took_off and climbing and self.mode != Mode.AUTO_LAND:
-                    limit = max(limit, 5.0)
-                if limit > 0 and now_s - (self.landed_since_s if self.took_off else self.armed_at_s) >= limit:
+                if self.took_off:
+                    limit, since = float(self.params["COM_DISARM_LAND"]), self.landed_since_s
+                else:
+                    limit, since = float(self.params["COM_DISARM_PRFLT"]), self.armed_at_s
+                if limit > 0 and now_s - since >= limit:
                     self.disarm("Disarmed by landing" if self.took_off else "Disarmed by auto preflight disarming", out)
             else:
                 self.landed_since_s = None
