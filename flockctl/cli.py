@@ -70,6 +70,10 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
                    help="common migration velocity VX,VY[,VZ], m/s (default 0)")
     g.add_argument("--min-spacing", dest="min_spacing_m", type=float,
                    help="minimum spacing of the initial placement, m (default: the paper's uniform)")
+    g.add_argument("--reference", dest="model_reference", choices=["global", "pair"],
+                   help="alignment reference: global p(0) (the paper) or per pair, taken on entry")
+    g.add_argument("--scenario", dest="scenario", choices=["paper", "merge"],
+                   help="initial placement: paper (one square) or merge (two half-flocks closing)")
     g.add_argument("--kp", dest="field_kp_s", type=float, help="field law tracking gain, 1/s (default 1)")
     g.add_argument("--tether", dest="field_tether_m", type=float, help="field law tether, m (default 3)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
@@ -91,7 +95,8 @@ def _plant_overrides(args: argparse.Namespace) -> dict:
         plant_lag_s=args.plant_lag_s, plant_kind=args.plant_kind, noise_white_m=args.noise_white_m,
         noise_walk_m=args.noise_walk_m, control_rate_hz=args.control_rate_hz,
         migrate_m_s=args.migrate, min_spacing_m=args.min_spacing_m, field_kp_s=args.field_kp_s,
-        field_tether_m=args.field_tether_m,
+        field_tether_m=args.field_tether_m, model_reference=args.model_reference,
+        scenario=args.scenario,
     )
 
 

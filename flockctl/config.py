@@ -209,6 +209,11 @@ def load_sim_config(path: str | Path | None = None, **overrides: Any):
                 cfg = dataclasses.replace(cfg, **{cls_field: dataclasses.replace(getattr(cfg, cls_field), **sub)})
             except ParameterError as exc:
                 raise ConfigError(str(exc), key="--" + (prefix + exc.name).replace("_", "-")) from None
+    if "model_reference" in changes:
+        try:
+            cfg = dataclasses.replace(cfg, model=cfg.model.with_(reference=changes.pop("model_reference")))
+        except ParameterError as exc:
+            raise ConfigError(str(exc), key="--reference") from None
     if "dt_s" in changes:
         try:
             cfg = dataclasses.replace(cfg, model=cfg.model.with_(dt_s=changes.pop("dt_s")))
