@@ -24,15 +24,14 @@ import argparse
 import asyncio
 import logging
 import socket
-import statistics
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flockctl.autopilot import open_link  # noqa: E402
-from sim_bridge.process import BridgeProcess  # noqa: E402
+from flockctl.autopilot import open_link
+from sim_bridge.process import BridgeProcess
 
 
 def free_port() -> int:
@@ -73,7 +72,9 @@ class Relay:
             def datagram_received(self, data, addr):
                 relay.vehicle_addr = addr
                 ids = list(frame_ids(data))
-                relay.datagrams += len(ids)  # frames, not datagrams (PX4 packs several per datagram)
+                relay.datagrams += len(
+                    ids
+                )  # frames, not datagrams (PX4 packs several per datagram)
                 if 33 in ids:
                     relay.last_pos_fwd_s = time.monotonic()
                 relay.to_client.sendto(data, relay.client_addr)
@@ -86,8 +87,12 @@ class Relay:
                 relay.setpoints += sum(1 for m in frame_ids(data) if m == 84)
                 relay.to_vehicle.sendto(data, relay.vehicle_addr)
 
-        self.to_vehicle, _ = await loop.create_datagram_endpoint(FromVehicle, local_addr=("127.0.0.1", vehicle_side_port))
-        self.to_client, _ = await loop.create_datagram_endpoint(FromClient, local_addr=("127.0.0.1", 0))
+        self.to_vehicle, _ = await loop.create_datagram_endpoint(
+            FromVehicle, local_addr=("127.0.0.1", vehicle_side_port)
+        )
+        self.to_client, _ = await loop.create_datagram_endpoint(
+            FromClient, local_addr=("127.0.0.1", 0)
+        )
 
     def close(self) -> None:
         self.to_vehicle.close()
@@ -108,8 +113,20 @@ async def cpu_over(seconds: float) -> float:
 
 
 async def bridge_proc(relay_port: int):
-    return BridgeProcess(["--vehicles", "1", "--base-port", str(relay_port), "--gcs-port", "0",
-                          "--api-bind-base", "0", "--param", "COM_DISARM_PRFLT=60"])
+    return BridgeProcess(
+        [
+            "--vehicles",
+            "1",
+            "--base-port",
+            str(relay_port),
+            "--gcs-port",
+            "0",
+            "--api-bind-base",
+            "0",
+            "--param",
+            "COM_DISARM_PRFLT=60",
+        ]
+    )
 
 
 async def baseline(seconds: float) -> dict:
@@ -129,7 +146,9 @@ async def baseline(seconds: float) -> dict:
             # keep the vehicle's partner latched with a heartbeat-sized reply once a second
             if not hasattr(self, "sent") or time.monotonic() - self.sent > 1.0:
                 self.sent = time.monotonic()
-                self.t.sendto(bytes.fromhex("fd09000000fabf00000000000000000608000403") + b"\x00\x00", addr)
+                self.t.sendto(
+                    bytes.fromhex("fd09000000fabf00000000000000000608000403") + b"\x00\x00", addr
+                )
 
     raw_t, _ = await loop.create_datagram_endpoint(Raw, local_addr=("127.0.0.1", client_port))
     await relay.start(relay_port, client_port)
@@ -150,68 +169,74 @@ async def bench(kind: str, seconds: float) -> dict:
     await relay.start(relay_port, client_port)
     out: dict = {}
     try:
-        async with await bridge_proc(relay_port):
-            async with open_link(f"udpin:127.0.0.1:{client_port}", kind, setpoint_timeout_s=5.0) as link:
-                t0 = time.monotonic()
-                await link.connect(timeout_s=15.0)
-                out["connect_s"] = time.monotonic() - t0
-                await link.wait_for(lambda t: t.has_position and t.home is not None, 10.0)
-                await asyncio.sleep(2.0)  # stream setup settles
+        async with (
+            await bridge_proc(relay_port),
+            open_link(f"udpin:127.0.0.1:{client_port}", kind, setpoint_timeout_s=5.0) as link,
+        ):
+            t0 = time.monotonic()
+            await link.connect(timeout_s=15.0)
+            out["connect_s"] = time.monotonic() - t0
+            await link.wait_for(lambda t: t.has_position and t.home is not None, 10.0)
+            await asyncio.sleep(2.0)  # stream setup settles
 
-                # telemetry -> notification latency
-                state_lat, wake_lat = [], []
-                seq0 = link.telemetry().position_seq
+            # telemetry -> notification latency
+            state_lat, wake_lat = [], []
+            seq0 = link.telemetry().position_seq
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                t = await link.wait_position(2.0)
+                now = time.monotonic()
+                fwd = relay.last_pos_fwd_s
+                state_lat.append((t.position_monotonic_s - fwd) * 1e3)
+                wake_lat.append((now - fwd) * 1e3)
+            out["pos_state_ms"] = state_lat
+            out["pos_wake_ms"] = wake_lat
+            out["pos_rate_hz"] = (
+                link.telemetry().position_seq - seq0
+            ) / seconds  # a waiter may skip some
+            d0 = relay.datagrams
+            out["cpu_idle_pct"] = await cpu_over(seconds)
+            out["vehicle_datagrams_s"] = (relay.datagrams - d0) / seconds
+
+            # command round trips (ACK only, then confirmed arm())
+            ack_ms, arm_ms = [], []
+            for _ in range(8):
+                t0 = time.monotonic()
+                if kind == "pymavlink":
+                    await link._simple_command(400, (1, 0))
+                else:
+                    await link._call(link._action.arm)
+                ack_ms.append((time.monotonic() - t0) * 1e3)
+                await link.wait_for(lambda t: t.armed, 3.0)
+                await link.disarm()
+            for _ in range(4):
+                t0 = time.monotonic()
+                await link.arm()
+                arm_ms.append((time.monotonic() - t0) * 1e3)
+                await link.disarm()
+            out["ack_ms"], out["arm_confirmed_ms"] = ack_ms, arm_ms
+
+            # setpoint stream (no OFFBOARD needed to measure the stream itself)
+            for agent_hz in (20.0, 5.0):
+                n0 = relay.setpoints
+                c0, w0 = time.process_time(), time.monotonic()
                 end = time.monotonic() + seconds
                 while time.monotonic() < end:
-                    t = await link.wait_position(2.0)
-                    now = time.monotonic()
-                    fwd = relay.last_pos_fwd_s
-                    state_lat.append((t.position_monotonic_s - fwd) * 1e3)
-                    wake_lat.append((now - fwd) * 1e3)
-                out["pos_state_ms"] = state_lat
-                out["pos_wake_ms"] = wake_lat
-                out["pos_rate_hz"] = (link.telemetry().position_seq - seq0) / seconds  # a waiter may skip some
-                d0 = relay.datagrams
-                out["cpu_idle_pct"] = await cpu_over(seconds)
-                out["vehicle_datagrams_s"] = (relay.datagrams - d0) / seconds
-
-                # command round trips (ACK only, then confirmed arm())
-                ack_ms, arm_ms = [], []
-                for _ in range(8):
-                    t0 = time.monotonic()
-                    if kind == "pymavlink":
-                        await link._simple_command(400, (1, 0))
-                    else:
-                        await link._call(link._action.arm)
-                    ack_ms.append((time.monotonic() - t0) * 1e3)
-                    await link.wait_for(lambda t: t.armed, 3.0)
-                    await link.disarm()
-                for _ in range(4):
-                    t0 = time.monotonic()
-                    await link.arm()
-                    arm_ms.append((time.monotonic() - t0) * 1e3)
-                    await link.disarm()
-                out["ack_ms"], out["arm_confirmed_ms"] = ack_ms, arm_ms
-
-                # setpoint stream (no OFFBOARD needed to measure the stream itself)
-                for agent_hz in (20.0, 5.0):
-                    n0 = relay.setpoints
-                    c0, w0 = time.process_time(), time.monotonic()
-                    end = time.monotonic() + seconds
-                    while time.monotonic() < end:
-                        await link.set_velocity_ned(0.0, 0.0, 0.0)
-                        await asyncio.sleep(1.0 / agent_hz)
-                    wall = time.monotonic() - w0
-                    out[f"sp_rate_{int(agent_hz)}hz_agent"] = (relay.setpoints - n0) / wall
-                    out[f"cpu_stream_{int(agent_hz)}hz_pct"] = 100.0 * (time.process_time() - c0) / wall
-                await link.hold()
+                    await link.set_velocity_ned(0.0, 0.0, 0.0)
+                    await asyncio.sleep(1.0 / agent_hz)
+                wall = time.monotonic() - w0
+                out[f"sp_rate_{int(agent_hz)}hz_agent"] = (relay.setpoints - n0) / wall
+                out[f"cpu_stream_{int(agent_hz)}hz_pct"] = 100.0 * (time.process_time() - c0) / wall
+            await link.hold()
     finally:
         relay.close()
     return out
 
 
 def summary(xs: list[float]) -> str:
-    return f"p50 {pct(xs, 0.5):6.2f}  p90 {pct(xs, 0.9):6.2f}  p99 {pct(xs, 0.99):6.2f}  (n={len(xs)})"
+    return (
+        f"p50 {pct(xs, 0.5):6.2f}  p90 {pct(xs, 0.9):6.2f}  p99 {pct(xs, 0.99):6.2f}  (n={len(xs)})"
+    )
 
 
 async def main() -> int:
@@ -221,22 +246,34 @@ async def main() -> int:
     a = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     base = await baseline(a.seconds)
-    print(f"baseline (raw socket behind the relay, no MAVLink): wake latency ms {summary(base['latency_ms'])}; "
-          f"CPU {base['cpu_pct']:.1f}% of a core; vehicle output {base['datagrams']:.0f} msgs/s (PX4 default streams)")
+    print(
+        f"baseline (raw socket behind the relay, no MAVLink): wake latency ms {summary(base['latency_ms'])}; "
+        f"CPU {base['cpu_pct']:.1f}% of a core; vehicle output {base['datagrams']:.0f} msgs/s (PX4 default streams)"
+    )
     b50 = pct(base["latency_ms"], 0.5)
     for kind in a.kinds.split(","):
         r = await bench(kind, a.seconds)
         print(f"\n== {kind} ==")
         print(f"connect                  {r['connect_s']:.2f} s")
         print(f"arm COMMAND_ACK RTT ms   {summary(r['ack_ms'])}")
-        print(f"arm() confirmed ms       {summary(r['arm_confirmed_ms'])}   (waits for the 1 Hz HEARTBEAT)")
-        print(f"position -> state ms     {summary(r['pos_state_ms'])}   ({pct(r['pos_state_ms'], .5) / b50:.1f}x baseline p50)")
-        print(f"position -> waiter ms    {summary(r['pos_wake_ms'])}   rate {r['pos_rate_hz']:.1f} Hz")
-        print(f"setpoints on the wire    {r['sp_rate_20hz_agent']:.1f} Hz with a 20 Hz agent, "
-              f"{r['sp_rate_5hz_agent']:.1f} Hz with a 5 Hz agent")
-        print(f"CPU (link+relay)         idle {r['cpu_idle_pct']:.1f}%  streaming {r['cpu_stream_20hz_pct']:.1f}% "
-              f"of a core ({r['cpu_idle_pct'] / base['cpu_pct']:.2f}x the relay-only baseline); vehicle output "
-              f"{r['vehicle_datagrams_s']:.0f} msgs/s ({r['vehicle_datagrams_s'] / base['datagrams']:.2f}x default)")
+        print(
+            f"arm() confirmed ms       {summary(r['arm_confirmed_ms'])}   (waits for the 1 Hz HEARTBEAT)"
+        )
+        print(
+            f"position -> state ms     {summary(r['pos_state_ms'])}   ({pct(r['pos_state_ms'], 0.5) / b50:.1f}x baseline p50)"
+        )
+        print(
+            f"position -> waiter ms    {summary(r['pos_wake_ms'])}   rate {r['pos_rate_hz']:.1f} Hz"
+        )
+        print(
+            f"setpoints on the wire    {r['sp_rate_20hz_agent']:.1f} Hz with a 20 Hz agent, "
+            f"{r['sp_rate_5hz_agent']:.1f} Hz with a 5 Hz agent"
+        )
+        print(
+            f"CPU (link+relay)         idle {r['cpu_idle_pct']:.1f}%  streaming {r['cpu_stream_20hz_pct']:.1f}% "
+            f"of a core ({r['cpu_idle_pct'] / base['cpu_pct']:.2f}x the relay-only baseline); vehicle output "
+            f"{r['vehicle_datagrams_s']:.0f} msgs/s ({r['vehicle_datagrams_s'] / base['datagrams']:.2f}x default)"
+        )
     return 0
 
 

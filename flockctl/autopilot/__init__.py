@@ -62,7 +62,9 @@ ADAPTERS: dict[str, tuple[str, str]] = {
 _OPTION_FIELDS = {f.name for f in dataclasses.fields(LinkOptions)}
 
 
-def open_link(url: str, kind: str = "pymavlink", *, options: LinkOptions | None = None, **opts: Any) -> AutopilotLink:
+def open_link(
+    url: str, kind: str = "pymavlink", *, options: LinkOptions | None = None, **opts: Any
+) -> AutopilotLink:
     """Build an (unopened) AutopilotLink for ``url``; use it as ``async with``.
 
     ``opts`` are :class:`LinkOptions` fields (e.g. ``setpoint_rate_hz=20``) and/or
@@ -70,7 +72,9 @@ def open_link(url: str, kind: str = "pymavlink", *, options: LinkOptions | None 
     ConfigError for an unknown kind, a bad URL or a bad option.
     """
     if kind not in ADAPTERS:
-        raise ConfigError(f"unknown autopilot link {kind!r} (one of: {', '.join(ADAPTERS)})", key="link")
+        raise ConfigError(
+            f"unknown autopilot link {kind!r} (one of: {', '.join(ADAPTERS)})", key="link"
+        )
     parsed = parse_url(url)
     link_opts = {k: v for k, v in opts.items() if k in _OPTION_FIELDS}
     extra = {k: v for k, v in opts.items() if k not in _OPTION_FIELDS}

@@ -227,7 +227,9 @@ class LinkCore:
         if self._alive:
             self._alive = False
             log.warning(
-                "%s: autopilot link lost (no HEARTBEAT for %.1f s)", self.kind, self.options.heartbeat_timeout_s
+                "%s: autopilot link lost (no HEARTBEAT for %.1f s)",
+                self.kind,
+                self.options.heartbeat_timeout_s,
             )
             self._changed.fire()
 
@@ -244,7 +246,9 @@ class LinkCore:
             await self._position.wait()
         return self.telemetry()
 
-    async def _confirm(self, what: str, predicate: Callable[[Telemetry], bool], timeout_s: float | None = None) -> Telemetry:
+    async def _confirm(
+        self, what: str, predicate: Callable[[Telemetry], bool], timeout_s: float | None = None
+    ) -> Telemetry:
         """Wait for the vehicle's state to show a command's effect, else raise."""
         try:
             return await self.wait_for(predicate, timeout_s or self.options.mode_confirm_timeout_s)
@@ -253,7 +257,9 @@ class LinkCore:
                 raise LinkError(f"{what}: link lost while waiting for confirmation") from None
             t = self.telemetry()
             raise CommandRejected(
-                what, "NOT_CONFIRMED", f"vehicle still {t.mode.value}, armed={t.armed}, landed={t.landed_state.name}"
+                what,
+                "NOT_CONFIRMED",
+                f"vehicle still {t.mode.value}, armed={t.armed}, landed={t.landed_state.name}",
             ) from None
 
     def _require_connected(self) -> None:
@@ -273,13 +279,22 @@ class LinkCore:
         """
         o = self.options
         sp, verdict = clamp_velocity_ned(
-            vn_m_s, ve_m_s, vd_m_s, yaw_rad, max_h_m_s=o.max_horizontal_speed_m_s, max_v_m_s=o.max_vertical_speed_m_s
+            vn_m_s,
+            ve_m_s,
+            vd_m_s,
+            yaw_rad,
+            max_h_m_s=o.max_horizontal_speed_m_s,
+            max_v_m_s=o.max_vertical_speed_m_s,
         )
         if verdict is SetpointVerdict.REJECTED:
             self.rejected_setpoints += 1
             log.warning(
                 "%s: rejected non-finite setpoint (%r, %r, %r, yaw %r): streaming zero velocity",
-                self.kind, vn_m_s, ve_m_s, vd_m_s, yaw_rad,
+                self.kind,
+                vn_m_s,
+                ve_m_s,
+                vd_m_s,
+                yaw_rad,
             )
         elif verdict is SetpointVerdict.CLAMPED and self.rejected_setpoints == 0:
             log.debug("%s: setpoint clamped to %s", self.kind, sp)
@@ -306,7 +321,9 @@ class LinkCore:
         self.stale_events += 1
         log.warning(
             "%s: no setpoint from the agent for %.2f s: zero velocity%s",
-            self.kind, self.options.setpoint_timeout_s, " + Hold" if self._offboard_wanted else "",
+            self.kind,
+            self.options.setpoint_timeout_s,
+            " + Hold" if self._offboard_wanted else "",
         )
         self._setpoint = ZERO_SETPOINT
         self._spawn(self._stale_response(), "stale-guard")

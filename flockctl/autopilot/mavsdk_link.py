@@ -135,13 +135,13 @@ class MavsdkLink(LinkCore):
         for unsubscribe, handle in subs:
             try:
                 unsubscribe(handle)
-            except Exception as e:  # pragma: no cover - teardown best effort
+            except Exception as e:  # noqa: BLE001  (teardown best effort)
                 log.debug("mavsdk unsubscribe failed: %s", e)
         for plugin in (self._offboard, self._action, self._param, self._telemetry):
             if plugin is not None:
                 try:
                     plugin.destroy()
-                except Exception as e:  # pragma: no cover
+                except Exception as e:  # noqa: BLE001  (teardown best effort)
                     log.debug("mavsdk plugin destroy failed: %s", e)
         self._offboard = self._action = self._param = self._telemetry = None
         if self._mavsdk is not None:
@@ -197,7 +197,9 @@ class MavsdkLink(LinkCore):
                 while not await system.is_connected():
                     await asyncio.sleep(0.05)
         except TimeoutError:
-            raise LinkError(f"{self.url}: MAVSDK found no autopilot within {timeout_s:g} s") from None
+            raise LinkError(
+                f"{self.url}: MAVSDK found no autopilot within {timeout_s:g} s"
+            ) from None
         self._system = system
         raw = system._system
         self._state.system_id = await system.get_system_id()
@@ -214,7 +216,9 @@ class MavsdkLink(LinkCore):
                 await self._call(getattr(self._telemetry, setter), hz)
             except TelemetryError as e:
                 log.info("%s: %s(%g) failed: %s", self.kind, setter, hz, e)
-        log.info("%s: connected to sysid %s via %s", self.kind, self._state.system_id, self.url.mavsdk())
+        log.info(
+            "%s: connected to sysid %s via %s", self.kind, self._state.system_id, self.url.mavsdk()
+        )
 
     async def _poll_initial(self) -> None:
         """MAVSDK subscriptions fire on change: read the cached values once after subscribing."""
@@ -224,13 +228,23 @@ class MavsdkLink(LinkCore):
             (t.flight_mode, lambda m: setattr(s, "mode", _MODES.get(m, FlightMode.UNKNOWN))),
             (t.armed, lambda a: setattr(s, "armed", bool(a))),
             (t.landed_state, lambda ls: setattr(s, "landed_state", LandedState(int(ls)))),
-            (t.gps_info, lambda g: (setattr(s, "gps_fix_type", int(g.fix_type)),
-                                    setattr(s, "gps_satellites", int(g.num_satellites)))),
+            (
+                t.gps_info,
+                lambda g: (
+                    setattr(s, "gps_fix_type", int(g.fix_type)),
+                    setattr(s, "gps_satellites", int(g.num_satellites)),
+                ),
+            ),
         ):
             try:
                 apply(await self._call(getter))
             except (TelemetryError, ValueError) as e:
-                log.debug("%s: initial %s unavailable: %s", self.kind, getattr(getter, "__name__", getter), e)
+                log.debug(
+                    "%s: initial %s unavailable: %s",
+                    self.kind,
+                    getattr(getter, "__name__", getter),
+                    e,
+                )
         self._notify()
 
     def _subscribe_all(self, raw_system: Any) -> None:
@@ -287,9 +301,17 @@ class MavsdkLink(LinkCore):
                 self._link_lost()
 
         subs = [
-            ("position", on_position), ("velocity_ned", on_velocity), ("home", on_home), ("armed", on_armed),
-            ("flight_mode", on_mode), ("landed_state", on_landed), ("heading", on_heading), ("gps_info", on_gps),
-            ("battery", on_battery), ("health", on_health), ("status_text", on_text),
+            ("position", on_position),
+            ("velocity_ned", on_velocity),
+            ("home", on_home),
+            ("armed", on_armed),
+            ("flight_mode", on_mode),
+            ("landed_state", on_landed),
+            ("heading", on_heading),
+            ("gps_info", on_gps),
+            ("battery", on_battery),
+            ("health", on_health),
+            ("status_text", on_text),
         ]
         for name, handler in subs:
             handle = getattr(t, f"subscribe_{name}")(self._from_thread(handler))
@@ -309,7 +331,9 @@ class MavsdkLink(LinkCore):
                 raise LinkError(f"{what}: {result}") from None
             if result == "DOES_NOT_EXIST":
                 raise CommandRejected(what, "NO_SUCH_PARAM") from None
-            raise CommandRejected(what, result, self._state.statustexts[-1] if self._state.statustexts else "") from None
+            raise CommandRejected(
+                what, result, self._state.statustexts[-1] if self._state.statustexts else ""
+            ) from None
 
     # ------------------------------------------------------------------ setpoints
     def _stream_active(self) -> bool:
@@ -376,12 +400,17 @@ class MavsdkLink(LinkCore):
         self._require_connected()
         alt = float(alt_m_above_home)
         if not (math.isfinite(alt) and 0.0 < alt <= 1000.0):
-            raise ValueError(f"takeoff altitude must be in (0, 1000] m above home, got {alt_m_above_home!r}")
+            raise ValueError(
+                f"takeoff altitude must be in (0, 1000] m above home, got {alt_m_above_home!r}"
+            )
         await self._do("SET MIS_TAKEOFF_ALT", self._action.set_takeoff_altitude, alt)
         await self._do("NAV_TAKEOFF", self._action.takeoff)
         await self._confirm(
             "NAV_TAKEOFF",
-            lambda t: t.mode is FlightMode.TAKEOFF or t.landed_state in (LandedState.TAKEOFF, LandedState.IN_AIR),
+            lambda t: (
+                t.mode is FlightMode.TAKEOFF
+                or t.landed_state in (LandedState.TAKEOFF, LandedState.IN_AIR)
+            ),
         )
 
     async def start_offboard(self) -> None:
@@ -475,15 +504,21 @@ class MavsdkLink(LinkCore):
             raise CommandRejected(f"PARAM {name}", "NO_SUCH_PARAM", r) from None
         raise CommandRejected(f"PARAM {name}", r) from None
 
-    async def set_param(self, name: str, value: int | float) -> int | float:
+    async def set_param(self, name: str, value: float) -> int | float:
         self._require_connected()
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not math.isfinite(value)
+        ):
             raise ValueError(f"parameter {name}: value must be a finite number, got {value!r}")
         current = await self.get_param(name)
         try:
             if isinstance(current, int):
                 if not float(value).is_integer():
-                    raise ValueError(f"integer parameter {name} needs an integer value, got {value!r}")
+                    raise ValueError(
+                        f"integer parameter {name} needs an integer value, got {value!r}"
+                    )
                 await self._call(self._param.set_param_int, name, int(value))
             else:
                 await self._call(self._param.set_param_float, name, float(value))

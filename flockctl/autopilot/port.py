@@ -30,6 +30,7 @@ from typing import Protocol, runtime_checkable
 from flockctl.errors import ConfigError
 
 __all__ = [
+    "DEFAULT_MESSAGE_RATES_HZ",
     "AutopilotLink",
     "FlightMode",
     "HomePosition",
@@ -41,7 +42,6 @@ __all__ = [
     "clamp_velocity_ned",
     "decode_px4_custom_mode",
     "px4_main_sub_mode",
-    "DEFAULT_MESSAGE_RATES_HZ",
 ]
 
 
@@ -260,7 +260,9 @@ class LinkOptions:
         if self.target_system is not None and not (
             isinstance(self.target_system, int) and 1 <= self.target_system <= 255
         ):
-            raise ConfigError(f"must be None or 1..255, got {self.target_system!r}", key="target_system")
+            raise ConfigError(
+                f"must be None or 1..255, got {self.target_system!r}", key="target_system"
+            )
         for name in (
             "heartbeat_timeout_s",
             "gcs_heartbeat_rate_hz",
@@ -272,7 +274,10 @@ class LinkOptions:
             "max_vertical_speed_m_s",
         ):
             _finite_positive(name, getattr(self, name))
-        if not (isinstance(self.offboard_prestream_s, (int, float)) and 0 <= self.offboard_prestream_s < 60):
+        if not (
+            isinstance(self.offboard_prestream_s, (int, float))
+            and 0 <= self.offboard_prestream_s < 60
+        ):
             raise ConfigError("must be 0..60 s", key="offboard_prestream_s")
         if not (isinstance(self.command_retries, int) and 0 <= self.command_retries <= 10):
             raise ConfigError("must be an integer 0..10", key="command_retries")
@@ -280,7 +285,9 @@ class LinkOptions:
             raise ConfigError("PX4 needs >= 2 Hz (use 10-20 Hz)", key="setpoint_rate_hz")
         for k, v in self.message_rates_hz.items():
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 1000):
-                raise ConfigError(f"rate for {k} must be 0..1000 Hz, got {v!r}", key="message_rates_hz")
+                raise ConfigError(
+                    f"rate for {k} must be 0..1000 Hz, got {v!r}", key="message_rates_hz"
+                )
 
 
 def clamp_velocity_ned(
@@ -375,7 +382,7 @@ class AutopilotLink(Protocol):
 
     async def kill(self) -> None: ...
 
-    async def set_param(self, name: str, value: int | float) -> int | float: ...
+    async def set_param(self, name: str, value: float) -> int | float: ...
 
     async def get_param(self, name: str) -> int | float: ...
 

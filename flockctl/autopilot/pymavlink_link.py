@@ -71,12 +71,23 @@ FORCE_DISARM_MAGIC = 21196
 TYPE_MASK_VELOCITY = 0x0DC7  # 3527: velocity only, yaw and yaw rate ignored
 TYPE_MASK_VELOCITY_YAW = 0x09C7  # 2503: velocity + absolute yaw (as MAVSDK)
 _RESULT_NAMES = {
-    0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
-    5: "IN_PROGRESS", 6: "CANCELLED", 7: "COMMAND_LONG_ONLY", 8: "COMMAND_INT_ONLY", 9: "COMMAND_UNSUPPORTED_MAV_FRAME",
+    0: "ACCEPTED",
+    1: "TEMPORARILY_REJECTED",
+    2: "DENIED",
+    3: "UNSUPPORTED",
+    4: "FAILED",
+    5: "IN_PROGRESS",
+    6: "CANCELLED",
+    7: "COMMAND_LONG_ONLY",
+    8: "COMMAND_INT_ONLY",
+    9: "COMMAND_UNSUPPORTED_MAV_FRAME",
 }
 _COMMAND_NAMES = {
-    MAV_CMD_NAV_LAND: "NAV_LAND", MAV_CMD_NAV_TAKEOFF: "NAV_TAKEOFF", MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
-    MAV_CMD_COMPONENT_ARM_DISARM: "COMPONENT_ARM_DISARM", MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
+    MAV_CMD_NAV_LAND: "NAV_LAND",
+    MAV_CMD_NAV_TAKEOFF: "NAV_TAKEOFF",
+    MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
+    MAV_CMD_COMPONENT_ARM_DISARM: "COMPONENT_ARM_DISARM",
+    MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
     MAV_CMD_REQUEST_MESSAGE: "REQUEST_MESSAGE",
 }
 # MAV_PARAM_TYPE -> struct format of the value carried bytewise in the float (PX4 style)
@@ -98,7 +109,7 @@ def decode_param_value(value: float, param_type: int) -> int | float:
     return struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0]
 
 
-def encode_param_value(value: int | float, param_type: int) -> float:
+def encode_param_value(value: float, param_type: int) -> float:
     """Python value -> the float to put in PARAM_SET.param_value (bytewise for integer types)."""
     fmt = _PARAM_INT_FORMATS.get(int(param_type))
     if fmt is None:
@@ -130,7 +141,9 @@ class PymavlinkLink(LinkCore):
         super().__init__(options or LinkOptions())
         self.url = url if isinstance(url, MavlinkUrl) else parse_url(url)
         o = self.options
-        self._mav = mavlink2.MAVLink(None, srcSystem=o.source_system, srcComponent=o.source_component)
+        self._mav = mavlink2.MAVLink(
+            None, srcSystem=o.source_system, srcComponent=o.source_component
+        )
         self._mav.robust_parsing = True
         if signing_key is not None:
             if not isinstance(signing_key, (bytes, bytearray)) or len(signing_key) != 32:
@@ -209,7 +222,7 @@ class PymavlinkLink(LinkCore):
     def _on_bytes(self, data: bytes, addr: tuple | None, is_datagram: bool) -> None:
         try:
             msgs = self._mav.parse_buffer(data)
-        except Exception as e:  # malformed input must never break the link
+        except Exception as e:  # noqa: BLE001 - malformed input must never break the link
             self.rx_bad += 1
             log.debug("%s: undecodable input dropped (%s)", self.kind, e)
             self._reset_parser()
@@ -289,11 +302,18 @@ class PymavlinkLink(LinkCore):
             except ValueError:
                 s.landed_state = LandedState.UNDEFINED
         elif mtype == "COMMAND_ACK":
-            if m.target_system in (0, o.source_system) and m.target_component in (0, o.source_component):
+            if m.target_system in (0, o.source_system) and m.target_component in (
+                0,
+                o.source_component,
+            ):
                 for q in self._ack_waiters.get(m.command, ()):
                     q.put_nowait(int(m.result))
         elif mtype == "PARAM_VALUE":
-            name = m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+            name = (
+                m.param_id.decode(errors="replace")
+                if isinstance(m.param_id, bytes)
+                else str(m.param_id)
+            )
             name = name.rstrip("\x00")
             self._param_types[name] = int(m.param_type)
             for q in self._param_waiters.get(name, ()):
@@ -303,10 +323,7 @@ class PymavlinkLink(LinkCore):
         elif mtype == "GPS_RAW_INT":
             s.gps_fix_type = int(m.fix_type)
             s.gps_satellites = 0 if m.satellites_visible == 255 else int(m.satellites_visible)
-        elif mtype == "SYS_STATUS":
-            if m.battery_remaining >= 0:
-                s.battery_remaining_frac = m.battery_remaining / 100.0
-        elif mtype == "BATTERY_STATUS":
+        elif mtype == "SYS_STATUS" or mtype == "BATTERY_STATUS":
             if m.battery_remaining >= 0:
                 s.battery_remaining_frac = m.battery_remaining / 100.0
         elif mtype == "STATUSTEXT":
@@ -320,7 +337,7 @@ class PymavlinkLink(LinkCore):
     def _send(self, msg) -> bool:
         try:
             buf = msg.pack(self._mav)
-        except Exception as e:  # struct.error for an out-of-range field: a bug, never a crash
+        except Exception as e:  # noqa: BLE001 - an unencodable field is a bug, never a crash
             log.error("%s: cannot encode %s: %s", self.kind, msg.get_type(), e)
             return False
         self._mav.seq = (self._mav.seq + 1) % 256
@@ -330,7 +347,9 @@ class PymavlinkLink(LinkCore):
         return ok
 
     def _send_gcs_heartbeat(self) -> None:
-        self._send(self._mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
+        self._send(
+            self._mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
+        )
 
     async def _heartbeat_loop(self) -> None:
         period = 1.0 / self.options.gcs_heartbeat_rate_hz
@@ -348,8 +367,22 @@ class PymavlinkLink(LinkCore):
         mask = TYPE_MASK_VELOCITY if sp.yaw_rad is None else TYPE_MASK_VELOCITY_YAW
         yaw = 0.0 if sp.yaw_rad is None else sp.yaw_rad
         msg = self._mav.set_position_target_local_ned_encode(
-            self._time_boot_ms(), self._target_system, self.options.target_component, MAV_FRAME_LOCAL_NED, mask,
-            0.0, 0.0, 0.0, sp.vn_m_s, sp.ve_m_s, sp.vd_m_s, 0.0, 0.0, 0.0, yaw, 0.0,
+            self._time_boot_ms(),
+            self._target_system,
+            self.options.target_component,
+            MAV_FRAME_LOCAL_NED,
+            mask,
+            0.0,
+            0.0,
+            0.0,
+            sp.vn_m_s,
+            sp.ve_m_s,
+            sp.vd_m_s,
+            0.0,
+            0.0,
+            0.0,
+            yaw,
+            0.0,
         )
         if self._send(msg):
             self.setpoints_sent += 1
@@ -382,7 +415,10 @@ class PymavlinkLink(LinkCore):
             self._stream_on.set()
             self._send_setpoint(sp)
             return
-        if asyncio.get_running_loop().time() - self._last_sp_loop_s >= 0.5 / self.options.setpoint_rate_hz:
+        if (
+            asyncio.get_running_loop().time() - self._last_sp_loop_s
+            >= 0.5 / self.options.setpoint_rate_hz
+        ):
             self._send_setpoint(sp)
 
     def _stop_stream(self) -> None:
@@ -410,8 +446,13 @@ class PymavlinkLink(LinkCore):
         return st[-1] if st else ""
 
     async def _command(
-        self, command: int, params: tuple[float, ...], q: asyncio.Queue[int], *,
-        timeout_s: float | None = None, retries: int | None = None,
+        self,
+        command: int,
+        params: tuple[float, ...],
+        q: asyncio.Queue[int],
+        *,
+        timeout_s: float | None = None,
+        retries: int | None = None,
     ) -> int:
         """Send COMMAND_LONG until an ACK arrives; ACCEPTED -> returns, else CommandRejected."""
         if self._target_system is None:
@@ -424,7 +465,11 @@ class PymavlinkLink(LinkCore):
         for attempt in range(1 + retries):
             self._send(
                 self._mav.command_long_encode(
-                    self._target_system, self.options.target_component, command, min(attempt, 255), *p
+                    self._target_system,
+                    self.options.target_component,
+                    command,
+                    min(attempt, 255),
+                    *p,
                 )
             )
             try:
@@ -439,7 +484,9 @@ class PymavlinkLink(LinkCore):
                         return result
             except TimeoutError:
                 continue
-        raise LinkError(f"{name}: no COMMAND_ACK from sysid {self._target_system} after {1 + retries} tries")
+        raise LinkError(
+            f"{name}: no COMMAND_ACK from sysid {self._target_system} after {1 + retries} tries"
+        )
 
     async def _simple_command(self, command: int, params: tuple[float, ...]) -> None:
         self._require_connected()
@@ -455,7 +502,11 @@ class PymavlinkLink(LinkCore):
         async with self._locks[MAV_CMD_DO_SET_MODE]:
             with self._ack_listener(MAV_CMD_DO_SET_MODE) as q:
                 try:
-                    await self._command(MAV_CMD_DO_SET_MODE, (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0), q)
+                    await self._command(
+                        MAV_CMD_DO_SET_MODE,
+                        (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0),
+                        q,
+                    )
                 except CommandRejected as e:
                     raise CommandRejected(what, e.result, self._last_text()) from None
                 try:
@@ -501,11 +552,15 @@ class PymavlinkLink(LinkCore):
     async def _wait_home(self, timeout_s: float) -> HomePosition:
         if self._state.home is None:
             with contextlib.suppress(LinkError, CommandRejected):
-                await self._simple_command(MAV_CMD_REQUEST_MESSAGE, (mavlink2.MAVLINK_MSG_ID_HOME_POSITION,))
+                await self._simple_command(
+                    MAV_CMD_REQUEST_MESSAGE, (mavlink2.MAVLINK_MSG_ID_HOME_POSITION,)
+                )
             try:
                 await self.wait_for(lambda t: t.home is not None, timeout_s)
             except TimeoutError:
-                raise LinkError("no HOME_POSITION from the vehicle: cannot compute the AMSL takeoff altitude") from None
+                raise LinkError(
+                    "no HOME_POSITION from the vehicle: cannot compute the AMSL takeoff altitude"
+                ) from None
         assert self._state.home is not None
         return self._state.home
 
@@ -518,15 +573,25 @@ class PymavlinkLink(LinkCore):
         self._require_connected()
         alt = float(alt_m_above_home)
         if not (math.isfinite(alt) and 0.0 < alt <= 1000.0):
-            raise ValueError(f"takeoff altitude must be in (0, 1000] m above home, got {alt_m_above_home!r}")
+            raise ValueError(
+                f"takeoff altitude must be in (0, 1000] m above home, got {alt_m_above_home!r}"
+            )
         home = await self._wait_home(2.0)
         if math.isfinite(self._armed_at_s) and self._clock() - self._armed_at_s > 8.0:
-            log.warning("%s: takeoff %.1f s after arming: PX4 may auto-disarm (COM_DISARM_PRFLT)",
-                        self.kind, self._clock() - self._armed_at_s)
-        await self._simple_command(MAV_CMD_NAV_TAKEOFF, (NAN, NAN, NAN, NAN, NAN, NAN, home.alt_amsl_m + alt))
+            log.warning(
+                "%s: takeoff %.1f s after arming: PX4 may auto-disarm (COM_DISARM_PRFLT)",
+                self.kind,
+                self._clock() - self._armed_at_s,
+            )
+        await self._simple_command(
+            MAV_CMD_NAV_TAKEOFF, (NAN, NAN, NAN, NAN, NAN, NAN, home.alt_amsl_m + alt)
+        )
         await self._confirm(
             "NAV_TAKEOFF",
-            lambda t: t.mode is FlightMode.TAKEOFF or t.landed_state in (LandedState.TAKEOFF, LandedState.IN_AIR),
+            lambda t: (
+                t.mode is FlightMode.TAKEOFF
+                or t.landed_state in (LandedState.TAKEOFF, LandedState.IN_AIR)
+            ),
         )
 
     async def start_offboard(self) -> None:
@@ -593,7 +658,9 @@ class PymavlinkLink(LinkCore):
             self._param_waiters[name].remove(q)
         if not self.link_alive:
             raise LinkError(f"{what}: link lost")
-        raise CommandRejected(what, "NO_SUCH_PARAM", f"no PARAM_VALUE for {name!r} after {tries} tries")
+        raise CommandRejected(
+            what, "NO_SUCH_PARAM", f"no PARAM_VALUE for {name!r} after {tries} tries"
+        )
 
     @staticmethod
     def _check_name(name: str) -> bytes:
@@ -608,33 +675,47 @@ class PymavlinkLink(LinkCore):
         async with self._locks["param:" + name]:
             value, ptype = await self._param_exchange(
                 name,
-                lambda: self._send(self._mav.param_request_read_encode(
-                    self._target_system, self.options.target_component, b, -1)),
+                lambda: self._send(
+                    self._mav.param_request_read_encode(
+                        self._target_system, self.options.target_component, b, -1
+                    )
+                ),
                 f"PARAM_REQUEST_READ {name}",
             )
         return decode_param_value(value, ptype)
 
-    async def set_param(self, name: str, value: int | float) -> int | float:
+    async def set_param(self, name: str, value: float) -> int | float:
         """Set a parameter; returns the value the vehicle echoed (CommandRejected if different)."""
         self._require_connected()
         b = self._check_name(name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not math.isfinite(value)
+        ):
             raise ValueError(f"parameter {name}: value must be a finite number, got {value!r}")
         ptype = self._param_types.get(name)
         if ptype is None:
             await self.get_param(name)
-            ptype = self._param_types.get(name, MAV_PARAM_TYPE_INT32 if isinstance(value, int) else MAV_PARAM_TYPE_REAL32)
+            ptype = self._param_types.get(
+                name, MAV_PARAM_TYPE_INT32 if isinstance(value, int) else MAV_PARAM_TYPE_REAL32
+            )
         wire = encode_param_value(value, ptype)
         async with self._locks["param:" + name]:
             echoed, etype = await self._param_exchange(
                 name,
-                lambda: self._send(self._mav.param_set_encode(
-                    self._target_system, self.options.target_component, b, wire, ptype)),
+                lambda: self._send(
+                    self._mav.param_set_encode(
+                        self._target_system, self.options.target_component, b, wire, ptype
+                    )
+                ),
                 f"PARAM_SET {name}",
             )
         got = decode_param_value(echoed, etype)
         if not math.isclose(float(got), float(value), rel_tol=1e-6, abs_tol=1e-6):
-            raise CommandRejected(f"PARAM_SET {name}", "VALUE_MISMATCH", f"vehicle kept {got!r}, wanted {value!r}")
+            raise CommandRejected(
+                f"PARAM_SET {name}", "VALUE_MISMATCH", f"vehicle kept {got!r}, wanted {value!r}"
+            )
         return got
 
     # ------------------------------------------------------------------ streams
@@ -649,9 +730,21 @@ class PymavlinkLink(LinkCore):
                     log.warning("%s: unknown message %r in message_rates_hz", self.kind, name)
                     continue
                 interval_us = -1.0 if hz == 0 else 1e6 / hz
-                self._send(self._mav.command_long_encode(
-                    self._target_system, self.options.target_component, MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                    msgid, interval_us, 0, 0, 0, 0, 0))
+                self._send(
+                    self._mav.command_long_encode(
+                        self._target_system,
+                        self.options.target_component,
+                        MAV_CMD_SET_MESSAGE_INTERVAL,
+                        0,
+                        msgid,
+                        interval_us,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    )
+                )
                 sent += 1
             acked = refused = 0
             with contextlib.suppress(TimeoutError):
@@ -662,8 +755,15 @@ class PymavlinkLink(LinkCore):
                         else:
                             refused += 1
         self.message_intervals_acked = acked
-        log.info("%s: message intervals: %d accepted, %d refused, %d unanswered",
-                 self.kind, acked, refused, sent - acked - refused)
+        log.info(
+            "%s: message intervals: %d accepted, %d refused, %d unanswered",
+            self.kind,
+            acked,
+            refused,
+            sent - acked - refused,
+        )
         if self._state.home is None:
             with contextlib.suppress(LinkError, CommandRejected):
-                await self._simple_command(MAV_CMD_REQUEST_MESSAGE, (mavlink2.MAVLINK_MSG_ID_HOME_POSITION,))
+                await self._simple_command(
+                    MAV_CMD_REQUEST_MESSAGE, (mavlink2.MAVLINK_MSG_ID_HOME_POSITION,)
+                )

@@ -62,7 +62,7 @@ class Transport:
 
 
 class _Udp(asyncio.DatagramProtocol):
-    def __init__(self, owner: "UdpTransport") -> None:
+    def __init__(self, owner: UdpTransport) -> None:
         self.owner = owner
 
     def datagram_received(self, data: bytes, addr) -> None:
@@ -72,7 +72,12 @@ class _Udp(asyncio.DatagramProtocol):
         # ICMP port unreachable etc. (the vehicle is not there yet): not fatal.
         self.owner.send_errors += 1
         if self.owner.send_errors in (1, 10, 100) or self.owner.send_errors % 1000 == 0:
-            log.debug("%s: socket error %s (%d so far)", self.owner.description, exc, self.owner.send_errors)
+            log.debug(
+                "%s: socket error %s (%d so far)",
+                self.owner.description,
+                exc,
+                self.owner.send_errors,
+            )
 
 
 class UdpTransport(Transport):
@@ -90,10 +95,14 @@ class UdpTransport(Transport):
         try:
             if self.url.scheme == "udpin":
                 self._transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Udp(self), local_addr=(self.url.host, self.url.port), family=socket.AF_INET
+                    lambda: _Udp(self),
+                    local_addr=(self.url.host, self.url.port),
+                    family=socket.AF_INET,
                 )
             else:
-                infos = await loop.getaddrinfo(self.url.host, self.url.port, family=socket.AF_INET, type=socket.SOCK_DGRAM)
+                infos = await loop.getaddrinfo(
+                    self.url.host, self.url.port, family=socket.AF_INET, type=socket.SOCK_DGRAM
+                )
                 if not infos:
                     raise OSError(f"cannot resolve {self.url.host}")
                 self._remote = infos[0][4]
@@ -161,7 +170,9 @@ class SerialTransport(Transport):
             attrs = termios.tcgetattr(fd)
             speed = getattr(termios, f"B{self.url.baud}", None)
             if speed is None:
-                raise LinkError(f"{self.description}: baud {self.url.baud} not supported by this OS")
+                raise LinkError(
+                    f"{self.description}: baud {self.url.baud} not supported by this OS"
+                )
             attrs[4] = attrs[5] = speed  # ispeed, ospeed
             attrs[2] |= termios.CLOCAL | termios.CREAD
             attrs[2] &= ~(termios.CSTOPB | termios.PARENB | getattr(termios, "CRTSCTS", 0))

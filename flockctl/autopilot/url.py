@@ -21,7 +21,22 @@ from flockctl.errors import ConfigError
 __all__ = ["MavlinkUrl", "parse_url"]
 
 DEFAULT_BAUD = 57600
-_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000, 921600, 1000000, 1500000, 2000000, 3000000)
+_BAUDS = (
+    9600,
+    19200,
+    38400,
+    57600,
+    115200,
+    230400,
+    460800,
+    500000,
+    576000,
+    921600,
+    1000000,
+    1500000,
+    2000000,
+    3000000,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,8 +75,7 @@ def parse_url(url: str) -> MavlinkUrl:
     if not sep:
         raise _bad(url, "no scheme")
     scheme = scheme.lower()
-    if rest.startswith("//"):
-        rest = rest[2:]
+    rest = rest.removeprefix("//")
     if scheme == "udp":
         scheme = "udpin"
     if scheme in ("udpin", "udpout"):

@@ -49,7 +49,7 @@ class Peer(asyncio.DatagramProtocol):
 
     # -- socket
     @classmethod
-    async def bind(cls, sysid: int = 1, compid: int = 1) -> "Peer":
+    async def bind(cls, sysid: int = 1, compid: int = 1) -> Peer:
         loop = asyncio.get_running_loop()
         peer = cls(sysid, compid)
         await loop.create_datagram_endpoint(lambda: peer, local_addr=("127.0.0.1", 0))
@@ -68,7 +68,10 @@ class Peer(asyncio.DatagramProtocol):
             if m.get_type() == "BAD_DATA":
                 continue
             self.received.append(m)
-            if m.get_type() in ("COMMAND_LONG", "PARAM_REQUEST_READ", "PARAM_SET") and self.on_command:
+            if (
+                m.get_type() in ("COMMAND_LONG", "PARAM_REQUEST_READ", "PARAM_SET")
+                and self.on_command
+            ):
                 self.on_command(m)
         self._changed.set()
         self._changed = asyncio.Event()
@@ -94,10 +97,20 @@ class Peer(asyncio.DatagramProtocol):
     def heartbeat(self, custom_mode: int = HOLD, armed: bool = False, status: int = 3) -> object:
         return self.mav.heartbeat_encode(2, 12, 1 | (128 if armed else 0), custom_mode, status)
 
-    def position(self, lat=47.3977419, lon=8.5455938, alt_m=488.0, rel_m=0.0, v=(0.0, 0.0, 0.0), hdg=9000):
+    def position(
+        self, lat=47.3977419, lon=8.5455938, alt_m=488.0, rel_m=0.0, v=(0.0, 0.0, 0.0), hdg=9000
+    ):
         return self.mav.global_position_int_encode(
-            1000, int(lat * 1e7), int(lon * 1e7), int(alt_m * 1000), int(rel_m * 1000),
-            int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), hdg)
+            1000,
+            int(lat * 1e7),
+            int(lon * 1e7),
+            int(alt_m * 1000),
+            int(rel_m * 1000),
+            int(v[0] * 100),
+            int(v[1] * 100),
+            int(v[2] * 100),
+            hdg,
+        )
 
     def ack(self, command: int, result: int, target=(250, 191)):
         return self.mav.command_ack_encode(command, result, 0, 0, target[0], target[1])

@@ -9,14 +9,20 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import socket
 import time
 
 import numpy as np
 import pytest
 
-from flockctl.autopilot import ADAPTERS, FlightMode, LandedState, SetpointVerdict, decode_px4_custom_mode, open_link
+from flockctl.autopilot import (
+    ADAPTERS,
+    FlightMode,
+    LandedState,
+    SetpointVerdict,
+    decode_px4_custom_mode,
+    open_link,
+)
 from flockctl.errors import CommandRejected, LinkError
 from sim_bridge.bridge import SimBridge
 from sim_bridge.config import BridgeConfig
@@ -24,7 +30,12 @@ from sim_bridge.config import BridgeConfig
 pytestmark = pytest.mark.timeout(120)
 
 TIME_SCALE = 1.0  # real time: PX4's 1 Hz HEARTBEAT paces every confirmation (2.0 saved < 2%)
-FAST_PX4 = {"MIS_TAKEOFF_ALT": 1.0, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "COM_DISARM_LAND": 0.5}
+FAST_PX4 = {
+    "MIS_TAKEOFF_ALT": 1.0,
+    "MPC_TKO_SPEED": 3.0,
+    "MPC_LAND_SPEED": 2.0,
+    "COM_DISARM_LAND": 0.5,
+}
 LINK_OPTS = dict(heartbeat_timeout_s=3.0, setpoint_timeout_s=0.5, max_horizontal_speed_m_s=3.0)
 
 
@@ -61,8 +72,15 @@ def kind(request) -> str:
 @contextlib.asynccontextmanager
 async def vehicle(kind: str, *, n: int = 1, params: dict | None = None, **opts):
     base = free_udp_ports(n)
-    cfg = BridgeConfig(vehicles=n, base_port=base, api_bind_base=0, gcs_port=0, seed=7, time_scale=TIME_SCALE,
-                       params={**FAST_PX4, **(params or {})})
+    cfg = BridgeConfig(
+        vehicles=n,
+        base_port=base,
+        api_bind_base=0,
+        gcs_port=0,
+        seed=7,
+        time_scale=TIME_SCALE,
+        params={**FAST_PX4, **(params or {})},
+    )
     async with SimBridge(cfg) as bridge:
         async with open_link(f"udpin:127.0.0.1:{base}", kind, **{**LINK_OPTS, **opts}) as link:
             await link.connect(timeout_s=10.0)
@@ -91,7 +109,9 @@ async def test_full_flight(kind):
         truth = bridge.truth()
         assert t.lat_deg == pytest.approx(truth.lat_deg[0], abs=2e-6)  # ~0.2 m (GPS noise 5 cm)
         assert t.home.alt_amsl_m == pytest.approx(488.0, abs=0.5)
-        await link.wait_for(lambda t: t.landed_state is LandedState.ON_GROUND and t.gps_fix_type >= 3, 5.0)
+        await link.wait_for(
+            lambda t: t.landed_state is LandedState.ON_GROUND and t.gps_fix_type >= 3, 5.0
+        )
         hb_ages = []
 
         async def watch():
@@ -113,7 +133,10 @@ async def test_full_flight(kind):
             assert bridge.truth().armed[0]
             await link.set_velocity_ned(0.0, 0.0, 0.0)
             await link.start_offboard()
-            assert link.telemetry().mode is FlightMode.OFFBOARD and truth_mode(bridge) is FlightMode.OFFBOARD
+            assert (
+                link.telemetry().mode is FlightMode.OFFBOARD
+                and truth_mode(bridge) is FlightMode.OFFBOARD
+            )
             p0 = bridge.truth().pos_enu_m[0].copy()
             await fly(link, 1.5, -1.0, 0.0, 2.5)  # north-west
             d = bridge.truth().pos_enu_m[0] - p0
@@ -125,16 +148,22 @@ async def test_full_flight(kind):
             v = np.array(link.telemetry().vel_ned_m_s[:2])
             assert v @ cmd > 0.5 * (cmd @ cmd)
             await link.hold()
-            assert link.telemetry().mode is FlightMode.HOLD and truth_mode(bridge) is FlightMode.HOLD
+            assert (
+                link.telemetry().mode is FlightMode.HOLD and truth_mode(bridge) is FlightMode.HOLD
+            )
             assert not link.setpoint_streaming
             await link.land()  # returns once HEARTBEAT shows LAND (or the vehicle already disarmed)
             t = link.telemetry()
-            assert t.mode is FlightMode.LAND or not t.armed or truth_mode(bridge) is FlightMode.LAND, t
+            assert (
+                t.mode is FlightMode.LAND or not t.armed or truth_mode(bridge) is FlightMode.LAND
+            ), t
             t = await link.wait_for(lambda t: not t.armed, 20.0)  # PX4 auto-disarm after landing
             assert t.landed_state is LandedState.ON_GROUND
             assert not bridge.truth().armed[0] and bridge.truth().pos_enu_m[0, 2] < 0.2
             w.cancel()
-        assert max(hb_ages) < 2.5  # 1 Hz HEARTBEAT seen throughout (slack for a loaded 2-core CI box)
+        assert (
+            max(hb_ages) < 2.5
+        )  # 1 Hz HEARTBEAT seen throughout (slack for a loaded 2-core CI box)
 
 
 async def test_rearm_after_offboard_switches_to_hold_first(kind):
@@ -170,7 +199,9 @@ async def test_setpoint_staleness_guard_commands_hold(kind):
         assert truth_mode(bridge) is FlightMode.HOLD
         await asyncio.sleep(1.5)
         v_enu = bridge.truth().vel_enu_m_s[0]
-        assert v_enu[1] < 0.5  # Hold (brakes and returns to the Hold point), not a stale 2 m/s north
+        assert (
+            v_enu[1] < 0.5
+        )  # Hold (brakes and returns to the Hold point), not a stale 2 m/s north
 
 
 async def test_nan_and_oversized_setpoints_never_reach_the_vehicle(kind):
@@ -180,7 +211,10 @@ async def test_nan_and_oversized_setpoints_never_reach_the_vehicle(kind):
         await link.start_offboard()
         assert await link.set_velocity_ned(float("nan"), 1.0, 0.0) is SetpointVerdict.REJECTED
         assert await link.set_velocity_ned(1.0, float("inf"), 0.0) is SetpointVerdict.REJECTED
-        assert await link.set_velocity_ned(0.0, 0.0, 0.0, yaw_rad=float("nan")) is SetpointVerdict.REJECTED
+        assert (
+            await link.set_velocity_ned(0.0, 0.0, 0.0, yaw_rad=float("nan"))
+            is SetpointVerdict.REJECTED
+        )
         peak = 0.0
         for _ in range(50):  # 2.5 s of a 50 m/s request
             assert await link.set_velocity_ned(50.0, 0.0, -20.0) is SetpointVerdict.CLAMPED
@@ -231,7 +265,9 @@ async def test_two_vehicles_two_links(kind):
             open_link(f"udpin:127.0.0.1:{base + 1}", kind, target_system=2, **LINK_OPTS) as l2,
         ):
             await asyncio.gather(l1.connect(10.0), l2.connect(10.0))
-            t1, t2 = await asyncio.gather(*(lk.wait_for(lambda t: t.has_position, 5.0) for lk in (l1, l2)))
+            t1, t2 = await asyncio.gather(
+                *(lk.wait_for(lambda t: t.has_position, 5.0) for lk in (l1, l2))
+            )
             assert (t1.system_id, t2.system_id) == (1, 2)
             await l2.arm()
             assert bridge.truth().armed.tolist() == [False, True]

@@ -10,6 +10,7 @@ import struct
 import time
 
 import pytest
+from autopilot_peer import HOLD, OFFBOARD, TAKEOFF, Peer
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,9 +28,9 @@ from flockctl.autopilot import (
 from flockctl.autopilot.pymavlink_link import PymavlinkLink, decode_param_value, encode_param_value
 from flockctl.errors import CommandRejected, ConfigError, LinkError
 
-from autopilot_peer import HOLD, OFFBOARD, TAKEOFF, Peer
-
-FAST = dict(command_timeout_s=0.1, command_retries=1, mode_confirm_timeout_s=0.6, heartbeat_timeout_s=0.6)
+FAST = dict(
+    command_timeout_s=0.1, command_retries=1, mode_confirm_timeout_s=0.6, heartbeat_timeout_s=0.6
+)
 
 
 # ---------------------------------------------------------------- pure parts
@@ -95,9 +96,17 @@ def test_open_link_rejects_bad_kind_and_options():
 
 def test_px4_mode_table_round_trips():
     # values from PX4_CONFORMANCE.md §1
-    table = {65536: FlightMode.MANUAL, 196608: FlightMode.POSCTL, 33816576: FlightMode.TAKEOFF,
-             50593792: FlightMode.HOLD, 84148224: FlightMode.RTL, 100925440: FlightMode.LAND,
-             393216: FlightMode.OFFBOARD, 458752: FlightMode.STABILIZED, 67371008: FlightMode.MISSION}
+    table = {
+        65536: FlightMode.MANUAL,
+        196608: FlightMode.POSCTL,
+        33816576: FlightMode.TAKEOFF,
+        50593792: FlightMode.HOLD,
+        84148224: FlightMode.RTL,
+        100925440: FlightMode.LAND,
+        393216: FlightMode.OFFBOARD,
+        458752: FlightMode.STABILIZED,
+        67371008: FlightMode.MISSION,
+    }
     for cm, mode in table.items():
         assert decode_px4_custom_mode(cm) is mode
         main, sub = px4_main_sub_mode(mode)
@@ -174,7 +183,9 @@ async def test_connect_times_out_with_link_error():
 async def test_decodes_telemetry_and_latches_partner(peer):
     link = await _connected(peer)
     try:
-        await peer.wait_for(lambda: peer.of_type("HEARTBEAT"))  # GCS heartbeat back to the latched peer
+        await peer.wait_for(
+            lambda: peer.of_type("HEARTBEAT")
+        )  # GCS heartbeat back to the latched peer
         hb = peer.of_type("HEARTBEAT")[0]
         assert (hb.type, hb.autopilot) == (6, 8)
         assert (hb.get_srcSystem(), hb.get_srcComponent()) == (250, 191)
@@ -182,12 +193,26 @@ async def test_decodes_telemetry_and_latches_partner(peer):
         peer.send(peer.heartbeat(OFFBOARD, armed=True, status=4))
         peer.send(peer.position(rel_m=3.25, v=(1.5, -0.5, 0.25), hdg=18000))
         peer.send(peer.mav.extended_sys_state_encode(0, 2))
-        peer.send(peer.mav.home_position_encode(int(47.39 * 1e7), int(8.54 * 1e7), 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+        peer.send(
+            peer.mav.home_position_encode(
+                int(47.39 * 1e7), int(8.54 * 1e7), 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0
+            )
+        )
         peer.send(peer.mav.gps_raw_int_encode(0, 3, 0, 0, 0, 100, 100, 0, 0, 12))
         peer.send(peer.mav.sys_status_encode(0, 0, 0, 0, 12000, 100, 73, 0, 0, 0, 0, 0, 0))
-        t = await link.wait_for(lambda t: t.home is not None and t.gps_satellites == 12 and t.has_position and
-                                t.landed_state is LandedState.IN_AIR and t.battery_remaining_frac > 0, 2.0)
-        assert t.armed and t.mode is FlightMode.OFFBOARD and t.system_status == 4 and t.system_id == 1
+        t = await link.wait_for(
+            lambda t: (
+                t.home is not None
+                and t.gps_satellites == 12
+                and t.has_position
+                and t.landed_state is LandedState.IN_AIR
+                and t.battery_remaining_frac > 0
+            ),
+            2.0,
+        )
+        assert (
+            t.armed and t.mode is FlightMode.OFFBOARD and t.system_status == 4 and t.system_id == 1
+        )
         assert t.lat_deg == pytest.approx(47.3977419) and t.rel_alt_m == pytest.approx(3.25)
         assert t.vel_ned_m_s == pytest.approx((1.5, -0.5, 0.25))
         assert t.heading_deg == pytest.approx(180.0)
@@ -196,7 +221,9 @@ async def test_decodes_telemetry_and_latches_partner(peer):
         assert t.link_alive and t.heartbeat_age_s < 0.5 and t.in_air
         # stream setup: SET_MESSAGE_INTERVAL for GLOBAL_POSITION_INT at 20 Hz (50 000 us), others off
         n_rates = len(link.options.message_rates_hz)
-        await peer.wait_for(lambda: len([c for c in peer.of_type("COMMAND_LONG") if c.command == 511]) >= n_rates)
+        await peer.wait_for(
+            lambda: len([c for c in peer.of_type("COMMAND_LONG") if c.command == 511]) >= n_rates
+        )
         cmds = [(int(c.param1), c.param2) for c in peer.of_type("COMMAND_LONG") if c.command == 511]
         assert (33, 50000.0) in cmds and (31, -1.0) in cmds
     finally:
@@ -242,7 +269,9 @@ async def test_set_mode_waits_for_heartbeat_and_sees_the_second_ack(peer):
     peer.on_command = on_command
     try:
         # 1) ACCEPTED, then TEMPORARILY_REJECTED: the command fails, with the real result
-        peer.send(peer.mav.statustext_encode(4, b"Switching to Offboard is currently not available"))
+        peer.send(
+            peer.mav.statustext_encode(4, b"Switching to Offboard is currently not available")
+        )
         mode["second"] = 1
         with pytest.raises(CommandRejected) as e:
             await link._set_mode(FlightMode.OFFBOARD)
@@ -275,11 +304,16 @@ async def test_command_retries_then_link_error(peer):
         arms = [c for c in peer.of_type("COMMAND_LONG") if c.command == 400]
         assert [c.confirmation for c in arms] == [0, 1, 2]
         # an ACK for another sysid is not ours
-        peer.on_command = lambda m: m.get_type() == "COMMAND_LONG" and m.command == 400 and (
-            peer.send(peer.ack(400, 0, target=(255, 190))))
+        peer.on_command = lambda m: (
+            m.get_type() == "COMMAND_LONG"
+            and m.command == 400
+            and (peer.send(peer.ack(400, 0, target=(255, 190))))
+        )
         with pytest.raises(LinkError):
             await link._simple_command(400, (1, 0))
-        peer.on_command = lambda m: m.get_type() == "COMMAND_LONG" and m.command == 400 and peer.send(peer.ack(400, 4))
+        peer.on_command = lambda m: (
+            m.get_type() == "COMMAND_LONG" and m.command == 400 and peer.send(peer.ack(400, 4))
+        )
         with pytest.raises(CommandRejected) as e:
             await link._simple_command(400, (1, 0))
         assert e.value.result == "FAILED"
@@ -297,11 +331,15 @@ async def test_params_bytewise_int_and_float(peer):
             name = m.param_id
             if name in store:
                 v, ty = store[name]
-                peer.send(peer.mav.param_value_encode(name.encode(), encode_param_value(v, ty), ty, 2, 0))
+                peer.send(
+                    peer.mav.param_value_encode(name.encode(), encode_param_value(v, ty), ty, 2, 0)
+                )
         elif t == "PARAM_SET":
             v = decode_param_value(m.param_value, m.param_type)
             store[m.param_id] = (v, m.param_type)
-            peer.send(peer.mav.param_value_encode(m.param_id.encode(), m.param_value, m.param_type, 2, 0))
+            peer.send(
+                peer.mav.param_value_encode(m.param_id.encode(), m.param_value, m.param_type, 2, 0)
+            )
 
     peer.on_command = on_command
     try:
@@ -334,7 +372,9 @@ async def test_link_loss_and_recovery(peer):
         t = await link.wait_for(lambda t: t.link_alive, 1.0)
         assert t.heartbeat_age_s < 0.2
         # a vehicle that comes back may have rebooted: the stream rates are requested again
-        await peer.wait_for(lambda: len([c for c in peer.of_type("COMMAND_LONG") if c.command == 511]) >= 2 * n511)
+        await peer.wait_for(
+            lambda: len([c for c in peer.of_type("COMMAND_LONG") if c.command == 511]) >= 2 * n511
+        )
     finally:
         await link.close()
 
@@ -420,11 +460,26 @@ async def test_serial_over_a_pty():
 def test_public_names_are_pinned():
     import flockctl.autopilot as ap
 
-    assert sorted(ap.__all__) == sorted([
-        "ADAPTERS", "DEFAULT_MESSAGE_RATES_HZ", "AutopilotLink", "FlightMode", "HomePosition", "LandedState",
-        "LinkOptions", "MavlinkUrl", "SetpointVerdict", "Telemetry", "VelocitySetpoint", "clamp_velocity_ned",
-        "decode_px4_custom_mode", "open_link", "parse_url", "px4_main_sub_mode",
-    ])
+    assert sorted(ap.__all__) == sorted(
+        [
+            "ADAPTERS",
+            "DEFAULT_MESSAGE_RATES_HZ",
+            "AutopilotLink",
+            "FlightMode",
+            "HomePosition",
+            "LandedState",
+            "LinkOptions",
+            "MavlinkUrl",
+            "SetpointVerdict",
+            "Telemetry",
+            "VelocitySetpoint",
+            "clamp_velocity_ned",
+            "decode_px4_custom_mode",
+            "open_link",
+            "parse_url",
+            "px4_main_sub_mode",
+        ]
+    )
     assert all(hasattr(ap, n) for n in ap.__all__)
     assert set(ap.ADAPTERS) == {"pymavlink", "mavsdk"}
 
@@ -433,9 +488,13 @@ def test_heavy_libraries_stay_in_their_adapter():
     import subprocess
     import sys
 
-    code = ("import sys, flockctl.autopilot; "
-            "print(any(m.startswith(('pymavlink', 'mavsdk')) for m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    code = (
+        "import sys, flockctl.autopilot; "
+        "print(any(m.startswith(('pymavlink', 'mavsdk')) for m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60
+    )
     assert out.stdout.strip() == "False", out.stderr
 
 
