@@ -26,6 +26,7 @@ from flockctl.transport.payloads import (
     Message,
     MessageKind,
     StartEpoch,
+    StateDigest,
     SwarmMismatch,
     new_command_id,
 )
@@ -63,6 +64,7 @@ __all__ = [
     "NeighborBus",
     "PAYLOAD_VERSION",
     "StartEpoch",
+    "StateDigest",
     "SwarmMismatch",
     "ZenohBus",
     "ZenohConfig",

@@ -29,6 +29,7 @@ from flockctl.transport.payloads import (
     Message,
     MessageKind,
     StartEpoch,
+    StateDigest,
     kind_of,
 )
 from flockctl.transport.port import (
@@ -82,6 +83,11 @@ class BusBase:
         dims: 2 or 3, dimension of positions on this swarm's bus.
         max_queued_states: states beyond this many pending events are dropped (counted).
         clock: monotonic seconds, for de-duplication windows and log rate limits.
+        state_source: "direct" (default): receive every agent's ``state/<id>``; "digest":
+            receive neighbours' states only from a relay's ``digest`` (large swarms: one sample
+            per relay period instead of one per neighbour state).
+        relay_period_s: if set, this bus (an observer, state_source "direct") is the relay:
+            every period it publishes the states it received during it as one StateDigest.
     """
 
     def __init__(
@@ -93,8 +99,22 @@ class BusBase:
         dims: int = 3,
         max_queued_states: int = 4096,
         clock: Callable[[], float] = time.monotonic,
+        state_source: str = "direct",
+        relay_period_s: float | None = None,
     ) -> None:
         self._keys = KeySpace(swarm)
+        if state_source not in ("direct", "digest"):
+            raise BusError(f"state_source must be 'direct' or 'digest', got {state_source!r}")
+        if relay_period_s is not None:
+            if state_source != "direct":
+                raise BusError("a relay bus must receive states directly (state_source='direct')")
+            if not isinstance(relay_period_s, (int, float)) or not 0.005 <= relay_period_s <= 1.0:
+                raise BusError(f"relay_period_s must be in [0.005, 1] s, got {relay_period_s!r}")
+        self._state_source = state_source
+        self._relay_period_s = relay_period_s
+        self._relay_pending: dict[int, AgentState] = {}
+        self._relay_task: asyncio.Task[None] | None = None
+        self._digest_seq = 0
         if agent_id is not None and (
             isinstance(agent_id, bool) or not isinstance(agent_id, int) or not 0 <= agent_id <= MAX_AGENT_ID
         ):
@@ -160,6 +180,15 @@ class BusBase:
     def is_open(self) -> bool:
         return self._open
 
+    @property
+    def state_source(self) -> str:
+        return self._state_source
+
+    def _wants_key(self, key: str) -> bool:
+        """Whether this bus subscribes to ``key`` (a data key of its swarm)."""
+        # direct: everything (digests are counted and ignored); digest: everything but state/*
+        return self._state_source == "direct" or self._keys.segment_kind(key) is not MessageKind.STATE
+
     # ------------------------------------------------------------------ lifecycle
     async def __aenter__(self) -> Self:
         if self._open:
@@ -168,6 +197,8 @@ class BusBase:
         self._events = asyncio.Queue()
         await self._open_transport()
         self._open = True
+        if self._relay_period_s is not None:
+            self._relay_task = asyncio.create_task(self._relay(self._relay_period_s), name="bus-relay")
         logger.info(
             "bus open: swarm=%s agent_id=%s datum_tag=0x%08x dims=%d adapter=%s",
             self.swarm, self._agent_id, self._codec.datum_tag, self._codec.dims, type(self).__name__,
@@ -185,6 +216,13 @@ class BusBase:
         self._open = False
         if self._events is not None:
             self._events.put_nowait(_CLOSED)  # type: ignore[arg-type]  # wakes next_event()
+        task, self._relay_task = self._relay_task, None
+        if task is not None:
+            task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
         try:
             await self._close_transport()
         except Exception:  # noqa: BLE001 - closing never raises
@@ -211,6 +249,8 @@ class BusBase:
             self._rlog.warning("state-publish", "state not published: %s", exc)
             return False
         self._published[MessageKind.STATE] += 1
+        if self._relay_period_s is not None:
+            self._relay_pending[state.agent_id] = state  # a relay relays its own state too
         return True
 
     def _publish(self, msg: Message, key: str) -> bytes:
@@ -232,6 +272,34 @@ class BusBase:
         self._publish(epoch, self._keys.epoch)
         if self._epoch is None or epoch.epoch_id >= self._epoch.epoch_id:
             self._store_epoch(epoch)
+
+    def publish_digest(self, digest: StateDigest) -> bool:
+        """Publish a StateDigest (best effort; what a relay does). Returns False if not sent."""
+        if not self._open:
+            return False
+        try:
+            data = self._codec.encode(digest)
+            self._put(self._keys.digest, data, reliable=False)
+        except (PayloadError, BusError) as exc:
+            self._rlog.warning("digest-publish", "digest not published: %s", exc)
+            return False
+        self._published[MessageKind.DIGEST] += 1
+        return True
+
+    async def _relay(self, period_s: float) -> None:
+        """Owned by the bus: every period, the states received during it as one digest."""
+        from flockctl.transport.payloads import MAX_DIGEST_STATES
+
+        while True:
+            await asyncio.sleep(period_s)
+            if not self._relay_pending:
+                continue
+            states = list(self._relay_pending.values())
+            self._relay_pending.clear()
+            for k in range(0, len(states), MAX_DIGEST_STATES):
+                self._digest_seq = (self._digest_seq + 1) & 0xFFFFFFFF
+                self.publish_digest(StateDigest(seq=self._digest_seq,
+                                                states=tuple(states[k:k + MAX_DIGEST_STATES])))
 
     def publish_command(self, command: Command) -> None:
         if not isinstance(command, Command):
@@ -298,7 +366,22 @@ class BusBase:
             return
         self._received[kind] += 1
         msg = result
+        if isinstance(msg, StateDigest):
+            if self._state_source != "digest":
+                return  # a bus fed directly ignores digests (it has the states already)
+            for st in msg.states:
+                if st.agent_id == self._agent_id:
+                    continue  # our own state, relayed back
+                if self._events.qsize() >= self._max_queued_states:
+                    self._overflow += 1
+                    self._rlog.warning("overflow", "event queue full: dropped a state of agent %d",
+                                       st.agent_id)
+                    continue
+                self._events.put_nowait(st)
+            return
         if isinstance(msg, AgentState):
+            if self._relay_period_s is not None:
+                self._relay_pending[msg.agent_id] = msg
             if msg.agent_id == self._agent_id:
                 self._rlog.warning(
                     "own-id", "state with this agent's own id %d from another bus on %s: "

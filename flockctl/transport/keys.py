@@ -4,6 +4,7 @@
     flock/<swarm>/init/<id>     InitialPosition p(0) of agent <id>  put, reliable; queryable
     flock/<swarm>/epoch         StartEpoch                          put, reliable; queryable
     flock/<swarm>/cmd           Command from a ground station       put, reliable
+    flock/<swarm>/digest        StateDigest from a relay            put, best effort
     flock/<swarm>/alive/<id>    liveliness token of agent <id>      (no payload)
 
 ``<id>`` is the decimal agent id (0..65534); ``<swarm>`` is [A-Za-z0-9_-]{1,64}.
@@ -27,6 +28,7 @@ _SEGMENT = {
     MessageKind.INITIAL: "init",
     MessageKind.EPOCH: "epoch",
     MessageKind.COMMAND: "cmd",
+    MessageKind.DIGEST: "digest",
 }
 _KIND_OF_SEGMENT = {v: k for k, v in _SEGMENT.items()}
 
@@ -69,6 +71,10 @@ class KeySpace:
     @property
     def cmd(self) -> str:
         return f"flock/{self.swarm}/cmd"
+
+    @property
+    def digest(self) -> str:
+        return f"flock/{self.swarm}/digest"
 
     def alive(self, agent_id: int) -> str:
         return f"flock/{self.swarm}/alive/{agent_id}"

@@ -34,6 +34,9 @@ class MemoryHub:
     def _others(self, sender: MemoryBus | None, key: str) -> list[MemoryBus]:
         return [b for b in self._buses if b is not sender and key.startswith(b.keys.root + "/")]
 
+    def _subscribers(self, sender: MemoryBus | None, key: str) -> list[MemoryBus]:
+        return [b for b in self._others(sender, key) if b._wants_key(key)]
+
     def _attach(self, bus: MemoryBus) -> None:
         self._buses.append(bus)
         # Liveliness history: the newcomer hears every existing token of its swarm.
@@ -64,7 +67,7 @@ class MemoryHub:
         Called by buses; call it directly to act as a foreign (e.g. garbage) publisher.
         """
         payload = bytes(data)
-        for b in self._others(sender, key):
+        for b in self._subscribers(sender, key):
             b._schedule_raw(key, payload)
 
     def query(self, selector_root: str, sender: MemoryBus) -> list[tuple[str, bytes]]:
@@ -92,8 +95,11 @@ class MemoryBus(BusBase):
         dims: int = 3,
         max_queued_states: int = 4096,
         clock: Callable[[], float] = time.monotonic,
+        state_source: str = "direct",
+        relay_period_s: float | None = None,
     ) -> None:
-        super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states, clock=clock)
+        super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states,
+                         clock=clock, state_source=state_source, relay_period_s=relay_period_s)
         self._hub = hub
 
     async def _open_transport(self) -> None:

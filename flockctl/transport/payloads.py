@@ -57,6 +57,9 @@ __all__ = [
     "InitialPosition",
     "StartEpoch",
     "Command",
+    "StateDigest",
+    "MAX_DIGEST_STATES",
+    "MAX_DIGEST_BYTES",
     "Message",
     "Codec",
     "DatumMismatch",
@@ -67,8 +70,10 @@ __all__ = [
 ]
 
 PAYLOAD_VERSION: Final = 1
-#: Anything longer is rejected before parsing.
+#: Anything longer is rejected before parsing (a digest: MAX_DIGEST_BYTES).
 MAX_PAYLOAD_BYTES: Final = 128
+#: Most states in one StateDigest.
+MAX_DIGEST_STATES: Final = 512
 #: Largest coordinate accepted in the shared frame, metres (a swarm spans far less).
 MAX_ABS_POS_M: Final = 100_000.0
 #: Largest velocity component accepted (migration velocities), m/s.
@@ -96,6 +101,9 @@ _STATE = struct.Struct("<HId")
 _INITIAL = struct.Struct("<HI")
 _EPOCH = struct.Struct("<Id")
 _COMMAND = struct.Struct("<HI")
+_DIGEST = struct.Struct("<IH")
+_DIGEST_ENTRY = {d: struct.Struct(f"<HIdBB{2 * d}f") for d in (2, 3)}
+MAX_DIGEST_BYTES: Final = _HEADER.size + _DIGEST.size + MAX_DIGEST_STATES * _DIGEST_ENTRY[3].size
 
 
 class MessageKind(enum.IntEnum):
@@ -105,6 +113,7 @@ class MessageKind(enum.IntEnum):
     INITIAL = 2
     EPOCH = 3
     COMMAND = 4
+    DIGEST = 5
 
 
 class Lifecycle(enum.IntEnum):
@@ -196,7 +205,19 @@ class Command(msgspec.Struct, frozen=True, kw_only=True):
         return self.target is None or agent_id is None or self.target == agent_id
 
 
-Message: TypeAlias = AgentState | InitialPosition | StartEpoch | Command
+class StateDigest(msgspec.Struct, frozen=True, kw_only=True):
+    """The states a relay received during one period, in one payload (large swarms).
+
+    Attributes:
+        seq: the relay's digest sequence number, u32.
+        states: at most MAX_DIGEST_STATES states, one per agent id, each as its agent sent it.
+    """
+
+    seq: int
+    states: tuple[AgentState, ...]
+
+
+Message: TypeAlias = AgentState | InitialPosition | StartEpoch | Command | StateDigest
 
 _LIFECYCLE_BY_VALUE: dict[int, Lifecycle] = {int(v): v for v in Lifecycle}
 _NUMBER_TYPES = (int, float)
@@ -206,6 +227,7 @@ _KIND_OF: dict[type, MessageKind] = {
     InitialPosition: MessageKind.INITIAL,
     StartEpoch: MessageKind.EPOCH,
     Command: MessageKind.COMMAND,
+    StateDigest: MessageKind.DIGEST,
 }
 
 
@@ -392,6 +414,31 @@ class Codec:
                 + _COMMAND.pack(target, cid)
                 + struct.pack(f"<{len(v)}f", *v)
             )
+        if isinstance(msg, StateDigest):
+            seq = _check_int("seq", msg.seq, 0, 0xFFFFFFFF)
+            try:
+                states = tuple(msg.states)
+            except TypeError:
+                raise PayloadError("digest states must be a sequence of AgentState") from None
+            if len(states) > MAX_DIGEST_STATES:
+                raise PayloadError(f"digest of {len(states)} states exceeds {MAX_DIGEST_STATES}")
+            entry = _DIGEST_ENTRY[d]
+            parts = [self._header(MessageKind.DIGEST, False, 0), _DIGEST.pack(seq, len(states))]
+            seen: set[int] = set()
+            for k, st in enumerate(states):
+                if not isinstance(st, AgentState):
+                    raise PayloadError(f"digest entry {k} is not an AgentState")
+                one = self.decode(self.encode(st))  # validates, and rounds like the wire
+                assert isinstance(one, AgentState)
+                if one.agent_id in seen:
+                    raise PayloadError(f"digest has two states of agent {one.agent_id}")
+                seen.add(one.agent_id)
+                ref = one.ref_enu_m
+                parts.append(entry.pack(
+                    one.agent_id, one.seq, one.t_s, one.lifecycle, ref is not None,
+                    *one.pos_enu_m, *(ref if ref is not None else (0.0,) * d),
+                ))
+            return b"".join(parts)
         raise PayloadError(f"not a bus message: {type(msg).__name__}")
 
     def _encode_state_fast(self, msg: AgentState) -> bytes | None:
@@ -443,6 +490,46 @@ class Codec:
             ref_enu_m=tuple(xs[d:]) if has_ref else None,
         )
 
+    def _decode_digest(self, body: memoryview, d: int, has_vec: bool) -> StateDigest:
+        if has_vec:
+            raise PayloadError("digest payload with the vector flag set")
+        if len(body) < _DIGEST.size:
+            raise PayloadError("digest payload shorter than its count")
+        seq, count = _DIGEST.unpack_from(body, 0)
+        entry = _DIGEST_ENTRY[d]
+        if count > MAX_DIGEST_STATES:
+            raise PayloadError(f"digest of {count} states exceeds {MAX_DIGEST_STATES}")
+        if len(body) != _DIGEST.size + count * entry.size:
+            raise PayloadError(
+                f"digest body is {len(body)} bytes, expected {_DIGEST.size + count * entry.size} "
+                f"for {count} states"
+            )
+        lim = MAX_ABS_POS_M
+        states = []
+        seen: set[int] = set()
+        for k, (aid, sseq, t, life, has_ref, *xs) in enumerate(
+            entry.iter_unpack(body[_DIGEST.size:])
+        ):
+            lifecycle = _LIFECYCLE_BY_VALUE.get(life)
+            if lifecycle is None:
+                raise PayloadError(f"digest entry {k}: unknown lifecycle {life}")
+            if aid > MAX_AGENT_ID or aid in seen:
+                raise PayloadError(f"digest entry {k}: bad or repeated agent id {aid}")
+            seen.add(aid)
+            if has_ref not in (0, 1):
+                raise PayloadError(f"digest entry {k}: reference flag {has_ref}")
+            if not -MAX_ABS_TIME_S <= t <= MAX_ABS_TIME_S:
+                raise PayloadError(f"digest entry {k}: t_s = {t} is not finite or out of range")
+            if not all(-lim <= x <= lim for x in xs):
+                raise PayloadError(f"digest entry {k}: a position is not finite or out of range")
+            if not has_ref and any(x != 0.0 for x in xs[d:]):
+                raise PayloadError(f"digest entry {k}: reference values without the reference flag")
+            states.append(AgentState(
+                agent_id=aid, seq=sseq, t_s=t, pos_enu_m=tuple(xs[:d]), lifecycle=lifecycle,
+                ref_enu_m=tuple(xs[d:]) if has_ref else None,
+            ))
+        return StateDigest(seq=seq, states=tuple(states))
+
     # ------------------------------------------------------------------ decode
     def decode(self, data: bytes | bytearray | memoryview) -> Message:
         """bytes -> validated Message. Raises PayloadError (only) on anything invalid."""
@@ -457,8 +544,9 @@ class Codec:
             except Exception:  # noqa: BLE001 - anything not bytes-like is a bad payload
                 raise PayloadError(f"payload is not bytes: {type(data).__name__}") from None
         n = len(buf)
-        if n > MAX_PAYLOAD_BYTES:
-            raise PayloadError(f"payload of {n} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        limit = MAX_DIGEST_BYTES if n > 1 and buf[1] == MessageKind.DIGEST else MAX_PAYLOAD_BYTES
+        if n > limit:
+            raise PayloadError(f"payload of {n} bytes exceeds {limit}")
         if n < _HEADER.size:
             raise PayloadError(f"payload of {n} bytes is shorter than the {_HEADER.size}-byte header")
         version, kind, flags, aux, s_tag, d_tag = _HEADER.unpack_from(buf, 0)
@@ -504,6 +592,8 @@ class Codec:
             )
         if aux != 0 and kind is not MessageKind.COMMAND:
             raise PayloadError(f"non-zero aux byte {aux} in a {kind.name.lower()} payload")
+        if kind is MessageKind.DIGEST:
+            return self._decode_digest(body, d, has_vec)
         if kind is MessageKind.INITIAL:
             if has_vec:
                 raise PayloadError("initial payload with the vector flag set")

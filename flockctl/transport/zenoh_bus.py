@@ -66,12 +66,15 @@ class ZenohBus(BusBase):
         datum: Datum | int,
         *,
         config: ZenohConfig | None = None,
-        handoff_window_s: float = 0.005,
+        handoff_window_s: float = 0.002,
         dims: int = 3,
         max_queued_states: int = 4096,
         clock: Callable[[], float] = time.monotonic,
+        state_source: str = "direct",
+        relay_period_s: float | None = None,
     ) -> None:
-        super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states, clock=clock)
+        super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states,
+                         clock=clock, state_source=state_source, relay_period_s=relay_period_s)
         self._config = config if config is not None else ZenohConfig()
         if not isinstance(handoff_window_s, (int, float)) or not 0.0 <= handoff_window_s <= 0.1:
             raise BusError(f"handoff_window_s must be in [0, 0.1] s, got {handoff_window_s!r}")
@@ -114,9 +117,14 @@ class ZenohBus(BusBase):
     def _declare(self, s: zenoh.Session) -> None:
         keys = self.keys
         remote = zenoh.Locality.REMOTE
-        self._declared.append(
-            s.declare_subscriber(keys.all, zenoh.handlers.Callback(self._on_sample), allowed_origin=remote)
-        )
+        if self.state_source == "direct":
+            data_keys = [keys.all]  # state/*, init/*, epoch, cmd (digests are ignored)
+        else:  # neighbours' states come from the relay's digest only
+            data_keys = [keys.init_all, keys.epoch, keys.cmd, keys.digest]
+        for key in data_keys:
+            self._declared.append(
+                s.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample), allowed_origin=remote)
+            )
         self._declared.append(
             s.declare_queryable(keys.init_all, zenoh.handlers.Callback(self._on_query_init), allowed_origin=remote)
         )

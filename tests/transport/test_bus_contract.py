@@ -232,12 +232,13 @@ async def test_command_delivery_targets_and_dedup(net):
         ("flock/alpha/init/5", b"\x01\x02\x03"),
         ("flock/alpha/epoch", b"\x01" * 24),
         ("flock/alpha/cmd", b"\xff" * 18),
+        ("flock/alpha/digest", b"\x01\x05\x01\x00" + bytes(8) + b"\x01\x00\x00\x00\x05\x00"),
     ],
 )
 async def test_garbage_is_dropped_and_counted(net, key, data, caplog):
     a, b = net.make(1), net.make(2)
     kind = {"state": MessageKind.STATE, "init": MessageKind.INITIAL, "epoch": MessageKind.EPOCH,
-            "cmd": MessageKind.COMMAND}[key.split("/")[2]]
+            "cmd": MessageKind.COMMAND, "digest": MessageKind.DIGEST}[key.split("/")[2]]
     async with opened(a, b):
         await wait_members(a, {2})
         caplog.set_level(logging.WARNING, logger="flockctl.transport")
@@ -349,6 +350,45 @@ async def test_events_iterator_and_next_event(net):
                 b.publish_state(state(2))
                 await asyncio.sleep(0.02)
         assert (await task).agent_id == 2
+
+
+async def test_states_through_a_relay_digest(net):
+    """Large-swarm mode: agents receive neighbours' states only as the relay's digests."""
+    relay = net.make(None, relay_period_s=0.02)
+    a, b, c = (net.make(i, state_source="digest") for i in (1, 2, 3))
+    direct = net.make(4)  # a directly fed bus alongside: ignores the digests
+    async with opened(relay, a, b, c, direct):
+        for bus in (a, b, c, direct):
+            await wait_members(bus, {1, 2, 3, 4} - {bus.agent_id})
+        boxes = {bus.agent_id: Inbox(bus) for bus in (a, b, c, direct)}
+        async with asyncio.timeout(5):
+            seq = 0
+            while not all({s.agent_id for s in box.of(AgentState)} >= {1, 2, 3} - {aid}
+                          for aid, box in boxes.items()):
+                for bus in (a, b, c):
+                    bus.publish_state(state(bus.agent_id, seq, ref_enu_m=(0.5, 0.5, 10.0)))
+                seq += 1
+                await asyncio.sleep(0.01)
+        assert relay.counters().published[MessageKind.DIGEST] >= 1
+        assert a.counters().received[MessageKind.DIGEST] >= 1
+        assert a.counters().received[MessageKind.STATE] == 0  # never subscribed to state/*
+        assert all(s.agent_id != 1 for s in boxes[1].of(AgentState))  # own state not relayed back
+        got = boxes[1].of(AgentState)[-1]
+        assert got.ref_enu_m == (0.5, 0.5, 10.0) and got.lifecycle is Lifecycle.FLOCKING
+        # The direct bus sees each state once (from state/<id>), not again from digests.
+        seqs_from_2 = [s.seq for s in boxes[4].of(AgentState) if s.agent_id == 2]
+        assert len(seqs_from_2) == len(set(seqs_from_2))
+        assert direct.counters().received[MessageKind.DIGEST] >= 1
+        # A relay re-sends nothing: once b goes quiet, its states stop arriving.
+        await asyncio.sleep(0.1)
+        boxes[1].pull()
+        n_before = len([s for s in boxes[1].events if isinstance(s, AgentState) and s.agent_id == 2])
+        for _ in range(10):
+            c.publish_state(state(3, 10_000))
+            await asyncio.sleep(0.02)
+        n_after = len([s for s in boxes[1].of(AgentState) if s.agent_id == 2])
+        assert n_after == n_before
+        assert any(s.agent_id == 3 and s.seq == 10_000 for s in boxes[1].of(AgentState))
 
 
 async def test_closing_ends_event_iteration(net):

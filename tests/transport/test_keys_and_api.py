@@ -65,7 +65,7 @@ def test_public_api_is_pinned():
         "AgentState", "BusCounters", "BusEvent", "COMMAND_DEDUP_WINDOW_S", "Codec", "Command",
         "CommandKind", "DatumMismatch", "InitialPosition", "KeySpace", "Lifecycle", "MAX_AGENT_ID",
         "MemberJoined", "MemberLeft", "MemoryBus", "MemoryHub", "Message", "MessageKind",
-        "NeighborBus", "PAYLOAD_VERSION", "StartEpoch", "SwarmMismatch", "ZenohBus", "ZenohConfig",
+        "NeighborBus", "PAYLOAD_VERSION", "StartEpoch", "StateDigest", "SwarmMismatch", "ZenohBus", "ZenohConfig",
         "new_command_id",
     ])
     for name in transport.__all__:

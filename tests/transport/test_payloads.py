@@ -21,6 +21,7 @@ from flockctl.transport.payloads import (
     InitialPosition,
     Lifecycle,
     StartEpoch,
+    StateDigest,
     SwarmMismatch,
 )
 
@@ -282,3 +283,47 @@ def test_state_fast_path_agrees_with_checking_path(msg, flips):
     except PayloadError:
         via_fast = None
     assert via_fast == via_slow
+
+
+def digests(dims):
+    return st.builds(
+        StateDigest,
+        seq=st.integers(0, 2**32 - 1),
+        states=st.lists(states(dims), max_size=20, unique_by=lambda s: s.agent_id).map(tuple),
+    )
+
+
+@settings(max_examples=200, deadline=None)
+@given(d=digests(3), flips=st.lists(st.tuples(st.integers(0, 2000), st.integers(0, 255)), max_size=3))
+def test_digest_round_trip_and_mutations(d, flips):
+    data = C3.encode(d)
+    got = C3.decode(data)
+    assert isinstance(got, StateDigest) and got.seq == d.seq and len(got.states) == len(d.states)
+    for sent, back in zip(d.states, got.states):
+        assert_same(sent, back)
+    assert C3.encode(got) == data
+    bad = bytearray(data)
+    for pos, value in flips:
+        bad[pos % len(bad)] = value
+    try:
+        again = C3.decode(bytes(bad))
+    except PayloadError:
+        return
+    assert C3.encode(again) == bytes(bad)
+
+
+def test_digest_limits():
+    one = AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3))
+    with pytest.raises(PayloadError, match="two states"):
+        C3.encode(StateDigest(seq=1, states=(one, one)))
+    with pytest.raises(PayloadError):
+        C3.encode(StateDigest(seq=1, states=(AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2)),)))
+    big = StateDigest(seq=1, states=tuple(
+        AgentState(agent_id=i, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3), ref_enu_m=(1, 2, 3)) for i in range(512)))
+    data = C3.encode(big)
+    assert len(C3.decode(data).states) == 512
+    assert len(C3.encode(StateDigest(seq=1, states=tuple(big.states[:50])))) == 18 + 50 * 40
+    with pytest.raises(PayloadError):
+        C3.encode(StateDigest(seq=1, states=big.states + (AgentState(agent_id=600, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3)),)))
+    with pytest.raises(PayloadError, match="exceeds"):
+        C3.decode(data + bytes(40))
