@@ -14,7 +14,6 @@ handled as they arrive (replies are flushed at once).
 from __future__ import annotations
 
 import asyncio
-import heapq
 import logging
 import math
 import socket
@@ -25,7 +24,17 @@ import numpy as np
 
 from .codec import LinkCodec, mavlink2
 from .config import BridgeConfig, ConfigError, spawn_positions_enu
-from .endpoint import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, STREAM_IDS, Link, LinkProtocol, build_message, make_snapshot
+from .endpoint import (
+    BATCH_MSGIDS,
+    NORMAL_RATES_HZ,
+    ONBOARD_RATES_HZ,
+    STREAM_IDS,
+    Link,
+    LinkProtocol,
+    batch_payloads,
+    build_message,
+    make_snapshot,
+)
 from .faults import FaultScript, FaultyChannel, VehicleFaults, load_fault_script, validate_fault_fields
 from .geo import geodetic_to_ned, ned_to_geodetic
 from .groundtruth import TruthServer, Truth
@@ -154,8 +163,12 @@ class SimBridge:
         self.gcs_links: list[Link | None] = []
         self.sp_channels: list[FaultyChannel] = []
         self.dirty_links: set[Link] = set()
-        self._heap: list[tuple[float, int, int, int, int]] = []
-        self._hseq = 0
+        # telemetry schedule: per stream id, arrays over all links (interval s, -1 = off; next due)
+        self._iv: dict[int, np.ndarray] = {}
+        self._due: dict[int, np.ndarray] = {}
+        self._link_vehicle = np.zeros(0, dtype=np.int64)
+        self._silent = np.zeros(n, dtype=bool)
+        self._gps_ok = np.ones(n, dtype=bool)
         self._delayed: set[FaultyChannel] = set()
         self.sim_t_s = 0.0
         self._tg: asyncio.TaskGroup | None = None
@@ -222,10 +235,12 @@ class SimBridge:
             now = self.clock_now()
             self.sim_t_s = now
             phase_rng = np.random.default_rng([cfg.seed, 3])
-            for link in self.links:
-                for msgid, iv in link.interval_s.items():
-                    if iv > 0:
-                        self.schedule_stream(link, msgid, now + float(phase_rng.uniform(0.0, min(iv, 1.0))))
+            self._link_vehicle = np.array([lk.vehicle for lk in self.links], dtype=np.int64)
+            for msgid in STREAM_IDS.values():
+                iv = np.array([lk.interval_s[msgid] for lk in self.links])
+                self._iv[msgid] = iv
+                # stagger the phase per vehicle (ATTITUDE at 100 Hz etc. stay evenly spaced)
+                self._due[msgid] = now + phase_rng.uniform(0.0, 1.0, len(self.links)) * np.clip(iv, 0.0, 1.0)
             self.truth_server = TruthServer(self)
             await self.truth_server.start(loop)
             self._tg = asyncio.TaskGroup()
@@ -365,35 +380,47 @@ class SimBridge:
                 link.flush()
 
     # ------------------------------------------------------------------ telemetry
-    def schedule_stream(self, link: Link, msgid: int, due_s: float) -> None:
-        self._hseq += 1
-        heapq.heappush(self._heap, (due_s, self._hseq, link.index, msgid, link.gen[msgid]))
+    def on_interval_change(self, link: Link, msgid: int) -> None:
+        """SET_MESSAGE_INTERVAL took effect on ``link``: reschedule that stream (send soon)."""
+        if msgid in self._iv:
+            self._iv[msgid][link.index] = link.interval_s[msgid]
+            self._due[msgid][link.index] = self.sim_t_s
 
     def _emit_telemetry(self, now: float) -> None:
-        heap = self._heap
+        """Send every due stream message; the schedule and the hot streams are vectorised."""
         snap = None
         links = self.links
-        while heap and heap[0][0] <= now:
-            due, _, li, msgid, gen = heapq.heappop(heap)
-            link = links[li]
-            if gen != link.gen[msgid]:
+        for msgid, iv in self._iv.items():
+            due = self._due[msgid]
+            hit = np.flatnonzero((iv > 0.0) & (due <= now))
+            if hit.size == 0:
                 continue
-            iv = link.interval_s.get(msgid, -1.0)
-            if iv <= 0:
-                continue
-            nxt = due + iv
-            if nxt <= now:
-                nxt = now + iv
-            self._hseq += 1
-            heapq.heappush(heap, (nxt, self._hseq, li, msgid, gen))
-            i = link.vehicle
-            if self.silent(i):
-                continue
+            nxt = due[hit] + iv[hit]
+            late = nxt <= now
+            if late.any():
+                nxt[late] = now + iv[hit][late]
+            due[hit] = nxt
+            veh = self._link_vehicle[hit]
+            keep = ~self._silent[veh]
+            if msgid in (32, 33):
+                keep &= self._gps_ok[veh]
+            if not keep.all():
+                hit, veh = hit[keep], veh[keep]
+                if hit.size == 0:
+                    continue
             if snap is None:
                 snap = make_snapshot(self)
-            built = build_message(msgid, snap, i, self.commanders[i], self)
-            if built is not None:
-                link.send_fast(built[0], built[1])
+            if msgid in BATCH_MSGIDS:
+                cls, payloads = batch_payloads(msgid, snap, veh)
+                for li, payload in zip(hit.tolist(), payloads):
+                    link = links[li]
+                    link.tx.send(link.codec.frame(cls, payload))
+            else:
+                commanders = self.commanders
+                for li, i in zip(hit.tolist(), veh.tolist()):
+                    built = build_message(msgid, snap, i, commanders[i], self)
+                    if built is not None:
+                        links[li].send_fast(built[0], built[1])
 
     def send_stream_now(self, link: Link, msgid: int) -> bool:
         """REQUEST_MESSAGE for a stream id: send it once. False if not available."""
@@ -635,6 +662,8 @@ class SimBridge:
                 self._delayed.add(ch)
         c = self.commanders[vehicle]
         c.gps_ok = f.gps != "lost"
+        self._gps_ok[vehicle] = c.gps_ok
+        self._silent[vehicle] = f.motor_failure
         base = self.cfg.gps_noise_m if f.gps_noise_m is None else f.gps_noise_m
         self.gps_sigma_m[vehicle] = base * (10.0 if f.gps == "degraded" else 1.0)
         self._gps_noise_on = bool(np.any(self.gps_sigma_m > 0))

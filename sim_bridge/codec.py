@@ -13,6 +13,7 @@ import binascii
 import hashlib
 import logging
 import os
+import re
 import struct
 import time
 from typing import Any, Callable, Iterable
@@ -23,7 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-__all__ = ["mavlink2", "LinkCodec", "crc_mcrf4xx", "UNSIGNED_EXEMPT_MSGIDS"]
+__all__ = ["mavlink2", "LinkCodec", "crc_mcrf4xx", "UNSIGNED_EXEMPT_MSGIDS", "numpy_dtype"]
 
 _REV8 = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
 _HDR = struct.Struct("<BBBBBBBHB")
@@ -88,7 +89,11 @@ class LinkCodec:
 
     def pack_fast(self, cls: Any, values: Iterable[Any]) -> bytes:
         """Encode message class ``cls`` from values in ``cls.ordered_fieldnames`` order."""
-        payload = cls.unpacker.pack(*values).rstrip(b"\x00") or b"\x00"  # MAVLink 2 truncation
+        return self.frame(cls, cls.unpacker.pack(*values))
+
+    def frame(self, cls: Any, payload: bytes) -> bytes:
+        """Frame (header, CRC, optional signature) an already packed full-length payload."""
+        payload = payload.rstrip(b"\x00") or b"\x00"  # MAVLink 2 trailing-zero truncation
         plen = len(payload)
         seq = self.mav.seq
         self.mav.seq = (seq + 1) & 0xFF
@@ -126,3 +131,41 @@ class LinkCodec:
             good.append(m)
         return good
 
+
+
+_NP_CODES = {"I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2", "B": "u1", "b": "i1", "f": "<f4", "d": "<f8",
+             "Q": "<u8", "q": "<i8", "c": "S1"}
+_DTYPES: dict[int, Any] = {}
+
+
+def numpy_dtype(cls: Any) -> Any:
+    """A packed numpy structured dtype with the wire layout of message class ``cls``.
+
+    ``arr.tobytes()`` of such an array is the concatenation of full-length payloads, which
+    :meth:`LinkCodec.frame` truncates and frames: this is how the bridge packs one stream for
+    all vehicles at once. Field names are ``cls.ordered_fieldnames``.
+    """
+    dt = _DTYPES.get(cls.id)
+    if dt is not None:
+        return dt
+    import numpy as np
+
+    fmt = cls.unpacker.format
+    fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+    tokens = re.findall(r"(\d*)([a-zA-Z])", fmt.lstrip("<"))
+    if len(tokens) != len(cls.ordered_fieldnames):
+        raise ValueError(f"cannot map {cls.msgname} format {fmt!r} to its fields")
+    fields = []
+    for name, (count, code) in zip(cls.ordered_fieldnames, tokens):
+        n = int(count) if count else 1
+        if code == "s":
+            fields.append((name, f"S{n}"))
+        elif n > 1:
+            fields.append((name, _NP_CODES[code], (n,)))
+        else:
+            fields.append((name, _NP_CODES[code]))
+    dt = np.dtype(fields)
+    if dt.itemsize != cls.unpacker.size:
+        raise ValueError(f"{cls.msgname}: numpy layout {dt.itemsize} B != wire {cls.unpacker.size} B")
+    _DTYPES[cls.id] = dt
+    return dt

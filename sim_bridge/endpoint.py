@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from .codec import LinkCodec, mavlink2
+from .codec import LinkCodec, mavlink2, numpy_dtype
 from .faults import FaultyChannel
 from .geo import ned_to_geodetic
 from .vehicle import attitude_from_accel
@@ -119,6 +119,7 @@ class Snapshot:
     alt_amsl_m: list[float]
     battery_frac: list[float]
     sp_local: list[list[float]]
+    arrays: dict[str, np.ndarray]  # the same quantities as numpy arrays, for batch packing
 
 
 def make_snapshot(bridge: Any) -> Snapshot:
@@ -143,26 +144,70 @@ def make_snapshot(bridge: Any) -> Snapshot:
     hdg = np.rad2deg(yaw) % 360.0
     sp_local = bridge.dyn.setpoints.pos_sp_ned_m - bridge.spawn_ned_m
     t = bridge.sim_t_s
+    lat_e7 = np.round(lat * 1e7).astype(np.int64)
+    lon_e7 = np.round(lon * 1e7).astype(np.int64)
+    alt_mm = np.round(alt * 1000.0).astype(np.int64)
+    rel_mm = np.round(rel * 1000.0).astype(np.int64)
+    vel_cm = np.clip(np.round(vel * 100.0), -32767, 32767).astype(np.int64)
+    hdg_cdeg = np.round(hdg * 100.0).astype(np.int64) % 36000
+    att = np.stack([roll, pitch, yaw, st.yaw_rate_rad_s], axis=1)
+    arrays = {"lat_e7": lat_e7, "lon_e7": lon_e7, "alt_mm": alt_mm, "rel_alt_mm": rel_mm, "vel_cm": vel_cm,
+              "hdg_cdeg": hdg_cdeg, "local": local, "att": att, "quat": quat}
     return Snapshot(
         t_s=t,
         time_boot_ms=int(t * 1000.0) & 0xFFFFFFFF,
         time_usec=int(t * 1e6),
         unix_usec=int(time.time() * 1e6),
-        lat_e7=np.round(lat * 1e7).astype(np.int64).tolist(),
-        lon_e7=np.round(lon * 1e7).astype(np.int64).tolist(),
-        alt_mm=np.round(alt * 1000.0).astype(np.int64).tolist(),
-        rel_alt_mm=np.round(rel * 1000.0).astype(np.int64).tolist(),
+        lat_e7=lat_e7.tolist(),
+        lon_e7=lon_e7.tolist(),
+        alt_mm=alt_mm.tolist(),
+        rel_alt_mm=rel_mm.tolist(),
         local=local.tolist(),
-        vel_cm=np.clip(np.round(vel * 100.0), -32767, 32767).astype(np.int64).tolist(),
-        hdg_cdeg=(np.round(hdg * 100.0).astype(np.int64) % 36000).tolist(),
-        att=np.stack([roll, pitch, yaw, st.yaw_rate_rad_s], axis=1).tolist(),
+        vel_cm=vel_cm.tolist(),
+        hdg_cdeg=hdg_cdeg.tolist(),
+        att=att.tolist(),
         quat=quat.tolist(),
         groundspeed=gs.tolist(),
         cog_cdeg=(np.round(cog * 100.0).astype(np.int64) % 36000).tolist(),
         alt_amsl_m=alt.tolist(),
         battery_frac=st.battery_frac.tolist(),
         sp_local=sp_local.tolist(),
+        arrays=arrays,
     )
+
+
+BATCH_MSGIDS = frozenset({30, 31, 32, 33})  # the high-rate streams, packed for all vehicles at once
+
+
+def batch_payloads(msgid: int, snap: Snapshot, veh: np.ndarray) -> tuple[Any, list[bytes]]:
+    """Full-length payloads of stream ``msgid`` for vehicles ``veh`` (int array), vectorised.
+
+    Same values as :func:`build_message` (a test pins the bytes); GPS gating is the caller's.
+    """
+    cls = _CLASS_BY_ID[msgid]
+    a = snap.arrays
+    arr = np.zeros(len(veh), dtype=numpy_dtype(cls))
+    arr["time_boot_ms"] = snap.time_boot_ms
+    if msgid == 33:
+        arr["lat"], arr["lon"] = a["lat_e7"][veh], a["lon_e7"][veh]
+        arr["alt"], arr["relative_alt"] = a["alt_mm"][veh], a["rel_alt_mm"][veh]
+        v = a["vel_cm"][veh]
+        arr["vx"], arr["vy"], arr["vz"] = v[:, 0], v[:, 1], v[:, 2]
+        arr["hdg"] = a["hdg_cdeg"][veh]
+    elif msgid == 32:
+        loc = a["local"][veh]
+        for k, name in enumerate(("x", "y", "z", "vx", "vy", "vz")):
+            arr[name] = loc[:, k]
+    elif msgid == 30:
+        att = a["att"][veh]
+        arr["roll"], arr["pitch"], arr["yaw"], arr["yawspeed"] = att[:, 0], att[:, 1], att[:, 2], att[:, 3]
+    else:  # 31
+        q, att = a["quat"][veh], a["att"][veh]
+        arr["q1"], arr["q2"], arr["q3"], arr["q4"] = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        arr["yawspeed"] = att[:, 3]
+    raw = arr.tobytes()
+    size = arr.dtype.itemsize
+    return cls, [raw[k:k + size] for k in range(0, len(raw), size)]
 
 
 def build_message(msgid: int, snap: Snapshot, i: int, cmd: "Commander", bridge: Any) -> tuple[Any, list[Any]] | None:
@@ -260,11 +305,10 @@ class Link:
         self.tx_datagrams = 0
         self.rx_datagrams = 0
         self.rx_messages = 0
-        self.default_interval_s: dict[int, float] = {}
+        self.default_interval_s: dict[int, float] = {msgid: -1.0 for msgid in STREAM_IDS.values()}
         for name, hz in default_rates_hz.items():
             self.default_interval_s[STREAM_IDS[name]] = 1.0 / hz if hz > 0 else -1.0
         self.interval_s: dict[int, float] = dict(self.default_interval_s)  # -1 = off
-        self.gen: dict[int, int] = {msgid: 0 for msgid in STREAM_IDS.values()}
         clock = bridge.clock_now
         self.tx = FaultyChannel(self._enqueue, rng, clock)
         self.rx = FaultyChannel(bridge.dispatch_item, rng, clock)
@@ -322,9 +366,7 @@ class Link:
         else:
             new = max(interval_us * 1e-6, 0.001)
         self.interval_s[msgid] = new
-        self.gen[msgid] += 1
-        if new > 0:
-            self.bridge.schedule_stream(self, msgid, self.bridge.sim_t_s)
+        self.bridge.on_interval_change(self, msgid)
         return True
 
     def interval_us(self, msgid: int) -> int:

@@ -85,3 +85,28 @@ def test_signing_required_rejects_unsigned():
 def test_bad_key_length_is_an_error():
     with pytest.raises(ValueError):
         LinkCodec(1, 1, b"short")
+
+
+def test_batch_packing_equals_per_message_packing():
+    """The vectorised hot-stream packer is pinned to the per-message builder, byte for byte."""
+    import numpy as np
+
+    from sim_bridge import BridgeConfig, SimBridge
+    from sim_bridge.endpoint import BATCH_MSGIDS, batch_payloads, build_message, make_snapshot
+
+    bridge = SimBridge(BridgeConfig(vehicles=7, spawn="random", seed=4, gps_noise_m=0.3))
+    rng = np.random.default_rng(1)
+    st = bridge.dyn.state
+    bridge.dyn.state = st.replace(vel_ned_m_s=rng.normal(0, 3, (7, 3)), acc_ned_m_s2=rng.normal(0, 2, (7, 3)),
+                                  yaw_rad=rng.uniform(-3, 3, 7), yaw_rate_rad_s=rng.normal(0, 1, 7),
+                                  pos_ned_m=st.pos_ned_m + rng.normal(0, 50, (7, 3)))
+    bridge.gps_noise_m = rng.normal(0, 0.3, (7, 3))
+    bridge.sim_t_s = 12.345
+    snap = make_snapshot(bridge)
+    veh = np.array([0, 3, 6, 2])
+    for msgid in BATCH_MSGIDS:
+        cls, payloads = batch_payloads(msgid, snap, veh)
+        for i, payload in zip(veh.tolist(), payloads):
+            a, b = LinkCodec(i + 1, 1), LinkCodec(i + 1, 1)
+            built = build_message(msgid, snap, i, bridge.commanders[i], bridge)
+            assert a.frame(cls, payload) == b.pack_fast(*built), (msgid, i)
