@@ -10,6 +10,7 @@ Columns (ENU metres / m/s in the swarm's shared frame; NaN where not applicable)
     n_neighbors            neighbours inside the interaction radius
     n_known                neighbours in the table (heard within the timeout)
     nbr_age_max_s          oldest neighbour age in the table
+    nbr_delay_s            mean age of the neighbours' references (swarm clock minus their stamps)
     acc_e,acc_n            the model's acceleration this tick
     cmd_e,cmd_n,cmd_u      the velocity setpoint sent (ENU; PX4 gets it as NED)
     action                 safety verdict: continue | hold | land | rtl
@@ -31,7 +32,7 @@ import numpy as np
 
 COLUMNS = (
     "wall_s", "t_model_s", "state", "pos_e", "pos_n", "pos_u", "ref_e", "ref_n", "n_neighbors",
-    "n_known", "nbr_age_max_s", "acc_e", "acc_n", "cmd_e", "cmd_n", "cmd_u", "action", "flags",
+    "n_known", "nbr_age_max_s", "nbr_delay_s", "acc_e", "acc_n", "cmd_e", "cmd_n", "cmd_u", "action", "flags",
 )
 _TEXT = {"state", "action", "flags"}
 

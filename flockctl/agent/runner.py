@@ -105,6 +105,8 @@ class Agent:
         self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s)
         self.law = make_law(a.law, cfg.model_params, cfg.field_)
         self.pos0: np.ndarray | None = None
+        self._p0_epoch: int | None = None
+        self._p0_late = False
         self.prev_cmd = np.zeros(3)
         self._seq = 0
         self._last_pub = -math.inf
@@ -213,7 +215,9 @@ class Agent:
         """Publishes when the control loop does not (before take-off, in hold, landing)."""
         period = 1.0 / self.cfg.agent.publish_rate_hz
         while True:
-            if self.clock.monotonic() - self._last_pub >= 0.9 * period:
+            # While flocking the control loop publishes after each tick (exact time stamps).
+            if (self.s.lifecycle is not Lifecycle.FLOCKING
+                    and self.clock.monotonic() - self._last_pub >= 0.9 * period):
                 self._publish()
             await asyncio.sleep(period)
 
@@ -347,29 +351,42 @@ class Agent:
             return ExitCode.KILLED
         return None
 
-    def _start_flocking(self, pos: np.ndarray) -> None:
-        """At the epoch (or on joining a running one): p(0), the law's initial state."""
+    def _announce_p0(self, pos: np.ndarray) -> None:
+        """Record own p(0) once the epoch is announced (hovering, before t0), persist and
+        publish it, so that every neighbour knows it at t0: a p(0) that arrives after t0 meets
+        the stiff early phase (w = |N|/t) and kicks the flock."""
         ep = self.s.epoch
         assert ep is not None
         m = self.dim
+        late = self.clock.time() - ep.t0_unix_s > 0.5
         p0 = None
-        if self.clock.time() - ep.t0_unix_s > 1.0:  # late: the p(0) recorded then, if any
+        if late:  # joining a running epoch: the p(0) recorded then, if any
             p0 = self._load_p0(ep.epoch_id)
             if p0 is None:
-                kept = self.table.pos0.get(self.id)
-                p0 = kept if kept is not None else None
+                p0 = self.table.pos0.get(self.id)
         if p0 is None:
             p0 = pos[:m].copy()
             log.info("agent %d: p(0) = %s (epoch %d)", self.id, np.round(p0, 2), ep.epoch_id)
         else:
             log.info("agent %d: rejoining epoch %d with p(0) = %s", self.id, ep.epoch_id, np.round(p0, 2))
         self.pos0 = np.asarray(p0, dtype=float)[:m]
+        self._p0_epoch = ep.epoch_id
+        self._p0_late = late
         self._persist_p0(ep.epoch_id, self.pos0)
         self.table.pos0[self.id] = self.pos0
-        with contextlib.suppress(FlockctlError):
+        p0_wire = np.array(pos, dtype=float)  # the bus carries 3D vectors: z = own altitude
+        p0_wire[:m] = self.pos0
+        try:
             self.bus.publish_initial(InitialPosition(
-                agent_id=self.id, epoch_id=ep.epoch_id, pos0_enu_m=tuple(map(float, self.pos0))))
-        self.law.reset(pos[:m], t_s=self._t_model())
+                agent_id=self.id, epoch_id=ep.epoch_id, pos0_enu_m=tuple(map(float, p0_wire))))
+        except FlockctlError as exc:
+            log.error("agent %d: cannot publish p(0): %s", self.id, exc)
+
+    def _start_flocking(self, pos: np.ndarray) -> None:
+        """At t0 the law starts from p(0) at rest; a late joiner starts where its vehicle is."""
+        m = self.dim
+        start = pos[:m] if self._p0_late else self.pos0
+        self.law.reset(start, t_s=self._t_model())
 
     async def _fetch_pos0(self) -> None:
         if self.s.epoch is None:
@@ -455,6 +472,8 @@ class Agent:
             flags: list[str] = []
             acc = np.zeros(self.dim)
             n_in = 0
+            if ep is not None and pos is not None and self._p0_epoch != ep.epoch_id:
+                self._announce_p0(pos)
             if ep is not None and now_wall >= ep.t0_unix_s and pos is not None:
                 if not fetched_pos0:
                     await self._fetch_pos0()
@@ -465,6 +484,11 @@ class Agent:
                     flocking = True
                     self._state(Lifecycle.FLOCKING)
                 t_model = now_wall - ep.t0_unix_s
+                if os.environ.get("FLOCKCTL_DEBUG_TABLE") and self.counters["ticks"] % 40 == 0:
+                    ra = nbrs.ref_at(now_wall)
+                    log.info("DBG t=%.3f wall=%.3f ids=%s ref_at=%s rate=%s stamps=%s p0=%s", t_model, now_wall,
+                             nbrs.ids.tolist(), ra.round(3).tolist(), nbrs.ref_vel_m_s.round(3).tolist(),
+                             (nbrs.ref_t_s - ep.t0_unix_s).round(3).tolist(), nbrs.pos0_m.round(2).tolist())
                 out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, period,
                                     self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s)
                 self.s.ref_pos_m = out.ref_pos_m
@@ -505,7 +529,7 @@ class Agent:
                 code = await self._failsafe(verdict.action, "; ".join(verdict.reasons))
                 if code is not None:
                     return code
-            if flocking and self.clock.monotonic() - self._last_pub >= 0.9 / a.publish_rate_hz:
+            if flocking and self.s.lifecycle is Lifecycle.FLOCKING:
                 self._publish()
             self.recorder.write(
                 wall_s=now_wall, t_model_s=self._t_model(), state=self.s.lifecycle.name,
@@ -514,6 +538,7 @@ class Agent:
                 ref_n=(self.s.ref_pos_m[1] if self.s.ref_pos_m is not None else math.nan),
                 n_neighbors=n_in, n_known=len(nbrs.ids),
                 nbr_age_max_s=float(nbrs.age_s.max()) if len(nbrs.ids) else math.nan,
+                nbr_delay_s=float(np.mean(now_wall - nbrs.ref_t_s)) if len(nbrs.ids) else math.nan,
                 acc_e=acc[0], acc_n=acc[1], cmd_e=self.prev_cmd[0], cmd_n=self.prev_cmd[1],
                 cmd_u=self.prev_cmd[2], action=verdict.action.value, flags="|".join(flags),
             )
@@ -566,13 +591,28 @@ class Agent:
 
     async def _land(self) -> ExitCode:
         self._state(Lifecycle.LANDING)
-        await self.link.land()
+        await self._command_retry("land", self.link.land)
         return await self._until_landed()
 
     async def _rtl(self) -> ExitCode:
         self._state(Lifecycle.RTL)
-        await self.link.return_to_launch()
+        await self._command_retry("RTL", self.link.return_to_launch)
         return await self._until_landed()
+
+    async def _command_retry(self, what: str, fn, tries: int = 5) -> None:
+        """A landing-type command survives a briefly lost link: retried until the vehicle
+        confirms it; a rejection or a link that stays lost is raised."""
+        a = self.cfg.agent
+        for k in range(tries):
+            try:
+                await fn()
+                return
+            except LinkError as exc:
+                if isinstance(exc, CommandRejected) or k == tries - 1:
+                    raise
+                log.warning("agent %d: %s: %s; retrying", self.id, what, exc)
+                with contextlib.suppress(TimeoutError):
+                    await self.link.wait_for(lambda t: t.link_alive, a.link_lost_exit_s / tries)
 
     async def _until_landed(self) -> ExitCode:
         """Wait for touchdown and disarm; keep publishing; a KILL still applies."""
@@ -582,7 +622,7 @@ class Agent:
             if not tel.armed and not tel.in_air:
                 self._state(Lifecycle.LANDED)
                 return ExitCode.LANDED
-            if not tel.link_alive:
+            if tel.heartbeat_age_s > self.cfg.agent.link_lost_exit_s:
                 self._state(Lifecycle.FAULT)
                 return ExitCode.LINK_LOST
             cmd, self.s.command = self.s.command, None

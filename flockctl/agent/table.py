@@ -95,7 +95,9 @@ class NeighbourTable:
         rate = None
         if ref is not None and old is not None and old.ref_m is not None:
             gap = st.t_s - old.t_s
-            if 0.005 <= gap <= 1.0:
+            if gap < 0.005:  # a re-send of the same reference sample: keep the estimate
+                rate = old.ref_vel_m_s
+            elif gap <= 1.0:
                 rate = (ref - old.ref_m) / gap
                 speed = float(np.linalg.norm(rate))
                 if not np.isfinite(speed) or speed > self.max_ref_speed_m_s:
