@@ -12,21 +12,21 @@ Public API::
 
 __version__ = "0.1.0"
 
-from .bridge import AutojumpClock, ScaledClock, SimBridge  # noqa: E402
-from .config import BridgeConfig, ConfigError, spawn_positions_enu  # noqa: E402
-from .faults import FaultError, VehicleFaults  # noqa: E402
-from .groundtruth import Truth  # noqa: E402
-from .process import BridgeProcess  # noqa: E402
+from .bridge import AutojumpClock, ScaledClock, SimBridge
+from .config import BridgeConfig, ConfigError, spawn_positions_enu
+from .faults import FaultError, VehicleFaults
+from .groundtruth import Truth
+from .process import BridgeProcess
 
 __all__ = [
-    "SimBridge",
+    "AutojumpClock",
     "BridgeConfig",
+    "BridgeProcess",
     "ConfigError",
     "FaultError",
-    "VehicleFaults",
-    "Truth",
     "ScaledClock",
-    "AutojumpClock",
-    "BridgeProcess",
+    "SimBridge",
+    "Truth",
+    "VehicleFaults",
     "spawn_positions_enu",
 ]

@@ -17,7 +17,8 @@ import asyncio
 import logging
 import math
 import socket
-from dataclasses import fields as dc_fields, replace
+from dataclasses import fields as dc_fields
+from dataclasses import replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -35,15 +36,21 @@ from .endpoint import (
     build_message,
     make_snapshot,
 )
-from .faults import FaultScript, FaultyChannel, VehicleFaults, load_fault_script, validate_fault_fields
+from .faults import (
+    FaultScript,
+    FaultyChannel,
+    VehicleFaults,
+    load_fault_script,
+    validate_fault_fields,
+)
 from .geo import geodetic_to_ned, ned_to_geodetic
-from .groundtruth import TruthServer, Truth
+from .groundtruth import Truth, TruthServer
 from .px4 import MAV_RESULT, Commander, ParamStore, VehicleGeo, statustext_chunks
 from .vehicle import Dynamics, DynamicsParams, gps_noise_step, initial_state
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SimBridge", "Clock", "ScaledClock", "AutojumpClock"]
+__all__ = ["AutojumpClock", "Clock", "ScaledClock", "SimBridge"]
 
 M = mavlink2
 _LINK_LEVEL_CMDS = {510, 511, 512, 519, 520, 410}
@@ -105,8 +112,9 @@ class AutojumpClock:
 class _VehicleOutbox:
     """Outbox of one vehicle: ``reply`` goes to the requesting link (if any), else everywhere."""
 
-    def __init__(self, bridge: "SimBridge", i: int, link: Link | None = None,
-                 src: tuple[int, int] = (0, 0)) -> None:
+    def __init__(
+        self, bridge: SimBridge, i: int, link: Link | None = None, src: tuple[int, int] = (0, 0)
+    ) -> None:
         self.bridge, self.i, self.link, self.src = bridge, i, link, src
 
     def reply(self, msg: Any) -> None:
@@ -129,7 +137,9 @@ class _VehicleOutbox:
 class SimBridge:
     """N simulated PX4 multicopters over MAVLink/UDP. Use as an async context manager."""
 
-    def __init__(self, config: BridgeConfig | None = None, clock: Clock | None = None, **overrides: Any) -> None:
+    def __init__(
+        self, config: BridgeConfig | None = None, clock: Clock | None = None, **overrides: Any
+    ) -> None:
         cfg = config or BridgeConfig()
         if overrides:
             cfg = replace(cfg, **overrides)
@@ -149,14 +159,18 @@ class SimBridge:
         self._gps_noise_on = cfg.gps_noise_m > 0
         self.faults = [VehicleFaults() for _ in range(n)]
         lat0, lon0, alt0 = cfg.home
-        self.spawn_lat, self.spawn_lon = ned_to_geodetic(self.spawn_ned_m[:, 0], self.spawn_ned_m[:, 1], lat0, lon0)
+        self.spawn_lat, self.spawn_lon = ned_to_geodetic(
+            self.spawn_ned_m[:, 0], self.spawn_ned_m[:, 1], lat0, lon0
+        )
         self.commanders: list[Commander] = []
         for i in range(n):
             params = ParamStore(cfg.params, sysid=i + 1)
             c = Commander(i, i + 1, self.dyn, VehicleGeo(self.spawn_ned_m[i].copy(), alt0), params)
             c.world_lat0, c.world_lon0 = lat0, lon0
             self.commanders.append(c)
-        self.script: FaultScript | None = load_fault_script(cfg.faults_file, n) if cfg.faults_file else None
+        self.script: FaultScript | None = (
+            load_fault_script(cfg.faults_file, n) if cfg.faults_file else None
+        )
         self.links: list[Link] = []
         self.vehicle_links: list[list[Link]] = [[] for _ in range(n)]
         self.api_links: list[Link] = []
@@ -200,11 +214,11 @@ class SimBridge:
         return DynamicsParams(**cols)
 
     # ------------------------------------------------------------------ lifecycle
-    async def __aenter__(self) -> "SimBridge":
+    async def __aenter__(self) -> SimBridge:
         await self.start()
         return self
 
-    async def __aexit__(self, *exc: Any) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
     async def start(self) -> None:
@@ -219,19 +233,35 @@ class SimBridge:
             for i in range(self.n):
                 codec_args = self._codec_args(i)
                 remote = (cfg.remote_addr, cfg.base_port + i)
-                api = Link(self, i, "api", remote, self._rates(ONBOARD_RATES_HZ), self._link_rng(i, 0),
-                           LinkCodec(i + 1, 1, *codec_args, link_id=0))
+                api = Link(
+                    self,
+                    i,
+                    "api",
+                    remote,
+                    self._rates(ONBOARD_RATES_HZ),
+                    self._link_rng(i, 0),
+                    LinkCodec(i + 1, 1, *codec_args, link_id=0),
+                )
                 await self._open(loop, api, cfg.api_bind_base + i if cfg.api_bind_base else 0)
                 self.api_links.append(api)
                 self.vehicle_links[i].append(api)
                 gcs: Link | None = None
                 if cfg.gcs_link and cfg.gcs_port:
-                    gcs = Link(self, i, "gcs", (cfg.remote_addr, cfg.gcs_port), self._rates(NORMAL_RATES_HZ),
-                               self._link_rng(i, 1), LinkCodec(i + 1, 1, *codec_args, link_id=1))
+                    gcs = Link(
+                        self,
+                        i,
+                        "gcs",
+                        (cfg.remote_addr, cfg.gcs_port),
+                        self._rates(NORMAL_RATES_HZ),
+                        self._link_rng(i, 1),
+                        LinkCodec(i + 1, 1, *codec_args, link_id=1),
+                    )
                     await self._open(loop, gcs, cfg.gcs_bind_base + i if cfg.gcs_bind_base else 0)
                     self.vehicle_links[i].append(gcs)
                 self.gcs_links.append(gcs)
-                self.sp_channels.append(FaultyChannel(self._setpoint_item, self._link_rng(i, 2), self.clock_now))
+                self.sp_channels.append(
+                    FaultyChannel(self._setpoint_item, self._link_rng(i, 2), self.clock_now)
+                )
             now = self.clock_now()
             self.sim_t_s = now
             phase_rng = np.random.default_rng([cfg.seed, 3])
@@ -240,7 +270,9 @@ class SimBridge:
                 iv = np.array([lk.interval_s[msgid] for lk in self.links])
                 self._iv[msgid] = iv
                 # stagger the phase per vehicle (ATTITUDE at 100 Hz etc. stay evenly spaced)
-                self._due[msgid] = now + phase_rng.uniform(0.0, 1.0, len(self.links)) * np.clip(iv, 0.0, 1.0)
+                self._due[msgid] = now + phase_rng.uniform(0.0, 1.0, len(self.links)) * np.clip(
+                    iv, 0.0, 1.0
+                )
             self.truth_server = TruthServer(self)
             await self.truth_server.start(loop)
             self._tg = asyncio.TaskGroup()
@@ -249,8 +281,12 @@ class SimBridge:
         except BaseException:
             self._close_transports()
             raise
-        log.info("sim_bridge: %d vehicles, API ports %d.., GCS %s", self.n, cfg.base_port,
-                 cfg.gcs_port if cfg.gcs_link and cfg.gcs_port else "off")
+        log.info(
+            "sim_bridge: %d vehicles, API ports %d.., GCS %s",
+            self.n,
+            cfg.base_port,
+            cfg.gcs_port if cfg.gcs_link and cfg.gcs_port else "off",
+        )
 
     async def close(self) -> None:
         if self._task is not None:
@@ -288,7 +324,9 @@ class SimBridge:
             out[name] = hz if name == "HEARTBEAT" else hz * self.cfg.rate_scale
         for name, hz in self.cfg.stream_rates_hz.items():
             if name not in STREAM_IDS:
-                raise ConfigError(f"stream_rates_hz.{name}: not a stream (known: {sorted(STREAM_IDS)})")
+                raise ConfigError(
+                    f"stream_rates_hz.{name}: not a stream (known: {sorted(STREAM_IDS)})"
+                )
             out[name] = float(hz)
         return out
 
@@ -302,8 +340,10 @@ class SimBridge:
             sock.bind((self.cfg.bind_addr, port))
         except OSError as exc:
             sock.close()
-            raise ConfigError(f"cannot bind {self.cfg.bind_addr}:{port} for vehicle {link.vehicle + 1} "
-                              f"{link.kind} link: {exc}") from exc
+            raise ConfigError(
+                f"cannot bind {self.cfg.bind_addr}:{port} for vehicle {link.vehicle + 1} "
+                f"{link.kind} link: {exc}"
+            ) from exc
         transport, _ = await loop.create_datagram_endpoint(lambda: LinkProtocol(link), sock=sock)
         link.transport = transport
         link.local_port = sock.getsockname()[1]
@@ -349,11 +389,16 @@ class SimBridge:
             self.overruns += 1
             self.sim_t_s = now
         if steps and self._gps_noise_on:
-            self.gps_noise_m = gps_noise_step(self.gps_noise_m, self.gps_sigma_m, self.cfg.gps_noise_corr_s,
-                                              steps * dt, self._gps_rng)
+            self.gps_noise_m = gps_noise_step(
+                self.gps_noise_m,
+                self.gps_sigma_m,
+                self.cfg.gps_noise_corr_s,
+                steps * dt,
+                self._gps_rng,
+            )
         if self.script is not None:
             for ev in self.script.due(now):
-                for i in (range(self.n) if ev.vehicles is None else ev.vehicles):
+                for i in range(self.n) if ev.vehicles is None else ev.vehicles:
                     self.set_fault(i, **ev.changes)
         if self._delayed:
             for ch in list(self._delayed):
@@ -426,7 +471,9 @@ class SimBridge:
         """REQUEST_MESSAGE for a stream id: send it once. False if not available."""
         if msgid not in STREAM_IDS.values():
             return False
-        built = build_message(msgid, make_snapshot(self), link.vehicle, self.commanders[link.vehicle], self)
+        built = build_message(
+            msgid, make_snapshot(self), link.vehicle, self.commanders[link.vehicle], self
+        )
         if built is None:
             return False
         link.send_fast(built[0], built[1])
@@ -437,19 +484,28 @@ class SimBridge:
         frac = float(self.dyn.state.battery_frac[i])
         v = 4 * (3.5 + 0.7 * frac)
         cur = 1500 if self.commanders[i].armed else 50
-        return int(v * 1000), cur, int(round(frac * 100))
+        return int(v * 1000), cur, round(frac * 100)
 
     def home_wire(self, i: int) -> tuple[int, int, int, float, float, float]:
         c = self.commanders[i]
         lat0, lon0, alt0 = self.cfg.home
         lat, lon = ned_to_geodetic(c.home_ned_m[0], c.home_ned_m[1], lat0, lon0)
         loc = c.home_ned_m - self.spawn_ned_m[i]
-        return (int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), int(round((alt0 - c.home_ned_m[2]) * 1000)),
-                float(loc[0]), float(loc[1]), float(loc[2]))
+        return (
+            round(float(lat) * 1e7),
+            round(float(lon) * 1e7),
+            round((alt0 - c.home_ned_m[2]) * 1000),
+            float(loc[0]),
+            float(loc[1]),
+            float(loc[2]),
+        )
 
     def origin_wire(self, i: int) -> tuple[int, int, int]:
-        return (int(round(float(self.spawn_lat[i]) * 1e7)), int(round(float(self.spawn_lon[i]) * 1e7)),
-                int(round(self.cfg.home[2] * 1000)))
+        return (
+            round(float(self.spawn_lat[i]) * 1e7),
+            round(float(self.spawn_lon[i]) * 1e7),
+            round(self.cfg.home[2] * 1000),
+        )
 
     def gps_mode(self, i: int) -> str:
         return self.faults[i].gps
@@ -487,13 +543,22 @@ class SimBridge:
                 return
             cm = int(msg.custom_mode)
             out = _VehicleOutbox(self, i, link, src)
-            res = c.do_set_mode(float(msg.base_mode), float((cm >> 16) & 0xFF), float((cm >> 24) & 0xFF),
-                                self.clock_now(), out)
+            res = c.do_set_mode(
+                float(msg.base_mode),
+                float((cm >> 16) & 0xFF),
+                float((cm >> 24) & 0xFF),
+                self.clock_now(),
+                out,
+            )
             out.reply(M.MAVLink_command_ack_message(176, res, 0, 0, 0, 0))
         elif mid == 20:  # PARAM_REQUEST_READ
             if not self._targets_me(msg, c):
                 return
-            name = c.params.name_at(msg.param_index) if msg.param_index >= 0 else _param_name(msg.param_id)
+            name = (
+                c.params.name_at(msg.param_index)
+                if msg.param_index >= 0
+                else _param_name(msg.param_id)
+            )
             if name is not None and name in c.params:
                 link.send_msg(c.params.value_msg(name))
         elif mid == 21:  # PARAM_REQUEST_LIST
@@ -508,7 +573,11 @@ class SimBridge:
                 _VehicleOutbox(self, i).broadcast(c.params.value_msg(name))
         elif mid == 43:  # MISSION_REQUEST_LIST
             if self._targets_me(msg, c):
-                link.send_msg(M.MAVLink_mission_count_message(src[0], src[1], 0, getattr(msg, "mission_type", 0)))
+                link.send_msg(
+                    M.MAVLink_mission_count_message(
+                        src[0], src[1], 0, getattr(msg, "mission_type", 0)
+                    )
+                )
         elif mid == 4:  # PING request
             if msg.target_system == 0:
                 link.send_msg(M.MAVLink_ping_message(msg.time_usec, msg.seq, src[0], src[1]))
@@ -522,17 +591,31 @@ class SimBridge:
     def _targets_me(msg: Any, c: Commander) -> bool:
         return msg.target_system == c.sysid and msg.target_component in (0, 1)
 
-    def _command(self, link: Link, c: Commander, msg: Any, src: tuple[int, int], is_int: bool) -> None:
+    def _command(
+        self, link: Link, c: Commander, msg: Any, src: tuple[int, int], is_int: bool
+    ) -> None:
         cmd = int(msg.command)
         if not (msg.target_system == c.sysid or (msg.target_system == 0 and cmd in (519, 520))):
-            log.debug("vehicle %d: ignore command %d for %d/%d", c.sysid, cmd, msg.target_system, msg.target_component)
+            log.debug(
+                "vehicle %d: ignore command %d for %d/%d",
+                c.sysid,
+                cmd,
+                msg.target_system,
+                msg.target_component,
+            )
             return
         if msg.target_component not in (0, 1):
             return
         if is_int:
-            p = [msg.param1, msg.param2, msg.param3, msg.param4,
-                 math.nan if msg.x == _INT32_MAX else msg.x * 1e-7,
-                 math.nan if msg.y == _INT32_MAX else msg.y * 1e-7, msg.z]
+            p = [
+                msg.param1,
+                msg.param2,
+                msg.param3,
+                msg.param4,
+                math.nan if msg.x == _INT32_MAX else msg.x * 1e-7,
+                math.nan if msg.y == _INT32_MAX else msg.y * 1e-7,
+                msg.z,
+            ]
         else:
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
         p = [float(v) for v in p]
@@ -552,7 +635,9 @@ class SimBridge:
         if cmd == 510:  # GET_MESSAGE_INTERVAL
             if not math.isfinite(p[0]):
                 return MAV_RESULT.DENIED
-            link.send_msg(M.MAVLink_message_interval_message(int(p[0]), link.interval_us(int(p[0]))))
+            link.send_msg(
+                M.MAVLink_message_interval_message(int(p[0]), link.interval_us(int(p[0])))
+            )
             return MAV_RESULT.ACCEPTED
         if cmd == 520:  # REQUEST_AUTOPILOT_CAPABILITIES
             link.send_msg(self._autopilot_version(c))
@@ -592,8 +677,9 @@ class SimBridge:
             | (1 << 15)  # MISSION_RALLY
         )  # no FTP (bit 5): not implemented
         version = (1 << 24) | (16 << 16) | (0 << 8) | 255
-        return M.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                   0, 0, 0x5B1B0000 + c.sysid)
+        return M.MAVLink_autopilot_version_message(
+            caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5B1B0000 + c.sysid
+        )
 
     def _setpoint_item(self, item: tuple[Link, Any]) -> None:
         link, msg = item
@@ -602,9 +688,16 @@ class SimBridge:
             return
         now = self.clock_now()
         if msg.get_msgId() == 84:
-            c.handle_local_setpoint(msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
-                                    (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
-                                    msg.yaw, msg.yaw_rate, now)
+            c.handle_local_setpoint(
+                msg.coordinate_frame,
+                msg.type_mask,
+                (msg.x, msg.y, msg.z),
+                (msg.vx, msg.vy, msg.vz),
+                (msg.afx, msg.afy, msg.afz),
+                msg.yaw,
+                msg.yaw_rate,
+                now,
+            )
             return
         # SET_POSITION_TARGET_GLOBAL_INT: project with the vehicle origin
         frame = msg.coordinate_frame
@@ -614,10 +707,21 @@ class SimBridge:
         mask = msg.type_mask
         north, east = geodetic_to_ned(msg.lat_int * 1e-7, msg.lon_int * 1e-7, lat0, lon0)
         z_world = (alt0 - msg.alt) if frame == 5 else (c.home_ned_m[2] - msg.alt)
-        local = (float(north) - c.geo.spawn_ned_m[0], float(east) - c.geo.spawn_ned_m[1],
-                 z_world - c.geo.spawn_ned_m[2])
-        c.handle_local_setpoint(1, mask, local, (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
-                                msg.yaw, msg.yaw_rate, now)
+        local = (
+            float(north) - c.geo.spawn_ned_m[0],
+            float(east) - c.geo.spawn_ned_m[1],
+            z_world - c.geo.spawn_ned_m[2],
+        )
+        c.handle_local_setpoint(
+            1,
+            mask,
+            local,
+            (msg.vx, msg.vy, msg.vz),
+            (msg.afx, msg.afy, msg.afz),
+            msg.yaw,
+            msg.yaw_rate,
+            now,
+        )
 
     def _setup_signing(self, link: Link, c: Commander, msg: Any) -> None:
         if msg.target_system != c.sysid or c.armed:
@@ -633,7 +737,9 @@ class SimBridge:
                 sig.sign_outgoing = True
                 sig.timestamp = max(int(msg.initial_timestamp), sig.timestamp)
                 required = self.cfg.signing_required
-                sig.allow_unsigned_callback = lambda _m, mid: (not required) or mid in (109, 246, 247)
+                sig.allow_unsigned_callback = lambda _m, mid, required=required: (
+                    (not required) or mid in (109, 246, 247)
+                )
 
     # ------------------------------------------------------------------ faults
     def set_fault(self, vehicle: int, **changes: Any) -> None:
@@ -647,8 +753,10 @@ class SimBridge:
         links = self.vehicle_links[vehicle]
         api = links[0] if links else None
         gcs = links[1] if len(links) > 1 else None
-        for link, loss, delay, cut in ((api, f.api_loss, f.api_delay_s, f.api_cut),
-                                       (gcs, f.gcs_loss, f.gcs_delay_s, f.gcs_cut)):
+        for link, loss, delay, cut in (
+            (api, f.api_loss, f.api_delay_s, f.api_cut),
+            (gcs, f.gcs_loss, f.gcs_delay_s, f.gcs_cut),
+        ):
             if link is None:
                 continue
             for ch in (link.tx, link.rx):
@@ -684,9 +792,15 @@ class SimBridge:
         lat, lon = ned_to_geodetic(st.pos_ned_m[:, 0], st.pos_ned_m[:, 1], lat0, lon0)
         return Truth(
             t_s=self.sim_t_s,
-            pos_enu_m=np.stack([st.pos_ned_m[:, 1], st.pos_ned_m[:, 0], -st.pos_ned_m[:, 2]], axis=1),
-            vel_enu_m_s=np.stack([st.vel_ned_m_s[:, 1], st.vel_ned_m_s[:, 0], -st.vel_ned_m_s[:, 2]], axis=1),
-            lat_deg=lat, lon_deg=lon, alt_amsl_m=alt0 - st.pos_ned_m[:, 2],
+            pos_enu_m=np.stack(
+                [st.pos_ned_m[:, 1], st.pos_ned_m[:, 0], -st.pos_ned_m[:, 2]], axis=1
+            ),
+            vel_enu_m_s=np.stack(
+                [st.vel_ned_m_s[:, 1], st.vel_ned_m_s[:, 0], -st.vel_ned_m_s[:, 2]], axis=1
+            ),
+            lat_deg=lat,
+            lon_deg=lon,
+            alt_amsl_m=alt0 - st.pos_ned_m[:, 2],
             yaw_rad=st.yaw_rad.copy(),
             armed=np.array([c.armed for c in self.commanders]),
             mode=[c.mode.value for c in self.commanders],

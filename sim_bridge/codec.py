@@ -16,15 +16,16 @@ import os
 import re
 import struct
 import time
-from typing import Any, Callable, Iterable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
 log = logging.getLogger(__name__)
 
-__all__ = ["mavlink2", "LinkCodec", "crc_mcrf4xx", "UNSIGNED_EXEMPT_MSGIDS", "numpy_dtype"]
+__all__ = ["UNSIGNED_EXEMPT_MSGIDS", "LinkCodec", "crc_mcrf4xx", "mavlink2", "numpy_dtype"]
 
 _REV8 = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
 _HDR = struct.Struct("<BBBBBBBHB")
@@ -100,7 +101,9 @@ class LinkCodec:
         signing = self.mav.signing
         flags = 1 if signing.sign_outgoing else 0
         msgid = cls.id
-        hdr = _HDR.pack(0xFD, plen, flags, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
+        hdr = _HDR.pack(
+            0xFD, plen, flags, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16
+        )
         extra = _EXTRA.get(msgid)
         if extra is None:
             extra = _EXTRA[msgid] = bytes((cls.crc_extra,))
@@ -117,7 +120,7 @@ class LinkCodec:
         """Parse one datagram into messages; bad CRC, bad signature, junk are dropped."""
         try:
             msgs = self.mav.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed input even when robust
+        except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input even when robust
             log.debug("undecodable datagram dropped (%d bytes)", len(data))
             self.rx_bad += 1
             self.mav.buf = bytearray()
@@ -132,9 +135,19 @@ class LinkCodec:
         return good
 
 
-
-_NP_CODES = {"I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2", "B": "u1", "b": "i1", "f": "<f4", "d": "<f8",
-             "Q": "<u8", "q": "<i8", "c": "S1"}
+_NP_CODES = {
+    "I": "<u4",
+    "i": "<i4",
+    "H": "<u2",
+    "h": "<i2",
+    "B": "u1",
+    "b": "i1",
+    "f": "<f4",
+    "d": "<f8",
+    "Q": "<u8",
+    "q": "<i8",
+    "c": "S1",
+}
 _DTYPES: dict[int, Any] = {}
 
 
@@ -166,6 +179,8 @@ def numpy_dtype(cls: Any) -> Any:
             fields.append((name, _NP_CODES[code]))
     dt = np.dtype(fields)
     if dt.itemsize != cls.unpacker.size:
-        raise ValueError(f"{cls.msgname}: numpy layout {dt.itemsize} B != wire {cls.unpacker.size} B")
+        raise ValueError(
+            f"{cls.msgname}: numpy layout {dt.itemsize} B != wire {cls.unpacker.size} B"
+        )
     _DTYPES[cls.id] = dt
     return dt

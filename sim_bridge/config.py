@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BridgeConfig", "ConfigError", "spawn_positions_enu", "PX4_DEFAULT_HOME"]
+__all__ = ["PX4_DEFAULT_HOME", "BridgeConfig", "ConfigError", "spawn_positions_enu"]
 
 PX4_DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default (Zurich)
 
@@ -46,15 +46,25 @@ class BridgeConfig:
     spacing_m: float = 3.0
     seed: int = 0
     physics_rate_hz: float = 250.0
-    tick_rate_hz: float = 100.0  # loop wake-ups (telemetry resolution); physics sub-steps in between
-    commander_rate_hz: float = 20.0  # PX4 commander/navigator rate order; failsafe timing resolution
+    tick_rate_hz: float = (
+        100.0  # loop wake-ups (telemetry resolution); physics sub-steps in between
+    )
+    commander_rate_hz: float = (
+        20.0  # PX4 commander/navigator rate order; failsafe timing resolution
+    )
     rate_scale: float = 1.0  # multiplies every default telemetry rate except HEARTBEAT
     stream_rates_hz: dict[str, float] = field(default_factory=dict)  # e.g. {"ATTITUDE": 50}
     time_scale: float = 1.0  # simulated seconds per wall-clock second
-    max_lag_s: float = 0.25  # if the loop wakes later than this (host overload), simulated time stalls
+    max_lag_s: float = (
+        0.25  # if the loop wakes later than this (host overload), simulated time stalls
+    )
     params: dict[str, float] = field(default_factory=dict)  # PX4 parameter overrides (all vehicles)
-    dynamics: dict[str, Any] = field(default_factory=dict)  # DynamicsParams overrides (all vehicles)
-    vehicle_dynamics: dict[int, dict[str, Any]] = field(default_factory=dict)  # per-vehicle overrides
+    dynamics: dict[str, Any] = field(
+        default_factory=dict
+    )  # DynamicsParams overrides (all vehicles)
+    vehicle_dynamics: dict[int, dict[str, Any]] = field(
+        default_factory=dict
+    )  # per-vehicle overrides
     gps_noise_m: float = 0.05  # GPS position error std (Gauss-Markov), metres
     gps_noise_corr_s: float = 2.0
     faults_file: str | None = None
@@ -71,26 +81,70 @@ class BridgeConfig:
             if not cond:
                 raise ConfigError(f"{key}: {msg}")
 
-        need(isinstance(self.vehicles, int) and 1 <= self.vehicles <= 2000, "vehicles", "must be 1..2000")
+        need(
+            isinstance(self.vehicles, int) and 1 <= self.vehicles <= 2000,
+            "vehicles",
+            "must be 1..2000",
+        )
         for key in ("base_port", "gcs_port", "api_bind_base", "gcs_bind_base", "truth_port"):
             v = getattr(self, key)
             need(isinstance(v, int) and 0 <= v <= 65535, key, "must be a port number 0..65535")
-        need(self.api_bind_base == 0 or self.api_bind_base + self.vehicles <= 65536, "api_bind_base", "too high for N")
-        need(self.base_port == 0 or self.base_port + self.vehicles <= 65536, "base_port", "too high for N")
-        need(len(self.home) == 3 and all(math.isfinite(float(x)) for x in self.home), "home", "LAT,LON,ALT finite")
-        need(-90 <= self.home[0] <= 90 and -180 <= self.home[1] <= 180, "home", "lat/lon out of range")
-        for key in ("spacing_m", "physics_rate_hz", "tick_rate_hz", "commander_rate_hz", "rate_scale",
-                    "time_scale", "truth_rate_hz", "gps_noise_corr_s", "max_lag_s"):
+        need(
+            self.api_bind_base == 0 or self.api_bind_base + self.vehicles <= 65536,
+            "api_bind_base",
+            "too high for N",
+        )
+        need(
+            self.base_port == 0 or self.base_port + self.vehicles <= 65536,
+            "base_port",
+            "too high for N",
+        )
+        need(
+            len(self.home) == 3 and all(math.isfinite(float(x)) for x in self.home),
+            "home",
+            "LAT,LON,ALT finite",
+        )
+        need(
+            -90 <= self.home[0] <= 90 and -180 <= self.home[1] <= 180,
+            "home",
+            "lat/lon out of range",
+        )
+        for key in (
+            "spacing_m",
+            "physics_rate_hz",
+            "tick_rate_hz",
+            "commander_rate_hz",
+            "rate_scale",
+            "time_scale",
+            "truth_rate_hz",
+            "gps_noise_corr_s",
+            "max_lag_s",
+        ):
             v = float(getattr(self, key))
             need(math.isfinite(v) and v > 0, key, "must be a positive number")
-        need(math.isfinite(self.gps_noise_m) and self.gps_noise_m >= 0, "gps_noise_m", "must be >= 0")
-        need(self.tick_rate_hz <= self.physics_rate_hz, "tick_rate_hz", "must be <= physics_rate_hz")
+        need(
+            math.isfinite(self.gps_noise_m) and self.gps_noise_m >= 0, "gps_noise_m", "must be >= 0"
+        )
+        need(
+            self.tick_rate_hz <= self.physics_rate_hz, "tick_rate_hz", "must be <= physics_rate_hz"
+        )
         for name, hz in self.stream_rates_hz.items():
-            need(math.isfinite(float(hz)) and float(hz) >= 0, f"stream_rates_hz.{name}", "must be >= 0")
+            need(
+                math.isfinite(float(hz)) and float(hz) >= 0,
+                f"stream_rates_hz.{name}",
+                "must be >= 0",
+            )
         if self.signing_key is not None:
-            need(isinstance(self.signing_key, (bytes, bytearray)) and len(self.signing_key) == 32,
-                 "signing_key", "must be 32 bytes")
-        need(not self.signing_required or self.signing_key is not None, "signing_required", "needs signing_key")
+            need(
+                isinstance(self.signing_key, (bytes, bytearray)) and len(self.signing_key) == 32,
+                "signing_key",
+                "must be 32 bytes",
+            )
+        need(
+            not self.signing_required or self.signing_key is not None,
+            "signing_required",
+            "needs signing_key",
+        )
 
     @property
     def physics_dt_s(self) -> float:

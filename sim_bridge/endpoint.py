@@ -13,8 +13,9 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -28,7 +29,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Link", "ONBOARD_RATES_HZ", "NORMAL_RATES_HZ", "STREAM_IDS", "Snapshot", "build_message"]
+__all__ = ["NORMAL_RATES_HZ", "ONBOARD_RATES_HZ", "STREAM_IDS", "Link", "Snapshot", "build_message"]
 
 M = mavlink2
 MAX_DATAGRAM = 1400  # MAVSDK reads 2 kB datagrams; stay below a typical MTU
@@ -90,7 +91,14 @@ NAME_BY_ID = {v: k for k, v in STREAM_IDS.items()}
 
 # SYS_STATUS sensor bits
 _GYRO, _ACCEL, _MAG, _BARO, _GPS = 0x1, 0x2, 0x4, 0x8, 0x20
-_RATE_CTL, _ATT_CTL, _YAW_CTL, _Z_CTL, _XY_CTL, _MOTORS = 0x400, 0x800, 0x1000, 0x2000, 0x4000, 0x8000
+_RATE_CTL, _ATT_CTL, _YAW_CTL, _Z_CTL, _XY_CTL, _MOTORS = (
+    0x400,
+    0x800,
+    0x1000,
+    0x2000,
+    0x4000,
+    0x8000,
+)
 _AHRS, _BATTERY, _PREARM, _EXT = 0x200000, 0x2000000, 0x10000000, 0x80000000
 _SENSORS = _GYRO | _ACCEL | _MAG | _BARO | _GPS | _AHRS | _BATTERY
 _CONTROLS = _RATE_CTL | _ATT_CTL | _YAW_CTL | _Z_CTL | _XY_CTL | _MOTORS
@@ -137,8 +145,15 @@ def make_snapshot(bridge: Any) -> Snapshot:
     cr, sr = np.cos(roll / 2), np.sin(roll / 2)
     cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
     cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    quat = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=1)
+    quat = np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=1,
+    )
     gs = np.hypot(vel[:, 0], vel[:, 1])
     cog = np.where(gs > 0.1, np.rad2deg(np.arctan2(vel[:, 1], vel[:, 0])) % 360.0, 0.0)
     hdg = np.rad2deg(yaw) % 360.0
@@ -151,8 +166,17 @@ def make_snapshot(bridge: Any) -> Snapshot:
     vel_cm = np.clip(np.round(vel * 100.0), -32767, 32767).astype(np.int64)
     hdg_cdeg = np.round(hdg * 100.0).astype(np.int64) % 36000
     att = np.stack([roll, pitch, yaw, st.yaw_rate_rad_s], axis=1)
-    arrays = {"lat_e7": lat_e7, "lon_e7": lon_e7, "alt_mm": alt_mm, "rel_alt_mm": rel_mm, "vel_cm": vel_cm,
-              "hdg_cdeg": hdg_cdeg, "local": local, "att": att, "quat": quat}
+    arrays = {
+        "lat_e7": lat_e7,
+        "lon_e7": lon_e7,
+        "alt_mm": alt_mm,
+        "rel_alt_mm": rel_mm,
+        "vel_cm": vel_cm,
+        "hdg_cdeg": hdg_cdeg,
+        "local": local,
+        "att": att,
+        "quat": quat,
+    }
     return Snapshot(
         t_s=t,
         time_boot_ms=int(t * 1000.0) & 0xFFFFFFFF,
@@ -200,17 +224,24 @@ def batch_payloads(msgid: int, snap: Snapshot, veh: np.ndarray) -> tuple[Any, li
             arr[name] = loc[:, k]
     elif msgid == 30:
         att = a["att"][veh]
-        arr["roll"], arr["pitch"], arr["yaw"], arr["yawspeed"] = att[:, 0], att[:, 1], att[:, 2], att[:, 3]
+        arr["roll"], arr["pitch"], arr["yaw"], arr["yawspeed"] = (
+            att[:, 0],
+            att[:, 1],
+            att[:, 2],
+            att[:, 3],
+        )
     else:  # 31
         q, att = a["quat"][veh], a["att"][veh]
         arr["q1"], arr["q2"], arr["q3"], arr["q4"] = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
         arr["yawspeed"] = att[:, 3]
     raw = arr.tobytes()
     size = arr.dtype.itemsize
-    return cls, [raw[k:k + size] for k in range(0, len(raw), size)]
+    return cls, [raw[k : k + size] for k in range(0, len(raw), size)]
 
 
-def build_message(msgid: int, snap: Snapshot, i: int, cmd: "Commander", bridge: Any) -> tuple[Any, list[Any]] | None:
+def build_message(
+    msgid: int, snap: Snapshot, i: int, cmd: Commander, bridge: Any
+) -> tuple[Any, list[Any]] | None:
     """(message class, values in wire order) for stream ``msgid`` of vehicle ``i``, or None to skip."""
     cls = _CLASS_BY_ID.get(msgid)
     gps_ok = cmd.gps_ok
@@ -232,8 +263,17 @@ def build_message(msgid: int, snap: Snapshot, i: int, cmd: "Commander", bridge: 
         if not gps_ok:
             return None
         vc = snap.vel_cm[i]
-        return cls, [snap.time_boot_ms, snap.lat_e7[i], snap.lon_e7[i], snap.alt_mm[i], snap.rel_alt_mm[i],
-                     vc[0], vc[1], vc[2], snap.hdg_cdeg[i]]
+        return cls, [
+            snap.time_boot_ms,
+            snap.lat_e7[i],
+            snap.lon_e7[i],
+            snap.alt_mm[i],
+            snap.rel_alt_mm[i],
+            vc[0],
+            vc[1],
+            vc[2],
+            snap.hdg_cdeg[i],
+        ]
     if msgid == 32:
         if not gps_ok:
             return None
@@ -243,18 +283,80 @@ def build_message(msgid: int, snap: Snapshot, i: int, cmd: "Commander", bridge: 
         return cls, [snap.time_boot_ms, a[0], a[1], a[2], 0.0, 0.0, a[3]]
     if msgid == 31:
         q = snap.quat[i]
-        return cls, [snap.time_boot_ms, q[0], q[1], q[2], q[3], 0.0, 0.0, snap.att[i][3], 0.0, 0.0, 0.0, 0.0]
+        return cls, [
+            snap.time_boot_ms,
+            q[0],
+            q[1],
+            q[2],
+            q[3],
+            0.0,
+            0.0,
+            snap.att[i][3],
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ]
     if msgid == 24:
         mode = bridge.gps_mode(i)
-        fix, sats, eph = (3, 12, 70) if mode == "ok" else (2, 5, 450) if mode == "degraded" else (0, 0, 65535)
+        fix, sats, eph = (
+            (3, 12, 70) if mode == "ok" else (2, 5, 450) if mode == "degraded" else (0, 0, 65535)
+        )
         if mode == "lost":
-            return cls, [snap.time_usec, 0, 0, 0, eph, eph, 65535, 65535, fix, sats, 0, 0, 0, 0, 0, 0]
-        return cls, [snap.time_usec, snap.lat_e7[i], snap.lon_e7[i], snap.alt_mm[i], eph, eph + 30,
-                     int(snap.groundspeed[i] * 100.0), snap.cog_cdeg[i], fix, sats, snap.alt_mm[i],
-                     eph * 10, (eph + 30) * 10, 30, 0, 0]
+            return cls, [
+                snap.time_usec,
+                0,
+                0,
+                0,
+                eph,
+                eph,
+                65535,
+                65535,
+                fix,
+                sats,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            ]
+        return cls, [
+            snap.time_usec,
+            snap.lat_e7[i],
+            snap.lon_e7[i],
+            snap.alt_mm[i],
+            eph,
+            eph + 30,
+            int(snap.groundspeed[i] * 100.0),
+            snap.cog_cdeg[i],
+            fix,
+            sats,
+            snap.alt_mm[i],
+            eph * 10,
+            (eph + 30) * 10,
+            30,
+            0,
+            0,
+        ]
     if msgid == 242:
         h = bridge.home_wire(i)
-        return cls, [h[0], h[1], h[2], h[3], h[4], h[5], 1.0, 0.0, 0.0, 0.0, _NAN, _NAN, _NAN, snap.time_usec]
+        return cls, [
+            h[0],
+            h[1],
+            h[2],
+            h[3],
+            h[4],
+            h[5],
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            _NAN,
+            _NAN,
+            _NAN,
+            snap.time_usec,
+        ]
     if msgid == 141:
         amsl = snap.alt_amsl_m[i]
         local_up = -snap.local[i][2]
@@ -264,14 +366,46 @@ def build_message(msgid: int, snap: Snapshot, i: int, cmd: "Commander", bridge: 
         v_mv, cur_ca, rem = bridge.battery_wire(i)
         cell = v_mv // 4
         level = cmd.battery_level
-        return cls, [int((1.0 - snap.battery_frac[i]) * 5000), -1, 32767, cell, cell, cell, cell,
-                     65535, 65535, 65535, 65535, 65535, 65535, cur_ca, 0, 0, 1, rem, 0, 1 + level,
-                     0, 0, 0, 0, 0, 0]
+        return cls, [
+            int((1.0 - snap.battery_frac[i]) * 5000),
+            -1,
+            32767,
+            cell,
+            cell,
+            cell,
+            cell,
+            65535,
+            65535,
+            65535,
+            65535,
+            65535,
+            65535,
+            cur_ca,
+            0,
+            0,
+            1,
+            rem,
+            0,
+            1 + level,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        ]
     if msgid == 74:
         loc = snap.local[i]
         hdg = int(snap.hdg_cdeg[i] // 100)
         throttle = 50 if cmd.armed and not cmd.motor_failed else 0
-        return cls, [snap.groundspeed[i], snap.groundspeed[i], snap.alt_amsl_m[i], -loc[5], hdg, throttle]
+        return cls, [
+            snap.groundspeed[i],
+            snap.groundspeed[i],
+            snap.alt_amsl_m[i],
+            -loc[5],
+            hdg,
+            throttle,
+        ]
     if msgid == 49:
         o = bridge.origin_wire(i)
         return cls, [o[0], o[1], o[2], snap.time_usec]
@@ -280,17 +414,41 @@ def build_message(msgid: int, snap: Snapshot, i: int, cmd: "Commander", bridge: 
     if msgid == 85:
         sp = snap.sp_local[i]
         vs = bridge.dyn.setpoints.vel_sp_ned_m_s[i]
-        vals = [0.0 if not math.isfinite(x) else x for x in sp] + [0.0 if not math.isfinite(x) else float(x) for x in vs]
-        mask = (0 if math.isfinite(sp[0]) else 0b111) | (0 if math.isfinite(vs[0]) else 0b111000) | 0b111000000
-        return cls, [snap.time_boot_ms, *vals, 0.0, 0.0, 0.0, float(cmd.dyn.state.yaw_rad[i]), 0.0, mask | 0x800, 1]
+        vals = [0.0 if not math.isfinite(x) else x for x in sp] + [
+            0.0 if not math.isfinite(x) else float(x) for x in vs
+        ]
+        mask = (
+            (0 if math.isfinite(sp[0]) else 0b111)
+            | (0 if math.isfinite(vs[0]) else 0b111000)
+            | 0b111000000
+        )
+        return cls, [
+            snap.time_boot_ms,
+            *vals,
+            0.0,
+            0.0,
+            0.0,
+            float(cmd.dyn.state.yaw_rad[i]),
+            0.0,
+            mask | 0x800,
+            1,
+        ]
     return None
 
 
 class Link:
     """One MAVLink link of one vehicle (API or GCS), over one UDP socket."""
 
-    def __init__(self, bridge: Any, vehicle: int, kind: str, remote: tuple[str, int],
-                 default_rates_hz: dict[str, float], rng: np.random.Generator, codec: LinkCodec) -> None:
+    def __init__(
+        self,
+        bridge: Any,
+        vehicle: int,
+        kind: str,
+        remote: tuple[str, int],
+        default_rates_hz: dict[str, float],
+        rng: np.random.Generator,
+        codec: LinkCodec,
+    ) -> None:
         self.bridge = bridge
         self.vehicle = vehicle
         self.kind = kind
@@ -346,7 +504,9 @@ class Link:
         if not self.latched:  # PX4 latches its partner from the first datagram
             self.remote = (addr[0], addr[1])
             self.latched = True
-            log.info("vehicle %d %s link: partner %s:%d", self.vehicle + 1, self.kind, addr[0], addr[1])
+            log.info(
+                "vehicle %d %s link: partner %s:%d", self.vehicle + 1, self.kind, addr[0], addr[1]
+            )
         self.rx_datagrams += 1
         for msg in self.codec.decode(data):
             self.rx_messages += 1
@@ -373,7 +533,7 @@ class Link:
         iv = self.interval_s.get(msgid)
         if iv is None:
             return 0
-        return -1 if iv < 0 else int(round(iv * 1e6))
+        return -1 if iv < 0 else round(iv * 1e6)
 
 
 class LinkProtocol(asyncio.DatagramProtocol):
@@ -384,7 +544,11 @@ class LinkProtocol(asyncio.DatagramProtocol):
         try:
             self.link.bridge.on_datagram(self.link, data, addr)
         except Exception:  # a datagram must never take the bridge down
-            log.exception("error handling datagram on vehicle %d %s link", self.link.vehicle + 1, self.link.kind)
+            log.exception(
+                "error handling datagram on vehicle %d %s link",
+                self.link.vehicle + 1,
+                self.link.kind,
+            )
 
     def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.
         log.debug("link %s/%d: %s", self.link.kind, self.link.vehicle, exc)

@@ -29,16 +29,24 @@ import json
 import logging
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FaultyChannel", "VehicleFaults", "FaultEvent", "FaultScript", "FaultError", "load_fault_script",
-           "validate_fault_fields"]
+__all__ = [
+    "FaultError",
+    "FaultEvent",
+    "FaultScript",
+    "FaultyChannel",
+    "VehicleFaults",
+    "load_fault_script",
+    "validate_fault_fields",
+]
 
 T = TypeVar("T")
 
@@ -55,7 +63,9 @@ class FaultyChannel(Generic[T]):
     order of due time (FIFO for equal delays).
     """
 
-    def __init__(self, sink: Callable[[T], None], rng: np.random.Generator, clock: Callable[[], float]) -> None:
+    def __init__(
+        self, sink: Callable[[T], None], rng: np.random.Generator, clock: Callable[[], float]
+    ) -> None:
         self.sink = sink
         self.rng = rng
         self.clock = clock
@@ -117,7 +127,9 @@ def validate_fault_fields(spec: dict[str, Any], where: str = "fault") -> dict[st
             out["api_cut"] = out["gcs_cut"] = _as_bool(value, key, where)
             continue
         if key not in _FIELD_TYPES:
-            raise FaultError(f"{where}: unknown fault key {key!r} (known: {sorted(_FIELD_TYPES) + ['link_cut']})")
+            raise FaultError(
+                f"{where}: unknown fault key {key!r} (known: {sorted(_FIELD_TYPES) + ['link_cut']})"
+            )
         if key in ("api_cut", "gcs_cut", "motor_failure"):
             out[key] = _as_bool(value, key, where)
         elif key == "gps":
@@ -196,13 +208,15 @@ def parse_fault_script(data: dict[str, Any], n_vehicles: int, where: str = "faul
         veh = ev.pop("vehicles", "all")
         if veh == "all":
             vehicles = None
-        elif isinstance(veh, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in veh):
+        elif isinstance(veh, list) and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in veh
+        ):
             bad = [v for v in veh if not 0 <= v < n_vehicles]
             if bad:
                 raise FaultError(f"{loc}: vehicle indices {bad} out of range 0..{n_vehicles - 1}")
             vehicles = tuple(veh)
         else:
-            raise FaultError(f"{loc}: vehicles must be \"all\" or a list of 0-based indices")
+            raise FaultError(f'{loc}: vehicles must be "all" or a list of 0-based indices')
         events.append(FaultEvent(t, vehicles, validate_fault_fields(ev, loc)))
     events.sort(key=lambda e: e.t_s)
     return FaultScript(events)

@@ -6,7 +6,7 @@ import numpy as np
 
 EARTH_RADIUS_M = 6371000.0  # PX4 CONSTANTS_RADIUS_OF_EARTH
 
-__all__ = ["EARTH_RADIUS_M", "ned_to_geodetic", "geodetic_to_ned"]
+__all__ = ["EARTH_RADIUS_M", "geodetic_to_ned", "ned_to_geodetic"]
 
 
 def ned_to_geodetic(
@@ -42,6 +42,8 @@ def geodetic_to_ned(
     arg = np.clip(np.sin(lat0) * np.sin(lat) + np.cos(lat0) * np.cos(lat) * cos_d_lon, -1.0, 1.0)
     c = np.arccos(arg)
     k = np.where(np.abs(c) > 0.0, c / np.where(np.sin(c) == 0.0, 1.0, np.sin(c)), 1.0)
-    north = k * (np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat) * cos_d_lon) * EARTH_RADIUS_M
+    north = (
+        k * (np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat) * cos_d_lon) * EARTH_RADIUS_M
+    )
     east = k * np.cos(lat) * np.sin(lon - lon0) * EARTH_RADIUS_M
     return north, east

@@ -36,7 +36,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Truth", "TruthServer", "VEHICLES_PER_DATAGRAM"]
+__all__ = ["VEHICLES_PER_DATAGRAM", "Truth", "TruthServer"]
 
 VEHICLES_PER_DATAGRAM = 64
 
@@ -66,20 +66,29 @@ class Truth:
         pos, vel = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
         out = []
         for i in range(start, stop):
-            out.append({
-                "id": i, "sysid": i + 1,
-                "pos_enu_m": pos[i], "vel_enu_m_s": vel[i],
-                "lat_deg": float(self.lat_deg[i]), "lon_deg": float(self.lon_deg[i]),
-                "alt_amsl_m": float(self.alt_amsl_m[i]), "yaw_rad": float(self.yaw_rad[i]),
-                "armed": bool(self.armed[i]), "mode": self.mode[i], "custom_mode": int(self.custom_mode[i]),
-                "landed_state": int(self.landed_state[i]), "battery_frac": float(self.battery_frac[i]),
-                "motor_failed": bool(self.motor_failed[i]),
-            })
+            out.append(
+                {
+                    "id": i,
+                    "sysid": i + 1,
+                    "pos_enu_m": pos[i],
+                    "vel_enu_m_s": vel[i],
+                    "lat_deg": float(self.lat_deg[i]),
+                    "lon_deg": float(self.lon_deg[i]),
+                    "alt_amsl_m": float(self.alt_amsl_m[i]),
+                    "yaw_rad": float(self.yaw_rad[i]),
+                    "armed": bool(self.armed[i]),
+                    "mode": self.mode[i],
+                    "custom_mode": int(self.custom_mode[i]),
+                    "landed_state": int(self.landed_state[i]),
+                    "battery_frac": float(self.battery_frac[i]),
+                    "motor_failed": bool(self.motor_failed[i]),
+                }
+            )
         return out
 
 
 class _Proto(asyncio.DatagramProtocol):
-    def __init__(self, server: "TruthServer") -> None:
+    def __init__(self, server: TruthServer) -> None:
         self.server = server
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
@@ -122,7 +131,10 @@ class TruthServer:
             self.transport.close()
 
     def ports(self) -> dict[str, Any]:
-        return {"control": self.local_port, "destinations": sorted(f"{a}:{p}" for a, p in self.destinations)}
+        return {
+            "control": self.local_port,
+            "destinations": sorted(f"{a}:{p}" for a, p in self.destinations),
+        }
 
     def send_to(self, obj: dict[str, Any], addr: tuple[str, int]) -> None:
         if self.transport is None or self.transport.is_closing():
@@ -141,9 +153,17 @@ class TruthServer:
         parts = (n + VEHICLES_PER_DATAGRAM - 1) // VEHICLES_PER_DATAGRAM
         home = list(self.bridge.cfg.home)
         for part in range(parts):
-            msg = {"type": "truth", "seq": self.seq, "t_s": truth.t_s, "part": part, "parts": parts,
-                   "home": home, "vehicles": truth.records(part * VEHICLES_PER_DATAGRAM,
-                                                           (part + 1) * VEHICLES_PER_DATAGRAM)}
+            msg = {
+                "type": "truth",
+                "seq": self.seq,
+                "t_s": truth.t_s,
+                "part": part,
+                "parts": parts,
+                "home": home,
+                "vehicles": truth.records(
+                    part * VEHICLES_PER_DATAGRAM, (part + 1) * VEHICLES_PER_DATAGRAM
+                ),
+            }
             for dest in list(self.destinations):
                 self.send_to(msg, dest)
         self.seq += 1
@@ -170,10 +190,12 @@ class TruthServer:
             n = self.bridge.n
             if veh == "all":
                 targets = list(range(n))
-            elif isinstance(veh, list) and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < n for v in veh):
+            elif isinstance(veh, list) and all(
+                isinstance(v, int) and not isinstance(v, bool) and 0 <= v < n for v in veh
+            ):
                 targets = veh
             else:
-                return {"ok": False, "error": f"vehicles must be \"all\" or indices 0..{n - 1}"}
+                return {"ok": False, "error": f'vehicles must be "all" or indices 0..{n - 1}'}
             changes = req.get("set", {})
             if not isinstance(changes, dict):
                 return {"ok": False, "error": "set must be an object"}

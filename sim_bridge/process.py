@@ -1,7 +1,7 @@
 """Run a bridge as a subprocess (``python -m sim_bridge``) from asyncio code.
 
-    async with BridgeProcess(["--vehicles", "10", "--base-port", "24540"]) as proc:
-        proc.ready["api_local"]   # the JSON the CLI printed on its "sim-bridge ready" line
+async with BridgeProcess(["--vehicles", "10", "--base-port", "24540"]) as proc:
+    proc.ready["api_local"]   # the JSON the CLI printed on its "sim-bridge ready" line
 """
 
 from __future__ import annotations
@@ -23,10 +23,15 @@ class BridgeProcess:
         self.proc: asyncio.subprocess.Process | None = None
         self.ready: dict[str, Any] = {}
 
-    async def __aenter__(self) -> "BridgeProcess":
+    async def __aenter__(self) -> BridgeProcess:
         self.proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "sim_bridge", *self.args,
-            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+            sys.executable,
+            "-m",
+            "sim_bridge",
+            *self.args,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
         try:
             async with asyncio.timeout(self.timeout_s):
                 while True:
@@ -36,14 +41,14 @@ class BridgeProcess:
                         raise RuntimeError(f"sim-bridge exited before ready: {err.strip()}")
                     text = line.decode(errors="replace").strip()
                     if text.startswith("sim-bridge ready "):
-                        self.ready = json.loads(text[len("sim-bridge ready "):])
+                        self.ready = json.loads(text[len("sim-bridge ready ") :])
                         break
         except BaseException:
             await self._stop()
             raise
         return self
 
-    async def __aexit__(self, *exc: Any) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         await self._stop()
 
     async def _stop(self) -> None:

@@ -29,15 +29,15 @@ from .vehicle import Dynamics
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "Mode",
+    "DEFAULT_PARAMS",
+    "MAV_RESULT",
     "MODE_MAIN_SUB",
+    "Commander",
+    "Mode",
+    "Outbox",
+    "ParamStore",
     "custom_mode_of",
     "mode_from_main_sub",
-    "ParamStore",
-    "DEFAULT_PARAMS",
-    "Commander",
-    "Outbox",
-    "MAV_RESULT",
 ]
 
 
@@ -98,10 +98,22 @@ def custom_mode_of(mode: Mode) -> int:
     return (main << 16) | (sub << 24)
 
 
-_AUTO_SUBS = {1: Mode.AUTO_READY, 2: Mode.AUTO_TAKEOFF, 3: Mode.AUTO_LOITER, 4: Mode.AUTO_MISSION,
-              5: Mode.AUTO_RTL, 6: Mode.AUTO_LAND}
-_MAINS = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 5: Mode.ACRO, 6: Mode.OFFBOARD,
-          7: Mode.STABILIZED}
+_AUTO_SUBS = {
+    1: Mode.AUTO_READY,
+    2: Mode.AUTO_TAKEOFF,
+    3: Mode.AUTO_LOITER,
+    4: Mode.AUTO_MISSION,
+    5: Mode.AUTO_RTL,
+    6: Mode.AUTO_LAND,
+}
+_MAINS = {
+    1: Mode.MANUAL,
+    2: Mode.ALTCTL,
+    3: Mode.POSCTL,
+    5: Mode.ACRO,
+    6: Mode.OFFBOARD,
+    7: Mode.STABILIZED,
+}
 
 
 def mode_from_main_sub(main: int, sub: int) -> Mode | None:
@@ -192,7 +204,9 @@ class ParamStore:
     def set(self, name: str, value: float) -> None:
         if not math.isfinite(float(value)):
             raise ValueError(f"parameter {name} must be finite")
-        self._values[name] = int(round(value)) if self._types[name] == MAV_PARAM_TYPE_INT32 else float(value)
+        self._values[name] = (
+            round(value) if self._types[name] == MAV_PARAM_TYPE_INT32 else float(value)
+        )
 
     def name_at(self, index: int) -> str | None:
         return self._names[index] if 0 <= index < len(self._names) else None
@@ -210,7 +224,11 @@ class ParamStore:
         if name not in self._types:
             return False
         if self._types[name] == MAV_PARAM_TYPE_INT32:
-            value = _float_bytewise_to_int(wire_value) if wire_type != MAV_PARAM_TYPE_REAL32 else round(wire_value)
+            value = (
+                _float_bytewise_to_int(wire_value)
+                if wire_type != MAV_PARAM_TYPE_REAL32
+                else round(wire_value)
+            )
         else:
             value = float(wire_value)
         if not math.isfinite(float(value)):
@@ -246,8 +264,11 @@ def statustext_chunks(msg: Any) -> list[Any]:
     if len(raw) <= 50:
         return [msg]
     _chunk_id[0] = _chunk_id[0] % 65535 + 1
-    parts = [raw[k:k + 50] for k in range(0, len(raw), 50)]
-    return [mavlink2.MAVLink_statustext_message(msg.severity, part, _chunk_id[0], seq) for seq, part in enumerate(parts)]
+    parts = [raw[k : k + 50] for k in range(0, len(raw), 50)]
+    return [
+        mavlink2.MAVLink_statustext_message(msg.severity, part, _chunk_id[0], seq)
+        for seq, part in enumerate(parts)
+    ]
 
 
 @dataclass
@@ -267,7 +288,9 @@ LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 class Commander:
     """PX4 commander + navigator for vehicle ``index`` of a shared :class:`Dynamics`."""
 
-    def __init__(self, index: int, sysid: int, dyn: Dynamics, geo: VehicleGeo, params: ParamStore) -> None:
+    def __init__(
+        self, index: int, sysid: int, dyn: Dynamics, geo: VehicleGeo, params: ParamStore
+    ) -> None:
         self.i = index
         self.sysid = sysid
         self.dyn = dyn
@@ -336,7 +359,9 @@ class Commander:
 
     def armable(self) -> bool:
         """SYS_STATUS PREARM_CHECK health: the preflight checks pass."""
-        return self.gps_ok and not self.terminated and not self.motor_failed and self.battery_level < 2
+        return (
+            self.gps_ok and not self.terminated and not self.motor_failed and self.battery_level < 2
+        )
 
     def offboard_available(self, now_s: float) -> bool:
         return self.gps_ok and (now_s - self.last_pol_s) <= float(self.params["COM_OF_LOSS_T"])
@@ -423,11 +448,17 @@ class Commander:
             if self.armed:
                 return MAV_RESULT.ACCEPTED
             if self.terminated or self.motor_failed:
-                out.broadcast(statustext("Arming denied: flight termination active", MAV_SEVERITY_CRITICAL))
+                out.broadcast(
+                    statustext("Arming denied: flight termination active", MAV_SEVERITY_CRITICAL)
+                )
                 return MAV_RESULT.TEMPORARILY_REJECTED
             reason = self._preflight_failure(now_s)
             if reason and not forced:
-                out.broadcast(statustext("Arming denied: Resolve system health failures first", MAV_SEVERITY_CRITICAL))
+                out.broadcast(
+                    statustext(
+                        "Arming denied: Resolve system health failures first", MAV_SEVERITY_CRITICAL
+                    )
+                )
                 out.broadcast(statustext(f"Preflight Fail: {reason}", MAV_SEVERITY_CRITICAL))
                 return MAV_RESULT.TEMPORARILY_REJECTED
             self.arm(now_s, out)
@@ -490,7 +521,11 @@ class Commander:
         target = p[6]
         if not math.isfinite(target) or target < min_alt:
             target = min_alt
-            out.broadcast(statustext(f"Using minimum takeoff altitude: {float(self.params['MIS_TAKEOFF_ALT']):.2f} m"))
+            out.broadcast(
+                statustext(
+                    f"Using minimum takeoff altitude: {float(self.params['MIS_TAKEOFF_ALT']):.2f} m"
+                )
+            )
         cur_alt = self.geo.home_alt_amsl_m - self._pos()[2]
         if cur_alt > target:
             out.broadcast(statustext("Already higher than takeoff altitude"))
@@ -531,7 +566,12 @@ class Commander:
             s = int(sub) if math.isfinite(sub) else 0
             mode = mode_from_main_sub(m, s)
             if mode is None:
-                out.broadcast(statustext("Unsupported auto mode" if m == 4 else "Unsupported mode", MAV_SEVERITY_CRITICAL))
+                out.broadcast(
+                    statustext(
+                        "Unsupported auto mode" if m == 4 else "Unsupported mode",
+                        MAV_SEVERITY_CRITICAL,
+                    )
+                )
                 return MAV_RESULT.TEMPORARILY_REJECTED
         else:
             b = int(base)
@@ -560,7 +600,7 @@ class Commander:
         if mode == Mode.AUTO_LAND and out is not None and self.mode != Mode.AUTO_LAND:
             out.broadcast(statustext("Landing at current position"))
         if mode == Mode.AUTO_RTL and out is not None and self.mode != Mode.AUTO_RTL:
-            out.broadcast(statustext("RTL: start return at %d m" % round(self._rtl_alt_m())))
+            out.broadcast(statustext(f"RTL: start return at {round(self._rtl_alt_m())} m"))
         prev = self.mode
         self.mode = mode
         if mode != prev:
@@ -584,19 +624,35 @@ class Commander:
         elif mode == Mode.AUTO_RTL:
             self.rtl_phase = 0
             self.hold_pos_ned_m = pos.copy()
-        elif mode == Mode.AUTO_TAKEOFF:
-            if not np.all(np.isfinite(self.hold_pos_ned_m)):
-                self.hold_pos_ned_m = pos.copy()
+        elif mode == Mode.AUTO_TAKEOFF and not np.all(np.isfinite(self.hold_pos_ned_m)):
+            self.hold_pos_ned_m = pos.copy()
 
     # ------------------------------------------------------------------ setpoint stream
-    def handle_local_setpoint(self, frame: int, mask: int, xyz: tuple, vxyz: tuple, axyz: tuple,
-                              yaw: float, yaw_rate: float, now_s: float) -> bool:
+    def handle_local_setpoint(
+        self,
+        frame: int,
+        mask: int,
+        xyz: tuple,
+        vxyz: tuple,
+        axyz: tuple,
+        yaw: float,
+        yaw_rate: float,
+        now_s: float,
+    ) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED (already routed). True if it was a valid setpoint."""
         if frame not in (1, 8):
-            log.debug("vehicle %d: SET_POSITION_TARGET_LOCAL_NED coordinate frame %d unsupported", self.sysid, frame)
+            log.debug(
+                "vehicle %d: SET_POSITION_TARGET_LOCAL_NED coordinate frame %d unsupported",
+                self.sysid,
+                frame,
+            )
             return False
+
         def pick(vals: tuple, bit0: int) -> np.ndarray:
-            return np.array([np.nan if mask & (1 << (bit0 + k)) else float(vals[k]) for k in range(3)])
+            return np.array(
+                [np.nan if mask & (1 << (bit0 + k)) else float(vals[k]) for k in range(3)]
+            )
+
         pos = pick(xyz, 0)
         vel = pick(vxyz, 3)
         acc = pick(axyz, 6)
@@ -629,12 +685,21 @@ class Commander:
         pos = self._pos()
         # offboard loss failsafe
         if self.mode == Mode.OFFBOARD and self.armed and not self.offboard_available(now_s):
-            log.info("vehicle %d: offboard lost (last setpoint %.2f s ago)", self.sysid, now_s - self.last_pol_s)
+            log.info(
+                "vehicle %d: offboard lost (last setpoint %.2f s ago)",
+                self.sysid,
+                now_s - self.last_pol_s,
+            )
             out.broadcast(statustext("Failsafe activated", MAV_SEVERITY_CRITICAL))
             self.failsafe = True
             self._offboard_loss_action(now_s, out)
         # position loss
-        if not self.gps_ok and self.armed and self.mode not in (Mode.AUTO_LAND, Mode.TERMINATION) and not on_ground:
+        if (
+            not self.gps_ok
+            and self.armed
+            and self.mode not in (Mode.AUTO_LAND, Mode.TERMINATION)
+            and not on_ground
+        ):
             out.broadcast(statustext("Failsafe activated", MAV_SEVERITY_CRITICAL))
             self.failsafe = True
             self.set_mode(Mode.AUTO_LAND, now_s, None)
@@ -645,8 +710,12 @@ class Commander:
                 self.took_off = True
                 out.broadcast(statustext("Takeoff detected"))
             sp = self.dyn.setpoints
-            wants_up = bool(sp.vel_sp_ned_m_s[self.i, 2] < -0.05) or bool(sp.pos_sp_ned_m[self.i, 2] < -0.3)
-            if on_ground and not wants_up:  # PX4's land detector needs low thrust, i.e. no climb demand
+            wants_up = bool(sp.vel_sp_ned_m_s[self.i, 2] < -0.05) or bool(
+                sp.pos_sp_ned_m[self.i, 2] < -0.3
+            )
+            if (
+                on_ground and not wants_up
+            ):  # PX4's land detector needs low thrust, i.e. no climb demand
                 if self.landed_since_s is None:
                     self.landed_since_s = now_s
                     if self.took_off:
@@ -656,13 +725,20 @@ class Commander:
                 else:
                     limit, since = float(self.params["COM_DISARM_PRFLT"]), self.armed_at_s
                 if limit > 0 and now_s - since >= limit:
-                    self.disarm("Disarmed by landing" if self.took_off else "Disarmed by auto preflight disarming", out)
+                    self.disarm(
+                        "Disarmed by landing"
+                        if self.took_off
+                        else "Disarmed by auto preflight disarming",
+                        out,
+                    )
             else:
                 self.landed_since_s = None
         # navigator
         if self.mode == Mode.AUTO_TAKEOFF and self.armed and math.isfinite(self.takeoff_z_m):
             if abs(pos[2] - self.takeoff_z_m) < 0.15:
-                self.hold_pos_ned_m = np.array([self.hold_pos_ned_m[0], self.hold_pos_ned_m[1], self.takeoff_z_m])
+                self.hold_pos_ned_m = np.array(
+                    [self.hold_pos_ned_m[0], self.hold_pos_ned_m[1], self.takeoff_z_m]
+                )
                 self.mode = Mode.AUTO_LOITER
         if self.mode == Mode.AUTO_RTL and self.armed:
             self._rtl_step(now_s, out)
@@ -672,8 +748,14 @@ class Commander:
     def _offboard_loss_action(self, now_s: float, out: Outbox) -> None:
         act = int(self.params["COM_OBL_RC_ACT"])
         # 0 Position, 1 Altitude, 2 Stabilized need RC; without it PX4 falls through to Hold
-        chain = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.STABILIZED, 3: Mode.AUTO_RTL, 4: Mode.AUTO_LAND,
-                 5: Mode.AUTO_LOITER}
+        chain = {
+            0: Mode.POSCTL,
+            1: Mode.ALTCTL,
+            2: Mode.STABILIZED,
+            3: Mode.AUTO_RTL,
+            4: Mode.AUTO_LAND,
+            5: Mode.AUTO_LOITER,
+        }
         if act == 6:
             self.terminate(now_s, out)
             return
@@ -698,13 +780,17 @@ class Commander:
         elif frac < float(self.params["BAT_LOW_THR"]):
             level = 1
         if level <= self.battery_level:
-            if level < self.battery_level:
-                self.battery_level = level
+            self.battery_level = min(self.battery_level, level)
             return
         self.battery_level = level
-        text = {1: "Low battery level! Return advised", 2: "Critical battery level! Land or return",
-                3: "Emergency battery level! Landing"}[level]
-        out.broadcast(statustext(text, MAV_SEVERITY_CRITICAL if level > 1 else MAV_SEVERITY_WARNING))
+        text = {
+            1: "Low battery level! Return advised",
+            2: "Critical battery level! Land or return",
+            3: "Emergency battery level! Landing",
+        }[level]
+        out.broadcast(
+            statustext(text, MAV_SEVERITY_CRITICAL if level > 1 else MAV_SEVERITY_WARNING)
+        )
         act = int(self.params["COM_LOW_BAT_ACT"])
         if not self.armed or self._on_ground() or act == 0:
             return
@@ -757,15 +843,27 @@ class Commander:
             if not math.isfinite(self.takeoff_z_m):
                 pos_sp = (h[0], h[1], 0.0)
             elif pos[2] - self.takeoff_z_m > 1.0:
-                pos_sp, vel_sp = (h[0], h[1], math.nan), (0.0, 0.0, -float(self.params["MPC_TKO_SPEED"]))
+                pos_sp, vel_sp = (
+                    (h[0], h[1], math.nan),
+                    (0.0, 0.0, -float(self.params["MPC_TKO_SPEED"])),
+                )
             else:
                 pos_sp = (h[0], h[1], self.takeoff_z_m)
             yaw_sp = self.ob_yaw_rad if math.isfinite(self.ob_yaw_rad) else math.nan
         elif self.mode == Mode.AUTO_LAND or (self.mode == Mode.AUTO_RTL and self.rtl_phase == 3):
             alt = -pos[2]
             lo, hi = float(self.params["MPC_LAND_ALT2"]), float(self.params["MPC_LAND_ALT1"])
-            v_land, v_max = float(self.params["MPC_LAND_SPEED"]), float(self.params["MPC_Z_VEL_MAX_DN"])
-            v = v_land if alt <= lo else v_max if alt >= hi else v_land + (v_max - v_land) * (alt - lo) / max(hi - lo, 1e-6)
+            v_land, v_max = (
+                float(self.params["MPC_LAND_SPEED"]),
+                float(self.params["MPC_Z_VEL_MAX_DN"]),
+            )
+            v = (
+                v_land
+                if alt <= lo
+                else v_max
+                if alt >= hi
+                else v_land + (v_max - v_land) * (alt - lo) / max(hi - lo, 1e-6)
+            )
             h = self.hold_pos_ned_m if self.mode == Mode.AUTO_LAND else self.home_ned_m
             if self.gps_ok:
                 pos_sp, vel_sp = (h[0], h[1], math.nan), (0.0, 0.0, v)
@@ -789,4 +887,3 @@ class Commander:
         sp.yaw_sp_rad[i] = yaw_sp
         sp.yaw_rate_sp_rad_s[i] = yaw_rate_sp
         sp.max_speed_xy_m_s[i] = max_xy
-

@@ -34,15 +34,15 @@ GRAVITY_M_S2 = 9.80665
 
 __all__ = [
     "GRAVITY_M_S2",
-    "DynamicsParams",
-    "VehicleState",
-    "Setpoints",
     "Dynamics",
-    "step",
-    "initial_state",
+    "DynamicsParams",
+    "Setpoints",
+    "VehicleState",
     "empty_setpoints",
     "gps_noise_step",
+    "initial_state",
     "prepare",
+    "step",
     "wrap_pi",
 ]
 
@@ -74,9 +74,11 @@ class DynamicsParams:
     max_speed_down_m_s: float | np.ndarray = 1.5  # MPC_Z_VEL_MAX_DN
     accel_limit_xy_m_s2: float | np.ndarray = 5.0  # MPC_ACC_HOR_MAX
     accel_limit_z_m_s2: float | np.ndarray = 4.0  # MPC_ACC_UP_MAX-like
-    tilt_coupling: float | np.ndarray = 1.0  # vertical accel (down) per horizontal accel; effective, fitted
+    tilt_coupling: float | np.ndarray = (
+        1.0  # vertical accel (down) per horizontal accel; effective, fitted
+    )
     yaw_p: float | np.ndarray = 2.8  # MC_YAW_P-like, (rad/s)/rad
-    max_yaw_rate_rad_s: float | np.ndarray = np.deg2rad(60.0)
+    max_yaw_rate_rad_s: float | np.ndarray = 1.0471975511965976  # 60 deg/s
     ideal: bool | np.ndarray = False
     battery_drain_armed_1_s: float | np.ndarray = 1.0 / 1200.0  # 20 min endurance
     battery_drain_idle_1_s: float | np.ndarray = 1.0 / 36000.0
@@ -95,7 +97,7 @@ class VehicleState:
     battery_frac: np.ndarray
     on_ground: np.ndarray  # bool
 
-    def replace(self, **changes: np.ndarray) -> "VehicleState":
+    def replace(self, **changes: np.ndarray) -> VehicleState:
         return dataclasses.replace(self, **changes)
 
 
@@ -188,6 +190,7 @@ class _Cols:
 
 def prepare(params: DynamicsParams, n: int) -> _Cols:
     """Broadcast ``params`` to per-vehicle arrays for :func:`step`."""
+
     def col(x: float | np.ndarray) -> np.ndarray:
         return np.array(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
 
@@ -196,13 +199,19 @@ def prepare(params: DynamicsParams, n: int) -> _Cols:
         kpv=np.stack([kp, kp, col(params.z_vel_p_acc)], 1),
         kiv=np.stack([ki, ki, col(params.z_vel_i_acc)], 1),
         pos_p=np.stack([col(params.xy_pos_p), col(params.xy_pos_p), col(params.z_pos_p)], 1),
-        drag=col(params.drag_1_s), tau=col(params.accel_tau_s),
-        vmax_xy=col(params.max_speed_xy_m_s), vmax_up=col(params.max_speed_up_m_s),
-        vmax_dn=col(params.max_speed_down_m_s), a_lim_xy=col(params.accel_limit_xy_m_s2),
-        a_lim_z=col(params.accel_limit_z_m_s2), tilt=col(params.tilt_coupling), yaw_p=col(params.yaw_p),
+        drag=col(params.drag_1_s),
+        tau=col(params.accel_tau_s),
+        vmax_xy=col(params.max_speed_xy_m_s),
+        vmax_up=col(params.max_speed_up_m_s),
+        vmax_dn=col(params.max_speed_down_m_s),
+        a_lim_xy=col(params.accel_limit_xy_m_s2),
+        a_lim_z=col(params.accel_limit_z_m_s2),
+        tilt=col(params.tilt_coupling),
+        yaw_p=col(params.yaw_p),
         max_yaw_rate=col(params.max_yaw_rate_rad_s),
         ideal=np.array(np.broadcast_to(np.asarray(params.ideal, dtype=bool), (n,))),
-        drain_armed=col(params.battery_drain_armed_1_s), drain_idle=col(params.battery_drain_idle_1_s),
+        drain_armed=col(params.battery_drain_armed_1_s),
+        drain_idle=col(params.battery_drain_idle_1_s),
     )
 
 
@@ -245,7 +254,9 @@ def step(
     total = acc.copy()
     total[:, 0] -= c.drag * vel[:, 0]
     total[:, 1] -= c.drag * vel[:, 1]
-    total[:, 2] += np.where(thrust, c.tilt * np.hypot(acc[:, 0], acc[:, 1]), GRAVITY_M_S2 - 0.3 * vel[:, 2])
+    total[:, 2] += np.where(
+        thrust, c.tilt * np.hypot(acc[:, 0], acc[:, 1]), GRAVITY_M_S2 - 0.3 * vel[:, 2]
+    )
     new_vel = vel + total * dt_s
     ideal = c.ideal & thrust
     if ideal.any():
@@ -265,8 +276,11 @@ def step(
     # --- yaw
     yaw_sp = sp.yaw_sp_rad
     has_yaw = np.isfinite(yaw_sp)
-    rate_cmd = np.where(has_yaw, c.yaw_p * wrap_pi(np.where(has_yaw, yaw_sp, 0.0) - state.yaw_rad),
-                        _finite_or(sp.yaw_rate_sp_rad_s))
+    rate_cmd = np.where(
+        has_yaw,
+        c.yaw_p * wrap_pi(np.where(has_yaw, yaw_sp, 0.0) - state.yaw_rad),
+        _finite_or(sp.yaw_rate_sp_rad_s),
+    )
     yaw_rate = np.where(thrust & ~grounded, np.clip(rate_cmd, -c.max_yaw_rate, c.max_yaw_rate), 0.0)
     yaw = wrap_pi(state.yaw_rad + yaw_rate * dt_s)
 
@@ -286,7 +300,11 @@ def step(
 
 
 def gps_noise_step(
-    noise_m: np.ndarray, sigma_m: np.ndarray, corr_time_s: float, dt_s: float, rng: np.random.Generator
+    noise_m: np.ndarray,
+    sigma_m: np.ndarray,
+    corr_time_s: float,
+    dt_s: float,
+    rng: np.random.Generator,
 ) -> np.ndarray:
     """First-order Gauss-Markov GPS position error, (N,3) metres; stationary std = sigma_m (N,)."""
     a = np.exp(-dt_s / corr_time_s)
@@ -294,7 +312,9 @@ def gps_noise_step(
     return a * noise_m + drive * rng.standard_normal(noise_m.shape)
 
 
-def attitude_from_accel(acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def attitude_from_accel(
+    acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Roll and pitch (rad) a multicopter needs to produce a horizontal acceleration."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     a_fwd = c * acc_ned_m_s2[:, 0] + s * acc_ned_m_s2[:, 1]

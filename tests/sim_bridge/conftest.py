@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import pathlib
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 _ROOT = str(pathlib.Path(__file__).resolve().parents[2])
 _mod = sys.modules.get("sim_bridge")
@@ -18,9 +19,8 @@ if _mod is not None and getattr(_mod, "__file__", None) is None:
 if sys.path[:1] != [_ROOT]:
     sys.path.insert(0, _ROOT)
 
-import pytest  # noqa: E402
-
-from sbtools import RawClient, free_udp_ports  # noqa: E402
+import pytest
+from sbtools import RawClient, free_udp_ports
 
 
 @pytest.fixture
@@ -40,5 +40,3 @@ def raw_client_factory():
     yield make
     for c in clients:
         c.close()
-
-

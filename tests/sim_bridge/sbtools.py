@@ -6,10 +6,11 @@ import asyncio
 import math
 import os
 import socket
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
 M = mavlink2
 
@@ -41,7 +42,9 @@ def free_udp_ports(count: int) -> int:
 class RawClient:
     """A GCS/offboard client speaking raw MAVLink 2 over its own UDP socket (sysid 255/190)."""
 
-    def __init__(self, port: int, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None) -> None:
+    def __init__(
+        self, port: int, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None
+    ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.setblocking(False)
@@ -55,6 +58,7 @@ class RawClient:
             self.mav.signing.secret_key = signing_key
             self.mav.signing.sign_outgoing = True
             import time as _t
+
             self.mav.signing.timestamp = int((_t.time() - 1420070400) * 1e5)
         self.vehicle_addr: tuple[str, int] | None = None
         self.inbox: list[Any] = []
@@ -119,8 +123,10 @@ class RawClient:
                 await self._recv_some(0.2)
 
     async def wait_type(self, name: str, timeout_s: float = 5.0, **fields: Any) -> Any:
-        return await self.wait(lambda m: m.get_type() == name and all(getattr(m, k) == v for k, v in fields.items()),
-                               timeout_s)
+        return await self.wait(
+            lambda m: m.get_type() == name and all(getattr(m, k) == v for k, v in fields.items()),
+            timeout_s,
+        )
 
     async def drain(self, duration_s: float) -> list[Any]:
         """Collect every message for ``duration_s`` (wall) seconds."""
@@ -140,18 +146,31 @@ class RawClient:
     async def command(self, target: int, cmd: int, *params: float, timeout_s: float = 3.0) -> Any:
         p = list(params) + [0.0] * (7 - len(params))
         self.send(M.MAVLink_command_long_message(target, 1, cmd, 0, *p))
-        return await self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd, timeout_s)
+        return await self.wait(
+            lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd, timeout_s
+        )
 
     async def heartbeat_of(self, sysid: int, timeout_s: float = 5.0) -> Any:
-        return await self.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid, timeout_s)
+        return await self.wait(
+            lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid, timeout_s
+        )
 
     async def wait_mode(self, sysid: int, custom_mode: int, timeout_s: float = 10.0) -> Any:
-        return await self.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid
-                               and m.custom_mode == custom_mode, timeout_s)
+        return await self.wait(
+            lambda m: (
+                m.get_type() == "HEARTBEAT"
+                and m.get_srcSystem() == sysid
+                and m.custom_mode == custom_mode
+            ),
+            timeout_s,
+        )
 
-    def velocity_setpoint(self, target: int, vn: float, ve: float, vd: float, mask: int = 3527, frame: int = 1) -> Any:
-        return M.MAVLink_set_position_target_local_ned_message(0, target, 1, frame, mask, 0, 0, 0, vn, ve, vd,
-                                                               0, 0, 0, 0, 0)
+    def velocity_setpoint(
+        self, target: int, vn: float, ve: float, vd: float, mask: int = 3527, frame: int = 1
+    ) -> Any:
+        return M.MAVLink_set_position_target_local_ned_message(
+            0, target, 1, frame, mask, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0
+        )
 
 
 HOLD = (4 << 16) | (3 << 24)
@@ -165,8 +184,11 @@ NAN = math.nan
 def sim_span_s(msgs: list[Any]) -> float:
     """Simulated time covered by ``msgs``, from their time_boot_ms / time_usec stamps (load-proof)."""
     ts = [m.time_boot_ms / 1000.0 for m in msgs if hasattr(m, "time_boot_ms")]
-    ts += [m.time_usec / 1e6 for m in msgs if hasattr(m, "time_usec") and m.get_type() != "SYSTEM_TIME"
-           and m.get_type() != "PING"]
+    ts += [
+        m.time_usec / 1e6
+        for m in msgs
+        if hasattr(m, "time_usec") and m.get_type() != "SYSTEM_TIME" and m.get_type() != "PING"
+    ]
     return (max(ts) - min(ts)) if len(ts) > 1 else 0.0
 
 

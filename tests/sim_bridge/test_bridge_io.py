@@ -8,11 +8,17 @@ import socket
 
 import numpy as np
 import pytest
-
-from sim_bridge import AutojumpClock, BridgeConfig, BridgeProcess, ConfigError, SimBridge, spawn_positions_enu
-from sim_bridge.geo import geodetic_to_ned, ned_to_geodetic
-
 from sbtools import HOLD, M, free_udp_ports
+
+from sim_bridge import (
+    AutojumpClock,
+    BridgeConfig,
+    BridgeProcess,
+    ConfigError,
+    SimBridge,
+    spawn_positions_enu,
+)
+from sim_bridge.geo import geodetic_to_ned, ned_to_geodetic
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -21,8 +27,15 @@ async def test_each_vehicle_own_port_and_gcs_link_shared(ports, raw_client_facto
     n = 4
     base, gcs = ports(n), ports(1)
     spawn = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]]  # ENU about home
-    cfg = BridgeConfig(vehicles=n, base_port=base, gcs_port=gcs, api_bind_base=0, gcs_bind_base=0, spawn=spawn,
-                       gps_noise_m=0.0)
+    cfg = BridgeConfig(
+        vehicles=n,
+        base_port=base,
+        gcs_port=gcs,
+        api_bind_base=0,
+        gcs_bind_base=0,
+        spawn=spawn,
+        gps_noise_m=0.0,
+    )
     async with SimBridge(cfg) as bridge:
         clients = [raw_client_factory(base + i) for i in range(n)]
         g = raw_client_factory(gcs)
@@ -41,7 +54,9 @@ async def test_each_vehicle_own_port_and_gcs_link_shared(ports, raw_client_facto
         g1 = await clients[0].wait_type("GLOBAL_POSITION_INT")
         g4 = await clients[3].wait_type("GLOBAL_POSITION_INT")
         n4, e4 = geodetic_to_ned(g4.lat * 1e-7, g4.lon * 1e-7, g1.lat * 1e-7, g1.lon * 1e-7)
-        assert float(n4) == pytest.approx(10.0, abs=0.05) and float(e4) == pytest.approx(10.0, abs=0.05)
+        assert float(n4) == pytest.approx(10.0, abs=0.05) and float(e4) == pytest.approx(
+            10.0, abs=0.05
+        )
         assert np.allclose(bridge.truth().pos_enu_m[:, :2], spawn)
         # the partner is latched from the first datagram: replies go to the client's actual port
         other = raw_client_factory(free_udp_ports(1))
@@ -50,7 +65,9 @@ async def test_each_vehicle_own_port_and_gcs_link_shared(ports, raw_client_facto
         clients[1].send(M.MAVLink_ping_message(1, 1, 0, 0))
         assert (await clients[1].wait_type("PING")).target_system == 255
         # MAVLink 1 input is accepted too
-        v1 = M.MAVLink_command_long_message(2, 1, 512, 0, 242, 0, 0, 0, 0, 0, 0).pack(clients[1].mav, force_mavlink1=True)
+        v1 = M.MAVLink_command_long_message(2, 1, 512, 0, 242, 0, 0, 0, 0, 0, 0).pack(
+            clients[1].mav, force_mavlink1=True
+        )
         assert v1[0] == 0xFE
         clients[1].send_raw(v1)
         assert (await clients[1].wait_type("COMMAND_ACK", command=512)).result == 0
@@ -59,8 +76,14 @@ async def test_each_vehicle_own_port_and_gcs_link_shared(ports, raw_client_facto
 async def test_ground_truth_stream_and_subscribe(ports):
     truth_port = free_udp_ports(1)
     base = ports(2)
-    cfg = BridgeConfig(vehicles=2, base_port=base, gcs_port=0, api_bind_base=0, truth_port=truth_port,
-                       truth_rate_hz=20.0)
+    cfg = BridgeConfig(
+        vehicles=2,
+        base_port=base,
+        gcs_port=0,
+        api_bind_base=0,
+        truth_port=truth_port,
+        truth_rate_hz=20.0,
+    )
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", truth_port))
     rx.setblocking(False)
@@ -82,12 +105,16 @@ async def test_ground_truth_stream_and_subscribe(ports):
             sub.bind(("127.0.0.1", 0))
             sub.setblocking(False)
             try:
-                await loop.sock_sendto(sub, b'{"cmd": "subscribe"}', ("127.0.0.1", bridge.truth_server.local_port))
+                await loop.sock_sendto(
+                    sub, b'{"cmd": "subscribe"}', ("127.0.0.1", bridge.truth_server.local_port)
+                )
                 async with asyncio.timeout(5):
                     assert json.loads(await loop.sock_recv(sub, 65535))["ok"]
                     got = json.loads(await loop.sock_recv(sub, 65535))
                 assert got["type"] == "truth"
-                await loop.sock_sendto(sub, b'{"cmd": "truth"}', ("127.0.0.1", bridge.truth_server.local_port))
+                await loop.sock_sendto(
+                    sub, b'{"cmd": "truth"}', ("127.0.0.1", bridge.truth_server.local_port)
+                )
                 async with asyncio.timeout(5):
                     while True:
                         r = json.loads(await loop.sock_recv(sub, 65535))
@@ -103,14 +130,23 @@ async def test_ground_truth_stream_and_subscribe(ports):
 async def test_signing_required_refuses_unsigned_and_accepts_signed(ports, raw_client_factory):
     key = bytes(range(1, 33))
     base = ports(1)
-    cfg = BridgeConfig(vehicles=1, base_port=base, gcs_port=0, api_bind_base=0, signing_key=key, signing_required=True)
+    cfg = BridgeConfig(
+        vehicles=1,
+        base_port=base,
+        gcs_port=0,
+        api_bind_base=0,
+        signing_key=key,
+        signing_required=True,
+    )
     async with SimBridge(cfg) as bridge:
         plain = raw_client_factory(base)
         hb = await plain.heartbeat_of(1)  # outgoing frames are signed (still parseable)
         assert hb.get_header().incompat_flags & 1  # MAVLINK_IFLAG_SIGNED
         plain.send(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
         msgs = await plain.drain(0.5)
-        assert not [m for m in msgs if m.get_type() == "COMMAND_ACK"] and not bridge.truth().armed[0]
+        assert (
+            not [m for m in msgs if m.get_type() == "COMMAND_ACK"] and not bridge.truth().armed[0]
+        )
         plain.close()
         signed = raw_client_factory(base, signing_key=key)
         await signed.heartbeat_of(1)
@@ -121,18 +157,36 @@ async def test_signing_required_refuses_unsigned_and_accepts_signed(ports, raw_c
 async def test_default_accepts_unsigned_with_key(ports, raw_client_factory):
     key = bytes(range(1, 33))
     base = ports(1)
-    async with SimBridge(BridgeConfig(vehicles=1, base_port=base, gcs_port=0, api_bind_base=0, signing_key=key)):
+    async with SimBridge(
+        BridgeConfig(vehicles=1, base_port=base, gcs_port=0, api_bind_base=0, signing_key=key)
+    ):
         cl = raw_client_factory(base)
         await cl.heartbeat_of(1)
-        assert (await cl.command(1, 400, 1)).result == 0  # MAV_SIGN_CFG 0 behaviour (MAVSDK cannot sign)
+        assert (
+            await cl.command(1, 400, 1)
+        ).result == 0  # MAV_SIGN_CFG 0 behaviour (MAVSDK cannot sign)
 
 
 async def test_cli_subprocess_starts_and_serves(ports, raw_client_factory, tmp_path):
     base = ports(2)
     spawn = tmp_path / "spawn.csv"
     spawn.write_text("# east,north\n0,0\n4,4\n")
-    args = ["--vehicles", "2", "--base-port", str(base), "--gcs-port", "0", "--api-bind-base", "0",
-            "--spawn", str(spawn), "--param", "MIS_TAKEOFF_ALT=1.5", "--rate-scale", "0.5"]
+    args = [
+        "--vehicles",
+        "2",
+        "--base-port",
+        str(base),
+        "--gcs-port",
+        "0",
+        "--api-bind-base",
+        "0",
+        "--spawn",
+        str(spawn),
+        "--param",
+        "MIS_TAKEOFF_ALT=1.5",
+        "--rate-scale",
+        "0.5",
+    ]
     async with BridgeProcess(args) as proc:
         assert proc.ready["vehicles"] == 2 and len(proc.ready["api_local"]) == 2
         cl = raw_client_factory(base + 1)
@@ -143,8 +197,15 @@ async def test_cli_subprocess_starts_and_serves(ports, raw_client_factory, tmp_p
 
 
 async def test_cli_rejects_bad_arguments():
-    proc = await asyncio.create_subprocess_exec("/work/venv/bin/python", "-m", "sim_bridge", "--vehicles", "0",
-                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    proc = await asyncio.create_subprocess_exec(
+        "/work/venv/bin/python",
+        "-m",
+        "sim_bridge",
+        "--vehicles",
+        "0",
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
     async with asyncio.timeout(30):
         _, err = await proc.communicate()
     assert proc.returncode == 2 and b"vehicles" in err
@@ -164,7 +225,7 @@ def test_config_validation_names_the_key(tmp_path):
     with pytest.raises(ConfigError, match="stream_rates_hz"):
         BridgeConfig(stream_rates_hz={"ATTITUDE": -1})
     bad = tmp_path / "s.json"
-    bad.write_text("[[0, 0], [1, \"x\"]]")
+    bad.write_text('[[0, 0], [1, "x"]]')
     with pytest.raises(ConfigError, match="spawn"):
         spawn_positions_enu(BridgeConfig(vehicles=2, spawn=str(bad)))
 
@@ -180,15 +241,28 @@ def test_spawn_layouts():
 def test_geo_roundtrip():
     lat, lon = ned_to_geodetic(np.array([100.0, -2000.0]), np.array([-50.0, 3000.0]), 47.4, 8.5)
     n, e = geodetic_to_ned(lat, lon, 47.4, 8.5)
-    assert np.allclose(n, [100.0, -2000.0], atol=1e-6) and np.allclose(e, [-50.0, 3000.0], atol=1e-6)
+    assert np.allclose(n, [100.0, -2000.0], atol=1e-6) and np.allclose(
+        e, [-50.0, 3000.0], atol=1e-6
+    )
 
 
 def test_public_api_is_pinned():
     import sim_bridge
 
     assert sorted(sim_bridge.__all__) == sorted(
-        ["SimBridge", "BridgeConfig", "ConfigError", "FaultError", "VehicleFaults", "Truth", "ScaledClock", "AutojumpClock",
-         "BridgeProcess", "spawn_positions_enu"])
+        [
+            "SimBridge",
+            "BridgeConfig",
+            "ConfigError",
+            "FaultError",
+            "VehicleFaults",
+            "Truth",
+            "ScaledClock",
+            "AutojumpClock",
+            "BridgeProcess",
+            "spawn_positions_enu",
+        ]
+    )
 
 
 def test_sim_bridge_never_imports_flockctl():
@@ -203,7 +277,9 @@ def test_sim_bridge_never_imports_flockctl():
 async def test_autojump_clock_runs_faster_than_real_time_with_full_work(ports):
     """Simulated time runs as fast as the CPU allows; every tick still does its work."""
     base = ports(2)
-    cfg = BridgeConfig(vehicles=2, base_port=base, gcs_port=0, api_bind_base=0, params={"COM_DISARM_PRFLT": 3.0})
+    cfg = BridgeConfig(
+        vehicles=2, base_port=base, gcs_port=0, api_bind_base=0, params={"COM_DISARM_PRFLT": 3.0}
+    )
     bridge = SimBridge(cfg, clock=AutojumpClock())
     loop = asyncio.get_running_loop()
     t0 = loop.time()

@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from sim_bridge.codec import LinkCodec, crc_mcrf4xx, mavlink2 as M
+from sim_bridge.codec import LinkCodec, crc_mcrf4xx
+from sim_bridge.codec import mavlink2 as M
 
 
 def test_crc_matches_pymavlink_x25():
@@ -18,9 +19,18 @@ def test_crc_matches_pymavlink_x25():
 
 CASES = [
     (M.MAVLink_heartbeat_message, [393216, 2, 12, 157, 4, 3]),
-    (M.MAVLink_global_position_int_message, [1234, 473977420, 85455940, 490000, 2000, -12, 300, 0, 9000]),
-    (M.MAVLink_attitude_quaternion_message, [5, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 0.0]),
-    (M.MAVLink_home_position_message, [1, 2, 3, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, 77]),
+    (
+        M.MAVLink_global_position_int_message,
+        [1234, 473977420, 85455940, 490000, 2000, -12, 300, 0, 9000],
+    ),
+    (
+        M.MAVLink_attitude_quaternion_message,
+        [5, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 0.0],
+    ),
+    (
+        M.MAVLink_home_position_message,
+        [1, 2, 3, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, 77],
+    ),
     (M.MAVLink_extended_sys_state_message, [0, 0]),  # all-zero payload keeps one byte
 ]
 
@@ -29,9 +39,12 @@ def _ctor_args(cls, wire_values):
     """Wire-order values -> constructor arguments (arrays regrouped)."""
     vals = list(wire_values)
     by_name, k = {}, 0
-    for name, alen in zip(cls.ordered_fieldnames, [cls.array_lengths[cls.fieldnames.index(f)] for f in cls.ordered_fieldnames]):
+    for name, alen in zip(
+        cls.ordered_fieldnames,
+        [cls.array_lengths[cls.fieldnames.index(f)] for f in cls.ordered_fieldnames],
+    ):
         if alen:
-            by_name[name] = vals[k:k + alen]
+            by_name[name] = vals[k : k + alen]
             k += alen
         else:
             by_name[name] = vals[k]
@@ -70,12 +83,16 @@ def test_decode_drops_garbage_and_bad_crc():
 def test_signing_required_rejects_unsigned():
     key = bytes([7]) * 32
     strict = LinkCodec(1, 1, key, accept_unsigned=lambda _mid: False)
-    unsigned = LinkCodec(255, 190).pack(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    unsigned = LinkCodec(255, 190).pack(
+        M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    )
     assert strict.decode(unsigned) == []
     signer = LinkCodec(255, 190, key)
     signed = signer.pack(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
     assert [m.get_type() for m in strict.decode(signed)] == ["COMMAND_LONG"]
-    wrong = LinkCodec(255, 190, bytes([8]) * 32).pack(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    wrong = LinkCodec(255, 190, bytes([8]) * 32).pack(
+        M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    )
     assert strict.decode(wrong) == []
     # exempt ids (RADIO_STATUS) pass unsigned even when required, like PX4
     radio = LinkCodec(255, 190).pack(M.MAVLink_radio_status_message(1, 1, 1, 1, 1, 1, 1))
@@ -97,9 +114,13 @@ def test_batch_packing_equals_per_message_packing():
     bridge = SimBridge(BridgeConfig(vehicles=7, spawn="random", seed=4, gps_noise_m=0.3))
     rng = np.random.default_rng(1)
     st = bridge.dyn.state
-    bridge.dyn.state = st.replace(vel_ned_m_s=rng.normal(0, 3, (7, 3)), acc_ned_m_s2=rng.normal(0, 2, (7, 3)),
-                                  yaw_rad=rng.uniform(-3, 3, 7), yaw_rate_rad_s=rng.normal(0, 1, 7),
-                                  pos_ned_m=st.pos_ned_m + rng.normal(0, 50, (7, 3)))
+    bridge.dyn.state = st.replace(
+        vel_ned_m_s=rng.normal(0, 3, (7, 3)),
+        acc_ned_m_s2=rng.normal(0, 2, (7, 3)),
+        yaw_rad=rng.uniform(-3, 3, 7),
+        yaw_rate_rad_s=rng.normal(0, 1, 7),
+        pos_ned_m=st.pos_ned_m + rng.normal(0, 50, (7, 3)),
+    )
     bridge.gps_noise_m = rng.normal(0, 0.3, (7, 3))
     bridge.sim_t_s = 12.345
     snap = make_snapshot(bridge)

@@ -8,11 +8,10 @@ import socket
 
 import numpy as np
 import pytest
+from sbtools import HOLD, LAND, NAN, OFFBOARD, M, rate_hz
 
 from sim_bridge import BridgeConfig, FaultError, SimBridge
 from sim_bridge.faults import FaultyChannel, load_fault_script
-
-from sbtools import HOLD, LAND, NAN, OFFBOARD, M, rate_hz
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -20,8 +19,16 @@ pytestmark = pytest.mark.timeout(120)
 def _cfg(base: int, n: int = 2, scale: float = 1.0, **kw) -> BridgeConfig:
     params = {"MIS_TAKEOFF_ALT": 3.0}
     params.update(kw.pop("params", {}))
-    return BridgeConfig(vehicles=n, base_port=base, gcs_port=0, api_bind_base=0, time_scale=scale, seed=11,
-                        params=params, **kw)
+    return BridgeConfig(
+        vehicles=n,
+        base_port=base,
+        gcs_port=0,
+        api_bind_base=0,
+        time_scale=scale,
+        seed=11,
+        params=params,
+        **kw,
+    )
 
 
 # ---------------------------------------------------------------------------- the wrapper itself
@@ -63,7 +70,9 @@ def test_faulty_channel_delay_and_cut():
 
 
 # ---------------------------------------------------------------------------- over UDP
-async def test_api_loss_ratio_seen_by_client_and_other_vehicle_unaffected(ports, raw_client_factory):
+async def test_api_loss_ratio_seen_by_client_and_other_vehicle_unaffected(
+    ports, raw_client_factory
+):
     base = ports(2)
     async with SimBridge(_cfg(base)) as bridge:
         c0, c1 = raw_client_factory(base), raw_client_factory(base + 1)
@@ -72,7 +81,9 @@ async def test_api_loss_ratio_seen_by_client_and_other_vehicle_unaffected(ports,
         bridge.set_fault(0, api_loss=0.5)
         await c0.drain(0.05)
         m0 = await c0.drain(3.0)
-        assert rate_hz(m0, "GLOBAL_POSITION_INT") == pytest.approx(25.0, rel=0.15)  # 50 Hz stream, half lost
+        assert rate_hz(m0, "GLOBAL_POSITION_INT") == pytest.approx(
+            25.0, rel=0.15
+        )  # 50 Hz stream, half lost
         m1 = await c1.drain(1.0)
         assert rate_hz(m1, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.15)
         bridge.set_fault(0, api_loss=0.0)
@@ -109,9 +120,13 @@ async def _airborne(cl, sysid: int = 1):
     await cl.wait_mode(sysid, HOLD, 20)
 
 
-async def test_setpoint_only_loss_triggers_offboard_failsafe_while_link_is_fine(ports, raw_client_factory):
+async def test_setpoint_only_loss_triggers_offboard_failsafe_while_link_is_fine(
+    ports, raw_client_factory
+):
     base = ports(1)
-    async with SimBridge(_cfg(base, n=1, scale=4.0, params={"COM_OBL_RC_ACT": 4})) as bridge:  # 4 = Land
+    async with SimBridge(
+        _cfg(base, n=1, scale=4.0, params={"COM_OBL_RC_ACT": 4})
+    ) as bridge:  # 4 = Land
         cl = raw_client_factory(base)
         await cl.heartbeat_of(1)
         await _airborne(cl)
@@ -145,10 +160,15 @@ async def test_gps_loss_and_degradation(ports, raw_client_factory):
         bridge.set_fault(0, gps="lost")
         st = await cl.wait(lambda m: m.get_type() == "SYS_STATUS")
         st = await cl.wait(lambda m: m.get_type() == "SYS_STATUS")
-        assert not st.onboard_control_sensors_health & 0x20 and not st.onboard_control_sensors_health & 0x10000000
+        assert (
+            not st.onboard_control_sensors_health & 0x20
+            and not st.onboard_control_sensors_health & 0x10000000
+        )
         assert (await cl.wait_type("GPS_RAW_INT")).fix_type == 0
         msgs = await cl.drain(0.5)
-        assert not [m for m in msgs if m.get_type() in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")]
+        assert not [
+            m for m in msgs if m.get_type() in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
+        ]
         ack = await cl.command(1, 400, 1)
         assert ack.result == 1  # TEMPORARILY_REJECTED
         assert any("Preflight Fail" in t for t in cl.statustexts)
@@ -205,8 +225,10 @@ async def test_battery_failsafe(ports, raw_client_factory):
 
 async def test_fault_script_file_drives_faults_by_time(ports, raw_client_factory, tmp_path):
     f = tmp_path / "faults.toml"
-    f.write_text('[[event]]\nt = 1.5\nvehicles = [0]\nlink_cut = true\n\n'
-                 '[[event]]\nt = 3.0\nvehicles = "all"\nlink_cut = false\ngps = "degraded"\n')
+    f.write_text(
+        "[[event]]\nt = 1.5\nvehicles = [0]\nlink_cut = true\n\n"
+        '[[event]]\nt = 3.0\nvehicles = "all"\nlink_cut = false\ngps = "degraded"\n'
+    )
     base = ports(1)
     async with SimBridge(_cfg(base, n=1, faults_file=str(f))) as bridge:
         cl = raw_client_factory(base)
@@ -253,9 +275,17 @@ async def test_runtime_fault_control_over_truth_socket(ports):
         s.bind(("127.0.0.1", 0))
         s.setblocking(False)
         try:
-            reply = await _udp_json(s, port, json.dumps({"cmd": "fault", "vehicles": [1], "set": {"gps": "lost"}}).encode())
+            reply = await _udp_json(
+                s,
+                port,
+                json.dumps({"cmd": "fault", "vehicles": [1], "set": {"gps": "lost"}}).encode(),
+            )
             assert reply["ok"] and bridge.faults[1].gps == "lost" and bridge.faults[0].gps == "ok"
-            reply = await _udp_json(s, port, json.dumps({"cmd": "fault", "vehicles": "all", "set": {"nonsense": 1}}).encode())
+            reply = await _udp_json(
+                s,
+                port,
+                json.dumps({"cmd": "fault", "vehicles": "all", "set": {"nonsense": 1}}).encode(),
+            )
             assert not reply["ok"] and "nonsense" in reply["error"]
             assert not (await _udp_json(s, port, b"\xff not json"))["ok"]
             assert not (await _udp_json(s, port, b'{"cmd": "fault", "vehicles": [7]}'))["ok"]

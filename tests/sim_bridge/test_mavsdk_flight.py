@@ -21,7 +21,7 @@ async def _first(gen, pred=lambda _v: True, timeout_s: float = 15.0):
 
 
 async def test_mavsdk_connect_arm_takeoff_offboard_hold_land(ports):
-    from mavsdk.asyncio import Configuration, ComponentType, Mavsdk
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
@@ -30,8 +30,15 @@ async def test_mavsdk_connect_arm_takeoff_offboard_hold_land(ports):
 
     n, k = 3, 2
     base = ports(n)
-    cfg = BridgeConfig(vehicles=n, base_port=base, gcs_port=0, api_bind_base=0, seed=5, time_scale=1.5,
-                       params={"MIS_TAKEOFF_ALT": 2.5, "MPC_LAND_SPEED": 1.0, "COM_DISARM_LAND": 0.5})
+    cfg = BridgeConfig(
+        vehicles=n,
+        base_port=base,
+        gcs_port=0,
+        api_bind_base=0,
+        seed=5,
+        time_scale=1.5,
+        params={"MIS_TAKEOFF_ALT": 2.5, "MPC_LAND_SPEED": 1.0, "COM_DISARM_LAND": 0.5},
+    )
     async with SimBridge(cfg) as bridge:
         mav = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:
@@ -42,9 +49,15 @@ async def test_mavsdk_connect_arm_takeoff_offboard_hold_land(ports):
                 while not await system.is_connected():
                     await asyncio.sleep(0.05)
             assert await system.get_system_id() == k + 1
-            tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            tel, action, offboard = (
+                TelemetryAsync(system),
+                ActionAsync(system),
+                OffboardAsync(system),
+            )
 
-            health = await _first(tel.subscribe_health(), lambda h: h.is_global_position_ok and h.is_armable)
+            health = await _first(
+                tel.subscribe_health(), lambda h: h.is_global_position_ok and h.is_armable
+            )
             assert health.is_local_position_ok
             pos = await _first(tel.subscribe_position())
             truth = bridge.truth()

@@ -8,11 +8,10 @@ import math
 
 import numpy as np
 import pytest
+from sbtools import HOLD, NAN, OFFBOARD, RTL, TAKEOFF, M
 
 from sim_bridge import BridgeConfig, SimBridge
 from sim_bridge.px4 import Mode, custom_mode_of, mode_from_main_sub
-
-from sbtools import HOLD, NAN, OFFBOARD, RTL, TAKEOFF, M
 
 pytestmark = pytest.mark.timeout(120)
 HOME_ALT = 488.0
@@ -21,8 +20,16 @@ HOME_ALT = 488.0
 def _cfg(base: int, n: int = 1, scale: float = 5.0, **params) -> BridgeConfig:
     p = {"MIS_TAKEOFF_ALT": 2.0, "MPC_LAND_SPEED": 2.0, "COM_DISARM_LAND": 0.5}
     p.update(params)
-    return BridgeConfig(vehicles=n, base_port=base, gcs_port=0, api_bind_base=0, time_scale=scale, seed=2,
-                        params=p, gps_noise_m=0.0)
+    return BridgeConfig(
+        vehicles=n,
+        base_port=base,
+        gcs_port=0,
+        api_bind_base=0,
+        time_scale=scale,
+        seed=2,
+        params=p,
+        gps_noise_m=0.0,
+    )
 
 
 def test_custom_mode_table():
@@ -82,7 +89,9 @@ async def test_arm_in_offboard_needs_stream_and_flight_termination(ports, raw_cl
             cl.send(M.MAVLink_command_long_message(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))
             await cl.wait_mode(1, OFFBOARD, 3)
             stop.set()
-        await asyncio.sleep(0.4)  # > COM_OF_LOSS_T simulated: stream gone, still OFFBOARD (disarmed)
+        await asyncio.sleep(
+            0.4
+        )  # > COM_OF_LOSS_T simulated: stream gone, still OFFBOARD (disarmed)
         assert bridge.commanders[0].mode == Mode.OFFBOARD
         assert (await cl.command(1, 400, 1)).result == 1
         assert "Arming denied: Resolve system health failures first" in cl.statustexts
@@ -106,14 +115,16 @@ async def test_arm_in_offboard_needs_stream_and_flight_termination(ports, raw_cl
 @pytest.mark.parametrize(
     "mask,frame,fields,expect",
     [
-        (3527, 1, dict(vx=1.0), "vel_n"),  # velocity only
-        (2503, 1, dict(vx=1.0, yaw=math.pi / 2), "vel_n_yaw"),  # MAVSDK set_velocity_ned
-        (1479, 8, dict(vx=1.0, yaw_rate=0.0), "vel_body"),  # MAVSDK set_velocity_body
-        (2552, 1, dict(x=3.0, y=0.0, z=-2.0), "pos"),  # MAVSDK set_position_ned
-        (2496, 1, dict(x=3.0, y=0.0, z=-2.0, vx=0.0), "pos"),  # position + velocity
+        (3527, 1, {"vx": 1.0}, "vel_n"),  # velocity only
+        (2503, 1, {"vx": 1.0, "yaw": math.pi / 2}, "vel_n_yaw"),  # MAVSDK set_velocity_ned
+        (1479, 8, {"vx": 1.0, "yaw_rate": 0.0}, "vel_body"),  # MAVSDK set_velocity_body
+        (2552, 1, {"x": 3.0, "y": 0.0, "z": -2.0}, "pos"),  # MAVSDK set_position_ned
+        (2496, 1, {"x": 3.0, "y": 0.0, "z": -2.0, "vx": 0.0}, "pos"),  # position + velocity
     ],
 )
-async def test_offboard_type_masks_and_frames(ports, raw_client_factory, mask, frame, fields, expect):
+async def test_offboard_type_masks_and_frames(
+    ports, raw_client_factory, mask, frame, fields, expect
+):
     base = ports(1)
     async with SimBridge(_cfg(base)) as bridge:
         cl = raw_client_factory(base)
@@ -123,13 +134,38 @@ async def test_offboard_type_masks_and_frames(ports, raw_client_factory, mask, f
         await cl.wait_mode(1, HOLD, 10)
         c = bridge.commanders[0]
         yaw0 = float(bridge.dyn.state.yaw_rad[0])
-        vals = dict(x=0.0, y=0.0, z=0.0, vx=0.0, vy=0.0, vz=0.0, yaw=0.0, yaw_rate=0.0)
+        vals = {
+            "x": 0.0,
+            "y": 0.0,
+            "z": 0.0,
+            "vx": 0.0,
+            "vy": 0.0,
+            "vz": 0.0,
+            "yaw": 0.0,
+            "yaw_rate": 0.0,
+        }
         vals.update(fields)
 
         def mk():
-            return M.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, vals["x"], vals["y"], vals["z"],
-                                                                   vals["vx"], vals["vy"], vals["vz"], 0, 0, 0,
-                                                                   vals["yaw"], vals["yaw_rate"])
+            return M.MAVLink_set_position_target_local_ned_message(
+                0,
+                1,
+                1,
+                frame,
+                mask,
+                vals["x"],
+                vals["y"],
+                vals["z"],
+                vals["vx"],
+                vals["vy"],
+                vals["vz"],
+                0,
+                0,
+                0,
+                vals["yaw"],
+                vals["yaw_rate"],
+            )
+
         stop = asyncio.Event()
         async with asyncio.TaskGroup() as tg:
             tg.create_task(_stream(cl, 1, mk, stop))
@@ -141,13 +177,17 @@ async def test_offboard_type_masks_and_frames(ports, raw_client_factory, mask, f
             stop.set()
         lpn_n = t.pos_enu_m[0, 1] - c.geo.spawn_ned_m[0]
         if expect.startswith("vel"):
-            assert t.vel_enu_m_s[0, 1] == pytest.approx(0.9, abs=0.15)  # north ~ 1 m/s (PX4-like lag)
+            assert t.vel_enu_m_s[0, 1] == pytest.approx(
+                0.9, abs=0.15
+            )  # north ~ 1 m/s (PX4-like lag)
         if expect == "vel_n_yaw":
             assert float(bridge.dyn.state.yaw_rad[0]) == pytest.approx(math.pi / 2, abs=0.05)
         if expect == "vel_body":
             assert yaw0 == pytest.approx(0.0, abs=1e-6)  # body x = north at yaw 0
         if expect == "pos":
-            assert lpn_n == pytest.approx(3.0, abs=0.2) and t.pos_enu_m[0, 2] == pytest.approx(2.0, abs=0.2)
+            assert lpn_n == pytest.approx(3.0, abs=0.2) and t.pos_enu_m[0, 2] == pytest.approx(
+                2.0, abs=0.2
+            )
 
 
 async def test_invalid_setpoints_are_not_proof_of_life(ports, raw_client_factory):
@@ -156,10 +196,18 @@ async def test_invalid_setpoints_are_not_proof_of_life(ports, raw_client_factory
         cl = raw_client_factory(base)
         await cl.heartbeat_of(1)
         bad = [
-            M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 7, 3527, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0),  # frame 7
-            M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0xFFF, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0),  # all ignored
-            M.MAVLink_set_position_target_local_ned_message(0, 9, 1, 1, 3527, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0),  # other sys
-            M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0xE3F, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0),  # FORCE+accel
+            M.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, 7, 3527, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0
+            ),  # frame 7
+            M.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, 1, 0xFFF, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0
+            ),  # all ignored
+            M.MAVLink_set_position_target_local_ned_message(
+                0, 9, 1, 1, 3527, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0
+            ),  # other sys
+            M.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, 1, 0xE3F, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0
+            ),  # FORCE+accel
         ]
         for _ in range(10):
             for m in bad:
@@ -182,13 +230,30 @@ async def test_rtl_climbs_returns_lands_disarms(ports, raw_client_factory):
         # DO_REPOSITION (COMMAND_INT, p2 bit 0) 20 m north of home at 3 m
         lat, lon = bridge.truth().lat_deg[0], bridge.truth().lon_deg[0]
         dlat = 20.0 / 111195.0
-        cl.send(M.MAVLink_command_int_message(1, 1, 0, 192, 0, 0, -1, 1, 0, NAN,
-                                              int((lat + dlat) * 1e7), int(lon * 1e7), HOME_ALT + 3.0))
+        cl.send(
+            M.MAVLink_command_int_message(
+                1,
+                1,
+                0,
+                192,
+                0,
+                0,
+                -1,
+                1,
+                0,
+                NAN,
+                int((lat + dlat) * 1e7),
+                int(lon * 1e7),
+                HOME_ALT + 3.0,
+            )
+        )
         assert (await cl.wait_type("COMMAND_ACK", command=192)).result == 0
         async with asyncio.timeout(10):
             while bridge.truth().pos_enu_m[0, 1] < 19.0:
                 await asyncio.sleep(0.02)
-        cl.send(M.MAVLink_command_int_message(1, 1, 0, 192, 0, 0, -1, 0, 0, NAN, 0, 0, 0))  # no flag: UNSUPPORTED
+        cl.send(
+            M.MAVLink_command_int_message(1, 1, 0, 192, 0, 0, -1, 0, 0, NAN, 0, 0, 0)
+        )  # no flag: UNSUPPORTED
         assert (await cl.wait_type("COMMAND_ACK", command=192)).result == 3
         max_alt = 0.0
         assert (await cl.command(1, 20)).result == 0
@@ -245,5 +310,9 @@ async def test_routing_malformed_and_out_of_order_never_crash(ports, raw_client_
         assert (await cl.command(1, 400, 1)).result == 0
         hb = await cl.wait(lambda m: m.get_type() == "HEARTBEAT" and m.base_mode & 128, timeout_s=3)
         assert hb.custom_mode == HOLD
-        errors = [r for r in caplog.records if r.levelno >= logging.ERROR and r.name.startswith("sim_bridge")]
+        errors = [
+            r
+            for r in caplog.records
+            if r.levelno >= logging.ERROR and r.name.startswith("sim_bridge")
+        ]
         assert errors == []  # no handler blew up (they log.exception instead of crashing)

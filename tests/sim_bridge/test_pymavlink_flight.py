@@ -6,10 +6,9 @@ import asyncio
 
 import numpy as np
 import pytest
+from sbtools import HOLD, LAND, NAN, OFFBOARD, TAKEOFF, M, rate_hz
 
 from sim_bridge import BridgeConfig, SimBridge
-
-from sbtools import HOLD, LAND, NAN, OFFBOARD, TAKEOFF, M, rate_hz
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -17,13 +16,28 @@ SCALE = 4.0  # simulated seconds per wall second
 
 
 def _cfg(base: int, n: int = 3, **kw) -> BridgeConfig:
-    params = {"MIS_TAKEOFF_ALT": 2.0, "MPC_LAND_SPEED": 1.5, "COM_DISARM_LAND": 1.0, "COM_OBL_RC_ACT": 0}
+    params = {
+        "MIS_TAKEOFF_ALT": 2.0,
+        "MPC_LAND_SPEED": 1.5,
+        "COM_DISARM_LAND": 1.0,
+        "COM_OBL_RC_ACT": 0,
+    }
     params.update(kw.pop("params", {}))
-    return BridgeConfig(vehicles=n, base_port=base, gcs_port=0, api_bind_base=0, time_scale=kw.pop("time_scale", SCALE),
-                        params=params, seed=3, **kw)
+    return BridgeConfig(
+        vehicles=n,
+        base_port=base,
+        gcs_port=0,
+        api_bind_base=0,
+        time_scale=kw.pop("time_scale", SCALE),
+        params=params,
+        seed=3,
+        **kw,
+    )
 
 
-async def _stream(client, sysid, vel, stop: asyncio.Event, period_s: float = 0.05, sent_at=None, clock=None):
+async def _stream(
+    client, sysid, vel, stop: asyncio.Event, period_s: float = 0.05, sent_at=None, clock=None
+):
     while not stop.is_set():
         client.send(client.velocity_setpoint(sysid, *vel))
         if sent_at is not None:
@@ -43,7 +57,9 @@ async def test_full_flight_with_raw_messages(ports, raw_client_factory):
         assert hb.custom_mode == HOLD and hb.system_status == 3 and not hb.base_mode & 128
         assert hb.get_srcComponent() == 1
         st = await cl.wait_type("SYS_STATUS")
-        assert st.onboard_control_sensors_health & 0x20 and st.onboard_control_sensors_present & 0x20
+        assert (
+            st.onboard_control_sensors_health & 0x20 and st.onboard_control_sensors_present & 0x20
+        )
         assert st.onboard_control_sensors_health & 0x10000000  # PREARM_CHECK: armable
         assert (await cl.wait_type("EXTENDED_SYS_STATE")).landed_state == 1
         gpi = await cl.wait_type("GLOBAL_POSITION_INT")
@@ -63,9 +79,15 @@ async def test_full_flight_with_raw_messages(ports, raw_client_factory):
 
         ack = await cl.command(sysid, 400, 1)
         assert ack.result == 0
-        await cl.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid and m.base_mode & 128)
+        await cl.wait(
+            lambda m: (
+                m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid and m.base_mode & 128
+            )
+        )
 
-        ack = await cl.command(sysid, 22, 0, 0, 0, NAN, 0, 0, 0)  # p7 = 0: clamped to home + MIS_TAKEOFF_ALT
+        ack = await cl.command(
+            sysid, 22, 0, 0, 0, NAN, 0, 0, 0
+        )  # p7 = 0: clamped to home + MIS_TAKEOFF_ALT
         assert ack.result == 0
         assert any("Using minimum takeoff altitude: 2.00 m" in t for t in cl.statustexts)
         await cl.wait_mode(sysid, TAKEOFF, 5)
@@ -78,7 +100,9 @@ async def test_full_flight_with_raw_messages(ports, raw_client_factory):
         stop = asyncio.Event()
         sent_at: list[float] = []
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(_stream(cl, sysid, (1.0, 0.0, 0.0), stop, sent_at=sent_at, clock=bridge.clock_now))
+            tg.create_task(
+                _stream(cl, sysid, (1.0, 0.0, 0.0), stop, sent_at=sent_at, clock=bridge.clock_now)
+            )
             await asyncio.sleep(0.5)
             cl.send(M.MAVLink_command_long_message(sysid, 1, 176, 0, 129, 6, 0, 0, 0, 0, 0))
             await cl.wait_mode(sysid, OFFBOARD, 5)
@@ -101,8 +125,12 @@ async def test_full_flight_with_raw_messages(ports, raw_client_factory):
         ack = await cl.command(sysid, 21, 0, 0, 0, NAN)
         assert ack.result == 0
         await cl.wait_mode(sysid, LAND, 5)
-        await cl.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid and not m.base_mode & 128,
-                      timeout_s=20)
+        await cl.wait(
+            lambda m: (
+                m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid and not m.base_mode & 128
+            ),
+            timeout_s=20,
+        )
         assert "Disarmed by landing" in cl.statustexts
         assert bridge.truth().pos_enu_m[k, 2] == pytest.approx(0.0, abs=0.01)
         # the other vehicles never moved
@@ -133,22 +161,35 @@ async def test_set_mode_message_and_params(ports, raw_client_factory):
         # PARAM protocol: REAL32 by name, INT32 bytewise, set echo, list
         cl.send(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
         pv = await cl.wait_type("PARAM_VALUE")
-        assert pv.param_id == "MIS_TAKEOFF_ALT" and pv.param_value == pytest.approx(2.0) and pv.param_type == 9
+        assert (
+            pv.param_id == "MIS_TAKEOFF_ALT"
+            and pv.param_value == pytest.approx(2.0)
+            and pv.param_type == 9
+        )
         cl.send(M.MAVLink_param_request_read_message(1, 1, b"COM_OBL_RC_ACT", -1))
         pv = await cl.wait_type("PARAM_VALUE")
         import struct
+
         assert pv.param_type == 6 and struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 0
         wire5 = struct.unpack("<f", struct.pack("<i", 5))[0]
         cl.send(M.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", wire5, 6))
         pv = await cl.wait_type("PARAM_VALUE")
-        assert pv.param_id == "COM_OBL_RC_ACT" and bridge.commanders[0].params["COM_OBL_RC_ACT"] == 5
+        assert (
+            pv.param_id == "COM_OBL_RC_ACT" and bridge.commanders[0].params["COM_OBL_RC_ACT"] == 5
+        )
         cl.send(M.MAVLink_param_request_list_message(1, 1))
         names = set()
         for _ in range(len(bridge.commanders[0].params)):
             pv = await cl.wait_type("PARAM_VALUE")
             names.add(pv.param_id)
             assert pv.param_count == len(bridge.commanders[0].params)
-        assert {"MIS_TAKEOFF_ALT", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_DLL_ACT", "MAV_SYS_ID"} <= names
+        assert {
+            "MIS_TAKEOFF_ALT",
+            "COM_OF_LOSS_T",
+            "COM_OBL_RC_ACT",
+            "NAV_DLL_ACT",
+            "MAV_SYS_ID",
+        } <= names
         # unknown name: no reply at all (PX4)
         cl.send(M.MAVLink_param_request_read_message(1, 1, b"NO_SUCH_PARAM", -1))
         got = await cl.drain(0.4)
@@ -161,7 +202,12 @@ async def test_set_mode_message_and_params(ports, raw_client_factory):
             assert mc.count == 0 and mc.mission_type == mt and mc.target_system == 255
         cl.send(M.MAVLink_ping_message(123456, 7, 0, 0))
         ping = await cl.wait_type("PING")
-        assert (ping.time_usec, ping.seq, ping.target_system, ping.target_component) == (123456, 7, 255, 190)
+        assert (ping.time_usec, ping.seq, ping.target_system, ping.target_component) == (
+            123456,
+            7,
+            255,
+            190,
+        )
         cl.send(M.MAVLink_timesync_message(0, 987654321))
         ts = await cl.wait(lambda m: m.get_type() == "TIMESYNC" and m.ts1 == 987654321)
         assert ts.tc1 > 0
@@ -180,7 +226,9 @@ async def test_request_message_and_intervals_per_link(ports, raw_client_factory)
         cl.send(M.MAVLink_command_long_message(1, 1, 512, 0, 148, NAN, NAN, NAN, NAN, NAN, NAN))
         av = await cl.wait_type("AUTOPILOT_VERSION")  # PX4: the message first, then the ACK
         ack = await cl.wait_type("COMMAND_ACK", command=512)
-        assert ack.result == 0 and av.capabilities & (1 << 4) and not av.capabilities & (1 << 5)  # bytewise, no FTP
+        assert (
+            ack.result == 0 and av.capabilities & (1 << 4) and not av.capabilities & (1 << 5)
+        )  # bytewise, no FTP
         assert (await cl.command(1, 512, 242)).result == 0
         assert (await cl.command(1, 512, 397)).result == 2  # COMPONENT_METADATA: DENIED
         assert (await cl.command(1, 520, 1)).result == 0  # legacy capabilities request
@@ -193,7 +241,9 @@ async def test_request_message_and_intervals_per_link(ports, raw_client_factory)
         assert rate_hz(msgs, "GLOBAL_POSITION_INT") == pytest.approx(5.0, rel=0.25)
         assert rate_hz(msgs, "ATTITUDE") == 0
         gmsgs = await g.drain(2.0)
-        assert rate_hz(gmsgs, "ATTITUDE") == pytest.approx(15.0, rel=0.25)  # GCS link untouched (NORMAL)
+        assert rate_hz(gmsgs, "ATTITUDE") == pytest.approx(
+            15.0, rel=0.25
+        )  # GCS link untouched (NORMAL)
         cl.send(M.MAVLink_command_long_message(1, 1, 510, 0, 33, 0, 0, 0, 0, 0, 0))
         mi = await cl.wait_type("MESSAGE_INTERVAL")
         assert mi.message_id == 33 and mi.interval_us == 200000
@@ -208,7 +258,15 @@ async def test_default_onboard_rates(ports, raw_client_factory):
         cl = raw_client_factory(base)
         await cl.heartbeat_of(1)
         msgs = await cl.drain(4.0)
-        for name, hz in {"HEARTBEAT": 1, "SYS_STATUS": 5, "EXTENDED_SYS_STATE": 5, "GLOBAL_POSITION_INT": 50,
-                         "LOCAL_POSITION_NED": 30, "ATTITUDE": 100, "ATTITUDE_QUATERNION": 50, "ALTITUDE": 10}.items():
+        for name, hz in {
+            "HEARTBEAT": 1,
+            "SYS_STATUS": 5,
+            "EXTENDED_SYS_STATE": 5,
+            "GLOBAL_POSITION_INT": 50,
+            "LOCAL_POSITION_NED": 30,
+            "ATTITUDE": 100,
+            "ATTITUDE_QUATERNION": 50,
+            "ALTITUDE": 10,
+        }.items():
             got = rate_hz(msgs, name)
             assert got == pytest.approx(hz, rel=0.2, abs=0.6), (name, got)

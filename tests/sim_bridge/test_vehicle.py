@@ -31,7 +31,7 @@ def _hovering(n: int = 1, z: float = -5.0, **params) -> Dynamics:
 
 def _run(d: Dynamics, seconds: float) -> np.ndarray:
     out = []
-    for _ in range(int(round(seconds / DT))):
+    for _ in range(round(seconds / DT)):
         d.step(DT)
         out.append(d.state.vel_ned_m_s[0, 0])
     return np.array(out)
@@ -46,25 +46,30 @@ def test_velocity_step_matches_px4_within_15_percent():
     """Vehicle 0: 0 -> 2 m/s step. Vehicle 1: steady at 2 m/s (integrator holding the drag) -> 0."""
     d = _hovering(n=2)
     drag = DynamicsParams().drag_1_s
-    d.state = d.state.replace(vel_ned_m_s=np.array([[0.0, 0, 0], [2.0, 0, 0]]),
-                              vel_int_m_s2=np.array([[0.0, 0, 0], [2.0 * drag, 0, 0]]),
-                              acc_ned_m_s2=np.array([[0.0, 0, 0], [2.0 * drag, 0, 0]]))
+    d.state = d.state.replace(
+        vel_ned_m_s=np.array([[0.0, 0, 0], [2.0, 0, 0]]),
+        vel_int_m_s2=np.array([[0.0, 0, 0], [2.0 * drag, 0, 0]]),
+        acc_ned_m_s2=np.array([[0.0, 0, 0], [2.0 * drag, 0, 0]]),
+    )
     d.setpoints.vel_sp_ned_m_s[:] = [[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
     v = []
-    for _ in range(int(round(10.0 / DT))):
+    for _ in range(round(10.0 / DT)):
         d.step(DT)
         v.append(d.state.vel_ned_m_s[:, 0].copy())
     v = np.array(v)
     for t, ref in STEP_UP:
-        got = v[int(round(t / DT)) - 1, 0]
+        got = v[round(t / DT) - 1, 0]
         assert got == pytest.approx(ref, rel=0.15), (t, got, ref)
     assert v[int(0.9 / DT) - 1, 1] < 0.74
     for t, ref in STOP_TAIL:
-        assert v[int(round(t / DT)) - 1, 1] == pytest.approx(ref, rel=0.15), t
+        assert v[round(t / DT) - 1, 1] == pytest.approx(ref, rel=0.15), t
     # the steady state really was steady: a vehicle held at 2 m/s stays there
     d2 = _hovering()
-    d2.state = d2.state.replace(vel_ned_m_s=np.array([[2.0, 0, 0]]), vel_int_m_s2=np.array([[2.0 * drag, 0, 0]]),
-                                acc_ned_m_s2=np.array([[2.0 * drag, 0, 0]]))
+    d2.state = d2.state.replace(
+        vel_ned_m_s=np.array([[2.0, 0, 0]]),
+        vel_int_m_s2=np.array([[2.0 * drag, 0, 0]]),
+        acc_ned_m_s2=np.array([[2.0 * drag, 0, 0]]),
+    )
     d2.setpoints.vel_sp_ned_m_s[0] = [2.0, 0.0, 0.0]
     _run(d2, 2.0)
     assert d2.state.vel_ned_m_s[0, 0] == pytest.approx(2.0, abs=0.01)
