@@ -196,9 +196,10 @@ async def bench_latency(n: int, quick: bool) -> None:
     period = 0.005
     print(f"\n== publish -> receive latency, {n} states at {1 / period:.0f} Hz, loopback ==")
 
-    def zenoh_pair():
+    def zenoh_pair(window_s: float | None = None):
         ep = f"tcp/127.0.0.1:{free_port()}"
-        return (ZenohBus("alpha", 1, DATUM, config=zcfg(ep)),
+        kw = {} if window_s is None else {"handoff_window_s": window_s}
+        return (ZenohBus("alpha", 1, DATUM, config=zcfg(ep), **kw),
                 ZenohBus("alpha", 2, DATUM, config=zcfg(f"tcp/127.0.0.1:{free_port()}", (ep,))))
 
     def memory_pair():
@@ -207,12 +208,15 @@ async def bench_latency(n: int, quick: bool) -> None:
 
     raw = await asyncio.to_thread(raw_zenoh_latency, n, period)
     zb = await bus_latency(zenoh_pair, n, period)
+    zb0 = await bus_latency(lambda: zenoh_pair(0.0), n, period)
     mem = await bus_latency(memory_pair, n, period)
     base50 = statistics.median(raw)
-    print(f"{'path':<34}{'p50 us':>10}{'p99 us':>10}{'max us':>10}{'p50 ratio':>11}")
-    for name, xs in (("raw zenoh put->callback (baseline)", raw), ("ZenohBus publish->event", zb),
+    print(f"{'path':<40}{'p50 us':>10}{'p99 us':>10}{'max us':>10}{'p50 ratio':>11}")
+    for name, xs in (("raw zenoh put->callback (baseline)", raw),
+                     ("ZenohBus publish->event (2 ms window)", zb),
+                     ("ZenohBus publish->event (no window)", zb0),
                      ("MemoryBus publish->event", mem)):
-        print(f"{name:<34}{statistics.median(xs) * 1e6:>10.0f}{pct(xs, 0.99) * 1e6:>10.0f}"
+        print(f"{name:<40}{statistics.median(xs) * 1e6:>10.0f}{pct(xs, 0.99) * 1e6:>10.0f}"
               f"{max(xs) * 1e6:>10.0f}{statistics.median(xs) / base50:>11.2f}")
 
     print("\n== fan-in: states/s into one ZenohBus (one publisher session, many agent ids) ==")
@@ -228,8 +232,10 @@ from flockctl.frames import Datum
 from flockctl.transport import AgentState, ZenohBus, ZenohConfig
 agent_id, n, duration_s, cfg = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), json.loads(sys.argv[4])
 cfg["connect"], cfg["listen"] = tuple(cfg["connect"]), tuple(cfg["listen"])
+source = cfg.pop("state_source", "direct")
 async def main():
-    async with ZenohBus("bench", agent_id, Datum(47.397742, 8.545594, 488.0), config=ZenohConfig(**cfg)) as bus:
+    async with ZenohBus("bench", agent_id, Datum(47.397742, 8.545594, 488.0), config=ZenohConfig(**cfg),
+                        state_source=source) as bus:
         t_join = time.monotonic()
         async with asyncio.timeout(60):
             while len(bus.members()) < n - 1:
@@ -253,23 +259,41 @@ asyncio.run(main())
 """
 
 
+ROUTER = r"""
+import asyncio, sys
+from flockctl.frames import Datum
+from flockctl.transport import ZenohBus, ZenohConfig
+async def main():
+    period = eval(sys.argv[2])
+    cfg = ZenohConfig(mode="router", listen=(sys.argv[1],), multicast_scouting=False)
+    async with ZenohBus("bench", None, Datum(47.397742, 8.545594, 488.0), config=cfg, relay_period_s=period) as bus:
+        print("UP", flush=True)
+        while True:
+            bus.poll_events(); await asyncio.sleep(0.05)
+asyncio.run(main())
+"""
+
+
 def swarm_run(n: int, topology: str, duration_s: float) -> dict[str, float]:
-    """N agent processes at 20 Hz; topology "mesh" (peers, explicit endpoints) or "router"."""
+    """N agent processes at 20 Hz; topology "mesh" (peers, explicit endpoints), "router"
+    (clients of a router) or "relay" (clients of a router whose bus relays digests at 20 Hz)."""
     import json
     import resource
     import subprocess
     import sys
 
     router = None
+    relay_proc = None
     cfgs = []
-    if topology == "router":
-        import zenoh
-
-        from flockctl.transport.zenoh_bus import zenoh_config
-
+    if topology in ("router", "relay"):
         ep = f"tcp/127.0.0.1:{free_port()}"
-        router = zenoh.open(zenoh_config(ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False)))
-        cfgs = [dict(mode="client", connect=[ep], listen=[], multicast_scouting=False) for _ in range(n)]
+        relay_period = 0.05 if topology == "relay" else None
+        # The router (and relay) runs in its own process, like flockctl swarm's recorder.
+        relay_proc = subprocess.Popen([sys.executable, "-c", ROUTER, ep, repr(relay_period)],
+                                      stdout=subprocess.PIPE, text=True)
+        assert relay_proc.stdout is not None and relay_proc.stdout.readline().strip() == "UP"
+        cfgs = [dict(mode="client", connect=[ep], listen=[], multicast_scouting=False,
+                     state_source="digest" if topology == "relay" else "direct") for _ in range(n)]
     else:
         eps = [f"tcp/127.0.0.1:{free_port()}" for _ in range(n)]
         cfgs = [dict(mode="peer", connect=eps[:i], listen=[eps[i]], multicast_scouting=False,
@@ -299,6 +323,9 @@ def swarm_run(n: int, topology: str, duration_s: float) -> dict[str, float]:
                 p.kill()
         if router is not None:
             router.close()
+        if relay_proc is not None:
+            relay_proc.kill()
+            relay_proc.wait(timeout=10)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     del mid
     cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -316,12 +343,16 @@ def swarm_run(n: int, topology: str, duration_s: float) -> dict[str, float]:
 
 def bench_swarm(sizes: list[int], duration_s: float) -> None:
     print(f"\n== swarm: N agent processes at 20 Hz for {duration_s:g} s, loopback ==")
+    print("(mesh: peers, explicit endpoints; router: clients of a router process (an observer bus);"
+          "\n relay: the same router's bus relays a 20 Hz digest and agents use state_source='digest')")
     print("(ready = all processes started and saw N-1 members; cpu % = one agent's CPU during the run,"
-          " 100 % = one core;\n delivery = states received / (sent x (N-1)); total cpu s/agent includes start-up)")
+          " 100 % = one core;\n delivery = states received / (sent x (N-1)); a relay forwards the newest"
+          " state per agent per period,\n so a state superseded within one period is not counted as"
+          " delivered; total cpu s/agent includes start-up and the router)")
     print(f"{'N':>4}{'topology':>10}{'ready s':>9}{'pub Hz':>8}{'delivery':>10}{'cpu %/agent':>13}"
           f"{'total cpu s/agent':>19}{'RSS MB':>8}")
     for n in sizes:
-        for topo in ("mesh", "router"):
+        for topo in ("mesh", "router", "relay"):
             r = swarm_run(n, topo, duration_s)
             print(f"{n:>4}{topo:>10}{r['ready_s']:>9.1f}{r['rate_hz']:>8.1f}{r['delivery']:>10.3f}"
                   f"{r['cpu_pct_per_agent']:>13.1f}{r['cpu_s_per_agent']:>19.2f}{r['rss_mb']:>8.0f}")

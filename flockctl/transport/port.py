@@ -19,6 +19,8 @@ Semantics every adapter keeps:
 - Membership: a bus with an ``agent_id`` announces itself with a liveliness token; every bus
   reports others' tokens as :class:`MemberJoined` / :class:`MemberLeft` events and in
   :meth:`members`.
+- Large swarms (adapters' ``state_source="digest"`` / ``relay_period_s``): neighbours' states
+  arrive from a relay's StateDigest instead of one sample each, as the same AgentState events.
 """
 
 from __future__ import annotations
