@@ -207,14 +207,14 @@ async def bench_latency(n: int, quick: bool) -> None:
         return MemoryBus(hub, "alpha", 1, DATUM), MemoryBus(hub, "alpha", 2, DATUM)
 
     raw = await asyncio.to_thread(raw_zenoh_latency, n, period)
-    zb = await bus_latency(zenoh_pair, n, period)
-    zb0 = await bus_latency(lambda: zenoh_pair(0.0), n, period)
+    zb = await bus_latency(lambda: zenoh_pair(0.002), n, period)
+    zb0 = await bus_latency(zenoh_pair, n, period)
     mem = await bus_latency(memory_pair, n, period)
     base50 = statistics.median(raw)
     print(f"{'path':<40}{'p50 us':>10}{'p99 us':>10}{'max us':>10}{'p50 ratio':>11}")
     for name, xs in (("raw zenoh put->callback (baseline)", raw),
                      ("ZenohBus publish->event (2 ms window)", zb),
-                     ("ZenohBus publish->event (no window)", zb0),
+                     ("ZenohBus publish->event (default)", zb0),
                      ("MemoryBus publish->event", mem)):
         print(f"{name:<40}{statistics.median(xs) * 1e6:>10.0f}{pct(xs, 0.99) * 1e6:>10.0f}"
               f"{max(xs) * 1e6:>10.0f}{statistics.median(xs) / base50:>11.2f}")

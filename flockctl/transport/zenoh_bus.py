@@ -54,9 +54,9 @@ class ZenohBus(BusBase):
     Args:
         swarm, agent_id, datum, dims, max_queued_states, clock: as :class:`BusBase`.
         config: the Zenoh session settings (peer + multicast scouting by default).
-        handoff_window_s: received samples are handed to the loop in batches, at most one loop
-            wake-up per this window (0: one per burst). Bounds the bus's CPU when many
-            neighbours publish; adds at most this much latency.
+        handoff_window_s: received samples are handed to the loop in batches: one loop wake-up
+            per burst (default 0), or at most one per this window (fewer wake-ups under heavy
+            fan-in, at most this much added latency; measured: 5 ms cut receive CPU ~20 %).
     """
 
     def __init__(
@@ -66,7 +66,7 @@ class ZenohBus(BusBase):
         datum: Datum | int,
         *,
         config: ZenohConfig | None = None,
-        handoff_window_s: float = 0.002,
+        handoff_window_s: float = 0.0,
         dims: int = 3,
         max_queued_states: int = 4096,
         clock: Callable[[], float] = time.monotonic,
