@@ -90,6 +90,10 @@ _COMMAND_NAMES = {
     MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
     MAV_CMD_REQUEST_MESSAGE: "REQUEST_MESSAGE",
 }
+# commands whose effect shows in HEARTBEAT: after their ACK we ask for one at once
+_STATE_COMMANDS = frozenset(
+    {MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM}
+)
 # MAV_PARAM_TYPE -> struct format of the value carried bytewise in the float (PX4 style)
 _PARAM_INT_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}
 MAV_PARAM_TYPE_REAL32 = 9
@@ -164,6 +168,7 @@ class PymavlinkLink(LinkCore):
         self._stream_on = asyncio.Event()
         self._stream_started_s = NAN
         self._last_sp_loop_s = -math.inf
+        self._hb_request_s = -math.inf
         self._starting_offboard = False
         self._armed_at_s = NAN
         self._boot_s = self._clock()
@@ -302,12 +307,12 @@ class PymavlinkLink(LinkCore):
             except ValueError:
                 s.landed_state = LandedState.UNDEFINED
         elif mtype == "COMMAND_ACK":
-            if m.target_system in (0, o.source_system) and m.target_component in (
-                0,
-                o.source_component,
-            ):
+            ours = m.target_system in (0, o.source_system)
+            if ours and m.target_component in (0, o.source_component):
                 for q in self._ack_waiters.get(m.command, ()):
                     q.put_nowait(int(m.result))
+                if m.result == MAV_RESULT_ACCEPTED and m.command in _STATE_COMMANDS:
+                    self._request_heartbeat_soon()
         elif mtype == "PARAM_VALUE":
             name = (
                 m.param_id.decode(errors="replace")
@@ -357,6 +362,29 @@ class PymavlinkLink(LinkCore):
             if self._transport.sends_first or self._connected:
                 self._send_gcs_heartbeat()
             await asyncio.sleep(period)
+
+    def _request_heartbeat_soon(self) -> None:
+        """REQUEST_MESSAGE(HEARTBEAT) now and 0.2 s later (fire and forget, at most 10/s).
+
+        PX4's receiver answers it by sending its HEARTBEAT stream once, so a command's effect
+        is confirmed in milliseconds instead of waiting up to 1 s for the 1 Hz HEARTBEAT; the
+        second request covers a commander that applies the change a moment after its ACK.
+        If the vehicle does not support it, confirmation simply waits for the periodic one.
+        """
+        self._send_heartbeat_request()
+        asyncio.get_running_loop().call_later(0.2, self._send_heartbeat_request)
+
+    def _send_heartbeat_request(self) -> None:
+        now = asyncio.get_running_loop().time()
+        if self._closed or self._target_system is None or now - self._hb_request_s < 0.1:
+            return
+        self._hb_request_s = now
+        hb = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+        msg = self._mav.command_long_encode(
+            self._target_system, self.options.target_component, MAV_CMD_REQUEST_MESSAGE, 0,
+            hb, 0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+        self._send(msg)
 
     def _time_boot_ms(self) -> int:
         return int((self._clock() - self._boot_s) * 1000) & 0xFFFFFFFF

@@ -503,3 +503,29 @@ def test_both_adapters_satisfy_the_protocol():
 
     for kind in ("pymavlink", "mavsdk"):
         assert isinstance(open_link("udpin:127.0.0.1:0", kind), AutopilotLink)
+
+
+async def test_confirmation_asks_for_a_heartbeat_instead_of_waiting_a_second(peer):
+    link = await _connected(peer)
+    peer.stop_heartbeat()
+    peer.start_heartbeat(1.0)  # PX4's rate
+
+    def on_command(m):
+        if m.get_type() != "COMMAND_LONG":
+            return
+        if m.command == 176:
+            peer.custom_mode = (int(m.param2) << 16) | (int(m.param3) << 24)
+            peer.send(peer.ack(176, 0))
+        elif m.command == 512 and int(m.param1) == 0:  # REQUEST_MESSAGE(HEARTBEAT)
+            peer.send(peer.heartbeat(peer.custom_mode))
+            peer.send(peer.ack(512, 0))
+
+    peer.on_command = on_command
+    try:
+        await asyncio.sleep(0.3)  # away from the periodic heartbeat
+        t0 = time.monotonic()
+        await link._set_mode(FlightMode.OFFBOARD)
+        assert time.monotonic() - t0 < 0.3
+        assert link.telemetry().mode is FlightMode.OFFBOARD
+    finally:
+        await link.close()
