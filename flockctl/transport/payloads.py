@@ -1,12 +1,13 @@
 """Bus payloads: typed messages (msgspec Structs) and their versioned, fixed binary layout.
 
-The four messages are frozen ``msgspec.Struct`` types. On the wire each is a fixed little-endian
+The messages are frozen ``msgspec.Struct`` types. On the wire each is a fixed little-endian
 layout (``struct``), chosen over msgpack because msgpack spends 9 bytes on every float: a 3D
-state with its reference position is 50 bytes here instead of ~80. Layout (version 1)::
+state with its reference position is 50 bytes here instead of 120 (msgspec msgpack of the same
+Struct). Layout (version 1)::
 
     header, 12 bytes, every message:
         u8  version      = 1 (PAYLOAD_VERSION)
-        u8  kind         MessageKind: 1 state, 2 initial, 3 epoch, 4 command
+        u8  kind         MessageKind: 1 state, 2 initial, 3 epoch, 4 command, 5 digest
         u8  flags        bit0: 3D (else 2D); bit1: optional vector present; other bits 0
         u8  aux          state: Lifecycle; command: CommandKind; else 0
         u32 swarm_tag    CRC-32 of the swarm name (swarm_tag())
@@ -15,9 +16,12 @@ state with its reference position is 50 bytes here instead of ~80. Layout (versi
     INITIAL  u16 agent_id, u32 epoch_id, f64 pos0_enu_m[d]
     EPOCH    u32 epoch_id, f64 t0_unix_s, (f32 migration_vel_enu_m_s[d])
     COMMAND  u16 target (0xFFFF = all), u32 command_id, (f32 vel_enu_m_s[d])
+    DIGEST   u32 seq, u16 count, count x (u16 agent_id, u32 seq, f64 t_s, u8 lifecycle,
+             u8 has_ref, f32 pos_enu_m[d], f32 ref_enu_m[d] (zeros without a reference))
 
 Sizes (bytes): state 34 (2D) / 38 (3D), with reference 42 / 50; initial 34 / 42;
-epoch 24, with velocity 32 / 36; command 18, with velocity 26 / 30.
+epoch 24, with velocity 32 / 36; command 18, with velocity 26 / 30; digest 18 + 32 n / 40 n.
+Every payload is at most MAX_PAYLOAD_BYTES (128) except a digest (MAX_DIGEST_BYTES).
 
 Positions in a state are float32 (resolution under 8 mm anywhere within the 100 km range
 allowed, ~0.06 mm within 1 km); ``p(0)`` and time stamps are float64. A decoded state is thus
