@@ -440,10 +440,13 @@ class SimBridge:
             hit = np.flatnonzero((iv > 0.0) & (due <= now))
             if hit.size == 0:
                 continue
-            nxt = due[hit] + iv[hit]
-            late = nxt <= now
+            step = iv[hit]
+            nxt = due[hit] + step
+            # keep the phase through tick jitter (at most one message per tick); only a stream
+            # more than a whole interval behind (rate above the tick rate, or a stall) re-phases
+            late = nxt <= now - step
             if late.any():
-                nxt[late] = now + iv[hit][late]
+                nxt[late] = now
             due[hit] = nxt
             veh = self._link_vehicle[hit]
             keep = ~self._silent[veh]

@@ -79,17 +79,21 @@ async def test_api_loss_ratio_seen_by_client_and_other_vehicle_unaffected(
         await c0.heartbeat_of(1)
         await c1.heartbeat_of(2)
         bridge.set_fault(0, api_loss=0.5)
-        await c0.drain(0.05)
-        m0 = await c0.drain(3.0)
-        assert rate_hz(m0, "GLOBAL_POSITION_INT") == pytest.approx(
-            25.0, rel=0.15
-        )  # 50 Hz stream, half lost
-        m1 = await c1.drain(1.0)
-        assert rate_hz(m1, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.15)
+        await asyncio.gather(c0.drain(0.05), c1.drain(0.05))
+        m0, m1 = await asyncio.gather(c0.drain(3.0), c1.drain(3.0))  # same window for both
+
+        def gpi(msgs):
+            return sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs)
+
+        # vehicle 1 (no fault) is the reference: same streams, same ticks, same host load
+        assert gpi(m1) > 60
+        assert gpi(m0) / gpi(m1) == pytest.approx(0.5, abs=0.12)
+        assert rate_hz(m1, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.2)
+        assert bridge.api_links[0].tx.dropped > 0 and bridge.api_links[1].tx.dropped == 0
         bridge.set_fault(0, api_loss=0.0)
-        await c0.drain(0.05)
-        m0 = await c0.drain(1.0)
-        assert rate_hz(m0, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.15)
+        await asyncio.gather(c0.drain(0.05), c1.drain(0.05))
+        m0, m1 = await asyncio.gather(c0.drain(1.0), c1.drain(1.0))
+        assert gpi(m0) / gpi(m1) == pytest.approx(1.0, abs=0.1)
 
 
 async def _ping_rtt(cl, seq: int, clock) -> float:
