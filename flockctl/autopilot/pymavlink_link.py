@@ -364,7 +364,7 @@ class PymavlinkLink(LinkCore):
             await asyncio.sleep(period)
 
     def _request_heartbeat_soon(self) -> None:
-        """REQUEST_MESSAGE(HEARTBEAT) now and 0.2 s later (fire and forget, at most 10/s).
+        """REQUEST_MESSAGE(HEARTBEAT) now and 0.2 s later (fire and forget, >= 20 ms apart).
 
         PX4's receiver answers it by sending its HEARTBEAT stream once, so a command's effect
         is confirmed in milliseconds instead of waiting up to 1 s for the 1 Hz HEARTBEAT; the
@@ -376,7 +376,7 @@ class PymavlinkLink(LinkCore):
 
     def _send_heartbeat_request(self) -> None:
         now = asyncio.get_running_loop().time()
-        if self._closed or self._target_system is None or now - self._hb_request_s < 0.1:
+        if self._closed or self._target_system is None or now - self._hb_request_s < 0.02:
             return
         self._hb_request_s = now
         hb = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
