@@ -257,7 +257,7 @@ async def main() -> int:
         print(f"connect                  {r['connect_s']:.2f} s")
         print(f"arm COMMAND_ACK RTT ms   {summary(r['ack_ms'])}")
         print(
-            f"arm() confirmed ms       {summary(r['arm_confirmed_ms'])}   (waits for the 1 Hz HEARTBEAT)"
+            f"arm() confirmed ms       {summary(r['arm_confirmed_ms'])}   (ACK + a HEARTBEAT showing armed)"
         )
         print(
             f"position -> state ms     {summary(r['pos_state_ms'])}   ({pct(r['pos_state_ms'], 0.5) / b50:.1f}x baseline p50)"
