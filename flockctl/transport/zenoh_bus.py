@@ -99,6 +99,9 @@ class ZenohBus(BusBase):
 
     # ------------------------------------------------------------------ open / close
     async def _open_transport(self) -> None:
+        with self._inbox_lock:  # nothing left over from a previous session of this object
+            self._inbox.clear()
+            self._flush_scheduled = False
         zc = zenoh_config(self._config)
         try:
             async with asyncio.timeout(self._config.open_timeout_s):

@@ -409,6 +409,16 @@ async def test_closing_ends_event_iteration(net):
             await a.next_event()
 
 
+async def test_a_bus_can_be_reopened(net):
+    a, b = net.make(1), net.make(2)
+    async with b:
+        for _ in range(2):
+            async with a:
+                await wait_members(a, {2}, timeout_s=15)  # Zenoh re-connects with back-off
+                box = Inbox(a)
+                await publish_until(b, box, lambda s: state(2, s), lambda bx: bx.of(AgentState))
+
+
 async def test_close_is_bounded_and_idempotent(net):
     a = net.make(1)
     async with asyncio.timeout(10):
