@@ -254,6 +254,9 @@ async def test_params_check_and_set_offboard_loss_action(kind):
         assert await link.set_param("COM_OF_LOSS_T", 0.5) == pytest.approx(0.5)
         assert bridge.commanders[0].params["COM_OF_LOSS_T"] == pytest.approx(0.5)
         assert isinstance(await link.get_param("MAV_SYS_ID"), int)
+        with pytest.raises(CommandRejected) as e:  # PX4 does not answer unknown names
+            await link.get_param("NO_SUCH_PRM")
+        assert e.value.result == "NO_SUCH_PARAM"
 
 
 async def test_two_vehicles_two_links(kind):
