@@ -102,8 +102,13 @@ def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.n
 def free_udp_ports(count: int) -> int:
     """A base port such that base..base+count-1 are free UDP ports on loopback."""
     rnd = random.Random()
+    # Below the kernel's ephemeral range, which other sockets (sim_bridge's own) draw from.
+    lo_eph = 32768
+    with contextlib.suppress(OSError, ValueError):
+        lo_eph = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    hi = max(lo_eph - count, 11000)
     for _ in range(200):
-        base = rnd.randrange(20000, 60000 - count)
+        base = rnd.randrange(10000, hi)
         socks = []
         try:
             for k in range(count):
@@ -201,6 +206,7 @@ class Swarm:
         self.states: dict[int, AgentState] = {}
         self.procs: dict[int, asyncio.subprocess.Process] = {}
         self.exit_codes: dict[int, list[int]] = {}
+        self._exited: set[int] = set()
         self.epoch: StartEpoch | None = None
         self.events_log: list[tuple[float, str]] = []
         self._stack = contextlib.AsyncExitStack()
@@ -299,6 +305,13 @@ class Swarm:
             p.send_signal(sig)
             self.note(f"agent {i} killed with signal {sig}")
 
+    async def start_agent_after_exit(self, i: int) -> None:
+        p = self.procs.get(i)
+        if p is not None:
+            await p.wait()
+            self._collect_exits()
+        await self.start_agent(i)
+
     async def _stop_agents(self) -> None:
         for i, p in self.procs.items():
             if p.returncode is None:
@@ -312,7 +325,15 @@ class Swarm:
                 with contextlib.suppress(ProcessLookupError):
                     p.kill()
                 await p.wait()
-            self.exit_codes.setdefault(i, []).append(p.returncode)
+        self._collect_exits()
+
+    def _collect_exits(self) -> None:
+        """Record each agent process's exit code once (a restarted agent has several)."""
+        for i, p in self.procs.items():
+            if p.returncode is not None and p.pid not in self._exited:
+                self._exited.add(p.pid)
+                self.exit_codes.setdefault(i, []).append(p.returncode)
+                self.note(f"agent {i} exited with {p.returncode}")
 
     def note(self, text: str) -> None:
         t = time.time() - self.epoch.t0_unix_s if self.epoch else math.nan
@@ -332,10 +353,7 @@ class Swarm:
             self._drain()
             if pred():
                 return True
-            for i, p in self.procs.items():
-                if p.returncode is not None and i not in self.exit_codes:
-                    self.exit_codes[i] = [p.returncode]
-                    self.note(f"agent {i} exited with {p.returncode}")
+            self._collect_exits()
             await asyncio.sleep(0.1)
         self.note(f"timeout waiting for {what}")
         return False
@@ -422,7 +440,8 @@ class Swarm:
                 d = np.linalg.norm(p[:, None] - p[None], axis=-1)
                 min3d = min(min3d, float(d[np.triu_indices(len(p), 1)].min()))
         last = self.truth.latest()
-        landed = [int(i) for i in np.flatnonzero(~last["armed"] & (last["landed"] == ON_GROUND))] if last else []
+        landed = [int(i) for i in np.flatnonzero(
+            ~last["armed"] & (last["landed"] == ON_GROUND) & ~last["failed"])] if last else []
         extra = {
             "vehicles": self.n,
             "link": self.opts.link,
@@ -431,7 +450,7 @@ class Swarm:
             "packet_loss": self.opts.packet_loss,
             "min_separation_3d_whole_flight_m": min3d,
             "landed": landed,
-            "all_landed": len(landed) == self.n,
+            "all_landed": len(landed) == self.n,  # a vehicle whose motors failed did not land
             "motor_failed": [int(i) for i in np.flatnonzero(last["failed"])] if last else [],
             "agent_exit_codes": {str(k): v for k, v in self.exit_codes.items()},
             "events": [[round(t, 2) if math.isfinite(t) else None, e] for t, e in self.events_log],

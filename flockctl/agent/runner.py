@@ -423,7 +423,9 @@ class Agent:
                 if link_lost_since is None:
                     link_lost_since = now_m
                     log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
-                    self._state(Lifecycle.HOLD)
+                    # FAULT: neighbours drop us from the flock (our position is no longer known;
+                    # a ghost at the last position would hold the flock back).
+                    self._state(Lifecycle.FAULT)
                 if now_m - link_lost_since > a.link_lost_exit_s:
                     self._state(Lifecycle.FAULT)
                     return ExitCode.LINK_LOST
@@ -432,6 +434,7 @@ class Agent:
             if link_lost_since is not None:
                 log.warning("agent %d: autopilot link back after %.1f s", self.id, now_m - link_lost_since)
                 link_lost_since, interrupted_at = None, now_m
+                self._state(Lifecycle.HOLD)  # then resumes below if the vehicle is holding for us
             cmd, self.s.command = self.s.command, None
             if cmd is not None:
                 code = await self._operator(cmd)

@@ -1,0 +1,160 @@
+"""End to end: real agent processes over real Zenoh and real MAVLink/UDP, flying sim_bridge.
+
+These are the product's acceptance runs (issue 4). Each starts a sim_bridge process, a Zenoh
+router in the test, and N `flockctl agent` processes; metrics come from sim_bridge's ground truth.
+They take real time (about 1-3 minutes each).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from flockctl.swarm import Swarm, SwarmOptions, run_swarm
+from flockctl.transport import Lifecycle
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+def metrics_after(res, t_from: float, t_to: float = np.inf) -> dict[str, np.ndarray]:
+    sel = (res.t >= t_from) & (res.t <= t_to)
+    return {k: v[sel] for k, v in res.metrics.items()}
+
+
+def test_field_law_n10_100s(tmp_path):
+    """The main job on its defaults: N = 10, 100 s, field law (issue 4's figures)."""
+    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=10, duration_s=100.0, out_dir=tmp_path,
+                                                 plots=True)))
+    r, x = summary["results"], summary["extra"]
+    assert summary["ok"], summary
+    assert r["velocity_dispersion_after_30s_m_s"] <= 0.15
+    assert r["min_separation_m"] >= 0.5
+    assert x["min_separation_3d_whole_flight_m"] >= 0.5
+    assert x["all_landed"] and r["collisions_max"] == 0
+    assert all(codes == [0] for codes in x["agent_exit_codes"].values()), x["agent_exit_codes"]
+    # outputs as flockctl sim writes them, from ground truth
+    npz = np.load(tmp_path / "trajectory.npz")
+    assert npz["pos"].shape[1:] == (10, 2) and len(npz["t"]) >= 900
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0]
+    assert "velocity_dispersion" in header and "gamma" in header
+    for png in ("snapshots.png", "gamma.png", "separation.png"):
+        assert (tmp_path / png).exists()
+    assert len(list((tmp_path / "records").glob("agent_*.csv"))) == 10
+
+
+def test_migration_aligns(tmp_path):
+    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=10, duration_s=60.0, out_dir=tmp_path,
+                                                 migrate_m_s=(1.0, 0.0), plots=False)))
+    r = summary["results"]
+    assert summary["ok"]
+    assert r["gamma_mean_after_30s"] >= 0.9
+    assert r["min_separation_m"] >= 0.5
+    # the flock really went east at about 1 m/s (ground truth)
+    npz = np.load(tmp_path / "trajectory.npz")
+    c = npz["pos"].mean(axis=1)
+    t = npz["t"]
+    v_east = (c[-1, 0] - c[t >= 10][0, 0]) / (t[-1] - t[t >= 10][0])
+    assert 0.8 <= v_east <= 1.8, v_east
+
+
+def test_paper_law_oscillates_on_px4_like_vehicles(tmp_path):
+    """Fidelity check of sim_bridge: the paper's law shows the oscillation measured on real PX4."""
+    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=10, duration_s=60.0, out_dir=tmp_path,
+                                                 law="position", plots=False)))
+    r = summary["results"]
+    # real PX4 (6 vehicles): speed relative to the group 0.61-0.65 m/s; the field law: <= 0.15
+    assert r["velocity_dispersion_after_30s_m_s"] >= 0.3, r
+
+
+async def _garbage(port: int, swarm: str, stop: asyncio.Event) -> int:
+    """A garbage publisher on the swarm's key space (a plain Zenoh client of the router)."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    rng = np.random.default_rng(7)
+    sent = 0
+    session = await asyncio.to_thread(zenoh.open, conf)
+    try:
+        keys = [f"flock/{swarm}/state/3", f"flock/{swarm}/state/x", f"flock/{swarm}/init/1",
+                f"flock/{swarm}/cmd", f"flock/{swarm}/epoch"]
+        while not stop.is_set():
+            for k in keys:
+                session.put(k, bytes(rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8)))
+                sent += 1
+            await asyncio.sleep(0.05)
+    finally:
+        await asyncio.to_thread(session.close)
+    return sent
+
+
+def test_faults_restart_dead_vehicle_garbage(tmp_path):
+    """An agent killed (SIGKILL) and restarted mid-flight rejoins; a vehicle whose motors fail
+    drops out and the rest flock on; a garbage publisher on the key space changes nothing."""
+    opts = SwarmOptions(vehicles=8, duration_s=75.0, out_dir=tmp_path, plots=False)
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            stop = asyncio.Event()
+            garbage = asyncio.create_task(_garbage(sw.zenoh_port, sw.cfg.swarm.name, stop))
+            assert await sw.start()
+            await sw.fly(12.0)
+            sw.kill_agent(1, signal.SIGKILL)
+            await sw.fly(4.0)
+            await sw.start_agent_after_exit(1)
+            ok = await sw._wait("agent 1 rejoins",
+                                lambda: sw.states.get(1) is not None
+                                and sw.states[1].lifecycle is Lifecycle.FLOCKING
+                                and sw.procs[1].returncode is None, 60.0)
+            assert ok, "restarted agent did not rejoin"
+            sw.note("agent 1 rejoined")
+            await sw.fly(5.0)
+            reply = await sw.bridge_request({"cmd": "fault", "vehicles": [2],
+                                             "set": {"motor_failure": True}})
+            assert reply["ok"], reply
+            sw.note("vehicle 2 motor failure")
+            await sw.fly(max(opts.duration_s - (time.time() - sw.epoch.t0_unix_s), 5.0))
+            stop.set()
+            sent = await garbage
+            await sw.land()
+            return sw, sent
+
+    sw, sent = asyncio.run(scenario())
+    res, extra = sw.result()
+    assert sent > 100
+    assert extra["bus_counters"]["invalid"]["STATE"] > 0  # garbage seen, dropped, counted
+    events = dict((e, t) for t, e in extra["events"] if t is not None)
+    t_fail = events["vehicle 2 motor failure"]
+    late = metrics_after(res, t_fail + 15.0)
+    assert np.nanmax(late["velocity_dispersion"]) <= 0.3
+    assert np.nanmean(late["velocity_dispersion"]) <= 0.15
+    assert np.nanmin(res.metrics["min_separation"]) >= 0.5
+    assert 2 in extra["motor_failed"]
+    assert sorted(extra["landed"]) == [0, 1, 3, 4, 5, 6, 7]
+    codes = extra["agent_exit_codes"]
+    assert codes["1"] == [-signal.SIGKILL, 0]  # killed, then the restarted agent landed
+    for i in (0, 3, 4, 5, 6, 7):
+        assert codes[str(i)] == [0], codes
+
+
+def test_packet_loss_20_percent(tmp_path):
+    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=6, duration_s=60.0, out_dir=tmp_path,
+                                                 packet_loss=0.2, plots=False)))
+    r, x = summary["results"], summary["extra"]
+    assert summary["ok"], x
+    assert r["velocity_dispersion_after_30s_m_s"] <= 0.15
+    assert r["min_separation_m"] >= 0.5
+
+
+def test_mavsdk_backend_flies(tmp_path):
+    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=3, duration_s=25.0, out_dir=tmp_path,
+                                                 link="mavsdk", plots=False)))
+    assert summary["ok"], summary["extra"]
+    assert summary["results"]["min_separation_m"] >= 0.5
