@@ -4,9 +4,11 @@ MAVSDK owns the socket, the GCS heartbeat, command retries and the 20 Hz offboar
 This adapter adds what the port promises on top:
 - telemetry subscriptions (callbacks on MAVSDK's thread) decoded and handed to the loop with
   ``loop.call_soon_threadsafe``; blocking plugin calls run in the default executor;
-- mode changes confirmed from ``flight_mode`` (= HEARTBEAT.custom_mode), never from MAVSDK's
-  own result (which returns on PX4's first, immediate ACK);
-- heartbeat age from the ``health`` subscription (fires on each HEARTBEAT);
+- mode changes confirmed from HEARTBEAT.custom_mode (raw HEARTBEATs via the MavlinkDirect
+  plugin, plus MAVSDK's ``flight_mode``), never from MAVSDK's own result (which returns on PX4's
+  first, immediate ACK); after a state command a HEARTBEAT is requested (REQUEST_MESSAGE 0);
+- heartbeat age and ``system_status`` from those HEARTBEATs (and the ``health`` subscription,
+  which MAVSDK fires on each HEARTBEAT);
 - the same setpoint validation/clamping and staleness guard as the pymavlink adapter;
 - MAVSDK errors translated: TIMEOUT / NO_SYSTEM / CONNECTION_ERROR -> LinkError, other
   results -> CommandRejected(command, result name).
@@ -15,12 +17,13 @@ Differences from pymavlink (documented in ``docs/autopilot.md``): takeoff sets
 ``MIS_TAKEOFF_ALT`` then sends MAVSDK's all-NaN NAV_TAKEOFF (PX4: home + MIS_TAKEOFF_ALT);
 MAVSDK's velocity setpoint always carries a yaw (type_mask 2503), so ``yaw_rad=None`` holds the
 heading seen when the stream started; leaving OFFBOARD goes through ``offboard.stop()``, which
-MAVSDK implements as stream stop + Hold; ``system_status`` is not exposed (None).
+MAVSDK implements as stream stop + Hold.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 from collections.abc import Callable
@@ -29,6 +32,7 @@ from typing import Any
 from mavsdk.asyncio import Configuration, Mavsdk
 from mavsdk.asyncio.exceptions import MavsdkError
 from mavsdk.plugins.action import Action, ActionError
+from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkDirectError, MavlinkMessage
 from mavsdk.plugins.offboard import Offboard, OffboardError, VelocityNedYaw
 from mavsdk.plugins.param import Param, ParamError
 from mavsdk.plugins.telemetry import FlightMode as MsFlightMode
@@ -45,6 +49,7 @@ from .port import (
     LandedState,
     LinkOptions,
     VelocitySetpoint,
+    decode_px4_custom_mode,
 )
 from .url import MavlinkUrl, parse_url
 
@@ -68,6 +73,11 @@ _MODES = {
     MsFlightMode.STABILIZED: FlightMode.STABILIZED,
 }
 _LINK_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
+# commands whose effect shows in HEARTBEAT (after their ACK we ask PX4 for one at once)
+_STATE_COMMANDS = frozenset(
+    {"ARM", "DISARM", "KILL", "NAV_TAKEOFF", "NAV_LAND", "DO_SET_MODE HOLD", "DO_SET_MODE RTL",
+     "DO_SET_MODE OFFBOARD", "OFFBOARD_STOP"}
+)  # fmt: skip
 _lib_log = logging.getLogger(__name__ + ".libmavsdk")
 _lib_log_routed = False
 
@@ -108,6 +118,8 @@ class MavsdkLink(LinkCore):
         self._action: Action | None = None
         self._offboard: Offboard | None = None
         self._param: Param | None = None
+        self._direct: MavlinkDirect | None = None
+        self._hb_request_s = -math.inf
         self._subs: list[tuple[Callable[[Any], None], Any]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._streaming = False
@@ -137,13 +149,13 @@ class MavsdkLink(LinkCore):
                 unsubscribe(handle)
             except Exception as e:  # noqa: BLE001  (teardown best effort)
                 log.debug("mavsdk unsubscribe failed: %s", e)
-        for plugin in (self._offboard, self._action, self._param, self._telemetry):
+        for plugin in (self._direct, self._offboard, self._action, self._param, self._telemetry):
             if plugin is not None:
                 try:
                     plugin.destroy()
                 except Exception as e:  # noqa: BLE001  (teardown best effort)
                     log.debug("mavsdk plugin destroy failed: %s", e)
-        self._offboard = self._action = self._param = self._telemetry = None
+        self._offboard = self._action = self._param = self._telemetry = self._direct = None
         if self._mavsdk is not None:
             m, self._mavsdk = self._mavsdk, None
             await loop.run_in_executor(None, m.destroy)
@@ -208,6 +220,7 @@ class MavsdkLink(LinkCore):
         self._offboard = Offboard(raw)
         self._param = Param(raw)
         self._subscribe_all(raw)
+        self._subscribe_heartbeat(raw)
         await self._poll_initial()
         self._connected = True
         self._heartbeat_seen()
@@ -320,11 +333,63 @@ class MavsdkLink(LinkCore):
         handle = raw_system.subscribe_is_connected(lambda c, _u=None: cb(c))
         self._subs.append((raw_system.unsubscribe_is_connected, handle))
 
+    def _subscribe_heartbeat(self, raw_system: Any) -> None:
+        """Raw HEARTBEATs via MavlinkDirect: system_status (MAVSDK does not expose it), armed and
+        mode straight from custom_mode, and a way to ask for a HEARTBEAT after a command."""
+        try:
+            self._direct = MavlinkDirect(raw_system)
+        except (RuntimeError, ValueError) as e:
+            log.info("%s: MavlinkDirect unavailable (%s): heartbeat from health only", self.kind, e)
+            return
+        sysid = self._state.system_id
+        compid = self.options.target_component
+        s = self._state
+
+        def on_heartbeat(msg: Any) -> None:
+            if msg.system_id != sysid or msg.component_id != compid:
+                return
+            f = json.loads(msg.fields_json)
+            base = int(f.get("base_mode", 0))
+            s.armed = bool(base & 128)
+            s.mode = (
+                decode_px4_custom_mode(int(f.get("custom_mode", 0)))
+                if base & 1
+                else FlightMode.UNKNOWN
+            )
+            s.system_status = int(f.get("system_status", 0))
+            self._heartbeat_seen()
+
+        handle = self._direct.subscribe_message("HEARTBEAT", self._from_thread(on_heartbeat))
+        self._subs.append((self._direct.unsubscribe_message, handle))
+
+    def _request_heartbeat_soon(self) -> None:
+        """REQUEST_MESSAGE(HEARTBEAT) now and 0.2 s later, as the pymavlink adapter does."""
+        if self._direct is None:
+            return
+        self._send_heartbeat_request()
+        asyncio.get_running_loop().call_later(0.2, self._send_heartbeat_request)
+
+    def _send_heartbeat_request(self) -> None:
+        now = asyncio.get_running_loop().time()
+        if self._closed or self._direct is None or now - self._hb_request_s < 0.02:
+            return
+        self._hb_request_s = now
+        sysid, o = self._state.system_id, self.options
+        fields = {"target_system": sysid, "target_component": o.target_component, "command": 512,
+                  "confirmation": 0, "param1": 0.0, "param2": 0.0, "param3": 0.0, "param4": 0.0,
+                  "param5": 0.0, "param6": 0.0, "param7": 0.0}  # fmt: skip
+        msg = MavlinkMessage("COMMAND_LONG", o.source_system, o.source_component, sysid,
+                             o.target_component, json.dumps(fields))  # fmt: skip
+        try:
+            self._direct.send_message(msg)
+        except MavlinkDirectError as e:
+            log.debug("%s: heartbeat request not sent: %s", self.kind, e)
+
     # ------------------------------------------------------------------ error mapping
     async def _do(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
         self._require_connected()
         try:
-            return await self._call(fn, *args)
+            result = await self._call(fn, *args)
         except (ActionError, OffboardError, ParamError, TelemetryError) as e:
             result = getattr(getattr(e, "result", None), "name", str(e))
             if result in _LINK_RESULTS:
@@ -334,6 +399,9 @@ class MavsdkLink(LinkCore):
             raise CommandRejected(
                 what, result, self._state.statustexts[-1] if self._state.statustexts else ""
             ) from None
+        if what in _STATE_COMMANDS:
+            self._request_heartbeat_soon()
+        return result
 
     # ------------------------------------------------------------------ setpoints
     def _stream_active(self) -> bool:

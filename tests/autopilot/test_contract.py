@@ -123,6 +123,7 @@ async def test_full_flight(kind):
             w = tg.create_task(watch())
             await link.arm()
             assert link.telemetry().armed and bridge.truth().armed[0]
+            await link.wait_for(lambda t: t.system_status == 4, 2.0)  # MAV_STATE_ACTIVE (HEARTBEAT)
             await link.takeoff(2.0)
             t = await link.wait_for(lambda t: t.rel_alt_m > 1.7 and t.mode is FlightMode.HOLD, 15.0)
             assert t.in_air and bridge.truth().pos_enu_m[0, 2] > 1.5
