@@ -59,10 +59,11 @@ def cmd_agent(args: argparse.Namespace) -> int:
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
                             state_dir=args.state_dir)
     cfg = _zenoh_overrides(cfg, args)
-    return asyncio.run(_run_agent(args.id, cfg, args.mavlink, args.link))
+    return asyncio.run(_run_agent(args.id, cfg, args.mavlink, args.link,
+                                  "digest" if args.zenoh_digest else "direct"))
 
 
-async def _run_agent(agent_id: int, cfg, url: str, kind: str) -> int:
+async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct") -> int:
     from flockctl.agent import Agent
     from flockctl.autopilot import open_link
     from flockctl.transport import ZenohBus
@@ -72,7 +73,8 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, task.cancel)
     link = open_link(url, kind, options=cfg.link)
-    bus = ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3)
+    bus = ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3,
+                   state_source=state_source)
     try:
         async with link, bus:
             code = await Agent(agent_id, cfg, link, bus).run()
@@ -93,6 +95,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         vehicles=args.vehicles, duration_s=args.duration, out_dir=Path(args.out), link=args.link,
         config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
+        relay={"auto": None, "on": True, "off": False}[args.relay],
     )
     summary = asyncio.run(run_swarm(opts))
     print_summary(summary)
@@ -159,6 +162,8 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
                    help="flocking law (default: the config's, else field)")
     p.add_argument("--record-dir", help="write the flight record here")
     p.add_argument("--state-dir", help="where p(0) is persisted for restarts")
+    p.add_argument("--zenoh-digest", action="store_true",
+                   help="take neighbours' states from the router's relay digest (large swarms)")
     _add_zenoh_args(p)
     p.set_defaults(func=cmd_agent)
 
@@ -174,6 +179,8 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--faults", help="sim_bridge fault script (TOML/JSON)")
     p.add_argument("--packet-loss", type=float, default=0.0,
                    help="loss ratio on every MAVLink link, both ways (0..1)")
+    p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
+                   help="Zenoh state relay (one digest per 50 ms instead of N states): auto = N > 20")
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=cmd_swarm)
 

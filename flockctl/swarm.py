@@ -50,6 +50,8 @@ from flockctl.transport import (
 log = logging.getLogger(__name__)
 
 ON_GROUND = 1
+RELAY_AUTO_N = 20
+RELAY_PERIOD_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,13 @@ class SwarmOptions:
     ready_timeout_s: float = 120.0
     land_timeout_s: float = 120.0
     epoch_delay_s: float = 2.0
+    #: Zenoh state relay in the router (one digest per period instead of N states per agent);
+    #: None = on above RELAY_AUTO_N vehicles (docs/zenoh.md: needed for 20 Hz at N = 50)
+    relay: bool | None = None
+
+    @property
+    def use_relay(self) -> bool:
+        return self.relay if self.relay is not None else self.vehicles > RELAY_AUTO_N
 
     def __post_init__(self) -> None:
         if not isinstance(self.vehicles, int) or self.vehicles < 1:
@@ -249,7 +258,8 @@ class Swarm:
         zc = ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{self.zenoh_port}",),
                          multicast_scouting=False, gossip_scouting=False)
         self.bus = await self._stack.enter_async_context(
-            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3))
+            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3,
+                     relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None))
         self._stack.push_async_callback(self._stop_agents)
         for i in range(self.n):
             await self.start_agent(i)
@@ -291,6 +301,8 @@ class Swarm:
             cmd += ["--config", str(self.opts.config)]
         if self.opts.law is not None:
             cmd += ["--law", self.opts.law]
+        if self.opts.use_relay:
+            cmd += ["--zenoh-digest"]
         logf = open(self.out / "logs" / f"agent_{i}.log", "ab")
         self._log_files.append(logf)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -448,6 +460,7 @@ class Swarm:
             "law": self.cfg.agent.law,
             "migrate_m_s": self.opts.migrate_m_s,
             "packet_loss": self.opts.packet_loss,
+            "zenoh_relay": self.opts.use_relay,
             "min_separation_3d_whole_flight_m": min3d,
             "landed": landed,
             "all_landed": len(landed) == self.n,  # a vehicle whose motors failed did not land

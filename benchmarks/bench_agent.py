@@ -1,0 +1,79 @@
+"""Onboard-agent benchmarks: control-tick latency (neighbour table -> setpoint) at 10/50/200
+neighbours, p50/p99, for the field law and the paper's law, against the bare kernel call as the
+baseline in the same run.
+
+    python benchmarks/bench_agent.py
+
+The tick measured here is what the agent does per control period besides I/O: neighbour table
+to arrays, the law's sub-steps (5 model steps at 20 Hz), the safety layer. End-to-end latency
+and per-process CPU/memory come from a SITL swarm run (docs/agent.md).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from flockctl.agent import safety
+from flockctl.agent.config import AgentConfig
+from flockctl.agent.law import make_law
+from flockctl.agent.table import NeighbourTable
+from flockctl.model import accel_agent
+from flockctl.transport import AgentState, InitialPosition, Lifecycle
+
+
+def build_table(k: int, rng: np.random.Generator) -> NeighbourTable:
+    t = NeighbourTable(0, 2, 10.0)
+    t.set_epoch(1)
+    side = 2.0 * np.sqrt(k)  # ~2 m spacing: all within reach at k = 10, a dense flock at 200
+    for j in range(1, k + 1):
+        p = rng.uniform(-side, side, 2)
+        for seq in (1, 2):
+            t.update_state(AgentState(agent_id=j, seq=seq, t_s=100.0 + 0.05 * seq,
+                                      pos_enu_m=(p[0], p[1], 10.0), lifecycle=Lifecycle.FLOCKING,
+                                      ref_enu_m=(p[0] + 0.01 * seq, p[1], 10.0)), 0.0)
+        t.update_initial(InitialPosition(agent_id=j, epoch_id=1, pos0_enu_m=(p[0], p[1], 10.0)))
+    return t
+
+
+def percentiles(xs: list[float]) -> tuple[float, float]:
+    xs = sorted(xs)
+    return xs[len(xs) // 2], xs[int(0.99 * (len(xs) - 1))]
+
+
+def main() -> None:
+    cfg = AgentConfig()
+    rng = np.random.default_rng(0)
+    print("agent control tick at 20 Hz (5 model sub-steps), microseconds:")
+    print(f"  {'neighbours':>10} {'law':>9} {'p50':>8} {'p99':>8} {'kernel call p50 (baseline)':>28}")
+    for k in (10, 50, 200):
+        table = build_table(k, rng)
+        for law_name in ("field", "position"):
+            law = make_law(law_name, cfg.model_params, cfg.field_)
+            own = np.zeros(2)
+            law.reset(own, t_s=20.0)
+            t_model = 20.0
+            times = []
+            for _ in range(400):
+                t0 = time.perf_counter()
+                nb = table.arrays(0.0)
+                t_model += 0.05
+                out = law.step(own, own, nb, t_model, 0.05, None, t0_swarm_s=80.0)
+                cmd = np.array([*out.vel_cmd_m_s, 0.0])
+                safety.check(cmd, np.array([0.0, 0.0, 10.0]), np.zeros(3), nb.pos3_m, 0.05, cfg.safety)
+                times.append((time.perf_counter() - t0) * 1e6)
+            nb = table.arrays(0.0)
+            base = []
+            for _ in range(400):
+                t0 = time.perf_counter()
+                accel_agent(own, nb.pos_m, 20.0, cfg.model_params, own_pos0_m=own, nbr_pos0_m=nb.pos0_m)
+                base.append((time.perf_counter() - t0) * 1e6)
+            p50, p99 = percentiles(times)
+            print(f"  {k:>10} {law_name:>9} {p50:8.0f} {p99:8.0f} {statistics.median(base):28.0f}")
+    print("  (a tick's budget at 20 Hz is 50,000 us)")
+
+
+if __name__ == "__main__":
+    main()
