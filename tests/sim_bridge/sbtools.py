@@ -122,6 +122,20 @@ class RawClient:
                         return m
                 await self._recv_some(0.2)
 
+    async def wait_statustext(self, fragment: str, timeout_s: float = 5.0) -> str:
+        """Wait until a STATUSTEXT containing ``fragment`` has been received (ever)."""
+        async with asyncio.timeout(timeout_s):
+            while True:
+                for t in self.statustexts:
+                    if fragment in t:
+                        return t
+                self._event.clear()  # keep the inbox: later waits may need those messages
+                try:
+                    async with asyncio.timeout(0.1):
+                        await self._event.wait()
+                except TimeoutError:
+                    pass
+
     async def wait_type(self, name: str, timeout_s: float = 5.0, **fields: Any) -> Any:
         return await self.wait(
             lambda m: m.get_type() == name and all(getattr(m, k) == v for k, v in fields.items()),

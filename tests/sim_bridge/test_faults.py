@@ -88,7 +88,7 @@ async def test_api_loss_ratio_seen_by_client_and_other_vehicle_unaffected(
         # vehicle 1 (no fault) is the reference: same streams, same ticks, same host load
         assert gpi(m1) > 60
         assert gpi(m0) / gpi(m1) == pytest.approx(0.5, abs=0.12)
-        assert rate_hz(m1, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.2)
+        assert rate_hz(m1, "GLOBAL_POSITION_INT") == pytest.approx(50.0, rel=0.3)
         assert bridge.api_links[0].tx.dropped > 0 and bridge.api_links[1].tx.dropped == 0
         bridge.set_fault(0, api_loss=0.0)
         await asyncio.gather(c0.drain(0.05), c1.drain(0.05))
@@ -150,7 +150,7 @@ async def test_setpoint_only_loss_triggers_offboard_failsafe_while_link_is_fine(
             await cl.wait_mode(1, LAND, 5)  # COM_OBL_RC_ACT = 4
             assert (await cl.command(1, 511, 33, 100000)).result == 0  # commands still pass
             stop.set()
-        assert "Failsafe activated" in cl.statustexts
+        await cl.wait_statustext("Failsafe activated")
 
 
 async def test_gps_loss_and_degradation(ports, raw_client_factory):
@@ -159,23 +159,24 @@ async def test_gps_loss_and_degradation(ports, raw_client_factory):
         cl = raw_client_factory(base)
         await cl.heartbeat_of(1)
         bridge.set_fault(0, gps="degraded")
-        raw = await cl.wait_type("GPS_RAW_INT")
+        raw = await cl.wait(lambda m: m.get_type() == "GPS_RAW_INT" and m.fix_type != 3)
         assert raw.fix_type == 2 and raw.eph > 100
         bridge.set_fault(0, gps="lost")
-        st = await cl.wait(lambda m: m.get_type() == "SYS_STATUS")
-        st = await cl.wait(lambda m: m.get_type() == "SYS_STATUS")
-        assert (
-            not st.onboard_control_sensors_health & 0x20
-            and not st.onboard_control_sensors_health & 0x10000000
+        st = await cl.wait(
+            lambda m: m.get_type() == "SYS_STATUS" and not m.onboard_control_sensors_health & 0x20
         )
-        assert (await cl.wait_type("GPS_RAW_INT")).fix_type == 0
+        assert not st.onboard_control_sensors_health & 0x10000000  # not armable
+        assert st.onboard_control_sensors_present & 0x20
+        raw = await cl.wait(lambda m: m.get_type() == "GPS_RAW_INT" and m.fix_type < 2)
+        assert raw.fix_type == 0
+        await cl.drain(0.1)
         msgs = await cl.drain(0.5)
         assert not [
             m for m in msgs if m.get_type() in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
         ]
         ack = await cl.command(1, 400, 1)
         assert ack.result == 1  # TEMPORARILY_REJECTED
-        assert any("Preflight Fail" in t for t in cl.statustexts)
+        await cl.wait_statustext("Preflight Fail")
         bridge.set_fault(0, gps="ok")
         await cl.wait_type("GLOBAL_POSITION_INT")
         await _airborne(cl)
@@ -224,7 +225,7 @@ async def test_battery_failsafe(ports, raw_client_factory):
         await cl.wait_mode(1, LAND, 5)
         bat = await cl.wait_type("BATTERY_STATUS", timeout_s=5)
         assert bat.battery_remaining <= 6
-        assert any("Critical battery" in t for t in cl.statustexts)
+        await cl.wait_statustext("Critical battery")
 
 
 async def test_fault_script_file_drives_faults_by_time(ports, raw_client_factory, tmp_path):

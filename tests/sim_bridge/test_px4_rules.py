@@ -55,7 +55,7 @@ async def test_arming_rules_and_takeoff_altitude_semantics(ports, raw_client_fac
         assert (await cl.command(1, 400, 1)).result == 0
         # preflight auto-disarm after COM_DISARM_PRFLT without takeoff
         await cl.wait(lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & 128, timeout_s=5)
-        assert "Disarmed by auto preflight disarming" in cl.statustexts
+        await cl.wait_statustext("Disarmed by auto preflight disarming")
         # takeoff while disarmed switches the mode; arming then takes off; p7 is AMSL
         assert (await cl.command(1, 22, NAN, 0, 0, NAN, NAN, NAN, HOME_ALT + 4.0)).result == 0
         await cl.wait_mode(1, TAKEOFF, 3)
@@ -67,7 +67,7 @@ async def test_arming_rules_and_takeoff_altitude_semantics(ports, raw_client_fac
         # "already higher than takeoff altitude"
         assert (await cl.command(1, 22, NAN, 0, 0, NAN, NAN, NAN, NAN)).result == 0
         await cl.wait_mode(1, HOLD, 10)
-        assert "Already higher than takeoff altitude" in cl.statustexts
+        await cl.wait_statustext("Already higher than takeoff altitude")
         # kill = forced disarm in flight: motors stop, vehicle falls
         assert (await cl.command(1, 400, 0, 21196)).result == 0
         async with asyncio.timeout(5):
@@ -94,7 +94,7 @@ async def test_arm_in_offboard_needs_stream_and_flight_termination(ports, raw_cl
         )  # > COM_OF_LOSS_T simulated: stream gone, still OFFBOARD (disarmed)
         assert bridge.commanders[0].mode == Mode.OFFBOARD
         assert (await cl.command(1, 400, 1)).result == 1
-        assert "Arming denied: Resolve system health failures first" in cl.statustexts
+        await cl.wait_statustext("Arming denied: Resolve system health failures first")
         # with a stream, arming in OFFBOARD works and the vehicle climbs at the commanded rate
         stop = asyncio.Event()
         async with asyncio.TaskGroup() as tg:
@@ -265,7 +265,7 @@ async def test_rtl_climbs_returns_lands_disarms(ports, raw_client_factory):
         t = bridge.truth()
         assert max_alt == pytest.approx(5.0, abs=0.4)
         assert np.hypot(*t.pos_enu_m[0, :2]) < 0.6 and t.pos_enu_m[0, 2] == 0.0
-        assert "Disarmed by landing" in cl.statustexts
+        await cl.wait_statustext("Disarmed by landing")
 
 
 async def test_routing_malformed_and_out_of_order_never_crash(ports, raw_client_factory, caplog):
