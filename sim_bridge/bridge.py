@@ -359,19 +359,20 @@ class SimBridge:
         dt = cfg.physics_dt_s
         tick = 1.0 / cfg.tick_rate_hz
         next_tick = self.sim_t_s
-        max_lag = max(self.cfg.max_lag_s, 2 * tick)
+        elastic = cfg.max_lag_s is not None
+        max_lag = max(cfg.max_lag_s, 2 * tick) if elastic else 0.5
         while True:
             next_tick += tick
             await self._clock.sleep_until(next_tick)
             now = self._clock.now()
             lag = now - next_tick
-            if lag > max_lag:  # the host stalled us: stretch simulated time (elastic clock)
+            if lag > max_lag:  # the host stalled us
                 self.overruns += 1
                 skip = getattr(self._clock, "skip", None)
-                if skip is not None:
+                if elastic and skip is not None:  # stretch simulated time (elastic clock)
                     skip(lag)
                     now = self._clock.now()
-                else:
+                else:  # stay on the wall clock: re-sync the ticks, physics catches up (capped)
                     next_tick = now
             try:
                 self._tick(now, dt)

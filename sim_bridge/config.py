@@ -55,9 +55,10 @@ class BridgeConfig:
     rate_scale: float = 1.0  # multiplies every default telemetry rate except HEARTBEAT
     stream_rates_hz: dict[str, float] = field(default_factory=dict)  # e.g. {"ATTITUDE": 50}
     time_scale: float = 1.0  # simulated seconds per wall-clock second
-    max_lag_s: float = (
-        0.25  # if the loop wakes later than this (host overload), simulated time stalls
-    )
+    # Elastic clock: if the loop wakes more than max_lag_s late (host overload), simulated time
+    # stalls instead of jumping. None (default) = stay aligned with the wall clock, which is what
+    # wall-clock peers (agents) need; tests that own every peer set e.g. 0.25.
+    max_lag_s: float | None = None
     params: dict[str, float] = field(default_factory=dict)  # PX4 parameter overrides (all vehicles)
     dynamics: dict[str, Any] = field(
         default_factory=dict
@@ -118,10 +119,14 @@ class BridgeConfig:
             "time_scale",
             "truth_rate_hz",
             "gps_noise_corr_s",
-            "max_lag_s",
         ):
             v = float(getattr(self, key))
             need(math.isfinite(v) and v > 0, key, "must be a positive number")
+        need(
+            self.max_lag_s is None or (math.isfinite(self.max_lag_s) and self.max_lag_s > 0),
+            "max_lag_s",
+            "must be None or a positive number",
+        )
         need(
             math.isfinite(self.gps_noise_m) and self.gps_noise_m >= 0, "gps_noise_m", "must be >= 0"
         )

@@ -295,3 +295,42 @@ async def test_autojump_clock_runs_faster_than_real_time_with_full_work(ports):
     assert bridge.ticks >= 20.0 * cfg.tick_rate_hz * 0.99
     assert not c.armed  # preflight auto-disarm fired on simulated time
     assert bridge.api_links[0].tx_datagrams >= bridge.ticks * 0.9  # telemetry every tick
+
+
+class _StallingClock(AutojumpClock):
+    """Autojump clock whose 'host' stalls once for 2 s at t = 1 s (supports the elastic skip)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stalled = False
+        self.offset = 0.0
+
+    def now(self) -> float:
+        return self.t - self.offset
+
+    async def sleep_until(self, t_s: float) -> None:
+        self.t = max(self.t, t_s + self.offset)
+        if not self.stalled and self.t >= 1.0:
+            self.stalled = True
+            self.t += 2.0
+        await asyncio.sleep(0)
+
+    def skip(self, sim_s: float) -> None:
+        self.offset += sim_s
+
+
+@pytest.mark.parametrize("max_lag_s", [None, 0.25])
+async def test_host_stall_wall_aligned_by_default_elastic_on_request(ports, max_lag_s):
+    base = ports(1)
+    cfg = BridgeConfig(vehicles=1, base_port=base, gcs_port=0, api_bind_base=0, max_lag_s=max_lag_s)
+    clock = _StallingClock()
+    async with SimBridge(cfg, clock=clock) as bridge:
+        async with asyncio.timeout(20):
+            while clock.t < 4.0:
+                await asyncio.sleep(0)
+        sim = bridge.clock_now()
+    assert bridge.overruns >= 1
+    if max_lag_s is None:
+        assert sim == pytest.approx(clock.t, abs=0.05)  # simulated time stayed on the wall clock
+    else:
+        assert sim == pytest.approx(clock.t - 2.0, abs=0.05)  # the stall was taken out of sim time

@@ -20,6 +20,7 @@ def _cfg(base: int, n: int = 2, scale: float = 1.0, **kw) -> BridgeConfig:
     params = {"MIS_TAKEOFF_ALT": 3.0}
     params.update(kw.pop("params", {}))
     return BridgeConfig(
+        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
         vehicles=n,
         base_port=base,
         gcs_port=0,

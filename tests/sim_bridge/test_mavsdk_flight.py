@@ -31,6 +31,7 @@ async def test_mavsdk_connect_arm_takeoff_offboard_hold_land(ports):
     n, k = 3, 2
     base = ports(n)
     cfg = BridgeConfig(
+        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
         vehicles=n,
         base_port=base,
         gcs_port=0,

@@ -21,6 +21,7 @@ def _cfg(base: int, n: int = 1, scale: float = 5.0, **params) -> BridgeConfig:
     p = {"MIS_TAKEOFF_ALT": 2.0, "MPC_LAND_SPEED": 2.0, "COM_DISARM_LAND": 0.5}
     p.update(params)
     return BridgeConfig(
+        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
         vehicles=n,
         base_port=base,
         gcs_port=0,

@@ -24,6 +24,7 @@ def _cfg(base: int, n: int = 3, **kw) -> BridgeConfig:
     }
     params.update(kw.pop("params", {}))
     return BridgeConfig(
+        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
         vehicles=n,
         base_port=base,
         gcs_port=0,
