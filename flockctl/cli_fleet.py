@@ -139,7 +139,11 @@ async def _gcs(cfg, args) -> int:
             print(f"announced epoch {ep.epoch_id} at t0 = {ep.t0_unix_s:.3f}")
         else:
             kind = CommandKind[args.action.upper()]
-            vel = tuple(args.velocity) if kind is CommandKind.MIGRATE else None
+            vel = None
+            if kind is CommandKind.MIGRATE:
+                if args.velocity is None:
+                    raise SystemExit("flockctl: error: migrate needs VX,VY (m/s, east and north)")
+                vel = (float(args.velocity[0]), float(args.velocity[1]), 0.0)
             target = args.target if args.target is not None else None
             cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel)
             for _ in range(3):  # reliable put, resent: agents de-duplicate by command id

@@ -76,6 +76,8 @@ class SwarmOptions:
     #: Zenoh state relay in the router (one digest per period instead of N states per agent);
     #: None = on above RELAY_AUTO_N vehicles (docs/zenoh.md: needed for 20 Hz at N = 50)
     relay: bool | None = None
+    #: PX4 parameters for the simulated vehicles (sim_bridge --param), e.g. {"RTL_RETURN_ALT": 15}
+    px4_params: tuple[tuple[str, float], ...] = ()
 
     @property
     def use_relay(self) -> bool:
@@ -250,6 +252,8 @@ class Swarm:
         ]
         if self.opts.faults:
             args += ["--faults", str(self.opts.faults)]
+        for name, value in self.opts.px4_params:
+            args += ["--param", f"{name}={value}"]
         self.bridge = await self._stack.enter_async_context(BridgeProcess(args, startup_timeout_s=60.0))
         self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
         if self.opts.packet_loss > 0:

@@ -159,3 +159,45 @@ def test_mavsdk_backend_flies(tmp_path):
                                                  link="mavsdk", plots=False)))
     assert summary["ok"], summary["extra"]
     assert summary["results"]["min_separation_m"] >= 0.5
+
+
+def test_operator_commands_from_the_ground_station(tmp_path):
+    """HOLD, RESUME, MIGRATE, KILL (one agent) and RTL, as a ground station sends them."""
+    from flockctl.transport import CommandKind
+
+    opts = SwarmOptions(vehicles=3, duration_s=40.0, out_dir=tmp_path, plots=False,
+                        px4_params=(("RTL_RETURN_ALT", 12.0), ("MPC_LAND_SPEED", 1.5)))
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            assert await sw.start()
+            await sw.fly(6.0)
+            sw.command(CommandKind.HOLD)
+            assert await sw._wait("hold", lambda: sw.lifecycle_count(Lifecycle.HOLD) == 3, 15.0)
+            await sw.fly(2.0)
+            truth = sw.truth.latest()
+            assert all(m in ("AUTO_LOITER", "HOLD") or "LOITER" in m for m in truth["modes"]), truth["modes"]
+            sw.command(CommandKind.RESUME)
+            assert await sw._wait("resume", lambda: sw.lifecycle_count(Lifecycle.FLOCKING) == 3, 15.0)
+            sw.command(CommandKind.MIGRATE, vel=(0.0, 1.0, 0.0))
+            await sw.fly(10.0)
+            n0 = np.stack(sw.truth.pos[-20:])[:, :, 1].mean()
+            await sw.fly(5.0)
+            n1 = np.stack(sw.truth.pos[-20:])[:, :, 1].mean()
+            sw.command(CommandKind.KILL, target=2)
+            assert await sw._wait("kill", lambda: not sw.truth.latest()["armed"][2], 10.0)
+            sw.command(CommandKind.RTL)
+            ok = await sw._wait("rtl", lambda: not sw.truth.latest()["armed"][:2].any(), 90.0)
+            await sw._wait("exit", lambda: all(p.returncode is not None for p in sw.procs.values()), 15.0)
+            return sw, ok, n1 - n0
+
+    sw, ok, north = asyncio.run(scenario())
+    assert ok, "RTL did not end disarmed on the ground"
+    assert north > 2.0, north  # ~5 s at 1 m/s north on top of the flock's own drift
+    codes = sw.exit_codes
+    assert codes[2] == [3]  # KILLED
+    assert codes[0] == [0] and codes[1] == [0]
+    # RTL brought vehicles 0 and 1 home: within a few metres of their spawn points
+    spawn = np.array(json.loads((tmp_path / "spawn.json").read_text()))
+    final = sw.truth.latest()["pos"]
+    assert np.all(np.linalg.norm(final[:2, :2] - spawn[:2], axis=1) < 3.0)
