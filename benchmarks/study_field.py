@@ -38,9 +38,10 @@ LAWS = {"paper": "paper's position law", "field": "field law"}
 
 def cfg_for(law: str, n: int, *, lag: float = 1.0, noise: float = 0.02, walk: float = 0.0,
             migrate: tuple | None = None, duration: float = 50.0, plant_kind: str = "lag",
-            rate: float | None = None) -> SimConfig:
+            rate: float | None = None, threshold_k: float = 0.1) -> SimConfig:
     plant = PlantParams(kind=plant_kind, lag_s=lag)
     return SimConfig(agents=n, duration_s=duration, law=law, plant=plant,
+                     model=ModelParams(threshold_k=threshold_k),
                      noise=NoiseParams(white_m=noise, walk_m=walk), migrate_m_s=migrate,
                      min_spacing_m=1.0, control_rate_hz=rate)
 
@@ -187,10 +188,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="4 seeds, n = 10 and 50 only, 40 s")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "study")
+    ap.add_argument("--sizes", default="", help="comma list of flock sizes for the main table")
+    ap.add_argument("--threshold-k", type=float, default=0.1, help="the paper's k (0.1 is its n = 50 value)")
     ap.add_argument("--skip", default="", help="comma list of sections to skip: main,ideal,lag,noise,px4,linear,disc")
     args = ap.parse_args(argv)
     seeds = list(range(4 if args.quick else args.seeds))
     sizes = [10, 50] if args.quick else [10, 50, 200]
+    if args.sizes:
+        sizes = [int(x) for x in args.sizes.split(",")]
+    kk = args.threshold_k
     dur = 40.0 if args.quick else 50.0
     skip = set(filter(None, args.skip.split(",")))
     out = args.out
@@ -213,7 +219,8 @@ def main(argv=None) -> int:
     say()
 
     if "main" not in skip:
-        say("#### Lag 1.0 s, position noise 0.02 m (the issue's acceptance case)")
+        say("#### Lag 1.0 s, position noise 0.02 m (the issue's acceptance case)"
+            + (f", threshold k = {kk:g}" if kk != 0.1 else ""))
         say()
         say(HEAD)
         results.setdefault("main", {})
@@ -221,7 +228,7 @@ def main(argv=None) -> int:
             for mig in (None, (1.0, 0.0)):
                 for law in ("paper", "field"):
                     key = f"{law} n={n} mig={mig}"
-                    r = ensemble(cfg_for(law, n, migrate=mig, duration=dur), seeds)
+                    r = ensemble(cfg_for(law, n, migrate=mig, duration=dur, threshold_k=kk), seeds)
                     results["main"][key] = r
                     say(fmt_row(f"{LAWS[law]}, n = {n}{', migrate 1,0 m/s' if mig else ''}", r, bool(mig)))
                     save()

@@ -21,7 +21,7 @@ import numpy as np
 
 from flockctl.errors import ParameterError
 from flockctl.model import Flock, ModelParams, VerletList, accel_batch, flock_metrics, saturate_speed
-from flockctl.model.field import FieldParams, check_field_model, field_batch_step
+from flockctl.model.field import FieldParams, check_field_model, extrapolate_references, field_batch_step
 from flockctl.model.metrics import METRIC_COLUMNS
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, advance_bias, measure, plant_step
 
@@ -69,6 +69,10 @@ class SimConfig:
     scenario: str = "paper"
     merge_gap_m: float = 10.0
     merge_speed_m_s: float = 1.0
+    #: field law with a control loop slower than dt: between ticks, extrapolate the neighbours'
+    #: published references linearly from their last two publications (positions only; see
+    #: field.extrapolate_references) instead of holding them
+    field_extrapolate: bool = True
     #: pair reference (``model.reference = "pair"``): a pair out of range longer than this
     #: re-takes its reference when it meets again (s)
     pair_gap_s: float = 1.0
@@ -414,7 +418,8 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
     fp = base.field
     r = base.model.radius_m
     skin = 1.0 + 2.0 * (4.0 * noise.white_m + 2.0 * noise.walk_m)
-    vl_law = VerletList(r + (base.model.max_speed_m_s + float(np.linalg.norm(mig_vec))) * tick_s
+    # held/extrapolated neighbours are within 2 (v_max + |v_mig|) T of the tick's references
+    vl_law = VerletList(r + 2.0 * (base.model.max_speed_m_s + float(np.linalg.norm(mig_vec))) * tick_s
                         if law_field else r, skin, "auto", groups)
     vl_guard = VerletList(max(fp.guard_distance_m, 1e-6), skin, "auto", groups)
     close_m = max(1.0, 2 * base.collision_m)
@@ -459,6 +464,7 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
 
     sample(0, 0.0)
     track_close()
+    prev_pub = None
     step = 0
     tick = 0
     while step < steps:
@@ -467,12 +473,21 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
             meas = measure_all(state, tick_s)
         if law_field:
             held = ref_pos.copy()
+            prev = prev_pub if (base.field_extrapolate and sub > 1 and prev_pub is not None) else None
+            prev_pub = held
+
+            def held_at(j: int, _h=held, _p=prev) -> np.ndarray:
+                if _p is None or j == 0:
+                    return _h
+                return extrapolate_references(_h, _p, tick_s, j * dt)
+
             ps = vl_law.pairs(ref_pos)
             gps = vl_guard.pairs(meas) if fp.guard_distance_m > 0 else None
             for j in range(sub):
                 ref_pos, ref_vel, cmd, last_info = field_batch_step(
                     ref_pos, ref_vel, meas, p0, t_tick + j * dt, base.model, fp,
-                    migrate_m_s=mig, held_ref_pos_m=held, guard_pos_m=meas, pairs=ps, guard_pairs=gps)
+                    migrate_m_s=mig, held_ref_pos_m=held_at(j), guard_pos_m=meas, pairs=ps,
+                    guard_pairs=gps)
         else:
             if pair_ref is not None:
                 ps = vl_law.pairs(meas)

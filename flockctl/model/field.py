@@ -373,3 +373,26 @@ def field_batch_step(
         teth & have, guard & have, ~have,
     )
     return p_out, v_out, cmd, info
+
+
+def extrapolate_references(
+    last_pos_m: np.ndarray, prev_pos_m: np.ndarray, interval_s: float, age_s: float
+) -> np.ndarray:
+    """Neighbours' reference positions ``age_s`` after their last publication, extrapolated
+    linearly from the last two (``(K, m)`` each, published ``interval_s`` apart). Positions only:
+    the rate is a finite difference of received positions, no velocity is exchanged.
+
+    Between control ticks the agent sub-steps its own reference; holding the neighbours' instead
+    is a delay inside the reference world, which the paper's law (undamped but for the tanh drag)
+    does not tolerate well: measured (lag 1 s, n = 50, 10 Hz, 6 seeds) velocity dispersion after
+    30 s 0.02-0.21 m/s held vs 0.015-0.12 extrapolated (0.004-0.11 at 100 Hz). Rows with a
+    non-finite previous position, or a non-positive interval, are held; ``age_s`` is clamped to
+    ``[0, 2 interval_s]``.
+    """
+    last = np.asarray(last_pos_m, dtype=np.float64)
+    prev = np.asarray(prev_pos_m, dtype=np.float64)
+    if not (interval_s > 0) or not math.isfinite(interval_s):
+        return last.copy()
+    age = min(max(float(age_s), 0.0), 2.0 * interval_s) if math.isfinite(age_s) else 0.0
+    step = (last - prev) * (age / interval_s)
+    return np.where(np.isfinite(step), last + step, last)

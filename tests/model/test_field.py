@@ -9,7 +9,7 @@ from hypothesis.extra.numpy import arrays
 from flockctl.errors import ParameterError
 from flockctl.model import ModelParams, accel_agent
 from flockctl.model.field import (
-    FieldInfo, FieldParams, ReferenceState, field_agent_step, field_batch_step,
+    FieldInfo, FieldParams, ReferenceState, extrapolate_references, field_agent_step, field_batch_step,
 )
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, plant_step
 from flockctl.sim import SimConfig, run
@@ -168,16 +168,31 @@ def test_agents_stepped_one_by_one_reproduce_the_batch_simulator(rate):
     sub = cfg.substeps
     dt = P.dt_s
     cmd = np.zeros((6, 2))
+    previous = None
     for tick in range(cfg.steps // sub):
         meas = plant.pos_m.copy()
         published = np.array([r.pos_m for r in refs])
         for i in range(6):
             o = np.arange(6) != i
             for j in range(sub):
+                seen = published if previous is None or j == 0 else extrapolate_references(
+                    published, previous, sub * dt, j * dt)
                 refs[i], cmd[i], _ = field_agent_step(
-                    refs[i], meas[i], pos0[i], published[o], pos0[o], (tick * sub + j) * dt, P,
+                    refs[i], meas[i], pos0[i], seen[o], pos0[o], (tick * sub + j) * dt, P,
                     cfg.field, migrate_m_s=mig, nbr_meas_pos_m=meas[o])
+        previous = published
         for j in range(sub):
             plant = plant_step(plant, cmd, dt, cfg.plant)
     np.testing.assert_allclose(res.pos[-1], plant.pos_m, atol=1e-8)
     np.testing.assert_allclose(res.vel[-1], plant.vel_m_s, atol=1e-8)
+
+
+def test_extrapolate_references_positions_only_and_safe():
+    last = np.array([[1.0, 0.0], [5.0, 5.0], [2.0, 2.0]])
+    prev = np.array([[0.0, 0.0], [np.nan, 5.0], [2.0, 2.0]])
+    out = extrapolate_references(last, prev, 0.1, 0.05)
+    np.testing.assert_allclose(out[0], [1.5, 0.0])  # half an interval ahead
+    np.testing.assert_array_equal(out[1], last[1])  # unknown previous: held
+    np.testing.assert_array_equal(out[2], last[2])
+    np.testing.assert_allclose(extrapolate_references(last, prev, 0.1, 10.0)[0], [3.0, 0.0])  # clamped
+    np.testing.assert_array_equal(extrapolate_references(last, prev, 0.0, 0.05), last)
