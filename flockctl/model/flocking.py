@@ -16,8 +16,8 @@ Rewritten as per-agent sums (what the code evaluates; ``u_ij = d_ij / |d_ij|``):
 
       a_i = S1_i - c_i S2_i + w_i (S1_i - S0_i),  S1 = sum d_ij, S2 = sum u_ij, S0 = sum d0_ij
 
-Guards: ``t`` is floored at ``dt`` (bounded weight at t -> 0); a coincident pair (``|d| < 1e-9``)
-contributes no unit vector (no NaN); agents with a non-finite position take part in no pair and get
+Guards: ``t`` is floored at ``dt`` (bounded weight at t -> 0); a (nearly) coincident pair
+(``|d| < 1e-9``) contributes ``d / 1e-9``, a vector of norm < 1, instead of a unit vector (no NaN); agents with a non-finite position take part in no pair and get
 zero acceleration; a pair with a non-finite reference ``p(0)`` contributes no alignment term; the
 result is clipped to ``|a| <= s``. Finite in, finite out.
 
@@ -237,8 +237,8 @@ def accel_agent(
     if c == 0:
         return np.zeros(m), 0
     dist = np.sqrt(d2[inr])
+    # as in the batch form: |d| / max(|d|, eps) <= 1, bounded and never NaN when coincident
     unit = diff / np.maximum(dist, COINCIDENT_M)[:, None]
-    unit[dist < COINCIDENT_M] = 0.0
     acc = diff.sum(axis=0) - c * unit.sum(axis=0)
     if params.model == "posvel":
         dv = np.asarray(nbr_vel_m_s, dtype=np.float64).reshape(-1, m)[inr] - own_vel_m_s

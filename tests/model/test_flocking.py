@@ -205,3 +205,14 @@ def test_ensemble_groups_do_not_interact():
 def test_invalid_parameters_named(field, value):
     with pytest.raises(ParameterError, match=field if field != "model" else "model"):
         ModelParams(**{field: value})
+
+
+def test_near_coincident_pair_batch_equals_per_agent():
+    """Regression (hypothesis found it): agents 1e-12 m apart, both forms agree and stay bounded."""
+    p = ModelParams()
+    pos = np.array([[0.0, 1e-12], [1e-12, 1e-12]])
+    res = accel_batch(pos, 0.0, p, pos0_m=np.zeros((2, 2)))
+    a0, c0 = accel_agent(pos[0], pos[1:], 0.0, p, own_pos0_m=np.zeros(2), nbr_pos0_m=np.zeros((1, 2)))
+    assert c0 == 1
+    np.testing.assert_allclose(a0, res.accel[0], atol=1e-12)
+    assert np.isfinite(res.accel).all()
