@@ -594,38 +594,27 @@ class Agent:
 
     async def _land(self) -> ExitCode:
         self._state(Lifecycle.LANDING)
-        await self._command_retry("land", self.link.land)
-        return await self._until_landed()
+        return await self._until_landed(self.link.land, "LAND")
 
     async def _rtl(self) -> ExitCode:
         self._state(Lifecycle.RTL)
-        await self._command_retry("RTL", self.link.return_to_launch)
-        return await self._until_landed()
+        return await self._until_landed(self.link.return_to_launch, "RTL")
 
-    async def _command_retry(self, what: str, fn, tries: int = 5) -> None:
-        """A landing-type command survives a briefly lost link: retried until the vehicle
-        confirms it; a rejection or a link that stays lost is raised."""
+    async def _until_landed(self, command, mode: str) -> ExitCode:
+        """Command LAND / RTL until the vehicle shows it, then wait for touchdown and disarm.
+
+        A command whose ACK is lost (a lossy link, a saturated companion computer) is sent
+        again while the vehicle is not in the mode yet; the agent keeps publishing, a KILL
+        still applies, and it gives up only if the link stays lost for ``link_lost_exit_s``."""
         a = self.cfg.agent
-        for k in range(tries):
-            try:
-                await fn()
-                return
-            except LinkError as exc:
-                if isinstance(exc, CommandRejected) or k == tries - 1:
-                    raise
-                log.warning("agent %d: %s: %s; retrying", self.id, what, exc)
-                with contextlib.suppress(TimeoutError):
-                    await self.link.wait_for(lambda t: t.link_alive, a.link_lost_exit_s / tries)
-
-    async def _until_landed(self) -> ExitCode:
-        """Wait for touchdown and disarm; keep publishing; a KILL still applies."""
+        next_try = -math.inf
         while True:
             tel = self.link.telemetry()
             self._update_own()
             if not tel.armed and not tel.in_air:
                 self._state(Lifecycle.LANDED)
                 return ExitCode.LANDED
-            if tel.heartbeat_age_s > self.cfg.agent.link_lost_exit_s:
+            if tel.heartbeat_age_s > a.link_lost_exit_s:
                 self._state(Lifecycle.FAULT)
                 return ExitCode.LINK_LOST
             cmd, self.s.command = self.s.command, None
@@ -634,4 +623,13 @@ class Agent:
                     await self.link.kill()
                 self._state(Lifecycle.FAULT)
                 return ExitCode.KILLED
+            in_mode = tel.mode.name == mode or (mode == "RTL" and tel.mode.name == "LAND")
+            if not in_mode and tel.armed and self.clock.monotonic() >= next_try:
+                next_try = self.clock.monotonic() + 3.0
+                try:
+                    await command()
+                except CommandRejected as exc:
+                    log.error("agent %d: %s rejected: %s", self.id, mode, exc)
+                except (LinkError, TimeoutError) as exc:
+                    log.warning("agent %d: %s not confirmed (%s); retrying", self.id, mode, exc)
             await self._wait_event(0.5)
