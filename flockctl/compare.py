@@ -58,9 +58,16 @@ def field_variant() -> Variant:
     return Variant("field", lambda c: c.with_(law="field", model=c.model.with_(model="position")))
 
 
+def pair_variant() -> Variant:
+    """The paper's position law with the ``pair`` reference (each pair's offset and time origin
+    taken when it meets; issue 4's late-joiner variant)."""
+    return Variant("position-pair", lambda c: c.with_(
+        law="paper", model=c.model.with_(model="position", reference="pair")))
+
+
 def all_variants() -> list[Variant]:
-    """The paper's three models and the field law."""
-    return paper_variants() + [field_variant()]
+    """The paper's three models, the pair-reference variant and the field law."""
+    return paper_variants() + [pair_variant(), field_variant()]
 
 
 def compare_plants(base: SimConfig, lag_s: float = 1.0) -> list[Variant]:

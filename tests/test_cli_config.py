@@ -34,7 +34,7 @@ def test_compare_cli(tmp_path, capsys):
                "--no-progress"])
     assert rc == 0
     md = (tmp_path / "table.md").read_text()
-    for label in ("position", "posvel", "nothreshold"):
+    for label in ("position", "posvel", "nothreshold", "position-pair", "field"):
         assert label in md
     assert "Alignment" in capsys.readouterr().out
     for png in ("gamma.png", "min_separation.png", "velocity_dispersion.png"):
