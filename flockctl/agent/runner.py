@@ -311,11 +311,13 @@ class Agent:
         tel = self.link.telemetry()
         if not (tel.armed and tel.in_air):
             self._state(Lifecycle.ARMING)
-            await self.link.arm()
+            await self._retry("arm", self.link.arm, lambda t: t.armed)
             self._state(Lifecycle.TAKEOFF)
             home_alt = tel.home.alt_amsl_m if tel.home else self.cfg.swarm.datum_alt_m
             climb = a.altitude_m + self.cfg.swarm.datum_alt_m - home_alt
-            await self.link.takeoff(max(climb, 1.0))
+            await self._retry("takeoff", lambda: self.link.takeoff(max(climb, 1.0)),
+                              lambda t: t.mode.name == "TAKEOFF" or t.rel_alt_m > 1.0,
+                              before=lambda: self._rearm_if_needed())
             # Climbing ends in Hold at the target (PX4 clamps it to >= MIS_TAKEOFF_ALT).
             target = max(min(climb - 1.0, 0.8 * climb), 0.5)
             await self.link.wait_for(lambda t: t.rel_alt_m >= target, a.takeoff_timeout_s)
@@ -324,9 +326,35 @@ class Agent:
         hold_point = pos.copy() if pos is not None else np.zeros(3)
         hold_point[2] = a.altitude_m
         await self._send(np.zeros(3))
-        await self.link.start_offboard()
+        await self._retry("offboard", self.link.start_offboard, lambda t: t.mode.name == "OFFBOARD")
         self._state(Lifecycle.READY)
         return await self._control_loop(hold_point)
+
+    async def _retry(self, what: str, fn, done, *, tries: int = 4, before=None) -> None:
+        """A lifecycle command over a lossy link: its ACK (or the command) may be lost, so on
+        no answer check whether the vehicle did it anyway (``done(telemetry)``), else send it
+        again. A real refusal (CommandRejected) is raised at once."""
+        for k in range(tries):
+            if before is not None:
+                await before()
+            try:
+                await fn()
+                return
+            except CommandRejected:
+                raise
+            except (LinkError, TimeoutError) as exc:
+                if done(self.link.telemetry()):
+                    log.info("agent %d: %s: no answer, but the vehicle did it", self.id, what)
+                    return
+                if k == tries - 1:
+                    raise
+                log.warning("agent %d: %s: %s; retrying", self.id, what, exc)
+                await asyncio.sleep(0.5)
+
+    async def _rearm_if_needed(self) -> None:
+        """PX4 disarms 10 s after arming without take-off; a retried take-off re-arms first."""
+        if not self.link.telemetry().armed:
+            await self._retry("arm", self.link.arm, lambda t: t.armed)
 
     async def _check_px4_params(self) -> None:
         """Offboard loss must end in Hold (COM_OBL_RC_ACT = 5), not PX4's default Position mode,
