@@ -139,8 +139,11 @@ def build(
         return cls(**kwargs)
     except ParameterError as exc:
         raise ConfigError(str(exc).split(": ", 1)[-1], key=prefix + exc.name, file=file) from None
-    except ConfigError:
-        raise
+    except ConfigError as exc:
+        if exc.file is not None or exc.key is None:
+            raise
+        # the dataclass's own validation names its field: put it under this section and file
+        raise ConfigError(str(exc).split(": ", 1)[-1], key=prefix + exc.key, file=file) from None
     except (TypeError, ValueError) as exc:
         raise ConfigError(str(exc), key=section or None, file=file) from None
 

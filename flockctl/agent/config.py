@@ -17,7 +17,7 @@ The frame is ENU (x east, y north, z up) about the datum; the flocking is horizo
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -203,25 +203,10 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     model = build(ModelParams, data.get("model", {}), section="model", file=file)
     fld = build(FieldParams, data.get("field", {}), section="field", file=file)
     safety = build(SafetyParams, data.get("safety", {}), section="safety", file=file)
-    zen = _build_foreign(ZenohConfig, data.get("zenoh", {}), "zenoh", file)
+    zen = build(ZenohConfig, data.get("zenoh", {}), section="zenoh", file=file)
     link_tab = {**LINK_DEFAULTS, **data.get("link", {})}
     link_tab.setdefault("max_horizontal_speed_m_s", safety.max_speed_m_s)
     link_tab.setdefault("max_vertical_speed_m_s", safety.max_vertical_speed_m_s)
-    link = _build_foreign(LinkOptions, link_tab, "link", file, skip=("clock", "message_rates_hz"))
+    link = build(LinkOptions, link_tab, section="link", file=file, skip=("clock", "message_rates_hz"))
     return AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
                        zenoh=zen, link=link)
-
-
-def _build_foreign(cls: type, table: dict, section: str, file: str | None, skip: tuple = ()) -> Any:
-    """Build a dataclass whose own validation raises ConfigError(key=...): re-key it."""
-    names = {f.name for f in fields(cls) if f.name not in skip}
-    for key in table:
-        if key not in names:
-            raise ConfigError(f"unknown key (expected one of: {', '.join(sorted(names))})",
-                              key=f"{section}.{key}", file=file)
-    try:
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items()})
-    except ConfigError as exc:
-        raise ConfigError(str(exc).split(": ", 1)[-1], key=f"{section}.{exc.key}", file=file) from None
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(str(exc), key=section, file=file) from None

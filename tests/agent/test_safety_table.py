@@ -146,7 +146,17 @@ def test_agent_config_defaults_and_errors(tmp_path):
     f.write_text("[zenoh]\nmode = 'mesh'\n")
     with pytest.raises(ConfigError) as e:
         load_agent_config(f)
-    assert e.value.key == "zenoh.mode"
+    assert e.value.key == "zenoh.mode" and str(f) in str(e.value)
+    f.write_text("[zenoh]\nconnect = 'tcp/10.0.0.1:7447'\n")  # a string where an array belongs
+    with pytest.raises(ConfigError) as e:
+        load_agent_config(f)
+    assert e.value.key == "zenoh.connect"
+    f.write_text("[zenoh]\nconnect = ['tcp/10.0.0.1:7447']\n")
+    assert load_agent_config(f).zenoh.connect == ("tcp/10.0.0.1:7447",)
+    f.write_text("[link]\nsetpoint_timeout_s = 1.0\nclock = 3\n")  # not a config key
+    with pytest.raises(ConfigError) as e:
+        load_agent_config(f)
+    assert e.value.key == "link.clock" and str(f) in str(e.value)
     f.write_text("[agent]\nlaw = 'boids'\n")
     with pytest.raises(ConfigError, match="agent.law"):
         load_agent_config(f)
