@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Sequence
 
 from flockctl.errors import FlockctlError
+from flockctl.logs import configure as configure_logs
 
 log = logging.getLogger("flockctl")
 
@@ -173,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flockctl", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=f"flockctl {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("--log-format", choices=("text", "json"), default="text",
+                        help="log lines as text, or as one JSON object per line (structured)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("sim", help="batch simulation (the paper's scenario by default)")
@@ -199,10 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logs(logging.WARNING - 10 * min(args.verbose, 2), args.log_format)
     try:
         return int(args.func(args) or 0)
     except FlockctlError as exc:

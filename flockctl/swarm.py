@@ -156,6 +156,7 @@ class TruthRecorder(asyncio.DatagramProtocol):
     def __init__(self, n: int):
         self.n = n
         self.wall: list[float] = []
+        self.sim_t: list[float] = []  # sim_bridge's own clock, for its real-time factor
         self.pos: list[np.ndarray] = []
         self.vel: list[np.ndarray] = []
         self.armed: list[np.ndarray] = []
@@ -189,6 +190,7 @@ class TruthRecorder(asyncio.DatagramProtocol):
         del self._partial[msg.seq]
         vs = [got[i] for i in range(self.n)]
         self.wall.append(time.time())
+        self.sim_t.append(msg.t_s)
         self.pos.append(np.array([v["pos_enu_m"] for v in vs], dtype=float))
         self.vel.append(np.array([v["vel_enu_m_s"] for v in vs], dtype=float))
         self.armed.append(np.array([bool(v["armed"]) for v in vs]))
@@ -295,7 +297,7 @@ class Swarm:
     # ---------------------------------------------------------------- agents
     async def start_agent(self, i: int) -> None:
         cmd = [
-            sys.executable, "-m", "flockctl", "-v", "agent", "--id", str(i),
+            sys.executable, "-m", "flockctl", "-v", "--log-format", "json", "agent", "--id", str(i),
             "--mavlink", f"udpin:127.0.0.1:{self.base_port + i}", "--link", self.opts.link,
             "--record-dir", str(self.out / "records"), "--state-dir", str(self.out / "state"),
             "--zenoh-mode", "client", "--zenoh-connect", f"tcp/127.0.0.1:{self.zenoh_port}",
@@ -307,7 +309,7 @@ class Swarm:
             cmd += ["--law", self.opts.law]
         if self.opts.use_relay:
             cmd += ["--zenoh-digest"]
-        logf = open(self.out / "logs" / f"agent_{i}.log", "ab")
+        logf = open(self.out / "logs" / f"agent_{i}.jsonl", "ab")
         self._log_files.append(logf)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.procs[i] = await asyncio.create_subprocess_exec(

@@ -45,6 +45,12 @@ def test_field_law_n10_100s(tmp_path):
     for png in ("snapshots.png", "gamma.png", "separation.png"):
         assert (tmp_path / png).exists()
     assert len(list((tmp_path / "records").glob("agent_*.csv"))) == 10
+    # structured logs: every line of every agent's log is a JSON object; the lifecycle is in them
+    for i in range(10):
+        lines = [json.loads(line) for line in (tmp_path / "logs" / f"agent_{i}.jsonl").read_text().splitlines()]
+        msgs = [e["msg"] for e in lines]
+        assert any("READY -> FLOCKING" in m for m in msgs), msgs[:20]
+        assert all({"t", "level", "logger", "msg"} <= set(e) for e in lines)
 
 
 def test_migration_aligns(tmp_path):
