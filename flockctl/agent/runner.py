@@ -251,6 +251,7 @@ class Agent:
     async def run(self) -> ExitCode:
         """Fly until landed / killed / a failsafe; returns the exit code. Never leaves a stale
         velocity setpoint running."""
+        cancelled = False
         try:
             async with asyncio.TaskGroup() as tg:
                 pump = tg.create_task(self._pump(), name=f"agent{self.id}-bus")
@@ -260,9 +261,9 @@ class Agent:
                 finally:
                     pump.cancel()
                     pub.cancel()
-        except* asyncio.CancelledError:
+        except* asyncio.CancelledError:  # stopped (a signal): hold, then stop as asked
+            cancelled = True
             await self._safe_stop("cancelled")
-            raise
         except* Exception as eg:  # an internal fault: hold before exiting
             log.error("agent %d: fault: %r", self.id, eg.exceptions[0], exc_info=eg.exceptions[0])
             await self._safe_stop("internal fault")
@@ -271,6 +272,8 @@ class Agent:
             self.recorder.close()
             with contextlib.suppress(Exception):
                 self._state(self.s.lifecycle)
+        if cancelled:  # a plain CancelledError (except* would re-raise it wrapped in a group)
+            raise asyncio.CancelledError
         return self.exit_code if self.exit_code is not None else ExitCode.FAULT
 
     async def _safe_stop(self, why: str) -> None:
@@ -515,11 +518,6 @@ class Agent:
                     flocking = True
                     self._state(Lifecycle.FLOCKING)
                 t_model = now_wall - ep.t0_unix_s
-                if os.environ.get("FLOCKCTL_DEBUG_TABLE") and self.counters["ticks"] % 40 == 0:
-                    ra = nbrs.ref_at(now_wall)
-                    log.info("DBG t=%.3f wall=%.3f ids=%s ref_at=%s rate=%s stamps=%s p0=%s", t_model, now_wall,
-                             nbrs.ids.tolist(), ra.round(3).tolist(), nbrs.ref_vel_m_s.round(3).tolist(),
-                             (nbrs.ref_t_s - ep.t0_unix_s).round(3).tolist(), nbrs.pos0_m.round(2).tolist())
                 out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, period,
                                     self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s)
                 self.s.ref_pos_m = out.ref_pos_m
