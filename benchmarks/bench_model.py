@@ -19,7 +19,7 @@ import numpy as np
 
 from flockctl.model import Flock, ModelParams
 from flockctl.model.neighbors import find_pairs
-from flockctl.sim import SimConfig, initial_conditions, run, run_many
+from flockctl.sim import SimConfig, initial_conditions, run
 
 
 def baseline_run(pos: np.ndarray, vel: np.ndarray, steps: int, p: ModelParams) -> tuple[np.ndarray, np.ndarray]:

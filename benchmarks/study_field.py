@@ -22,13 +22,11 @@ import json
 import math
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from flockctl.model import ModelParams, accel_batch, find_pairs, saturate_speed
-from flockctl.model.field import FieldParams
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, plant_step
 from flockctl.sim import SimConfig, run_many
 

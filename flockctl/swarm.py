@@ -25,7 +25,7 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ import numpy as np
 from flockctl.agent import load_agent_config
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
-from flockctl.sim import SimConfig, SimResult, summarize, write_outputs
+from flockctl.sim import SimConfig, SimResult, write_outputs
 from flockctl.transport import (
     AgentState,
     Command,

@@ -14,7 +14,6 @@ import socket
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
-import pytest
 
 from flockctl.frames import Datum
 from flockctl.transport import MemoryBus, MemoryHub, ZenohConfig
