@@ -73,7 +73,8 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--reference", dest="model_reference", choices=["global", "pair"],
                    help="alignment reference: global p(0) (the paper) or per pair, taken on entry")
     g.add_argument("--scenario", dest="scenario", choices=["paper", "merge"],
-                   help="initial placement: paper (one square) or merge (two half-flocks closing)")
+                   help="paper (one square) or merge: a late join, two half-flocks sent towards each other, "
+                        "transit off 2 s after their first contact (docs/model.md)")
     g.add_argument("--kp", dest="field_kp_s", type=float, help="field law tracking gain, 1/s (default 1)")
     g.add_argument("--tether", dest="field_tether_m", type=float, help="field law tether, m (default 3)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")

@@ -37,6 +37,18 @@ TABLE_ROWS = (
     ("Collisions (max pairs < 0.5 m)", "collisions_max", "{:.0f}"),
 )
 
+# Rows added for the merge (late-join) scenario: figures from contact on (flockctl.sim.merge_report).
+MERGE_ROWS = (
+    ("Late join: first contact of the halves (s)", "merge_contact_s", "{:.1f}"),
+    ("Late join: joined (share of the last 10 s with one connected flock)", "merge_joined", "{:.2f}"),
+    ("Late join: pairs across the halves within r (last 10 s)", "merge_cross_pairs", "{:.1f}"),
+    ("Late join: gap between the halves' mean velocities (last 10 s, m/s)", "merge_half_velocity_gap_m_s",
+     "{:.3f}"),
+    ("Late join: mean gamma from contact + 20 s", "merge_gamma_after", "{:.3f}"),
+    ("Late join: velocity dispersion from contact + 20 s (m/s)", "merge_dispersion_after_m_s", "{:.3f}"),
+    ("Late join: drift apart of the pairs that met (m)", "merge_cross_drift_m", "{:.2f}"),
+)
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -91,8 +103,11 @@ def run_comparison(
 
     Without ``plants`` the base config's own plant is used and labels are the variants' labels.
     Runs with a plant are all integrated on the vehicle-model path (per-step separation).
+    In the merge scenario the field law is left out (``SimConfig`` rejects field + merge).
     """
     variants = list(variants or paper_variants())
+    if base.scenario == "merge":  # the merge transit exists for the paper's law only
+        variants = [v for v in variants if v.make(base.with_(scenario="paper")).law != "field"]
     out: dict[str, list[SimResult]] = {}
     for pl in plants or [None]:
         for v in variants:
@@ -117,10 +132,11 @@ def table(results: dict[str, list[SimResult]]) -> dict[str, dict[str, dict[str, 
         out[label] = {}
         for key in sums[0]:
             vals = np.array([s[key] for s in sums], dtype=float)
+            vals = vals[~np.isnan(vals)]  # e.g. a late-join figure of a seed whose halves never met
             out[label][key] = {
-                "median": float(np.nanmedian(vals)),
-                "min": float(np.nanmin(vals)),
-                "max": float(np.nanmax(vals)),
+                "median": float(np.median(vals)) if vals.size else float("nan"),
+                "min": float(vals.min()) if vals.size else float("nan"),
+                "max": float(vals.max()) if vals.size else float("nan"),
             }
     return out
 
@@ -145,7 +161,8 @@ def _format_one(tab: dict, seeds: Sequence[int], title: str = "") -> str:
     lines.append("")
     lines.append("| characteristic | " + " | ".join(labels) + " |")
     lines.append("|---|" + "---|" * len(labels))
-    for name, key, fmt in TABLE_ROWS:
+    rows = TABLE_ROWS + tuple(r for r in MERGE_ROWS if all(r[1] in tab[lab] for lab in labels))
+    for name, key, fmt in rows:
         cells = []
         for label in labels:
             s = tab[label][key]
@@ -167,7 +184,9 @@ def write_comparison(
     with open(out / "table.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["metric", *tab.keys()])
-        for _, key, _ in TABLE_ROWS:
+        for _, key, _ in TABLE_ROWS + MERGE_ROWS:
+            if not all(key in tab[lab] for lab in tab):
+                continue
             w.writerow([key, *(f"{tab[lab][key]['median']:.6g}" for lab in tab)])
     if plots:
         from flockctl import plots as plotting

@@ -63,12 +63,19 @@ class SimConfig:
     min_spacing_m: float | None = None
     #: p(0) is the mean of the measurements over this hover before the start (s; plant path)
     p0_average_s: float = 1.0
-    #: "paper": one flock in the square; "merge": two half-flocks, each in a square at the
-    #: paper's density, a gap wider than r apart along x, heading towards each other at
-    #: ``merge_speed_m_s`` (plus the paper's random velocities): a late-join scenario
+    #: "paper": one flock in the square. "merge" (late join): two half-flocks (the first n // 2
+    #: agents, then the rest), each in a square at the paper's density, ``merge_gap_m`` apart
+    #: along x, every agent with its p(0) at t = 0; each half is sent towards the other half's
+    #: centroid at ``merge_speed_m_s`` (``merge_transit``: added to the command outside the model,
+    #: as a migration is) until ``merge_engage_s`` after the flock's first contact (the first
+    #: control tick at which an agent of one half is within r of one of the other;
+    #: ``SimResult.extra["merge_contact_s"]``), then switched off for the whole flock. Defaults:
+    #: contact at about 17 s, long after t = 0 and after the paper's weight has reached its
+    #: floor (t > 1/k = 10 s); 2 s of engagement carry the halves up to ~4 m into range.
     scenario: str = "paper"
-    merge_gap_m: float = 10.0
+    merge_gap_m: float = 40.0
     merge_speed_m_s: float = 1.0
+    merge_engage_s: float = 2.0
     #: field law with a control loop slower than dt: between ticks, extrapolate the neighbours'
     #: published references linearly from their last two publications (positions only; see
     #: field.extrapolate_references) instead of holding them
@@ -80,12 +87,14 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
             raise ParameterError("scenario", f"must be one of {', '.join(SCENARIOS)}, got {self.scenario!r}")
-        for name in ("merge_gap_m", "merge_speed_m_s", "pair_gap_s"):
+        for name in ("merge_gap_m", "merge_speed_m_s", "merge_engage_s", "pair_gap_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ParameterError(name, f"must be a finite number >= 0, got {v!r}")
         if self.law == "field" and self.model.reference == "pair":
             raise ParameterError("reference", "the field law uses the global reference")
+        if self.law == "field" and self.scenario == "merge":
+            raise ParameterError("scenario", "the merge transit is implemented for the paper's law only")
         if self.law not in LAWS:
             raise ParameterError("law", f"must be one of {', '.join(LAWS)}, got {self.law!r}")
         if self.law == "field":
@@ -198,21 +207,51 @@ def initial_conditions(cfg: SimConfig, rng: np.random.Generator) -> tuple[np.nda
 
 
 def _merge_conditions(cfg: "SimConfig", rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Two half-flocks (paper density) ``merge_gap_m`` apart along x, closing at ``merge_speed_m_s``."""
-    n, m = cfg.agents, cfg.dim
+    """Two half-flocks (first ``n // 2`` agents, then the rest), each placed as the paper's
+    scenario in its own square at the paper's density; the second square starts ``merge_gap_m``
+    beyond the first along x. Velocities: the paper's random ones (the transit that brings the
+    halves together is added outside the model, ``merge_transit``)."""
+    n = cfg.agents
     na = n // 2
     out_p, out_v = [], []
-    for k, count in enumerate((na, n - na)):
+    x0 = 0.0
+    for count in (na, n - na):
         side = PAPER_SQUARE_M * math.sqrt(count / PAPER_N)
         sub = replace(cfg, agents=max(count, 2), square_side_m=side, scenario="paper")
         p, v = initial_conditions(sub, rng)
-        p, v = p[:count], v[:count]
-        if k == 1:
-            p[:, 0] += side + cfg.merge_gap_m
-        v[:, 0] += cfg.merge_speed_m_s * (1.0 if k == 0 else -1.0)
+        p, v = p[:count].copy(), v[:count]
+        p[:, 0] += x0
+        x0 += side + cfg.merge_gap_m
         out_p.append(p)
         out_v.append(v)
     return np.concatenate(out_p), np.concatenate(out_v)
+
+
+def merge_halves(n: int) -> np.ndarray:
+    """Half of each agent in the merge scenario: False for the first ``n // 2``, True after."""
+    return np.arange(n) >= n // 2
+
+
+def merge_transit(pos_m: np.ndarray, law_vel_m_s: np.ndarray, speed_m_s: float) -> np.ndarray:
+    """The merge scenario's transit (..., n, m), m/s: what is added to each agent's command so
+    that each half's mean velocity is ``speed_m_s`` straight towards the other half's centroid.
+
+    ``pos_m`` (..., n, m) positions; ``law_vel_m_s`` (..., n, m) the law's own velocities (the
+    paper's integrator state). The half's mean law velocity is cancelled: the paper's law makes
+    a flock drift by itself at up to ~0.7 m/s in a direction of its own, which would turn the
+    approach into a glancing one; the transit only moves each half as a whole (the same offset
+    for all its agents), so the law, which sees relative positions only, is not disturbed.
+    """
+    pos = np.asarray(pos_m, dtype=np.float64)
+    vel = np.asarray(law_vel_m_s, dtype=np.float64)
+    n = pos.shape[-2]
+    b = merge_halves(n)
+    gap = pos[..., b, :].mean(axis=-2) - pos[..., ~b, :].mean(axis=-2)  # (..., m), A -> B
+    norm = np.linalg.norm(gap, axis=-1, keepdims=True)
+    u = np.divide(gap, norm, out=np.zeros_like(gap), where=norm > 1e-9)
+    va = speed_m_s * u - vel[..., ~b, :].mean(axis=-2)
+    vb = -speed_m_s * u - vel[..., b, :].mean(axis=-2)
+    return np.where(b[:, None], vb[..., None, :], va[..., None, :])
 
 
 def _spread(pos: np.ndarray, spacing_m: float, side_m: float, rng: np.random.Generator) -> np.ndarray:
@@ -267,7 +306,8 @@ def run_many(
         return []
     base = cfgs[0]
     key = lambda c: (c.model, c.agents, c.dim, c.duration_s, c.sample_period_s, c.law, c.plant,
-                     c.noise, c.field, c.control_rate_hz, c.migrate_m_s)
+                     c.noise, c.field, c.control_rate_hz, c.migrate_m_s, c.scenario, c.merge_gap_m,
+                     c.merge_speed_m_s, c.merge_engage_s, c.pair_gap_s, c.p0_average_s, c.field_extrapolate)
     if any(key(c) != key(base) for c in cfgs[1:]):
         raise ValueError("run_many needs configs that differ only in seed / initial placement")
     if base.uses_plant or plant_path:
@@ -427,6 +467,26 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
     min_sep_steps = np.full(k, np.inf)
     pair_ref = (_PairReference(r, base.pair_gap_s, N)
                 if base.model.reference == "pair" and base.model.model != "posvel" else None)
+    # Merge scenario: each half's transit, until the flock's first contact between the halves.
+    merge = base.scenario == "merge"
+    if merge:
+        half = np.tile(merge_halves(n), k)
+        transit = np.zeros((N, m))
+        contact_s = np.full(k, np.nan)
+        vl_meet = VerletList(r, 1.0, "auto", groups)
+
+    def check_contact(time_s: float) -> None:
+        ps = vl_meet.pairs(state.pos_m)
+        cross = half[ps.I] != half[ps.J]
+        I, J = ps.I[cross], ps.J[cross]
+        d = state.pos_m[J] - state.pos_m[I]
+        met = np.unique(gidx[I[np.einsum("ij,ij->i", d, d) <= r * r]])
+        new = met[np.isnan(contact_s[met])]
+        if new.size:
+            contact_s[new] = time_s
+        moving = ~(time_s >= contact_s + base.merge_engage_s - 1e-9)  # NaN (no contact yet): moving
+        transit[:] = (merge_transit(state.pos_m.reshape(k, n, m), v_int.reshape(k, n, m),
+                                    base.merge_speed_m_s) * moving[:, None, None]).reshape(N, m)
 
     steps, every = base.steps, base.sample_every
     n_samples = steps // every + 1
@@ -499,6 +559,10 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
             for j in range(sub):
                 v_int = saturate_speed(v_int + res.accel * dt, base.model.max_speed_m_s)
             cmd = v_int + mig_vec
+            if merge:
+                if np.isnan(contact_s).any() or transit.any():
+                    check_contact(t_tick)  # after the law's update: each half's mean is exact
+                cmd = cmd + transit
         for j in range(min(sub, steps - step)):
             state = plant_step(state, cmd, dt, base.plant)
             step += 1
@@ -512,6 +576,8 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
     for g, c in enumerate(cfgs):
         ms = float(np.sqrt(min_sep_steps[g])) if np.isfinite(min_sep_steps[g]) else float("nan")
         extra = {"min_separation_steps_m": ms}
+        if merge:
+            extra["merge_contact_s"] = float(contact_s[g])
         out.append(SimResult(c, t.copy(), pos[g], vel[g], {name: col[g] for name, col in metrics.items()},
                              extra))
     return out
@@ -573,6 +639,99 @@ def summarize(result: SimResult) -> dict:
             "tether_active_samples": int(np.count_nonzero(mt["tether_active"] > 0)),
             "guard_active_samples": int(np.count_nonzero(mt["guard_active"] > 0))}
            if "tracking_error_max" in mt else {}),
+        **({f"merge_{k}": v for k, v in merge_report(result).items()}
+           if result.config.scenario == "merge" else {}),
+    }
+
+
+def _finite(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    return x[np.isfinite(x)]
+
+
+def _nanmean(x: np.ndarray) -> float:
+    v = _finite(x)
+    return float(v.mean()) if v.size else float("nan")
+
+
+def _nanmedian(x: np.ndarray) -> float:
+    v = _finite(x)
+    return float(np.median(v)) if v.size else float("nan")
+
+
+def _nanmin(x: np.ndarray) -> float:
+    v = _finite(x)
+    return float(v.min()) if v.size else float("nan")
+
+
+def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0) -> dict:
+    """What the late join did (merge scenario): figures of the run's samples around the contact.
+
+    ``contact_s``: first contact (NaN: the halves never met; every other figure is then NaN).
+    Over ``[contact + settle_s, end]``: ``gamma_after``, ``dispersion_after_m_s`` (whole flock).
+    Over the last ``tail_s``: ``joined`` (share of samples with one connected neighbour graph),
+    ``cross_pairs`` (mean number of pairs of agents of different halves within r) and
+    ``half_velocity_gap_m_s`` (|mean velocity of one half - of the other|: 0 when they fly as one).
+    ``align_time_s``: from contact until the velocity dispersion stays <= 0.1 m/s to the end.
+    ``cross_drift_m``: the pairs that met (halves' pairs within r at some sample while the transit
+    was still on after contact), mean of (distance at the end - distance when first within r):
+    how far the pairs that met are pushed apart (towards their stale global offsets, for the
+    global reference) or pulled together.
+    ``min_separation_median_after_m``: median of the minimum separation over ``[contact +
+    settle_s, end]``; ``min_separation_after_m`` and ``collisions_after`` (max pairs <
+    collision_m) from contact on (samples).
+    """
+    cfg = result.config
+    nan = float("nan")
+    tc = float(result.extra.get("merge_contact_s", nan))
+    keys = ("gamma_after", "dispersion_after_m_s", "joined", "cross_pairs", "half_velocity_gap_m_s",
+            "align_time_s", "cross_drift_m", "min_separation_median_after_m", "min_separation_after_m",
+            "collisions_after")
+    if not math.isfinite(tc):
+        return {"contact_s": nan, **{k: nan for k in keys}}
+    t, mt = result.t, result.metrics
+    r = cfg.model.radius_m
+    half = merge_halves(cfg.agents)
+    after = t >= tc + settle_s - 1e-9
+    if not after.any():
+        after = t >= tc - 1e-9
+    tail = t >= t[-1] - tail_s - 1e-9
+    pa, pb = result.pos[:, ~half], result.pos[:, half]
+    dist = np.linalg.norm(pb[:, None, :, :] - pa[:, :, None, :], axis=-1)  # (T, A, B)
+    cross = (dist <= r).sum(axis=(1, 2))
+    vgap = np.linalg.norm(result.vel[:, half].mean(axis=1) - result.vel[:, ~half].mean(axis=1), axis=1)
+    disp = mt["velocity_dispersion"]
+    from_c = np.flatnonzero(t >= tc - 1e-9)
+    bad = from_c[disp[from_c] > 0.1]
+    if bad.size == 0:
+        align = 0.0
+    elif bad[-1] + 1 < t.size:
+        align = float(t[bad[-1] + 1] - tc)
+    else:
+        align = nan
+    win = np.flatnonzero((t >= tc - 1e-9) & (t <= tc + cfg.merge_engage_s + 1e-9))
+    inr = dist[win] <= r  # (W, A, B)
+    met = inr.any(axis=0)
+    if met.any():
+        first = win[np.argmax(inr, axis=0)]  # first in-range sample of each pair
+        a_idx, b_idx = np.nonzero(met)
+        d_entry = dist[first[a_idx, b_idx], a_idx, b_idx]
+        drift = float((dist[-1, a_idx, b_idx] - d_entry).mean())
+    else:
+        drift = nan
+    sel_c = t >= tc - 1e-9
+    return {
+        "contact_s": tc,
+        "gamma_after": _nanmean(mt["gamma"][after]),
+        "dispersion_after_m_s": _nanmean(disp[after]),
+        "joined": float(np.mean(mt["union"][tail] >= 1.0 - 1e-9)),
+        "cross_pairs": float(cross[tail].mean()),
+        "half_velocity_gap_m_s": float(vgap[tail].mean()),
+        "align_time_s": align,
+        "cross_drift_m": drift,
+        "min_separation_median_after_m": _nanmedian(mt["min_separation"][after]),
+        "min_separation_after_m": _nanmin(mt["min_separation"][sel_c]),
+        "collisions_after": int(np.nanmax(mt["collisions"][sel_c])),
     }
 
 

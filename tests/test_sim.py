@@ -105,3 +105,121 @@ def test_velocity_bound_in_long_run():
     res = run(SimConfig(duration_s=10.0))
     assert np.linalg.norm(res.vel, axis=-1).max() < 5.0
     assert np.isfinite(res.pos).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# The late-join (merge) scenario and the pair reference (issue 4)
+
+from flockctl.compare import all_variants, format_markdown  # noqa: E402
+from flockctl.errors import ParameterError  # noqa: E402
+from flockctl.sim import merge_halves, merge_report, merge_transit  # noqa: E402
+
+
+def test_merge_transit_moves_each_half_as_a_whole_towards_the_other():
+    rng = np.random.default_rng(3)
+    pos = np.concatenate([rng.uniform(0, 10, (5, 2)), rng.uniform(0, 10, (5, 2)) + [30.0, 8.0]])
+    law_vel = rng.normal(0.0, 0.5, (10, 2))
+    tr = merge_transit(pos, law_vel, 1.5)
+    b = merge_halves(10)
+    assert b.tolist() == [False] * 5 + [True] * 5
+    # one offset per half (the law's relative motion untouched) ...
+    np.testing.assert_allclose(tr[~b], np.broadcast_to(tr[0], (5, 2)))
+    np.testing.assert_allclose(tr[b], np.broadcast_to(tr[-1], (5, 2)))
+    # ... that makes each half's mean velocity 1.5 m/s straight at the other half's centroid
+    u = pos[b].mean(0) - pos[~b].mean(0)
+    u /= np.linalg.norm(u)
+    np.testing.assert_allclose((law_vel + tr)[~b].mean(0), 1.5 * u, atol=1e-12)
+    np.testing.assert_allclose((law_vel + tr)[b].mean(0), -1.5 * u, atol=1e-12)
+    # batched over an ensemble axis
+    both = merge_transit(np.stack([pos, pos + 1.0]), np.stack([law_vel, law_vel]), 1.5)
+    np.testing.assert_allclose(both[0], tr)
+    np.testing.assert_allclose(both[1], tr)
+
+
+def test_merge_halves_meet_in_every_seed_and_the_transit_stops():
+    cfg = SimConfig(scenario="merge", duration_s=22.0, min_spacing_m=1.0)
+    runs = run_many([cfg.with_(seed=s) for s in (0, 1, 2)])
+    half = merge_halves(cfg.agents)
+    for r in runs:
+        tc = r.extra["merge_contact_s"]
+        # geometry: 40 m gap, closing at 2 x 1 m/s, contact within r = 7.5 m: ~16 s
+        assert 14.0 <= tc <= 18.5, tc
+        # before contact each half flies at 1 m/s towards the other (ideal plant: vel = command)
+        k = int(np.searchsorted(r.t, 8.0))
+        u = r.pos[k, half].mean(0) - r.pos[k, ~half].mean(0)
+        u /= np.linalg.norm(u)
+        np.testing.assert_allclose(r.vel[k, ~half].mean(0), u, atol=0.01)
+        np.testing.assert_allclose(r.vel[k, half].mean(0), -u, atol=0.01)
+        # and nothing was in range across the halves until the contact
+        pre = r.t < tc - 0.05
+        d = np.linalg.norm(r.pos[pre][:, half][:, :, None] - r.pos[pre][:, ~half][:, None], axis=-1)
+        assert d.min() > cfg.model.radius_m
+        # the transit is switched off merge_engage_s after contact: the halves stop closing at 2 m/s
+        k2 = int(np.searchsorted(r.t, tc + cfg.merge_engage_s + 0.5))
+        gap_v = r.vel[k2, half].mean(0) - r.vel[k2, ~half].mean(0)
+        assert np.linalg.norm(gap_v + 2 * u) > 0.3
+        rep = merge_report(r, settle_s=2.0, tail_s=1.0)
+        assert rep["contact_s"] == tc and np.isfinite(rep["gamma_after"])
+
+
+def test_merge_config_checked_and_ensembles_not_mixed():
+    with pytest.raises(ParameterError) as exc:
+        SimConfig(scenario="merge", law="field")
+    assert exc.value.name == "scenario"
+    with pytest.raises(ParameterError) as exc:
+        SimConfig(scenario="merge", merge_engage_s=-1.0)
+    assert exc.value.name == "merge_engage_s"
+    with pytest.raises(ParameterError):
+        SimConfig(scenario="late")
+    with pytest.raises(ValueError):
+        run_many([SimConfig(duration_s=1.0), SimConfig(duration_s=1.0, scenario="merge")])
+    with pytest.raises(ValueError):
+        run_many([SimConfig(duration_s=1.0, scenario="merge"),
+                  SimConfig(duration_s=1.0, scenario="merge", merge_gap_m=20.0)])
+
+
+def test_merge_report_when_the_halves_never_meet():
+    cfg = SimConfig(scenario="merge", agents=10, duration_s=3.0, merge_speed_m_s=0.0)
+    r = run(cfg)
+    assert np.isnan(r.extra["merge_contact_s"])
+    rep = merge_report(r)
+    assert all(np.isnan(v) for v in rep.values())
+    assert np.isnan(r.summary()["merge_joined"])
+
+
+def test_compare_on_merge_leaves_out_the_field_law_and_reports_the_join():
+    base = SimConfig(scenario="merge", agents=10, duration_s=6.0, merge_gap_m=8.0)
+    results = run_comparison(base, [0], all_variants())
+    assert "field" not in results and "position-pair" in results and "position" in results
+    md = format_markdown(table(results), [0])
+    assert "Late join: first contact of the halves (s)" in md
+    assert "Late join: joined" in md
+
+
+def test_pair_reference_is_the_global_one_while_no_pair_enters_or_leaves():
+    # six agents in a 3 m square: every pair is in range from t = 0 to the end, so each pair's
+    # reference is its initial offset and its time origin t = 0, exactly the paper's
+    cfg = SimConfig(agents=6, square_side_m=3.0, duration_s=10.0)
+    glob = run_many([cfg], plant_path=True)[0]
+    pair = run(cfg.with_(model=ModelParams(reference="pair")))
+    assert glob.metrics["neighbors_min"].min() == 5
+    np.testing.assert_allclose(pair.pos, glob.pos, atol=1e-9)
+
+
+def test_late_join_pair_reference_joins_where_the_global_one_repels():
+    # measured on 20 seeds (benchmarks/study_pair.py, docs/model.md): pair joined 20/20, global
+    # 0/20; the margins here are those of seeds 1-3 at 45 s
+    cfg = SimConfig(scenario="merge", duration_s=45.0, min_spacing_m=1.0)
+    reps = {}
+    for ref in ("global", "pair"):
+        runs = run_many([cfg.with_(seed=s, model=ModelParams(reference=ref)) for s in (1, 2, 3)])
+        reps[ref] = [merge_report(r) for r in runs]
+    for g, p in zip(reps["global"], reps["pair"]):
+        assert np.isfinite(g["contact_s"]) and np.isfinite(p["contact_s"])
+        assert p["joined"] == 1.0 and g["joined"] < 0.9, (g["joined"], p["joined"])
+        assert p["cross_pairs"] >= 3 and g["cross_pairs"] <= 2
+        # the pairs that met: pulled together (pair), pushed towards their stale offsets (global)
+        assert p["cross_drift_m"] < 0.0 < 0.5 < g["cross_drift_m"]
+        assert p["half_velocity_gap_m_s"] < 0.05
+        assert p["collisions_after"] == 0
+    assert np.median([g["half_velocity_gap_m_s"] for g in reps["global"]]) > 0.1
