@@ -406,23 +406,14 @@ class Session:
         nb.paused = True
         seq, t_pub = nb.publish_now()
         tr = Trial(background, seq, t_pub, -toward)
-        # First setpoint after the publish: compare each with the one before it on the wire.
+        # The setpoints since the last one before the publish, re-sends (same value) dropped.
         k = n_before - 1
-        while k >= 0 and tap.setpoints[k].t_ns > t_pub:
+        while k > 0 and tap.setpoints[k].t_ns > t_pub:
             k -= 1
-        k += 1  # first index after the publish
         try:
             async with asyncio.timeout(1.0):
                 while tr.t_wire_ns is None:
-                    while k < len(tap.setpoints) and tr.t_wire_ns is None:
-                        sp, prev = tap.setpoints[k], tap.setpoints[k - 1] if k > 0 else None
-                        if sp.t_ns > t_pub and prev is not None:
-                            jump = float((horizontal_enu(sp) - horizontal_enu(prev)) @ tr.away_enu)
-                            if jump > threshold:
-                                tr.t_wire_ns, tr.setpoint_enu, tr.jump_m_s = sp.t_ns, horizontal_enu(sp), jump
-                            else:
-                                tr.setpoints_before += 1
-                        k += 1
+                    self.detect(tr, tap.setpoints[k:], threshold)
                     if tr.t_wire_ns is None:
                         await asyncio.sleep(0.002)
         except TimeoutError:
@@ -433,6 +424,29 @@ class Session:
         nb.paused = False
         tr.settled = await self.settle(sw, tap, t_out, threshold)
         return tr
+
+    @staticmethod
+    def detect(tr: Trial, sps: list[WireSetpoint], threshold: float) -> None:
+        """The first setpoint after the publish whose change along the away direction exceeds
+        ``threshold``, confirmed by the next new setpoint stepping the same way (while the
+        neighbour stays close the acceleration bound ramps the command by one step per tick;
+        noise does not do that twice in a row). ``sps[0]`` is the last setpoint before it."""
+        vals: list[tuple[WireSetpoint, np.ndarray]] = []
+        for sp in sps:
+            v = horizontal_enu(sp)
+            if not vals or not np.array_equal(v, vals[-1][1]):
+                vals.append((sp, v))
+        before = 0
+        for i in range(1, len(vals) - 1):
+            sp, v = vals[i]
+            if sp.t_ns <= tr.t_pub_ns:
+                continue
+            jump = float((v - vals[i - 1][1]) @ tr.away_enu)
+            if jump > threshold and float((vals[i + 1][1] - v) @ tr.away_enu) > threshold:
+                tr.t_wire_ns, tr.setpoint_enu, tr.jump_m_s = sp.t_ns, v, jump
+                tr.setpoints_before = before
+                return
+            before += 1
 
     async def settle(self, sw: Swarm, tap: WireTap, t_out_ns: int, threshold: float) -> bool:
         min_s, quiet_n = max(0.15, 4.0 / self.rate), 3
@@ -509,7 +523,7 @@ async def run_session(out: Path, control_rate_hz: float, trials: int, background
                 threshold = 0.5 * step
                 if noise["max"] > 0.5 * threshold:
                     threshold = min(2.0 * noise["max"], 0.8 * step)
-                    log.warning("%s: setpoint noise %.3f m/s: threshold raised to %.3f m/s", name,
+                    log.info("%s: setpoint noise %.3f m/s: threshold raised to %.3f m/s", name,
                                 noise["max"], threshold)
                 pid_a, pid_b = sw.procs[0].pid, sw.bridge.proc.pid
                 for count, n_trials in backgrounds:
