@@ -1,6 +1,6 @@
 """Issue 4, "late joiners": the ``pair`` reference against the paper's global reference.
 
-    /work/venv/bin/python benchmarks/study_pair.py                 # 20 seeds, ~3-4 min on 2 cores
+    /work/venv/bin/python benchmarks/study_pair.py --out docs/study/pair   # 20 seeds, ~1 min
     /work/venv/bin/python benchmarks/study_pair.py --quick         # 4 seeds, short runs (smoke)
     /work/venv/bin/python benchmarks/study_pair.py --plant-lag 1   # the same on a lagging vehicle
 
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,7 @@ import numpy as np
 
 from flockctl.model import ModelParams
 from flockctl.model.plant import PlantParams
-from flockctl.sim import SimConfig, merge_report, run_many
+from flockctl.sim import SimConfig, merge_halves, merge_report, run_many
 
 REFS = ("global", "pair")
 
@@ -52,7 +53,8 @@ def run_set(base: SimConfig, seeds: list[int]) -> dict[str, dict]:
         res = run_many(cfgs, plant_path=True)
         wall = time.perf_counter() - t0
         out[ref] = {"wall_s": wall, "summaries": [r.summary() for r in res],
-                    "merge": [merge_report(r) for r in res] if base.scenario == "merge" else None}
+                    "merge": [merge_report(r) for r in res] if base.scenario == "merge" else None,
+                    "results": res}
         print(f"  {base.scenario:6s} {ref:6s} {len(seeds)} seeds x {base.agents} agents x "
               f"{base.duration_s:g} s: {wall:.1f} s wall", file=sys.stderr, flush=True)
     return out
@@ -62,12 +64,22 @@ def col(runs: dict, ref: str, key: str, src: str = "summaries") -> np.ndarray:
     return np.array([s[key] for s in runs[ref][src]], dtype=float)
 
 
+def sign_test_p(k: int, n: int) -> float:
+    """Two-sided sign test: probability of a split at least as uneven as k of n under 50/50."""
+    if n == 0:
+        return float("nan")
+    tail = sum(math.comb(n, i) for i in range(0, min(k, n - k) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
 def wins(runs: dict, key: str, src: str, better: str) -> str:
-    """Seeds where pair beats global on ``key`` ('lower' / 'higher' is better), ties left out."""
+    """Seeds where pair beats global on ``key`` ('lower' / 'higher' is better) out of the seeds
+    where they differ (ties, e.g. the same pre-contact minimum, left out), with the sign test's p."""
     g, p = col(runs, "global", key, src), col(runs, "pair", key, src)
     ok = np.isfinite(g) & np.isfinite(p)
     d = (p - g)[ok] if better == "higher" else (g - p)[ok]
-    return f"{int(np.sum(d > 1e-9))}/{int(ok.sum())}"
+    k, n = int(np.sum(d > 1e-9)), int(np.sum(np.abs(d) > 1e-9))
+    return f"{k}/{n} (p = {sign_test_p(k, n):.2g})"
 
 
 def table_paper(runs: dict) -> str:
@@ -81,7 +93,7 @@ def table_paper(runs: dict) -> str:
          "higher"),
         ("formation rigidity after 20 s, m: median (IQR)", "formation_rigidity_m", "{:.3f}", "lower"),
     ]
-    lines = ["| metric | global (the paper) | pair | pair better in (seeds) |", "|---|---|---|---|"]
+    lines = ["| metric | global (the paper) | pair | pair better in (seeds; sign test) |", "|---|---|---|---|"]
     for name, key, fmt, better in rows:
         lines.append(f"| {name} | {_q(col(runs, 'global', key), fmt)} | {_q(col(runs, 'pair', key), fmt)} "
                      f"| {wins(runs, key, 'summaries', better)} |")
@@ -105,7 +117,7 @@ def _sep_cells(runs: dict, src: str = "summaries", low_key: str = "min_separatio
 
 
 def table_merge(runs: dict) -> str:
-    lines = ["| metric | global (the paper) | pair | pair better in (seeds) |", "|---|---|---|---|"]
+    lines = ["| metric | global (the paper) | pair | pair better in (seeds; sign test) |", "|---|---|---|---|"]
     tc = {r: col(runs, r, "contact_s", "merge") for r in REFS}
     lines.append(f"| first contact of the halves, s: median [min, max] | "
                  f"{np.nanmedian(tc['global']):.1f} [{np.nanmin(tc['global']):.1f}, {np.nanmax(tc['global']):.1f}] | "
@@ -143,6 +155,92 @@ def table_merge(runs: dict) -> str:
     return "\n".join(lines)
 
 
+def cross_pairs_series(res) -> np.ndarray:
+    """(T,) pairs of agents of different halves within r, per sample."""
+    half = merge_halves(res.config.agents)
+    d = np.linalg.norm(res.pos[:, half][:, :, None] - res.pos[:, ~half][:, None], axis=-1)
+    return (d <= res.config.model.radius_m).sum(axis=(1, 2))
+
+
+def figures(paper: dict | None, merge: dict | None, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    colors = {"global": "tab:red", "pair": "tab:blue"}
+    if merge is not None:
+        fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+        grid = np.arange(-10.0, 55.0, 0.1)
+        for ref in REFS:
+            series = {"velocity_dispersion": [], "gamma": [], "cross": []}
+            for res in merge[ref]["results"]:
+                tc = res.extra["merge_contact_s"]
+                if not np.isfinite(tc):
+                    continue
+                tt = res.t - tc
+                for key in ("velocity_dispersion", "gamma"):
+                    series[key].append(np.interp(grid, tt, res.metrics[key], left=np.nan, right=np.nan))
+                series["cross"].append(np.interp(grid, tt, cross_pairs_series(res), left=np.nan,
+                                                 right=np.nan))
+            for ax, key in zip(axes, ("velocity_dispersion", "gamma", "cross")):
+                arr = np.array(series[key])
+                ok = np.isfinite(arr).sum(axis=0) >= max(1, arr.shape[0] // 2)
+                med = np.full(grid.size, np.nan)
+                lo, hi = med.copy(), med.copy()
+                med[ok] = np.nanmedian(arr[:, ok], axis=0)
+                lo[ok], hi[ok] = np.nanpercentile(arr[:, ok], [25, 75], axis=0)
+                ax.plot(grid, med, color=colors[ref], label=f"{ref} (median)")
+                ax.fill_between(grid, lo, hi, color=colors[ref], alpha=0.2, lw=0)
+        for ax, lab in zip(axes, ("velocity dispersion (m/s)", r"alignment $\gamma$",
+                                  "pairs across the halves within r")):
+            ax.axvline(0, color="k", lw=0.8, ls=":")
+            ax.set_xlabel("time since first contact (s)")
+            ax.set_ylabel(lab)
+            ax.legend()
+        axes[0].set_ylim(0, 1.2)
+        axes[1].set_ylim(-0.3, 1.05)
+        fig.suptitle("late join (merge scenario), paper's position law, n = 50: median and IQR over seeds")
+        fig.tight_layout()
+        fig.savefig(out / "merge_timeseries.png", dpi=110)
+        plt.close(fig)
+        # the end of one seed under each reference
+        fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+        for ax, ref in zip(axes, REFS):
+            res = merge[ref]["results"][0]
+            half = merge_halves(res.config.agents)
+            for h, c in ((~half, "tab:green"), (half, "tab:purple")):
+                tr = res.pos[:, h]
+                ax.plot(tr[:, :, 0], tr[:, :, 1], color=c, lw=0.4, alpha=0.5)
+                ax.plot(tr[-1, :, 0], tr[-1, :, 1], "o", color=c, ms=3)
+            ax.set_title(f"{ref} reference, seed 0: trajectories, last positions (dots)")
+            ax.set_aspect("equal")
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("y (m)")
+        fig.tight_layout()
+        fig.savefig(out / "merge_seed0.png", dpi=110)
+        plt.close(fig)
+    if paper is not None:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for ref in REFS:
+            for key, ax in zip(("velocity_dispersion", "gamma"), axes):
+                arr = np.array([r.metrics[key] for r in paper[ref]["results"]])
+                t = paper[ref]["results"][0].t
+                ax.plot(t, np.nanmedian(arr, axis=0), color=colors[ref], label=f"{ref} (median)")
+                lo, hi = np.nanpercentile(arr, [25, 75], axis=0)
+                ax.fill_between(t, lo, hi, color=colors[ref], alpha=0.2, lw=0)
+        axes[0].set_ylabel("velocity dispersion (m/s)")
+        axes[1].set_ylabel(r"alignment $\gamma$")
+        for ax in axes:
+            ax.set_xlabel("t (s)")
+            ax.legend()
+        fig.suptitle("paper scenario, paper's position law, n = 50: median and IQR over seeds")
+        fig.tight_layout()
+        fig.savefig(out / "paper_timeseries.png", dpi=110)
+        plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=20)
@@ -153,7 +251,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant-lag", type=float, default=0.0, help="first-order lag, s (0: ideal agents)")
     ap.add_argument("--skip", default="", help="comma list of: paper, merge")
     ap.add_argument("--quick", action="store_true", help="4 seeds, 30 s / 50 s (smoke run)")
-    ap.add_argument("--json", type=Path, help="also write the per-seed figures here")
+    ap.add_argument("--merge-speed", type=float, default=None, help="transit speed per half, m/s (default 1)")
+    ap.add_argument("--engage", type=float, default=None,
+                    help="transit kept on this long after the first contact, s (default 2)")
+    ap.add_argument("--out", type=Path, help="write the per-seed figures (JSON) and the figures here")
     args = ap.parse_args(argv)
     if args.quick:
         args.seeds, args.paper_duration, args.merge_duration = 4, 30.0, 50.0
@@ -176,6 +277,10 @@ def main(argv: list[str] | None = None) -> int:
               f"(pair/global {runs['pair']['wall_s'] / runs['global']['wall_s']:.2f})")
     if "merge" not in skip:
         cfg = base.with_(duration_s=args.merge_duration, scenario="merge")
+        if args.merge_speed is not None:
+            cfg = cfg.with_(merge_speed_m_s=args.merge_speed)
+        if args.engage is not None:
+            cfg = cfg.with_(merge_engage_s=args.engage)
         runs = run_set(cfg, seeds)
         out["merge"] = runs
         print(f"\n### Late-join scenario (merge): n = {args.agents}, {args.merge_duration:g} s, plant "
@@ -185,9 +290,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nwall: global {runs['global']['wall_s']:.1f} s, pair {runs['pair']['wall_s']:.1f} s "
               f"(pair/global {runs['pair']['wall_s'] / runs['global']['wall_s']:.2f})")
     print(f"\ntotal wall {time.perf_counter() - t_all:.1f} s")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1, default=float) + "\n")
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        dump = {k: ({ref: {kk: vv for kk, vv in d.items() if kk != "results"} for ref, d in v.items()}
+                    if k in ("paper", "merge") else v) for k, v in out.items()}
+        (args.out / "study_pair.json").write_text(json.dumps(dump, indent=1, default=float) + "\n")
+        figures(out.get("paper"), out.get("merge"), args.out)
     return 0
 
 

@@ -673,8 +673,8 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
     ``cross_pairs`` (mean number of pairs of agents of different halves within r) and
     ``half_velocity_gap_m_s`` (|mean velocity of one half - of the other|: 0 when they fly as one).
     ``align_time_s``: from contact until the velocity dispersion stays <= 0.1 m/s to the end.
-    ``cross_drift_m``: the pairs that met (halves' pairs within r at some sample while the transit
-    was still on after contact), mean of (distance at the end - distance when first within r):
+    ``cross_drift_m``: the pairs that met (halves' pairs within r at some sample in the first
+    ``max(merge_engage_s, 1 s)`` after contact), mean of (distance at the end - distance when first within r):
     how far the pairs that met are pushed apart (towards their stale global offsets, for the
     global reference) or pulled together.
     ``min_separation_median_after_m``: median of the minimum separation over ``[contact +
@@ -709,7 +709,7 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
         align = float(t[bad[-1] + 1] - tc)
     else:
         align = nan
-    win = np.flatnonzero((t >= tc - 1e-9) & (t <= tc + cfg.merge_engage_s + 1e-9))
+    win = np.flatnonzero((t >= tc - 1e-9) & (t <= tc + max(cfg.merge_engage_s, 1.0) + 1e-9))
     inr = dist[win] <= r  # (W, A, B)
     met = inr.any(axis=0)
     if met.any():
