@@ -33,6 +33,7 @@ from flockctl.model.plant import PlantParams
 from flockctl.sim import SimConfig, merge_halves, merge_report, run_many
 
 REFS = ("global", "pair")
+HEAD = "| metric | global (the paper) | pair | pair better in (seeds; sign test) |"
 
 
 def _q(vals: np.ndarray, fmt: str) -> str:
@@ -68,7 +69,7 @@ def sign_test_p(k: int, n: int) -> float:
     """Two-sided sign test: probability of a split at least as uneven as k of n under 50/50."""
     if n == 0:
         return float("nan")
-    tail = sum(math.comb(n, i) for i in range(0, min(k, n - k) + 1)) / 2 ** n
+    tail = sum(math.comb(n, i) for i in range(min(k, n - k) + 1)) / 2 ** n
     return min(1.0, 2 * tail)
 
 
@@ -93,7 +94,7 @@ def table_paper(runs: dict) -> str:
          "higher"),
         ("formation rigidity after 20 s, m: median (IQR)", "formation_rigidity_m", "{:.3f}", "lower"),
     ]
-    lines = ["| metric | global (the paper) | pair | pair better in (seeds; sign test) |", "|---|---|---|---|"]
+    lines = [HEAD, "|---|---|---|---|"]
     for name, key, fmt, better in rows:
         lines.append(f"| {name} | {_q(col(runs, 'global', key), fmt)} | {_q(col(runs, 'pair', key), fmt)} "
                      f"| {wins(runs, key, 'summaries', better)} |")
@@ -105,23 +106,29 @@ def _sep_cells(runs: dict, src: str = "summaries", low_key: str = "min_separatio
                coll_key: str = "collisions_max") -> list[str]:
     low = {r: col(runs, r, low_key, src) for r in REFS}
     coll = {r: col(runs, r, coll_key, src) for r in REFS}
-    return [
+    low_row = (
         f"| lowest separation ever (every model step), m: min over seeds (median) | "
         f"{np.nanmin(low['global']):.2f} ({np.nanmedian(low['global']):.2f}) | "
         f"{np.nanmin(low['pair']):.2f} ({np.nanmedian(low['pair']):.2f}) | "
-        f"{wins(runs, low_key, src, 'higher')} |",
+        f"{wins(runs, low_key, src, 'higher')} |"
+    )
+    coll_row = (
         f"| collisions (pairs < 0.5 m): seeds with any / max pairs | "
         f"{int(np.sum(coll['global'] > 0))} / {int(np.nanmax(coll['global']))} | "
-        f"{int(np.sum(coll['pair'] > 0))} / {int(np.nanmax(coll['pair']))} | |",
-    ]
+        f"{int(np.sum(coll['pair'] > 0))} / {int(np.nanmax(coll['pair']))} | |"
+    )
+    return [low_row, coll_row]
 
 
 def table_merge(runs: dict) -> str:
-    lines = ["| metric | global (the paper) | pair | pair better in (seeds; sign test) |", "|---|---|---|---|"]
+    lines = [HEAD, "|---|---|---|---|"]
     tc = {r: col(runs, r, "contact_s", "merge") for r in REFS}
-    lines.append(f"| first contact of the halves, s: median [min, max] | "
-                 f"{np.nanmedian(tc['global']):.1f} [{np.nanmin(tc['global']):.1f}, {np.nanmax(tc['global']):.1f}] | "
-                 f"{np.nanmedian(tc['pair']):.1f} [{np.nanmin(tc['pair']):.1f}, {np.nanmax(tc['pair']):.1f}] | |")
+
+    def spread(v: np.ndarray) -> str:
+        return f"{np.nanmedian(v):.1f} [{np.nanmin(v):.1f}, {np.nanmax(v):.1f}]"
+
+    lines.append(f"| first contact of the halves, s: median [min, max] | {spread(tc['global'])} | "
+                 f"{spread(tc['pair'])} | |")
     lines.append(f"| seeds where the halves never met | {int(np.sum(~np.isfinite(tc['global'])))} | "
                  f"{int(np.sum(~np.isfinite(tc['pair'])))} | |")
     joined = {r: col(runs, r, "joined", "merge") for r in REFS}
@@ -138,15 +145,15 @@ def table_merge(runs: dict) -> str:
         ("gamma from contact + 20 s: median (IQR)", "gamma_after", "{:.3f}", "higher"),
         ("velocity dispersion from contact + 20 s, m/s: median (IQR)", "dispersion_after_m_s", "{:.3f}",
          "lower"),
-        ("gap between the halves' mean velocities, last 10 s, m/s: median (IQR)", "half_velocity_gap_m_s",
-         "{:.3f}", "lower"),
+        ("gap between the halves' mean velocities, last 10 s, m/s: median (IQR)",
+         "half_velocity_gap_m_s", "{:.3f}", "lower"),
         ("pairs across the halves within r, last 10 s: median (IQR)", "cross_pairs", "{:.1f}", "higher"),
-        ("drift apart of the pairs that met (distance at the end - on entry), m: "
-         "median (IQR)", "cross_drift_m", "{:.2f}", "lower"),
-        ("median min-separation from contact + 20 s, m: median (IQR)", "min_separation_median_after_m",
+        ("drift apart of the pairs that met (distance at the end - on entry), m: median (IQR)",
+         "cross_drift_m", "{:.2f}", "lower"),
+        ("median min-separation from contact + 20 s, m: median (IQR)",
+         "min_separation_median_after_m", "{:.2f}", "higher"),
+        ("lowest separation from contact on (samples), m: median (IQR)", "min_separation_after_m",
          "{:.2f}", "higher"),
-        ("lowest separation from contact on (samples), m: median (IQR)", "min_separation_after_m", "{:.2f}",
-         "higher"),
     ]
     for name, key, fmt, better in rows:
         lines.append(f"| {name} | {_q(col(runs, 'global', key, 'merge'), fmt)} | "

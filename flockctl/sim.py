@@ -70,7 +70,7 @@ class SimConfig:
     #: as a migration is) until ``merge_engage_s`` after the flock's first contact (the first
     #: control tick at which an agent of one half is within r of one of the other;
     #: ``SimResult.extra["merge_contact_s"]``), then switched off for the whole flock. Defaults:
-    #: contact at about 17 s, long after t = 0 and after the paper's weight has reached its
+    #: contact at about 16 s, long after t = 0 and after the paper's weight has reached its
     #: floor (t > 1/k = 10 s); 2 s of engagement carry the halves up to ~4 m into range.
     scenario: str = "paper"
     merge_gap_m: float = 40.0
@@ -206,7 +206,7 @@ def initial_conditions(cfg: SimConfig, rng: np.random.Generator) -> tuple[np.nda
     return pos, direction * speed[:, None]
 
 
-def _merge_conditions(cfg: "SimConfig", rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _merge_conditions(cfg: SimConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Two half-flocks (first ``n // 2`` agents, then the rest), each placed as the paper's
     scenario in its own square at the paper's density; the second square starts ``merge_gap_m``
     beyond the first along x. Velocities: the paper's random ones (the transit that brings the
@@ -674,9 +674,9 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
     ``half_velocity_gap_m_s`` (|mean velocity of one half - of the other|: 0 when they fly as one).
     ``align_time_s``: from contact until the velocity dispersion stays <= 0.1 m/s to the end.
     ``cross_drift_m``: the pairs that met (halves' pairs within r at some sample in the first
-    ``max(merge_engage_s, 1 s)`` after contact), mean of (distance at the end - distance when first within r):
-    how far the pairs that met are pushed apart (towards their stale global offsets, for the
-    global reference) or pulled together.
+    ``max(merge_engage_s, 1 s)`` after contact), mean of (distance at the end - distance when
+    first within r): how far the pairs that met are pushed apart (towards their stale global
+    offsets, for the global reference) or pulled together.
     ``min_separation_median_after_m``: median of the minimum separation over ``[contact +
     settle_s, end]``; ``min_separation_after_m`` and ``collisions_after`` (max pairs <
     collision_m) from contact on (samples).
@@ -697,7 +697,8 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
         after = t >= tc - 1e-9
     tail = t >= t[-1] - tail_s - 1e-9
     pa, pb = result.pos[:, ~half], result.pos[:, half]
-    dist = np.linalg.norm(pb[:, None, :, :] - pa[:, :, None, :], axis=-1)  # (T, A, B)
+    # (T, A, B) distances across the halves, one axis at a time (memory: T A B, not T A B m)
+    dist = np.sqrt(sum((pb[:, None, :, c] - pa[:, :, None, c]) ** 2 for c in range(pa.shape[-1])))
     cross = (dist <= r).sum(axis=(1, 2))
     vgap = np.linalg.norm(result.vel[:, half].mean(axis=1) - result.vel[:, ~half].mean(axis=1), axis=1)
     disp = mt["velocity_dispersion"]

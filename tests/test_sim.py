@@ -5,9 +5,19 @@ import json
 import numpy as np
 import pytest
 
-from flockctl.compare import run_comparison, table
+from flockctl.compare import all_variants, format_markdown, run_comparison, table
+from flockctl.errors import ParameterError
 from flockctl.model import ModelParams
-from flockctl.sim import SimConfig, initial_conditions, run, run_many, write_outputs
+from flockctl.sim import (
+    SimConfig,
+    initial_conditions,
+    merge_halves,
+    merge_report,
+    merge_transit,
+    run,
+    run_many,
+    write_outputs,
+)
 
 SEEDS = [0, 1, 2, 3, 4]
 
@@ -109,11 +119,6 @@ def test_velocity_bound_in_long_run():
 
 # ---------------------------------------------------------------------------------------------
 # The late-join (merge) scenario and the pair reference (issue 4)
-
-from flockctl.compare import all_variants, format_markdown  # noqa: E402
-from flockctl.errors import ParameterError  # noqa: E402
-from flockctl.sim import merge_halves, merge_report, merge_transit  # noqa: E402
-
 
 def test_merge_transit_moves_each_half_as_a_whole_towards_the_other():
     rng = np.random.default_rng(3)
@@ -219,7 +224,8 @@ def test_late_join_pair_reference_joins_where_the_global_one_repels():
         assert p["joined"] == 1.0 and g["joined"] < 0.9, (g["joined"], p["joined"])
         assert p["cross_pairs"] >= 3 and g["cross_pairs"] <= 2
         # the pairs that met: pulled together (pair), pushed towards their stale offsets (global)
-        assert p["cross_drift_m"] < 0.0 < 0.5 < g["cross_drift_m"]
+        assert p["cross_drift_m"] < 0.0
+        assert g["cross_drift_m"] > 0.5
         assert p["half_velocity_gap_m_s"] < 0.05
         assert p["collisions_after"] == 0
     assert np.median([g["half_velocity_gap_m_s"] for g in reps["global"]]) > 0.1
