@@ -247,8 +247,9 @@ def _directed_accel(
             d2 = np.einsum("ij,ij->i", d, d)
             mask = d2 <= r2
         d = np.where(mask[:, None], d, 0.0)
-        # As accel_agent: a coincident pair contributes no direction (no NaN).
-        inv = np.divide(1.0, np.sqrt(d2), out=np.zeros_like(d2), where=mask & (d2 >= COINCIDENT_M ** 2))
+        # As accel_agent and accel_batch: |d| / max(|d|, eps) <= 1, bounded and never NaN
+        # when coincident (a hard zero below eps disagreed with them for pairs 1e-10 m apart).
+        inv = np.divide(1.0, np.sqrt(np.maximum(d2, COINCIDENT_M ** 2)), out=np.zeros_like(d2), where=mask)
         e = d - (pos0[b] - pos0[a])
         e = np.where((mask & np.isfinite(e).all(axis=1))[:, None], e, 0.0)
         out.append((a, d, d * inv[:, None], e, mask))

@@ -41,6 +41,19 @@ def agent(i, ref, vel, meas, held, p0, t, mig, fp=FP):
                             migrate_m_s=mig, nbr_meas_pos_m=meas[o])
 
 
+def test_near_coincident_references_agree_per_agent_and_batch():
+    """Hypothesis-found: references 5e-11 m apart (below COINCIDENT_M) took a zero direction in
+    the batch form and a bounded one per agent (5e-6 m apart after one step)."""
+    z = np.zeros((2, 2))
+    held = np.full((2, 2), 5.13814976e-11)
+    state = (z, z, z.copy(), held, z, 0.0, np.zeros(2))
+    P_, V_, C_, _ = field_batch_step(z, z, z, z, 0.0, P, FP, migrate_m_s=np.zeros(2), held_ref_pos_m=held)
+    for i in range(2):
+        r, cmd, _ = agent(i, *state)
+        np.testing.assert_allclose(r.pos_m, P_[i], atol=1e-12)
+        np.testing.assert_allclose(cmd, C_[i], atol=1e-12)
+
+
 @settings(max_examples=60, deadline=None)
 @given(field_state())
 def test_per_agent_equals_batch(state):
