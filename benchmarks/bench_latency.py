@@ -328,6 +328,7 @@ class PhaseResult:
     record_checks: dict[str, int] = field(default_factory=dict)
     wire_rate_hz: float = math.nan
     wall_s: float = math.nan
+    kernel_stamps: bool = True  # wire times from SO_TIMESTAMPNS (else user space, on receipt)
 
 
 class Session:
@@ -395,7 +396,7 @@ class Session:
                     background: int) -> Trial:
         period = 1.0 / self.rate
         # A random phase against the agent's ticks (the previous trial ended on one).
-        await self.sleep_draining(sw, float(self.rng.uniform(period, 3 * period)))
+        await self.sleep_draining(sw, float(self.rng.uniform(0.2 * period, 1.2 * period)))
         self.drain(sw)
         assert self.agent_pos is not None
         ang = float(self.rng.uniform(0.0, 2 * math.pi))
@@ -545,6 +546,7 @@ async def run_session(out: Path, control_rate_hz: float, trials: int, background
                     ph.bridge_cpu_pct = 100 * (c1[2] - c0[2]) / dt
                     ph.bench_cpu_pct = 100 * (c1[3] - c0[3]) / dt
                     ph.agent_mem_mb = proc_mem_mb(pid_a)
+                    ph.kernel_stamps = tap.kernel_stamps
                     phases.append(ph)
                 bg.count = 0
                 for t in tasks:
@@ -629,6 +631,9 @@ def report(phases: list[PhaseResult], load: tuple[tuple[float, ...], tuple[float
     print("end-to-end latency: neighbour's Zenoh publish -> SET_POSITION_TARGET_LOCAL_NED on the wire")
     print(f"  machine: {os.cpu_count()} cores; load average before {load[0][0]:.2f} {load[0][1]:.2f} "
           f"{load[0][2]:.2f}, after {load[1][0]:.2f} {load[1][1]:.2f} {load[1][2]:.2f}; run {wall_s:.0f} s")
+    kernel = all(ph.kernel_stamps for ph in phases)
+    print(f"  wire times: {'kernel receive stamps (SO_TIMESTAMPNS)' if kernel else 'user space (no kernel stamps)'}"
+          f" on the tap's socket, CLOCK_REALTIME like the publish stamps")
     print()
     print(f"  {'phase':<26}{'trials':>7}{'found':>6}{'p50':>8}{'p90':>8}{'p99':>8}{'max':>8}{'mean':>8}"
           f"{'expect':>8}{'ratio':>7}   (ms)")
