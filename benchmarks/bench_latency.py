@@ -553,7 +553,8 @@ async def run_session(out: Path, control_rate_hz: float, trials: int, background
                     t.cancel()
                 probe_got = list(probe.got)
                 published = dict(nb.published)
-                wire = np.array([(s.t_ns, *s.vel_ned_m_s) for s in tap.setpoints], dtype=np.float64)
+                wire_sps = list(tap.setpoints)
+                wire = np.array([(s.t_ns, *s.vel_ned_m_s) for s in wire_sps], dtype=np.float64)
                 np.save(out / "wire_setpoints.npy", wire)  # t_ns (realtime), vn, ve, vd
     finally:
         if probe is not None:
@@ -565,7 +566,7 @@ async def run_session(out: Path, control_rate_hz: float, trials: int, background
         seqs = [t.seq for t in ph.trials]
         lo, hi = min(seqs), max(seqs) + 1
         ph.transport_s = [v for s, v in lat.items() if lo <= s <= hi]
-    decompose(phases, out / "records" / "agent_0.csv")
+    decompose(phases, out / "records" / "agent_0.csv", wire_sps)
     (out / "trials.json").write_text(json.dumps([
         {"phase": ph.name, "trials": [{"seq": t.seq, "background": t.background, "t_pub_ns": t.t_pub_ns,
                                        "t_wire_ns": t.t_wire_ns, "latency_s": t.latency_s,
@@ -575,8 +576,16 @@ async def run_session(out: Path, control_rate_hz: float, trials: int, background
     return phases
 
 
-def decompose(phases: list[PhaseResult], record: Path) -> None:
-    """Match each detected setpoint to the tick that produced it (flight record)."""
+def decompose(phases: list[PhaseResult], record: Path, wire: list[WireSetpoint]) -> None:
+    """Explain each detected setpoint by the agent's flight record, and split its latency.
+
+    The reacting tick is the first one flagged ``law_guard`` after the publish. Its command is
+    either the detected setpoint (``setpoint_matches_tick``), or it never reached the wire and a
+    later guard tick's command is the detected one (``superseded_in_link``: the link deferred it
+    behind a re-send and the next tick replaced it); anything else is a detector error
+    (``unexplained``). The split is publish -> start of the reacting tick -> wire, so a setpoint
+    lost in the link counts in ``tick_start_to_wire``.
+    """
     try:
         rec = read_record(record)
     except (OSError, ValueError) as exc:
@@ -584,28 +593,38 @@ def decompose(phases: list[PhaseResult], record: Path) -> None:
         return
     wall = rec["wall_s"]
     flags = rec["flags"]
+    cmd = np.stack([rec["cmd_e"], rec["cmd_n"]], axis=1)
+    wire_t = np.array([sp.t_ns for sp in wire], dtype=np.int64)
+
+    def on_wire(value: np.ndarray, t0_ns: int, t1_ns: int) -> bool:
+        lo, hi = np.searchsorted(wire_t, t0_ns), np.searchsorted(wire_t, t1_ns, side="right")
+        return any(np.abs(horizontal_enu(wire[k]) - value).max() <= 2e-3 for k in range(lo, hi))
+
     for ph in phases:
-        pub_tick, tick_wire, first_tick = [], [], 0
-        matched = guard_first = stamped = 0
+        pub_tick, tick_wire = [], []
+        checks = dict.fromkeys(("guard_tick_found", "setpoint_matches_tick", "superseded_in_link",
+                                "unexplained", "reacted_first_tick", "stamp_timed"), 0)
         for tr in ph.trials:
             if tr.t_wire_ns is None:
                 continue
             t_pub = tr.t_pub_ns * 1e-9
             i0 = int(np.searchsorted(wall, t_pub - 0.0015))  # wall_s has ms resolution
-            idx = None
-            for i in range(i0, min(i0 + 40, len(wall))):
-                if "law_guard" in flags[i].split("|"):
-                    idx = i
-                    break
-            if idx is None:
+            guard = [i for i in range(i0, min(i0 + 40, len(wall))) if "law_guard" in flags[i].split("|")]
+            if not guard:
+                checks["unexplained"] += 1
                 continue
-            guard_first += 1
-            cmd = np.array([rec["cmd_e"][idx], rec["cmd_n"][idx]])
-            if np.abs(cmd - tr.setpoint_enu).max() > 2e-3:
-                continue  # the wire setpoint is not this tick's (should not happen)
-            matched += 1
-            # ticks started after the publish that did not react yet
-            first_tick += int(not any(wall[j] > t_pub + 0.0005 for j in range(i0, idx)))
+            idx = guard[0]
+            checks["guard_tick_found"] += 1
+            if np.abs(cmd[idx] - tr.setpoint_enu).max() <= 2e-3:
+                checks["setpoint_matches_tick"] += 1
+            elif (any(np.abs(cmd[i] - tr.setpoint_enu).max() <= 2e-3 for i in guard[1:3])
+                  and not on_wire(cmd[idx], int((wall[idx] - 0.002) * 1e9), tr.t_wire_ns)):
+                checks["superseded_in_link"] += 1
+            else:
+                checks["unexplained"] += 1
+                continue
+            # reacted on the first tick that started after the publish?
+            checks["reacted_first_tick"] += int(not any(wall[j] > t_pub + 0.0005 for j in range(i0, idx)))
             # Tick start: the trial's stamp + the record's nbr_delay_s (us resolution) when that
             # agrees with the record's wall_s (ms resolution), else wall_s itself.
             tick_s = float(wall[idx])
@@ -613,11 +632,10 @@ def decompose(phases: list[PhaseResult], record: Path) -> None:
                 d = float(rec["nbr_delay_s"][idx])
                 if math.isfinite(d) and abs(t_pub + d - tick_s) <= 0.0006:
                     tick_s = t_pub + d
-                    stamped += 1
+                    checks["stamp_timed"] += 1
             pub_tick.append(tick_s - t_pub)
             tick_wire.append(tr.t_wire_ns * 1e-9 - tick_s)
-        ph.record_checks = {"guard_tick_found": guard_first, "setpoint_matches_tick": matched,
-                            "reacted_first_tick": first_tick, "stamp_timed": stamped}
+        ph.record_checks = checks
         if pub_tick:
             ph.decomposition = {"publish_to_tick_start_s": pub_tick, "tick_start_to_wire_s": tick_wire}
 
@@ -674,20 +692,23 @@ def report(phases: list[PhaseResult], load: tuple[tuple[float, ...], tuple[float
               f"p90 {0.9e3 / ph.control_rate_hz:.1f}, max {1e3 / ph.control_rate_hz:.1f} ms")
     print()
     print(f"  {'phase':<26}{'wire Hz':>8}{'noise p99':>10}{'max':>7}{'step':>7}{'thresh':>7}"
-          f"{'jump p50':>9}{'record ok':>10}{'1st tick':>9}{'unsettled':>10}")
+          f"{'jump p50':>9}{'tick = wire':>12}{'superseded':>11}{'unexpl.':>8}{'1st tick':>9}{'unsettled':>10}")
     for ph in phases:
         found = [t for t in ph.trials if t.t_wire_ns is not None]
         rc = ph.record_checks
+        explained = rc.get("setpoint_matches_tick", 0) + rc.get("superseded_in_link", 0)
         print(f"  {ph.name:<26}{ph.wire_rate_hz:8.1f}{ph.noise_m_s.get('p99', math.nan):10.3f}"
               f"{ph.noise_m_s.get('max', math.nan):7.3f}{ph.expected_step_m_s:7.3f}{ph.threshold_m_s:7.3f}"
               f"{pct([t.jump_m_s for t in found], 50):9.3f}"
-              f"{rc.get('setpoint_matches_tick', 0):>6}/{len(found):<3}"
-              f"{rc.get('reacted_first_tick', 0):>5}/{rc.get('setpoint_matches_tick', 0):<3}"
+              f"{rc.get('setpoint_matches_tick', 0):>8}/{len(found):<3}{rc.get('superseded_in_link', 0):>11}"
+              f"{rc.get('unexplained', 0):>8}{rc.get('reacted_first_tick', 0):>5}/{explained:<3}"
               f"{sum(not t.settled for t in ph.trials):>10}")
     print("  (m/s; noise = |setpoint change| with the neighbour out of range; step = max_accel / rate,")
-    print("   the safety layer's bound on the first reacting setpoint; record ok = the detected setpoint")
-    print("   equals the command of the first tick flagged law_guard; 1st tick = reacted on the first")
-    print("   tick that started after the publish)")
+    print("   the safety layer's bound on the first reacting setpoint. From the flight record: tick = wire:")
+    print("   the detected setpoint is the command of the first tick flagged law_guard; superseded: that")
+    print("   command never reached the wire (the link deferred it behind a re-send and the next tick")
+    print("   replaced it), the next guard tick's did; unexpl.: neither (a detector error); 1st tick:")
+    print("   the reacting tick is the first that started after the publish)")
     print()
     print(f"  {'agent process':<26}{'CPU % core':>11}{'VmRSS MB':>10}{'VmHWM MB':>10}"
           f"{'sim_bridge %':>13}{'bench %':>9}{'phase s':>9}")

@@ -39,8 +39,13 @@ async def test_bench_latency_five_trials(tmp_path):
     lat = [t.latency_s for t in ph.trials]
     assert all(math.isfinite(x) for x in lat), lat  # every trial detected
     assert all(0.0 < x < 0.5 for x in lat), lat
-    # the detected setpoint is the one the agent computed on its first guard tick (flight record)
-    assert ph.record_checks["setpoint_matches_tick"] == 5, ph.record_checks
+    # every detection is explained by the flight record: the detected setpoint is the command
+    # of the agent's first guard tick, or (rarely, on a loaded machine) that command was
+    # superseded in the link before it was sent and the next guard tick's is
+    rc = ph.record_checks
+    assert rc["unexplained"] == 0, rc
+    assert rc["setpoint_matches_tick"] + rc["superseded_in_link"] == 5, rc
+    assert rc["setpoint_matches_tick"] >= 3, rc
     # the first change is the safety layer's acceleration bound, not noise
     jumps = [t.jump_m_s for t in ph.trials]
     assert all(abs(j - ph.expected_step_m_s) < 0.02 for j in jumps), jumps
