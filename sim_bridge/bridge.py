@@ -774,6 +774,7 @@ class SimBridge:
                 self._delayed.add(ch)
         c = self.commanders[vehicle]
         c.gps_ok = f.gps != "lost"
+        c.prearm_fail = f.prearm_fail
         self._gps_ok[vehicle] = c.gps_ok
         self._silent[vehicle] = f.motor_failure
         base = self.cfg.gps_noise_m if f.gps_noise_m is None else f.gps_noise_m

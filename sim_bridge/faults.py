@@ -114,6 +114,9 @@ class VehicleFaults:
     gps_noise_m: float | None = None  # override of the configured GPS noise std
     battery: float | None = None  # force remaining charge fraction (battery failsafe)
     motor_failure: bool = False  # vehicle falls and stops answering
+    # a failing PX4 pre-arm check (e.g. "ekf2 not ready"): PREARM_CHECK health cleared in
+    # SYS_STATUS, ARM refused with TEMPORARILY_REJECTED and PX4's STATUSTEXTs ("" = none)
+    prearm_fail: str = ""
 
 
 _FIELD_TYPES = {f.name: f.type for f in fields(VehicleFaults)}
@@ -132,6 +135,10 @@ def validate_fault_fields(spec: dict[str, Any], where: str = "fault") -> dict[st
             )
         if key in ("api_cut", "gcs_cut", "motor_failure"):
             out[key] = _as_bool(value, key, where)
+        elif key == "prearm_fail":
+            if not isinstance(value, str) or len(value) > 40:
+                raise FaultError(f"{where}: prearm_fail must be a string of <= 40 characters")
+            out[key] = value
         elif key == "gps":
             if value not in ("ok", "degraded", "lost"):
                 raise FaultError(f"{where}: gps must be 'ok', 'degraded' or 'lost', not {value!r}")

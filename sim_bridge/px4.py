@@ -157,7 +157,7 @@ DEFAULT_PARAMS: dict[str, tuple[float, int]] = {
     "MPC_XY_CRUISE": (5.0, MAV_PARAM_TYPE_REAL32),
     "MPC_XY_VEL_MAX": (12.0, MAV_PARAM_TYPE_REAL32),
     "MPC_Z_VEL_MAX_UP": (3.0, MAV_PARAM_TYPE_REAL32),
-    "MPC_Z_VEL_MAX_DN": (1.5, MAV_PARAM_TYPE_REAL32),
+    "MPC_Z_VEL_MAX_DN": (1.0, MAV_PARAM_TYPE_REAL32),
     "MPC_TKO_SPEED": (1.5, MAV_PARAM_TYPE_REAL32),
     "MPC_LAND_SPEED": (0.7, MAV_PARAM_TYPE_REAL32),
     "MPC_LAND_ALT1": (10.0, MAV_PARAM_TYPE_REAL32),
@@ -168,6 +168,13 @@ DEFAULT_PARAMS: dict[str, tuple[float, int]] = {
     "MAV_TYPE": (2, MAV_PARAM_TYPE_INT32),
     "MAV_SIGN_CFG": (0, MAV_PARAM_TYPE_INT32),
     "SYS_AUTOSTART": (10040, MAV_PARAM_TYPE_INT32),
+    # geofence (PX4 geofence.cpp / failsafe framework): 0 = that limit is off
+    "GF_ACTION": (
+        2,
+        MAV_PARAM_TYPE_INT32,
+    ),  # 0 none, 1 warning, 2 Hold, 3 Return, 4 Terminate, 5 Land
+    "GF_MAX_HOR_DIST": (0.0, MAV_PARAM_TYPE_REAL32),  # m from home
+    "GF_MAX_VER_DIST": (0.0, MAV_PARAM_TYPE_REAL32),  # m above home
 }
 
 
@@ -302,7 +309,9 @@ class Commander:
         self.terminated = False
         self.motor_failed = False
         self.gps_ok = True
+        self.prearm_fail = ""  # an injected failing pre-arm check (faults.VehicleFaults)
         self.has_rc = False
+        self.geofence_breached = False
         self.mode_at_arm = Mode.AUTO_LOITER
         self.home_ned_m = geo.spawn_ned_m.astype(float).copy()
         self.armed_at_s = 0.0
@@ -360,7 +369,11 @@ class Commander:
     def armable(self) -> bool:
         """SYS_STATUS PREARM_CHECK health: the preflight checks pass."""
         return (
-            self.gps_ok and not self.terminated and not self.motor_failed and self.battery_level < 2
+            self.gps_ok
+            and not self.terminated
+            and not self.motor_failed
+            and self.battery_level < 2
+            and not self.prearm_fail
         )
 
     def offboard_available(self, now_s: float) -> bool:
@@ -472,6 +485,8 @@ class Commander:
         return MAV_RESULT.ACCEPTED
 
     def _preflight_failure(self, now_s: float) -> str:
+        if self.prearm_fail:
+            return self.prearm_fail
         if not self.gps_ok:
             return "No valid global position"
         if self.battery_level >= 2:
@@ -606,25 +621,28 @@ class Commander:
         if mode != prev:
             log.info("vehicle %d: %s -> %s at t=%.2f", self.sysid, prev.value, mode.value, now_s)
         if mode != prev or mode == Mode.AUTO_LOITER:
-            self._enter_mode_outputs(mode, now_s)
+            self._enter_mode_outputs(mode, now_s, prev)
 
     def _rtl_alt_m(self) -> float:
         return max(-self._pos()[2], float(self.params["RTL_RETURN_ALT"]))
 
-    def _enter_mode_outputs(self, mode: Mode, now_s: float) -> None:
+    def _enter_mode_outputs(self, mode: Mode, now_s: float, prev: Mode | None = None) -> None:
         pos, vel = self._pos(), self._vel()
         if mode == Mode.AUTO_LOITER:
             if self._on_ground():
                 self.hold_pos_ned_m = pos.copy()
                 self.hold_pos_ned_m[2] = 0.0
-            elif self.mode != Mode.AUTO_LOITER or not np.all(np.isfinite(self.hold_pos_ned_m)):
-                self.hold_pos_ned_m = pos + vel * 0.8  # PX4 brakes to a stop point
+            elif prev != Mode.AUTO_LOITER or not np.all(np.isfinite(self.hold_pos_ned_m)):
+                # PX4 loiters where it stops (a braking stop point), not at an older hold point
+                self.hold_pos_ned_m = pos + vel * 0.8
         elif mode == Mode.AUTO_LAND:
             self.hold_pos_ned_m = pos.copy()
         elif mode == Mode.AUTO_RTL:
             self.rtl_phase = 0
             self.hold_pos_ned_m = pos.copy()
-        elif mode == Mode.AUTO_TAKEOFF and not np.all(np.isfinite(self.hold_pos_ned_m)):
+        elif mode in _MANUAL_MODES or (
+            mode == Mode.AUTO_TAKEOFF and not np.all(np.isfinite(self.hold_pos_ned_m))
+        ):
             self.hold_pos_ned_m = pos.copy()
 
     # ------------------------------------------------------------------ setpoint stream
@@ -703,6 +721,7 @@ class Commander:
             out.broadcast(statustext("Failsafe activated", MAV_SEVERITY_CRITICAL))
             self.failsafe = True
             self.set_mode(Mode.AUTO_LAND, now_s, None)
+        self._geofence_check(now_s, out)
         self._battery_checks(now_s, out)
         # land detector and auto-disarm
         if self.armed:
@@ -745,9 +764,44 @@ class Commander:
         self._landed_state(on_ground)
         self._write_setpoints(now_s)
 
+    def _geofence_check(self, now_s: float, out: Outbox) -> None:
+        """PX4's geofence: max distance from home / height above home -> GF_ACTION, once per
+        breach, in every mode (OFFBOARD included). 0 disables a limit (PX4 default)."""
+        hor = float(self.params["GF_MAX_HOR_DIST"])
+        ver = float(self.params["GF_MAX_VER_DIST"])
+        if not self.armed or (hor <= 0 and ver <= 0) or self._on_ground():
+            self.geofence_breached = False
+            return
+        pos = self._pos()
+        d_hor = math.hypot(pos[0] - self.home_ned_m[0], pos[1] - self.home_ned_m[1])
+        up = self.home_ned_m[2] - pos[2]
+        if not ((hor > 0 and d_hor > hor) or (ver > 0 and up > ver)):
+            self.geofence_breached = False
+            return
+        if self.geofence_breached:
+            return
+        self.geofence_breached = True
+        act = int(self.params["GF_ACTION"])
+        log.info(
+            "vehicle %d: geofence breached (%.1f m from home, %.1f m up)", self.sysid, d_hor, up
+        )
+        out.broadcast(statustext("Geofence violation", MAV_SEVERITY_CRITICAL))
+        if act <= 1:
+            return
+        if act == 4:
+            self.terminate(now_s, out)
+            return
+        mode = {2: Mode.AUTO_LOITER, 3: Mode.AUTO_RTL, 5: Mode.AUTO_LAND}.get(act, Mode.AUTO_LOITER)
+        out.broadcast(statustext("Failsafe activated", MAV_SEVERITY_CRITICAL))
+        self.failsafe = True
+        self.set_mode(mode, now_s, out)
+
     def _offboard_loss_action(self, now_s: float, out: Outbox) -> None:
         act = int(self.params["COM_OBL_RC_ACT"])
-        # 0 Position, 1 Altitude, 2 Stabilized need RC; without it PX4 falls through to Hold
+        # 0 Position, 1 Altitude, 2 Stabilized are manual modes. Measured on PX4 v1.16 SITL
+        # (SIH, no RC): the stock COM_OBL_RC_ACT = 0 switched to POSCTL and the vehicle
+        # descended at ~1 m/s (4.1 -> 1.2 m in 3 s), not Hold. Without RC the sim does that
+        # (see _write_setpoints); with RC the pilot has the sticks (position hold here).
         chain = {
             0: Mode.POSCTL,
             1: Mode.ALTCTL,
@@ -764,9 +818,7 @@ class Commander:
             self.armed = False
             return
         mode = chain.get(act, Mode.AUTO_LOITER)
-        if mode in _MANUAL_MODES and not self.has_rc:
-            mode = Mode.AUTO_LOITER
-        if not self.can_run(mode, now_s)[0]:
+        if mode not in _MANUAL_MODES and not self.can_run(mode, now_s)[0]:
             mode = Mode.AUTO_LAND
         self.set_mode(mode, now_s, out)
 
@@ -880,8 +932,12 @@ class Commander:
             h = self.hold_pos_ned_m
             pos_sp = (h[0], h[1], h[2])
             max_xy = self.cruise_m_s
-        else:  # manual modes without RC (only reachable with has_rc): hold position
+        elif self.has_rc:  # manual modes, sticks centred: hold position
             pos_sp = tuple(pos)
+        else:  # manual mode without RC (offboard-loss fallback): PX4 SITL descended at ~1 m/s
+            h = self.hold_pos_ned_m
+            pos_sp = (h[0], h[1], math.nan)
+            vel_sp = (0.0, 0.0, float(self.params["MPC_Z_VEL_MAX_DN"]))
         sp.pos_sp_ned_m[i] = pos_sp
         sp.vel_sp_ned_m_s[i] = vel_sp
         sp.yaw_sp_rad[i] = yaw_sp

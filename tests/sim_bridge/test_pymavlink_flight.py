@@ -113,19 +113,21 @@ async def test_full_flight_with_raw_messages(ports, raw_client_factory):
             assert bridge.truth().vel_enu_m_s[k, 1] > 0.5
             stop.set()
         t_last = sent_at[-1]
-        # offboard loss -> Hold (COM_OBL_RC_ACT 0 without RC) after COM_OF_LOSS_T
+        # offboard loss after COM_OF_LOSS_T with the stock COM_OBL_RC_ACT 0 and no RC: as
+        # measured on PX4 v1.16 SITL, POSCTL and a ~1 m/s descent (not Hold) down to the ground
         async with asyncio.timeout(5):
-            while bridge.commanders[k].mode.value != "AUTO_LOITER":
+            while bridge.commanders[k].mode.value != "POSCTL":
                 await asyncio.sleep(0.005)
         dt = bridge.clock_now() - t_last
         assert 0.95 <= dt <= 1.25, dt
-        await cl.wait_mode(sysid, HOLD, 5)
-        await cl.wait_statustext("Failsafe activated")
+        z0 = bridge.truth().pos_enu_m[k, 2]
+        assert z0 > 1.5
         assert bridge.commanders[k].system_status == 5  # CRITICAL while the failsafe is active
-
-        ack = await cl.command(sysid, 21, 0, 0, 0, NAN)
-        assert ack.result == 0
-        await cl.wait_mode(sysid, LAND, 5)
+        await asyncio.sleep(0.15)  # 0.6 s simulated
+        assert bridge.truth().vel_enu_m_s[k, 2] < -0.3
+        assert bridge.truth().pos_enu_m[k, 2] < z0 - 0.2
+        await cl.wait_mode(sysid, 3 << 16, 5)
+        await cl.wait_statustext("Failsafe activated")
         await cl.wait(
             lambda m: (
                 m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid and not m.base_mode & 128
