@@ -22,14 +22,17 @@ How a trial works
   push; the safety layer's acceleration bound lets the first setpoint move by
   ``max_accel_m_s2 / control_rate`` (0.125 m/s at 20 Hz), which is what the detector looks for:
   the first setpoint on the wire after the publish whose change, projected on the away
-  direction, exceeds a threshold set from the setpoint noise measured beforehand.
+  direction, exceeds a threshold set from the setpoint noise measured beforehand, confirmed by
+  the next setpoint ramping the same way.
 - Then the neighbour steps back out and the setpoint is left to settle before the next trial.
 
-Decomposition (phases without background neighbours): the agent's flight record gives, for the
-tick that reacted (its ``law_guard`` flag, its command equal to the detected setpoint), its
-``nbr_delay_s`` = tick start - the neighbour's stamp, which is the publish instant: so
-``publish -> tick start`` and ``tick start -> wire`` are measured per trial; a raw Zenoh probe
-session (same two hops through the router) gives ``publish -> received``.
+Check and decomposition, from the agent's flight record: the reacting tick is the first flagged
+``law_guard`` after the publish; its command is the detected setpoint, or it never reached the
+wire (superseded in the link, see ``decompose``) - anything else counts as a detector error. The
+tick's ``nbr_delay_s`` = tick start - the neighbour's stamp, which is the publish instant (the
+record's ``wall_s``, 1 ms, where other neighbours are in the table), splits the latency into
+``publish -> tick start`` and ``tick start -> wire``; a raw Zenoh probe session (same two hops
+through the router) gives ``publish -> received``.
 
 Baselines in the same run: the analytic expectation (transport + half a control period + tick ->
 wire; the control loop is periodic and does not wake on a bus event) and the same measurement at
@@ -371,6 +374,14 @@ class Session:
             raise RuntimeError(f"{self.name}: {what} not within {timeout_s:.0f} s "
                                f"(agent lifecycle {self.agent_lifecycle}); agent log tail:\n{log_tail}") from None
 
+    def check_agent(self, sw: Swarm) -> None:
+        """The agent process is alive and flocking, else a clear error (no 1 s timeouts x N)."""
+        code = sw.procs[0].returncode
+        if code is not None or self.agent_lifecycle is not Lifecycle.FLOCKING:
+            what = f"exited with {code}" if code is not None else f"left FLOCKING ({self.agent_lifecycle})"
+            raise RuntimeError(f"{self.name}: the agent {what}; agent log tail:\n"
+                               f"{tail(self.out / 'logs' / 'agent_0.log')}")
+
     # -------------------------------------------------------------- measurement
     async def calibrate(self, sw: Swarm, tap: WireTap, seconds: float) -> tuple[dict[str, float], float]:
         """Setpoint noise with every neighbour out of range: |change| between setpoints."""
@@ -538,6 +549,7 @@ async def run_session(out: Path, control_rate_hz: float, trials: int, background
                                      wire_rate_hz=wire_hz)
                     c0 = (time.monotonic(), proc_cpu_s(pid_a), proc_cpu_s(pid_b), time.process_time())
                     for _ in range(n_trials):
+                        ses.check_agent(sw)
                         ph.trials.append(await ses.trial(sw, tap, nb, threshold, count))
                     c1 = (time.monotonic(), proc_cpu_s(pid_a), proc_cpu_s(pid_b), time.process_time())
                     dt = c1[0] - c0[0]
@@ -746,9 +758,16 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--trials must be >= 1")
     load0 = os.getloadavg()
     t0 = time.monotonic()
+    failed: list[BaseException] = []
     with contextlib.ExitStack() as stack:
         out = args.out or Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bench_latency_")))
-        phases = asyncio.run(run(args.trials, args.seed, not args.no_baseline, not args.no_background, out))
+        try:
+            phases = asyncio.run(run(args.trials, args.seed, not args.no_baseline, not args.no_background, out))
+        except* (RuntimeError, TimeoutError) as eg:  # set-up or agent failures: a clear message
+            failed.extend(eg.exceptions)
+    if failed:
+        print(f"bench_latency: {failed[0]!s}", file=sys.stderr)
+        return 1
     report(phases, (load0, os.getloadavg()), time.monotonic() - t0)
     return 0
 
