@@ -158,7 +158,8 @@ class AgentConfig:
         if self.link is None:
             object.__setattr__(self, "link", LinkOptions(**LINK_DEFAULTS,
                 max_horizontal_speed_m_s=self.safety.max_speed_m_s,
-                max_vertical_speed_m_s=self.safety.max_vertical_speed_m_s))
+                max_vertical_speed_m_s=self.safety.max_vertical_speed_m_s,
+                setpoint_rate_hz=self.agent.control_rate_hz))
 
     @property
     def model_params(self) -> ModelParams:
@@ -207,6 +208,7 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     link_tab = {**LINK_DEFAULTS, **data.get("link", {})}
     link_tab.setdefault("max_horizontal_speed_m_s", safety.max_speed_m_s)
     link_tab.setdefault("max_vertical_speed_m_s", safety.max_vertical_speed_m_s)
+    link_tab.setdefault("setpoint_rate_hz", agent.control_rate_hz)  # the stream follows the loop
     link = build(LinkOptions, link_tab, section="link", file=file, skip=("clock", "message_rates_hz"))
     return AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
                        zenoh=zen, link=link)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from flockctl.agent import safety
-from flockctl.agent.config import AgentConfig, SafetyParams, load_agent_config
+from flockctl.agent.config import AgentConfig, AgentParams, SafetyParams, load_agent_config
 from flockctl.agent.law import FieldLaw, PaperLaw, substeps
 from flockctl.agent.table import NeighbourTable
 from flockctl.errors import ConfigError
@@ -153,6 +153,11 @@ def test_agent_config_defaults_and_errors(tmp_path):
     assert e.value.key == "zenoh.connect"
     f.write_text("[zenoh]\nconnect = ['tcp/10.0.0.1:7447']\n")
     assert load_agent_config(f).zenoh.connect == ("tcp/10.0.0.1:7447",)
+    f.write_text("[agent]\ncontrol_rate_hz = 50\n")  # the setpoint stream follows the loop
+    assert load_agent_config(f).link.setpoint_rate_hz == 50
+    f.write_text("[agent]\ncontrol_rate_hz = 50\n[link]\nsetpoint_rate_hz = 25\n")
+    assert load_agent_config(f).link.setpoint_rate_hz == 25
+    assert AgentConfig(agent=AgentParams(control_rate_hz=40)).link.setpoint_rate_hz == 40
     f.write_text("[link]\nsetpoint_timeout_s = 1.0\nclock = 3\n")  # not a config key
     with pytest.raises(ConfigError) as e:
         load_agent_config(f)
