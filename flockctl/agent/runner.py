@@ -314,13 +314,27 @@ class Agent:
         tel = self.link.telemetry()
         if not (tel.armed and tel.in_air):
             self._state(Lifecycle.ARMING)
-            await self._retry("arm", self.link.arm, lambda t: t.armed)
+            try:  # PX4 refuses with TEMPORARILY_REJECTED while a pre-arm check fails
+                await self._retry("arm", self.link.arm, lambda t: t.armed, rejected_tries=2)
+            except CommandRejected as exc:
+                log.error("agent %d: PX4 refused to arm (%s): staying on the ground, disarmed"
+                          " (PX4's detailed reasons: its events, e.g. in QGC)", self.id, exc)
+                self._state(Lifecycle.FAULT)
+                return ExitCode.FAULT
             self._state(Lifecycle.TAKEOFF)
             home_alt = tel.home.alt_amsl_m if tel.home else self.cfg.swarm.datum_alt_m
             climb = a.altitude_m + self.cfg.swarm.datum_alt_m - home_alt
-            await self._retry("takeoff", lambda: self.link.takeoff(max(climb, 1.0)),
-                              lambda t: t.mode.name == "TAKEOFF" or t.rel_alt_m > 1.0,
-                              before=lambda: self._rearm_if_needed())
+            try:
+                await self._retry("takeoff", lambda: self.link.takeoff(max(climb, 1.0)),
+                                  lambda t: t.mode.name == "TAKEOFF" or t.rel_alt_m > 1.0,
+                                  before=lambda: self._rearm_if_needed())
+            except CommandRejected as exc:
+                log.error("agent %d: PX4 refused the take-off (%s): disarming on the ground",
+                          self.id, exc)
+                with contextlib.suppress(FlockctlError, TimeoutError):
+                    await self.link.disarm()
+                self._state(Lifecycle.FAULT)
+                return ExitCode.FAULT
             # Climbing ends in Hold at the target (PX4 clamps it to >= MIS_TAKEOFF_ALT).
             target = max(min(climb - 1.0, 0.8 * climb), 0.5)
             await self.link.wait_for(lambda t: t.rel_alt_m >= target, a.takeoff_timeout_s)
@@ -329,22 +343,36 @@ class Agent:
         hold_point = pos.copy() if pos is not None else np.zeros(3)
         hold_point[2] = a.altitude_m
         await self._send(np.zeros(3))
-        await self._retry("offboard", self.link.start_offboard, lambda t: t.mode.name == "OFFBOARD")
+        try:  # PX4: TEMPORARILY_REJECTED without a live stream or a valid position estimate
+            await self._retry("offboard", self.link.start_offboard,
+                              lambda t: t.mode.name == "OFFBOARD", rejected_tries=1)
+        except CommandRejected as exc:
+            log.error("agent %d: PX4 refused OFFBOARD (%s): holding, setpoint stream stopped;"
+                      " waiting for RESUME / LAND / RTL", self.id, exc)
+            await self._do_hold("OFFBOARD refused")
+            return await self._control_loop(hold_point)
         self._state(Lifecycle.READY)
         return await self._control_loop(hold_point)
 
-    async def _retry(self, what: str, fn, done, *, tries: int = 4, before=None) -> None:
+    async def _retry(self, what: str, fn, done, *, tries: int = 4, before=None,
+                     rejected_tries: int = 0) -> None:
         """A lifecycle command over a lossy link: its ACK (or the command) may be lost, so on
         no answer check whether the vehicle did it anyway (``done(telemetry)``), else send it
-        again. A real refusal (CommandRejected) is raised at once."""
+        again. A refusal (CommandRejected) is retried ``rejected_tries`` times, 1 s apart
+        (PX4's TEMPORARILY_REJECTED), then raised."""
         for k in range(tries):
             if before is not None:
                 await before()
             try:
                 await fn()
                 return
-            except CommandRejected:
-                raise
+            except CommandRejected as exc:
+                if rejected_tries <= 0 or k == tries - 1:
+                    raise
+                rejected_tries -= 1
+                log.warning("agent %d: %s refused (%s); trying again in 1 s", self.id, what, exc)
+                await asyncio.sleep(1.0)
+                continue
             except (LinkError, TimeoutError) as exc:
                 if done(self.link.telemetry()):
                     log.info("agent %d: %s: no answer, but the vehicle did it", self.id, what)
@@ -604,7 +632,12 @@ class Agent:
             self.counters["auto_resumes"] = 0
             await self._send(np.zeros(3))
             self.prev_cmd = np.zeros(3)
-            await self.link.start_offboard()
+            try:
+                await self.link.start_offboard()
+            except (FlockctlError, TimeoutError) as exc:
+                log.error("agent %d: RESUME: OFFBOARD not entered (%s): still holding", self.id, exc)
+                await self._do_hold("RESUME refused")
+                return None
             self._state(Lifecycle.FLOCKING if self.s.epoch else Lifecycle.READY)
         elif k is CommandKind.LAND:
             return await self._land()

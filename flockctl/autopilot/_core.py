@@ -57,6 +57,7 @@ class _State:
     gps_satellites: int = 0
     home: HomePosition | None = None
     battery_remaining_frac: float = NAN
+    armable: bool | None = None
     statustexts: list[str] = field(default_factory=list)
 
 
@@ -99,6 +100,7 @@ class LinkCore:
         self._stale_timer: asyncio.TimerHandle | None = None
         self._offboard_wanted = False
         self.stale_events = 0  # how often the staleness guard fired (for tests/monitoring)
+        self.offboard_exits = 0  # how often the vehicle left OFFBOARD without our asking
         self.rejected_setpoints = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -177,6 +179,7 @@ class LinkCore:
             gps_satellites=s.gps_satellites,
             home=s.home,
             battery_remaining_frac=s.battery_remaining_frac,
+            armable=s.armable,
         )
 
     @property
@@ -217,7 +220,36 @@ class LinkCore:
             self._link_timer.cancel()
         loop = asyncio.get_running_loop()
         self._link_timer = loop.call_later(self.options.heartbeat_timeout_s, self._link_lost)
+        self._check_offboard_exit()
         self._changed.fire()
+
+    def _check_offboard_exit(self) -> None:
+        """The vehicle's HEARTBEAT left OFFBOARD although we did not ask (PX4 failsafe: offboard
+        loss, geofence, battery; an RC pilot; another GCS). Never fight it: stop the setpoint
+        stream (so no stale velocity is left for a later OFFBOARD) and command nothing."""
+        mode = self._state.mode
+        if not self._offboard_wanted or mode in (FlightMode.OFFBOARD, FlightMode.UNKNOWN):
+            return
+        self._offboard_wanted = False
+        self.offboard_exits += 1
+        texts = self._state.statustexts
+        log.warning(
+            "%s: vehicle %s left OFFBOARD on its own (now %s%s): setpoint stream stopped, "
+            "no mode commanded",
+            self.kind,
+            self._state.system_id,
+            mode.value,
+            f'; last message "{texts[-1]}"' if texts else "",
+        )
+        self._setpoint = ZERO_SETPOINT
+        if self._stale_timer is not None:
+            self._stale_timer.cancel()
+            self._stale_timer = None
+        self._stream_stop_passive()
+
+    def _stream_stop_passive(self) -> None:  # pragma: no cover - abstract
+        """Stop (or zero) the setpoint stream without commanding a mode change."""
+        raise NotImplementedError
 
     def _link_restored(self) -> None:
         """Hook: the HEARTBEAT came back after a loss (the vehicle may have rebooted)."""
@@ -261,6 +293,29 @@ class LinkCore:
                 "NOT_CONFIRMED",
                 f"vehicle still {t.mode.value}, armed={t.armed}, landed={t.landed_state.name}",
             ) from None
+
+    async def _wait_armable(self) -> None:
+        """Before ARM: give PX4's pre-arm checks (EKF settling after boot, home, GPS) up to
+        ``arm_ready_timeout_s`` to pass, instead of collecting an avoidable refusal. Then arm
+        anyway: PX4 decides, and its refusal carries the reason."""
+        timeout = self.options.arm_ready_timeout_s
+        if self.telemetry().armable is not False or timeout <= 0:
+            return
+        texts = self._state.statustexts
+        log.info(
+            "%s: PX4 pre-arm checks failing%s: waiting up to %g s",
+            self.kind,
+            f' (last message "{texts[-1]}")' if texts else "",
+            timeout,
+        )
+        try:
+            await self.wait_for(lambda t: t.armable is not False, timeout)
+        except TimeoutError:
+            log.warning(
+                "%s: PX4 pre-arm checks still failing after %g s: sending ARM anyway",
+                self.kind,
+                timeout,
+            )
 
     def _require_connected(self) -> None:
         if self._closed:
@@ -331,7 +386,9 @@ class LinkCore:
     async def _stale_response(self) -> None:
         try:
             await self._apply_setpoint(ZERO_SETPOINT)
-            if self._offboard_wanted or self._state.mode is FlightMode.OFFBOARD:
+            # Hold only if our setpoints are what the vehicle flies: a vehicle that left
+            # OFFBOARD (failsafe, pilot, other GCS) is never switched to Hold by the link
+            if self._state.mode is FlightMode.OFFBOARD:
                 await self.hold()
         except FlockctlError as e:
             log.error("%s: staleness guard could not command Hold: %s", self.kind, e)

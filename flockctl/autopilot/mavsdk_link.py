@@ -302,7 +302,8 @@ class MavsdkLink(LinkCore):
             r = _finite(b.remaining_percent)
             s.battery_remaining_frac = r / 100.0 if math.isfinite(r) else NAN
 
-        def on_health(_h: Any) -> None:
+        def on_health(h: Any) -> None:
+            s.armable = bool(h.is_armable)
             self._heartbeat_seen()  # MAVSDK fires health on every HEARTBEAT
 
         def on_text(st: Any) -> None:
@@ -424,6 +425,17 @@ class MavsdkLink(LinkCore):
         except OffboardError as e:
             log.warning("%s: set_velocity_ned failed: %s", self.kind, e)
 
+    def _stream_stop_passive(self) -> None:
+        """Zero the stream and forget it, without offboard.stop() (which commands Hold): MAVSDK
+        stops streaming by itself once HEARTBEAT no longer shows OFFBOARD (3 s after start)."""
+        self._stop_guard()
+        if self._streaming and self._offboard is not None:
+            try:
+                self._offboard.set_velocity_ned(self._velocity(ZERO_SETPOINT))
+            except OffboardError as e:
+                log.warning("%s: zeroing the stream failed: %s", self.kind, e)
+        self._streaming = False
+
     async def _stop_stream(self) -> None:
         """MAVSDK's offboard.stop(): stop streaming and command Hold."""
         self._stop_guard()
@@ -445,6 +457,7 @@ class MavsdkLink(LinkCore):
         ):
             log.info("%s: switching %s -> HOLD before arming", self.kind, t.mode.value)
             await self.hold()
+        await self._wait_armable()
         await self._do("ARM", self._action.arm)
         await self._confirm("ARM", lambda t: t.armed)
 

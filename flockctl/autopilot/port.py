@@ -158,7 +158,9 @@ class Telemetry:
     Times are the link clock's monotonic seconds. ``heartbeat_age_s`` is inf before the first
     HEARTBEAT. ``position_seq`` counts GLOBAL_POSITION_INT (or its MAVSDK equivalent) updates.
     ``system_status`` is MAV_STATE from HEARTBEAT (None where the adapter cannot see it).
-    ``battery_remaining_frac`` is 0..1 (NaN unknown).
+    ``battery_remaining_frac`` is 0..1 (NaN unknown). ``armable`` is PX4's pre-arm verdict
+    (SYS_STATUS health bit MAV_SYS_STATUS_PREARM_CHECK; MAVSDK ``health.is_armable``), None
+    before it is known.
     """
 
     snapshot_monotonic_s: float
@@ -182,6 +184,7 @@ class Telemetry:
     gps_satellites: int
     home: HomePosition | None
     battery_remaining_frac: float
+    armable: bool | None = None
 
     @property
     def has_position(self) -> bool:
@@ -246,6 +249,7 @@ class LinkOptions:
     mode_confirm_timeout_s: float = 3.5  # PX4 HEARTBEAT is 1 Hz
     setpoint_rate_hz: float = 20.0
     offboard_prestream_s: float = 1.0
+    arm_ready_timeout_s: float = 10.0  # arm(): wait this long for PX4's pre-arm checks to pass
     setpoint_timeout_s: float = 0.5  # agent silent this long -> zero velocity + Hold
     max_horizontal_speed_m_s: float = 5.0
     max_vertical_speed_m_s: float = 1.5
@@ -279,6 +283,11 @@ class LinkOptions:
             and 0 <= self.offboard_prestream_s < 60
         ):
             raise ConfigError("must be 0..60 s", key="offboard_prestream_s")
+        if not (
+            isinstance(self.arm_ready_timeout_s, (int, float))
+            and 0 <= self.arm_ready_timeout_s <= 600
+        ):
+            raise ConfigError("must be 0..600 s", key="arm_ready_timeout_s")
         if not (isinstance(self.command_retries, int) and 0 <= self.command_retries <= 10):
             raise ConfigError("must be an integer 0..10", key="command_retries")
         if self.setpoint_rate_hz < 2.0:

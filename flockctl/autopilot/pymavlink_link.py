@@ -67,6 +67,7 @@ MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_STATE_ACTIVE = 4
 MAV_FRAME_LOCAL_NED = 1
+MAV_SYS_STATUS_PREARM = 0x10000000  # SYS_STATUS sensor bit MAV_SYS_STATUS_PREARM_CHECK
 FORCE_DISARM_MAGIC = 21196
 TYPE_MASK_VELOCITY = 0x0DC7  # 3527: velocity only, yaw and yaw rate ignored
 TYPE_MASK_VELOCITY_YAW = 0x09C7  # 2503: velocity + absolute yaw (as MAVSDK)
@@ -329,6 +330,8 @@ class PymavlinkLink(LinkCore):
             s.gps_fix_type = int(m.fix_type)
             s.gps_satellites = 0 if m.satellites_visible == 255 else int(m.satellites_visible)
         elif mtype == "SYS_STATUS" or mtype == "BATTERY_STATUS":
+            if mtype == "SYS_STATUS" and m.onboard_control_sensors_present & MAV_SYS_STATUS_PREARM:
+                s.armable = bool(m.onboard_control_sensors_health & MAV_SYS_STATUS_PREARM)
             if m.battery_remaining >= 0:
                 s.battery_remaining_frac = m.battery_remaining / 100.0
         elif mtype == "STATUSTEXT":
@@ -453,6 +456,11 @@ class PymavlinkLink(LinkCore):
         self._stream_on.clear()
         self._stop_guard()
 
+    def _stream_stop_passive(self) -> None:
+        if self._stream_active():
+            self._send_setpoint(ZERO_SETPOINT)  # harmless outside OFFBOARD; no stale last value
+        self._stop_stream()
+
     def _setpoint_stale(self) -> None:
         if self._starting_offboard:  # the link itself is pre-streaming: not the agent's silence
             self._arm_stale_timer()
@@ -561,6 +569,7 @@ class PymavlinkLink(LinkCore):
         ):
             log.info("%s: switching %s -> HOLD before arming", self.kind, t.mode.value)
             await self._set_mode(FlightMode.HOLD)
+        await self._wait_armable()
         await self._simple_command(MAV_CMD_COMPONENT_ARM_DISARM, (1, 0))
         await self._confirm("ARM", lambda t: t.armed)
 

@@ -276,3 +276,75 @@ async def test_two_vehicles_two_links(kind):
             await l2.arm()
             assert bridge.truth().armed.tolist() == [False, True]
             await l2.disarm()
+
+
+# ---------------------------------------------------------------- PX4 refusals and self-exits
+async def test_px4_leaving_offboard_by_itself_is_not_fought(kind):
+    """PX4 ends OFFBOARD on its own (here its geofence, GF_ACTION = Land; likewise a failsafe,
+    an RC pilot, another GCS): the link stops the stream, commands nothing, and leaves no stale
+    velocity behind for a later OFFBOARD."""
+    params = {"GF_MAX_HOR_DIST": 3.0, "GF_ACTION": 5, "COM_OBL_RC_ACT": 5}
+    async with vehicle(kind, params=params) as (bridge, link):
+        await airborne(link)
+        await link.set_velocity_ned(0.0, 0.0, 0.0)
+        await link.start_offboard()
+        async with asyncio.timeout(10.0):  # fly north as the agent does until PX4 takes over
+            while link.telemetry().mode is FlightMode.OFFBOARD:
+                await link.set_velocity_ned(2.0, 0.0, 0.0)
+                await asyncio.sleep(0.05)
+        assert link.telemetry().mode is FlightMode.LAND
+        assert link.offboard_exits == 1 and not link.setpoint_streaming
+        armed_modes = set()
+        for _ in range(70):  # 3.5 s: the agent is passive now, it sends nothing
+            tr = bridge.truth()
+            if tr.armed[0]:
+                armed_modes.add(truth_mode(bridge))
+            await asyncio.sleep(0.05)
+        assert armed_modes == {FlightMode.LAND}  # landing, never turned into a Hold by the link
+        assert link.stale_events == 0  # (the agent reads a stale event as "resume OFFBOARD")
+        c = bridge.commanders[0]
+        assert not c.offboard_available(bridge.clock_now())  # no stream left running
+        assert np.allclose(c.ob_vel_ned_m_s, 0.0)  # and its last setpoint was zero
+
+
+async def test_arm_waits_for_px4_prearm_checks(kind):
+    async with vehicle(kind, arm_ready_timeout_s=6.0) as (bridge, link):
+        bridge.set_fault(0, prearm_fail="ekf2 not ready")
+        await link.wait_for(lambda t: t.armable is False, 3.0)
+
+        async def checks_pass_later():
+            await asyncio.sleep(1.5)
+            bridge.set_fault(0, prearm_fail="")
+
+        t0 = time.monotonic()
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(checks_pass_later())
+            await link.arm()
+        assert time.monotonic() - t0 > 1.4  # waited instead of collecting a refusal
+        assert link.telemetry().armed and bridge.truth().armed[0]
+        await link.disarm()
+
+
+async def test_arm_refused_by_prearm_check_raises_with_px4_result(kind):
+    async with vehicle(kind, arm_ready_timeout_s=0.5) as (bridge, link):
+        bridge.set_fault(0, prearm_fail="ekf2 not ready")
+        await link.wait_for(lambda t: t.armable is False, 3.0)
+        with pytest.raises(CommandRejected) as e:
+            await link.arm()
+        assert e.value.result in ("TEMPORARILY_REJECTED", "COMMAND_DENIED")
+        if kind == "pymavlink":  # PX4's STATUSTEXT precedes its ACK in the same datagram
+            assert "ekf2 not ready" in str(e.value)
+        assert not bridge.truth().armed[0] and not link.telemetry().armed
+
+
+async def test_offboard_refused_without_setpoints_reaching_px4(kind):
+    async with vehicle(kind) as (bridge, link):
+        await airborne(link)
+        bridge.set_fault(0, setpoint_loss=1.0)  # PX4 sees no proof of life
+        await link.set_velocity_ned(0.0, 0.0, 0.0)
+        with pytest.raises(CommandRejected) as e:
+            await link.start_offboard()
+        assert e.value.result in ("TEMPORARILY_REJECTED", "COMMAND_DENIED", "NOT_CONFIRMED")
+        assert truth_mode(bridge) is FlightMode.HOLD
+        await link.hold()
+        assert not link.setpoint_streaming and truth_mode(bridge) is FlightMode.HOLD
