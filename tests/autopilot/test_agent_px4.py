@@ -1,7 +1,7 @@
 """The onboard agent when PX4 says no: refused arming, refused OFFBOARD, and PX4 leaving
 OFFBOARD on its own. The real agent (flockctl.agent.runner) flies sim_bridge over real UDP
-with the pymavlink link and an in-memory bus; each case must end in a safe state with a clear
-log line and no velocity stream left running.
+with the pymavlink link (the failsafe case with both links) and an in-memory bus; each case
+must end in a safe state with a clear log line and no velocity stream left running.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def truth_mode(bridge) -> FlightMode:
 
 
 @contextlib.asynccontextmanager
-async def flying_agent(tmp_path, *, params=None, faults=None, **link_opts):
+async def flying_agent(tmp_path, *, kind="pymavlink", params=None, faults=None, **link_opts):
     """sim_bridge (1 vehicle), an agent task, and a ground-station bus; yields them."""
     base = free_udp_ports(1)
     cfg = BridgeConfig(vehicles=1, base_port=base, api_bind_base=0, gcs_port=0, seed=11,
@@ -42,7 +42,7 @@ async def flying_agent(tmp_path, *, params=None, faults=None, **link_opts):
     async with SimBridge(cfg) as bridge:
         if faults:
             bridge.set_fault(0, **faults)
-        link = open_link(f"udpin:127.0.0.1:{base}", "pymavlink", options=acfg.link, **link_opts)
+        link = open_link(f"udpin:127.0.0.1:{base}", kind, options=acfg.link, **link_opts)
         async with (
             link,
             MemoryBus(hub, acfg.swarm.name, 1, datum) as bus,
@@ -111,11 +111,12 @@ async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, c
         assert not bridge.truth().armed[0]
 
 
-async def test_px4_failsafe_leaves_offboard_agent_does_not_fight(tmp_path, caplog):
+@pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
+async def test_px4_failsafe_leaves_offboard_agent_does_not_fight(tmp_path, caplog, kind):
     """A PX4 failsafe (critical battery, COM_LOW_BAT_ACT = Land) ends OFFBOARD while the agent
     hovers in it: the agent goes passive, never re-enters OFFBOARD or commands Hold."""
     caplog.set_level(logging.INFO)
-    async with flying_agent(tmp_path, params={"COM_LOW_BAT_ACT": 2}) as (
+    async with flying_agent(tmp_path, kind=kind, params={"COM_LOW_BAT_ACT": 2}) as (
         bridge, link, agent, gcs, run,
     ):  # fmt: skip
         await start(agent, gcs, run)
