@@ -462,7 +462,12 @@ class MavsdkLink(LinkCore):
         await self._confirm("ARM", lambda t: t.armed)
 
     async def disarm(self) -> None:
-        await self._do("DISARM", self._action.disarm)
+        wanted, self._offboard_wanted = self._offboard_wanted, False  # our own mode change
+        try:
+            await self._do("DISARM", self._action.disarm)
+        except BaseException:
+            self._offboard_wanted = wanted
+            raise
         await self._confirm("DISARM", lambda t: not t.armed)
         if self._streaming:
             await self._stop_stream()

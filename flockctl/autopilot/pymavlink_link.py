@@ -574,7 +574,12 @@ class PymavlinkLink(LinkCore):
         await self._confirm("ARM", lambda t: t.armed)
 
     async def disarm(self) -> None:
-        await self._simple_command(MAV_CMD_COMPONENT_ARM_DISARM, (0, 0))
+        wanted, self._offboard_wanted = self._offboard_wanted, False  # our own mode change
+        try:
+            await self._simple_command(MAV_CMD_COMPONENT_ARM_DISARM, (0, 0))
+        except BaseException:
+            self._offboard_wanted = wanted
+            raise
         self._stop_stream()
         await self._confirm("DISARM", lambda t: not t.armed)
 

@@ -177,6 +177,8 @@ async def test_rearm_after_offboard_switches_to_hold_first(kind):
         await link.disarm()
         await link.wait_for(lambda t: not t.armed, 5.0)
         assert not link.setpoint_streaming
+        await link.wait_for(lambda t: t.mode is FlightMode.HOLD, 3.0)  # PX4: the armed-in mode
+        assert link.offboard_exits == 0  # our own disarm, not PX4 leaving OFFBOARD by itself
         await asyncio.sleep(1.2)  # > COM_OF_LOSS_T: the vehicle no longer sees a stream
         await link.arm()
         t = link.telemetry()
