@@ -168,7 +168,8 @@ class PymavlinkLink(LinkCore):
         self._locks: dict[int | str, asyncio.Lock] = defaultdict(asyncio.Lock)
         self._stream_on = asyncio.Event()
         self._stream_started_s = NAN
-        self._last_sp_loop_s = -math.inf
+        self._last_sp_loop_s = -math.inf  # loop time of the last setpoint sent (any)
+        self._last_new_sp_loop_s = -math.inf  # loop time of the last new value from the agent
         self._hb_request_s = -math.inf
         self._starting_offboard = False
         self._armed_at_s = NAN
@@ -420,16 +421,21 @@ class PymavlinkLink(LinkCore):
         self._last_sp_loop_s = asyncio.get_running_loop().time()
 
     async def _stream_loop(self) -> None:
-        """Re-send the latest setpoint whenever nothing was sent for one period.
+        """Keep the stream at its rate: re-send the latest setpoint when nothing went out for a
+        period.
 
-        Scheduling uses the event loop's clock. With an agent that updates at the stream rate
-        the total rate stays at the stream rate (no doubling); see ``_apply_setpoint``.
+        While the agent sets values at about the stream rate its own sends are the stream, and
+        a re-send goes out only if it is half a period late (so a tick a few ms late does not
+        double the rate); while it is silent (pre-stream, staleness guard) the loop sends every
+        period. Scheduling uses the event loop's clock.
         """
         loop = asyncio.get_running_loop()
         period = 1.0 / self.options.setpoint_rate_hz
         while True:
             await self._stream_on.wait()
-            due = self._last_sp_loop_s + period - loop.time()
+            now = loop.time()
+            agent_active = now - self._last_new_sp_loop_s < 2.0 * period
+            due = self._last_sp_loop_s + period * (1.5 if agent_active else 1.0) - now
             if due > 0:
                 await asyncio.sleep(due)
                 continue
@@ -439,18 +445,13 @@ class PymavlinkLink(LinkCore):
         return self._stream_on.is_set()
 
     async def _apply_setpoint(self, sp: VelocitySetpoint) -> None:
-        """New setpoint: send now unless the stream sent one less than half a period ago
-        (then the stream loop sends it within half a period)."""
+        """A new value goes on the wire at once, whatever the stream did just before (deferring
+        it to the stream's cadence delayed it up to a period, or lost it to the next value)."""
         if not self._stream_on.is_set():
             self._stream_started_s = self._clock()
             self._stream_on.set()
-            self._send_setpoint(sp)
-            return
-        if (
-            asyncio.get_running_loop().time() - self._last_sp_loop_s
-            >= 0.5 / self.options.setpoint_rate_hz
-        ):
-            self._send_setpoint(sp)
+        self._last_new_sp_loop_s = asyncio.get_running_loop().time()
+        self._send_setpoint(sp)
 
     def _stop_stream(self) -> None:
         self._stream_on.clear()

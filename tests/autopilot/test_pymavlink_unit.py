@@ -414,6 +414,29 @@ async def test_setpoint_stream_rate_nan_rejection_and_staleness_guard(peer):
         await link.close()
 
 
+async def test_every_new_setpoint_goes_on_the_wire_at_once(peer):
+    """A new value is sent when it is set, even right after a stream re-send or another value
+    (bench_latency found the old half-period rule delaying a tick's setpoint by a period, or
+    losing it to the next tick's)."""
+    link = await _connected(peer, setpoint_rate_hz=20.0, setpoint_timeout_s=1.0)
+    try:
+        await link.set_velocity_ned(0.1, 0.0, 0.0)
+        await asyncio.sleep(0.01)
+        await link.set_velocity_ned(0.2, 0.0, 0.0)  # 10 ms after the last send
+        await link.set_velocity_ned(0.3, 0.0, 0.0)  # at once after that
+        await peer.wait_for(lambda: any(s.vx == pytest.approx(0.3) for s in
+                                        peer.of_type("SET_POSITION_TARGET_LOCAL_NED")), 1.0)
+        vx = [round(s.vx, 3) for s in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")]
+        assert vx[:3] == [0.1, 0.2, 0.3], vx
+        # the agent silent: the link keeps the stream at its rate with the last value
+        n0 = len(vx)
+        await asyncio.sleep(0.5)
+        sps = peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[n0:]
+        assert 7 <= len(sps) <= 12 and all(s.vx == pytest.approx(0.3) for s in sps)
+    finally:
+        await link.close()
+
+
 async def test_udpout_sends_first(peer):
     async with PymavlinkLink(f"udpout:127.0.0.1:{peer.port}", LinkOptions(**FAST)) as link:
         await peer.wait_for(lambda: peer.of_type("HEARTBEAT"), 2.5)  # PX4 latches us from this
