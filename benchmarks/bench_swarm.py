@@ -147,8 +147,9 @@ def record_figures(records_dir: Path, n: int, t_from_s: float, t_to_s: float, ra
     }
 
 
-async def fly_one(n: int, duration_s: float, out: Path, seed: int) -> dict:
-    opts = SwarmOptions(vehicles=n, duration_s=duration_s, out_dir=out, seed=seed, plots=False)
+async def fly_one(n: int, duration_s: float, out: Path, seed: int, relay: bool | None = None) -> dict:
+    opts = SwarmOptions(vehicles=n, duration_s=duration_s, out_dir=out, seed=seed, plots=False,
+                        relay=relay)
     t_wall = time.monotonic()
     async with Swarm(opts) as sw:
         started = await sw.start()
@@ -177,6 +178,7 @@ async def fly_one(n: int, duration_s: float, out: Path, seed: int) -> dict:
     disp = res.metrics["velocity_dispersion"][late]
     fig = {
         "vehicles": n,
+        "relay": opts.use_relay,
         "started": bool(started),
         "all_landed": bool(landed and extra["all_landed"]),
         "crashed_agents": sorted(k for k, v in sw.exit_codes.items() if any(c != 0 for c in v)),
@@ -224,6 +226,8 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=30.0, help="flocking seconds per size")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="keep the runs here (default: a temp dir)")
+    ap.add_argument("--relay", choices=("auto", "on", "off"), default="auto",
+                    help="the Zenoh state relay (auto: flockctl swarm's choice, on above 10 vehicles)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -234,18 +238,19 @@ def main() -> int:
           f"{cores} cores, load before {os.getloadavg()[0]:.2f}")
     figures = []
     for n in sizes:
-        f = asyncio.run(fly_one(n, args.duration, root / f"n{n}", args.seed))
+        relay = {"auto": None, "on": True, "off": False}[args.relay]
+        f = asyncio.run(fly_one(n, args.duration, root / f"n{n}", args.seed, relay))
         figures.append(f)
-        print(f"  N = {n}: {'holds' if f['holds_realtime'] else 'FAILS'} real time "
+        print(f"  N = {n}{' (relay)' if f['relay'] else ''}: {'holds' if f['holds_realtime'] else 'FAILS'} real time "
               f"({f['wall_s']:.0f} s wall){'; ' + '; '.join(f['why_not']) if f['why_not'] else ''}",
               flush=True)
     base = figures[0]
     print()
-    print(f"{'N':>4} {'agent CPU % p50/max':>20} {'x base':>7} {'RSS MB':>7} {'HWM MB':>7} "
+    print(f"{'N':>4} {'relay':>5} {'agent CPU % p50/max':>20} {'x base':>7} {'RSS MB':>7} {'HWM MB':>7} "
           f"{'bridge %':>8} {'machine %':>9} {'tick Hz min':>11} {'gap p99 ms':>10} {'gap max s':>9} "
           f"{'ref age p50/p99 ms':>18} {'RTF':>6} {'disp m/s':>8} {'min sep m':>9} {'real time':>9}")
     for f in figures:
-        print(f"{f['vehicles']:>4} {f['agent_cpu_pct_median']:>12.1f} / {f['agent_cpu_pct_max']:<5.1f}"
+        print(f"{f['vehicles']:>4} {'on' if f['relay'] else 'off':>5} {f['agent_cpu_pct_median']:>12.1f} / {f['agent_cpu_pct_max']:<5.1f}"
               f" {f['agent_cpu_pct_median'] / base['agent_cpu_pct_median']:>7.2f}"
               f" {f['agent_rss_mb_median']:>7.1f} {f['agent_hwm_mb_max']:>7.1f}"
               f" {f['bridge_cpu_pct']:>8.1f} {f['machine_cpu_pct']:>9.1f}"

@@ -50,7 +50,7 @@ from flockctl.transport import (
 log = logging.getLogger(__name__)
 
 ON_GROUND = 1
-RELAY_AUTO_N = 20
+RELAY_AUTO_N = 10  # bench_swarm: N = 15 misses 20 Hz without it (10.3 % CPU per agent), holds with it (7.8 %)
 RELAY_PERIOD_S = 0.05
 
 
