@@ -15,6 +15,15 @@ from pymavlink.dialects.v20 import common as mavlink2
 M = mavlink2
 
 
+def bridge_config(base: int, n: int, *, time_scale: float, seed: int, params: dict, **kw: Any):
+    """A BridgeConfig for tests: vehicle i's API link on ``base + i``, no GCS link, each API link
+    bound to an ephemeral port, and an elastic clock (host stalls must not fire failsafes)."""
+    from sim_bridge import BridgeConfig
+
+    return BridgeConfig(max_lag_s=0.25, vehicles=n, base_port=base, gcs_port=0, api_bind_base=0,
+                        time_scale=time_scale, seed=seed, params=params, **kw)
+
+
 def free_udp_ports(count: int) -> int:
     """Base of ``count`` consecutive free UDP ports on loopback (checked by binding them)."""
     for _ in range(200):

@@ -8,7 +8,7 @@ import socket
 
 import numpy as np
 import pytest
-from sbtools import HOLD, LAND, NAN, OFFBOARD, M, rate_hz
+from sbtools import HOLD, LAND, NAN, OFFBOARD, M, bridge_config, rate_hz
 
 from sim_bridge import BridgeConfig, FaultError, SimBridge
 from sim_bridge.faults import FaultyChannel, load_fault_script
@@ -19,17 +19,7 @@ pytestmark = pytest.mark.timeout(120)
 def _cfg(base: int, n: int = 2, scale: float = 1.0, **kw) -> BridgeConfig:
     params = {"MIS_TAKEOFF_ALT": 3.0}
     params.update(kw.pop("params", {}))
-    return BridgeConfig(
-        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
-        vehicles=n,
-        base_port=base,
-        gcs_port=0,
-        api_bind_base=0,
-        time_scale=scale,
-        seed=11,
-        params=params,
-        **kw,
-    )
+    return bridge_config(base, n, time_scale=scale, seed=11, params=params, **kw)
 
 
 # ---------------------------------------------------------------------------- the wrapper itself

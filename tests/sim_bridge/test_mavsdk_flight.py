@@ -5,8 +5,9 @@ from __future__ import annotations
 import asyncio
 
 import pytest
+from sbtools import bridge_config
 
-from sim_bridge import BridgeConfig, SimBridge
+from sim_bridge import SimBridge
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -30,16 +31,8 @@ async def test_mavsdk_connect_arm_takeoff_offboard_hold_land(ports):
 
     n, k = 3, 2
     base = ports(n)
-    cfg = BridgeConfig(
-        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
-        vehicles=n,
-        base_port=base,
-        gcs_port=0,
-        api_bind_base=0,
-        seed=5,
-        time_scale=1.5,
-        params={"MIS_TAKEOFF_ALT": 2.5, "MPC_LAND_SPEED": 1.0, "COM_DISARM_LAND": 0.5},
-    )
+    cfg = bridge_config(base, n, time_scale=1.5, seed=5,
+                      params={"MIS_TAKEOFF_ALT": 2.5, "MPC_LAND_SPEED": 1.0, "COM_DISARM_LAND": 0.5})
     async with SimBridge(cfg) as bridge:
         mav = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:

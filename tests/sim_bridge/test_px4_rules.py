@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from sbtools import HOLD, NAN, OFFBOARD, RTL, TAKEOFF, M
+from sbtools import HOLD, NAN, OFFBOARD, RTL, TAKEOFF, M, bridge_config
 
 from sim_bridge import BridgeConfig, SimBridge
 from sim_bridge.px4 import Mode, custom_mode_of, mode_from_main_sub
@@ -20,17 +20,7 @@ HOME_ALT = 488.0
 def _cfg(base: int, n: int = 1, scale: float = 5.0, **params) -> BridgeConfig:
     p = {"MIS_TAKEOFF_ALT": 2.0, "MPC_LAND_SPEED": 2.0, "COM_DISARM_LAND": 0.5}
     p.update(params)
-    return BridgeConfig(
-        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
-        vehicles=n,
-        base_port=base,
-        gcs_port=0,
-        api_bind_base=0,
-        time_scale=scale,
-        seed=2,
-        params=p,
-        gps_noise_m=0.0,
-    )
+    return bridge_config(base, n, time_scale=scale, seed=2, params=p, gps_noise_m=0.0)
 
 
 def test_custom_mode_table():

@@ -11,7 +11,7 @@ import asyncio
 
 import numpy as np
 import pytest
-from sbtools import HOLD, LAND, NAN, OFFBOARD, M
+from sbtools import HOLD, LAND, NAN, OFFBOARD, M, bridge_config
 
 from sim_bridge import BridgeConfig, SimBridge
 from sim_bridge.px4 import DEFAULT_PARAMS
@@ -23,16 +23,8 @@ SCALE = 4.0
 
 
 def _cfg(base: int, **params: float) -> BridgeConfig:
-    return BridgeConfig(
-        max_lag_s=0.25,
-        vehicles=1,
-        base_port=base,
-        gcs_port=0,
-        api_bind_base=0,
-        time_scale=SCALE,
-        params={"MIS_TAKEOFF_ALT": 2.0, "COM_DISARM_LAND": 1.0, **params},
-        seed=5,
-    )
+    return bridge_config(base, 1, time_scale=SCALE, seed=5,
+                       params={"MIS_TAKEOFF_ALT": 2.0, "COM_DISARM_LAND": 1.0, **params})
 
 
 async def _stream(cl, vel, stop: asyncio.Event) -> None:

@@ -6,7 +6,7 @@ import asyncio
 
 import numpy as np
 import pytest
-from sbtools import HOLD, LAND, NAN, OFFBOARD, TAKEOFF, M, rate_hz
+from sbtools import HOLD, LAND, NAN, OFFBOARD, TAKEOFF, M, bridge_config, rate_hz
 
 from sim_bridge import BridgeConfig, SimBridge
 
@@ -23,17 +23,7 @@ def _cfg(base: int, n: int = 3, **kw) -> BridgeConfig:
         "COM_OBL_RC_ACT": 0,
     }
     params.update(kw.pop("params", {}))
-    return BridgeConfig(
-        max_lag_s=0.25,  # elastic clock: host stalls must not fire failsafes in tests
-        vehicles=n,
-        base_port=base,
-        gcs_port=0,
-        api_bind_base=0,
-        time_scale=kw.pop("time_scale", SCALE),
-        params=params,
-        seed=3,
-        **kw,
-    )
+    return bridge_config(base, n, time_scale=kw.pop("time_scale", SCALE), seed=3, params=params, **kw)
 
 
 async def _stream(
