@@ -1,6 +1,6 @@
 """AutopilotLink benchmark: both adapters against one sim_bridge vehicle (a subprocess).
 
-    /work/venv/bin/python benchmarks/bench_autopilot.py [--seconds 8] [--kinds pymavlink,mavsdk]
+    python benchmarks/bench_autopilot.py [--seconds 8] [--kinds pymavlink,mavsdk]
 
 The vehicle talks to an in-process UDP relay that forwards to the link and time-stamps what
 passes (same monotonic clock as the link). Figures per adapter:

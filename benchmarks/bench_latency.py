@@ -1,6 +1,6 @@
 """End-to-end latency: a neighbour's Zenoh publish -> the resulting setpoint on the wire.
 
-    /work/venv/bin/python benchmarks/bench_latency.py [--trials 200] [--seed 0]
+    python benchmarks/bench_latency.py [--trials 200] [--seed 0]
                                                       [--no-baseline] [--no-background]
 
 Black box, on the real product: a ``sim_bridge`` vehicle (its own process, real UDP), a real

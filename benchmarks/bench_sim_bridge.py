@@ -1,10 +1,10 @@
 """sim_bridge benchmarks: vehicles vs CPU, real-time factor, message latency, start-up, codec.
 
-Run:  /work/venv/bin/python benchmarks/bench_sim_bridge.py [--quick] [--max-vehicles 200]
+Run:  python benchmarks/bench_sim_bridge.py [--quick] [--max-vehicles 200]
 
 Every figure is measured in this run; ratios are against the 1-vehicle bridge and against
 pymavlink's own encoder measured here. The per-instance cost of a real PX4 SITL (7-20 % of a
-core, PX4_CONFORMANCE.md) is quoted for context, not re-measured. The machine may be shared:
+core, docs/px4_conformance.md) is quoted for context, not re-measured. The machine may be shared:
 the load average is printed with the results.
 """
 
@@ -276,7 +276,7 @@ async def main() -> None:
                 f"{100.0 * cost / n:>14.3f} {cost / base_cost:>12.1f} {r['startup_s']:>13.2f}"
             )
         print("  (core-s per sim-s < 1.0 means that N runs at real time on one free core)")
-    print("(real PX4 SITL: 7-20 % of a core per instance, PX4_CONFORMANCE.md)")
+    print("(real PX4 SITL: 7-20 % of a core per instance, docs/px4_conformance.md)")
 
     print("\nPING round trip through the bridge (wall ms; client in the same process and loop)")
     for n, scale in [(1, 1.0), (min(200, a.max_vehicles), 0.2), (min(200, a.max_vehicles), 1.0)]:

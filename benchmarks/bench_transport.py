@@ -1,6 +1,6 @@
 """Neighbour-bus benchmark: payload sizes, codec speed, Zenoh loopback latency and fan-in.
 
-    /work/venv/bin/python benchmarks/bench_transport.py [--samples 2000] [--quick]
+    python benchmarks/bench_transport.py [--samples 2000] [--quick]
 
 Baselines measured in the same run:
 - codec: msgspec msgpack (array_like) of the very same Structs;

@@ -2,8 +2,8 @@
 
 One command (about 20-30 min on 2 cores with the defaults)::
 
-    /work/venv/bin/python benchmarks/study_field.py            # >= 20 seeds, n = 10, 50, 200
-    /work/venv/bin/python benchmarks/study_field.py --quick    # 4 seeds, shorter: a smoke run
+    python benchmarks/study_field.py            # >= 20 seeds, n = 10, 50, 200
+    python benchmarks/study_field.py --quick    # 4 seeds, shorter: a smoke run
 
 Prints the tables and writes docs-ready markdown and figures to ``docs/study/`` (``--out``):
 ``tables.md``, ``results.json``, ``lag_sweep.png``, ``noise_sweep.png``, ``linear_check.png``,

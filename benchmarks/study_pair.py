@@ -1,8 +1,8 @@
 """Issue 4, "late joiners": the ``pair`` reference against the paper's global reference.
 
-    /work/venv/bin/python benchmarks/study_pair.py --out docs/study/pair   # 20 seeds, ~1 min
-    /work/venv/bin/python benchmarks/study_pair.py --quick         # 4 seeds, short runs (smoke)
-    /work/venv/bin/python benchmarks/study_pair.py --plant-lag 1   # the same on a lagging vehicle
+    python benchmarks/study_pair.py --out docs/study/pair   # 20 seeds, ~1 min
+    python benchmarks/study_pair.py --quick         # 4 seeds, short runs (smoke)
+    python benchmarks/study_pair.py --plant-lag 1   # the same on a lagging vehicle
 
 The paper's position law (eq. 2), n = 50, ideal plant (the paper's agents) unless ``--plant-lag``,
 initial placement with spawns >= 1 m apart (docs/model.md section 4), both references on the same

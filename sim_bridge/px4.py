@@ -4,9 +4,10 @@ One :class:`Commander` per vehicle. It owns the vehicle's flight state machine, 
 parameters and its rows of the shared :class:`~sim_bridge.vehicle.Setpoints`; the
 dynamics (all vehicles at once) live in :mod:`sim_bridge.vehicle`. It never touches
 sockets: replies go out through an :class:`Outbox` (the link the request came in on, or all
-links of the vehicle). Behaviour follows /work/shared/PX4_CONFORMANCE.md: PX4 custom_mode
-encoding, base_mode flags, COMMAND_ACK results, STATUSTEXT strings, offboard gating on a
-live setpoint stream and the offboard-loss failsafe.
+links of the vehicle). Behaviour follows docs/px4_conformance.md (what real PX4 v1.16
+does, measured for this project): PX4 custom_mode encoding, base_mode flags,
+COMMAND_ACK results, STATUSTEXT strings, offboard gating on a live setpoint stream and the
+offboard-loss failsafe.
 
 Nothing on this path raises into the bridge loop: bad commands get a result code.
 """

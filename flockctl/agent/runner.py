@@ -389,7 +389,7 @@ class Agent:
 
     async def _check_px4_params(self) -> None:
         """Offboard loss must end in Hold (COM_OBL_RC_ACT = 5), not PX4's default Position mode,
-        which without RC descends (PX4_CONFORMANCE.md)."""
+        which without RC descends (docs/px4_conformance.md)."""
         try:
             v = await self.link.get_param("COM_OBL_RC_ACT")
             if int(v) != 5:

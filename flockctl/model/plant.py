@@ -14,7 +14,7 @@ Velocity tracking (``PlantParams.kind``):
       v' = a - c_drag v
 
   The defaults (K_p 1.42 1/s, K_i 0.284 1/s^2, c_drag 0.73 1/s) are a least-squares fit to the
-  step responses measured on PX4 v1.16 SIH (PX4_CONFORMANCE.md): 0 -> 2 m/s reaches 1.31 m/s at
+  step responses measured on PX4 v1.16 SIH (docs/px4_conformance.md): 0 -> 2 m/s reaches 1.31 m/s at
   1.1 s (measured 63 % = 1.26), 1.58 at 3 s (1.57), 1.69 at 5 s (1.65), 1.85 at 10 s (1.81); the
   2 -> 0 step gives 0.78 m/s at 0.9 s (< 0.74), 0.50 at 2 s (0.46), 0.24 at 6.7 s (0.2), 0.15 at
   10 s (0.13): a fast first response, then the integrator slowly winning against drag.

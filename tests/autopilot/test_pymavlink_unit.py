@@ -95,7 +95,7 @@ def test_open_link_rejects_bad_kind_and_options():
 
 
 def test_px4_mode_table_round_trips():
-    # values from PX4_CONFORMANCE.md §1
+    # values from docs/px4_conformance.md §1
     table = {
         65536: FlightMode.MANUAL,
         196608: FlightMode.POSCTL,

@@ -27,7 +27,7 @@ def test_first_order_lag_reaches_63_percent_at_tau(tau):
 
 
 def test_px4_plant_matches_measured_sih_step_response():
-    """PX4_CONFORMANCE.md: 0 -> 2 m/s: 63 % at 1.1 s, 1.57 @ 3 s, 1.65 @ 5 s, 1.81 @ 10 s."""
+    """docs/px4_conformance.md: 0 -> 2 m/s: 63 % at 1.1 s, 1.57 @ 3 s, 1.65 @ 5 s, 1.81 @ 10 s."""
     t, v = step_response(PlantParams(kind="px4"), 0.0, 2.0, 10.0)
     for ts, measured, tol in ((1.1, 1.26, 0.07), (3.0, 1.57, 0.05), (5.0, 1.65, 0.06), (10.0, 1.81, 0.06)):
         assert abs(np.interp(ts, t, v) - measured) <= tol, (ts, np.interp(ts, t, v))

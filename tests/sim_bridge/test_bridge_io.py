@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
+import sys
 
 import numpy as np
 import pytest
@@ -198,7 +199,7 @@ async def test_cli_subprocess_starts_and_serves(ports, raw_client_factory, tmp_p
 
 async def test_cli_rejects_bad_arguments():
     proc = await asyncio.create_subprocess_exec(
-        "/work/venv/bin/python",
+        sys.executable,
         "-m",
         "sim_bridge",
         "--vehicles",

@@ -37,7 +37,7 @@ def _run(d: Dynamics, seconds: float) -> np.ndarray:
     return np.array(out)
 
 
-# PX4 v1.16 SIH quad, measured (PX4_CONFORMANCE.md): (time s, speed m/s)
+# PX4 v1.16 SIH quad, measured (docs/px4_conformance.md): (time s, speed m/s)
 STEP_UP = [(1.1, 0.63 * 2.0), (3.0, 1.57), (5.0, 1.65), (10.0, 1.81)]
 STOP_TAIL = [(2.0, 0.46), (6.7, 0.2)]
 
