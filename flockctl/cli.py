@@ -205,9 +205,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     configure_logs(logging.WARNING - 10 * min(args.verbose, 2), args.log_format)
     try:
         return int(args.func(args) or 0)
-    except FlockctlError as exc:
+    except FlockctlError as exc:  # exit codes for a supervisor: flockctl/exitcodes.py
+        from flockctl.exitcodes import exit_code_for
+
         print(f"flockctl: error: {exc}", file=sys.stderr)
-        return 2
+        return int(exit_code_for(exc))
     except KeyboardInterrupt:
         print("flockctl: interrupted", file=sys.stderr)
         return 130

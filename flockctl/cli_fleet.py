@@ -3,6 +3,7 @@
     flockctl agent --id ID [--config FILE] [--mavlink URL] [--link pymavlink|mavsdk]
     flockctl swarm [--vehicles N] [--config FILE] [--duration S] [--out DIR] [--link ...]
     flockctl gcs   status|start|hold|resume|land|rtl|kill|migrate VX,VY  [--config FILE]
+    flockctl preflight [--config FILE] --mavlink URL [--id ID]
 """
 
 from __future__ import annotations
@@ -75,13 +76,50 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
     bus = ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3,
                    state_source=state_source)
     try:
-        async with link, bus:
-            code = await Agent(agent_id, cfg, link, bus).run()
+        async with link:
+            if cfg.preflight.at_startup:  # the checklist before the id is claimed on the bus
+                from flockctl.exitcodes import EXIT
+                from flockctl.preflight import log_report, run_preflight
+
+                report = await run_preflight(cfg, link, agent_id)
+                log_report(report, log, prefix=f"agent {agent_id}: ")
+                if not report.ok:
+                    log.error("agent %d: preflight failed: not taking off", agent_id)
+                    return int(EXIT.PREFLIGHT)
+            async with bus:
+                code = await Agent(agent_id, cfg, link, bus).run()
     except asyncio.CancelledError:
         log.warning("agent %d: stopped by signal", agent_id)
         return 130
     log.info("agent %d: exit %s", agent_id, code.name)
     return int(code)
+
+
+# ---------------------------------------------------------------------------------- preflight
+
+
+def cmd_preflight(args: argparse.Namespace) -> int:
+    from flockctl.agent import load_agent_config
+
+    cfg = _zenoh_overrides(load_agent_config(args.config), args)
+    if args.listen is not None:
+        from dataclasses import replace
+
+        cfg = cfg.with_(preflight=replace(cfg.preflight, listen_s=args.listen))
+    return asyncio.run(_preflight(cfg, args))
+
+
+async def _preflight(cfg, args) -> int:
+    from flockctl.autopilot import open_link
+    from flockctl.exitcodes import EXIT
+    from flockctl.preflight import run_preflight
+
+    async with open_link(args.mavlink, args.link, options=cfg.link) as link:
+        report = await run_preflight(cfg, link, args.id)
+    for line in report.lines():
+        print(line)
+    print(report.summary())
+    return 0 if report.ok else int(EXIT.PREFLIGHT)
 
 
 # ---------------------------------------------------------------------------------- swarm
@@ -169,6 +207,19 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
                    help="take neighbours' states from the router's relay digest (large swarms)")
     _add_zenoh_args(p)
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("preflight", help="checklist before a flight: PASS / WARN / FAIL per item",
+                       description="The checklist the agent also runs at start-up (docs/field.md): "
+                                   "autopilot, PX4 parameters, GNSS, EKF, datum, clock, Zenoh, battery. "
+                                   "Exit 0 without FAIL, 8 on any FAIL.")
+    p.add_argument("--config", type=Path, help="swarm TOML (default: embedded defaults)")
+    p.add_argument("--mavlink", required=True,
+                   help="autopilot URL: udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/ttyX:BAUD")
+    p.add_argument("--id", type=int, help="this agent's id: checked not taken by a live member")
+    p.add_argument("--link", choices=["pymavlink", "mavsdk"], default="pymavlink")
+    p.add_argument("--listen", type=float, help="listen to the swarm this long, s (default [preflight] listen_s)")
+    _add_zenoh_args(p)
+    p.set_defaults(func=cmd_preflight)
 
     p = sub.add_parser("swarm", help="SITL swarm: sim_bridge vehicles flown by real agent processes")
     p.add_argument("--vehicles", "-n", type=int, default=10)

@@ -511,6 +511,12 @@ class SimBridge:
             round(self.cfg.home[2] * 1000),
         )
 
+    def estimator_accuracy_m(self, i: int) -> float:
+        """ESTIMATOR_STATUS.pos_horiz_accuracy: the EKF's own 1-sigma figure (10 m without GNSS)."""
+        if not self.commanders[i].gps_ok:
+            return 10.0
+        return float(max(self.gps_sigma_m[i], 0.02))
+
     def gps_mode(self, i: int) -> str:
         return self.faults[i].gps
 

@@ -68,6 +68,7 @@ class BridgeConfig:
     )  # per-vehicle overrides
     gps_noise_m: float = 0.05  # GPS position error std (Gauss-Markov), metres
     gps_noise_corr_s: float = 2.0
+    gps_fix_type: int = 3  # GPS_RAW_INT fix type of a healthy receiver (3 = 3D as PX4 SIH; 6 = RTK fixed)
     faults_file: str | None = None
     truth_port: int = 0  # 0 = no ground-truth stream destination (subscribe still possible)
     truth_addr: str = "127.0.0.1"
@@ -129,6 +130,11 @@ class BridgeConfig:
         )
         need(
             math.isfinite(self.gps_noise_m) and self.gps_noise_m >= 0, "gps_noise_m", "must be >= 0"
+        )
+        need(
+            isinstance(self.gps_fix_type, int) and 3 <= self.gps_fix_type <= 8,
+            "gps_fix_type",
+            "must be 3..8 (GPS_FIX_TYPE of a healthy receiver)",
         )
         need(
             self.tick_rate_hz <= self.physics_rate_hz, "tick_rate_hz", "must be <= physics_rate_hz"

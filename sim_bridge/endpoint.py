@@ -51,6 +51,7 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "GPS_GLOBAL_ORIGIN": 1.0,
     "SYSTEM_TIME": 1.0,
     "POSITION_TARGET_LOCAL_NED": 10.0,
+    "ESTIMATOR_STATUS": 1.0,
 }
 NORMAL_RATES_HZ: dict[str, float] = {
     "HEARTBEAT": 1.0,
@@ -67,6 +68,7 @@ NORMAL_RATES_HZ: dict[str, float] = {
     "VFR_HUD": 4.0,
     "GPS_GLOBAL_ORIGIN": 1.0,
     "POSITION_TARGET_LOCAL_NED": 1.5,
+    "ESTIMATOR_STATUS": 1.0,
 }
 _CLASSES = {
     "HEARTBEAT": M.MAVLink_heartbeat_message,
@@ -84,6 +86,7 @@ _CLASSES = {
     "GPS_GLOBAL_ORIGIN": M.MAVLink_gps_global_origin_message,
     "SYSTEM_TIME": M.MAVLink_system_time_message,
     "POSITION_TARGET_LOCAL_NED": M.MAVLink_position_target_local_ned_message,
+    "ESTIMATOR_STATUS": M.MAVLink_estimator_status_message,
 }
 STREAM_IDS: dict[str, int] = {name: cls.id for name, cls in _CLASSES.items()}
 _CLASS_BY_ID = {cls.id: cls for cls in _CLASSES.values()}
@@ -103,6 +106,10 @@ _AHRS, _BATTERY, _PREARM, _EXT = 0x200000, 0x2000000, 0x10000000, 0x80000000
 _SENSORS = _GYRO | _ACCEL | _MAG | _BARO | _GPS | _AHRS | _BATTERY
 _CONTROLS = _RATE_CTL | _ATT_CTL | _YAW_CTL | _Z_CTL | _XY_CTL | _MOTORS
 _NAN = math.nan
+# ESTIMATOR_STATUS flags: attitude, velocity (horizontal, vertical), position (horizontal
+# relative and absolute, vertical absolute), predicted horizontal position (relative, absolute)
+_EKF_OK = 0x1 | 0x2 | 0x4 | 0x8 | 0x10 | 0x20 | 0x100 | 0x200
+_EKF_NO_GPS = 0x1 | 0x4 | 0x20 | 0x80  # attitude and height only; CONST_POS_MODE
 
 
 @dataclass
@@ -300,7 +307,11 @@ def build_message(
     if msgid == 24:
         mode = bridge.gps_mode(i)
         fix, sats, eph = (
-            (3, 12, 70) if mode == "ok" else (2, 5, 450) if mode == "degraded" else (0, 0, 65535)
+            (bridge.cfg.gps_fix_type, 12, 70)
+            if mode == "ok"
+            else (2, 5, 450)
+            if mode == "degraded"
+            else (0, 0, 65535)
         )
         if mode == "lost":
             return cls, [
@@ -333,7 +344,7 @@ def build_message(
             fix,
             sats,
             snap.alt_mm[i],
-            eph * 10,
+            max(10, round(2000.0 * float(bridge.gps_sigma_m[i]))),  # h_acc, mm (2 sigma)
             (eph + 30) * 10,
             30,
             0,
@@ -411,6 +422,10 @@ def build_message(
         return cls, [o[0], o[1], o[2], snap.time_usec]
     if msgid == 2:
         return cls, [snap.unix_usec, snap.time_boot_ms]
+    if msgid == 230:
+        acc = bridge.estimator_accuracy_m(i)
+        flags = _EKF_OK if gps_ok else _EKF_NO_GPS
+        return cls, [snap.time_usec, 0.1, 0.2, 0.1, 0.1, 0.0, 0.0, acc, 1.5 * acc, flags]
     if msgid == 85:
         sp = snap.sp_local[i]
         vs = bridge.dyn.setpoints.vel_sp_ned_m_s[i]

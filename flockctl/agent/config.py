@@ -9,6 +9,7 @@ Layout (see ``configs/swarm.toml``)::
     [safety]   SafetyParams
     [zenoh]    flockctl.transport.ZenohConfig
     [link]     flockctl.autopilot.LinkOptions (ids, rates, setpoint bounds)
+    [preflight] flockctl.preflight.PreflightParams (checklist thresholds; run at start-up)
 
 The frame is ENU (x east, y north, z up) about the datum; the flocking is horizontal (2D) at
 ``agent.altitude_m`` above the datum unless ``agent.dim = 3``.
@@ -145,11 +146,16 @@ class AgentConfig:
     safety: SafetyParams = field(default_factory=SafetyParams)
     zenoh: Any = None  # ZenohConfig
     link: Any = None  # LinkOptions
+    preflight: Any = None  # flockctl.preflight.PreflightParams
 
     def __post_init__(self) -> None:
         from flockctl.autopilot import LinkOptions
         from flockctl.model.field import FieldParams
+        from flockctl.preflight import PreflightParams
         from flockctl.transport import ZenohConfig
+
+        if self.preflight is None:
+            object.__setattr__(self, "preflight", PreflightParams())
 
         if self.field_ is None:
             object.__setattr__(self, "field_", FieldParams())
@@ -175,7 +181,7 @@ class AgentConfig:
 # COM_OF_LOSS_T (1 s) re-sends the last setpoint rather than switching to Hold.
 LINK_DEFAULTS = {"setpoint_timeout_s": 1.0}
 
-SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link")
+SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link", "preflight")
 
 
 def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentConfig:
@@ -210,5 +216,8 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     link_tab.setdefault("max_vertical_speed_m_s", safety.max_vertical_speed_m_s)
     link_tab.setdefault("setpoint_rate_hz", agent.control_rate_hz)  # the stream follows the loop
     link = build(LinkOptions, link_tab, section="link", file=file, skip=("clock", "message_rates_hz"))
+    from flockctl.preflight import PreflightParams
+
+    pre = build(PreflightParams, data.get("preflight", {}), section="preflight", file=file)
     return AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
-                       zenoh=zen, link=link)
+                       zenoh=zen, link=link, preflight=pre)

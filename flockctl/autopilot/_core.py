@@ -58,6 +58,13 @@ class _State:
     home: HomePosition | None = None
     battery_remaining_frac: float = NAN
     armable: bool | None = None
+    autopilot_type: int | None = None
+    gps_h_acc_m: float = NAN
+    ekf_flags: int | None = None
+    ekf_pos_horiz_accuracy_m: float = NAN
+    sensors_health: int | None = None
+    vehicle_unix_time_s: float = NAN
+    vehicle_time_offset_s: float = NAN
     statustexts: list[str] = field(default_factory=list)
 
 
@@ -180,6 +187,13 @@ class LinkCore:
             home=s.home,
             battery_remaining_frac=s.battery_remaining_frac,
             armable=s.armable,
+            autopilot_type=s.autopilot_type,
+            gps_h_acc_m=s.gps_h_acc_m,
+            ekf_flags=s.ekf_flags,
+            ekf_pos_horiz_accuracy_m=s.ekf_pos_horiz_accuracy_m,
+            sensors_health=s.sensors_health,
+            vehicle_unix_time_s=s.vehicle_unix_time_s,
+            vehicle_time_offset_s=s.vehicle_time_offset_s,
         )
 
     @property

@@ -567,6 +567,10 @@ class MavsdkLink(LinkCore):
             await self._do("DO_SET_MODE RTL", self._action.return_to_launch)
             await self._confirm_mode("DO_SET_MODE RTL", FlightMode.RTL)
 
+    async def autopilot_version(self, timeout_s: float = 2.0) -> str | None:
+        """Not wired to MAVSDK's info plugin: preflight reports the version as unknown (WARN)."""
+        return None
+
     # ------------------------------------------------------------------ parameters
     async def get_param(self, name: str) -> int | float:
         self._require_connected()

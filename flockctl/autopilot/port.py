@@ -185,6 +185,14 @@ class Telemetry:
     home: HomePosition | None
     battery_remaining_frac: float
     armable: bool | None = None
+    # For preflight (flockctl.preflight); unknown where an adapter cannot see them.
+    autopilot_type: int | None = None  # MAV_AUTOPILOT of the HEARTBEAT (12 = PX4)
+    gps_h_acc_m: float = math.nan  # GPS_RAW_INT h_acc (receiver's horizontal accuracy)
+    ekf_flags: int | None = None  # ESTIMATOR_STATUS.flags (ESTIMATOR_STATUS_FLAGS)
+    ekf_pos_horiz_accuracy_m: float = math.nan  # ESTIMATOR_STATUS.pos_horiz_accuracy
+    sensors_health: int | None = None  # SYS_STATUS onboard_control_sensors_health
+    vehicle_unix_time_s: float = math.nan  # SYSTEM_TIME.time_unix_usec (PX4: from GNSS)
+    vehicle_time_offset_s: float = math.nan  # local UNIX time at receipt - vehicle_unix_time_s
 
     @property
     def has_position(self) -> bool:
@@ -218,6 +226,8 @@ DEFAULT_MESSAGE_RATES_HZ: Mapping[str, float] = MappingProxyType(
         "DISTANCE_SENSOR": 0.0,
         "VFR_HUD": 0.0,
         "TIMESYNC": 0.0,
+        "ESTIMATOR_STATUS": 1.0,  # preflight and monitoring: EKF flags and accuracy
+        "SYSTEM_TIME": 0.5,  # the autopilot's GNSS time against ours
     }
 )
 
@@ -394,5 +404,9 @@ class AutopilotLink(Protocol):
     async def set_param(self, name: str, value: float) -> int | float: ...
 
     async def get_param(self, name: str) -> int | float: ...
+
+    async def autopilot_version(self, timeout_s: float = 2.0) -> str | None:
+        """The flight software as text (e.g. ``"PX4 v1.16.0"``), None if the vehicle does not say."""
+        ...
 
     async def close(self) -> None: ...

@@ -101,6 +101,14 @@ MAV_PARAM_TYPE_REAL32 = 9
 MAV_PARAM_TYPE_INT32 = 6
 
 
+def format_flight_sw_version(autopilot_type: int | None, sw: int) -> str:
+    """AUTOPILOT_VERSION.flight_sw_version (major << 24 | minor << 16 | patch << 8 | type)."""
+    name = {12: "PX4", 3: "ArduPilot"}.get(autopilot_type or -1, f"autopilot {autopilot_type}")
+    major, minor, patch, kind = sw >> 24 & 0xFF, sw >> 16 & 0xFF, sw >> 8 & 0xFF, sw & 0xFF
+    suffix = {255: "", 192: "-rc", 128: "-beta", 64: "-alpha"}.get(kind, "-dev")
+    return f"{name} v{major}.{minor}.{patch}{suffix}"
+
+
 def result_name(result: int) -> str:
     return _RESULT_NAMES.get(int(result), f"RESULT_{int(result)}")
 
@@ -174,6 +182,7 @@ class PymavlinkLink(LinkCore):
         self._starting_offboard = False
         self._armed_at_s = NAN
         self._boot_s = self._clock()
+        self._version_msg = None  # the last AUTOPILOT_VERSION
         # counters (monitoring and tests)
         self.rx_messages = 0
         self.rx_bad = 0
@@ -288,6 +297,7 @@ class PymavlinkLink(LinkCore):
                 else FlightMode.UNKNOWN
             )
             s.system_status = int(m.system_status)
+            s.autopilot_type = int(m.autopilot)
             if s.armed and not math.isfinite(self._armed_at_s):
                 self._armed_at_s = self._clock()
             elif not s.armed:
@@ -330,7 +340,20 @@ class PymavlinkLink(LinkCore):
         elif mtype == "GPS_RAW_INT":
             s.gps_fix_type = int(m.fix_type)
             s.gps_satellites = 0 if m.satellites_visible == 255 else int(m.satellites_visible)
+            h_acc = getattr(m, "h_acc", 0)  # MAVLink 2 extension, mm; 0 = unknown
+            s.gps_h_acc_m = h_acc * 1e-3 if h_acc else NAN
+        elif mtype == "ESTIMATOR_STATUS":
+            s.ekf_flags = int(m.flags)
+            s.ekf_pos_horiz_accuracy_m = float(m.pos_horiz_accuracy)
+        elif mtype == "SYSTEM_TIME":
+            if m.time_unix_usec > 0:
+                s.vehicle_unix_time_s = m.time_unix_usec * 1e-6
+                s.vehicle_time_offset_s = time.time() - s.vehicle_unix_time_s
+        elif mtype == "AUTOPILOT_VERSION":
+            self._version_msg = m
         elif mtype == "SYS_STATUS" or mtype == "BATTERY_STATUS":
+            if mtype == "SYS_STATUS":
+                s.sensors_health = int(m.onboard_control_sensors_health)
             if mtype == "SYS_STATUS" and m.onboard_control_sensors_present & MAV_SYS_STATUS_PREARM:
                 s.armable = bool(m.onboard_control_sensors_health & MAV_SYS_STATUS_PREARM)
             if m.battery_remaining >= 0:
@@ -683,6 +706,21 @@ class PymavlinkLink(LinkCore):
         await self._simple_command(MAV_CMD_NAV_LAND, (NAN, NAN, NAN, NAN, NAN, NAN, NAN))
         await self._confirm("NAV_LAND", lambda t: t.mode is FlightMode.LAND or not t.armed)
         self._stop_stream()
+
+    async def autopilot_version(self, timeout_s: float = 2.0) -> str | None:
+        """REQUEST_MESSAGE AUTOPILOT_VERSION; ``"PX4 v1.16.0"`` (None if unanswered)."""
+        self._require_connected()
+        self._version_msg = None
+        with contextlib.suppress(LinkError, CommandRejected):
+            await self._simple_command(
+                MAV_CMD_REQUEST_MESSAGE, (mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,)
+            )
+        with contextlib.suppress(TimeoutError):
+            await self.wait_for(lambda _t: self._version_msg is not None, timeout_s)
+        m = self._version_msg
+        if m is None:
+            return None
+        return format_flight_sw_version(self._state.autopilot_type, int(m.flight_sw_version))
 
     # ------------------------------------------------------------------ parameters
     async def _param_exchange(self, name: str, send, what: str) -> tuple[float, int]:
