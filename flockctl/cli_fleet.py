@@ -78,14 +78,13 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
     try:
         async with link:
             if cfg.preflight.at_startup:  # the checklist before the id is claimed on the bus
-                from flockctl.exitcodes import EXIT
                 from flockctl.preflight import log_report, run_preflight
 
                 report = await run_preflight(cfg, link, agent_id)
                 log_report(report, log, prefix=f"agent {agent_id}: ")
                 if not report.ok:
                     log.error("agent %d: preflight failed: not taking off", agent_id)
-                    return int(EXIT.PREFLIGHT)
+                    return report.exit_code()
             async with bus:
                 code = await Agent(agent_id, cfg, link, bus).run()
     except asyncio.CancelledError:
@@ -111,7 +110,6 @@ def cmd_preflight(args: argparse.Namespace) -> int:
 
 async def _preflight(cfg, args) -> int:
     from flockctl.autopilot import open_link
-    from flockctl.exitcodes import EXIT
     from flockctl.preflight import run_preflight
 
     async with open_link(args.mavlink, args.link, options=cfg.link) as link:
@@ -119,7 +117,7 @@ async def _preflight(cfg, args) -> int:
     for line in report.lines():
         print(line)
     print(report.summary())
-    return 0 if report.ok else int(EXIT.PREFLIGHT)
+    return report.exit_code()
 
 
 # ---------------------------------------------------------------------------------- swarm

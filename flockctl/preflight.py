@@ -70,6 +70,7 @@ class Check:
     item: str
     level: Level
     detail: str
+    exit_code: int | None = None  # a FAIL with its own exit code (flockctl/exitcodes.py)
 
     def line(self) -> str:
         return f"{self.level.name:4s}  {self.item:22s} {self.detail}"
@@ -91,6 +92,16 @@ class Report:
     @property
     def warnings(self) -> tuple[Check, ...]:
         return tuple(c for c in self.checks if c.level is Level.WARN)
+
+    def exit_code(self) -> int:
+        """0 without FAIL; else the first failure's own code (autopilot unreachable 4, Zenoh
+        unreachable 7), else 8 (PREFLIGHT)."""
+        from flockctl.exitcodes import EXIT
+
+        for c in self.failures:
+            if c.exit_code is not None:
+                return c.exit_code
+        return int(EXIT.PREFLIGHT) if self.failures else 0
 
     def lines(self) -> list[str]:
         return [c.line() for c in self.checks]
@@ -396,7 +407,7 @@ def judge_zenoh(opened: str | None, mode: str, peers: int, routers: int, agent_i
                 members: Iterable[int], own_id_states: int) -> list[Check]:
     """``opened``: None if the session opened, else the error text."""
     if opened is not None:
-        return [Check("zenoh", Level.FAIL, f"session did not open ({mode}): {opened}")]
+        return [Check("zenoh", Level.FAIL, f"session did not open ({mode}): {opened}", exit_code=7)]
     out = []
     if routers or peers:
         out.append(Check("zenoh", Level.PASS, f"{mode}: {routers} routers, {peers} peers connected"))
@@ -531,7 +542,7 @@ async def run_preflight(cfg: Any, link: Any, agent_id: int | None, *,
     try:
         await link.connect(timeout_s=min(cfg.agent.connect_timeout_s, 10.0))
     except (FlockctlError, TimeoutError) as exc:
-        checks.append(Check("autopilot", Level.FAIL, f"not reachable: {exc}"))
+        checks.append(Check("autopilot", Level.FAIL, f"not reachable: {exc}", exit_code=4))
     else:
         vehicle, extra = await _vehicle_checks(cfg, link, p)
         checks += vehicle
