@@ -4,7 +4,7 @@ Every default lives in the dataclass it configures (``ModelParams``, ``SimConfig
 file only overrides. Errors name the key and the file (``ConfigError``): unknown keys, wrong types
 and out-of-range values alike.
 
-Simulation file layout (``configs/paper.toml``, ``configs/field.toml``)::
+Simulation file layout (``configs/paper.toml``, ``configs/lag_field.toml``)::
 
     [model]          # flockctl.model.ModelParams fields ("field": the field law around "position")
     model = "position"

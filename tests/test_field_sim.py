@@ -127,13 +127,13 @@ def test_sim_cli_field_law_on_a_plant(tmp_path, capsys):
 
 
 def test_field_config_files_load():
-    cfg = load_sim_config(ROOT / "configs" / "field.toml")
+    cfg = load_sim_config(ROOT / "configs" / "lag_field.toml")
     assert cfg.law == "field" and cfg.model.model == "position" and cfg.plant.lag_s == 1.0
     assert cfg.noise.white_m == 0.02 and cfg.field == FieldParams()
     lag = load_sim_config(ROOT / "configs" / "lag.toml")
     assert lag.law == "paper" and lag.plant.lag_s == 1.0
     # the command line overrides the file
-    assert load_sim_config(ROOT / "configs" / "field.toml", model_name="position").law == "paper"
+    assert load_sim_config(ROOT / "configs" / "lag_field.toml", model_name="position").law == "paper"
     assert load_sim_config(ROOT / "configs" / "lag.toml", model_name="field").law == "field"
     assert load_sim_config(None, plant_lag_s=0.5).plant.lag_s == 0.5
 
