@@ -232,7 +232,7 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--packet-loss", type=float, default=0.0,
                    help="loss ratio on every MAVLink link, both ways (0..1)")
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
-                   help="Zenoh state relay (one digest per 50 ms instead of N states): auto = N > 20")
+                   help="Zenoh state relay (one digest per 50 ms instead of N states): auto = on above 10 vehicles")
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=cmd_swarm)
 
