@@ -78,6 +78,10 @@ class SwarmOptions:
     relay: bool | None = None
     #: PX4 parameters for the simulated vehicles (sim_bridge --param), e.g. {"RTL_RETURN_ALT": 15}
     px4_params: tuple[tuple[str, float], ...] = ()
+    #: spawn points (east, north) m about the datum instead of the paper's square (studies)
+    spawn_enu_m: tuple[tuple[float, float], ...] | None = None
+    #: extra sim-bridge arguments, e.g. ("--no-estimator-error",)
+    sim_args: tuple[str, ...] = ()
 
     @property
     def use_relay(self) -> bool:
@@ -236,7 +240,8 @@ class Swarm:
         for d in ("logs", "records", "state"):
             (self.out / d).mkdir(exist_ok=True)
         rng = np.random.default_rng(self.opts.seed)
-        spawn = spawn_square(self.n, rng, self.opts.min_spawn_spacing_m)
+        spawn = (np.asarray(self.opts.spawn_enu_m, dtype=float) if self.opts.spawn_enu_m is not None
+                 else spawn_square(self.n, rng, self.opts.min_spawn_spacing_m))
         (self.out / "spawn.json").write_text(json.dumps(spawn.round(3).tolist()))
         self.base_port = free_udp_ports(self.n)
         self.zenoh_port = free_tcp_port()
@@ -256,6 +261,7 @@ class Swarm:
             args += ["--faults", str(self.opts.faults)]
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
+        args += list(self.opts.sim_args)
         self.bridge = await self._stack.enter_async_context(BridgeProcess(args, startup_timeout_s=60.0))
         self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
         if self.opts.packet_loss > 0:

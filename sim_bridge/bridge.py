@@ -46,7 +46,14 @@ from .faults import (
 from .geo import geodetic_to_ned, ned_to_geodetic
 from .groundtruth import Truth, TruthServer
 from .px4 import MAV_RESULT, Commander, ParamStore, VehicleGeo, statustext_chunks
-from .vehicle import Dynamics, DynamicsParams, gps_noise_step, initial_state
+from .vehicle import (
+    Dynamics,
+    DynamicsParams,
+    EstimatorParams,
+    estimator_step,
+    gps_noise_step,
+    initial_state,
+)
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +164,15 @@ class SimBridge:
         self.gps_sigma_m = np.full(n, cfg.gps_noise_m)
         self._gps_rng = np.random.default_rng([cfg.seed, 1])
         self._gps_noise_on = cfg.gps_noise_m > 0
+        self.est_params = self._estimator_params(cfg)
+        self._est_on = self.est_params.vel_sigma_m_s > 0 or self.est_params.alt_sigma_m > 0 \
+            or self.est_params.alt_bias_m != 0
+        self.est_pos_err_m = np.zeros((n, 3))  # estimate - truth, NED
+        self.est_vel_err_m_s = np.zeros((n, 3))
+        self._est_rng = np.random.default_rng([cfg.seed, 2])
+        if self._est_on:  # start the slow altitude error in its stationary distribution
+            e = self.est_params
+            self.est_pos_err_m[:, 2] = e.alt_bias_m + e.alt_sigma_m * self._est_rng.standard_normal(n)
         self.faults = [VehicleFaults() for _ in range(n)]
         lat0, lon0, alt0 = cfg.home
         self.spawn_lat, self.spawn_lon = ned_to_geodetic(
@@ -167,6 +183,7 @@ class SimBridge:
             params = ParamStore(cfg.params, sysid=i + 1)
             c = Commander(i, i + 1, self.dyn, VehicleGeo(self.spawn_ned_m[i].copy(), alt0), params)
             c.world_lat0, c.world_lon0 = lat0, lon0
+            c.px4_timing = cfg.px4_timing
             self.commanders.append(c)
         self.script: FaultScript | None = (
             load_fault_script(cfg.faults_file, n) if cfg.faults_file else None
@@ -192,6 +209,19 @@ class SimBridge:
         self.ticks = 0
         self.overruns = 0
         self._started = False
+
+    @staticmethod
+    def _estimator_params(cfg: BridgeConfig) -> EstimatorParams:
+        names = {f.name for f in dc_fields(EstimatorParams)}
+        for key in cfg.estimator:
+            if key not in names:
+                raise ConfigError(f"estimator.{key}: unknown (known: {sorted(names)})")
+        p = EstimatorParams(**{k: float(v) for k, v in cfg.estimator.items()})
+        if not cfg.estimator_error:
+            p = replace(p, vel_sigma_m_s=0.0)
+        if not cfg.vertical_dynamics:
+            p = replace(p, alt_sigma_m=0.0, alt_bias_m=0.0)
+        return p
 
     @staticmethod
     def _dynamics_params(cfg: BridgeConfig) -> DynamicsParams:
@@ -397,6 +427,11 @@ class SimBridge:
                 steps * dt,
                 self._gps_rng,
             )
+        if steps and self._est_on:
+            self.est_pos_err_m, self.est_vel_err_m_s = estimator_step(
+                self.est_pos_err_m, self.est_vel_err_m_s, self.est_params, steps * dt, self._est_rng
+            )
+            self.dyn.sense_pos_m, self.dyn.sense_vel_m_s = self.est_pos_err_m, self.est_vel_err_m_s
         if self.script is not None:
             for ev in self.script.due(now):
                 for i in range(self.n) if ev.vehicles is None else ev.vehicles:
@@ -515,7 +550,9 @@ class SimBridge:
         """ESTIMATOR_STATUS.pos_horiz_accuracy: the EKF's own 1-sigma figure (10 m without GNSS)."""
         if not self.commanders[i].gps_ok:
             return 10.0
-        return float(max(self.gps_sigma_m[i], 0.02))
+        e = self.est_params
+        est = e.vel_sigma_m_s * e.pos_pull_s * math.sqrt(e.vel_corr_s / (e.vel_corr_s + e.pos_pull_s))
+        return float(max(math.hypot(self.gps_sigma_m[i], est), 0.02))
 
     def gps_mode(self, i: int) -> str:
         return self.faults[i].gps

@@ -119,6 +119,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="PX4 parameter override",
     )
     p.add_argument("--gps-noise", type=float, default=0.05, help="GPS position noise std, metres")
+    p.add_argument("--gps-fix-type", type=int, default=3,
+                   help="GPS_RAW_INT fix type of a healthy receiver (3 = 3D, 5/6 = RTK float/fixed)")
+    g = p.add_argument_group("PX4 realism (docs/sim_bridge.md; each is on by default)")
+    g.add_argument("--no-estimator-error", action="store_true",
+                   help="the estimate is the truth (no EKF velocity/position error)")
+    g.add_argument("--no-vertical-dynamics", action="store_true",
+                   help="altitude held perfectly (no altitude estimate error)")
+    g.add_argument("--no-px4-timing", action="store_true",
+                   help="take-off climbs at once, landing without crawl and land-detector delay")
     p.add_argument(
         "--signing-key", type=_key, default=None, help="MAVLink 2 signing key, 64 hex digits"
     )
@@ -159,6 +168,10 @@ def config_from_args(a: argparse.Namespace) -> BridgeConfig:
         "remote_addr": a.remote,
         "params": dict(a.param),
         "gps_noise_m": a.gps_noise,
+        "gps_fix_type": a.gps_fix_type,
+        "estimator_error": not a.no_estimator_error,
+        "vertical_dynamics": not a.no_vertical_dynamics,
+        "px4_timing": not a.no_px4_timing,
         "signing_key": a.signing_key,
         "signing_required": a.signing_required,
     }

@@ -68,6 +68,11 @@ class BridgeConfig:
     )  # per-vehicle overrides
     gps_noise_m: float = 0.05  # GPS position error std (Gauss-Markov), metres
     gps_noise_corr_s: float = 2.0
+    # PX4 realism (docs/sim_bridge.md, "Calibrated against PX4"); each can be turned off:
+    estimator_error: bool = True  # horizontal EKF error: controllers and telemetry see the estimate
+    vertical_dynamics: bool = True  # altitude estimate error (baro/GNSS): the altitude PX4 holds wanders
+    px4_timing: bool = True  # take-off spool-up and ramp, landing crawl and land detector as PX4's
+    estimator: dict[str, float] = field(default_factory=dict)  # EstimatorParams overrides
     gps_fix_type: int = 3  # GPS_RAW_INT fix type of a healthy receiver (3 = 3D as PX4 SIH; 6 = RTK fixed)
     faults_file: str | None = None
     truth_port: int = 0  # 0 = no ground-truth stream destination (subscribe still possible)

@@ -141,8 +141,8 @@ def make_snapshot(bridge: Any) -> Snapshot:
     """Vectorised conversion of the reported (noisy) state of every vehicle to wire units."""
     st = bridge.dyn.state
     lat0, lon0, alt0 = bridge.cfg.home
-    pos = st.pos_ned_m + bridge.gps_noise_m
-    vel = st.vel_ned_m_s
+    pos = st.pos_ned_m + bridge.gps_noise_m + bridge.est_pos_err_m  # the estimate PX4 reports
+    vel = st.vel_ned_m_s + bridge.est_vel_err_m_s
     lat, lon = ned_to_geodetic(pos[:, 0], pos[:, 1], lat0, lon0)
     alt = alt0 - pos[:, 2]
     rel = -(pos[:, 2] - bridge.home_z_m)

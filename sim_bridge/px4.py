@@ -163,6 +163,11 @@ DEFAULT_PARAMS: dict[str, tuple[float, int]] = {
     "MPC_LAND_SPEED": (0.7, MAV_PARAM_TYPE_REAL32),
     "MPC_LAND_ALT1": (10.0, MAV_PARAM_TYPE_REAL32),
     "MPC_LAND_ALT2": (5.0, MAV_PARAM_TYPE_REAL32),
+    "MPC_LAND_ALT3": (1.0, MAV_PARAM_TYPE_REAL32),  # below: MPC_LAND_CRWL (px4_timing)
+    "MPC_LAND_CRWL": (0.3, MAV_PARAM_TYPE_REAL32),
+    "MPC_TKO_RAMP_T": (3.0, MAV_PARAM_TYPE_REAL32),  # take-off velocity ramp (px4_timing)
+    "COM_SPOOLUP_TIME": (1.0, MAV_PARAM_TYPE_REAL32),  # motors spool up before a take-off
+    "LNDMC_TRIG_TIME": (1.0, MAV_PARAM_TYPE_REAL32),  # land detector stage time (px4_timing)
     "MPC_XY_VEL_P_ACC": (1.8, MAV_PARAM_TYPE_REAL32),
     "MPC_XY_VEL_I_ACC": (0.4, MAV_PARAM_TYPE_REAL32),
     "MAV_SYS_ID": (1, MAV_PARAM_TYPE_INT32),
@@ -331,6 +336,9 @@ class Commander:
         self.battery_level = 0  # 0 ok, 1 low, 2 critical, 3 emergency
         self.landed_state = LANDED_ON_GROUND
         self._apply_outputs_needed = True
+        self.px4_timing = False  # PX4's take-off and landing timing (BridgeConfig.px4_timing)
+        self.takeoff_started_s = math.nan
+        self.ground_since_s = -math.inf  # ground contact since (land detector)
 
     # ------------------------------------------------------------------ state queries
     @property
@@ -547,6 +555,7 @@ class Commander:
             out.broadcast(statustext("Already higher than takeoff altitude"))
             target = cur_alt
         self.takeoff_z_m = self.geo.home_alt_amsl_m - target
+        self.takeoff_started_s = now_s
         self.hold_pos_ned_m = self._pos().copy()
         if math.isfinite(p[3]):
             self.ob_yaw_rad = float(p[3])
@@ -700,7 +709,7 @@ class Commander:
     # ------------------------------------------------------------------ periodic update
     def update(self, now_s: float, out: Outbox) -> None:
         """Run the state machine (PX4's commander/navigator/land detector) and write setpoints."""
-        on_ground = self._on_ground()
+        on_ground = self._detected_on_ground(now_s)
         pos = self._pos()
         # offboard loss failsafe
         if self.mode == Mode.OFFBOARD and self.armed and not self.offboard_available(now_s):
@@ -764,6 +773,19 @@ class Commander:
             self._rtl_step(now_s, out)
         self._landed_state(on_ground)
         self._write_setpoints(now_s)
+
+    def _detected_on_ground(self, now_s: float) -> bool:
+        """PX4's land detector: with ``px4_timing`` ground contact must last 1.5 x
+        LNDMC_TRIG_TIME (ground contact -> maybe landed -> landed) before it says landed."""
+        contact = self._on_ground()
+        if not contact:
+            self.ground_since_s = math.nan
+            return False
+        if not math.isfinite(self.ground_since_s) and self.ground_since_s != -math.inf:
+            self.ground_since_s = now_s
+        if not self.px4_timing or not self.took_off:
+            return True
+        return now_s - self.ground_since_s >= 1.5 * float(self.params["LNDMC_TRIG_TIME"])
 
     def _geofence_check(self, now_s: float, out: Outbox) -> None:
         """PX4's geofence: max distance from home / height above home -> GF_ACTION, once per
@@ -865,6 +887,13 @@ class Commander:
             self.rtl_phase = 3
             out.broadcast(statustext("RTL: land at home"))
 
+    def _takeoff_delay_s(self) -> float:
+        """Take-off command -> the climb starts (px4_timing): spool-up, then 3/4 of the ramp
+        (PX4's ramp starts below hover thrust; fitted: climb ~4.5 s after START)."""
+        if not self.px4_timing:
+            return 0.0
+        return float(self.params["COM_SPOOLUP_TIME"]) + 0.75 * float(self.params["MPC_TKO_RAMP_T"])
+
     def _landed_state(self, on_ground: bool) -> None:
         if on_ground:
             self.landed_state = LANDED_ON_GROUND
@@ -893,13 +922,18 @@ class Commander:
             yaw_sp, yaw_rate_sp = self.ob_yaw_rad, self.ob_yaw_rate_rad_s
         elif self.mode == Mode.AUTO_TAKEOFF:
             h = self.hold_pos_ned_m
+            climb_s = now_s - self.takeoff_started_s - self._takeoff_delay_s()
             if not math.isfinite(self.takeoff_z_m):
                 pos_sp = (h[0], h[1], 0.0)
+            elif self.px4_timing and climb_s < 0.0:  # spool-up and the start of the ramp
+                pos_sp = (h[0], h[1], math.nan)
+                vel_sp = (0.0, 0.0, 0.0) if pos[2] < -0.05 else (0.0, 0.0, 0.2)
             elif pos[2] - self.takeoff_z_m > 1.0:
-                pos_sp, vel_sp = (
-                    (h[0], h[1], math.nan),
-                    (0.0, 0.0, -float(self.params["MPC_TKO_SPEED"])),
-                )
+                v = float(self.params["MPC_TKO_SPEED"])
+                if self.px4_timing:  # the smooth (jerk-limited) climb of PX4's take-off ramp
+                    tau = max(float(self.params["MPC_TKO_RAMP_T"]), 1e-3)
+                    v *= 1.0 - math.exp(-climb_s / tau)
+                pos_sp, vel_sp = ((h[0], h[1], math.nan), (0.0, 0.0, -v))
             else:
                 pos_sp = (h[0], h[1], self.takeoff_z_m)
             yaw_sp = self.ob_yaw_rad if math.isfinite(self.ob_yaw_rad) else math.nan
@@ -917,6 +951,8 @@ class Commander:
                 if alt >= hi
                 else v_land + (v_max - v_land) * (alt - lo) / max(hi - lo, 1e-6)
             )
+            if self.px4_timing and alt <= float(self.params["MPC_LAND_ALT3"]):
+                v = float(self.params["MPC_LAND_CRWL"])  # the last metre at crawl speed
             h = self.hold_pos_ned_m if self.mode == Mode.AUTO_LAND else self.home_ned_m
             if self.gps_ok:
                 pos_sp, vel_sp = (h[0], h[1], math.nan), (0.0, 0.0, v)

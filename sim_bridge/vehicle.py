@@ -17,7 +17,10 @@ Model (PX4-like, fitted to a real PX4 v1.16 SIH quadrotor, see docs/sim_bridge.m
 * a vertical disturbance proportional to the horizontal acceleration (tilt/thrust coupling)
   moves the altitude 0.3-1.3 m when a horizontal acceleration starts;
 * gravity acts when the motors are off (disarmed, killed, failed motor); the ground stops
-  the fall and friction stops sliding.
+  the fall and friction stops sliding;
+* the controllers act on the *estimate*: ``sense_pos_m`` / ``sense_vel_m_s`` (the estimator's
+  error, :func:`estimator_step`) are added to the true state before the loops, so a vehicle
+  holds its estimated position and tracks its estimated velocity, as PX4 does.
 
 ``step`` is a pure function (returns a new state); ``Dynamics`` is a thin stateful wrapper
 used by the bridge. A test pins the two together.
@@ -26,6 +29,7 @@ used by the bridge. A test pins the two together.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +43,7 @@ __all__ = [
     "Setpoints",
     "VehicleState",
     "empty_setpoints",
+    "estimator_step",
     "gps_noise_step",
     "initial_state",
     "prepare",
@@ -216,28 +221,36 @@ def prepare(params: DynamicsParams, n: int) -> _Cols:
 
 
 def step(
-    state: VehicleState, sp: Setpoints, params: DynamicsParams | _Cols, dt_s: float
+    state: VehicleState,
+    sp: Setpoints,
+    params: DynamicsParams | _Cols,
+    dt_s: float,
+    sense_pos_m: np.ndarray | None = None,
+    sense_vel_m_s: np.ndarray | None = None,
 ) -> VehicleState:
     """Advance every vehicle by ``dt_s`` seconds. Pure: returns a new state.
 
     ``params`` may be a :class:`DynamicsParams` or its :func:`prepare`-d form (faster).
-    Non-finite setpoints never reach the dynamics (treated as "not set").
+    Non-finite setpoints never reach the dynamics (treated as "not set"). ``sense_pos_m`` /
+    ``sense_vel_m_s`` (N,3): the estimator's errors (estimate - truth) the loops see; None = 0.
     """
     n = state.pos_ned_m.shape[0]
     c = params if isinstance(params, _Cols) else prepare(params, n)
     pos, vel = state.pos_ned_m, state.vel_ned_m_s
     thrust = sp.thrust_on
+    pos_est = pos if sense_pos_m is None else pos + sense_pos_m
+    vel_est = vel if sense_vel_m_s is None else vel + sense_vel_m_s
 
     # --- position loop -> velocity setpoint (clamped to the speed limits)
     ff = _finite_or(sp.vel_sp_ned_m_s)
-    pos_err = sp.pos_sp_ned_m - pos
+    pos_err = sp.pos_sp_ned_m - pos_est
     fin = np.isfinite(pos_err)
     vel_sp = np.where(fin, c.pos_p * np.where(fin, pos_err, 0.0) + ff, ff)
     _clamp_norm_xy(vel_sp, np.minimum(c.vmax_xy, sp.max_speed_xy_m_s))
     np.clip(vel_sp[:, 2], -c.vmax_up, c.vmax_dn, out=vel_sp[:, 2])
 
     # --- velocity PI loop -> acceleration command (clamped), anti-windup on the integrator
-    err = vel_sp - vel
+    err = vel_sp - vel_est
     vel_int = state.vel_int_m_s2 + c.kiv * err * dt_s
     _clamp_norm_xy(vel_int, c.a_lim_xy)
     np.clip(vel_int[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=vel_int[:, 2])
@@ -312,6 +325,46 @@ def gps_noise_step(
     return a * noise_m + drive * rng.standard_normal(noise_m.shape)
 
 
+@dataclass(frozen=True)
+class EstimatorParams:
+    """PX4-like estimator error (EKF2 on a 3D GNSS fix), fitted to PX4 v1.16 SIH in flight.
+
+    Horizontal: the velocity error is a Gauss-Markov process (``vel_sigma_m_s``,
+    ``vel_corr_s``); the position error integrates it and GNSS fusion pulls it back with time
+    constant ``pos_pull_s`` (so position and velocity errors are consistent, as in an EKF).
+    Vertical: a slow Gauss-Markov altitude error (baro/GNSS, ``alt_sigma_m``, ``alt_corr_s``)
+    about ``alt_bias_m`` (estimate - truth, NED down: negative = the vehicle flies higher).
+    """
+
+    vel_sigma_m_s: float = 0.085
+    vel_corr_s: float = 1.5
+    pos_pull_s: float = 2.0
+    alt_sigma_m: float = 0.3
+    alt_corr_s: float = 15.0
+    alt_bias_m: float = -0.4
+
+
+def estimator_step(
+    pos_err_m: np.ndarray,
+    vel_err_m_s: np.ndarray,
+    p: EstimatorParams,
+    dt_s: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Advance the estimator errors (N,3) NED by ``dt_s``; returns new (pos_err, vel_err)."""
+    n = pos_err_m.shape[0]
+    av = math.exp(-dt_s / p.vel_corr_s)
+    xi = rng.standard_normal((n, 3))
+    vel = vel_err_m_s.copy()
+    vel[:, :2] = av * vel[:, :2] + math.sqrt(1.0 - av * av) * p.vel_sigma_m_s * xi[:, :2]
+    pos = pos_err_m.copy()
+    pos[:, :2] += (vel[:, :2] - pos[:, :2] / p.pos_pull_s) * dt_s
+    az = math.exp(-dt_s / p.alt_corr_s)
+    dz = pos[:, 2] - p.alt_bias_m
+    pos[:, 2] = p.alt_bias_m + az * dz + math.sqrt(1.0 - az * az) * p.alt_sigma_m * xi[:, 2]
+    return pos, vel
+
+
 def attitude_from_accel(
     acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -332,10 +385,13 @@ class Dynamics:
         self.params = params
         self.setpoints = empty_setpoints(state.pos_ned_m.shape[0])
         self._cols = prepare(params, state.pos_ned_m.shape[0])
+        self.sense_pos_m: np.ndarray | None = None  # estimator error the loops see (N,3) or None
+        self.sense_vel_m_s: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return self.state.pos_ned_m.shape[0]
 
     def step(self, dt_s: float) -> None:
-        self.state = step(self.state, self.setpoints, self._cols, dt_s)
+        self.state = step(self.state, self.setpoints, self._cols, dt_s, self.sense_pos_m,
+                          self.sense_vel_m_s)
