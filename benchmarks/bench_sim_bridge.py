@@ -1,6 +1,6 @@
 """sim_bridge benchmarks: vehicles vs CPU, real-time factor, message latency, start-up, codec.
 
-Run:  python benchmarks/bench_sim_bridge.py [--quick] [--max-vehicles 200]
+Run:  python benchmarks/bench_sim_bridge.py [--quick] [--max-vehicles 200] [--compare-realism]
 
 Every figure is measured in this run; ratios are against the 1-vehicle bridge and against
 pymavlink's own encoder measured here. The per-instance cost of a real PX4 SITL (7-20 % of a
@@ -107,7 +107,7 @@ async def bench_scale(n: int, seconds: float, extra: list[str]) -> dict:
         await proc.wait()
 
 
-async def bench_lockstep(n: int, sim_s: float, rate_scale: float, gcs: bool) -> dict:
+async def bench_lockstep(n: int, sim_s: float, rate_scale: float, gcs: bool, **cfg_kw) -> dict:
     """CPU per simulated second with every tick's full work (autojump clock): load-independent."""
     base = free_base(n + 1)
     cfg = BridgeConfig(
@@ -117,6 +117,7 @@ async def bench_lockstep(n: int, sim_s: float, rate_scale: float, gcs: bool) -> 
         api_bind_base=0,
         gcs_bind_base=0,
         rate_scale=rate_scale,
+        **cfg_kw,
     )
     bridge = SimBridge(cfg, clock=AutojumpClock())
     async with bridge:
@@ -207,11 +208,34 @@ def bench_codec(count: int = 20000) -> dict:
     return {"fast_us": (t1 - t0) / count * 1e6, "pymavlink_us": (t2 - t1) / count * 1e6}
 
 
+REALISM_OFF = {"estimator_error": False, "vertical_dynamics": False, "px4_timing": False}
+
+
+async def compare_realism(sizes: list[int], sim_s: float, rounds: int) -> None:
+    """Cost of the PX4 realism models: lockstep CPU with the defaults vs all of them off,
+    interleaved in this run (a ratio, so that other load on the machine cancels)."""
+    for n in sizes:
+        on, off = [], []
+        for _ in range(rounds):
+            off.append((await bench_lockstep(n, sim_s, 1.0, False, **REALISM_OFF))["core_per_sim_s"])
+            on.append((await bench_lockstep(n, sim_s, 1.0, False))["core_per_sim_s"])
+        a, b = statistics.median(on), statistics.median(off)
+        print(f"N={n:4d}  core-s per sim-s: defaults {a:.3f}  realism off {b:.3f}  ratio {a / b:.3f}"
+              f"  (per vehicle {1000 * a / n:.2f} vs {1000 * b / n:.2f} ms/sim-s)", flush=True)
+
+
 async def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="shorter windows, fewer sizes")
     ap.add_argument("--max-vehicles", type=int, default=200)
+    ap.add_argument("--compare-realism", action="store_true",
+                    help="only: lockstep cost with the PX4 realism models on vs off (ratio)")
     a = ap.parse_args()
+    if a.compare_realism:
+        sizes = [n for n in (1, 50, 200) if n <= a.max_vehicles]
+        print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        await compare_realism(sizes, 3.0, 5)
+        return
     secs = 3.0 if a.quick else 5.0
     sizes = [n for n in ([1, 50, 200] if a.quick else [1, 10, 50, 100, 200]) if n <= a.max_vehicles]
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")

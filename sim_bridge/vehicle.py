@@ -238,19 +238,21 @@ def step(
     c = params if isinstance(params, _Cols) else prepare(params, n)
     pos, vel = state.pos_ned_m, state.vel_ned_m_s
     thrust = sp.thrust_on
-    pos_est = pos if sense_pos_m is None else pos + sense_pos_m
-    vel_est = vel if sense_vel_m_s is None else vel + sense_vel_m_s
 
     # --- position loop -> velocity setpoint (clamped to the speed limits)
     ff = _finite_or(sp.vel_sp_ned_m_s)
-    pos_err = sp.pos_sp_ned_m - pos_est
+    pos_err = sp.pos_sp_ned_m - pos
+    if sense_pos_m is not None:  # the loop sees the estimate: truth + error
+        pos_err -= sense_pos_m
     fin = np.isfinite(pos_err)
     vel_sp = np.where(fin, c.pos_p * np.where(fin, pos_err, 0.0) + ff, ff)
     _clamp_norm_xy(vel_sp, np.minimum(c.vmax_xy, sp.max_speed_xy_m_s))
     np.clip(vel_sp[:, 2], -c.vmax_up, c.vmax_dn, out=vel_sp[:, 2])
 
     # --- velocity PI loop -> acceleration command (clamped), anti-windup on the integrator
-    err = vel_sp - vel_est
+    err = vel_sp - vel
+    if sense_vel_m_s is not None:
+        err -= sense_vel_m_s
     vel_int = state.vel_int_m_s2 + c.kiv * err * dt_s
     _clamp_norm_xy(vel_int, c.a_lim_xy)
     np.clip(vel_int[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=vel_int[:, 2])
