@@ -6,9 +6,9 @@
     2     CONFIG            bad configuration or command line                    no: fix the file
     3     KILLED            operator KILL (the vehicle's motors were stopped)    no
     4     LINK_LOST         autopilot unreachable at start-up or lost in flight  yes
-    5     FAULT             the agent stopped after a fault (PX4 refused to      yes: the agent
-                            arm / take off, disarmed in flight, internal fault)  rejoins; preflight
-                                                                                 re-checks first
+    5     FAULT             the flight ended on a fault (PX4 refused to arm /    no: PX4 or the agent
+                            take off, disarmed in flight by a PX4 failsafe, an   ended it; a restart
+                            internal fault after commanding Hold)                would rejoin the flock
     6     HELD              left the vehicle holding (operator hold, failsafe)   no: the operator decides
     7     BUS_UNREACHABLE   the Zenoh session did not open (router down, no      yes
                             network yet)
@@ -18,7 +18,7 @@
     130   STOPPED           SIGINT / SIGTERM (systemctl stop)                    no
 
 ``deploy/systemd/flockctl-agent.service`` encodes the "no" column as
-``RestartPreventExitStatus=2 3 6 130`` (0 is never restarted with ``Restart=on-failure``).
+``RestartPreventExitStatus=2 3 5 6 130`` (0 is never restarted with ``Restart=on-failure``).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class EXIT(enum.IntEnum):
 
 
 #: Codes a supervisor must not restart (with ``Restart=on-failure``, 0 is not restarted either).
-NO_RESTART = (EXIT.CONFIG, EXIT.KILLED, EXIT.HELD, EXIT.STOPPED)
+NO_RESTART = (EXIT.CONFIG, EXIT.KILLED, EXIT.FAULT, EXIT.HELD, EXIT.STOPPED)
 
 
 def exit_code_for(exc: FlockctlError) -> EXIT:
