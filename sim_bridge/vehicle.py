@@ -335,15 +335,16 @@ class EstimatorParams:
     ``vel_corr_s``); the position error integrates it and GNSS fusion pulls it back with time
     constant ``pos_pull_s`` (so position and velocity errors are consistent, as in an EKF).
     Vertical: a slow Gauss-Markov altitude error (baro/GNSS, ``alt_sigma_m``, ``alt_corr_s``)
-    about ``alt_bias_m`` (estimate - truth, NED down: negative = the vehicle flies higher).
+    about ``alt_bias_m`` (estimate - truth, NED down: positive = the estimate reads low, so the
+    vehicle flies higher than it believes).
     """
 
-    vel_sigma_m_s: float = 0.085
+    vel_sigma_m_s: float = 0.08
     vel_corr_s: float = 1.5
     pos_pull_s: float = 2.0
-    alt_sigma_m: float = 0.3
+    alt_sigma_m: float = 0.25
     alt_corr_s: float = 15.0
-    alt_bias_m: float = -0.4
+    alt_bias_m: float = 0.4
 
 
 def estimator_step(
