@@ -80,7 +80,9 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
             if cfg.preflight.at_startup:  # the checklist before the id is claimed on the bus
                 from flockctl.preflight import log_report, run_preflight
 
-                report = await run_preflight(cfg, link, agent_id)
+                report = await run_preflight(cfg, link, agent_id, bus_factory=lambda: ZenohBus(
+                    cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
+                    state_source=state_source))  # a large swarm's relay: one digest, not N states
                 log_report(report, log, prefix=f"agent {agent_id}: ")
                 if not report.ok:
                     log.error("agent %d: preflight failed: not taking off", agent_id)
