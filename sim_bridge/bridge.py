@@ -217,6 +217,11 @@ class SimBridge:
             if key not in names:
                 raise ConfigError(f"estimator.{key}: unknown (known: {sorted(names)})")
         p = EstimatorParams(**{k: float(v) for k, v in cfg.estimator.items()})
+        # The estimate is only as good as the GNSS it fuses: the error scales with gps_noise_m
+        # (0 = a perfect position source, estimate = truth; the calibration is at 0.05 m).
+        scale = cfg.gps_noise_m / 0.05
+        p = replace(p, vel_sigma_m_s=p.vel_sigma_m_s * scale, alt_sigma_m=p.alt_sigma_m * scale,
+                    alt_bias_m=p.alt_bias_m * scale)
         if not cfg.estimator_error:
             p = replace(p, vel_sigma_m_s=0.0)
         if not cfg.vertical_dynamics:
@@ -431,7 +436,11 @@ class SimBridge:
             self.est_pos_err_m, self.est_vel_err_m_s = estimator_step(
                 self.est_pos_err_m, self.est_vel_err_m_s, self.est_params, steps * dt, self._est_rng
             )
-            self.dyn.sense_pos_m, self.dyn.sense_vel_m_s = self.est_pos_err_m, self.est_vel_err_m_s
+            sense = self.est_pos_err_m.copy()
+            # on the ground the vehicle rests on it: an altitude error must not lift it (PX4's
+            # land detector and its height reset at arming); in the air the loops hold the estimate
+            sense[self.dyn.state.on_ground, 2] = 0.0
+            self.dyn.sense_pos_m, self.dyn.sense_vel_m_s = sense, self.est_vel_err_m_s
         if self.script is not None:
             for ev in self.script.due(now):
                 for i in range(self.n) if ev.vehicles is None else ev.vehicles:

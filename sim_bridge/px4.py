@@ -511,6 +511,8 @@ class Commander:
         self.took_off = not self._on_ground()
         self.landed_since_s = None
         self.mode_at_arm = self.mode
+        if self.mode == Mode.AUTO_TAKEOFF:  # a take-off commanded while disarmed starts now
+            self.takeoff_started_s = now_s
         if self._on_ground():  # COM_HOME_EN: home is updated on arming
             self.home_ned_m = self._pos().copy()
             self.home_ned_m[2] = 0.0
@@ -739,8 +741,10 @@ class Commander:
                 self.took_off = True
                 out.broadcast(statustext("Takeoff detected"))
             sp = self.dyn.setpoints
-            wants_up = bool(sp.vel_sp_ned_m_s[self.i, 2] < -0.05) or bool(
-                sp.pos_sp_ned_m[self.i, 2] < -0.3
+            wants_up = (
+                bool(sp.vel_sp_ned_m_s[self.i, 2] < -0.05)
+                or bool(sp.pos_sp_ned_m[self.i, 2] < -0.3)
+                or (self.px4_timing and self.mode == Mode.AUTO_TAKEOFF)  # spooling up to climb
             )
             if (
                 on_ground and not wants_up
