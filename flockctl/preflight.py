@@ -540,7 +540,7 @@ async def run_preflight(cfg: Any, link: Any, agent_id: int | None, *,
     checks: list[Check] = []
     extra: dict[str, Any] = {"vehicle_offset_s": math.nan}
     try:
-        await link.connect(timeout_s=min(cfg.agent.connect_timeout_s, 10.0))
+        await link.connect(timeout_s=cfg.agent.connect_timeout_s)
     except (FlockctlError, TimeoutError) as exc:
         checks.append(Check("autopilot", Level.FAIL, f"not reachable: {exc}", exit_code=4))
     else:
