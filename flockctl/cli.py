@@ -67,7 +67,12 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--control-rate", dest="control_rate_hz", type=float,
                    help="control loop rate, Hz (default: every model step)")
     g.add_argument("--migrate", dest="migrate", type=_vector,
-                   help="common migration velocity VX,VY[,VZ], m/s (default 0)")
+                   help="common migration velocity VX,VY[,VZ], m/s (default 0: the field law keeps "
+                        "station)")
+    g.add_argument("--goto", dest="goto", type=_vector,
+                   help="field law: bring the flock's centroid to the point E,N[,U] (m) and stop there")
+    g.add_argument("--cruise-speed", dest="nav_cruise_speed_m_s", type=float,
+                   help="field law: cruise speed of a goto, m/s (default [nav] cruise_speed_m_s, 1)")
     g.add_argument("--min-spacing", dest="min_spacing_m", type=float,
                    help="minimum spacing of the initial placement, m (default: the paper's uniform)")
     g.add_argument("--reference", dest="model_reference", choices=["global", "pair"],
@@ -97,7 +102,7 @@ def _plant_overrides(args: argparse.Namespace) -> dict:
         noise_walk_m=args.noise_walk_m, control_rate_hz=args.control_rate_hz,
         migrate_m_s=args.migrate, min_spacing_m=args.min_spacing_m, field_kp_s=args.field_kp_s,
         field_tether_m=args.field_tether_m, model_reference=args.model_reference,
-        scenario=args.scenario,
+        scenario=args.scenario, goto_m=args.goto, nav_cruise_speed_m_s=args.nav_cruise_speed_m_s,
     )
 
 
@@ -128,6 +133,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
           f"{r['min_separation_after_20s_m']:.2f} m, median {r['min_separation_median_after_20s_m']:.2f} m)")
     print(f"  velocity dispersion after 30 s {r['velocity_dispersion_after_30s_m_s']:.3f} m/s   "
           f"collisions (max pairs < {cfg.collision_m} m) {r['collisions_max']}")
+    if "goto_error_final_m" in r:
+        print(f"  goto: centroid {r['goto_error_final_m']:.2f} m from the goal at the end, "
+              f"speed {r['centroid_speed_final_m_s']:.3f} m/s")
+    else:
+        print(f"  centroid velocity after 30 s within {r['centroid_vel_error_max_after_30s_m_s']:.3f} m/s "
+              f"of the command")
     print(f"  outputs in {out}/ (metrics.csv, trajectory.npz, summary.json"
           f"{', figures' if not args.no_plots else ''})")
     return 0
@@ -142,6 +153,8 @@ def _plant_text(cfg) -> str:
         txt += f", control {cfg.control_rate_hz:g} Hz"
     if cfg.migration is not None:
         txt += f", migrate {','.join(f'{v:g}' for v in cfg.migrate_m_s)} m/s"
+    if cfg.goto_m is not None:
+        txt += f", goto {','.join(f'{v:g}' for v in cfg.goto_m)} m"
     return txt
 
 

@@ -18,6 +18,8 @@ Simulation file layout (``configs/paper.toml``, ``configs/field.toml``)::
     white_m = 0.02
     [field]          # flockctl.model.field.FieldParams (the field law's gains and limits)
     kp_s = 1.0
+    [nav]            # flockctl.model.navigation.NavParams (how commands are flown: goto cruise, ramps)
+    cruise_speed_m_s = 1.0
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from typing import Any, Mapping, TypeVar
 from flockctl.errors import ConfigError, ParameterError
 
 T = TypeVar("T")
-SECTIONS = ("model", "sim", "plant", "noise", "field")
+SECTIONS = ("model", "sim", "plant", "noise", "field", "nav")
 
 
 def _replace(cfg, key: str, **changes):
@@ -191,13 +193,16 @@ def load_sim_config(path: str | Path | None = None, **overrides: Any):
     plant = build(PlantParams, dict(data.get("plant", {})), section="plant", file=file)
     noise = build(NoiseParams, dict(data.get("noise", {})), section="noise", file=file)
     fieldp = build(FieldParams, dict(data.get("field", {})), section="field", file=file)
+    from flockctl.model.navigation import NavParams
+
+    navp = build(NavParams, dict(data.get("nav", {})), section="nav", file=file)
     sim_table = dict(data.get("sim", {}))
     if law is not None and "law" not in sim_table:
         sim_table["law"] = law
     try:
         cfg = build(SimConfig, sim_table, section="sim", file=file,
-                    skip=("model", "plant", "noise", "field"),
-                    base=SimConfig(model=model, plant=plant, noise=noise, field=fieldp))
+                    skip=("model", "plant", "noise", "field", "nav"),
+                    base=SimConfig(model=model, plant=plant, noise=noise, field=fieldp, nav=navp))
     except ConfigError:
         raise
     if law is not None and model_name is not None and cfg.law != law:
@@ -205,7 +210,7 @@ def load_sim_config(path: str | Path | None = None, **overrides: Any):
     changes = {k: v for k, v in overrides.items() if v is not None}
     # Plant / noise / field-law overrides from the command line.
     for group, cls_field, prefix in (("plant", "plant", "plant_"), ("noise", "noise", "noise_"),
-                                     ("field", "field", "field_")):
+                                     ("field", "field", "field_"), ("nav", "nav", "nav_")):
         sub = {k[len(prefix):]: changes.pop(k) for k in list(changes) if k.startswith(prefix)}
         if sub:
             try:

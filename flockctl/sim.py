@@ -23,6 +23,7 @@ from flockctl.errors import ParameterError
 from flockctl.model import Flock, ModelParams, VerletList, accel_batch, flock_metrics, saturate_speed
 from flockctl.model.field import FieldParams, check_field_model, extrapolate_references, field_batch_step
 from flockctl.model.metrics import METRIC_COLUMNS
+from flockctl.model.navigation import FrameState, NavParams, SteerCommand, anchor_centroid, frame_step
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, advance_bias, measure, plant_step
 
 PAPER_SQUARE_M = 25.0
@@ -57,8 +58,13 @@ class SimConfig:
     #: rate of the control loop (Hz); None = every model step. Measurements are taken at each
     #: tick and held; the command is held between ticks; the model is sub-stepped at dt.
     control_rate_hz: float | None = None
-    #: common migration velocity (m/s), one value per axis; None = no migration
+    #: common migration velocity (m/s), one value per axis; None = no migration. Field law: the
+    #: command ``migrate`` from t = 0 (the frame ramps to it at ``nav.accel_m_s2``)
     migrate_m_s: tuple[float, ...] | None = None
+    #: field law: the command ``goto`` (a point of the frame, m) from t = 0; None = none
+    goto_m: tuple[float, ...] | None = None
+    #: field law: how commands are flown (cruise speed, ramps)
+    nav: NavParams = NavParams()
     #: minimum spacing of the initial placement (m); None = the paper's plain uniform square
     min_spacing_m: float | None = None
     #: p(0) is the mean of the measurements over this hover before the start (s; plant path)
@@ -111,6 +117,16 @@ class SimConfig:
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in mig
             ):
                 raise ParameterError("migrate_m_s", f"must be {self.dim} finite numbers, got {mig!r}")
+        if self.goto_m is not None:
+            g = self.goto_m
+            if not isinstance(g, tuple) or len(g) != self.dim or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in g
+            ):
+                raise ParameterError("goto_m", f"must be {self.dim} finite numbers, got {g!r}")
+            if self.law != "field":
+                raise ParameterError("goto_m", "goto is a command of the field law (--model field)")
+            if self.migration is not None:
+                raise ParameterError("goto_m", "give either a migration or a goto, not both")
         if not isinstance(self.p0_average_s, (int, float)) or not math.isfinite(self.p0_average_s) \
                 or self.p0_average_s < 0:
             raise ParameterError("p0_average_s", f"must be >= 0, got {self.p0_average_s!r}")
@@ -154,7 +170,7 @@ class SimConfig:
         return (
             self.law == "field" or not self.plant.ideal or not self.noise.zero
             or self.control_rate_hz is not None or self.migration is not None
-            or self.model.reference == "pair" or self.scenario != "paper"
+            or self.model.reference == "pair" or self.scenario != "paper" or self.goto_m is not None
         )
 
     @property
@@ -162,6 +178,15 @@ class SimConfig:
         if self.migrate_m_s is None or not any(self.migrate_m_s):
             return None
         return np.asarray(self.migrate_m_s, dtype=np.float64)
+
+    @property
+    def steer(self) -> SteerCommand:
+        """The field law's command: goto, migrate, or station keeping."""
+        if self.goto_m is not None:
+            return SteerCommand.goto(self.goto_m)
+        if self.migration is not None:
+            return SteerCommand.migrate(self.migrate_m_s)
+        return SteerCommand()
 
     @property
     def substeps(self) -> int:
@@ -307,7 +332,8 @@ def run_many(
     base = cfgs[0]
     key = lambda c: (c.model, c.agents, c.dim, c.duration_s, c.sample_period_s, c.law, c.plant,
                      c.noise, c.field, c.control_rate_hz, c.migrate_m_s, c.scenario, c.merge_gap_m,
-                     c.merge_speed_m_s, c.merge_engage_s, c.pair_gap_s, c.p0_average_s, c.field_extrapolate)
+                     c.merge_speed_m_s, c.merge_engage_s, c.pair_gap_s, c.p0_average_s, c.field_extrapolate,
+                     c.goto_m, c.nav)
     if any(key(c) != key(base) for c in cfgs[1:]):
         raise ValueError("run_many needs configs that differ only in seed / initial placement")
     if base.uses_plant or plant_path:
@@ -459,7 +485,13 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
     r = base.model.radius_m
     skin = 1.0 + 2.0 * (4.0 * noise.white_m + 2.0 * noise.walk_m)
     # held/extrapolated neighbours are within 2 (v_max + |v_mig|) T of the tick's references
-    vl_law = VerletList(r + 2.0 * (base.model.max_speed_m_s + float(np.linalg.norm(mig_vec))) * tick_s
+    # Field law: the commanded frame (navigation), one per flock of the ensemble (rows (N, m)).
+    steer = base.steer
+    frame = FrameState.rest(m) if k == 1 else FrameState(np.zeros((k, m)), np.zeros((k, m)))
+    center0 = np.stack([anchor_centroid(p0[g * n:(g + 1) * n]) for g in range(k)]) if k > 1 \
+        else anchor_centroid(p0)
+    frame_speed = max(float(np.linalg.norm(mig_vec)), base.nav.cruise_speed_m_s if base.goto_m else 0.0)
+    vl_law = VerletList(r + 2.0 * (base.model.max_speed_m_s + frame_speed) * tick_s
                         if law_field else r, skin, "auto", groups)
     vl_guard = VerletList(max(fp.guard_distance_m, 1e-6), skin, "auto", groups)
     close_m = max(1.0, 2 * base.collision_m)
@@ -544,10 +576,15 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
             ps = vl_law.pairs(ref_pos)
             gps = vl_guard.pairs(meas) if fp.guard_distance_m > 0 else None
             for j in range(sub):
+                # The reference moves with the frame's new velocity over the step, and is pinned
+                # to the anchor at the step's start: X(t + dt) - X(t) = V(t + dt) dt exactly.
+                disp_t = frame.disp_m
+                frame = frame_step(frame, steer, center0, base.nav, dt)
+                rows = (lambda x: x) if k == 1 else (lambda x: np.repeat(x, n, axis=0))
                 ref_pos, ref_vel, cmd, last_info = field_batch_step(
                     ref_pos, ref_vel, meas, p0, t_tick + j * dt, base.model, fp,
-                    migrate_m_s=mig, held_ref_pos_m=held_at(j), guard_pos_m=meas, pairs=ps,
-                    guard_pairs=gps)
+                    migrate_m_s=rows(frame.vel_m_s), held_ref_pos_m=held_at(j), guard_pos_m=meas,
+                    pairs=ps, guard_pairs=gps, frame_disp_m=rows(disp_t))
         else:
             if pair_ref is not None:
                 ps = vl_law.pairs(meas)
@@ -641,7 +678,29 @@ def summarize(result: SimResult) -> dict:
            if "tracking_error_max" in mt else {}),
         **({f"merge_{k}": v for k, v in merge_report(result).items()}
            if result.config.scenario == "merge" else {}),
+        **steering_report(result),
     }
+
+
+def steering_report(result: SimResult, t_from: float = 30.0) -> dict:
+    """Where the flock went (ground truth, the vehicles' actual state): the centroid's speed
+    and, after ``t_from``, its largest speed and its largest deviation from the commanded
+    velocity (the migration, or 0; not for a goto, which decelerates); for a goto, the final
+    distance of the centroid to the goal."""
+    cfg = result.config
+    vc = result.vel.mean(axis=1)  # (T, m)
+    sel = _after(result, t_from)
+    speed = np.linalg.norm(vc, axis=1)
+    out = {
+        "centroid_speed_final_m_s": float(speed[-1]),
+        "centroid_speed_max_after_30s_m_s": float(speed[sel].max()),
+    }
+    if cfg.goto_m is None:
+        target = np.zeros(cfg.dim) if cfg.migration is None else cfg.migration
+        out["centroid_vel_error_max_after_30s_m_s"] = float(np.linalg.norm(vc[sel] - target, axis=1).max())
+    else:
+        out["goto_error_final_m"] = float(np.linalg.norm(result.pos[-1].mean(axis=0) - np.asarray(cfg.goto_m)))
+    return out
 
 
 def _finite(x: np.ndarray) -> np.ndarray:

@@ -40,7 +40,9 @@ def test_field_law_stable_on_lagged_noisy_vehicles(lag_runs):
     field = lag_runs["field"]
     assert np.median([s["velocity_dispersion_after_30s_m_s"] for s in field]) <= 0.1
     assert min(s["min_separation_all_steps_m"] for s in field) >= 0.5
-    assert np.median([s["gamma_mean_after_30s"] for s in field]) >= 0.95
+    # station keeping by default (no command): the flock does not drift (gamma of a flock at
+    # rest says nothing: DESIGN.md); the paper's law drifts at 0.4-0.7 m/s
+    assert max(s["centroid_vel_error_max_after_30s_m_s"] for s in field) <= 0.05
 
 
 def test_paper_law_shows_its_instability_under_the_same_plant(lag_runs):
@@ -54,7 +56,20 @@ def test_field_law_migrates():
     runs = summaries(lagged("field", migrate_m_s=(1.0, 0.0)))
     assert np.median([s["gamma_mean_after_30s"] for s in runs]) >= 0.95
     assert min(s["min_separation_all_steps_m"] for s in runs) >= 0.5
-    assert np.median([s["speed_mean_final_m_s"] for s in runs]) > 1.0
+    # exactly the commanded group velocity (the flock's own drift is gone: it used to add
+    # 0.24-0.43 m/s to the command)
+    assert max(s["centroid_vel_error_max_after_30s_m_s"] for s in runs) <= 0.05
+
+
+def test_field_law_goto_arrives_and_stops():
+    """The issue's goto 60,0 (n = 50, lag 1 s, 2 cm noise): the centroid ends within 2 m of the
+    goal and below 0.1 m/s; aligned and separated on the way (benchmarks/study_steer.py: 20 seeds)."""
+    runs = summaries(lagged("field", goto_m=(60.0, 0.0), duration_s=100.0))
+    assert max(s["goto_error_final_m"] for s in runs) <= 2.0
+    assert max(s["centroid_speed_final_m_s"] for s in runs) < 0.1
+    assert max(s["velocity_dispersion_max_after_30s_m_s"] for s in runs) <= 0.1
+    assert min(s["min_separation_after_5s_m"] for s in runs) >= 0.5
+    assert min(s["min_separation_all_steps_m"] for s in runs) >= 0.5
 
 
 def test_heavy_noise_keeps_separation():
@@ -64,7 +79,8 @@ def test_heavy_noise_keeps_separation():
 
 def test_ideal_plant_field_law_keeps_the_papers_claims():
     """Ideal agents, n = 50: alignment >= 0.95 after 20 s, min separation about 1.2-2 m."""
-    cfg = SimConfig(law="field", duration_s=50.0)
+    # the navigation term off: the reference world is the paper's model exactly
+    cfg = SimConfig(law="field", duration_s=50.0, field=FieldParams(nav_kx_s2=0.0, nav_kv_s=0.0))
     runs = summaries(cfg, seeds=[0, 1, 2, 3, 4])
     assert np.median([s["gamma_mean_after_20s"] for s in runs]) >= 0.95
     sep = np.median([s["min_separation_median_after_20s_m"] for s in runs])

@@ -64,15 +64,23 @@ class FieldParams:
     guard_gain_s: float = 3.0
     #: bound on |v_cmd| (m/s)
     max_cmd_speed_m_s: float = 5.0
+    #: k_x, navigation: spring of each reference towards its anchor p_i(0) + X (1/s^2); with
+    #: nav_kv_s 0 and this 0 the navigation term is off (the flock drifts on its own)
+    nav_kx_s2: float = 1.0
+    #: k_v, navigation: damping of the reference's model velocity (1/s)
+    nav_kv_s: float = 2.0
+    #: bound on |a_nav| (m/s^2)
+    nav_accel_max_m_s2: float = 5.0
 
     def __post_init__(self) -> None:
-        for name in ("kp_s", "tether_m", "guard_distance_m", "guard_gain_s", "max_cmd_speed_m_s"):
+        for name in ("kp_s", "tether_m", "guard_distance_m", "guard_gain_s", "max_cmd_speed_m_s",
+                     "nav_kx_s2", "nav_kv_s", "nav_accel_max_m_s2"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ParameterError(name, f"must be a number, got {value!r}")
             if not math.isfinite(value) or value < 0:
                 raise ParameterError(name, f"must be finite and >= 0, got {value!r}")
-        for name in ("kp_s", "tether_m", "max_cmd_speed_m_s"):
+        for name in ("kp_s", "tether_m", "max_cmd_speed_m_s", "nav_accel_max_m_s2"):
             if getattr(self, name) <= 0:
                 raise ParameterError(name, f"must be > 0, got {getattr(self, name)!r}")
 
@@ -141,6 +149,27 @@ def _vec(x, m: int) -> np.ndarray:
     return np.where(np.isfinite(v), v, 0.0)
 
 
+def _rows(x, n: int, m: int) -> np.ndarray:
+    """A (m,) vector or (n, m) rows, non-finite entries as 0; None as zeros (m,)."""
+    if x is None:
+        return np.zeros(m)
+    v = np.asarray(x, dtype=np.float64)
+    v = v.reshape(n, m) if v.size == n * m and v.ndim == 2 else v.reshape(m)
+    return np.where(np.isfinite(v), v, 0.0)
+
+
+def _nav_accel(ref_pos: np.ndarray, ref_vel: np.ndarray, anchor: np.ndarray,
+               fparams: FieldParams) -> np.ndarray:
+    """Navigation term, rows (N, m): ``clip(-k_x (p_ref - anchor) - k_v v_ref, a_nav_max)``;
+    zero where the anchor is not finite (no p(0))."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        e = ref_pos - anchor
+    # |a_nav| saturates long before 1e6 m: clipping keeps the norm below overflow
+    e = np.clip(np.where(np.isfinite(e), e, 0.0), -1e6, 1e6)
+    a = -fparams.nav_kx_s2 * e - fparams.nav_kv_s * np.clip(ref_vel, -1e6, 1e6)
+    return clip_norm(a, fparams.nav_accel_max_m_s2)
+
+
 def _tether_and_command(
     ref_pos: np.ndarray, ref_vel: np.ndarray, meas: np.ndarray, mig: np.ndarray,
     guard_push: np.ndarray, fparams: FieldParams,
@@ -172,6 +201,7 @@ def field_agent_step(
     *,
     migrate_m_s: np.ndarray | None = None,
     nbr_meas_pos_m: np.ndarray | None = None,
+    frame_disp_m: np.ndarray | None = None,
 ) -> tuple[ReferenceState, np.ndarray, FieldInfo]:
     """One agent, one model step ``params.dt_s``: the new reference and the velocity command.
 
@@ -185,9 +215,12 @@ def field_agent_step(
         t_s: time since the start epoch (s), at the start of the step.
         params: the paper model's parameters (``position`` or ``nothreshold``).
         fparams: the field law's gains and limits.
-        migrate_m_s: common migration velocity (m,); default zero.
+        migrate_m_s: the frame's velocity V (m,) (a migration, or the commanded frame of
+            ``flockctl.model.navigation``); default zero.
         nbr_meas_pos_m: the neighbours' measured positions (K', m) for the separation guard;
             default: no guard.
+        frame_disp_m: the frame's displacement X (m,) since the epoch; the navigation term pins
+            the reference to ``own_pos0_m + X`` (default X = 0: station keeping about p(0)).
 
     Returns:
         ``(new reference, v_cmd (m,) m/s, FieldInfo)``; v_cmd finite with |v_cmd| <= max_cmd_speed.
@@ -209,7 +242,9 @@ def field_agent_step(
         own_pos0_m=np.asarray(own_pos0_m, dtype=np.float64).reshape(m),
         nbr_pos0_m=np.asarray(nbr_pos0_m, dtype=np.float64).reshape(-1, m),
     )
-    v_new = saturate_speed(v_ref + acc * params.dt_s, params.max_speed_m_s)
+    anchor = np.asarray(own_pos0_m, dtype=np.float64).reshape(m) + _vec(frame_disp_m, m)
+    acc_nav = _nav_accel(p_ref[None], v_ref[None], anchor[None], fparams)[0]
+    v_new = saturate_speed(v_ref + (acc + acc_nav) * params.dt_s, params.max_speed_m_s)
     p_new = p_ref + (v_new + mig) * params.dt_s
     push = np.zeros(m)
     guard = False
@@ -310,6 +345,7 @@ def field_batch_step(
     guard_pos_m: np.ndarray | None = None,
     pairs: PairSet | tuple[np.ndarray, np.ndarray] | None = None,
     guard_pairs: PairSet | tuple[np.ndarray, np.ndarray] | None = None,
+    frame_disp_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, FieldBatchInfo]:
     """``field_agent_step`` for every agent at once (same numbers).
 
@@ -324,6 +360,8 @@ def field_batch_step(
         pairs: candidate pairs (I < J) containing every pair within r in the directed sense
             (found here when omitted); guard_pairs: candidates within d_g on ``guard_pos_m``.
         Agents in different ensemble groups must not share candidate pairs.
+        migrate_m_s: the frame's velocity V, (m,) or per agent (N, m); frame_disp_m: its
+            displacement X, (m,) or (N, m) (anchors ``pos0 + X``; default 0).
 
     Returns:
         ``(ref_pos (N, m), ref_vel (N, m), v_cmd (N, m), FieldBatchInfo)``.
@@ -333,7 +371,7 @@ def field_batch_step(
     ref_vel = np.asarray(ref_vel_m_s, dtype=np.float64)
     meas = np.asarray(meas_pos_m, dtype=np.float64)
     n, m = ref_pos.shape
-    mig = _vec(migrate_m_s, m)
+    mig = _rows(migrate_m_s, n, m)
     have = np.isfinite(meas).all(axis=1)
     bad_ref = ~(np.isfinite(ref_pos).all(axis=1) & np.isfinite(ref_vel).all(axis=1))
     if bad_ref.any():
@@ -354,8 +392,10 @@ def field_batch_step(
         ps = PairSet(*find_pairs(ref_pos, params.radius_m + shift + 1e-9), n)
     else:
         ps = pairs if isinstance(pairs, PairSet) else PairSet(pairs[0], pairs[1], n)
-    acc, counts = _directed_accel(own, held, np.asarray(pos0_m, dtype=np.float64), _finite_t(t_s), params, ps)
-    v_new = saturate_speed(ref_vel + acc * params.dt_s, params.max_speed_m_s)
+    pos0 = np.asarray(pos0_m, dtype=np.float64)
+    acc, counts = _directed_accel(own, held, pos0, _finite_t(t_s), params, ps)
+    acc_nav = _nav_accel(ref_pos, ref_vel, pos0 + _rows(frame_disp_m, n, m), fparams)
+    v_new = saturate_speed(ref_vel + (acc + acc_nav) * params.dt_s, params.max_speed_m_s)
     p_new = ref_pos + (v_new + mig) * params.dt_s
     gpos = meas if guard_pos_m is None else np.asarray(guard_pos_m, dtype=np.float64)
     if guard_pairs is None:

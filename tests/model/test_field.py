@@ -11,6 +11,7 @@ from flockctl.model import ModelParams, accel_agent
 from flockctl.model.field import (
     FieldInfo, FieldParams, ReferenceState, extrapolate_references, field_agent_step, field_batch_step,
 )
+from flockctl.model.navigation import FrameState, SteerCommand, anchor_centroid, frame_step
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, plant_step
 from flockctl.sim import SimConfig, run
 
@@ -35,10 +36,10 @@ def field_state(draw):
     return ref, vel, meas, held, p0, t, mig
 
 
-def agent(i, ref, vel, meas, held, p0, t, mig, fp=FP):
+def agent(i, ref, vel, meas, held, p0, t, mig, fp=FP, disp=None):
     o = np.arange(len(ref)) != i
     return field_agent_step(ReferenceState(ref[i], vel[i]), meas[i], p0[i], held[o], p0[o], t, P, fp,
-                            migrate_m_s=mig, nbr_meas_pos_m=meas[o])
+                            migrate_m_s=mig, nbr_meas_pos_m=meas[o], frame_disp_m=disp)
 
 
 def test_near_coincident_references_agree_per_agent_and_batch():
@@ -58,9 +59,11 @@ def test_near_coincident_references_agree_per_agent_and_batch():
 @given(field_state())
 def test_per_agent_equals_batch(state):
     ref, vel, meas, held, p0, t, mig = state
-    P_, V_, C_, info = field_batch_step(ref, vel, meas, p0, t, P, FP, migrate_m_s=mig, held_ref_pos_m=held)
+    disp = 0.7 * mig  # the frame's displacement: anchors p(0) + X (navigation term)
+    P_, V_, C_, info = field_batch_step(ref, vel, meas, p0, t, P, FP, migrate_m_s=mig, held_ref_pos_m=held,
+                                        frame_disp_m=disp)
     for i in range(len(ref)):
-        r, cmd, fi = agent(i, ref, vel, meas, held, p0, t, mig)
+        r, cmd, fi = agent(i, ref, vel, meas, held, p0, t, mig, disp=disp)
         np.testing.assert_allclose(r.pos_m, P_[i], atol=1e-9)
         np.testing.assert_allclose(r.vel_m_s, V_[i], atol=1e-9)
         np.testing.assert_allclose(cmd, C_[i], atol=1e-9)
@@ -87,15 +90,17 @@ def test_reference_runs_the_paper_model_on_references():
 
 
 def test_migration_moves_the_frame_not_the_model():
-    """Alone, at rest: the reference moves at v_mig, its model velocity stays zero."""
+    """Alone, at rest: the reference moves at v_mig, its model velocity stays zero (the frame's
+    displacement X = v_mig t moves its anchor along: the navigation term stays zero)."""
     ref = ReferenceState(np.zeros(2), np.zeros(2))
     mig = np.array([1.0, 0.0])
     for k in range(100):
         meas = ref.pos_m.copy()
         ref, cmd, info = field_agent_step(ref, meas, np.zeros(2), np.empty((0, 2)), np.empty((0, 2)),
-                                          k * P.dt_s, P, FP, migrate_m_s=mig)
+                                          k * P.dt_s, P, FP, migrate_m_s=mig,
+                                          frame_disp_m=mig * k * P.dt_s)
     np.testing.assert_allclose(ref.pos_m, [1.0, 0.0], atol=1e-9)
-    np.testing.assert_allclose(ref.vel_m_s, 0.0)
+    np.testing.assert_allclose(ref.vel_m_s, 0.0, atol=1e-12)
     np.testing.assert_allclose(cmd, mig + FP.kp_s * (ref.pos_m - meas))
 
 
@@ -177,7 +182,9 @@ def test_agents_stepped_one_by_one_reproduce_the_batch_simulator(rate):
     pos0, vel0 = initial_conditions(cfg, np.random.default_rng(cfg.seed))
     plant = PlantState.start(pos0, vel0, cfg.plant, NoiseParams())
     refs = [ReferenceState(pos0[i].copy(), vel0[i].copy()) for i in range(6)]
-    mig = np.array([0.5, 0.0])
+    # Each agent steps its own copy of the commanded frame (the same numbers on every agent).
+    frames = [FrameState.rest(2) for _ in range(6)]
+    steer = SteerCommand.migrate((0.5, 0.0))
     sub = cfg.substeps
     dt = P.dt_s
     cmd = np.zeros((6, 2))
@@ -190,9 +197,12 @@ def test_agents_stepped_one_by_one_reproduce_the_batch_simulator(rate):
             for j in range(sub):
                 seen = published if previous is None or j == 0 else extrapolate_references(
                     published, previous, sub * dt, j * dt)
+                disp_t = frames[i].disp_m
+                frames[i] = frame_step(frames[i], steer, anchor_centroid(pos0), cfg.nav, dt)
                 refs[i], cmd[i], _ = field_agent_step(
                     refs[i], meas[i], pos0[i], seen[o], pos0[o], (tick * sub + j) * dt, P,
-                    cfg.field, migrate_m_s=mig, nbr_meas_pos_m=meas[o])
+                    cfg.field, migrate_m_s=frames[i].vel_m_s, nbr_meas_pos_m=meas[o],
+                    frame_disp_m=disp_t)
         previous = published
         for j in range(sub):
             plant = plant_step(plant, cmd, dt, cfg.plant)
