@@ -2,7 +2,7 @@
 
     flockctl agent --id ID [--config FILE] [--mavlink URL] [--link pymavlink|mavsdk]
     flockctl swarm [--vehicles N] [--config FILE] [--duration S] [--out DIR] [--link ...]
-    flockctl gcs   status|start|hold|resume|land|rtl|kill|migrate VX,VY  [--config FILE]
+    flockctl gcs   status|start|hold|resume|land|rtl|kill|migrate VX,VY|goto E,N|station  [--config FILE]
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
 
     opts = SwarmOptions(
         vehicles=args.vehicles, duration_s=args.duration, out_dir=Path(args.out), link=args.link,
-        config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
+        config=args.config, law=args.law, migrate_m_s=args.migrate, goto_m=args.goto, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
     )
@@ -137,14 +137,21 @@ async def _gcs(cfg, args) -> int:
             bus.publish_start(ep)
             print(f"announced epoch {ep.epoch_id} at t0 = {ep.t0_unix_s:.3f}")
         else:
-            kind = CommandKind[args.action.upper()]
-            vel = None
+            # station = keep station where the flock is (a migration at 0 m/s: the frame ramps to rest)
+            kind = CommandKind.MIGRATE if args.action == "station" else CommandKind[args.action.upper()]
+            vel = goal = None
             if kind is CommandKind.MIGRATE:
-                if args.velocity is None:
+                if args.velocity is None and args.action != "station":
                     raise SystemExit("flockctl: error: migrate needs VX,VY (m/s, east and north)")
-                vel = (float(args.velocity[0]), float(args.velocity[1]), 0.0)
+                v = args.velocity or (0.0, 0.0)
+                vel = (float(v[0]), float(v[1]), 0.0)
+            if kind is CommandKind.GOTO:
+                if args.velocity is None:
+                    raise SystemExit("flockctl: error: goto needs E,N (m, in the swarm's ENU frame)")
+                goal = (float(args.velocity[0]), float(args.velocity[1]), 0.0)
             target = args.target if args.target is not None else None
-            cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel)
+            cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel,
+                          goal_enu_m=goal)
             for _ in range(3):  # reliable put, resent: agents de-duplicate by command id
                 bus.publish_command(cmd)
                 await asyncio.sleep(0.2)
@@ -178,6 +185,8 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--link", choices=["pymavlink", "mavsdk"], default="pymavlink")
     p.add_argument("--law", choices=["field", "position", "nothreshold"])
     p.add_argument("--migrate", type=_vec2, help="migration velocity VX,VY (m/s, east, north)")
+    p.add_argument("--goto", type=_vec2,
+                   help="at t0, send GOTO E,N (m, ENU about the datum; the spawn is centred on 0,0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--faults", help="sim_bridge fault script (TOML/JSON)")
     p.add_argument("--packet-loss", type=float, default=0.0,
@@ -189,8 +198,9 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
 
     p = sub.add_parser("gcs", help="ground station: watch and command a swarm over Zenoh")
     p.add_argument("action", choices=["status", "start", "hold", "resume", "land", "rtl", "kill",
-                                      "migrate", "epoch"])
-    p.add_argument("velocity", nargs="?", type=_vec2, help="for migrate: VX,VY m/s")
+                                      "migrate", "goto", "station", "epoch"])
+    p.add_argument("velocity", nargs="?", type=_vec2,
+                   help="for migrate: VX,VY m/s; for goto: E,N m (ENU about the swarm's datum)")
     p.add_argument("--config", type=Path)
     p.add_argument("--target", type=int, help="one agent id (default: all)")
     p.add_argument("--wait", type=float, default=2.0, help="status: listen this long, s")

@@ -685,8 +685,9 @@ def summarize(result: SimResult) -> dict:
 def steering_report(result: SimResult, t_from: float = 30.0) -> dict:
     """Where the flock went (ground truth, the vehicles' actual state): the centroid's speed
     and, after ``t_from``, its largest speed and its largest deviation from the commanded
-    velocity (the migration, or 0; not for a goto, which decelerates); for a goto, the final
-    distance of the centroid to the goal."""
+    velocity (the migration, or 0; not for a goto, which decelerates) and that of its mean
+    velocity over the window (``centroid_drift``); for a goto, the final distance of the
+    centroid to the goal."""
     cfg = result.config
     vc = result.vel.mean(axis=1)  # (T, m)
     sel = _after(result, t_from)
@@ -698,6 +699,8 @@ def steering_report(result: SimResult, t_from: float = 30.0) -> dict:
     if cfg.goto_m is None:
         target = np.zeros(cfg.dim) if cfg.migration is None else cfg.migration
         out["centroid_vel_error_max_after_30s_m_s"] = float(np.linalg.norm(vc[sel] - target, axis=1).max())
+        # the mean velocity over the window (its displacement / time) against the command
+        out["centroid_drift_after_30s_m_s"] = float(np.linalg.norm(vc[sel].mean(axis=0) - target))
     else:
         out["goto_error_final_m"] = float(np.linalg.norm(result.pos[-1].mean(axis=0) - np.asarray(cfg.goto_m)))
     return out

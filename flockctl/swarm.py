@@ -63,6 +63,8 @@ class SwarmOptions:
     config: Path | None = None
     law: str | None = None
     migrate_m_s: tuple[float, float] | None = None
+    #: a GOTO (E, N in the shared frame, m) published on the bus at the epoch's t0
+    goto_m: tuple[float, float] | None = None
     seed: int = 0
     faults: str | None = None
     plots: bool = True
@@ -379,10 +381,10 @@ class Swarm:
     def lifecycle_count(self, *states: Lifecycle) -> int:
         return sum(1 for s in self.states.values() if s.lifecycle in states)
 
-    def command(self, kind: CommandKind, target: int | None = None, vel=None) -> None:
+    def command(self, kind: CommandKind, target: int | None = None, vel=None, goal=None) -> None:
         assert self.bus is not None
         self.bus.publish_command(Command(kind=kind, command_id=new_command_id(), target=target,
-                                         vel_enu_m_s=vel))
+                                         vel_enu_m_s=vel, goal_enu_m=goal))
         self.note(f"command {kind.name} -> {'all' if target is None else target}")
 
     async def start(self) -> bool:
@@ -401,6 +403,8 @@ class Swarm:
         self.bus.publish_start(self.epoch)
         self.note(f"epoch 1 announced, t0 in {self.opts.epoch_delay_s:.1f} s")
         await asyncio.sleep(self.opts.epoch_delay_s)
+        if self.opts.goto_m is not None:
+            self.command(CommandKind.GOTO, goal=(float(self.opts.goto_m[0]), float(self.opts.goto_m[1]), 0.0))
         return ok
 
     async def fly(self, seconds: float) -> None:
@@ -446,8 +450,12 @@ class Swarm:
             fm = flock_metrics(pos[s][a, :2], vel[s][a, :2], model.radius_m)
             for k, v in fm.as_dict().items():
                 cols[k][s] = v
+        field_law = self.cfg.agent.law == "field"
         cfg = SimConfig(model=model, agents=max(self.n, 2), duration_s=dur,
-                        sample_period_s=self.opts.sample_period_s, seed=self.opts.seed)
+                        sample_period_s=self.opts.sample_period_s, seed=self.opts.seed,
+                        law="field" if field_law else "paper",
+                        migrate_m_s=tuple(map(float, self.opts.migrate_m_s)) if self.opts.migrate_m_s else None,
+                        goto_m=tuple(map(float, self.opts.goto_m)) if self.opts.goto_m and field_law else None)
         res = SimResult(cfg, grid, pos[:, :, :2], vel[:, :, :2], cols)
         # Whole-flight safety figures (take-off and landing included), 3D true distances.
         min3d = math.inf
@@ -465,6 +473,7 @@ class Swarm:
             "link": self.opts.link,
             "law": self.cfg.agent.law,
             "migrate_m_s": self.opts.migrate_m_s,
+            "goto_m": self.opts.goto_m,
             "packet_loss": self.opts.packet_loss,
             "zenoh_relay": self.opts.use_relay,
             "min_separation_3d_whole_flight_m": min3d,
@@ -522,6 +531,12 @@ def print_summary(summary: dict) -> None:
     print(f"  min separation while flocking       {r['min_separation_m']:.2f} m   "
           f"(whole flight, 3D: {x.get('min_separation_3d_whole_flight_m', float('nan')):.2f} m)")
     print(f"  collisions (pairs < 0.5 m)          {r['collisions_max']}")
+    if "goto_error_final_m" in r:
+        print(f"  goto: centroid to the goal at end   {r['goto_error_final_m']:.2f} m   "
+              f"(speed {r['centroid_speed_final_m_s']:.3f} m/s)")
+    elif "centroid_drift_after_30s_m_s" in r:
+        print(f"  centroid velocity - command, 30 s+  {r['centroid_drift_after_30s_m_s']:.3f} m/s mean   "
+              f"({r['centroid_vel_error_max_after_30s_m_s']:.3f} max)")
     print(f"  landed                              {len(x.get('landed', []))}/{x.get('vehicles')}")
     codes = x.get("agent_exit_codes", {})
     bad = {k: v for k, v in codes.items() if any(c != 0 for c in v)}

@@ -6,6 +6,7 @@ Layout (see ``configs/swarm.toml``)::
     [agent]    AgentParams: altitude, rates, law, timeouts
     [model]    flockctl.model.ModelParams (the paper's law)
     [field]    flockctl.model.field.FieldParams (the field-stable law)
+    [nav]      flockctl.model.navigation.NavParams (how commands are flown: goto cruise, ramps)
     [safety]   SafetyParams
     [zenoh]    flockctl.transport.ZenohConfig
     [link]     flockctl.autopilot.LinkOptions (ids, rates, setpoint bounds)
@@ -145,14 +146,18 @@ class AgentConfig:
     safety: SafetyParams = field(default_factory=SafetyParams)
     zenoh: Any = None  # ZenohConfig
     link: Any = None  # LinkOptions
+    nav: Any = None  # NavParams (TOML section [nav]); every agent of a swarm must use the same
 
     def __post_init__(self) -> None:
         from flockctl.autopilot import LinkOptions
         from flockctl.model.field import FieldParams
+        from flockctl.model.navigation import NavParams
         from flockctl.transport import ZenohConfig
 
         if self.field_ is None:
             object.__setattr__(self, "field_", FieldParams())
+        if self.nav is None:
+            object.__setattr__(self, "nav", NavParams())
         if self.zenoh is None:
             object.__setattr__(self, "zenoh", ZenohConfig())
         if self.link is None:
@@ -175,7 +180,7 @@ class AgentConfig:
 # COM_OF_LOSS_T (1 s) re-sends the last setpoint rather than switching to Hold.
 LINK_DEFAULTS = {"setpoint_timeout_s": 1.0}
 
-SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link")
+SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link", "nav")
 
 
 def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentConfig:
@@ -203,6 +208,9 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
             raise ConfigError(str(exc), key="agent." + exc.name) from None
     model = build(ModelParams, data.get("model", {}), section="model", file=file)
     fld = build(FieldParams, data.get("field", {}), section="field", file=file)
+    from flockctl.model.navigation import NavParams
+
+    nav = build(NavParams, data.get("nav", {}), section="nav", file=file)
     safety = build(SafetyParams, data.get("safety", {}), section="safety", file=file)
     zen = build(ZenohConfig, data.get("zenoh", {}), section="zenoh", file=file)
     link_tab = {**LINK_DEFAULTS, **data.get("link", {})}
@@ -211,4 +219,4 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     link_tab.setdefault("setpoint_rate_hz", agent.control_rate_hz)  # the stream follows the loop
     link = build(LinkOptions, link_tab, section="link", file=file, skip=("clock", "message_rates_hz"))
     return AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
-                       zenoh=zen, link=link)
+                       zenoh=zen, link=link, nav=nav)

@@ -17,9 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flockctl.agent.navigation import Steering
 from flockctl.agent.table import NeighbourArrays
 from flockctl.model import ModelParams, accel_agent, integrate
 from flockctl.model.field import FieldParams, ReferenceState, field_agent_step
+from flockctl.model.navigation import NavParams, SteerCommand
 
 
 @dataclass(frozen=True)
@@ -84,7 +86,10 @@ class PaperLaw:
         self.clock.t_s = t_s
 
     def step(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
-             migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None) -> LawOutput:
+             migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None,
+             steering: Steering | None = None, center0_m: np.ndarray | None = None) -> LawOutput:
+        """``steering``: the commanded frame (its velocity is added, as a migration; the paper's
+        law has no navigation term); without it, ``migrate_m_s`` as a constant frame velocity."""
         p = self.params
         if self.vel is None:
             self.reset(own_pos_m, t_s=t_s)
@@ -95,7 +100,13 @@ class PaperLaw:
             acc, c = accel_agent(pos, nbrs.pos_m, tk, p, own_pos0_m=own_pos0_m,
                                  nbr_pos0_m=nbrs.pos0_m)
             pos, self.vel = integrate(pos, self.vel, acc, p)
-        v = self.vel + (migrate_m_s if migrate_m_s is not None else 0.0)
+            if steering is not None:
+                steering.step(center0_m, p.dt_s)
+        if steering is not None:
+            frame_v = steering.frame.vel_m_s
+        else:
+            frame_v = migrate_m_s if migrate_m_s is not None else 0.0
+        v = self.vel + frame_v
         return LawOutput(v, None, acc, c)
 
 
@@ -104,12 +115,15 @@ class FieldLaw:
 
     publishes_reference = True
 
-    def __init__(self, params: ModelParams, fparams: FieldParams):
+    def __init__(self, params: ModelParams, fparams: FieldParams, nav: NavParams | None = None):
         self.params = params
         self.fparams = fparams
         self.ref: ReferenceState | None = None
         self.clock = ModelClock(params.dt_s)
         self._last_cmd: np.ndarray | None = None
+        # Without a Steering from the agent: its own, flying ``migrate_m_s`` as a command.
+        self._own_steering: Steering | None = None
+        self._nav = nav or NavParams()
 
     def reset(self, own_pos_m: np.ndarray, vel_m_s: np.ndarray | None = None,
               t_s: float | None = None) -> None:
@@ -120,10 +134,23 @@ class FieldLaw:
         self._last_cmd = None
 
     def step(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
-             migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None) -> LawOutput:
+             migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None,
+             steering: Steering | None = None, center0_m: np.ndarray | None = None) -> LawOutput:
         """``t0_swarm_s``: the epoch's swarm-clock time; given, neighbours' references are
-        extrapolated to each model step's time (``NeighbourArrays.ref_at``)."""
+        extrapolated to each model step's time (``NeighbourArrays.ref_at``).
+
+        ``steering``: the agent's commanded frame, stepped here with every model step (its
+        velocity moves the reference, its displacement places the anchor); ``center0_m``: the
+        centroid of every agent's p(0) (a goto's reference point). Without ``steering`` the law
+        flies ``migrate_m_s`` as a migrate command (station keeping when None)."""
         p = self.params
+        if steering is None:
+            if self._own_steering is None:
+                self._own_steering = Steering(self._nav, np.asarray(own_pos_m).size)
+            want = SteerCommand.migrate(migrate_m_s) if migrate_m_s is not None else SteerCommand()
+            if want != self._own_steering.command:
+                self._own_steering.command = want
+            steering = self._own_steering
         if self.ref is None or not np.isfinite(self.ref.pos_m).all():
             self.reset(own_pos_m, t_s=t_s)
         flags: set[str] = set()
@@ -131,9 +158,12 @@ class FieldLaw:
         v_cmd = self._last_cmd
         for tk in self.clock.steps_to(t_s):
             nbr_ref = nbrs.ref_m if t0_swarm_s is None else nbrs.ref_at(t0_swarm_s + tk)
+            if steering.joining:
+                steering.join(nbr_ref, nbrs.pos0_m, center0_m, p.dt_s)
+            disp, frame_v = steering.step(center0_m, p.dt_s)
             self.ref, v_cmd, info = field_agent_step(
                 self.ref, own_pos_m, own_pos0_m, nbr_ref, nbrs.pos0_m, tk, p,
-                self.fparams, migrate_m_s=migrate_m_s, nbr_meas_pos_m=nbrs.pos_m,
+                self.fparams, migrate_m_s=frame_v, nbr_meas_pos_m=nbrs.pos_m, frame_disp_m=disp,
             )
             if info.tether_active:
                 flags.add("tether")
@@ -147,7 +177,7 @@ class FieldLaw:
         return LawOutput(np.asarray(v_cmd), self.ref.pos_m.copy(), acc, n_in, tuple(sorted(flags)))
 
 
-def make_law(name: str, params: ModelParams, fparams: FieldParams):
+def make_law(name: str, params: ModelParams, fparams: FieldParams, nav: NavParams | None = None):
     if name == "field":
-        return FieldLaw(params.with_(model="position"), fparams)
+        return FieldLaw(params.with_(model="position"), fparams, nav)
     return PaperLaw(params.with_(model=name))

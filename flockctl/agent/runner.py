@@ -32,6 +32,8 @@ import numpy as np
 from flockctl.agent import safety
 from flockctl.agent.config import AgentConfig
 from flockctl.agent.law import make_law
+from flockctl.agent.navigation import Steering
+from flockctl.model.navigation import SteerCommand
 from flockctl.agent.record import FlightRecorder
 from flockctl.agent.table import NeighbourTable
 from flockctl.errors import CommandRejected, FlockctlError, LinkError
@@ -103,7 +105,9 @@ class Agent:
         self.s.migrate_m_s = np.array([a.migrate_east_m_s, a.migrate_north_m_s, 0.0])
         self.dim = a.dim
         self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s)
-        self.law = make_law(a.law, cfg.model_params, cfg.field_)
+        self.law = make_law(a.law, cfg.model_params, cfg.field_, cfg.nav)
+        # the operator's current command and the commanded frame (agent/navigation.py)
+        self.steering = Steering(cfg.nav, a.dim, SteerCommand.migrate(self.s.migrate_m_s[: a.dim]))
         self.pos0: np.ndarray | None = None
         self._p0_epoch: int | None = None
         self._p0_late = False
@@ -169,6 +173,7 @@ class Agent:
             mv = np.asarray(ev.migration_vel_enu_m_s, dtype=float)
             v[: mv.size] = mv
             self.s.migrate_m_s = v
+            self.steering.set_initial(SteerCommand.migrate(v[: self.dim]))
         log.info("agent %d: epoch %d at t0 = %.3f", self.id, ev.epoch_id, ev.t0_unix_s)
 
     def _on_command(self, cmd: Command) -> None:
@@ -181,6 +186,9 @@ class Agent:
                 mv = np.asarray(cmd.vel_enu_m_s, dtype=float)
                 v[: mv.size] = mv
             self.s.migrate_m_s = v
+            self.steering.on_command(cmd)
+        elif cmd.kind is CommandKind.GOTO:
+            self.steering.on_command(cmd)
         else:
             self.s.command = cmd
 
@@ -210,6 +218,9 @@ class Agent:
             agent_id=self.id, seq=self._seq, t_s=t_stamp,
             pos_enu_m=tuple(float(x) for x in pos), lifecycle=self.s.lifecycle, ref_enu_m=ref,
         ))
+        if self.s.lifecycle is Lifecycle.FLOCKING and (rep := self.steering.repeat(self._last_pub)):
+            with contextlib.suppress(FlockctlError):  # late joiners learn the current command
+                self.bus.publish_command(rep)
 
     async def _publisher(self) -> None:
         """Publishes when the control loop does not (before take-off, in hold, landing)."""
@@ -423,6 +434,7 @@ class Agent:
             p0 = self._load_p0(ep.epoch_id)
             if p0 is None:
                 p0 = self.table.pos0.get(self.id)
+        self._p0_fresh = p0 is None
         if p0 is None:
             p0 = pos[:m].copy()
             log.info("agent %d: p(0) = %s (epoch %d)", self.id, np.round(p0, 2), ep.epoch_id)
@@ -446,6 +458,7 @@ class Agent:
         m = self.dim
         start = pos[:m] if self._p0_late else self.pos0
         self.law.reset(start, t_s=self._t_model())
+        self.steering.start(self._p0_late, fresh_pos0=getattr(self, "_p0_fresh", False))
 
     async def _fetch_pos0(self) -> None:
         if self.s.epoch is None:
@@ -547,7 +560,8 @@ class Agent:
                     self._state(Lifecycle.FLOCKING)
                 t_model = now_wall - ep.t0_unix_s
                 out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, period,
-                                    self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s)
+                                    self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s,
+                                    steering=self.steering, center0_m=Steering.center0(self.table.pos0))
                 self.s.ref_pos_m = out.ref_pos_m
                 acc, n_in, flags = out.accel_m_s2, out.n_neighbors, list(out.flags)
                 cmd_v = np.zeros(3)

@@ -15,7 +15,7 @@ Struct). Layout (version 1)::
     STATE    u16 agent_id, u32 seq, f64 t_s, f32 pos_enu_m[d], (f32 ref_enu_m[d])
     INITIAL  u16 agent_id, u32 epoch_id, f64 pos0_enu_m[d]
     EPOCH    u32 epoch_id, f64 t0_unix_s, (f32 migration_vel_enu_m_s[d])
-    COMMAND  u16 target (0xFFFF = all), u32 command_id, (f32 vel_enu_m_s[d])
+    COMMAND  u16 target (0xFFFF = all), u32 command_id, (f32 vel_enu_m_s[d]; GOTO: f32 goal_enu_m[d])
     DIGEST   u32 seq, u16 count, count x (u16 agent_id, u32 seq, f64 t_s, u8 lifecycle,
              u8 has_ref, f32 pos_enu_m[d], f32 ref_enu_m[d] (zeros without a reference))
 
@@ -145,6 +145,7 @@ class CommandKind(enum.IntEnum):
     KILL = 5
     RESUME = 6
     MIGRATE = 7
+    GOTO = 8  # bring the flock's centroid to goal_enu_m and stop there
 
 
 Vec: TypeAlias = tuple[float, ...]
@@ -197,12 +198,15 @@ class Command(msgspec.Struct, frozen=True, kw_only=True):
         command_id: u32 chosen by the issuer; a bus delivers each id once (resends are de-duplicated).
         target: an agent id, or None for every agent.
         vel_enu_m_s: argument of MIGRATE (required there) and optionally of START, m/s.
+        goal_enu_m: argument of GOTO (required there, and only there): a point of the shared
+            frame, m (on the wire in the optional vector, float32).
     """
 
     kind: CommandKind
     command_id: int
     target: int | None = None
     vel_enu_m_s: Vec | None = None
+    goal_enu_m: Vec | None = None
 
     def applies_to(self, agent_id: int | None) -> bool:
         """True if this command is meant for ``agent_id`` (an observer, None, sees all)."""
@@ -412,7 +416,15 @@ class Codec:
             has_vel = vel is not None
             if kind == CommandKind.MIGRATE and not has_vel:
                 raise PayloadError("a MIGRATE command needs vel_enu_m_s")
-            v = _check_vec("vel_enu_m_s", vel, d, MAX_ABS_VEL_M_S) if has_vel else ()
+            if (kind == CommandKind.GOTO) != (msg.goal_enu_m is not None):
+                raise PayloadError("goal_enu_m is the argument of a GOTO command (required there, only there)")
+            if kind == CommandKind.GOTO:
+                if has_vel:
+                    raise PayloadError("a GOTO command takes goal_enu_m, not vel_enu_m_s")
+                has_vel = True
+                v = _check_vec("goal_enu_m", msg.goal_enu_m, d, MAX_ABS_POS_M)
+            else:
+                v = _check_vec("vel_enu_m_s", vel, d, MAX_ABS_VEL_M_S) if has_vel else ()
             return (
                 self._header(MessageKind.COMMAND, has_vel, kind)
                 + _COMMAND.pack(target, cid)
@@ -633,6 +645,11 @@ class Codec:
         ckind = CommandKind(aux)
         if ckind is CommandKind.MIGRATE and not has_vec:
             raise PayloadError("a MIGRATE command without a velocity")
+        if ckind is CommandKind.GOTO:
+            if not has_vec:
+                raise PayloadError("a GOTO command without a goal")
+            return Command(kind=ckind, command_id=cid, target=None if target == _TARGET_ALL else target,
+                           goal_enu_m=_check_vec("goal_enu_m", vel, d, MAX_ABS_POS_M))
         return Command(
             kind=ckind,
             command_id=cid,
