@@ -97,7 +97,8 @@ def _norm(x: np.ndarray) -> np.ndarray:
 def desired_velocity(frame: FrameState, cmd: SteerCommand, center0_m: np.ndarray | None,
                      nav: NavParams, dt_s: float) -> np.ndarray:
     """The velocity the frame ramps towards, (..., m): 0, the migration velocity, or the goto's
-    ``min(cruise, sqrt(2 a d), d / dt)`` towards the goal (``d`` from ``center0 + X``).
+    ``min(cruise, sqrt(2 a d), d / dt)`` towards the goal (``d`` from ``center0 + X``; the
+    square root in its discrete form, so that the ramped frame stops without overshoot).
 
     ``frame`` and ``center0_m`` may hold (..., m) rows (an ensemble of flocks)."""
     x = np.asarray(frame.disp_m, dtype=np.float64)
@@ -108,7 +109,11 @@ def desired_velocity(frame: FrameState, cmd: SteerCommand, center0_m: np.ndarray
         e = np.asarray(cmd.vector, dtype=np.float64).reshape(m) - (np.asarray(center0_m) + x)
         e = np.where(np.isfinite(e), e, 0.0)
         d = _norm(e)
-        speed = np.minimum(np.minimum(nav.cruise_speed_m_s, np.sqrt(2.0 * nav.accel_m_s2 * d)), d / dt_s)
+        # the largest speed from which braking at ``a`` in steps of dt stops within d:
+        # v dt / 2 + v^2 / (2 a) <= d (the discrete form of sqrt(2 a d): no overshoot)
+        h = 0.5 * nav.accel_m_s2 * dt_s
+        brake = np.sqrt(h * h + 2.0 * nav.accel_m_s2 * d) - h
+        speed = np.minimum(np.minimum(nav.cruise_speed_m_s, brake), d / dt_s)
         return e * np.divide(speed, d, out=np.zeros_like(d), where=d > 1e-9)[..., None]
     return np.zeros_like(x)
 

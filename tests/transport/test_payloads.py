@@ -66,7 +66,7 @@ def messages(dims):
         ),
         st.builds(
             Command,
-            kind=st.sampled_from([k for k in CommandKind if k is not CommandKind.MIGRATE]),
+            kind=st.sampled_from([k for k in CommandKind if k not in (CommandKind.MIGRATE, CommandKind.GOTO)]),
             command_id=st.integers(0, 2**32 - 1),
             target=st.none() | st.integers(0, 0xFFFE),
             vel_enu_m_s=st.none() | vec(dims, vel),
@@ -77,6 +77,13 @@ def messages(dims):
             command_id=st.integers(0, 2**32 - 1),
             target=st.none() | st.integers(0, 0xFFFE),
             vel_enu_m_s=vec(dims, vel),
+        ),
+        st.builds(
+            Command,
+            kind=st.just(CommandKind.GOTO),
+            command_id=st.integers(0, 2**32 - 1),
+            target=st.none() | st.integers(0, 0xFFFE),
+            goal_enu_m=vec(dims),
         ),
     )
 
@@ -101,7 +108,7 @@ def assert_same(sent, got):
     elif isinstance(sent, Command):
         expect = Command(
             kind=sent.kind, command_id=sent.command_id, target=sent.target,
-            vel_enu_m_s=f32(sent.vel_enu_m_s),
+            vel_enu_m_s=f32(sent.vel_enu_m_s), goal_enu_m=f32(sent.goal_enu_m),
         )
     else:
         expect = sent
@@ -157,6 +164,10 @@ def test_numpy_inputs_are_accepted():
         StartEpoch(epoch_id=1, t0_unix_s=-5.0),
         StartEpoch(epoch_id=1, t0_unix_s=1e9, migration_vel_enu_m_s=(100.0, 0, 0)),
         Command(kind=CommandKind.MIGRATE, command_id=1),  # no velocity
+        Command(kind=CommandKind.GOTO, command_id=1),  # no goal
+        Command(kind=CommandKind.GOTO, command_id=1, goal_enu_m=(1, 2, 0), vel_enu_m_s=(1, 0, 0)),
+        Command(kind=CommandKind.MIGRATE, command_id=1, vel_enu_m_s=(1, 0, 0), goal_enu_m=(1, 2, 0)),
+        Command(kind=CommandKind.GOTO, command_id=1, goal_enu_m=(2e5, 0, 0)),  # out of range
         Command(kind=99, command_id=1),
         Command(kind=CommandKind.HOLD, command_id=1, target=0xFFFF),
         "not a message",
@@ -327,3 +338,15 @@ def test_digest_limits():
         C3.encode(StateDigest(seq=1, states=big.states + (AgentState(agent_id=600, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3)),)))
     with pytest.raises(PayloadError, match="exceeds"):
         C3.decode(data + bytes(40))
+
+
+def test_goto_carries_a_far_goal_and_needs_it_on_decode():
+    """GOTO's goal is a position (range MAX_ABS_POS_M, not a velocity's 50 m/s) in the vector
+    slot; a GOTO payload without the vector is rejected."""
+    cmd = Command(kind=CommandKind.GOTO, command_id=7, goal_enu_m=(60.0, -1234.5, 0.0))
+    got = C3.decode(C3.encode(cmd))
+    assert got.goal_enu_m == (60.0, -1234.5, 0.0) and got.vel_enu_m_s is None
+    hold = bytearray(C3.encode(Command(kind=CommandKind.HOLD, command_id=7)))
+    hold[3] = int(CommandKind.GOTO)  # the aux byte: a GOTO without its vector
+    with pytest.raises(PayloadError):
+        C3.decode(bytes(hold))
