@@ -20,7 +20,7 @@ def _vec2(text: str) -> tuple[float, float]:
     try:
         vx, vy = (float(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError("expected VX,VY (m/s, east and north)") from None
+        raise argparse.ArgumentTypeError("expected two numbers: VX,VY (m/s) or E,N (m), east and north") from None
     return vx, vy
 
 

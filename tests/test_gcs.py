@@ -50,12 +50,12 @@ def test_gcs_commands_and_status():
             assert rc == 0, out
             assert "agent   5" in out and "FLOCKING" in out
             got: list[Command] = []
-            for action, extra in (("hold", []), ("migrate", ["1,0.5"]), ("land", ["--target", "5"]),
-                                  ("kill", ["--target", "6"])):
+            for action, extra in (("hold", []), ("migrate", ["1,0.5"]), ("goto", ["60,-5"]), ("station", []),
+                                  ("land", ["--target", "5"]), ("kill", ["--target", "6"])):
                 rc, out = await gcs(action, *extra, *client)
                 assert rc == 0, out
             async with asyncio.timeout(10):
-                while len(got) < 3:
+                while len(got) < 5:
                     ev = await bus.next_event()
                     if isinstance(ev, Command):
                         got.append(ev)
@@ -66,8 +66,11 @@ def test_gcs_commands_and_status():
             return got
 
     got = asyncio.run(main())
-    assert [c.kind for c in got] == [CommandKind.HOLD, CommandKind.MIGRATE, CommandKind.LAND]
+    assert [c.kind for c in got] == [CommandKind.HOLD, CommandKind.MIGRATE, CommandKind.GOTO,
+                                     CommandKind.MIGRATE, CommandKind.LAND]
     assert got[1].vel_enu_m_s[:2] == (1.0, 0.5)
+    assert got[2].goal_enu_m[:2] == (60.0, -5.0) and got[2].vel_enu_m_s is None
+    assert got[3].vel_enu_m_s == (0.0, 0.0, 0.0)  # station: the frame ramps to rest
     # the KILL for agent 6 never reached agent 5; the 3 resends of each command were de-duplicated
 
 
