@@ -136,6 +136,36 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def ideal_table(seeds: list[int], agents: int) -> str:
+    """What the navigation term does to the paper's behaviour: ideal agents (the paper's), exact
+    positions, 60 s; the paper's position law, the field law without and with navigation."""
+    from flockctl.sim import summarize
+
+    base = SimConfig(agents=agents, duration_s=60.0, min_spacing_m=1.0)
+    cases = [
+        ("paper's position law (eq. 2)", base.with_(law="paper")),
+        ("field, navigation off", base.with_(law="field", field=NAV_OFF)),
+        ("field + navigation, no command (station keeping)", base.with_(law="field")),
+        ("field + navigation, migrate 1,0", base.with_(law="field", migrate_m_s=(1.0, 0.0))),
+    ]
+    lines = ["| law | centroid speed after 30 s, m/s | gamma after 20 s | median min-separation after 20 s, m | "
+             "formation rigidity after 20 s, m | velocity dispersion after 30 s, m/s | lowest separation ever, m |",
+             "|---|---|---|---|---|---|---|"]
+    for label, cfg in cases:
+        res = run_many([cfg.with_(seed=s) for s in seeds], plant_path=True)
+        sm = [summarize(r) for r in res]
+        print(f"  ideal: {label}", file=sys.stderr, flush=True)
+
+        def q(key, fmt="{:.3f}"):
+            v = np.array([x[key] for x in sm], dtype=float)
+            return f"{fmt.format(np.median(v))} [{fmt.format(v.min())}, {fmt.format(v.max())}]"
+
+        lines.append(f"| {label} | {q('centroid_speed_max_after_30s_m_s')} | {q('gamma_mean_after_20s')} | "
+                     f"{q('min_separation_median_after_20s_m', '{:.2f}')} | {q('formation_rigidity_m')} | "
+                     f"{q('velocity_dispersion_after_30s_m_s')} | {q('min_separation_all_steps_m', '{:.2f}')} |")
+    return "\n".join(lines)
+
+
 def linear_check(fp: FieldParams) -> dict:
     """One reference 1 cm from its anchor, no neighbour: the navigation term alone, D / D(0).
 
@@ -228,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--agents", type=int, default=50)
     ap.add_argument("--quick", action="store_true", help="3 seeds")
     ap.add_argument("--skip-nav-off", action="store_true", help="only the field law with navigation")
+    ap.add_argument("--skip-ideal", action="store_true", help="no ideal-agent table")
     args = ap.parse_args(argv)
     seeds = list(range(3 if args.quick else args.seeds))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -242,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         for law, fp in laws:
             results[cmd][law] = run_case(base.with_(field=fp, **kw), seeds, f"{cmd}, {law}")
     lin = linear_check(FieldParams())
+    ideal = None if args.skip_ideal else ideal_table(seeds, args.agents)
     md = [f"### Steering: n = {args.agents}, lag 1 s, noise 0.02 m, spawns >= 1 m apart, "
           f"{len(seeds)} seeds: median [min, max] over seeds", "", table(results), "",
           "### Linear check of the navigation term (one reference 1 cm from its anchor, no neighbour; D / D(0))", "",
@@ -250,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
           f"| {', '.join(f'{r.real:.3f}{r.imag:+.3f}j' for r in lin['roots'])} | "
           f"{lin['D_1s']:.4f} / {lin['D_pred_1s']:.4f} | {lin['D_2s']:.4f} / {lin['D_pred_2s']:.4f} | "
           f"{lin['D_4s']:.4f} / {lin['D_pred_4s']:.4f} | {lin['overshoot_m']:.1e} |"]
+    if ideal is not None:
+        md += ["", f"### Ideal agents (the paper's), exact positions, n = {args.agents}, 60 s, {len(seeds)} seeds: "
+               "median [min, max]", "", ideal]
     text = "\n".join(md)
     print(text)
     (args.out / "tables.md").write_text(text + "\n")
