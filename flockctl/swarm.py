@@ -92,6 +92,8 @@ class SwarmOptions:
             raise ValueError("duration must be > 0")
         if not 0.0 <= self.packet_loss < 1.0:
             raise ValueError("packet loss must be in [0, 1)")
+        if self.migrate_m_s is not None and self.goto_m is not None:
+            raise ValueError("give either a migration or a goto, not both")
 
 
 def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.ndarray:

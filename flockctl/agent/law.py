@@ -161,6 +161,8 @@ class FieldLaw:
             if steering.joining:
                 steering.join(nbr_ref, nbrs.pos0_m, center0_m, p.dt_s)
             disp, frame_v = steering.step(center0_m, p.dt_s)
+            if disp is None:  # the frame is not known yet (a joiner alone): anchor where it is
+                disp = self.ref.pos_m - np.asarray(own_pos0_m, dtype=float)
             self.ref, v_cmd, info = field_agent_step(
                 self.ref, own_pos_m, own_pos0_m, nbr_ref, nbrs.pos0_m, tk, p,
                 self.fparams, migrate_m_s=frame_v, nbr_meas_pos_m=nbrs.pos_m, frame_disp_m=disp,

@@ -127,10 +127,16 @@ class Steering:
         self.joining = False
         log.info("steering: joined the frame at X = %s, V = %s", np.round(x, 2), np.round(v, 2))
 
-    def step(self, center0_m: np.ndarray | None, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, center0_m: np.ndarray | None, dt_s: float) -> tuple[np.ndarray | None, np.ndarray]:
         """Advance the frame one model step. Returns ``(X at the step's start, V over the step)``:
         what ``field_agent_step`` takes as ``frame_disp_m`` and ``migrate_m_s`` (X less this
-        agent's ``anchor_shift``)."""
+        agent's ``anchor_shift``). While joining without anyone to learn from, X is unknown:
+        ``None`` (the law then anchors the reference where it is) and V ramps to the command's
+        velocity if that needs no X (a migration), else to 0."""
+        if self.joining:
+            cmd = self.command if self.command.kind == "migrate" else SteerCommand()
+            self.frame = frame_step(self.frame, cmd, None, self.nav, dt_s)
+            return None, self.frame.vel_m_s
         x0 = self.frame.disp_m - self.anchor_shift
         self.frame = frame_step(self.frame, self.command, center0_m, self.nav, dt_s)
         return x0, self.frame.vel_m_s

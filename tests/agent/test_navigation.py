@@ -129,8 +129,12 @@ def test_join_estimates_the_frame_from_the_others():
     np.testing.assert_allclose(disp, 0.0, atol=1e-12)  # anchored at its own (new) p(0)
     nobody = Steering(NAV, 2)
     nobody.start(late=True)
+    nobody.on_command(migrate(4))
     nobody.join(np.full((2, 2), np.nan), p0[:2], None, DT)
     assert nobody.joining  # nobody to learn from: keeps trying
+    disp, v = nobody.step(None, DT)
+    assert disp is None  # X unknown: the law anchors the reference where it is
+    assert 0 < v[0] <= NAV.accel_m_s2 * DT + 1e-12  # ramping to the migration it knows
 
 
 def test_late_joiner_learns_the_current_command_over_the_bus():
