@@ -207,3 +207,56 @@ def test_operator_commands_from_the_ground_station(tmp_path):
     spawn = np.array(json.loads((tmp_path / "spawn.json").read_text()))
     final = sw.truth.latest()["pos"]
     assert np.all(np.linalg.norm(final[:2, :2] - spawn[:2], axis=1) < 3.0)
+
+
+def test_steering_station_migrate_restart_goto(tmp_path):
+    """Issue 12 in SITL: station keeping, a MIGRATE from the ground station, an agent killed and
+    restarted while migrating learns the current command from the others (their re-publication)
+    and flies with them, then a GOTO brings the centroid to the goal and the flock stops there."""
+    from flockctl.transport import CommandKind
+
+    opts = SwarmOptions(vehicles=6, duration_s=100.0, out_dir=tmp_path, plots=False)
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            assert await sw.start()
+            await sw.fly(20.0)
+            c0 = sw.truth.latest()["pos"][:, :2].mean(axis=0)
+            sw.command(CommandKind.MIGRATE, vel=(0.5, 0.0, 0.0))
+            await sw.fly(10.0)
+            sw.kill_agent(1, signal.SIGKILL)
+            await sw.fly(3.0)
+            await sw.start_agent_after_exit(1)
+            ok = await sw._wait("agent 1 rejoins",
+                                lambda: sw.states.get(1) is not None
+                                and sw.states[1].lifecycle is Lifecycle.FLOCKING, 60.0)
+            assert ok, "restarted agent did not rejoin"
+            sw.note("agent 1 rejoined")
+            await sw.fly(10.0)
+            goal = (float(c0[0]) + 5.0, float(c0[1]) + 10.0)
+            sw.command(CommandKind.GOTO, goal=(goal[0], goal[1], 0.0))
+            sw.note("goto")
+            await sw.fly(max(opts.duration_s - (time.time() - sw.epoch.t0_unix_s), 5.0))
+            await sw.land()
+            return sw, c0, goal
+
+    sw, c0, goal = asyncio.run(scenario())
+    res, extra = sw.result()
+    events = dict((e, t) for t, e in extra["events"] if t is not None)
+    c = res.pos.mean(axis=1)
+    vc = res.vel.mean(axis=1)
+    t = res.t
+    # station keeping before the command (after the formation settled)
+    still = (t >= 10.0) & (t <= 20.0)
+    assert np.linalg.norm(c[still][-1] - c[still][0]) / 10.0 <= 0.05
+    # the restarted agent learnt the migration: the flock flies it, agent 1 with it
+    rejoined = events["agent 1 rejoined"]
+    mig = (t >= rejoined + 3.0) & (t <= events["goto"])
+    assert np.linalg.norm(vc[mig].mean(axis=0) - (0.5, 0.0)) <= 0.05
+    assert np.linalg.norm(res.vel[mig][:, 1].mean(axis=0) - (0.5, 0.0)) <= 0.08
+    log = (tmp_path / "logs" / "agent_1.jsonl").read_text()
+    assert log.count("steering: migrate") >= 1
+    # the goto arrives and stops
+    assert np.linalg.norm(c[-1] - goal) <= 2.0, (c[-1], goal)
+    assert np.linalg.norm(vc[t >= t[-1] - 5.0].mean(axis=0)) < 0.1
+    assert np.nanmin(res.metrics["min_separation"]) >= 0.5
