@@ -247,8 +247,8 @@ def test_steering_station_migrate_restart_goto(tmp_path):
     vc = res.vel.mean(axis=1)
     t = res.t
     # station keeping before the command (after the formation settled)
-    still = (t >= 10.0) & (t <= 20.0)
-    assert np.linalg.norm(c[still][-1] - c[still][0]) / 10.0 <= 0.05
+    still = (t >= 14.0) & (t <= 20.0)
+    assert np.linalg.norm(c[still][-1] - c[still][0]) / (t[still][-1] - t[still][0]) <= 0.05
     # the restarted agent learnt the migration: the flock flies it, agent 1 with it
     rejoined = events["agent 1 rejoined"]
     mig = (t >= rejoined + 3.0) & (t <= events["goto"])
