@@ -211,3 +211,27 @@ def test_pair_reference_on_the_paper_scenario_aligns():
     cfg = SimConfig(duration_s=30.0, model=ModelParams(reference="pair"))
     runs = summaries(cfg, seeds=[0, 1])
     assert np.median([s["gamma_mean_after_20s"] for s in runs]) >= 0.95
+
+
+def test_sim_cli_goto_and_nav_config(tmp_path, capsys):
+    """`flockctl sim --goto E,N --cruise-speed S` and the [nav] section: the flock arrives."""
+    f = tmp_path / "nav.toml"
+    f.write_text("[nav]\naccel_m_s2 = 0.4\n")
+    rc = main(["sim", "--config", str(f), "--model", "field", "--goto", "10,20", "--cruise-speed", "1.5",
+               "--agents", "10", "--duration", "40", "--min-spacing", "1", "--out", str(tmp_path / "o"),
+               "--no-plots"])
+    assert rc == 0
+    js = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert js["config"]["goto_m"] == [10.0, 20.0]
+    assert js["config"]["nav"] == {"cruise_speed_m_s": 1.5, "accel_m_s2": 0.4}
+    assert js["results"]["goto_error_final_m"] <= 2.0
+    assert "goto: centroid" in capsys.readouterr().out
+    with pytest.raises(ParameterError):
+        SimConfig(goto_m=(1.0, 0.0))  # the paper's law has no goto
+    with pytest.raises(ParameterError):
+        SimConfig(law="field", goto_m=(1.0, 0.0), migrate_m_s=(1.0, 0.0))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[nav]\ncruise_speed_m_s = -1\n")
+    with pytest.raises(ConfigError) as exc:
+        load_sim_config(bad)
+    assert exc.value.key == "nav.cruise_speed_m_s"

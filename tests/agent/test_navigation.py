@@ -189,3 +189,17 @@ def test_field_law_flies_exactly_the_commanded_velocity():
     still.reset(np.zeros(2), t_s=0.0)
     out = still.step(np.zeros(2), np.zeros(2), nb, 5.0, 0.05)
     np.testing.assert_allclose(out.vel_cmd_m_s, 0.0, atol=1e-12)
+
+
+def test_agent_config_nav_section(tmp_path):
+    from flockctl.agent.config import load_agent_config
+    from flockctl.errors import ConfigError
+
+    assert load_agent_config(None).nav == NavParams()
+    f = tmp_path / "swarm.toml"
+    f.write_text("[nav]\ncruise_speed_m_s = 2.0\n")
+    assert load_agent_config(f).nav == NavParams(cruise_speed_m_s=2.0)
+    f.write_text("[nav]\ncruise = 2.0\n")
+    with pytest.raises(ConfigError) as exc:
+        load_agent_config(f)
+    assert exc.value.key == "nav.cruise" and str(f) in str(exc.value)
