@@ -6,11 +6,12 @@ Each agent ``i`` runs the paper's position-based model (``params.model``: ``posi
 setpoint. One model step ``dt`` of agent ``i``::
 
     a_i      = paper's acceleration at p_ref_i from {p_ref_j} and {p_j(0)}        (accel_agent)
-    v_ref_i <- v_max tanh(|v_ref_i + a_i dt| / v_max) (...)/|...|               (the paper's update)
-    p_ref_i <- p_ref_i + (v_ref_i + v_mig) dt                  (migration: the frame moves at v_mig)
+    a_nav_i  = clip(-k_x (p_ref_i - p_i(0) - X) - k_v v_ref_i, a_nav_max)        (navigation)
+    v_ref_i <- v_max tanh(|v_ref_i + (a_i + a_nav_i) dt| / v_max) (...)/|...|   (the paper's update)
+    p_ref_i <- p_ref_i + (v_ref_i + V) dt                       (the commanded frame moves at V)
     tether:   if |p_ref_i - p_meas_i| > L: p_ref_i <- p_meas_i + L e/|e|, and the outward component
               of v_ref_i is removed                       (the reference never runs away, L = tether_m)
-    v_cmd_i  = v_ref_i + v_mig + k_p (p_ref_i - p_meas_i) + g_i                        (tracking)
+    v_cmd_i  = v_ref_i + V + k_p (p_ref_i - p_meas_i) + g_i                            (tracking)
     g_i      = k_g sum_{j: |q_ij| < d_g} (d_g - |q_ij|) q_ij / |q_ij|,  q_ij = p_meas_i - p_meas_j
                                                           (separation guard on measured positions)
     |v_cmd_i| <= max_cmd_speed_m_s
@@ -21,7 +22,12 @@ model, so it keeps the paper's behaviour (alignment, rigid compact formation); t
 ``k_p > 0``, whereas the paper's law closed through a lagging vehicle (``tau s^3 + s^2 + lambda``)
 is unstable for every lag. Migration is added outside the model because the law depends only on
 relative positions, so a common frame velocity leaves the internal dynamics exactly the paper's,
-whereas an in-model migration term is throttled by the per-step tanh drag.
+whereas an in-model migration term is throttled by the per-step tanh drag. The commanded frame
+``(X, V)`` (``flockctl.model.navigation``: station keeping, migrate, goto) is the same on every
+agent; the navigation term pins each reference to its anchor ``p_i(0) + X`` and damps its model
+velocity, which removes the flock's own drift (the paper's law is not reciprocal and propels
+itself) and makes ``V`` the flock's velocity (docs/model.md section 3.5). ``k_x = k_v = 0``: the
+reference world is exactly the paper's model.
 
 Only positions travel between agents: the reference position (and, for the guard, the measured
 position). No velocity is exchanged; the own velocity estimate is not needed.
@@ -161,7 +167,7 @@ def _rows(x, n: int, m: int) -> np.ndarray:
 def _nav_accel(ref_pos: np.ndarray, ref_vel: np.ndarray, anchor: np.ndarray,
                fparams: FieldParams) -> np.ndarray:
     """Navigation term, rows (N, m): ``clip(-k_x (p_ref - anchor) - k_v v_ref, a_nav_max)``;
-    zero where the anchor is not finite (no p(0))."""
+    no spring where the anchor is not finite (no p(0)), the damping stays."""
     with np.errstate(over="ignore", invalid="ignore"):
         e = ref_pos - anchor
     # |a_nav| saturates long before 1e6 m: clipping keeps the norm below overflow
