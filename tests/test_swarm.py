@@ -33,6 +33,7 @@ def test_field_law_n10_100s(tmp_path):
     r, x = summary["results"], summary["extra"]
     assert summary["ok"], summary
     assert r["velocity_dispersion_after_30s_m_s"] <= 0.15
+    assert r["centroid_drift_after_30s_m_s"] <= 0.05  # station keeping (issue 12)
     assert r["min_separation_m"] >= 0.5
     assert x["min_separation_3d_whole_flight_m"] >= 0.5
     assert x["all_landed"] and r["collisions_max"] == 0
@@ -60,13 +61,14 @@ def test_migration_aligns(tmp_path):
     assert summary["ok"]
     assert r["gamma_mean_after_30s"] >= 0.9
     assert r["min_separation_m"] >= 0.5
-    # the flock really went east (ground truth). Its speed is 1 m/s plus the drift the paper's
-    # model develops by itself from rest (~0.57 m/s here, in a direction set by the geometry).
+    # the flock really went east (ground truth), at the commanded 1 m/s: the drift the paper's
+    # model develops by itself (~0.57 m/s before issue 12) is gone
     npz = np.load(tmp_path / "trajectory.npz")
     c = npz["pos"].mean(axis=1)
     t = npz["t"]
     v_east = (c[-1, 0] - c[t >= 10][0, 0]) / (t[-1] - t[t >= 10][0])
-    assert 0.4 <= v_east <= 1.8, v_east
+    assert 0.95 <= v_east <= 1.05, v_east
+    assert r["centroid_drift_after_30s_m_s"] <= 0.05
 
 
 def test_paper_law_oscillates_on_px4_like_vehicles(tmp_path):
