@@ -217,7 +217,7 @@ def test_steering_station_migrate_restart_goto(tmp_path):
     and flies with them, then a GOTO brings the centroid to the goal and the flock stops there."""
     from flockctl.transport import CommandKind
 
-    opts = SwarmOptions(vehicles=6, duration_s=100.0, out_dir=tmp_path, plots=False)
+    opts = SwarmOptions(vehicles=6, duration_s=110.0, out_dir=tmp_path, plots=False)
 
     async def scenario():
         async with Swarm(opts) as sw:
@@ -234,7 +234,7 @@ def test_steering_station_migrate_restart_goto(tmp_path):
                                 and sw.states[1].lifecycle is Lifecycle.FLOCKING, 60.0)
             assert ok, "restarted agent did not rejoin"
             sw.note("agent 1 rejoined")
-            await sw.fly(10.0)
+            await sw.fly(20.0)
             goal = (float(c0[0]) + 5.0, float(c0[1]) + 10.0)
             sw.command(CommandKind.GOTO, goal=(goal[0], goal[1], 0.0))
             sw.note("goto")
@@ -251,9 +251,10 @@ def test_steering_station_migrate_restart_goto(tmp_path):
     # station keeping before the command (after the formation settled)
     still = (t >= 14.0) & (t <= 20.0)
     assert np.linalg.norm(c[still][-1] - c[still][0]) / (t[still][-1] - t[still][0]) <= 0.05
-    # the restarted agent learnt the migration: the flock flies it, agent 1 with it
+    # the restarted agent learnt the migration: the flock flies it, agent 1 with it (after the
+    # rejoin transient: its vehicle held for ~5 s, 2-3 m behind; measured ~10 s at N = 6)
     rejoined = events["agent 1 rejoined"]
-    mig = (t >= rejoined + 3.0) & (t <= events["goto"])
+    mig = (t >= rejoined + 10.0) & (t <= events["goto"])
     assert np.linalg.norm(vc[mig].mean(axis=0) - (0.5, 0.0)) <= 0.05
     assert np.linalg.norm(res.vel[mig][:, 1].mean(axis=0) - (0.5, 0.0)) <= 0.08
     log = (tmp_path / "logs" / "agent_1.jsonl").read_text()
