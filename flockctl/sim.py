@@ -22,7 +22,8 @@ import numpy as np
 from flockctl.errors import ParameterError
 from flockctl.model import Flock, ModelParams, VerletList, accel_batch, flock_metrics, saturate_speed
 from flockctl.model.field import FieldParams, check_field_model, extrapolate_references, field_batch_step
-from flockctl.model.metrics import METRIC_COLUMNS
+from flockctl.model.metrics import METRIC_COLUMNS, cross_pairs_within
+from flockctl.model.metrics import formation_rigidity as pair_distance_std
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, advance_bias, measure, plant_step
 
 PAPER_SQUARE_M = 25.0
@@ -328,11 +329,13 @@ def run_many(
 
     def sample(s: int) -> None:
         t[s] = flock.t
+        split = _group_pairs(flock.current_pairs(), k, n)  # the kernel's candidates, if valid
         for g in range(k):
             sl = slice(g * n, (g + 1) * n)
             pos[g, s], vel[g, s] = flock.pos[sl], flock.vel[sl]
             fm = flock_metrics(flock.pos[sl], flock.vel[sl], base.model.radius_m,
-                               collision_m=cfgs[g].collision_m)
+                               collision_m=cfgs[g].collision_m,
+                               pairs=split[g] if split is not None else None)
             for name, value in fm.as_dict().items():
                 metrics[name][g, s] = value
 
@@ -347,6 +350,20 @@ def run_many(
         SimResult(c, t.copy(), pos[g], vel[g], {name: col[g] for name, col in metrics.items()})
         for g, c in enumerate(cfgs)
     ]
+
+
+def _group_pairs(ps, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """Candidate pairs of an ensemble (groups of n agents; no pair crosses groups) split into
+    each group's local ``(I, J)``; None if ``ps`` is None."""
+    if ps is None:
+        return None
+    if k == 1:
+        return [(ps.I, ps.J)]
+    g = ps.I // n
+    order = np.argsort(g, kind="stable")
+    bounds = np.searchsorted(g[order], np.arange(k + 1))
+    I, J = ps.I[order], ps.J[order]
+    return [(I[a:b] - q * n, J[a:b] - q * n) for q, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
 
 
 class _PairReference:
@@ -595,19 +612,10 @@ def _after(result: SimResult, t_from: float) -> np.ndarray:
 def formation_rigidity(result: SimResult, t_from: float = 20.0) -> float:
     """Mean over neighbour pairs (at ``t_from``) of the std of their distance afterwards (m).
 
-    0 means a rigid formation; a flexible one reshapes and scores higher.
+    0 means a rigid formation; a flexible one reshapes and scores higher. O(n) (cell list).
     """
     sel = np.flatnonzero(_after(result, t_from))
-    if sel.size < 2:
-        return float("nan")
-    p = result.pos[sel]
-    first = p[0]
-    d = np.linalg.norm(first[:, None] - first[None], axis=-1)
-    ii, jj = np.nonzero(np.triu(d <= result.config.model.radius_m, 1))
-    if ii.size == 0:
-        return float("nan")
-    dist = np.linalg.norm(p[:, jj] - p[:, ii], axis=-1)  # (T, P)
-    return float(dist.std(axis=0).mean())
+    return pair_distance_std(result.pos[sel], result.config.model.radius_m)
 
 
 def summarize(result: SimResult) -> dict:
@@ -696,10 +704,8 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
     if not after.any():
         after = t >= tc - 1e-9
     tail = t >= t[-1] - tail_s - 1e-9
-    pa, pb = result.pos[:, ~half], result.pos[:, half]
-    # (T, A, B) distances across the halves, one axis at a time (memory: T A B, not T A B m)
-    dist = np.sqrt(sum((pb[:, None, :, c] - pa[:, :, None, c]) ** 2 for c in range(pa.shape[-1])))
-    cross = (dist <= r).sum(axis=(1, 2))
+    # pairs across the halves within r, per sample, from the cell list (O(n), never T x A x B)
+    cross_at = lambda s: cross_pairs_within(result.pos[s], half, r)  # noqa: E731
     vgap = np.linalg.norm(result.vel[:, half].mean(axis=1) - result.vel[:, ~half].mean(axis=1), axis=1)
     disp = mt["velocity_dispersion"]
     from_c = np.flatnonzero(t >= tc - 1e-9)
@@ -711,13 +717,16 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
     else:
         align = nan
     win = np.flatnonzero((t >= tc - 1e-9) & (t <= tc + max(cfg.merge_engage_s, 1.0) + 1e-9))
-    inr = dist[win] <= r  # (W, A, B)
-    met = inr.any(axis=0)
-    if met.any():
-        first = win[np.argmax(inr, axis=0)]  # first in-range sample of each pair
-        a_idx, b_idx = np.nonzero(met)
-        d_entry = dist[first[a_idx, b_idx], a_idx, b_idx]
-        drift = float((dist[-1, a_idx, b_idx] - d_entry).mean())
+    nb = int(half.sum())
+    met = [cross_at(s) for s in win]  # in sample order: a pair's first row is its entry
+    keys = np.concatenate([a * nb + b for a, b, _ in met]) if met else np.empty(0, np.int64)
+    if keys.size:
+        keys, first = np.unique(keys, return_index=True)  # sorted by (a, b)
+        d_entry = np.concatenate([d for _, _, d in met])[first]
+        a_idx, b_idx = keys // nb, keys % nb
+        last = result.pos[-1]
+        d_last = np.linalg.norm(last[half][b_idx] - last[~half][a_idx], axis=-1)
+        drift = float((d_last - d_entry).mean())
     else:
         drift = nan
     sel_c = t >= tc - 1e-9
@@ -726,7 +735,7 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
         "gamma_after": _nanmean(mt["gamma"][after]),
         "dispersion_after_m_s": _nanmean(disp[after]),
         "joined": float(np.mean(mt["union"][tail] >= 1.0 - 1e-9)),
-        "cross_pairs": float(cross[tail].mean()),
+        "cross_pairs": float(np.mean([cross_at(s)[0].size for s in np.flatnonzero(tail)])),
         "half_velocity_gap_m_s": float(vgap[tail].mean()),
         "align_time_s": align,
         "cross_drift_m": drift,
@@ -751,7 +760,8 @@ def write_outputs(result: SimResult, out_dir: Path, *, plots: bool = True) -> di
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_metrics_csv(out / "metrics.csv", result.t, result.metrics)
-    np.savez_compressed(out / "trajectory.npz", t=result.t, pos=result.pos, vel=result.vel)
+    # stored, not deflated: float64 trajectories shrink ~5 % for ~30 ns per byte
+    np.savez(out / "trajectory.npz", t=result.t, pos=result.pos, vel=result.vel)
     summary = {
         "config": config_dict(result.config),
         "seed": result.config.seed,

@@ -174,12 +174,26 @@ def accel_batch(
             np.copyto(rows[2 * m :], 0.0, where=~keep)
 
     if params.model == "posvel" or pair_t_s is None:
-        sums = ps.antisym_sum(rows)
         if params.model == "posvel":
             w = np.divide(1.0, counts, out=np.zeros_like(counts), where=counts > 0)
         else:
             w = _alignment_weight(counts, t_s, params)
-        acc = sums[:, :m] - counts[:, None] * sums[:, m : 2 * m] + w[:, None] * sums[:, 2 * m :]
+        # a_i = S1_i - c_i S2_i + w_i S3_i, summed per pair with each side's own c and w:
+        # agent I gets +(d - c_I u + w_I e), agent J -(d - c_J u + w_J e) (2 m weighted
+        # bincounts instead of 6 m; the same sums up to rounding)
+        cI, cJ, wI, wJ = counts.take(I), counts.take(J), w.take(I), w.take(J)
+        acc = np.empty((n, m))
+        xI, xJ, tmp = np.empty(P), np.empty(P), np.empty(P)
+        for c in range(m):
+            dc, uc, ec = rows[c], rows[m + c], rows[2 * m + c]
+            np.multiply(wI, ec, out=xI)
+            xI += dc
+            xI -= np.multiply(cI, uc, out=tmp)
+            np.multiply(wJ, ec, out=xJ)
+            xJ += dc
+            xJ -= np.multiply(cJ, uc, out=tmp)
+            acc[:, c] = np.bincount(I, xI, minlength=n)
+            acc[:, c] -= np.bincount(J, xJ, minlength=n)
     else:
         # Pair reference: the weight depends on the pair's own time origin, so the alignment sum
         # is not antisymmetric; each side is weighted with its own |N|.
@@ -317,6 +331,17 @@ class Flock:
 
     def pairs(self) -> "PairSet":
         return self.verlet.pairs(self.pos, self._moved_m)
+
+    def current_pairs(self) -> "PairSet | None":
+        """The candidate pairs if they still cover every pair within ``r`` at the current
+        positions (the displacement bound since the last build, this step's included, is within
+        ``skin / 2``), else None. Read-only: it never rebuilds nor counts the motion twice."""
+        vl = self.verlet
+        if vl._pairs is None or vl._ref is None or vl._ref.shape != self.pos.shape:
+            return None
+        if vl._moved_m + (self._moved_m or 0.0) > 0.5 * vl.skin:
+            return None
+        return vl._pairs
 
     def accel(self) -> AccelResult:
         ps = self.pairs()

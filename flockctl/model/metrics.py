@@ -9,6 +9,16 @@
 - ``cohesion_radius``: largest distance of an agent from the flock's centroid (m).
 - ``velocity_dispersion``: mean |v_i - v_mean| (m/s), speed relative to the flock's centre velocity.
   It reveals oscillation that gamma can hide.
+
+Over a sampled run (``pos_T`` (T, N, m)):
+
+- ``formation_rigidity``: mean over the neighbour pairs at the first sample of the standard
+  deviation of their distance over the samples (m).
+- ``cross_pairs_within``: the pairs of agents of two groups within a radius at one instant.
+
+Every function is O(N) in time and memory at constant density (O(N T) over T samples): the pairs
+come from the cell list of ``neighbors.find_pairs``, never from an N x N matrix, and the results
+equal the dense forms (``flockctl.model.metrics_dense``, the reference the tests pin them to).
 """
 
 from __future__ import annotations
@@ -63,21 +73,40 @@ def gamma_alignment(vel: np.ndarray, I: np.ndarray, J: np.ndarray, n: int) -> fl
     return float(np.mean(per_agent[has] / counts[has]))
 
 
+def component_labels(I: np.ndarray, J: np.ndarray, n: int) -> np.ndarray:
+    """Connected components of the graph with edges (I, J) on n nodes: (n,) labels, each the
+    smallest node index of its component.
+
+    Shiloach-Vishkin style: each round hooks every edge's root label and every node's label to
+    the other end's label (``np.minimum.at`` on the n labels), then compresses the label chains
+    by pointer jumping; labels only decrease and stay inside their component, so at the fixed
+    point they are constant on components and equal to the smallest index. O(E) per round, a few
+    rounds (6 at n = 10,000 at the paper's density)."""
+    f = np.arange(n)
+    if I.size == 0:
+        return f
+    src = np.concatenate([I, J])
+    dst = np.concatenate([J, I])
+    while True:
+        fd = f[dst]
+        g = f.copy()
+        np.minimum.at(g, f[src], fd)  # hook the roots
+        np.minimum.at(g, src, fd)
+        while True:  # pointer jumping: g[x] <= x, so chains end
+            h = g[g]
+            if np.array_equal(h, g):
+                break
+            g = h
+        if np.array_equal(g, f):
+            return f
+        f = g
+
+
 def largest_component_share(I: np.ndarray, J: np.ndarray, n: int) -> float:
     """Share of agents in the largest connected component of the graph with edges (I, J)."""
     if n == 0:
         return float("nan")
-    label = np.arange(n)
-    if I.size:
-        while True:
-            new = label.copy()
-            np.minimum.at(new, I, label[J])
-            np.minimum.at(new, J, label[I])
-            new = new[new]  # pointer jumping
-            if np.array_equal(new, label):
-                break
-            label = new
-    return float(np.bincount(label).max() / n)
+    return float(np.bincount(component_labels(I, J, n)).max() / n)
 
 
 def min_separation(pos: np.ndarray, I: np.ndarray, J: np.ndarray) -> float:
@@ -135,3 +164,63 @@ def flock_metrics(
         cohesion_radius=float(np.linalg.norm(pos - centroid, axis=1).max()),
         speed_mean=float(speed.mean()),
     )
+
+
+def _norm_last(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` with the same arithmetic (sum of the squared components in
+    order, then sqrt), one component at a time: a reduction over a last axis of 2 or 3 is slow."""
+    acc = x[..., 0] * x[..., 0]
+    for c in range(1, x.shape[-1]):
+        acc += x[..., c] * x[..., c]
+    return np.sqrt(acc)
+
+
+def _pairs_within(pos: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs ``I < J`` with ``|p_J - p_I| <= radius_m`` in lexicographic order, and their
+    distances. Candidates from the cell list at a slightly larger cutoff, then the exact test on
+    ``np.linalg.norm`` of the difference (the dense forms' arithmetic, so the same pairs)."""
+    I, J = find_pairs(pos, radius_m * (1 + 1e-9) + 1e-12)
+    dist = _norm_last(pos[J] - pos[I])
+    keep = dist <= radius_m
+    I, J, dist = I[keep], J[keep], dist[keep]
+    order = np.lexsort((J, I))
+    return I[order], J[order], dist[order]
+
+
+def formation_rigidity(pos_T: np.ndarray, radius_m: float, *, chunk_elems: int = 1 << 22) -> float:
+    """Mean over the pairs within ``radius_m`` at the first sample of the std of their distance
+    over the samples (m); ``pos_T`` (T, N, m). NaN with fewer than 2 samples or no pair.
+
+    O(N) pairs (cell list) and O(T x chunk) working memory: the pairs are taken a chunk at a time
+    (``chunk_elems`` distances per chunk), each pair's std over T exactly as ``np.std(axis=0)``."""
+    pos_T = np.asarray(pos_T, dtype=np.float64)
+    T = pos_T.shape[0]
+    if T < 2:
+        return float("nan")
+    I, J, _ = _pairs_within(pos_T[0], radius_m)
+    if I.size == 0:
+        return float("nan")
+    std = np.empty(I.size)
+    step = max(1, chunk_elems // T)
+    for lo in range(0, I.size, step):
+        ii, jj = I[lo:lo + step], J[lo:lo + step]
+        std[lo:lo + step] = _norm_last(pos_T[:, jj] - pos_T[:, ii]).std(axis=0)
+    return float(std.mean())
+
+
+def cross_pairs_within(
+    pos: np.ndarray, group_b: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs (a, b) of an agent of group A (``~group_b``) and one of group B within
+    ``radius_m`` at one instant: ``(a, b, dist)`` with ``a``, ``b`` indices *within* each group
+    (the positions of ``pos[~group_b]`` and ``pos[group_b]``), ordered by (a, b). O(N)."""
+    group_b = np.asarray(group_b, dtype=bool)
+    I, J, dist = _pairs_within(np.asarray(pos, dtype=np.float64), radius_m)
+    cross = group_b[I] != group_b[J]
+    I, J, dist = I[cross], J[cross], dist[cross]
+    a_glob = np.where(group_b[I], J, I)
+    b_glob = np.where(group_b[I], I, J)
+    rank = np.cumsum(group_b) - 1, np.cumsum(~group_b) - 1  # index within B, within A
+    a, b = rank[1][a_glob], rank[0][b_glob]
+    order = np.lexsort((b, a))
+    return a[order], b[order], dist[order]
