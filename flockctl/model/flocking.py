@@ -148,7 +148,12 @@ def accel_batch(
         np.copyto(rows[:m], 0.0, where=~mask)
     counts = ps.sym_count(maskf)
     # |d| / max(|d|, eps) <= 1: a coincident pair gets a bounded, never a NaN, direction.
-    inv = np.divide(1.0, np.sqrt(np.maximum(d2, COINCIDENT_M**2)), out=np.zeros(P), where=mask)
+    if finite:  # d is already 0 outside the radius, so is d / |d|
+        inv = np.maximum(d2, COINCIDENT_M**2)
+        np.sqrt(inv, out=inv)
+        np.divide(1.0, inv, out=inv)
+    else:
+        inv = np.divide(1.0, np.sqrt(np.maximum(d2, COINCIDENT_M**2)), out=np.zeros(P), where=mask)
     np.multiply(rows[:m], inv, out=rows[m : 2 * m])
 
     if params.model == "posvel":

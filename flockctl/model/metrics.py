@@ -154,7 +154,7 @@ def flock_metrics(
     centroid = pos.mean(axis=0)
     return FlockMetrics(
         gamma=gamma_alignment(vel, I, J, n),
-        min_separation=min_separation(pos, I, J),
+        min_separation=float(np.sqrt(d2.min())) if d2.size else min_separation(pos, I, J),
         neighbors_mean=float(counts.mean()) if n else float("nan"),
         neighbors_min=int(counts.min()) if n else 0,
         neighbors_max=int(counts.max()) if n else 0,
