@@ -2,6 +2,7 @@
 
     flockctl sim       batch simulation of the paper's scenario (or a config)
     flockctl compare   every law on the same seeds: the paper's Table 1, measured
+    flockctl sweep     a crossed grid of batch runs, locally or on a Dask cluster
 """
 
 from __future__ import annotations
@@ -168,6 +169,24 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from flockctl.sweep import load_grid, run_grid, write_sweep
+
+    grid = load_grid(args.grid)
+    runs = len(grid.cases) * len(grid.seeds)
+    where = "this process" if args.dask is None else (
+        f"a Dask LocalCluster of {args.workers or 'cpu-count'} workers" if args.dask == "local"
+        else f"the Dask scheduler at {args.dask}")
+    print(f"flockctl sweep: {len(grid.cases)} cases x {len(grid.seeds)} seeds = {runs} runs on {where}")
+    cb, ctx = _progress(not args.no_progress, "sweep")
+    with ctx:
+        rows, info = run_grid(grid, dask=args.dask, workers=args.workers, progress=cb)
+    path = write_sweep(grid, rows, info, Path(args.out), plots=not args.no_plots)
+    print(f"  {len(rows)} rows in {path} ({info['wall_s']:.1f} s wall; sweep.json"
+          f"{', sweep.png' if not args.no_plots else ''})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from flockctl import __version__
 
@@ -192,6 +211,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lag of the lagged plant column, s (default: --plant-lag, else 1.0)")
     p.add_argument("--out", default="out/compare", help="output directory (default out/compare)")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("sweep", help="a crossed grid of batch runs (GRID.toml), locally or on Dask")
+    p.add_argument("grid", type=Path, help="grid file with a [sweep] table (see flockctl/sweep.py)")
+    p.add_argument("--out", default="out/sweep", help="output directory (default out/sweep)")
+    p.add_argument("--dask", metavar="local|ADDRESS",
+                   help="run the cases on Dask: 'local' (a LocalCluster) or a scheduler address "
+                        "(tcp://host:8786); needs pip install 'flockctl[sweep]'")
+    p.add_argument("--workers", type=int, help="workers of --dask local (default: the CPU count)")
+    p.add_argument("--no-plots", action="store_true", help="skip sweep.png")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
 
     from flockctl import cli_fleet  # agent, swarm, ground station: the flying side
 
