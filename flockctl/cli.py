@@ -116,7 +116,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     show = not args.no_progress and cfg.agents * cfg.steps > 2_000_000
     cb, ctx = _progress(show, f"sim {cfg.label} n={cfg.agents}")
     with ctx:
-        result = run(cfg, progress=cb)
+        result = run(cfg, progress=cb, kernel=args.kernel)
     summary = write_outputs(result, out, plots=not args.no_plots)
     r = summary["results"]
     print(f"flockctl sim: {cfg.label} law, {cfg.agents} agents, {cfg.duration_s:g} s, "
@@ -201,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_args(p)
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--out", default="out/sim", help="output directory (default out/sim)")
+    p.add_argument("--kernel", choices=["numpy", "numba"], default="numpy",
+                   help="numpy (default, the reference) or numba: the ideal path of the paper's laws "
+                        "compiled, pip install 'flockctl[fast]' (docs/performance.md)")
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("compare", help="all laws on the same seeds: the paper's Table 1, measured")

@@ -22,7 +22,7 @@ import numpy as np
 from flockctl.errors import ParameterError
 from flockctl.model import Flock, ModelParams, VerletList, accel_batch, flock_metrics, saturate_speed
 from flockctl.model.field import FieldParams, check_field_model, extrapolate_references, field_batch_step
-from flockctl.model.metrics import METRIC_COLUMNS, cross_pairs_within
+from flockctl.model.metrics import METRIC_COLUMNS, SERIES_DENSE_MAX_N, cross_pairs_within, flock_metrics_series
 from flockctl.model.metrics import formation_rigidity as pair_distance_std
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, advance_bias, measure, plant_step
 
@@ -289,19 +289,25 @@ class SimResult:
 ProgressFn = Callable[[int, int], None]
 
 
-def run(cfg: SimConfig, progress: ProgressFn | None = None) -> SimResult:
+KERNELS: tuple[str, ...] = ("numpy", "numba")
+
+
+def run(cfg: SimConfig, progress: ProgressFn | None = None, *, kernel: str = "numpy") -> SimResult:
     """Integrate one flock for ``cfg.duration_s``; sample every ``cfg.sample_period_s``."""
-    return run_many([cfg], progress)[0]
+    return run_many([cfg], progress, kernel=kernel)[0]
 
 
 def run_many(
-    cfgs: Sequence[SimConfig], progress: ProgressFn | None = None, *, plant_path: bool = False
+    cfgs: Sequence[SimConfig], progress: ProgressFn | None = None, *, plant_path: bool = False,
+    kernel: str = "numpy",
 ) -> list[SimResult]:
     """Integrate independent flocks (same law, size and duration) in one ensemble.
 
     Runs with an ideal plant, exact measurements, no migration and the paper's law take the
     ``Flock`` path; anything else (or ``plant_path=True``) the vehicle-model path, which also
     tracks the minimum separation at every model step (``extra["min_separation_steps_m"]``).
+    ``kernel="numba"`` runs the ``Flock`` path compiled (``flockctl.fast``, the optional extra;
+    pinned to numpy by tests); numpy is the default and the reference.
     """
     if not cfgs:
         return []
@@ -311,12 +317,19 @@ def run_many(
                      c.merge_speed_m_s, c.merge_engage_s, c.pair_gap_s, c.p0_average_s, c.field_extrapolate)
     if any(key(c) != key(base) for c in cfgs[1:]):
         raise ValueError("run_many needs configs that differ only in seed / initial placement")
+    if kernel not in KERNELS:
+        raise ParameterError("kernel", f"must be one of {', '.join(KERNELS)}, got {kernel!r}")
     if base.uses_plant or plant_path:
+        if kernel != "numpy":
+            raise ParameterError("kernel", "the numba kernel runs the ideal path of the paper's laws "
+                                 "only (no plant, noise, control rate, migration, pair reference)")
         return _run_plant(cfgs, progress)
     k, n, m = len(cfgs), base.agents, base.dim
     inits = [initial_conditions(c, np.random.default_rng(c.seed)) for c in cfgs]
     pos0 = np.concatenate([p for p, _ in inits])
     vel0 = np.concatenate([v for _, v in inits])
+    if kernel == "numba":
+        return _run_numba(cfgs, pos0, vel0, progress)
     groups = np.repeat(np.arange(k), n) if k > 1 else None
     flock = Flock(pos0, vel0, base.model, groups=groups)
 
@@ -326,9 +339,13 @@ def run_many(
     pos = np.empty((k, n_samples, n, m))
     vel = np.empty((k, n_samples, n, m))
     metrics = {c: np.empty((k, n_samples)) for c in METRIC_COLUMNS}
+    after = n <= SERIES_DENSE_MAX_N  # small flocks: every sample's metrics at once, at the end
 
     def sample(s: int) -> None:
         t[s] = flock.t
+        if after:
+            pos[:, s], vel[:, s] = flock.pos.reshape(k, n, m), flock.vel.reshape(k, n, m)
+            return
         split = _group_pairs(flock.current_pairs(), k, n)  # the kernel's candidates, if valid
         for g in range(k):
             sl = slice(g * n, (g + 1) * n)
@@ -346,10 +363,36 @@ def run_many(
             sample(step // every)
             if progress is not None:
                 progress(step, steps)
+    if after:
+        for g in range(k):
+            for name, col in flock_metrics_series(pos[g], vel[g], base.model.radius_m,
+                                                  collision_m=cfgs[g].collision_m).items():
+                metrics[name][g] = col
     return [
         SimResult(c, t.copy(), pos[g], vel[g], {name: col[g] for name, col in metrics.items()})
         for g, c in enumerate(cfgs)
     ]
+
+
+def _run_numba(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
+               progress: ProgressFn | None) -> list[SimResult]:
+    """The ``Flock`` path compiled (flockctl.fast), then every sample's metrics."""
+    from flockctl import fast
+
+    if not fast.available():
+        raise ParameterError("kernel", fast.NUMBA_ERROR or "numba is not available")
+    base = cfgs[0]
+    k, n, m = len(cfgs), base.agents, base.dim
+    steps, every = base.steps, base.sample_every
+    P, V = fast.run_flock(pos0, vel0, base.model, steps, every, n_group=n, progress=progress)
+    t = (np.arange(P.shape[0]) * every) * base.model.dt_s  # as Flock.t: steps * dt
+    out = []
+    for g, c in enumerate(cfgs):
+        pos = np.ascontiguousarray(P[:, g * n:(g + 1) * n])
+        vel = np.ascontiguousarray(V[:, g * n:(g + 1) * n])
+        mt = flock_metrics_series(pos, vel, base.model.radius_m, collision_m=c.collision_m)
+        out.append(SimResult(c, t.copy(), pos, vel, mt))
+    return out
 
 
 def _group_pairs(ps, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]] | None:

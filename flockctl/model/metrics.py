@@ -224,3 +224,69 @@ def cross_pairs_within(
     a, b = rank[1][a_glob], rank[0][b_glob]
     order = np.lexsort((b, a))
     return a[order], b[order], dist[order]
+
+
+SERIES_DENSE_MAX_N = 128  # at or below, flock_metrics_series works on all pairs of a chunk of samples
+
+
+def flock_metrics_series(
+    pos_T: np.ndarray, vel_T: np.ndarray, radius_m: float, *, collision_m: float = 0.5,
+    chunk_elems: int = 1 << 17,
+) -> dict[str, np.ndarray]:
+    """``flock_metrics`` at every sample of (T, N, m) positions and velocities: column -> (T,).
+
+    Up to ``SERIES_DENSE_MAX_N`` agents every pair of a chunk of samples at once (a (C, N, N)
+    array of ``chunk_elems`` elements at most: one vectorised pass instead of T small calls);
+    above, ``flock_metrics`` per sample (cell lists, O(N)). The same numbers either way (a test
+    pins them; sums may differ in the last bits)."""
+    pos_T = np.asarray(pos_T, dtype=np.float64)
+    vel_T = np.asarray(vel_T, dtype=np.float64)
+    T, n, m = pos_T.shape
+    out = {c: np.empty(T) for c in METRIC_COLUMNS}
+    if n > SERIES_DENSE_MAX_N or n < 2:
+        for s in range(T):
+            for k, v in flock_metrics(pos_T[s], vel_T[s], radius_m, collision_m=collision_m).as_dict().items():
+                out[k][s] = v
+        return out
+    iu, ju = np.triu_indices(n, 1)
+    C = max(1, chunk_elems // (n * n))
+    for lo in range(0, T, C):
+        p, v = pos_T[lo:lo + C], vel_T[lo:lo + C]
+        sl = slice(lo, lo + p.shape[0])
+        d = p[:, ju] - p[:, iu]  # (C, P, m), pairs i < j as find_pairs' (I, J)
+        d2 = d[..., 0] * d[..., 0]
+        for c in range(1, m):
+            d2 += d[..., c] * d[..., c]
+        inr = d2 <= radius_m ** 2
+        A = np.zeros((p.shape[0], n, n), dtype=bool)
+        A[:, iu, ju] = inr
+        A[:, ju, iu] = inr
+        counts = A.sum(axis=2)
+        speed = np.sqrt(np.einsum("tij,tij->ti", v, v))
+        unit = v / np.where(speed > 1e-12, speed, np.inf)[..., None]
+        cos = np.einsum("tim,tjm->tij", unit, unit)
+        per = np.where(A, cos, 0.0).sum(axis=2)
+        has = counts > 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            g = np.where(has, per / np.where(has, counts, 1), 0.0).sum(axis=1) / has.sum(axis=1)
+        out["gamma"][sl] = np.where(inr.any(axis=1), g, np.nan)
+        out["min_separation"][sl] = np.sqrt(d2.min(axis=1))
+        out["neighbors_mean"][sl] = counts.mean(axis=1)
+        out["neighbors_min"][sl] = counts.min(axis=1)
+        out["neighbors_max"][sl] = counts.max(axis=1)
+        out["velocity_dispersion"][sl] = np.linalg.norm(v - v.mean(axis=1, keepdims=True), axis=2).mean(axis=1)
+        out["collisions"][sl] = np.count_nonzero(d2 < collision_m ** 2, axis=1)
+        out["cohesion_radius"][sl] = np.linalg.norm(p - p.mean(axis=1, keepdims=True), axis=2).max(axis=1)
+        out["speed_mean"][sl] = speed.mean(axis=1)
+        # largest component: min-label propagation over the adjacency, with pointer jumping
+        label = np.broadcast_to(np.arange(n), (p.shape[0], n)).copy()
+        while True:
+            new = np.minimum(label, np.where(A, label[:, None, :], n).min(axis=2))
+            new = np.take_along_axis(new, new, axis=1)
+            if np.array_equal(new, label):
+                break
+            label = new
+        sizes = np.zeros((p.shape[0], n), dtype=np.int64)
+        np.add.at(sizes, (np.arange(p.shape[0])[:, None], label), 1)
+        out["union"][sl] = sizes.max(axis=1) / n
+    return out
