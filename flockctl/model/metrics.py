@@ -202,9 +202,15 @@ def formation_rigidity(pos_T: np.ndarray, radius_m: float, *, chunk_elems: int =
         return float("nan")
     std = np.empty(I.size)
     step = max(1, chunk_elems // T)
+    comps = [np.ascontiguousarray(pos_T[:, :, c]) for c in range(pos_T.shape[2])]  # (T, N) each
     for lo in range(0, I.size, step):
         ii, jj = I[lo:lo + step], J[lo:lo + step]
-        std[lo:lo + step] = _norm_last(pos_T[:, jj] - pos_T[:, ii]).std(axis=0)
+        d2 = None
+        for x in comps:  # the sum of squares in component order, as np.linalg.norm
+            dx = x[:, jj] - x[:, ii]
+            dx *= dx
+            d2 = dx if d2 is None else np.add(d2, dx, out=d2)
+        std[lo:lo + step] = np.sqrt(d2).std(axis=0)
     return float(std.mean())
 
 

@@ -1,0 +1,202 @@
+"""End-to-end batch simulator: the `flockctl sim` command as a user runs it, against baselines
+measured in the same run (ratios: the machine may be shared).
+
+    python benchmarks/bench_sim.py                  # everything (~3-5 min)
+    python benchmarks/bench_sim.py --only scale     # n = 10,000 and 100,000 end to end
+    python benchmarks/bench_sim.py --only metrics   # O(n) metrics vs their dense forms
+    python benchmarks/bench_sim.py --only paper     # n = 50, 100 s vs a numpy O(n^2) baseline
+    python benchmarks/bench_sim.py --baseline-src DIR   # also time the command from another
+                                                    # source tree (e.g. `git archive` of main)
+
+Every command runs as a child process (start-up, imports and output files included); wall time
+from this process, peak RSS from the child's rusage (ru_maxrss). Nothing here is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+# The paper scenario written the straightforward way: dense O(n^2) numpy, the same initial
+# conditions as flockctl.sim.initial_conditions(seed 0), saves the final positions.
+BASELINE = r"""
+import math, sys
+import numpy as np
+n, steps, out = 50, int(sys.argv[1]), sys.argv[2]
+r, vmax, s, k, dt = 7.5, 5.0, 5.0, 0.1, 0.01
+rng = np.random.default_rng(0)
+pos = rng.uniform(0.0, 25.0, size=(n, 2))
+speed = rng.uniform(0.0, 1.0, size=n)
+heading = rng.uniform(0.0, 2 * math.pi, size=n)
+vel = np.column_stack([np.cos(heading), np.sin(heading)]) * speed[:, None]
+pos0 = pos.copy()
+eye = np.eye(n, dtype=bool)
+d0 = pos0[None, :, :] - pos0[:, None, :]
+for step in range(steps):
+    t = max(step * dt, dt)
+    d = pos[None, :, :] - pos[:, None, :]
+    dist = np.linalg.norm(d, axis=2)
+    A = (dist <= r) & ~eye
+    c = A.sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        psi = np.where(A, 1 - c[:, None] / dist, 0.0)
+    w = np.maximum(c / t, k * c)
+    a = ((psi + w[:, None] * A)[:, :, None] * d).sum(1) - (w[:, None, None] * A[:, :, None] * d0).sum(1)
+    na = np.linalg.norm(a, axis=1, keepdims=True)
+    a = np.where(na > s, a * s / np.maximum(na, 1e-300), a)
+    v = vel + a * dt
+    sp = np.linalg.norm(v, axis=1, keepdims=True)
+    vel = np.where(sp > 0, vmax * np.tanh(sp / vmax) * v / np.maximum(sp, 1e-300), 0)
+    pos = pos + vel * dt
+np.save(out, pos)
+"""
+
+
+def child(cmd: list[str], env: dict | None = None) -> tuple[float, float, int]:
+    """Run ``cmd``; returns (wall s, peak RSS MB, exit code)."""
+    t0 = time.perf_counter()
+    # cwd: the source tree itself (`python -m` puts the working directory first on sys.path)
+    src = (env or {}).get("PYTHONPATH", str(REPO))
+    proc = subprocess.Popen(cmd, env=env, cwd=src, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, ru = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        sys.stderr.write(proc.stderr.read().decode()[-2000:])
+    return wall, ru.ru_maxrss / 1024.0, proc.returncode
+
+
+def env_for(src: Path | None) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(src if src is not None else REPO)
+    return env
+
+
+def sim_cmd(out: Path, *args: str) -> list[str]:
+    return [sys.executable, "-m", "flockctl", "sim", "--no-plots", "--no-progress", "--out", str(out), *args]
+
+
+def have_numba() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def scale(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
+    print("end to end: flockctl sim --agents N --duration 2 --no-plots (200 steps, 21 samples; "
+          "start-up and outputs included)")
+    print(f"  {'N':>7} {'kernel':>7} {'source':>9} {'wall s':>8} {'agent-steps/s':>14} {'peak RSS MB':>12}")
+    rows = [(10_000, "numpy", None), (10_000, "numba", None), (100_000, "numpy", None)]
+    if baseline_src is not None:
+        rows.insert(1, (10_000, "numpy", baseline_src))
+    for n, kernel, src in rows:
+        if kernel == "numba" and not have_numba():
+            continue
+        args = ["--agents", str(n), "--duration", "2"] + (["--kernel", kernel] if kernel != "numpy" else [])
+        if kernel == "numba":  # compile (or load the cache) once outside the timing
+            child(sim_cmd(tmp / "warm", "--agents", "60", "--duration", "0.1", "--kernel", "numba"), env_for(src))
+        reps = repeat if n <= 10_000 else 1
+        res = [child(sim_cmd(tmp / f"s{n}", *args), env_for(src)) for _ in range(reps)]
+        wall = statistics.median(r[0] for r in res)
+        rss = max(r[1] for r in res)
+        print(f"  {n:>7} {kernel:>7} {'baseline' if src else 'this':>9} {wall:>8.2f} "
+              f"{n * 200 / wall:>14,.0f} {rss:>12.0f}")
+
+
+def metrics(tmp: Path) -> None:
+    from flockctl.model import find_pairs
+    from flockctl.model.metrics import formation_rigidity, largest_component_share
+    from flockctl.model.metrics_dense import formation_rigidity_dense, largest_component_share_dense
+    from flockctl.sim import SimConfig, run
+
+    print("metrics, O(n) (cell list) vs the dense forms they replaced, on one run's samples "
+          "(2 s, 21 samples):")
+    print(f"  {'N':>6} {'rigidity dense s':>17} {'O(n) s':>8} {'ratio':>7} {'dense n x n MB':>15}"
+          f" {'union dense ms':>15} {'O(n) ms':>8} {'ratio':>6}")
+    for n in (1_000, 4_000, 10_000):
+        res = run(SimConfig(agents=n, duration_s=2.0))
+        t0 = time.perf_counter()
+        a = formation_rigidity(res.pos, 7.5)
+        t_lin = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        b = formation_rigidity_dense(res.pos, 7.5)
+        t_dense = time.perf_counter() - t0
+        assert abs(a - b) <= 1e-12 * abs(b)
+        I, J = find_pairs(res.pos[-1], 7.5)
+        t0 = time.perf_counter()
+        for _ in range(5):
+            u1 = largest_component_share(I, J, n)
+        t_u = (time.perf_counter() - t0) / 5
+        t0 = time.perf_counter()
+        for _ in range(5):
+            u2 = largest_component_share_dense(I, J, n)
+        t_ud = (time.perf_counter() - t0) / 5
+        assert u1 == u2
+        mb = n * n * 2 * 8 / 1e6  # the (n, n, 2) float64 difference array of the dense form
+        print(f"  {n:>6} {t_dense:>17.3f} {t_lin:>8.3f} {t_dense / t_lin:>6.0f}x {mb:>15.0f}"
+              f" {t_ud * 1e3:>15.1f} {t_u * 1e3:>8.1f} {t_ud / t_u:>5.1f}x")
+
+
+def paper(tmp: Path, repeat: int) -> None:
+    print("paper scenario (n = 50, 100 s, 10,000 steps) as one command, against the numpy O(n^2) "
+          "baseline run alongside (each a fresh process; runs interleaved, medians):")
+    base_cmd = [sys.executable, "-c", BASELINE, "10000", str(tmp / "base_final.npy")]
+    variants = [("baseline numpy O(n^2)", base_cmd),
+                ("flockctl sim", sim_cmd(tmp / "p_numpy"))]
+    if have_numba():
+        child(sim_cmd(tmp / "warm", "--agents", "50", "--duration", "0.1", "--kernel", "numba"), env_for(None))
+        variants.append(("flockctl sim --kernel numba", sim_cmd(tmp / "p_numba", "--kernel", "numba")))
+    times: dict[str, list[float]] = {name: [] for name, _ in variants}
+    for _ in range(repeat):
+        for name, cmd in variants:
+            wall, _, rc = child(cmd, env_for(None))
+            if rc == 0:
+                times[name].append(wall)
+    base = statistics.median(times[variants[0][0]])
+    for name, _ in variants:
+        w = statistics.median(times[name])
+        print(f"  {name:<30} {w:6.2f} s  (runs {', '.join(f'{x:.2f}' for x in times[name])})"
+              f"   {w / base:.2f}x the baseline")
+    final = np.load(tmp / "base_final.npy")
+    for tag in ("p_numpy", "p_numba"):
+        f = tmp / tag / "trajectory.npz"
+        if f.exists():
+            print(f"  {tag[2:]}: final positions vs the baseline's: max |diff| "
+                  f"{np.abs(np.load(f)['pos'][-1] - final).max():.1e} m")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", choices=["scale", "metrics", "paper"])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--baseline-src", type=Path, help="another source tree to time the command from")
+    args = ap.parse_args()
+    load = os.getloadavg()
+    print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+          f"(shared: compare ratios, not absolute times)")
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        if args.only in (None, "metrics"):
+            metrics(tmp)
+        if args.only in (None, "scale"):
+            scale(tmp, args.repeat, args.baseline_src)
+        if args.only in (None, "paper"):
+            paper(tmp, args.repeat)
+    load = os.getloadavg()
+    print(f"load average after {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
