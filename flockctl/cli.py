@@ -182,6 +182,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     with ctx:
         rows, info = run_grid(grid, dask=args.dask, workers=args.workers, progress=cb)
     path = write_sweep(grid, rows, info, Path(args.out), plots=not args.no_plots)
+    if "cases_s" in info:
+        print(f"  Dask: cluster ready in {info['cluster_start_s']:.1f} s, cases run in {info['cases_s']:.1f} s")
     print(f"  {len(rows)} rows in {path} ({info['wall_s']:.1f} s wall; sweep.json"
           f"{', sweep.png' if not args.no_plots else ''})")
     return 0

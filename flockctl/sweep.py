@@ -187,6 +187,7 @@ def run_grid(grid: Grid, *, dask: str | None = None, workers: int | None = None,
         info = {"backend": "local", "workers": 1}
     else:
         with _dask_client(dask, workers) as (client, desc):
+            desc["cluster_start_s"] = time.perf_counter() - t0
             futures = client.map(run_case, list(grid.cases), key=[f"flockctl-case-{c.index}-{_token(c)}"
                                                                 for c in grid.cases])
             from distributed import as_completed
@@ -197,6 +198,7 @@ def run_grid(grid: Grid, *, dask: str | None = None, workers: int | None = None,
                 if progress:
                     progress(i + 1, n)
             info = {"backend": "dask", **desc}
+            info["cases_s"] = time.perf_counter() - t0 - desc["cluster_start_s"]
     rows = [r for c in sorted(by_case) for r in by_case[c]]
     info["wall_s"] = time.perf_counter() - t0
     return rows, info

@@ -60,14 +60,19 @@ class FlockMetrics:
         return asdict(self)
 
 
-def gamma_alignment(vel: np.ndarray, I: np.ndarray, J: np.ndarray, n: int) -> float:
-    """The paper's gamma over the neighbour pairs ``(I, J)`` (unordered)."""
+def gamma_alignment(vel: np.ndarray, I: np.ndarray, J: np.ndarray, n: int,
+                    counts: np.ndarray | None = None) -> float:
+    """The paper's gamma over the neighbour pairs ``(I, J)`` (unordered); ``counts``: each
+    agent's number of pairs, if known."""
     if I.size == 0:
         return float("nan")
     speed = np.linalg.norm(vel, axis=1)
-    unit = vel / np.where(speed > 1e-12, speed, np.inf)[:, None]
-    cos = np.einsum("ij,ij->i", unit[I], unit[J])
-    counts = np.bincount(I, minlength=n) + np.bincount(J, minlength=n)
+    unitT = np.ascontiguousarray((vel / np.where(speed > 1e-12, speed, np.inf)[:, None]).T)
+    cos = unitT[0].take(I) * unitT[0].take(J)
+    for c in range(1, unitT.shape[0]):
+        cos += unitT[c].take(I) * unitT[c].take(J)
+    if counts is None:
+        counts = np.bincount(I, minlength=n) + np.bincount(J, minlength=n)
     per_agent = np.bincount(I, cos, minlength=n) + np.bincount(J, cos, minlength=n)
     has = counts > 0
     return float(np.mean(per_agent[has] / counts[has]))
@@ -144,8 +149,11 @@ def flock_metrics(
     vel = np.asarray(vel, dtype=np.float64)
     n = pos.shape[0]
     I, J = pairs if pairs is not None else find_pairs(pos, radius_m)
-    d = pos[J] - pos[I]
-    d2 = np.einsum("ij,ij->i", d, d)
+    posT = np.ascontiguousarray(pos.T)  # one contiguous row per component: fast gathers
+    d2 = np.zeros(I.size)
+    for x in posT:
+        dx = x.take(J) - x.take(I)
+        d2 += dx * dx
     inr = d2 <= radius_m**2
     I, J, d2 = I[inr], J[inr], d2[inr]
     counts = np.bincount(I, minlength=n) + np.bincount(J, minlength=n)
@@ -153,7 +161,7 @@ def flock_metrics(
     speed = np.linalg.norm(vel, axis=1)
     centroid = pos.mean(axis=0)
     return FlockMetrics(
-        gamma=gamma_alignment(vel, I, J, n),
+        gamma=gamma_alignment(vel, I, J, n, counts),
         min_separation=float(np.sqrt(d2.min())) if d2.size else min_separation(pos, I, J),
         neighbors_mean=float(counts.mean()) if n else float("nan"),
         neighbors_min=int(counts.min()) if n else 0,
