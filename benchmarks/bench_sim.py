@@ -5,6 +5,7 @@ measured in the same run (ratios: the machine may be shared).
     python benchmarks/bench_sim.py --only scale     # n = 10,000 and 100,000 end to end
     python benchmarks/bench_sim.py --only metrics   # O(n) metrics vs their dense forms
     python benchmarks/bench_sim.py --only paper     # n = 50, 100 s vs a numpy O(n^2) baseline
+    python benchmarks/bench_sim.py --only kernel    # --kernel numba vs numpy, per model step
     python benchmarks/bench_sim.py --baseline-src DIR   # also time the command from another
                                                     # source tree (e.g. `git archive` of main)
 
@@ -177,9 +178,37 @@ def paper(tmp: Path, repeat: int) -> None:
                   f"{np.abs(np.load(f)['pos'][-1] - final).max():.1e} m")
 
 
+def kernel() -> None:
+    """The compiled kernel against the numpy Flock, per model step, in this process."""
+    if not have_numba():
+        print("kernel: numba is not installed (pip install 'flockctl[fast]'): skipped")
+        return
+    from flockctl import fast
+    from flockctl.model import Flock, ModelParams
+    from flockctl.sim import SimConfig, initial_conditions
+
+    p = ModelParams()
+    print("kernel per model step, in process (numba compiled once before): --kernel numba vs numpy Flock")
+    print(f"  {'n':>6} {'numba us/step':>14} {'numpy us/step':>14} {'ratio':>6}")
+    for n in (50, 200, 2_000, 10_000):
+        pos, vel = initial_conditions(SimConfig(agents=n), np.random.default_rng(0))
+        fast.run_flock(pos, vel, p, 2, 1)
+        steps = max(200, int(2e6 / n))
+        t0 = time.perf_counter()
+        fast.run_flock(pos, vel, p, steps, 10)
+        a = (time.perf_counter() - t0) / steps
+        f = Flock(pos, vel, p)
+        ns = min(steps, 2000)
+        t0 = time.perf_counter()
+        for _ in range(ns):
+            f.step()
+        b = (time.perf_counter() - t0) / ns
+        print(f"  {n:>6} {a * 1e6:>14.1f} {b * 1e6:>14.1f} {a / b:>6.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--only", choices=["scale", "metrics", "paper"])
+    ap.add_argument("--only", choices=["scale", "metrics", "paper", "kernel"])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--baseline-src", type=Path, help="another source tree to time the command from")
     args = ap.parse_args()
@@ -194,6 +223,8 @@ def main() -> None:
             scale(tmp, args.repeat, args.baseline_src)
         if args.only in (None, "paper"):
             paper(tmp, args.repeat)
+        if args.only in (None, "kernel"):
+            kernel()
     load = os.getloadavg()
     print(f"load average after {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
 

@@ -98,3 +98,8 @@ def test_cli_local_sweep_writes_csv_json_and_figure(tmp_path, capsys):
     assert [r["seed"] for r in rows] == ["0", "1", "2"]
     assert all(np.isfinite(float(r["gamma_final"])) for r in rows)
     assert (tmp_path / "o" / "sweep.png").exists()
+
+
+def test_the_shipped_example_grid_loads():
+    g = load_grid(Path(__file__).resolve().parents[1] / "configs" / "sweep_example.toml")
+    assert len(g.cases) == 8 and len(g.seeds) == 4
