@@ -15,6 +15,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 import numpy as np  # noqa: E402
 
 TRAIL_S = 3.0
@@ -52,8 +53,9 @@ def snapshots(t, pos, vel, path: Path, *, title: str = "") -> Path:
     for ax, ts, letter in zip(axes, times, "abcde"):
         s = int(np.argmin(np.abs(t - ts)))
         lo = max(0, s - trail)
-        for i in range(pos.shape[1]):
-            ax.plot(pos[lo : s + 1, i, 0], pos[lo : s + 1, i, 1], color="green", lw=0.8)
+        # every trail in one LineCollection: one artist, not one per agent (n = 10,000 plots fast)
+        trails = np.swapaxes(pos[lo : s + 1, :, :2], 0, 1)  # (n, points, 2)
+        ax.add_collection(LineCollection(trails, colors="green", linewidths=0.8))
         p, v = pos[s], vel[s]
         ax.scatter(p[:, 0], p[:, 1], s=8, color="black", zorder=3)
         ax.quiver(p[:, 0], p[:, 1], v[:, 0], v[:, 1], color="red", angles="xy",
