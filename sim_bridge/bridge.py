@@ -163,9 +163,10 @@ class SimBridge:
             self.spawn_ned_m[:, 0], self.spawn_ned_m[:, 1], lat0, lon0
         )
         self.commanders: list[Commander] = []
+        k0 = cfg.first_id  # this bridge's vehicle i is the swarm's vehicle k0 + i
         for i in range(n):
-            params = ParamStore(cfg.params, sysid=i + 1)
-            c = Commander(i, i + 1, self.dyn, VehicleGeo(self.spawn_ned_m[i].copy(), alt0), params)
+            params = ParamStore(cfg.params, sysid=k0 + i + 1)
+            c = Commander(i, k0 + i + 1, self.dyn, VehicleGeo(self.spawn_ned_m[i].copy(), alt0), params)
             c.world_lat0, c.world_lon0 = lat0, lon0
             self.commanders.append(c)
         self.script: FaultScript | None = (
@@ -232,7 +233,8 @@ class SimBridge:
         try:
             for i in range(self.n):
                 codec_args = self._codec_args(i)
-                remote = (cfg.remote_addr, cfg.base_port + i)
+                g = cfg.first_id + i  # the vehicle's id in the swarm: its sysid and ports
+                remote = (cfg.remote_addr, cfg.base_port + g)
                 api = Link(
                     self,
                     i,
@@ -240,9 +242,9 @@ class SimBridge:
                     remote,
                     self._rates(ONBOARD_RATES_HZ),
                     self._link_rng(i, 0),
-                    LinkCodec(i + 1, 1, *codec_args, link_id=0),
+                    LinkCodec(g + 1, 1, *codec_args, link_id=0),
                 )
-                await self._open(loop, api, cfg.api_bind_base + i if cfg.api_bind_base else 0)
+                await self._open(loop, api, cfg.api_bind_base + g if cfg.api_bind_base else 0)
                 self.api_links.append(api)
                 self.vehicle_links[i].append(api)
                 gcs: Link | None = None
@@ -254,9 +256,9 @@ class SimBridge:
                         (cfg.remote_addr, cfg.gcs_port),
                         self._rates(NORMAL_RATES_HZ),
                         self._link_rng(i, 1),
-                        LinkCodec(i + 1, 1, *codec_args, link_id=1),
+                        LinkCodec(g + 1, 1, *codec_args, link_id=1),
                     )
-                    await self._open(loop, gcs, cfg.gcs_bind_base + i if cfg.gcs_bind_base else 0)
+                    await self._open(loop, gcs, cfg.gcs_bind_base + g if cfg.gcs_bind_base else 0)
                     self.vehicle_links[i].append(gcs)
                 self.gcs_links.append(gcs)
                 self.sp_channels.append(
@@ -813,6 +815,7 @@ class SimBridge:
             landed_state=[c.landed_state for c in self.commanders],
             battery_frac=st.battery_frac.copy(),
             motor_failed=np.array([c.motor_failed for c in self.commanders]),
+            first_id=self.cfg.first_id,
         )
 
     # ------------------------------------------------------------------ info
@@ -822,6 +825,7 @@ class SimBridge:
 
     def ports(self) -> dict[str, Any]:
         return {
+            "first_id": self.cfg.first_id,
             "api_remote": [link.remote[1] for link in self.api_links],
             "api_local": [link.local_port for link in self.api_links],
             "gcs_local": [lk.local_port if lk else None for lk in self.gcs_links],

@@ -55,6 +55,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--gcs-port", type=int, default=14550, help="GCS link destination port (0 = no GCS links)"
     )
     p.add_argument(
+        "--first-id", type=int, default=0,
+        help="swarm id of this bridge's first vehicle: its vehicles are ids K..K+N-1 (sysid "
+        "K+1.., ports base+K..); several bridges serve one swarm (docs/sim_bridge.md)",
+    )
+    p.add_argument(
+        "--swarm-vehicles", type=int, default=None,
+        help="the whole swarm's size across bridges, for the grid/random spawn layout "
+        "(default first-id + vehicles)",
+    )
+    p.add_argument(
         "--api-bind-base",
         type=int,
         default=14580,
@@ -139,6 +149,8 @@ def config_from_args(a: argparse.Namespace) -> BridgeConfig:
             raise ConfigError(f"--stream {item!r}: must be NAME=HZ") from None
     kw = {
         "vehicles": a.vehicles,
+        "first_id": a.first_id,
+        "swarm_vehicles": a.swarm_vehicles,
         "base_port": a.base_port,
         "gcs_port": a.gcs_port,
         "api_bind_base": a.api_bind_base,

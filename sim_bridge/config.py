@@ -29,6 +29,14 @@ class BridgeConfig:
     ``remote_addr:(base_port + i)``; its GCS link binds ``gcs_bind_base + i`` and sends to
     ``remote_addr:gcs_port`` (``gcs_port = 0`` disables the GCS links).
 
+    ``first_id`` (default 0) lets several bridges share one swarm: vehicle ``i`` of this bridge is
+    the swarm's vehicle ``first_id + i`` - MAVLink sysid ``first_id + i + 1``, ports
+    ``base_port + first_id + i`` (and the bind bases likewise), ground-truth ``id``
+    ``first_id + i``, and the ``grid`` / ``random`` spawn point of that global id in a swarm of
+    ``swarm_vehicles`` (default ``first_id + vehicles``; give every bridge the swarm's total and
+    bridges of ids 0..k-1 and k..n-1 spawn exactly as one bridge of n). Fault scripts and
+    per-vehicle overrides address this bridge's vehicles by their local index ``i``.
+
     ``spawn`` is ``"grid"``, ``"random"``, a path to a JSON/CSV file of ENU positions, or an
     array-like of shape (N, 2) or (N, 3): east, north[, up] metres about ``home`` (up is
     ignored: vehicles spawn on the ground).
@@ -76,6 +84,8 @@ class BridgeConfig:
     signing_key: bytes | None = None  # 32 bytes: sign outgoing and verify incoming
     signing_required: bool = False  # MAV_SIGN_CFG 2: refuse unsigned (MAVSDK cannot sign!)
     gcs_link: bool = True
+    first_id: int = 0  # the swarm's id of this bridge's vehicle 0 (several bridges, one swarm)
+    swarm_vehicles: int | None = None  # the whole swarm's size, for the spawn layout
 
     def __post_init__(self) -> None:
         def need(cond: bool, key: str, msg: str) -> None:
@@ -91,12 +101,25 @@ class BridgeConfig:
             v = getattr(self, key)
             need(isinstance(v, int) and 0 <= v <= 65535, key, "must be a port number 0..65535")
         need(
-            self.api_bind_base == 0 or self.api_bind_base + self.vehicles <= 65536,
+            isinstance(self.first_id, int) and not isinstance(self.first_id, bool)
+            and 0 <= self.first_id and self.first_id + self.vehicles <= 255,
+            "first_id",
+            "must be an integer >= 0 with first_id + vehicles <= 255 (MAVLink sysids 1..255)",
+        )
+        need(
+            self.swarm_vehicles is None or (
+                isinstance(self.swarm_vehicles, int) and not isinstance(self.swarm_vehicles, bool)
+                and self.first_id + self.vehicles <= self.swarm_vehicles <= 255),
+            "swarm_vehicles",
+            "must be an integer with first_id + vehicles <= swarm_vehicles <= 255",
+        )
+        need(
+            self.api_bind_base == 0 or self.api_bind_base + self.first_id + self.vehicles <= 65536,
             "api_bind_base",
             "too high for N",
         )
         need(
-            self.base_port == 0 or self.base_port + self.vehicles <= 65536,
+            self.base_port == 0 or self.base_port + self.first_id + self.vehicles <= 65536,
             "base_port",
             "too high for N",
         )
@@ -160,14 +183,17 @@ def spawn_positions_enu(cfg: BridgeConfig) -> np.ndarray:
     """Spawn points of all vehicles, (N, 3) ENU metres about ``cfg.home`` (up = 0)."""
     n = cfg.vehicles
     s = cfg.spawn
+    # grid / random: the points of ids k..k+n-1 in the layout of the whole swarm (total vehicles)
+    k = cfg.first_id
+    total = cfg.swarm_vehicles if cfg.swarm_vehicles is not None else k + n
     if isinstance(s, str) and s == "grid":
-        cols = math.ceil(math.sqrt(n))
-        idx = np.arange(n)
+        cols = math.ceil(math.sqrt(total))
+        idx = np.arange(k, k + n)
         pts = np.stack([(idx % cols) * cfg.spacing_m, (idx // cols) * cfg.spacing_m], axis=1)
     elif isinstance(s, str) and s == "random":
         rng = np.random.default_rng(cfg.seed + 7919)
-        side = cfg.spacing_m * math.ceil(math.sqrt(n))
-        pts = rng.uniform(0.0, side, size=(n, 2))
+        side = cfg.spacing_m * math.ceil(math.sqrt(total))
+        pts = rng.uniform(0.0, side, size=(total, 2))[k:k + n]
     elif isinstance(s, (str, Path)):
         pts = _read_spawn_file(Path(s))
     else:

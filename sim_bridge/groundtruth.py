@@ -58,6 +58,7 @@ class Truth:
     landed_state: list[int]
     battery_frac: np.ndarray
     motor_failed: np.ndarray
+    first_id: int = 0  # the swarm's id of vehicle 0 here (BridgeConfig.first_id)
 
     def records(self, start: int = 0, stop: int | None = None) -> list[dict[str, Any]]:
         """JSON-ready per-vehicle dicts (the datagram ``vehicles`` entries)."""
@@ -68,8 +69,8 @@ class Truth:
         for i in range(start, stop):
             out.append(
                 {
-                    "id": i,
-                    "sysid": i + 1,
+                    "id": self.first_id + i,
+                    "sysid": self.first_id + i + 1,
                     "pos_enu_m": pos[i],
                     "vel_enu_m_s": vel[i],
                     "lat_deg": float(self.lat_deg[i]),
