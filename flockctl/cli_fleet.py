@@ -95,6 +95,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
+        bridges=args.bridges,
     )
     summary = asyncio.run(run_swarm(opts))
     print_summary(summary)
@@ -182,6 +183,9 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--faults", help="sim_bridge fault script (TOML/JSON)")
     p.add_argument("--packet-loss", type=float, default=0.0,
                    help="loss ratio on every MAVLink link, both ways (0..1)")
+    p.add_argument("--bridges", type=int, default=1,
+                   help="sim_bridge processes to split the vehicles over (--first-id ranges; "
+                        "docs/sim_bridge.md)")
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
                    help="Zenoh state relay (one digest per 50 ms instead of N states): auto = N > 20")
     p.add_argument("--no-plots", action="store_true")

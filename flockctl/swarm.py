@@ -78,6 +78,9 @@ class SwarmOptions:
     relay: bool | None = None
     #: PX4 parameters for the simulated vehicles (sim_bridge --param), e.g. {"RTL_RETURN_ALT": 15}
     px4_params: tuple[tuple[str, float], ...] = ()
+    #: sim_bridge processes the vehicles are split over (contiguous id ranges, --first-id): one
+    #: swarm served by several bridges, as across machines (docs/sim_bridge.md)
+    bridges: int = 1
 
     @property
     def use_relay(self) -> bool:
@@ -90,6 +93,10 @@ class SwarmOptions:
             raise ValueError("duration must be > 0")
         if not 0.0 <= self.packet_loss < 1.0:
             raise ValueError("packet loss must be in [0, 1)")
+        if not isinstance(self.bridges, int) or not 1 <= self.bridges <= self.vehicles:
+            raise ValueError("bridges must be an integer in 1..vehicles")
+        if self.bridges > 1 and self.faults:
+            raise ValueError("a fault script addresses one bridge's vehicles: use bridges = 1")
 
 
 def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.ndarray:
@@ -163,7 +170,10 @@ class TruthRecorder(asyncio.DatagramProtocol):
         self.landed: list[np.ndarray] = []
         self.failed: list[np.ndarray] = []
         self.modes: list[list[str]] = []
-        self._partial: dict[int, dict[int, dict]] = {}
+        self._partial: dict[tuple, dict[int, dict]] = {}  # (source, seq) -> id -> vehicle
+        self._latest: dict[Any, dict[int, dict]] = {}  # source -> its latest complete snapshot
+        self._latest_t: dict[Any, float] = {}
+        self._primary: Any = None  # the first source: its clock is the sim_t series
         self._dec = msgspec.json.Decoder(_TruthDecoder)
         self.transport: asyncio.DatagramTransport | None = None
         self.bad = 0
@@ -179,18 +189,29 @@ class TruthRecorder(asyncio.DatagramProtocol):
             return
         if msg.type != "truth":
             return
-        got = self._partial.setdefault(msg.seq, {})
+        key = (addr, msg.seq)  # one snapshot of one bridge (several bridges: --first-id ranges)
+        got = self._partial.setdefault(key, {})
+        got.setdefault(-1 - msg.part, {})  # parts seen (negative keys: never a vehicle id)
         for v in msg.vehicles:
             got[int(v["id"])] = v
-        if len(got) < self.n:
+        if sum(1 for k in got if k < 0) < msg.parts:
             if len(self._partial) > 8:  # a lost part: forget old incomplete samples
-                for k in sorted(self._partial)[:-4]:
+                for k in sorted(self._partial, key=lambda q: q[1])[:-4]:
                     self._partial.pop(k, None)
             return
-        del self._partial[msg.seq]
-        vs = [got[i] for i in range(self.n)]
+        del self._partial[key]
+        if self._primary is None:
+            self._primary = addr
+        self._latest[addr] = {i: v for i, v in got.items() if i >= 0}
+        self._latest_t[addr] = msg.t_s
+        merged: dict[int, dict] = {}
+        for snap in self._latest.values():
+            merged.update(snap)
+        if any(i not in merged for i in range(self.n)):
+            return
+        vs = [merged[i] for i in range(self.n)]
         self.wall.append(time.time())
-        self.sim_t.append(msg.t_s)
+        self.sim_t.append(self._latest_t.get(self._primary, msg.t_s))
         self.pos.append(np.array([v["pos_enu_m"] for v in vs], dtype=float))
         self.vel.append(np.array([v["vel_enu_m_s"] for v in vs], dtype=float))
         self.armed.append(np.array([bool(v["armed"]) for v in vs]))
@@ -256,11 +277,25 @@ class Swarm:
             args += ["--faults", str(self.opts.faults)]
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
-        self.bridge = await self._stack.enter_async_context(BridgeProcess(args, startup_timeout_s=60.0))
+        self.bridges = []
+        for k, ids in enumerate(np.array_split(np.arange(self.n), self.opts.bridges)):
+            a = list(args)
+            if self.opts.bridges > 1:  # vehicles ids[0].. of the swarm, their own spawn points
+                part = self.out / f"spawn_{k}.json"
+                part.write_text(json.dumps(spawn[ids].round(3).tolist()))
+                a[a.index("--vehicles") + 1] = str(len(ids))
+                a[a.index("--spawn") + 1] = str(part)
+                a += ["--first-id", str(int(ids[0])), "--swarm-vehicles", str(self.n)]
+            self.bridges.append(await self._stack.enter_async_context(
+                BridgeProcess(a, startup_timeout_s=60.0)))
+        self.bridge = self.bridges[0]
         self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
         if self.opts.packet_loss > 0:
-            await self.bridge_request({"cmd": "fault", "vehicles": "all",
-                                       "set": {"api_loss": self.opts.packet_loss}})
+            for b in self.bridges:
+                self.truth_control = ("127.0.0.1", b.ready["truth"]["control"])
+                await self.bridge_request({"cmd": "fault", "vehicles": "all",
+                                           "set": {"api_loss": self.opts.packet_loss}})
+            self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
         zc = ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{self.zenoh_port}",),
                          multicast_scouting=False, gossip_scouting=False)
         self.bus = await self._stack.enter_async_context(
