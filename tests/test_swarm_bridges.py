@@ -31,3 +31,37 @@ def test_bridges_option_checked():
     with pytest.raises(ValueError):
         SwarmOptions(vehicles=4, bridges=2, faults="f.toml")
     assert Swarm  # the class the CLI's --bridges reaches
+
+
+def _dgram(seq, t, ids, part=0, parts=1):
+    vs = [{"id": i, "sysid": i + 1, "pos_enu_m": [float(i), t, 0.0], "vel_enu_m_s": [0.0, 0.0, 0.0],
+           "armed": False, "landed_state": 1, "mode": "HOLD"} for i in ids]
+    return json.dumps({"type": "truth", "seq": seq, "t_s": t, "part": part, "parts": parts,
+                       "vehicles": vs}).encode()
+
+
+def test_truth_recorder_combines_the_latest_of_each_bridge():
+    from flockctl.swarm import TruthRecorder
+
+    rec = TruthRecorder(4)
+    a, b = ("127.0.0.1", 1), ("127.0.0.1", 2)
+    rec.datagram_received(_dgram(7, 1.0, [0, 1]), a)
+    assert rec.wall == []  # bridge b not heard yet: no full sample
+    rec.datagram_received(_dgram(3, 0.98, [2], part=0, parts=2), b)  # b: a snapshot in two parts
+    assert rec.wall == []
+    rec.datagram_received(_dgram(3, 0.98, [3], part=1, parts=2), b)
+    assert len(rec.wall) == 1 and rec.sim_t == [1.0]  # the first bridge's clock
+    np.testing.assert_array_equal(rec.pos[-1][:, 0], [0, 1, 2, 3])
+    rec.datagram_received(_dgram(8, 1.02, [0, 1]), a)  # a moves on: combined with b's latest
+    assert len(rec.wall) == 2 and rec.pos[-1][0, 1] == 1.02 and rec.pos[-1][3, 1] == 0.98
+
+
+def test_truth_recorder_one_bridge_as_before():
+    from flockctl.swarm import TruthRecorder
+
+    rec = TruthRecorder(3)
+    a = ("127.0.0.1", 1)
+    rec.datagram_received(_dgram(1, 0.5, [0, 1], part=0, parts=2), a)
+    assert rec.wall == []
+    rec.datagram_received(_dgram(1, 0.5, [2], part=1, parts=2), a)
+    assert len(rec.wall) == 1 and rec.sim_t == [0.5]
