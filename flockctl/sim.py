@@ -22,7 +22,9 @@ import numpy as np
 from flockctl.errors import ParameterError
 from flockctl.model import Flock, ModelParams, VerletList, accel_batch, flock_metrics, saturate_speed
 from flockctl.model.field import FieldParams, check_field_model, extrapolate_references, field_batch_step
-from flockctl.model.metrics import METRIC_COLUMNS
+from flockctl.model.navigation import FrameState, NavParams, SteerCommand, anchor_centroid, frame_step
+from flockctl.model.metrics import METRIC_COLUMNS, SERIES_DENSE_MAX_N, cross_pairs_within, flock_metrics_series
+from flockctl.model.metrics import formation_rigidity as pair_distance_std
 from flockctl.model.plant import NoiseParams, PlantParams, PlantState, advance_bias, measure, plant_step
 
 PAPER_SQUARE_M = 25.0
@@ -57,8 +59,13 @@ class SimConfig:
     #: rate of the control loop (Hz); None = every model step. Measurements are taken at each
     #: tick and held; the command is held between ticks; the model is sub-stepped at dt.
     control_rate_hz: float | None = None
-    #: common migration velocity (m/s), one value per axis; None = no migration
+    #: common migration velocity (m/s), one value per axis; None = no migration. Field law: the
+    #: command ``migrate`` from t = 0 (the frame ramps to it at ``nav.accel_m_s2``)
     migrate_m_s: tuple[float, ...] | None = None
+    #: field law: the command ``goto`` (a point of the frame, m) from t = 0; None = none
+    goto_m: tuple[float, ...] | None = None
+    #: field law: how commands are flown (cruise speed, ramps)
+    nav: NavParams = NavParams()
     #: minimum spacing of the initial placement (m); None = the paper's plain uniform square
     min_spacing_m: float | None = None
     #: p(0) is the mean of the measurements over this hover before the start (s; plant path)
@@ -111,6 +118,16 @@ class SimConfig:
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in mig
             ):
                 raise ParameterError("migrate_m_s", f"must be {self.dim} finite numbers, got {mig!r}")
+        if self.goto_m is not None:
+            g = self.goto_m
+            if not isinstance(g, tuple) or len(g) != self.dim or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in g
+            ):
+                raise ParameterError("goto_m", f"must be {self.dim} finite numbers, got {g!r}")
+            if self.law != "field":
+                raise ParameterError("goto_m", "goto is a command of the field law (--model field)")
+            if self.migration is not None:
+                raise ParameterError("goto_m", "give either a migration or a goto, not both")
         if not isinstance(self.p0_average_s, (int, float)) or not math.isfinite(self.p0_average_s) \
                 or self.p0_average_s < 0:
             raise ParameterError("p0_average_s", f"must be >= 0, got {self.p0_average_s!r}")
@@ -154,7 +171,7 @@ class SimConfig:
         return (
             self.law == "field" or not self.plant.ideal or not self.noise.zero
             or self.control_rate_hz is not None or self.migration is not None
-            or self.model.reference == "pair" or self.scenario != "paper"
+            or self.model.reference == "pair" or self.scenario != "paper" or self.goto_m is not None
         )
 
     @property
@@ -162,6 +179,15 @@ class SimConfig:
         if self.migrate_m_s is None or not any(self.migrate_m_s):
             return None
         return np.asarray(self.migrate_m_s, dtype=np.float64)
+
+    @property
+    def steer(self) -> SteerCommand:
+        """The field law's command: goto, migrate, or station keeping."""
+        if self.goto_m is not None:
+            return SteerCommand.goto(self.goto_m)
+        if self.migration is not None:
+            return SteerCommand.migrate(self.migrate_m_s)
+        return SteerCommand()
 
     @property
     def substeps(self) -> int:
@@ -288,34 +314,48 @@ class SimResult:
 ProgressFn = Callable[[int, int], None]
 
 
-def run(cfg: SimConfig, progress: ProgressFn | None = None) -> SimResult:
+KERNELS: tuple[str, ...] = ("numpy", "numba")
+
+
+def run(cfg: SimConfig, progress: ProgressFn | None = None, *, kernel: str = "numpy") -> SimResult:
     """Integrate one flock for ``cfg.duration_s``; sample every ``cfg.sample_period_s``."""
-    return run_many([cfg], progress)[0]
+    return run_many([cfg], progress, kernel=kernel)[0]
 
 
 def run_many(
-    cfgs: Sequence[SimConfig], progress: ProgressFn | None = None, *, plant_path: bool = False
+    cfgs: Sequence[SimConfig], progress: ProgressFn | None = None, *, plant_path: bool = False,
+    kernel: str = "numpy",
 ) -> list[SimResult]:
     """Integrate independent flocks (same law, size and duration) in one ensemble.
 
     Runs with an ideal plant, exact measurements, no migration and the paper's law take the
     ``Flock`` path; anything else (or ``plant_path=True``) the vehicle-model path, which also
     tracks the minimum separation at every model step (``extra["min_separation_steps_m"]``).
+    ``kernel="numba"`` runs the ``Flock`` path compiled (``flockctl.fast``, the optional extra;
+    pinned to numpy by tests); numpy is the default and the reference.
     """
     if not cfgs:
         return []
     base = cfgs[0]
     key = lambda c: (c.model, c.agents, c.dim, c.duration_s, c.sample_period_s, c.law, c.plant,
                      c.noise, c.field, c.control_rate_hz, c.migrate_m_s, c.scenario, c.merge_gap_m,
-                     c.merge_speed_m_s, c.merge_engage_s, c.pair_gap_s, c.p0_average_s, c.field_extrapolate)
+                     c.merge_speed_m_s, c.merge_engage_s, c.pair_gap_s, c.p0_average_s, c.field_extrapolate,
+                     c.goto_m, c.nav)
     if any(key(c) != key(base) for c in cfgs[1:]):
         raise ValueError("run_many needs configs that differ only in seed / initial placement")
+    if kernel not in KERNELS:
+        raise ParameterError("kernel", f"must be one of {', '.join(KERNELS)}, got {kernel!r}")
     if base.uses_plant or plant_path:
+        if kernel != "numpy":
+            raise ParameterError("kernel", "the numba kernel runs the ideal path of the paper's laws "
+                                 "only (no plant, noise, control rate, migration, pair reference)")
         return _run_plant(cfgs, progress)
     k, n, m = len(cfgs), base.agents, base.dim
     inits = [initial_conditions(c, np.random.default_rng(c.seed)) for c in cfgs]
     pos0 = np.concatenate([p for p, _ in inits])
     vel0 = np.concatenate([v for _, v in inits])
+    if kernel == "numba":
+        return _run_numba(cfgs, pos0, vel0, progress)
     groups = np.repeat(np.arange(k), n) if k > 1 else None
     flock = Flock(pos0, vel0, base.model, groups=groups)
 
@@ -325,14 +365,20 @@ def run_many(
     pos = np.empty((k, n_samples, n, m))
     vel = np.empty((k, n_samples, n, m))
     metrics = {c: np.empty((k, n_samples)) for c in METRIC_COLUMNS}
+    after = n <= SERIES_DENSE_MAX_N  # small flocks: every sample's metrics at once, at the end
 
     def sample(s: int) -> None:
         t[s] = flock.t
+        if after:
+            pos[:, s], vel[:, s] = flock.pos.reshape(k, n, m), flock.vel.reshape(k, n, m)
+            return
+        split = _group_pairs(flock.current_pairs(), k, n)  # the kernel's candidates, if valid
         for g in range(k):
             sl = slice(g * n, (g + 1) * n)
             pos[g, s], vel[g, s] = flock.pos[sl], flock.vel[sl]
             fm = flock_metrics(flock.pos[sl], flock.vel[sl], base.model.radius_m,
-                               collision_m=cfgs[g].collision_m)
+                               collision_m=cfgs[g].collision_m,
+                               pairs=split[g] if split is not None else None)
             for name, value in fm.as_dict().items():
                 metrics[name][g, s] = value
 
@@ -343,10 +389,50 @@ def run_many(
             sample(step // every)
             if progress is not None:
                 progress(step, steps)
+    if after:
+        for g in range(k):
+            for name, col in flock_metrics_series(pos[g], vel[g], base.model.radius_m,
+                                                  collision_m=cfgs[g].collision_m).items():
+                metrics[name][g] = col
     return [
         SimResult(c, t.copy(), pos[g], vel[g], {name: col[g] for name, col in metrics.items()})
         for g, c in enumerate(cfgs)
     ]
+
+
+def _run_numba(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
+               progress: ProgressFn | None) -> list[SimResult]:
+    """The ``Flock`` path compiled (flockctl.fast), then every sample's metrics."""
+    from flockctl import fast
+
+    if not fast.available():
+        raise ParameterError("kernel", fast.NUMBA_ERROR or "numba is not available")
+    base = cfgs[0]
+    k, n, m = len(cfgs), base.agents, base.dim
+    steps, every = base.steps, base.sample_every
+    P, V = fast.run_flock(pos0, vel0, base.model, steps, every, n_group=n, progress=progress)
+    t = (np.arange(P.shape[0]) * every) * base.model.dt_s  # as Flock.t: steps * dt
+    out = []
+    for g, c in enumerate(cfgs):
+        pos = np.ascontiguousarray(P[:, g * n:(g + 1) * n])
+        vel = np.ascontiguousarray(V[:, g * n:(g + 1) * n])
+        mt = flock_metrics_series(pos, vel, base.model.radius_m, collision_m=c.collision_m)
+        out.append(SimResult(c, t.copy(), pos, vel, mt))
+    return out
+
+
+def _group_pairs(ps, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """Candidate pairs of an ensemble (groups of n agents; no pair crosses groups) split into
+    each group's local ``(I, J)``; None if ``ps`` is None."""
+    if ps is None:
+        return None
+    if k == 1:
+        return [(ps.I, ps.J)]
+    g = ps.I // n
+    order = np.argsort(g, kind="stable")
+    bounds = np.searchsorted(g[order], np.arange(k + 1))
+    I, J = ps.I[order], ps.J[order]
+    return [(I[a:b] - q * n, J[a:b] - q * n) for q, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
 
 
 class _PairReference:
@@ -459,7 +545,13 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
     r = base.model.radius_m
     skin = 1.0 + 2.0 * (4.0 * noise.white_m + 2.0 * noise.walk_m)
     # held/extrapolated neighbours are within 2 (v_max + |v_mig|) T of the tick's references
-    vl_law = VerletList(r + 2.0 * (base.model.max_speed_m_s + float(np.linalg.norm(mig_vec))) * tick_s
+    # Field law: the commanded frame (navigation), one per flock of the ensemble (rows (N, m)).
+    steer = base.steer
+    frame = FrameState.rest(m) if k == 1 else FrameState(np.zeros((k, m)), np.zeros((k, m)))
+    center0 = np.stack([anchor_centroid(p0[g * n:(g + 1) * n]) for g in range(k)]) if k > 1 \
+        else anchor_centroid(p0)
+    frame_speed = max(float(np.linalg.norm(mig_vec)), base.nav.cruise_speed_m_s if base.goto_m else 0.0)
+    vl_law = VerletList(r + 2.0 * (base.model.max_speed_m_s + frame_speed) * tick_s
                         if law_field else r, skin, "auto", groups)
     vl_guard = VerletList(max(fp.guard_distance_m, 1e-6), skin, "auto", groups)
     close_m = max(1.0, 2 * base.collision_m)
@@ -544,10 +636,15 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
             ps = vl_law.pairs(ref_pos)
             gps = vl_guard.pairs(meas) if fp.guard_distance_m > 0 else None
             for j in range(sub):
+                # The reference moves with the frame's new velocity over the step, and is pinned
+                # to the anchor at the step's start: X(t + dt) - X(t) = V(t + dt) dt exactly.
+                disp_t = frame.disp_m
+                frame = frame_step(frame, steer, center0, base.nav, dt)
+                rows = (lambda x: x) if k == 1 else (lambda x: np.repeat(x, n, axis=0))
                 ref_pos, ref_vel, cmd, last_info = field_batch_step(
                     ref_pos, ref_vel, meas, p0, t_tick + j * dt, base.model, fp,
-                    migrate_m_s=mig, held_ref_pos_m=held_at(j), guard_pos_m=meas, pairs=ps,
-                    guard_pairs=gps)
+                    migrate_m_s=rows(frame.vel_m_s), held_ref_pos_m=held_at(j), guard_pos_m=meas,
+                    pairs=ps, guard_pairs=gps, frame_disp_m=rows(disp_t))
         else:
             if pair_ref is not None:
                 ps = vl_law.pairs(meas)
@@ -595,19 +692,10 @@ def _after(result: SimResult, t_from: float) -> np.ndarray:
 def formation_rigidity(result: SimResult, t_from: float = 20.0) -> float:
     """Mean over neighbour pairs (at ``t_from``) of the std of their distance afterwards (m).
 
-    0 means a rigid formation; a flexible one reshapes and scores higher.
+    0 means a rigid formation; a flexible one reshapes and scores higher. O(n) (cell list).
     """
     sel = np.flatnonzero(_after(result, t_from))
-    if sel.size < 2:
-        return float("nan")
-    p = result.pos[sel]
-    first = p[0]
-    d = np.linalg.norm(first[:, None] - first[None], axis=-1)
-    ii, jj = np.nonzero(np.triu(d <= result.config.model.radius_m, 1))
-    if ii.size == 0:
-        return float("nan")
-    dist = np.linalg.norm(p[:, jj] - p[:, ii], axis=-1)  # (T, P)
-    return float(dist.std(axis=0).mean())
+    return pair_distance_std(result.pos[sel], result.config.model.radius_m)
 
 
 def summarize(result: SimResult) -> dict:
@@ -641,7 +729,32 @@ def summarize(result: SimResult) -> dict:
            if "tracking_error_max" in mt else {}),
         **({f"merge_{k}": v for k, v in merge_report(result).items()}
            if result.config.scenario == "merge" else {}),
+        **steering_report(result),
     }
+
+
+def steering_report(result: SimResult, t_from: float = 30.0) -> dict:
+    """Where the flock went (ground truth, the vehicles' actual state): the centroid's speed
+    and, after ``t_from``, its largest speed and its largest deviation from the commanded
+    velocity (the migration, or 0; not for a goto, which decelerates) and that of its mean
+    velocity over the window (``centroid_drift``); for a goto, the final distance of the
+    centroid to the goal."""
+    cfg = result.config
+    vc = result.vel.mean(axis=1)  # (T, m)
+    sel = _after(result, t_from)
+    speed = np.linalg.norm(vc, axis=1)
+    out = {
+        "centroid_speed_final_m_s": float(speed[-1]),
+        "centroid_speed_max_after_30s_m_s": float(speed[sel].max()),
+    }
+    if cfg.goto_m is None:
+        target = np.zeros(cfg.dim) if cfg.migration is None else cfg.migration
+        out["centroid_vel_error_max_after_30s_m_s"] = float(np.linalg.norm(vc[sel] - target, axis=1).max())
+        # the mean velocity over the window (its displacement / time) against the command
+        out["centroid_drift_after_30s_m_s"] = float(np.linalg.norm(vc[sel].mean(axis=0) - target))
+    else:
+        out["goto_error_final_m"] = float(np.linalg.norm(result.pos[-1].mean(axis=0) - np.asarray(cfg.goto_m)))
+    return out
 
 
 def _finite(x: np.ndarray) -> np.ndarray:
@@ -696,10 +809,8 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
     if not after.any():
         after = t >= tc - 1e-9
     tail = t >= t[-1] - tail_s - 1e-9
-    pa, pb = result.pos[:, ~half], result.pos[:, half]
-    # (T, A, B) distances across the halves, one axis at a time (memory: T A B, not T A B m)
-    dist = np.sqrt(sum((pb[:, None, :, c] - pa[:, :, None, c]) ** 2 for c in range(pa.shape[-1])))
-    cross = (dist <= r).sum(axis=(1, 2))
+    # pairs across the halves within r, per sample, from the cell list (O(n), never T x A x B)
+    cross_at = lambda s: cross_pairs_within(result.pos[s], half, r)  # noqa: E731
     vgap = np.linalg.norm(result.vel[:, half].mean(axis=1) - result.vel[:, ~half].mean(axis=1), axis=1)
     disp = mt["velocity_dispersion"]
     from_c = np.flatnonzero(t >= tc - 1e-9)
@@ -711,13 +822,16 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
     else:
         align = nan
     win = np.flatnonzero((t >= tc - 1e-9) & (t <= tc + max(cfg.merge_engage_s, 1.0) + 1e-9))
-    inr = dist[win] <= r  # (W, A, B)
-    met = inr.any(axis=0)
-    if met.any():
-        first = win[np.argmax(inr, axis=0)]  # first in-range sample of each pair
-        a_idx, b_idx = np.nonzero(met)
-        d_entry = dist[first[a_idx, b_idx], a_idx, b_idx]
-        drift = float((dist[-1, a_idx, b_idx] - d_entry).mean())
+    nb = int(half.sum())
+    met = [cross_at(s) for s in win]  # in sample order: a pair's first row is its entry
+    keys = np.concatenate([a * nb + b for a, b, _ in met]) if met else np.empty(0, np.int64)
+    if keys.size:
+        keys, first = np.unique(keys, return_index=True)  # sorted by (a, b)
+        d_entry = np.concatenate([d for _, _, d in met])[first]
+        a_idx, b_idx = keys // nb, keys % nb
+        last = result.pos[-1]
+        d_last = np.linalg.norm(last[half][b_idx] - last[~half][a_idx], axis=-1)
+        drift = float((d_last - d_entry).mean())
     else:
         drift = nan
     sel_c = t >= tc - 1e-9
@@ -726,7 +840,7 @@ def merge_report(result: SimResult, settle_s: float = 20.0, tail_s: float = 10.0
         "gamma_after": _nanmean(mt["gamma"][after]),
         "dispersion_after_m_s": _nanmean(disp[after]),
         "joined": float(np.mean(mt["union"][tail] >= 1.0 - 1e-9)),
-        "cross_pairs": float(cross[tail].mean()),
+        "cross_pairs": float(np.mean([cross_at(s)[0].size for s in np.flatnonzero(tail)])),
         "half_velocity_gap_m_s": float(vgap[tail].mean()),
         "align_time_s": align,
         "cross_drift_m": drift,
@@ -751,7 +865,8 @@ def write_outputs(result: SimResult, out_dir: Path, *, plots: bool = True) -> di
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_metrics_csv(out / "metrics.csv", result.t, result.metrics)
-    np.savez_compressed(out / "trajectory.npz", t=result.t, pos=result.pos, vel=result.vel)
+    # stored, not deflated: float64 trajectories shrink ~5 % for ~30 ns per byte
+    np.savez(out / "trajectory.npz", t=result.t, pos=result.pos, vel=result.vel)
     summary = {
         "config": config_dict(result.config),
         "seed": result.config.seed,

@@ -63,6 +63,8 @@ class SwarmOptions:
     config: Path | None = None
     law: str | None = None
     migrate_m_s: tuple[float, float] | None = None
+    #: a GOTO (E, N in the shared frame, m) published on the bus at the epoch's t0
+    goto_m: tuple[float, float] | None = None
     seed: int = 0
     faults: str | None = None
     plots: bool = True
@@ -78,6 +80,9 @@ class SwarmOptions:
     relay: bool | None = None
     #: PX4 parameters for the simulated vehicles (sim_bridge --param), e.g. {"RTL_RETURN_ALT": 15}
     px4_params: tuple[tuple[str, float], ...] = ()
+    #: sim_bridge processes the vehicles are split over (contiguous id ranges, --first-id): one
+    #: swarm served by several bridges, as across machines (docs/sim_bridge.md)
+    bridges: int = 1
     #: spawn points (east, north) m about the datum instead of the paper's square (studies)
     spawn_enu_m: tuple[tuple[float, float], ...] | None = None
     #: extra sim-bridge arguments, e.g. ("--no-estimator-error",)
@@ -94,6 +99,12 @@ class SwarmOptions:
             raise ValueError("duration must be > 0")
         if not 0.0 <= self.packet_loss < 1.0:
             raise ValueError("packet loss must be in [0, 1)")
+        if self.migrate_m_s is not None and self.goto_m is not None:
+            raise ValueError("give either a migration or a goto, not both")
+        if not isinstance(self.bridges, int) or not 1 <= self.bridges <= self.vehicles:
+            raise ValueError("bridges must be an integer in 1..vehicles")
+        if self.bridges > 1 and self.faults:
+            raise ValueError("a fault script addresses one bridge's vehicles: use bridges = 1")
 
 
 def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.ndarray:
@@ -167,7 +178,10 @@ class TruthRecorder(asyncio.DatagramProtocol):
         self.landed: list[np.ndarray] = []
         self.failed: list[np.ndarray] = []
         self.modes: list[list[str]] = []
-        self._partial: dict[int, dict[int, dict]] = {}
+        self._partial: dict[tuple, dict[int, dict]] = {}  # (source, seq) -> id -> vehicle
+        self._latest: dict[Any, dict[int, dict]] = {}  # source -> its latest complete snapshot
+        self._latest_t: dict[Any, float] = {}
+        self._primary: Any = None  # the first source: its clock is the sim_t series
         self._dec = msgspec.json.Decoder(_TruthDecoder)
         self.transport: asyncio.DatagramTransport | None = None
         self.bad = 0
@@ -183,18 +197,29 @@ class TruthRecorder(asyncio.DatagramProtocol):
             return
         if msg.type != "truth":
             return
-        got = self._partial.setdefault(msg.seq, {})
+        key = (addr, msg.seq)  # one snapshot of one bridge (several bridges: --first-id ranges)
+        got = self._partial.setdefault(key, {})
+        got.setdefault(-1 - msg.part, {})  # parts seen (negative keys: never a vehicle id)
         for v in msg.vehicles:
             got[int(v["id"])] = v
-        if len(got) < self.n:
+        if sum(1 for k in got if k < 0) < msg.parts:
             if len(self._partial) > 8:  # a lost part: forget old incomplete samples
-                for k in sorted(self._partial)[:-4]:
+                for k in sorted(self._partial, key=lambda q: q[1])[:-4]:
                     self._partial.pop(k, None)
             return
-        del self._partial[msg.seq]
-        vs = [got[i] for i in range(self.n)]
+        del self._partial[key]
+        if self._primary is None:
+            self._primary = addr
+        self._latest[addr] = {i: v for i, v in got.items() if i >= 0}
+        self._latest_t[addr] = msg.t_s
+        merged: dict[int, dict] = {}
+        for snap in self._latest.values():
+            merged.update(snap)
+        if any(i not in merged for i in range(self.n)):
+            return
+        vs = [merged[i] for i in range(self.n)]
         self.wall.append(time.time())
-        self.sim_t.append(msg.t_s)
+        self.sim_t.append(self._latest_t.get(self._primary, msg.t_s))
         self.pos.append(np.array([v["pos_enu_m"] for v in vs], dtype=float))
         self.vel.append(np.array([v["vel_enu_m_s"] for v in vs], dtype=float))
         self.armed.append(np.array([bool(v["armed"]) for v in vs]))
@@ -262,11 +287,25 @@ class Swarm:
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
         args += list(self.opts.sim_args)
-        self.bridge = await self._stack.enter_async_context(BridgeProcess(args, startup_timeout_s=60.0))
+        self.bridges = []
+        for k, ids in enumerate(np.array_split(np.arange(self.n), self.opts.bridges)):
+            a = list(args)
+            if self.opts.bridges > 1:  # vehicles ids[0].. of the swarm, their own spawn points
+                part = self.out / f"spawn_{k}.json"
+                part.write_text(json.dumps(spawn[ids].round(3).tolist()))
+                a[a.index("--vehicles") + 1] = str(len(ids))
+                a[a.index("--spawn") + 1] = str(part)
+                a += ["--first-id", str(int(ids[0])), "--swarm-vehicles", str(self.n)]
+            self.bridges.append(await self._stack.enter_async_context(
+                BridgeProcess(a, startup_timeout_s=60.0)))
+        self.bridge = self.bridges[0]
         self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
         if self.opts.packet_loss > 0:
-            await self.bridge_request({"cmd": "fault", "vehicles": "all",
-                                       "set": {"api_loss": self.opts.packet_loss}})
+            for b in self.bridges:
+                self.truth_control = ("127.0.0.1", b.ready["truth"]["control"])
+                await self.bridge_request({"cmd": "fault", "vehicles": "all",
+                                           "set": {"api_loss": self.opts.packet_loss}})
+            self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
         zc = ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{self.zenoh_port}",),
                          multicast_scouting=False, gossip_scouting=False)
         self.bus = await self._stack.enter_async_context(
@@ -385,10 +424,10 @@ class Swarm:
     def lifecycle_count(self, *states: Lifecycle) -> int:
         return sum(1 for s in self.states.values() if s.lifecycle in states)
 
-    def command(self, kind: CommandKind, target: int | None = None, vel=None) -> None:
+    def command(self, kind: CommandKind, target: int | None = None, vel=None, goal=None) -> None:
         assert self.bus is not None
         self.bus.publish_command(Command(kind=kind, command_id=new_command_id(), target=target,
-                                         vel_enu_m_s=vel))
+                                         vel_enu_m_s=vel, goal_enu_m=goal))
         self.note(f"command {kind.name} -> {'all' if target is None else target}")
 
     async def start(self) -> bool:
@@ -407,6 +446,8 @@ class Swarm:
         self.bus.publish_start(self.epoch)
         self.note(f"epoch 1 announced, t0 in {self.opts.epoch_delay_s:.1f} s")
         await asyncio.sleep(self.opts.epoch_delay_s)
+        if self.opts.goto_m is not None:
+            self.command(CommandKind.GOTO, goal=(float(self.opts.goto_m[0]), float(self.opts.goto_m[1]), 0.0))
         return ok
 
     async def fly(self, seconds: float) -> None:
@@ -452,8 +493,12 @@ class Swarm:
             fm = flock_metrics(pos[s][a, :2], vel[s][a, :2], model.radius_m)
             for k, v in fm.as_dict().items():
                 cols[k][s] = v
+        field_law = self.cfg.agent.law == "field"
         cfg = SimConfig(model=model, agents=max(self.n, 2), duration_s=dur,
-                        sample_period_s=self.opts.sample_period_s, seed=self.opts.seed)
+                        sample_period_s=self.opts.sample_period_s, seed=self.opts.seed,
+                        law="field" if field_law else "paper",
+                        migrate_m_s=tuple(map(float, self.opts.migrate_m_s)) if self.opts.migrate_m_s else None,
+                        goto_m=tuple(map(float, self.opts.goto_m)) if self.opts.goto_m and field_law else None)
         res = SimResult(cfg, grid, pos[:, :, :2], vel[:, :, :2], cols)
         # Whole-flight safety figures (take-off and landing included), 3D true distances.
         min3d = math.inf
@@ -471,6 +516,7 @@ class Swarm:
             "link": self.opts.link,
             "law": self.cfg.agent.law,
             "migrate_m_s": self.opts.migrate_m_s,
+            "goto_m": self.opts.goto_m,
             "packet_loss": self.opts.packet_loss,
             "zenoh_relay": self.opts.use_relay,
             "min_separation_3d_whole_flight_m": min3d,
@@ -528,6 +574,12 @@ def print_summary(summary: dict) -> None:
     print(f"  min separation while flocking       {r['min_separation_m']:.2f} m   "
           f"(whole flight, 3D: {x.get('min_separation_3d_whole_flight_m', float('nan')):.2f} m)")
     print(f"  collisions (pairs < 0.5 m)          {r['collisions_max']}")
+    if "goto_error_final_m" in r:
+        print(f"  goto: centroid to the goal at end   {r['goto_error_final_m']:.2f} m   "
+              f"(speed {r['centroid_speed_final_m_s']:.3f} m/s)")
+    elif "centroid_drift_after_30s_m_s" in r:
+        print(f"  centroid velocity - command, 30 s+  {r['centroid_drift_after_30s_m_s']:.3f} m/s mean   "
+              f"({r['centroid_vel_error_max_after_30s_m_s']:.3f} max)")
     print(f"  landed                              {len(x.get('landed', []))}/{x.get('vehicles')}")
     codes = x.get("agent_exit_codes", {})
     bad = {k: v for k, v in codes.items() if any(c != 0 for c in v)}
