@@ -13,10 +13,13 @@ Columns (ENU metres / m/s in the swarm's shared frame; NaN where not applicable)
     nbr_delay_s            mean age of the neighbours' references (swarm clock minus their stamps)
     acc_e,acc_n            the model's acceleration this tick
     cmd_e,cmd_n,cmd_u      the velocity setpoint sent (ENU; PX4 gets it as NED)
-    action                 safety verdict: continue | hold | land | rtl
-    flags                  '|'-joined reasons (guard, tether, breach, geofence, ...)
+    action                 safety verdict while flying (continue | brake | hold | land | rtl),
+                           else what the state does: hold | passive | link_lost | land | rtl
+    flags                  '|'-joined reasons (guard, tether, breach, geofence, orphan, ...)
+    n_orphans              orphans kept as obstacles by the safety layer (docs/agent.md)
 
-Rows are buffered and flushed about once a second; the file is closed on exit, whatever the
+One row per tick in every state that ticks (READY, FLOCKING, HOLD, PASSIVE, LINK_LOST, LANDING,
+RTL). Rows are buffered and flushed about once a second; the file is closed on exit, whatever the
 exit. ``read_record`` loads a file back as a dict of numpy arrays / lists.
 """
 
@@ -33,6 +36,7 @@ import numpy as np
 COLUMNS = (
     "wall_s", "t_model_s", "state", "pos_e", "pos_n", "pos_u", "ref_e", "ref_n", "n_neighbors",
     "n_known", "nbr_age_max_s", "nbr_delay_s", "acc_e", "acc_n", "cmd_e", "cmd_n", "cmd_u", "action", "flags",
+    "n_orphans",
 )
 _TEXT = {"state", "action", "flags"}
 

@@ -3,8 +3,12 @@
     connect -> heartbeat and fix -> wait for start -> arm -> take off -> pre-stream setpoints
     -> OFFBOARD (position-held hover) -> epoch: record p(0), flock -> hold / land / RTL
 
+The lifecycle is the explicit state machine of ``lifecycle.py``: ``Agent._fly`` runs one handler
+per state (``_on_<state>``), each returns the event that ends its state, and ``_transition`` (the
+table ``TRANSITIONS``) is the only place the state changes; ``_enter`` holds the entry actions.
 The agent knows only the ports (``AutopilotLink``, ``NeighborBus``) and a clock. Decisions are
-pure functions (``control_tick`` here, ``safety.check``, the law); the coroutines only move data.
+pure functions (``safety.check``, the law, ``lifecycle.next_state``, the orphan rule in
+``orphans.py``); the coroutines only move data.
 Every path out of the flight loop - an operator command, a failsafe, an internal fault,
 cancellation - leaves the vehicle commanded to something safe (hold, land, RTL or kill) before
 the agent exits: never a stale velocity left running.
@@ -32,6 +36,8 @@ import numpy as np
 from flockctl.agent import safety
 from flockctl.agent.config import AgentConfig
 from flockctl.agent.law import make_law
+from flockctl.agent.lifecycle import TERMINAL, TICKED, Event, State, next_state, published
+from flockctl.agent.orphans import OrphanTracker
 from flockctl.agent.record import FlightRecorder
 from flockctl.agent.table import NeighbourTable
 from flockctl.errors import CommandRejected, FlockctlError, LinkError
@@ -68,6 +74,12 @@ class ExitCode(enum.IntEnum):
     LINK_LOST = 4
     FAULT = 5
     HELD = 6  # left the vehicle holding (operator hold at shutdown, or a failsafe hold)
+
+
+S = State
+#: the exit code of each terminal state
+EXIT_CODES = {S.LANDED: ExitCode.LANDED, S.KILLED: ExitCode.KILLED, S.LOST: ExitCode.LINK_LOST,
+              S.FAULT: ExitCode.FAULT}
 
 
 @dataclass
@@ -116,6 +128,21 @@ class Agent:
         self.recorder = FlightRecorder(rec)
         self.counters = {"ticks": 0, "overruns": 0, "holds": 0, "guard": 0, "breach": 0, "clamped": 0,
                          "auto_resumes": 0}
+        self.orphans = OrphanTracker(agent_id)
+        # the state machine (lifecycle.py) and the bookkeeping its handlers share
+        self.state = State.CONNECTING
+        self.transitions: list[tuple[State, Event, State]] = []  # history, oldest first
+        self._why = ""  # the reason of the event being returned (logged with the transition)
+        self._hold_point = np.zeros(3)  # READY hovers here (ENU m), taken on entering OFFBOARD
+        self._law_epoch: int | None = None  # the epoch the law was started for
+        self._last_tick_m = self._next_tick_m = 0.0
+        self._interrupted_at = -math.inf  # when our own setpoint stream last had a gap
+        self._stale_seen = 0  # the link's stale_events seen so far
+        self._stale_since: float | None = None  # flocking without any neighbour since
+        self._had_neighbours = False
+        self._lost_from, self._lost_since = State.FLOCKING, 0.0  # LINK_LOST: entered from, at
+        self._next_try_m = -math.inf  # LANDING / RTL: when to send the command again
+        self._row: dict[str, Any] = {}  # this tick's flight-record fields
 
     # ------------------------------------------------------------------ persistence of p(0)
     def _state_file(self, epoch_id: int) -> Path:
@@ -149,6 +176,7 @@ class Agent:
         now = self.clock.monotonic()
         if isinstance(ev, AgentState):
             self.table.update_state(ev, now)
+            self.orphans.observe_state(ev, now, self.clock.time())
         elif isinstance(ev, InitialPosition):
             if self.s.epoch is not None and ev.epoch_id == self.s.epoch.epoch_id:
                 self.table.update_initial(ev)
@@ -196,8 +224,10 @@ class Agent:
         if pos is None:
             return
         ref = None
-        t_stamp = self.clock.time()
-        if self.s.ref_pos_m is not None and self.law.publishes_reference and self.s.epoch is not None:
+        # Outside flocking the stamp is the time the position was measured: a receiver can tell
+        # a stale position (our autopilot link lost) from a fresh one (orphans.py).
+        t_stamp = self.clock.time() - min(max(self._fix_age_s(), 0.0), 3600.0)
+        if self.state is S.FLOCKING and self.s.ref_pos_m is not None and self.law.publishes_reference and self.s.epoch is not None:
             r = np.array(pos, dtype=float)
             r[: self.s.ref_pos_m.size] = self.s.ref_pos_m
             ref = tuple(float(x) for x in r)
@@ -224,9 +254,13 @@ class Agent:
     # ------------------------------------------------------------------ helpers
     def _state(self, lc: Lifecycle) -> None:
         if lc is not self.s.lifecycle:
-            log.info("agent %d: %s -> %s", self.id, self.s.lifecycle.name, lc.name)
+            log.debug("agent %d: publishing %s (was %s)", self.id, lc.name, self.s.lifecycle.name)
             self.s.lifecycle = lc
             self._publish()
+
+    def _fix_age_s(self) -> float:
+        tel = self.link.telemetry()
+        return self.clock.monotonic() - tel.position_monotonic_s if tel.has_position else math.inf
 
     def _update_own(self) -> tuple[np.ndarray | None, float]:
         tel = self.link.telemetry()
@@ -288,7 +322,90 @@ class Agent:
             log.error("agent %d: hold on %s failed: %r", self.id, why, exc)
         self.s.lifecycle = Lifecycle.FAULT if why != "cancelled" else Lifecycle.HOLD
 
+    # ------------------------------------------------------------------ the state machine
     async def _fly(self) -> ExitCode:
+        """Run the lifecycle (``lifecycle.py``) until a terminal state: one handler per state;
+        a handler returns the event that ends its state (``None``: stay); ``_transition`` is the
+        only place the state changes. Ticked states run one control tick per call."""
+        handlers = {
+            S.CONNECTING: self._on_connecting, S.IDLE: self._on_idle, S.ARMING: self._on_arming,
+            S.TAKEOFF: self._on_takeoff, S.ENTERING: self._on_entering, S.READY: self._on_ready,
+            S.FLOCKING: self._on_flocking, S.HOLD: self._on_holding, S.PASSIVE: self._on_holding,
+            S.LINK_LOST: self._on_link_lost, S.LANDING: self._on_landing, S.RTL: self._on_landing,
+        }
+        while self.state not in TERMINAL:
+            if self.state in TICKED:
+                event = await self._tick(handlers[self.state])
+            else:
+                event = await handlers[self.state]()
+            if event is not None:
+                await self._transition(event)
+        return EXIT_CODES[self.state]
+
+    async def _transition(self, event: Event) -> None:
+        """Apply ``event`` (TRANSITIONS), log it, publish the new lifecycle, run the entry action."""
+        before = self.state
+        after = next_state(before, event)
+        why = f" ({self._why})" if self._why else ""
+        log.info("agent %d: %s -> %s on %s%s", self.id, before.name, after.name, event.name, why)
+        self.transitions.append((before, event, after))
+        self._why = ""
+        self.state = after
+        self._state(published(after, self.s.lifecycle))
+        await self._enter(after, before, event)
+        # Time spent in a command (hold, OFFBOARD entry) is not a stall of the control loop.
+        self._last_tick_m = self._next_tick_m = self.clock.monotonic()
+
+    async def _enter(self, state: State, before: State, event: Event) -> None:
+        """Entry actions: what the vehicle is commanded on entering ``state``."""
+        if state is S.HOLD and event in (Event.HOLD, Event.REFUSED):
+            self.counters["holds"] += 1
+            with contextlib.suppress(FlockctlError, TimeoutError):
+                await self.link.hold()
+        elif state is S.PASSIVE:
+            self.counters["holds"] += 1
+        elif state is S.KILLED and self.link.telemetry().armed:
+            log.critical("agent %d: KILL by operator", self.id)
+            with contextlib.suppress(FlockctlError, TimeoutError):
+                await self.link.kill()
+        elif state is S.READY:
+            self._interrupted_at = -math.inf  # OFFBOARD (re-)entered: the stream is ours again
+            self._stale_seen = getattr(self.link, "stale_events", 0)
+        elif state is S.FLOCKING:
+            self._stale_since = None
+        elif state is S.LINK_LOST:
+            self._lost_from, self._lost_since = before, self.clock.monotonic()
+        elif state in (S.LANDING, S.RTL):
+            self._next_try_m = -math.inf
+        if state in (S.HOLD, S.PASSIVE, S.LINK_LOST, S.LANDING, S.RTL, S.ENTERING):
+            self.prev_cmd = np.zeros(3)
+
+    async def _tick(self, handler) -> Event | None:
+        """One control tick of a ticked state: the handler, one flight-record row, pacing."""
+        now = self.clock.monotonic()
+        if now - self._last_tick_m > 0.8:  # this process stalled: the setpoint stream had a gap
+            self._interrupted_at = now
+        self._last_tick_m = now
+        stale_now = getattr(self.link, "stale_events", 0)
+        if stale_now != self._stale_seen:  # the link's own guard stopped our stream
+            self._stale_seen, self._interrupted_at = stale_now, now
+        self._row = {}
+        event = await handler()
+        self._write_record()
+        self.counters["ticks"] += 1
+        period = 1.0 / self.cfg.agent.control_rate_hz
+        self._next_tick_m += period
+        delay = self._next_tick_m - self.clock.monotonic()
+        if delay < -period:  # overrun: do not try to catch up with a burst
+            self.counters["overruns"] += 1
+            self._next_tick_m = self.clock.monotonic()
+            delay = 0.0
+        if event is None:
+            await asyncio.sleep(max(delay, 0.0))
+        return event
+
+    # ------------------------------------------------------------------ one-step states
+    async def _on_connecting(self) -> Event:
         a = self.cfg.agent
         await self.link.connect(timeout_s=a.connect_timeout_s)
         tel = await self.link.wait_for(lambda t: own_position(self.cfg, t) is not None, a.connect_timeout_s)
@@ -297,62 +414,305 @@ class Agent:
                  np.round(self.s.own_pos_m, 2))
         if a.set_px4_params:
             await self._check_px4_params()
-
-        # A running flock (late join / restart)?
-        epoch = await self.bus.query_epoch(timeout_s=1.0)
+        epoch = await self.bus.query_epoch(timeout_s=1.0)  # a running flock (late join / restart)?
         if epoch is not None and (self.s.epoch is None or epoch.epoch_id > self.s.epoch.epoch_id):
             self._set_epoch(epoch)
-        joining = self.s.epoch is not None
-        if not joining:
-            self._state(Lifecycle.IDLE)
-            while not self.s.start_requested and self.s.epoch is None:
-                if (code := await self._idle_command()) is not None:
-                    return code
-                await self._wait_event(0.5)
-                self._update_own()
-        # Take off unless already flying (a restarted agent over a vehicle in the air).
+        if self.s.epoch is None:
+            return Event.LINK_UP
+        return Event.JOIN_IN_AIR if self._in_air() else Event.JOIN
+
+    async def _on_idle(self) -> Event | None:
+        cmd = self._take_command()
+        if cmd is not None and cmd.kind is CommandKind.KILL:
+            return Event.KILL
+        if self.s.start_requested or self.s.epoch is not None:
+            return Event.START_IN_AIR if self._in_air() else Event.START
+        await self._wait_event(0.5)
+        self._update_own()
+        return None
+
+    async def _on_arming(self) -> Event:
+        try:  # PX4 refuses with TEMPORARILY_REJECTED while a pre-arm check fails
+            await self._retry("arm", self.link.arm, lambda t: t.armed, rejected_tries=2)
+        except CommandRejected as exc:
+            self._why = "arm refused"
+            log.error("agent %d: PX4 refused to arm (%s): staying on the ground, disarmed"
+                      " (PX4's detailed reasons: its events, e.g. in QGC)", self.id, exc)
+            return Event.REFUSED
+        return Event.ARMED
+
+    async def _on_takeoff(self) -> Event:
+        a = self.cfg.agent
         tel = self.link.telemetry()
-        if not (tel.armed and tel.in_air):
-            self._state(Lifecycle.ARMING)
-            try:  # PX4 refuses with TEMPORARILY_REJECTED while a pre-arm check fails
-                await self._retry("arm", self.link.arm, lambda t: t.armed, rejected_tries=2)
-            except CommandRejected as exc:
-                log.error("agent %d: PX4 refused to arm (%s): staying on the ground, disarmed"
-                          " (PX4's detailed reasons: its events, e.g. in QGC)", self.id, exc)
-                self._state(Lifecycle.FAULT)
-                return ExitCode.FAULT
-            self._state(Lifecycle.TAKEOFF)
-            home_alt = tel.home.alt_amsl_m if tel.home else self.cfg.swarm.datum_alt_m
-            climb = a.altitude_m + self.cfg.swarm.datum_alt_m - home_alt
-            try:
-                await self._retry("takeoff", lambda: self.link.takeoff(max(climb, 1.0)),
-                                  lambda t: t.mode.name == "TAKEOFF" or t.rel_alt_m > 1.0,
-                                  before=lambda: self._rearm_if_needed())
-            except CommandRejected as exc:
-                log.error("agent %d: PX4 refused the take-off (%s): disarming on the ground",
-                          self.id, exc)
-                with contextlib.suppress(FlockctlError, TimeoutError):
-                    await self.link.disarm()
-                self._state(Lifecycle.FAULT)
-                return ExitCode.FAULT
-            # Climbing ends in Hold at the target (PX4 clamps it to >= MIS_TAKEOFF_ALT).
-            target = max(min(climb - 1.0, 0.8 * climb), 0.5)
-            await self.link.wait_for(lambda t: t.rel_alt_m >= target, a.takeoff_timeout_s)
-        # OFFBOARD hover at the current point, then flock from the epoch.
+        home_alt = tel.home.alt_amsl_m if tel.home else self.cfg.swarm.datum_alt_m
+        climb = a.altitude_m + self.cfg.swarm.datum_alt_m - home_alt
+        try:
+            await self._retry("takeoff", lambda: self.link.takeoff(max(climb, 1.0)),
+                              lambda t: t.mode.name == "TAKEOFF" or t.rel_alt_m > 1.0,
+                              before=lambda: self._rearm_if_needed())
+        except CommandRejected as exc:
+            self._why = "take-off refused"
+            log.error("agent %d: PX4 refused the take-off (%s): disarming on the ground", self.id, exc)
+            with contextlib.suppress(FlockctlError, TimeoutError):
+                await self.link.disarm()
+            return Event.REFUSED
+        # Climbing ends in Hold at the target (PX4 clamps it to >= MIS_TAKEOFF_ALT).
+        target = max(min(climb - 1.0, 0.8 * climb), 0.5)
+        await self.link.wait_for(lambda t: t.rel_alt_m >= target, a.takeoff_timeout_s)
+        return Event.CLIMBED
+
+    async def _on_entering(self) -> Event:
+        """Stream zero velocity, enter OFFBOARD, hover where the vehicle is (the hold point)."""
         pos, _ = self._update_own()
-        hold_point = pos.copy() if pos is not None else np.zeros(3)
-        hold_point[2] = a.altitude_m
+        self._hold_point = pos.copy() if pos is not None else np.zeros(3)
+        self._hold_point[2] = self.cfg.agent.altitude_m
         await self._send(np.zeros(3))
         try:  # PX4: TEMPORARILY_REJECTED without a live stream or a valid position estimate
             await self._retry("offboard", self.link.start_offboard,
                               lambda t: t.mode.name == "OFFBOARD", rejected_tries=1)
-        except CommandRejected as exc:
+        except (CommandRejected, LinkError, TimeoutError) as exc:
+            self._why = "OFFBOARD refused"
             log.error("agent %d: PX4 refused OFFBOARD (%s): holding, setpoint stream stopped;"
                       " waiting for RESUME / LAND / RTL", self.id, exc)
-            await self._do_hold("OFFBOARD refused")
-            return await self._control_loop(hold_point)
-        self._state(Lifecycle.READY)
-        return await self._control_loop(hold_point)
+            return Event.REFUSED
+        return Event.OFFBOARD
+
+    # ------------------------------------------------------------------ ticked states
+    def _in_flight_checks(self) -> Event | None:
+        """READY and FLOCKING, first in every tick: link health, operator commands, the mode."""
+        a = self.cfg.agent
+        tel = self.link.telemetry()
+        if tel.heartbeat_age_s > a.link_timeout_s:
+            self._why = f"no HEARTBEAT for {tel.heartbeat_age_s:.1f} s"
+            log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
+            return Event.LINK_LOST
+        cmd = self._take_command()
+        if cmd is not None and (ev := self._command_event(cmd)) is not None:
+            return ev
+        if not tel.armed:
+            self._why = f"mode {tel.mode.name}"
+            log.error("agent %d: vehicle disarmed in flight phase (mode %s)", self.id, tel.mode.name)
+            return Event.DISARMED
+        if tel.mode.name != "OFFBOARD":
+            ours = self.clock.monotonic() - self._interrupted_at < 10.0
+            if ours and tel.mode.name == "HOLD" and self.counters["auto_resumes"] < a.max_auto_resumes:
+                # PX4 (or our link's guard) left OFFBOARD because *our* stream stopped: the
+                # cause is gone, so fly on (the reference kept running, tethered).
+                log.warning("agent %d: stream was interrupted; re-entering OFFBOARD", self.id)
+                self.counters["auto_resumes"] += 1
+                return Event.STREAM_GAP
+            # Someone else (RC, another GCS, a PX4 failsafe) changed the mode: do not fight.
+            log.warning("agent %d: vehicle left OFFBOARD (mode %s): passive until RESUME",
+                        self.id, tel.mode.name)
+            self._why = f"mode {tel.mode.name}"
+            return Event.MODE_CHANGED
+        return None
+
+    def _command_event(self, cmd: Command) -> Event | None:
+        """An operator command as an event (RESUME only means something where holding)."""
+        k = cmd.kind
+        self._why = "operator"
+        if k is CommandKind.HOLD and self.state is not S.HOLD:
+            return Event.HOLD
+        if k is CommandKind.RESUME and self.state in (S.HOLD, S.PASSIVE):
+            self.counters["auto_resumes"] = 0
+            return Event.RESUME
+        if k is CommandKind.LAND:
+            return Event.LAND
+        if k is CommandKind.RTL:
+            return Event.RTL
+        if k is CommandKind.KILL:
+            return Event.KILL
+        self._why = ""
+        return None
+
+    async def _on_ready(self) -> Event | None:
+        """OFFBOARD hover at the hold point until the epoch's t0; p(0) announced meanwhile."""
+        if (ev := self._in_flight_checks()) is not None:
+            return ev
+        a = self.cfg.agent
+        pos, fix_age = self._update_own()
+        ep = self.s.epoch
+        if ep is not None and pos is not None and self._p0_epoch != ep.epoch_id:
+            self._announce_p0(pos)
+        if ep is not None and pos is not None and self.clock.time() >= ep.t0_unix_s:
+            return Event.T0
+        cmd_v = np.zeros(3)
+        if pos is not None:
+            cmd_v = a.hover_gain_s * (self._hold_point - pos)
+            cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
+        nbrs = self.table.arrays(self.clock.monotonic())
+        return await self._guard_and_send(cmd_v, pos, fix_age, nbrs, flocking=False)
+
+    async def _on_flocking(self) -> Event | None:
+        if (ev := self._in_flight_checks()) is not None:
+            return ev
+        a = self.cfg.agent
+        pos, fix_age = self._update_own()
+        ep = self.s.epoch
+        assert ep is not None
+        if self._p0_epoch != ep.epoch_id and pos is not None:
+            self._announce_p0(pos)
+        if self._law_epoch != ep.epoch_id:  # first tick of this epoch: p(0)s, the law from rest
+            await self._fetch_pos0()
+            if pos is not None:
+                self._start_flocking(pos)
+                self._law_epoch = ep.epoch_id
+        nbrs = self.table.arrays(self.clock.monotonic())
+        if pos is None or self._law_epoch != ep.epoch_id:
+            return await self._guard_and_send(np.zeros(3), pos, fix_age, nbrs, flocking=True)
+        t_model = self.clock.time() - ep.t0_unix_s
+        out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, 1.0 / a.control_rate_hz,
+                            self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s)
+        self.s.ref_pos_m = out.ref_pos_m
+        self._row.update(acc=out.accel_m_s2, n_in=out.n_neighbors, flags=list(out.flags))
+        cmd_v = np.zeros(3)
+        cmd_v[: self.dim] = out.vel_cmd_m_s
+        if self.dim == 2:
+            cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
+        # All neighbours gone for a while (bus lost, everyone else down): hold.
+        now = self.clock.monotonic()
+        if len(nbrs.ids):
+            self._had_neighbours, self._stale_since = True, None
+        elif self._had_neighbours:
+            self._stale_since = self._stale_since if self._stale_since is not None else now
+            if now - self._stale_since > a.stale_neighbors_hold_s:
+                self._why = f"no neighbour for {a.stale_neighbors_hold_s:.1f} s"
+                log.warning("agent %d: no neighbour for %.1f s: holding", self.id, a.stale_neighbors_hold_s)
+                return Event.HOLD
+        ev = await self._guard_and_send(cmd_v, pos, fix_age, nbrs, flocking=True)
+        if ev is None and self.state is S.FLOCKING:
+            self._publish()  # right after the tick, stamped with the reference's model time
+        return ev
+
+    async def _guard_and_send(self, cmd_v: np.ndarray, pos, fix_age: float, nbrs, *,
+                              flocking: bool) -> Event | None:
+        """The safety layer (pure) on the law's command, neighbours and orphans; send or fail safe."""
+        a = self.cfg.agent
+        own = pos if pos is not None else np.full(3, np.nan)
+        obst = self.orphans.obstacles(self.clock.monotonic(), self.cfg.safety.guard_distance_m)
+        verdict = safety.check(cmd_v, own, self.prev_cmd, nbrs.pos3_m, 1.0 / a.control_rate_hz,
+                               self.cfg.safety, fix_age_s=fix_age, fix_timeout_s=a.fix_timeout_s,
+                               fix_lost_hold_s=a.fix_lost_hold_s, check_altitude=flocking,
+                               obstacle_pos_enu_m=obst.pos_m, obstacle_radius_m=obst.radius_m)
+        self._row.setdefault("flags", []).extend(verdict.reasons)
+        self._row.update(action=verdict.action.value, nbrs=nbrs, n_orphans=len(obst))
+        if verdict.guard_active:
+            self.counters["guard"] += 1
+        if verdict.breach:
+            self.counters["breach"] += 1
+        if verdict.action in (safety.Action.CONTINUE, safety.Action.BRAKE):
+            await self._send(verdict.vel_enu_m_s)
+            self.prev_cmd = verdict.vel_enu_m_s
+            return None
+        self._why = "; ".join(verdict.reasons)
+        log.warning("agent %d: safety %s: %s", self.id, verdict.action.value, self._why)
+        return {safety.Action.HOLD: Event.HOLD, safety.Action.LAND: Event.LAND,
+                safety.Action.RTL: Event.RTL}[verdict.action]
+
+    async def _on_holding(self) -> Event | None:
+        """HOLD (we commanded PX4 Hold) and PASSIVE (someone else's mode): the vehicle is not ours
+        to fly; no setpoint, no automatic re-entry. Only RESUME / LAND / RTL / KILL leave it."""
+        a = self.cfg.agent
+        tel = self.link.telemetry()
+        self._update_own()
+        self._row.update(action="passive" if self.state is S.PASSIVE else "hold")
+        if tel.heartbeat_age_s > a.link_timeout_s:
+            self._why = f"no HEARTBEAT for {tel.heartbeat_age_s:.1f} s"
+            log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
+            return Event.LINK_LOST
+        cmd = self._take_command()
+        if cmd is not None and (ev := self._command_event(cmd)) is not None:
+            return ev
+        if not tel.armed:
+            self._why = f"mode {tel.mode.name}"
+            log.error("agent %d: vehicle disarmed in flight phase (mode %s)", self.id, tel.mode.name)
+            return Event.DISARMED
+        return None
+
+    async def _on_link_lost(self) -> Event | None:
+        """Passive (PX4's offboard-loss failsafe holds the vehicle); commands wait for the link."""
+        a = self.cfg.agent
+        tel = self.link.telemetry()
+        self._row.update(action="link_lost")
+        now = self.clock.monotonic()
+        if tel.heartbeat_age_s <= a.link_timeout_s:
+            log.warning("agent %d: autopilot link back after %.1f s", self.id, now - self._lost_since)
+            self._update_own()
+            if self._lost_from is S.HOLD:
+                return Event.LINK_BACK_HOLD
+            holding_for_us = tel.armed and tel.mode.name in ("HOLD", "OFFBOARD")
+            if (self._lost_from in (S.READY, S.FLOCKING) and holding_for_us
+                    and self.counters["auto_resumes"] < a.max_auto_resumes):
+                self.counters["auto_resumes"] += 1
+                return Event.LINK_BACK_RESUME
+            self._why = f"mode {tel.mode.name}"
+            return Event.LINK_BACK_PASSIVE
+        if now - self._lost_since > a.link_lost_exit_s:
+            return Event.GIVE_UP
+        return None
+
+    async def _on_landing(self) -> Event | None:
+        """LAND / RTL until the vehicle shows it, then until touchdown and disarm.
+
+        A command whose ACK is lost (a lossy link, a saturated companion computer) is sent
+        again every 3 s while the vehicle is not in the mode yet; the agent keeps publishing, a
+        KILL still applies, and it gives up only if the link stays lost for ``link_lost_exit_s``."""
+        a = self.cfg.agent
+        rtl = self.state is S.RTL
+        mode = "RTL" if rtl else "LAND"
+        tel = self.link.telemetry()
+        self._update_own()
+        self._row.update(action=mode.lower())
+        if not tel.armed and not tel.in_air:
+            return Event.LANDED
+        if tel.heartbeat_age_s > a.link_lost_exit_s:
+            return Event.GIVE_UP
+        cmd = self._take_command()
+        if cmd is not None and cmd.kind is CommandKind.KILL:
+            self._why = "operator"
+            return Event.KILL
+        in_mode = tel.mode.name == mode or (rtl and tel.mode.name == "LAND")
+        if not in_mode and tel.armed and self.clock.monotonic() >= self._next_try_m:
+            self._next_try_m = self.clock.monotonic() + 3.0
+            try:
+                await (self.link.return_to_launch() if rtl else self.link.land())
+            except CommandRejected as exc:
+                log.error("agent %d: %s rejected: %s", self.id, mode, exc)
+            except (LinkError, TimeoutError) as exc:
+                log.warning("agent %d: %s not confirmed (%s); retrying", self.id, mode, exc)
+        return None
+
+    # ------------------------------------------------------------------ helpers of the states
+    def _in_air(self) -> bool:
+        tel = self.link.telemetry()
+        return bool(tel.armed and tel.in_air)
+
+    def _take_command(self) -> Command | None:
+        cmd, self.s.command = self.s.command, None
+        return cmd
+
+    def _write_record(self) -> None:
+        """One flight-record row per tick, in every ticked state (hold and landing included)."""
+        r = self._row
+        nbrs = r.get("nbrs")
+        if nbrs is None:
+            nbrs = self.table.arrays(self.clock.monotonic())
+        pos = self.s.own_pos_m if self.s.own_pos_m is not None else np.full(3, np.nan)
+        now_wall = self.clock.time()
+        acc = r.get("acc", np.zeros(2))
+        ref = self.s.ref_pos_m
+        self.recorder.write(
+            wall_s=now_wall, t_model_s=self._t_model(), state=self.s.lifecycle.name,
+            pos_e=pos[0], pos_n=pos[1], pos_u=pos[2],
+            ref_e=(ref[0] if ref is not None else math.nan), ref_n=(ref[1] if ref is not None else math.nan),
+            n_neighbors=r.get("n_in", 0), n_known=len(nbrs.ids),
+            nbr_age_max_s=float(nbrs.age_s.max()) if len(nbrs.ids) else math.nan,
+            nbr_delay_s=float(np.mean(now_wall - nbrs.ref_t_s)) if len(nbrs.ids) else math.nan,
+            acc_e=acc[0], acc_n=acc[1], cmd_e=self.prev_cmd[0], cmd_n=self.prev_cmd[1],
+            cmd_u=self.prev_cmd[2], action=r.get("action", ""), flags="|".join(r.get("flags", ())),
+            n_orphans=r.get("n_orphans", 0),
+        )
 
     async def _retry(self, what: str, fn, done, *, tries: int = 4, before=None,
                      rejected_tries: int = 0) -> None:
@@ -404,12 +764,6 @@ class Agent:
             async with asyncio.timeout(timeout_s):
                 await self._event.wait()
 
-    async def _idle_command(self) -> ExitCode | None:
-        cmd, self.s.command = self.s.command, None
-        if cmd is not None and cmd.kind is CommandKind.KILL:
-            return ExitCode.KILLED
-        return None
-
     def _announce_p0(self, pos: np.ndarray) -> None:
         """Record own p(0) once the epoch is announced (hovering, before t0), persist and
         publish it, so that every neighbour knows it at t0: a p(0) that arrives after t0 meets
@@ -455,240 +809,3 @@ class Agent:
             for init in got.values():
                 self.table.update_initial(init)
 
-    async def _control_loop(self, hold_point: np.ndarray) -> ExitCode:
-        a = self.cfg.agent
-        period = 1.0 / a.control_rate_hz
-        next_tick = self.clock.monotonic()
-        flocking = False
-        stale_since: float | None = None
-        had_neighbours = False
-        fetched_pos0 = False
-        last_tick = self.clock.monotonic()
-        link_lost_since: float | None = None
-        stale_seen = getattr(self.link, "stale_events", 0)
-        interrupted_at = -math.inf
-        operator_hold = False
-        while True:
-            now_m = self.clock.monotonic()
-            if now_m - last_tick > 0.8:  # this process stalled: the setpoint stream had a gap
-                interrupted_at = now_m
-            last_tick = now_m
-            stale_now = getattr(self.link, "stale_events", 0)
-            if stale_now != stale_seen:  # the link's own guard stopped our stream
-                stale_seen, interrupted_at = stale_now, now_m
-            # Link health first: lost -> passive; back -> resume if the loss was ours.
-            tel = self.link.telemetry()
-            if tel.heartbeat_age_s > a.link_timeout_s:
-                if link_lost_since is None:
-                    link_lost_since = now_m
-                    log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
-                    # FAULT: neighbours drop us from the flock (our position is no longer known;
-                    # a ghost at the last position would hold the flock back).
-                    self._state(Lifecycle.FAULT)
-                if now_m - link_lost_since > a.link_lost_exit_s:
-                    self._state(Lifecycle.FAULT)
-                    return ExitCode.LINK_LOST
-                await asyncio.sleep(period)
-                continue
-            if link_lost_since is not None:
-                log.warning("agent %d: autopilot link back after %.1f s", self.id, now_m - link_lost_since)
-                link_lost_since, interrupted_at = None, now_m
-                self._state(Lifecycle.HOLD)  # then resumes below if the vehicle is holding for us
-            cmd, self.s.command = self.s.command, None
-            if cmd is not None:
-                code = await self._operator(cmd)
-                if code is not None:
-                    return code
-                operator_hold = self.s.lifecycle is Lifecycle.HOLD
-            if self.s.lifecycle is Lifecycle.HOLD or not tel.armed or tel.mode.name != "OFFBOARD":
-                if not tel.armed:
-                    log.error("agent %d: vehicle disarmed in flight phase (mode %s)", self.id, tel.mode.name)
-                    self._state(Lifecycle.FAULT)
-                    return ExitCode.FAULT
-                ours = now_m - interrupted_at < 10.0
-                if (tel.mode.name in ("HOLD", "OFFBOARD") and ours and not operator_hold
-                        and self.counters["auto_resumes"] < a.max_auto_resumes):
-                    # PX4 (or our link's guard) left OFFBOARD because *our* stream stopped:
-                    # the cause is gone, so fly on (the reference kept running, tethered).
-                    log.warning("agent %d: stream was interrupted; re-entering OFFBOARD", self.id)
-                    self.counters["auto_resumes"] += 1
-                    interrupted_at = -math.inf
-                    with contextlib.suppress(FlockctlError, TimeoutError):
-                        self.prev_cmd = np.zeros(3)
-                        await self._send(np.zeros(3))
-                        await self.link.start_offboard()
-                        self._state(Lifecycle.FLOCKING if flocking else Lifecycle.READY)
-                    continue
-                if self.s.lifecycle is not Lifecycle.HOLD:
-                    # Someone else (RC, another GCS, a PX4 failsafe) changed the mode: do not fight.
-                    log.warning("agent %d: vehicle left OFFBOARD (mode %s): passive until RESUME",
-                                self.id, tel.mode.name)
-                    self.counters["holds"] += 1
-                    self._state(Lifecycle.HOLD)
-                await self._wait_event(period)
-                continue
-            pos, fix_age = self._update_own()
-            now_wall = self.clock.time()
-            ep = self.s.epoch
-            nbrs = self.table.arrays(self.clock.monotonic())
-            flags: list[str] = []
-            acc = np.zeros(self.dim)
-            n_in = 0
-            if ep is not None and pos is not None and self._p0_epoch != ep.epoch_id:
-                self._announce_p0(pos)
-            if ep is not None and now_wall >= ep.t0_unix_s and pos is not None:
-                if not fetched_pos0:
-                    await self._fetch_pos0()
-                    fetched_pos0 = True
-                    nbrs = self.table.arrays(self.clock.monotonic())
-                if not flocking:
-                    self._start_flocking(pos)
-                    flocking = True
-                    self._state(Lifecycle.FLOCKING)
-                t_model = now_wall - ep.t0_unix_s
-                out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, period,
-                                    self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s)
-                self.s.ref_pos_m = out.ref_pos_m
-                acc, n_in, flags = out.accel_m_s2, out.n_neighbors, list(out.flags)
-                cmd_v = np.zeros(3)
-                cmd_v[: self.dim] = out.vel_cmd_m_s
-                if self.dim == 2:
-                    cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
-                # All neighbours gone for a while (bus lost, everyone else down): hold.
-                if len(nbrs.ids):
-                    had_neighbours, stale_since = True, None
-                elif had_neighbours:
-                    stale_since = stale_since if stale_since is not None else self.clock.monotonic()
-                    if self.clock.monotonic() - stale_since > a.stale_neighbors_hold_s:
-                        log.warning("agent %d: no neighbour for %.1f s: holding", self.id,
-                                    a.stale_neighbors_hold_s)
-                        await self._do_hold("all neighbours stale")
-                        continue
-            else:  # hover at the hold point until the epoch
-                cmd_v = np.zeros(3)
-                if pos is not None:
-                    cmd_v = a.hover_gain_s * (hold_point - pos)
-                    cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
-            own = pos if pos is not None else np.full(3, np.nan)
-            verdict = safety.check(cmd_v, own, self.prev_cmd, nbrs.pos3_m, period, self.cfg.safety,
-                                   fix_age_s=fix_age, fix_timeout_s=a.fix_timeout_s,
-                                   fix_lost_hold_s=a.fix_lost_hold_s, check_altitude=flocking)
-            flags += list(verdict.reasons)
-            if verdict.guard_active:
-                self.counters["guard"] += 1
-            if verdict.breach:
-                self.counters["breach"] += 1
-            if verdict.action in (safety.Action.CONTINUE, safety.Action.BRAKE):
-                await self._send(verdict.vel_enu_m_s)
-                self.prev_cmd = verdict.vel_enu_m_s
-            else:
-                log.warning("agent %d: safety %s: %s", self.id, verdict.action.value, "; ".join(verdict.reasons))
-                code = await self._failsafe(verdict.action, "; ".join(verdict.reasons))
-                if code is not None:
-                    return code
-            if flocking and self.s.lifecycle is Lifecycle.FLOCKING:
-                self._publish()
-            self.recorder.write(
-                wall_s=now_wall, t_model_s=self._t_model(), state=self.s.lifecycle.name,
-                pos_e=own[0], pos_n=own[1], pos_u=own[2],
-                ref_e=(self.s.ref_pos_m[0] if self.s.ref_pos_m is not None else math.nan),
-                ref_n=(self.s.ref_pos_m[1] if self.s.ref_pos_m is not None else math.nan),
-                n_neighbors=n_in, n_known=len(nbrs.ids),
-                nbr_age_max_s=float(nbrs.age_s.max()) if len(nbrs.ids) else math.nan,
-                nbr_delay_s=float(np.mean(now_wall - nbrs.ref_t_s)) if len(nbrs.ids) else math.nan,
-                acc_e=acc[0], acc_n=acc[1], cmd_e=self.prev_cmd[0], cmd_n=self.prev_cmd[1],
-                cmd_u=self.prev_cmd[2], action=verdict.action.value, flags="|".join(flags),
-            )
-            self.counters["ticks"] += 1
-            next_tick += period
-            delay = next_tick - self.clock.monotonic()
-            if delay < -period:  # overrun: do not try to catch up with a burst
-                self.counters["overruns"] += 1
-                next_tick = self.clock.monotonic()
-                delay = 0.0
-            await asyncio.sleep(max(delay, 0.0))
-
-    async def _do_hold(self, why: str) -> None:
-        self.counters["holds"] += 1
-        with contextlib.suppress(FlockctlError, TimeoutError):
-            await self.link.hold()
-        self.prev_cmd = np.zeros(3)
-        self._state(Lifecycle.HOLD)
-        log.warning("agent %d: HOLD (%s)", self.id, why)
-
-    async def _failsafe(self, action: safety.Action, why: str) -> ExitCode | None:
-        if action is safety.Action.HOLD:
-            await self._do_hold(why)
-            return None
-        if action is safety.Action.LAND:
-            return await self._land()
-        return await self._rtl()
-
-    async def _operator(self, cmd: Command) -> ExitCode | None:
-        k = cmd.kind
-        if k is CommandKind.HOLD:
-            await self._do_hold("operator")
-        elif k is CommandKind.RESUME and self.s.lifecycle is Lifecycle.HOLD:
-            self.counters["auto_resumes"] = 0
-            await self._send(np.zeros(3))
-            self.prev_cmd = np.zeros(3)
-            try:
-                await self.link.start_offboard()
-            except (FlockctlError, TimeoutError) as exc:
-                log.error("agent %d: RESUME: OFFBOARD not entered (%s): still holding", self.id, exc)
-                await self._do_hold("RESUME refused")
-                return None
-            self._state(Lifecycle.FLOCKING if self.s.epoch else Lifecycle.READY)
-        elif k is CommandKind.LAND:
-            return await self._land()
-        elif k is CommandKind.RTL:
-            return await self._rtl()
-        elif k is CommandKind.KILL:
-            log.critical("agent %d: KILL by operator", self.id)
-            with contextlib.suppress(FlockctlError, TimeoutError):
-                await self.link.kill()
-            self._state(Lifecycle.FAULT)
-            return ExitCode.KILLED
-        return None
-
-    async def _land(self) -> ExitCode:
-        self._state(Lifecycle.LANDING)
-        return await self._until_landed(self.link.land, "LAND")
-
-    async def _rtl(self) -> ExitCode:
-        self._state(Lifecycle.RTL)
-        return await self._until_landed(self.link.return_to_launch, "RTL")
-
-    async def _until_landed(self, command, mode: str) -> ExitCode:
-        """Command LAND / RTL until the vehicle shows it, then wait for touchdown and disarm.
-
-        A command whose ACK is lost (a lossy link, a saturated companion computer) is sent
-        again while the vehicle is not in the mode yet; the agent keeps publishing, a KILL
-        still applies, and it gives up only if the link stays lost for ``link_lost_exit_s``."""
-        a = self.cfg.agent
-        next_try = -math.inf
-        while True:
-            tel = self.link.telemetry()
-            self._update_own()
-            if not tel.armed and not tel.in_air:
-                self._state(Lifecycle.LANDED)
-                return ExitCode.LANDED
-            if tel.heartbeat_age_s > a.link_lost_exit_s:
-                self._state(Lifecycle.FAULT)
-                return ExitCode.LINK_LOST
-            cmd, self.s.command = self.s.command, None
-            if cmd is not None and cmd.kind is CommandKind.KILL:
-                with contextlib.suppress(FlockctlError, TimeoutError):
-                    await self.link.kill()
-                self._state(Lifecycle.FAULT)
-                return ExitCode.KILLED
-            in_mode = tel.mode.name == mode or (mode == "RTL" and tel.mode.name == "LAND")
-            if not in_mode and tel.armed and self.clock.monotonic() >= next_try:
-                next_try = self.clock.monotonic() + 3.0
-                try:
-                    await command()
-                except CommandRejected as exc:
-                    log.error("agent %d: %s rejected: %s", self.id, mode, exc)
-                except (LinkError, TimeoutError) as exc:
-                    log.warning("agent %d: %s not confirmed (%s); retrying", self.id, mode, exc)
-            await self._wait_event(0.5)

@@ -8,6 +8,9 @@ Order of the checks (each sees the output of the previous):
 4. Separation guard on measured positions: inside ``guard_distance_m`` of a neighbour the
    command's approaching component is removed and a repulsion added; inside
    ``breach_distance_m`` the law's command is dropped and only the repulsion remains.
+   Obstacles (orphans: vehicles out of the flock at their last known position, ``orphans.py``)
+   get the same treatment with their own keep-out radius ``r`` in place of the guard distance
+   (breach at ``r - (guard_distance_m - breach_distance_m)``).
 5. Soft geofence: within ``geofence_margin_m`` of the edge the outward component is braked,
    linearly to zero at the edge.
 6. Speed bounds (horizontal, vertical), then an acceleration bound on the setpoint change.
@@ -70,15 +73,46 @@ def check(
     fix_timeout_s: float = 1.0,
     fix_lost_hold_s: float = 3.0,
     check_altitude: bool = True,
+    obstacle_pos_enu_m: np.ndarray | None = None,
+    obstacle_radius_m: np.ndarray | None = None,
 ) -> Verdict:
-    """Bound and guard one velocity command (3,) given own position (3,) and neighbours (K, 2|3)."""
+    """Bound and guard one velocity command (3,) given own position (3,), neighbours (K, 2|3)
+    and obstacles (O, 2|3) with their keep-out radii (O,) m."""
     with np.errstate(over="ignore", invalid="ignore"):
         return _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
-                      fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude)
+                      fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
+                      obstacle_pos_enu_m, obstacle_radius_m)
+
+
+def _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params: SafetyParams):
+    """Positions (R, 2) to keep away from, their guard and breach distances (R,), and whether
+    each row is an obstacle (R,) bool."""
+    rows, guard, breach, obst = [], [], [], []
+    nbr = np.asarray(nbr_pos_enu_m, dtype=np.float64)
+    if nbr.size:
+        nbr = nbr.reshape(nbr.shape[0], -1)[:, :2]
+        rows.append(nbr)
+        guard.append(np.full(len(nbr), params.guard_distance_m))
+        breach.append(np.full(len(nbr), params.breach_distance_m))
+        obst.append(np.zeros(len(nbr), dtype=bool))
+    if obstacle_pos_enu_m is not None and np.size(obstacle_pos_enu_m):
+        ob = np.asarray(obstacle_pos_enu_m, dtype=np.float64)
+        ob = ob.reshape(ob.shape[0], -1)[:, :2]
+        r = np.asarray(obstacle_radius_m, dtype=np.float64).reshape(len(ob))
+        r = np.where(np.isfinite(r), np.maximum(r, params.guard_distance_m), params.guard_distance_m)
+        rows.append(ob)
+        guard.append(r)
+        breach.append(r - (params.guard_distance_m - params.breach_distance_m))
+        obst.append(np.ones(len(ob), dtype=bool))
+    if not rows:
+        z = np.empty(0)
+        return np.empty((0, 2)), z, z, np.empty(0, dtype=bool)
+    return np.concatenate(rows), np.concatenate(guard), np.concatenate(breach), np.concatenate(obst)
 
 
 def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
-           fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude) -> Verdict:
+           fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
+           obstacle_pos_enu_m=None, obstacle_radius_m=None) -> Verdict:
     cmd = np.asarray(cmd_enu_m_s, dtype=np.float64).reshape(3)
     own = np.asarray(own_pos_enu_m, dtype=np.float64).reshape(3)
     prev = np.asarray(prev_cmd_enu_m_s, dtype=np.float64).reshape(3)
@@ -105,31 +139,37 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
 
     reasons: list[str] = []
     v = cmd.copy()
-    # 4. separation guard (horizontal distances; vehicles fly at one altitude)
-    nbr = np.asarray(nbr_pos_enu_m, dtype=np.float64)
+    # 4. separation guard (horizontal distances; vehicles fly at one altitude), obstacles too
+    pts, g_dist, b_dist, is_obst = _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params)
     guard = breach = False
     nearest = math.inf
-    if nbr.size:
-        nbr = nbr.reshape(nbr.shape[0], -1)
-        ok = np.isfinite(nbr).all(axis=1)
-        d = own[None, :2] - nbr[ok, :2]  # from neighbour to me
+    if len(pts):
+        ok = np.isfinite(pts).all(axis=1)
+        d = own[None, :2] - pts[ok]  # from neighbour to me
+        g_dist, b_dist, is_obst = g_dist[ok], b_dist[ok], is_obst[ok]
         dist = np.linalg.norm(d, axis=1)
-        if dist.size:
-            nearest = float(dist.min())
-        close = dist < params.guard_distance_m
+        if dist.size and (~is_obst).any():
+            nearest = float(dist[~is_obst].min())
+        close = dist < g_dist
         if close.any():
             guard = True
             away = d[close] / np.maximum(dist[close], 1e-6)[:, None]
-            if bool((dist[close] < params.breach_distance_m).any()):
+            inside = dist[close] < b_dist[close]
+            if bool(inside.any()):
                 breach = True
                 v[:2] = 0.0
-                reasons.append(f"separation breached ({nearest:.2f} m)")
+                if (inside & ~is_obst[close]).any():
+                    reasons.append(f"separation breached ({nearest:.2f} m)")
+                if (inside & is_obst[close]).any():
+                    reasons.append("orphan keep-out breached")
             else:
-                for u in away:  # remove the component toward each close neighbour
+                for u in away:  # remove the component toward each close neighbour / obstacle
                     toward = -float(v[:2] @ u)
                     if toward > 0:
                         v[:2] += toward * u
-            push = (params.guard_distance_m - dist[close])[:, None] * away
+            if is_obst[close].any():
+                reasons.append("orphan")
+            push = (g_dist[close] - dist[close])[:, None] * away
             v[:2] += params.guard_gain_s * push.sum(axis=0)
     # 5. soft geofence
     inner = params.geofence_radius_m - params.geofence_margin_m

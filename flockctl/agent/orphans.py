@@ -1,0 +1,137 @@
+"""Orphans: vehicles that left the flock without being known to be on the ground. Pure.
+
+A member stops being a flocking neighbour when its agent dies (liveliness gone), falls silent
+(expired from the table), loses its autopilot link (it publishes FAULT), or publishes a stale
+position. Its vehicle is then most likely still in the air - PX4 holds it after the offboard-loss
+failsafe - but the flocking law no longer sees it. Every agent keeps such a member as an
+**obstacle for its safety layer** (never for the flocking law, which would be pulled towards a
+ghost): at its last known position, with a keep-out radius
+
+    r(age) = guard_distance + margin + drift * age         (capped at max_radius_m)
+
+where ``age`` is the age of that position (the sender stamps a position with the time it was
+measured, so a vehicle whose agent lost its autopilot link ages although its FAULT states keep
+arriving) and ``drift`` a bound on how fast a multicopter holding
+position (PX4 Hold on GNSS) wanders. It stays an obstacle until the member is *seen on the ground*
+(it publishes LANDED, or an on-ground lifecycle at ground height) or *comes back* (a fresh flying
+state: it is a neighbour again, which the separation guard sees at its true position).
+
+Limits (docs/agent.md): the rule assumes the orphan holds. A vehicle that flies away (RTL on
+its own, a pilot) faster than ``drift`` leaves its keep-out disc: the flock avoids an empty
+region, and the vehicle is invisible where it really is; a vehicle that fell (motor failure) is
+an obstacle at the height it was last seen until its agent reports it landed. The disc is
+horizontal (the flock flies at one altitude) and capped, so an old orphan keeps at most a
+``max_radius_m`` region clear.
+
+Time: ``now_s`` is the caller's monotonic clock; a position's time is its receipt time minus its
+age at receipt (``pos_age_s``, from the sender's stamp; the swarm clocks are synchronised).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flockctl.agent.table import FLYING  # the flock's lifecycles (the law's neighbours)
+from flockctl.transport import AgentState, Lifecycle
+
+#: lifecycles that, at ground height, mean "on the ground"
+GROUNDED = (Lifecycle.IDLE, Lifecycle.ARMING, Lifecycle.LANDED, Lifecycle.FAULT, Lifecycle.LANDING)
+
+
+@dataclass(frozen=True)
+class OrphanParams:
+    """The keep-out rule (metres, seconds)."""
+
+    #: added to the guard distance at age 0 (room for the guard's reaction and the vehicle's lag)
+    margin_m: float = 1.0
+    #: bound on a holding multicopter's drift (PX4 Hold on GNSS: well under 0.1 m/s)
+    drift_m_s: float = 0.1
+    #: the keep-out radius never grows beyond this
+    max_radius_m: float = 5.0
+    #: a flying member's position older than this is stale: it becomes an obstacle
+    stale_s: float = 0.5
+    #: at or below this height (ENU z above the datum) a non-flying member is on the ground
+    ground_height_m: float = 0.5
+
+
+@dataclass
+class _Last:
+    pos_m: np.ndarray  # (3,) ENU, last known
+    seen_s: float  # monotonic time that position was measured (receipt minus its age)
+    lifecycle: Lifecycle
+
+
+@dataclass(frozen=True)
+class Obstacles:
+    """The orphans now: ids (K,), last known positions (K, 3) ENU m, keep-out radii (K,) m,
+    ages (K,) s."""
+
+    ids: np.ndarray
+    pos_m: np.ndarray
+    radius_m: np.ndarray
+    age_s: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ids.size)
+
+
+def keep_out_radius_m(age_s: float, guard_distance_m: float, p: OrphanParams) -> float:
+    """``r(age)``: guard distance + margin + drift x age, capped at ``max_radius_m``."""
+    base = guard_distance_m + p.margin_m
+    if not age_s > 0:  # NaN, negative
+        return base
+    return min(base + p.drift_m_s * age_s, max(p.max_radius_m, base))
+
+
+class OrphanTracker:
+    """Remembers every member's last known state and says which ones are orphans now.
+
+    ``observe_state`` on every received state, ``obstacles`` once per tick. A member that falls
+    silent (liveliness gone, expired from the table) is kept at its last known position."""
+
+    def __init__(self, own_id: int, params: OrphanParams | None = None):
+        self.own_id = own_id
+        self.params = params or OrphanParams()
+        self.last: dict[int, _Last] = {}
+
+    def observe_state(self, st: AgentState, now_s: float, now_wall_s: float) -> None:
+        """A received state: ``now_s`` our monotonic clock, ``now_wall_s`` the swarm clock. The
+        sender stamps a position outside flocking with the time it was measured, while flocking
+        with its reference's model time (about now)."""
+        if st.agent_id == self.own_id:
+            return
+        pos = np.asarray(st.pos_enu_m, dtype=np.float64).reshape(-1)
+        if pos.size != 3 or not np.isfinite(pos).all():
+            return
+        age = now_wall_s - st.t_s
+        seen = now_s - (min(age, 1e6) if age > 0 else 0.0)  # NaN compares False: age 0
+        old = self.last.get(st.agent_id)
+        if old is not None and seen < old.seen_s and st.lifecycle is old.lifecycle:
+            return  # not newer than the position held
+        self.last[st.agent_id] = _Last(pos, seen, st.lifecycle)
+
+    def on_ground(self, last: _Last) -> bool:
+        return last.lifecycle is Lifecycle.LANDED or (
+            last.lifecycle in GROUNDED and last.pos_m[2] <= self.params.ground_height_m)
+
+    def obstacles(self, now_s: float, guard_distance_m: float) -> Obstacles:
+        """Every member not live in the flock and not known on the ground, at its last known
+        position, with the keep-out radius for that position's age."""
+        p = self.params
+        ids, pos, rad, ages = [], [], [], []
+        for i, last in self.last.items():
+            if self.on_ground(last):
+                continue
+            age = max(now_s - last.seen_s, 0.0)
+            if last.lifecycle in FLYING and age <= p.stale_s:
+                continue  # a live neighbour: the guard sees it at its true position
+            ids.append(i)
+            pos.append(last.pos_m)
+            ages.append(age)
+            rad.append(keep_out_radius_m(age, guard_distance_m, p))
+        k = len(ids)
+        return Obstacles(np.asarray(ids, dtype=np.int64), np.asarray(pos, dtype=np.float64).reshape(k, 3),
+                         np.asarray(rad, dtype=np.float64), np.asarray(ages, dtype=np.float64))
