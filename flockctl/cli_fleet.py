@@ -76,7 +76,11 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
                    state_source=state_source)
     try:
         async with link, bus:
-            code = await Agent(agent_id, cfg, link, bus).run()
+            agent = Agent(agent_id, cfg, link, bus)
+            # SIGUSR1 / SIGUSR2: mute / unmute the agent's bus traffic (a lost network, for tests)
+            loop.add_signal_handler(signal.SIGUSR1, agent.set_muted, True)
+            loop.add_signal_handler(signal.SIGUSR2, agent.set_muted, False)
+            code = await agent.run()
     except asyncio.CancelledError:
         log.warning("agent %d: stopped by signal", agent_id)
         return 130
@@ -91,7 +95,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     from flockctl.swarm import SwarmOptions, print_summary, run_swarm
 
     opts = SwarmOptions(
-        vehicles=args.vehicles, duration_s=args.duration, out_dir=Path(args.out), link=args.link,
+        vehicles=args.vehicles, reserve=args.reserve, duration_s=args.duration, out_dir=Path(args.out), link=args.link,
         config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
@@ -179,7 +183,10 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--law", choices=["field", "position", "nothreshold"])
     p.add_argument("--migrate", type=_vec2, help="migration velocity VX,VY (m/s, east, north)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--faults", help="sim_bridge fault script (TOML/JSON)")
+    p.add_argument("--reserve", type=int, default=0, metavar="K",
+                   help="K more vehicles on the ground (ids N..N+K-1), agents started by a join event")
+    p.add_argument("--faults", help="fault file (TOML/JSON): sim_bridge's [[event]] tables and"
+                   " agent-side [[agent_event]] tables (docs/agent.md)")
     p.add_argument("--packet-loss", type=float, default=0.0,
                    help="loss ratio on every MAVLink link, both ways (0..1)")
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",

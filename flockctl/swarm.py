@@ -36,6 +36,7 @@ from flockctl.agent import load_agent_config
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
 from flockctl.sim import SimConfig, SimResult, write_outputs
+from flockctl.swarm_events import FaultPlan, VehicleEvent, load_fault_plan
 from flockctl.transport import (
     AgentState,
     Command,
@@ -57,6 +58,9 @@ RELAY_PERIOD_S = 0.05
 @dataclass(frozen=True)
 class SwarmOptions:
     vehicles: int = 10
+    #: K more vehicles (ids vehicles..vehicles+K-1) on the ground beside the flock, their agents
+    #: started only by a ``join`` agent event (--faults)
+    reserve: int = 0
     duration_s: float = 100.0
     out_dir: Path = Path("out/swarm")
     link: str = "pymavlink"
@@ -86,6 +90,8 @@ class SwarmOptions:
     def __post_init__(self) -> None:
         if not isinstance(self.vehicles, int) or self.vehicles < 1:
             raise ValueError("vehicles must be an integer >= 1")
+        if not isinstance(self.reserve, int) or self.reserve < 0:
+            raise ValueError("reserve must be an integer >= 0")
         if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
             raise ValueError("duration must be > 0")
         if not 0.0 <= self.packet_loss < 1.0:
@@ -215,7 +221,10 @@ class Swarm:
         if opts.migrate_m_s is not None:
             overrides.update(migrate_east_m_s=opts.migrate_m_s[0], migrate_north_m_s=opts.migrate_m_s[1])
         self.cfg = load_agent_config(opts.config, **overrides)
-        self.n = opts.vehicles
+        self.n_flock = opts.vehicles  # agents started at once
+        self.n = opts.vehicles + opts.reserve  # vehicles in sim_bridge (the reserve last)
+        self.plan: FaultPlan | None = None
+        self.muted: set[int] = set()
         self.states: dict[int, AgentState] = {}
         self.procs: dict[int, asyncio.subprocess.Process] = {}
         self.exit_codes: dict[int, list[int]] = {}
@@ -236,7 +245,12 @@ class Swarm:
         for d in ("logs", "records", "state"):
             (self.out / d).mkdir(exist_ok=True)
         rng = np.random.default_rng(self.opts.seed)
-        spawn = spawn_square(self.n, rng, self.opts.min_spawn_spacing_m)
+        spawn = spawn_square(self.n_flock, rng, self.opts.min_spawn_spacing_m)
+        if self.opts.reserve:  # a row of pads just west of the flock's square
+            k = np.arange(self.opts.reserve)
+            pads = np.stack([np.full(k.size, spawn[:, 0].min() - 4.0),
+                             spawn[:, 1].min() + 3.0 * k], axis=1)
+            spawn = np.concatenate([spawn, pads])
         (self.out / "spawn.json").write_text(json.dumps(spawn.round(3).tolist()))
         self.base_port = free_udp_ports(self.n)
         self.zenoh_port = free_tcp_port()
@@ -253,7 +267,11 @@ class Swarm:
             "--seed", str(self.opts.seed), "--log-level", "WARNING",
         ]
         if self.opts.faults:
-            args += ["--faults", str(self.opts.faults)]
+            self.plan = load_fault_plan(self.opts.faults, self.n)
+            if self.plan.bridge:  # sim_bridge gets its own [[event]] tables (timed by t)
+                bridge_faults = self.out / "faults_bridge.json"
+                bridge_faults.write_text(json.dumps(self.plan.bridge))
+                args += ["--faults", str(bridge_faults)]
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
         self.bridge = await self._stack.enter_async_context(BridgeProcess(args, startup_timeout_s=60.0))
@@ -267,7 +285,7 @@ class Swarm:
             ZenohBus(sw.name, None, sw.datum, config=zc, dims=3,
                      relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None))
         self._stack.push_async_callback(self._stop_agents)
-        for i in range(self.n):
+        for i in range(self.n_flock):
             await self.start_agent(i)
         return self
 
@@ -387,10 +405,10 @@ class Swarm:
 
     async def start(self) -> bool:
         """All agents up -> START -> all hovering in OFFBOARD -> announce the epoch."""
-        ok = await self._wait("agents", lambda: len(self.states) >= self.n, self.opts.join_timeout_s)
+        ok = await self._wait("agents", lambda: len(self.states) >= self.n_flock, self.opts.join_timeout_s)
         self.command(CommandKind.START)
         ready = (Lifecycle.READY, Lifecycle.FLOCKING)
-        ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n,
+        ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n_flock,
                                self.opts.ready_timeout_s)
         mig = None
         if self.opts.migrate_m_s is not None:
@@ -400,8 +418,49 @@ class Swarm:
         assert self.bus is not None
         self.bus.publish_start(self.epoch)
         self.note(f"epoch 1 announced, t0 in {self.opts.epoch_delay_s:.1f} s")
+        if self.plan is not None and (self.plan.agent_events or self.plan.vehicle_events):
+            events = asyncio.create_task(self._run_fault_plan(self.plan), name="swarm-faults")
+            self._stack.callback(events.cancel)
         await asyncio.sleep(self.opts.epoch_delay_s)
         return ok
+
+    async def _run_fault_plan(self, plan: FaultPlan) -> None:
+        """The file's events timed by t_flock: agent events and sim_bridge faults, in time order."""
+        assert self.epoch is not None
+        timeline = sorted([(e.t_flock_s, 0, e) for e in plan.vehicle_events]
+                          + [(e.t_flock_s, 1, e) for e in plan.agent_events], key=lambda x: x[:2])
+        for t, _, ev in timeline:
+            await asyncio.sleep(max(self.epoch.t0_unix_s + t - time.time(), 0.0))
+            if isinstance(ev, VehicleEvent):
+                which = "all" if ev.vehicles is None else list(ev.vehicles)
+                reply = await self.bridge_request({"cmd": "fault", "vehicles": which, "set": ev.changes})
+                self.note(f"fault {ev.changes} -> vehicles {which}: {'ok' if reply.get('ok') else reply}")
+                continue
+            ids = range(self.n) if ev.agents is None else ev.agents
+            for i in ids:
+                await self.agent_event(i, ev.action)
+
+    async def agent_event(self, i: int, action: str) -> None:
+        """One agent-side event (--faults [[agent_event]]): kill | restart | mute | unmute | land | join."""
+        p = self.procs.get(i)
+        running = p is not None and p.returncode is None
+        if action == "kill":
+            self.kill_agent(i, signal.SIGKILL)
+        elif action == "restart":
+            if running:
+                self.kill_agent(i, signal.SIGKILL)
+            await self.start_agent_after_exit(i)
+        elif action in ("mute", "unmute"):
+            if running:  # the agent's SIGUSR1 / SIGUSR2 handlers (cli_fleet): its bus goes quiet / back
+                p.send_signal(signal.SIGUSR1 if action == "mute" else signal.SIGUSR2)
+                (self.muted.add if action == "mute" else self.muted.discard)(i)
+                self.note(f"agent {i} {action}d")
+        elif action == "land":
+            self.command(CommandKind.LAND, target=i)
+        elif action == "join":
+            if not running:
+                await self.start_agent(i)
+                self.note(f"agent {i} joins")
 
     async def fly(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -462,6 +521,7 @@ class Swarm:
             ~last["armed"] & (last["landed"] == ON_GROUND) & ~last["failed"])] if last else []
         extra = {
             "vehicles": self.n,
+            "reserve": self.opts.reserve,
             "link": self.opts.link,
             "law": self.cfg.agent.law,
             "migrate_m_s": self.opts.migrate_m_s,

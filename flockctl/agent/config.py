@@ -84,6 +84,10 @@ class AgentParams:
     state_dir: str = ""  # where p(0) is persisted ("" = ~/.local/state/flockctl)
     record_dir: str = ""  # flight records ("" = no record)
     set_px4_params: bool = True  # set COM_OBL_RC_ACT=5 (offboard loss -> Hold) if not so
+    # field law: each pair's alignment reference taken when the pair meets (a late joiner, a
+    # replacement merges); false = the paper's global p_j(0) - p_i(0) (docs/agent.md, join and leave)
+    pair_reference: bool = True
+    join_speed_m_s: float = 1.5  # a late joiner with no member within 0.8 r flies to the nearest (0: off)
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
@@ -93,6 +97,7 @@ class AgentParams:
         _positive(self, "altitude_m", "altitude_gain_s", "control_rate_hz", "publish_rate_hz",
                   "neighbor_timeout_s", "fix_timeout_s", "fix_lost_hold_s", "link_timeout_s", "link_lost_exit_s", "stale_neighbors_hold_s",
                   "takeoff_timeout_s", "hover_gain_s", "connect_timeout_s")
+        _positive(self, "join_speed_m_s", allow_zero=True)
         if isinstance(self.max_auto_resumes, bool) or not isinstance(self.max_auto_resumes, int) \
                 or not 0 <= self.max_auto_resumes <= 100:
             raise ParameterError("max_auto_resumes", f"must be an integer 0..100, got {self.max_auto_resumes!r}")

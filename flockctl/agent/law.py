@@ -20,6 +20,7 @@ import numpy as np
 from flockctl.agent.table import NeighbourArrays
 from flockctl.model import ModelParams, accel_agent, integrate
 from flockctl.model.field import FieldParams, ReferenceState, field_agent_step
+from flockctl.model.pairref import PairReference
 
 
 @dataclass(frozen=True)
@@ -104,12 +105,14 @@ class FieldLaw:
 
     publishes_reference = True
 
-    def __init__(self, params: ModelParams, fparams: FieldParams):
+    def __init__(self, params: ModelParams, fparams: FieldParams, pair_reference: bool = False):
         self.params = params
         self.fparams = fparams
         self.ref: ReferenceState | None = None
         self.clock = ModelClock(params.dt_s)
         self._last_cmd: np.ndarray | None = None
+        #: the pair reference (flockctl.model.pairref) instead of the paper's global p(0)
+        self.pairs = PairReference(params.radius_m) if pair_reference else None
 
     def reset(self, own_pos_m: np.ndarray, vel_m_s: np.ndarray | None = None,
               t_s: float | None = None) -> None:
@@ -118,6 +121,8 @@ class FieldLaw:
         self.ref = ReferenceState(pos_m=pos, vel_m_s=vel)
         self.clock.t_s = t_s
         self._last_cmd = None
+        if self.pairs is not None:
+            self.pairs.reset()
 
     def step(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
              migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None) -> LawOutput:
@@ -131,9 +136,13 @@ class FieldLaw:
         v_cmd = self._last_cmd
         for tk in self.clock.steps_to(t_s):
             nbr_ref = nbrs.ref_m if t0_swarm_s is None else nbrs.ref_at(t0_swarm_s + tk)
+            d0 = age = None
+            if self.pairs is not None:
+                d0, age = self.pairs.update(nbrs.ids, self.ref.pos_m, nbr_ref, tk)
             self.ref, v_cmd, info = field_agent_step(
                 self.ref, own_pos_m, own_pos0_m, nbr_ref, nbrs.pos0_m, tk, p,
                 self.fparams, migrate_m_s=migrate_m_s, nbr_meas_pos_m=nbrs.pos_m,
+                nbr_d0_m=d0, nbr_t_s=age,
             )
             if info.tether_active:
                 flags.add("tether")
@@ -147,7 +156,9 @@ class FieldLaw:
         return LawOutput(np.asarray(v_cmd), self.ref.pos_m.copy(), acc, n_in, tuple(sorted(flags)))
 
 
-def make_law(name: str, params: ModelParams, fparams: FieldParams):
+def make_law(name: str, params: ModelParams, fparams: FieldParams, pair_reference: bool = False):
+    """The agent's law; ``pair_reference`` (field law only): per-pair alignment references."""
     if name == "field":
-        return FieldLaw(params.with_(model="position"), fparams)
+        return FieldLaw(params.with_(model="position"), fparams,
+                        pair_reference=pair_reference or params.reference == "pair")
     return PaperLaw(params.with_(model=name))

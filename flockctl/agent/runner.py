@@ -42,6 +42,7 @@ from flockctl.agent.record import FlightRecorder
 from flockctl.agent.table import NeighbourTable
 from flockctl.errors import CommandRejected, FlockctlError, LinkError
 from flockctl.frames import enu_to_ned, fix_to_enu
+from flockctl.model.pairref import join_transit
 from flockctl.transport import (
     AgentState,
     Command,
@@ -115,7 +116,7 @@ class Agent:
         self.s.migrate_m_s = np.array([a.migrate_east_m_s, a.migrate_north_m_s, 0.0])
         self.dim = a.dim
         self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s)
-        self.law = make_law(a.law, cfg.model_params, cfg.field_)
+        self.law = make_law(a.law, cfg.model_params, cfg.field_, pair_reference=a.pair_reference)
         self.pos0: np.ndarray | None = None
         self._p0_epoch: int | None = None
         self._p0_late = False
@@ -129,6 +130,7 @@ class Agent:
         self.counters = {"ticks": 0, "overruns": 0, "holds": 0, "guard": 0, "breach": 0, "clamped": 0,
                          "auto_resumes": 0}
         self.orphans = OrphanTracker(agent_id)
+        self.muted = False  # set_muted
         # the state machine (lifecycle.py) and the bookkeeping its handlers share
         self.state = State.CONNECTING
         self.transitions: list[tuple[State, Event, State]] = []  # history, oldest first
@@ -140,6 +142,7 @@ class Agent:
         self._stale_seen = 0  # the link's stale_events seen so far
         self._stale_since: float | None = None  # flocking without any neighbour since
         self._had_neighbours = False
+        self._joined = False  # a late joiner has met the flock (join transit off)
         self._lost_from, self._lost_since = State.FLOCKING, 0.0  # LINK_LOST: entered from, at
         self._next_try_m = -math.inf  # LANDING / RTL: when to send the command again
         self._row: dict[str, Any] = {}  # this tick's flight-record fields
@@ -172,7 +175,16 @@ class Agent:
             return None
 
     # ------------------------------------------------------------------ bus side
+    def set_muted(self, muted: bool) -> None:
+        """Mute (True) the agent's bus traffic both ways - nothing published, everything received
+        dropped - as a lost network would; False: back. (A test hook: SIGUSR1 / SIGUSR2.)"""
+        if muted != self.muted:
+            log.warning("agent %d: bus traffic %s", self.id, "muted" if muted else "unmuted")
+        self.muted = muted
+
     def _on_event(self, ev: Any) -> None:
+        if self.muted:
+            return
         now = self.clock.monotonic()
         if isinstance(ev, AgentState):
             self.table.update_state(ev, now)
@@ -221,7 +233,7 @@ class Agent:
         time the reference belongs to (t0 + the law's model time), so that receivers can
         compensate the delay exactly."""
         pos = self.s.own_pos_m
-        if pos is None:
+        if pos is None or self.muted:
             return
         ref = None
         # Outside flocking the stamp is the time the position was measured: a receiver can tell
@@ -386,9 +398,6 @@ class Agent:
         if now - self._last_tick_m > 0.8:  # this process stalled: the setpoint stream had a gap
             self._interrupted_at = now
         self._last_tick_m = now
-        stale_now = getattr(self.link, "stale_events", 0)
-        if stale_now != self._stale_seen:  # the link's own guard stopped our stream
-            self._stale_seen, self._interrupted_at = stale_now, now
         self._row = {}
         event = await handler()
         self._write_record()
@@ -493,8 +502,12 @@ class Agent:
             self._why = f"mode {tel.mode.name}"
             log.error("agent %d: vehicle disarmed in flight phase (mode %s)", self.id, tel.mode.name)
             return Event.DISARMED
+        now = self.clock.monotonic()
+        stale_now = getattr(self.link, "stale_events", 0)
+        if stale_now != self._stale_seen:  # the link's own guard stopped our stream
+            self._stale_seen, self._interrupted_at = stale_now, now
         if tel.mode.name != "OFFBOARD":
-            ours = self.clock.monotonic() - self._interrupted_at < 10.0
+            ours = now - self._interrupted_at < 10.0
             if ours and tel.mode.name == "HOLD" and self.counters["auto_resumes"] < a.max_auto_resumes:
                 # PX4 (or our link's guard) left OFFBOARD because *our* stream stopped: the
                 # cause is gone, so fly on (the reference kept running, tethered).
@@ -562,8 +575,9 @@ class Agent:
         if pos is None or self._law_epoch != ep.epoch_id:
             return await self._guard_and_send(np.zeros(3), pos, fix_age, nbrs, flocking=True)
         t_model = self.clock.time() - ep.t0_unix_s
+        mig = self.s.migrate_m_s[: self.dim] + self._join_transit(pos, nbrs)
         out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, 1.0 / a.control_rate_hz,
-                            self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s)
+                            mig, t0_swarm_s=ep.t0_unix_s)
         self.s.ref_pos_m = out.ref_pos_m
         self._row.update(acc=out.accel_m_s2, n_in=out.n_neighbors, flags=list(out.flags))
         cmd_v = np.zeros(3)
@@ -584,6 +598,18 @@ class Agent:
         if ev is None and self.state is S.FLOCKING:
             self._publish()  # right after the tick, stamped with the reference's model time
         return ev
+
+    def _join_transit(self, pos: np.ndarray, nbrs) -> np.ndarray:
+        """A late joiner far from the flock flies to its nearest member until it meets it (then
+        never again): outside the model, added to the migration (pairref.join_transit)."""
+        if not self._p0_late or self._joined or self.cfg.agent.join_speed_m_s <= 0:
+            return np.zeros(self.dim)
+        v = join_transit(pos[: self.dim], nbrs.pos_m, self.cfg.model_params.radius_m,
+                         self.cfg.agent.join_speed_m_s)
+        if len(nbrs.ids) and not v.any():
+            self._joined = True
+            log.info("agent %d: joined the flock (a member within reach)", self.id)
+        return v
 
     async def _guard_and_send(self, cmd_v: np.ndarray, pos, fix_age: float, nbrs, *,
                               flocking: bool) -> Event | None:
@@ -606,6 +632,13 @@ class Agent:
             self.prev_cmd = verdict.vel_enu_m_s
             return None
         self._why = "; ".join(verdict.reasons)
+        tel = self.link.telemetry()
+        if verdict.action is safety.Action.HOLD and tel.heartbeat_age_s > 2.0:  # 2 beats missed
+            # No fix because the whole autopilot link is silent: that is a lost link (passive,
+            # rejoins when it is back), not a reason to hold (which would stay passive).
+            log.error("agent %d: autopilot link silent for %.1f s (%s)", self.id,
+                      tel.heartbeat_age_s, self._why)
+            return Event.LINK_LOST
         log.warning("agent %d: safety %s: %s", self.id, verdict.action.value, self._why)
         return {safety.Action.HOLD: Event.HOLD, safety.Action.LAND: Event.LAND,
                 safety.Action.RTL: Event.RTL}[verdict.action]

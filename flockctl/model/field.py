@@ -172,6 +172,8 @@ def field_agent_step(
     *,
     migrate_m_s: np.ndarray | None = None,
     nbr_meas_pos_m: np.ndarray | None = None,
+    nbr_d0_m: np.ndarray | None = None,
+    nbr_t_s: np.ndarray | None = None,
 ) -> tuple[ReferenceState, np.ndarray, FieldInfo]:
     """One agent, one model step ``params.dt_s``: the new reference and the velocity command.
 
@@ -188,6 +190,8 @@ def field_agent_step(
         migrate_m_s: common migration velocity (m,); default zero.
         nbr_meas_pos_m: the neighbours' measured positions (K', m) for the separation guard;
             default: no guard.
+        nbr_d0_m, nbr_t_s: the pair reference (``flockctl.model.pairref``): per-neighbour
+            offsets (K, m) and their ages (K,), used instead of ``p_j(0) - p_i(0)`` and ``t``.
 
     Returns:
         ``(new reference, v_cmd (m,) m/s, FieldInfo)``; v_cmd finite with |v_cmd| <= max_cmd_speed.
@@ -208,6 +212,7 @@ def field_agent_step(
         p_ref, np.asarray(nbr_ref_pos_m, dtype=np.float64).reshape(-1, m), _finite_t(t_s), params,
         own_pos0_m=np.asarray(own_pos0_m, dtype=np.float64).reshape(m),
         nbr_pos0_m=np.asarray(nbr_pos0_m, dtype=np.float64).reshape(-1, m),
+        nbr_d0_m=nbr_d0_m, nbr_t_s=nbr_t_s,
     )
     v_new = saturate_speed(v_ref + acc * params.dt_s, params.max_speed_m_s)
     p_new = p_ref + (v_new + mig) * params.dt_s

@@ -1,0 +1,122 @@
+"""Orphans as obstacles (flockctl/agent/orphans.py) and the safety layer's keep-out, the pair
+reference (flockctl/model/pairref.py), the swarm's fault file (flockctl/swarm_events.py)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from flockctl.agent import safety
+from flockctl.agent.config import SafetyParams
+from flockctl.agent.orphans import OrphanParams, OrphanTracker, keep_out_radius_m
+from flockctl.model import ModelParams, accel_agent
+from flockctl.model.pairref import PairReference, join_transit
+from flockctl.swarm_events import FaultFileError, parse_fault_plan
+from flockctl.transport import AgentState, Lifecycle
+
+P = SafetyParams()
+
+
+def state(i, pos, lc, t_s, seq=1):
+    return AgentState(agent_id=i, seq=seq, t_s=t_s, pos_enu_m=tuple(pos), lifecycle=lc)
+
+
+def test_keep_out_radius_grows_with_age_at_the_drift_bound_and_is_capped():
+    p = OrphanParams(margin_m=1.0, drift_m_s=0.1, max_radius_m=5.0)
+    assert keep_out_radius_m(0.0, 1.2, p) == pytest.approx(2.2)
+    assert keep_out_radius_m(10.0, 1.2, p) == pytest.approx(3.2)
+    assert keep_out_radius_m(1e6, 1.2, p) == 5.0
+    assert keep_out_radius_m(math.nan, 1.2, p) == pytest.approx(2.2)
+
+
+def test_member_that_vanishes_or_faults_is_an_obstacle_until_seen_landed_or_back():
+    tr = OrphanTracker(0)
+    wall = 1000.0
+    tr.observe_state(state(1, (5, 0, 10), Lifecycle.FLOCKING, wall), 0.0, wall)
+    tr.observe_state(state(2, (0, 5, 10), Lifecycle.FLOCKING, wall), 0.0, wall)
+    tr.observe_state(state(3, (0, 0, 0), Lifecycle.IDLE, wall), 0.0, wall)  # on the ground
+    assert len(tr.obstacles(0.1, 1.2)) == 0  # live members are neighbours, not obstacles
+    ob = tr.obstacles(10.0, 1.2)  # 1 and 2 silent for 10 s (killed): obstacles, aged 10 s
+    assert sorted(ob.ids.tolist()) == [1, 2]
+    assert np.allclose(ob.radius_m, 1.2 + 1.0 + 0.1 * 10.0)
+    # 2's autopilot link is lost: it keeps publishing FAULT with its last fix's time stamp
+    tr.observe_state(state(2, (0, 5, 10), Lifecycle.FAULT, wall - 0.0, seq=2), 10.0, wall + 10.0)
+    ob = tr.obstacles(10.0, 1.2)
+    assert ob.age_s[ob.ids.tolist().index(2)] == pytest.approx(10.0)  # the position's age
+    tr.observe_state(state(1, (5, 0, 10), Lifecycle.FLOCKING, wall + 11, seq=3), 11.0, wall + 11)
+    tr.observe_state(state(2, (0, 5, 0.1), Lifecycle.LANDED, wall + 11, seq=3), 11.0, wall + 11)
+    assert len(tr.obstacles(11.1, 1.2)) == 0  # 1 is back, 2 was seen landed
+
+
+def test_stale_flying_member_is_an_obstacle():
+    tr = OrphanTracker(0)
+    tr.observe_state(state(1, (3, 0, 10), Lifecycle.FLOCKING, 100.0), 5.0, 100.0)
+    assert len(tr.obstacles(5.4, 1.2)) == 0
+    assert tr.obstacles(5.6, 1.2).ids.tolist() == [1]
+
+
+def test_safety_layer_keeps_out_of_an_obstacle_not_of_the_law():
+    own = np.array([0.0, 0.0, 10.0])
+    cmd = np.array([1.0, 0.0, 0.0])  # towards the orphan at (2, 0)
+    free = safety.check(cmd, own, cmd, np.empty((0, 3)), 0.05, P)
+    assert free.vel_enu_m_s[0] == pytest.approx(1.0)
+    v = safety.check(cmd, own, cmd, np.empty((0, 3)), 0.05, P,
+                     obstacle_pos_enu_m=np.array([[2.0, 0.0, 10.0]]), obstacle_radius_m=np.array([2.5]))
+    assert v.guard_active and v.vel_enu_m_s[0] < 1.0 - 1e-9 and "orphan" in v.reasons
+    far = safety.check(cmd, own, cmd, np.empty((0, 3)), 0.05, P,
+                       obstacle_pos_enu_m=np.array([[4.0, 0.0, 10.0]]), obstacle_radius_m=np.array([2.5]))
+    assert not far.guard_active and far.vel_enu_m_s[0] == pytest.approx(1.0)
+    inner = safety.check(cmd, own, cmd, np.empty((0, 3)), 0.05, P,
+                         obstacle_pos_enu_m=np.array([[1.0, 0.0, 10.0]]), obstacle_radius_m=np.array([2.5]))
+    assert inner.breach and "orphan keep-out breached" in inner.reasons
+    assert math.isinf(inner.nearest_m)  # nearest counts neighbours only
+
+
+def test_pair_reference_equals_global_while_no_pair_enters_and_takes_offsets_on_entry():
+    params = ModelParams()
+    rng = np.random.default_rng(1)
+    own0 = np.zeros(2)
+    nbr0 = rng.uniform(-3, 3, (4, 2))
+    pr = PairReference(params.radius_m, gap_s=100.0)  # updates 2 s apart here, not per step
+    ids = np.arange(1, 5)
+    d0, age = pr.update(ids, own0, nbr0, 0.0)
+    assert np.allclose(d0, nbr0 - own0) and np.all(age == 0.0)
+    own, nbr = own0 + 0.3, nbr0 + rng.normal(0, 0.2, (4, 2))
+    d0, age = pr.update(ids, own, nbr, 2.0)
+    a_pair, _ = accel_agent(own, nbr, 2.0, params, nbr_d0_m=d0, nbr_t_s=age)
+    a_glob, _ = accel_agent(own, nbr, 2.0, params, own_pos0_m=own0, nbr_pos0_m=nbr0)
+    assert np.allclose(a_pair, a_glob)
+    # a late joiner (id 9) comes into range at t = 30 s: its offset is the one it has then
+    ids2 = np.append(ids, 9)
+    nbr2 = np.vstack([nbr, [[6.0, 0.0]]])
+    d0, age = pr.update(ids2, own, nbr2, 30.0)
+    assert np.allclose(d0[:4], nbr0 - own0)  # the others keep theirs
+    assert np.allclose(d0[-1], nbr2[-1] - own) and age[-1] == 0.0
+
+
+def test_join_transit_flies_to_the_nearest_member_until_within_reach():
+    v = join_transit(np.zeros(2), np.array([[30.0, 0.0], [0.0, -40.0]]), 7.5, 1.5)
+    assert np.allclose(v, [1.5, 0.0])
+    assert not join_transit(np.zeros(2), np.array([[5.0, 0.0]]), 7.5, 1.5).any()
+    assert not join_transit(np.zeros(2), np.empty((0, 2)), 7.5, 1.5).any()
+
+
+def test_fault_plan_splits_bridge_and_agent_events_and_names_bad_keys():
+    plan = parse_fault_plan({
+        "event": [{"t": 5.0, "vehicles": [1], "api_loss": 0.2},
+                  {"t_flock": 30.0, "vehicles": [4], "api_cut": True}],
+        "agent_event": [{"t_flock": 45.0, "agents": [4], "action": "restart"},
+                        {"t_flock": 30.0, "agents": "all", "action": "mute"}],
+    }, 7, "f.toml")
+    assert plan.bridge == {"event": [{"t": 5.0, "vehicles": [1], "api_loss": 0.2}]}
+    assert plan.vehicle_events[0].changes == {"api_cut": True}
+    assert [e.action for e in plan.agent_events] == ["mute", "restart"]
+    assert plan.agent_events[0].agents is None
+    with pytest.raises(FaultFileError, match=r"f.toml: agent_event\[0\]: action must be one of"):
+        parse_fault_plan({"agent_event": [{"t_flock": 1.0, "action": "explode"}]}, 3, "f.toml")
+    with pytest.raises(FaultFileError, match=r"agents \[9\] out of range"):
+        parse_fault_plan({"agent_event": [{"t_flock": 1.0, "agents": [9], "action": "kill"}]}, 3, "f")
+    with pytest.raises(FaultFileError, match="t_flock"):
+        parse_fault_plan({"agent_event": [{"agents": [1], "action": "kill"}]}, 3, "f")
+    with pytest.raises(FaultFileError, match="unknown top-level"):
+        parse_fault_plan({"agent_events": []}, 3, "f")

@@ -1,0 +1,203 @@
+"""Vehicles that leave and join mid-flight, end to end (issue 10): real agent processes over
+real Zenoh and real MAVLink/UDP flying sim_bridge, driven by a `--faults` file's agent events;
+every figure from sim_bridge's ground truth. Real time: about 1.5-2 minutes each.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import numpy as np
+import pytest
+
+from flockctl.swarm import Swarm, SwarmOptions
+from flockctl.transport import Lifecycle
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
+
+GUARD_M = 1.2  # SafetyParams.guard_distance_m
+R_M = 7.5  # ModelParams.radius_m
+
+
+def fault_file(tmp_path, text: str):
+    p = tmp_path / "faults.toml"
+    p.write_text(text)
+    return p
+
+
+def truth_arrays(sw: Swarm):
+    t = np.asarray(sw.truth.wall) - sw.epoch.t0_unix_s
+    pos = np.stack(sw.truth.pos)
+    air = (np.stack(sw.truth.landed) != 1) & ~np.stack(sw.truth.failed)
+    return t, pos, air
+
+
+def connected(points: np.ndarray, r: float) -> bool:
+    n = len(points)
+    if n < 2:
+        return True
+    d = np.linalg.norm(points[:, None, :2] - points[None, :, :2], axis=-1)
+    seen, todo = {0}, [0]
+    while todo:
+        i = todo.pop()
+        for j in np.flatnonzero(d[i] <= r):
+            if int(j) not in seen:
+                seen.add(int(j))
+                todo.append(int(j))
+    return len(seen) == n
+
+
+async def fly_and_watch(sw: Swarm, seconds: float, agent: int) -> dict[Lifecycle, float]:
+    """Fly ``seconds``; the first flock time each lifecycle of ``agent`` was seen after t = 0."""
+    first: dict[Lifecycle, float] = {}
+
+    def watch() -> bool:
+        st = sw.states.get(agent)
+        t = time.time() - sw.epoch.t0_unix_s
+        if st is not None and st.lifecycle not in first:
+            first[st.lifecycle] = t
+        return False
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        await sw._wait("watch", watch, min(0.5, end - time.monotonic()) + 1e-3)
+    return first
+
+
+def orphan_run(tmp_path, faults: str, orphan: int = 4, n: int = 6, duration_s: float = 75.0):
+    opts = SwarmOptions(vehicles=n, duration_s=duration_s, out_dir=tmp_path, plots=False,
+                        faults=str(fault_file(tmp_path, faults)))
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            assert await sw.start()
+            first = await fly_and_watch(sw, 30.0, orphan)  # before the fault
+            lost = await fly_and_watch(sw, duration_s - 30.0, orphan)
+            assert await sw.land()
+            return sw, first, lost
+
+    return asyncio.run(scenario())
+
+
+def check_orphan(sw: Swarm, orphan: int, t_fault: float, rejoin_by: float):
+    t, pos, air = truth_arrays(sw)
+    others = [i for i in range(sw.n) if i != orphan]
+    sel = (t >= t_fault) & air[:, orphan]
+    d = np.linalg.norm(pos[sel][:, others, :2] - pos[sel][:, [orphan], :2], axis=-1)
+    d = np.where(air[sel][:, others], d, np.inf)
+    closest = float(d.min())
+    res, extra = sw.result()
+    return closest, res, extra
+
+
+def test_killed_agent_is_an_obstacle_then_rejoins(tmp_path):
+    """Agent 4 SIGKILLed at t = 30 s while flocking, restarted at 45 s: PX4 holds its vehicle;
+    no other vehicle comes within the guard distance of it; it rejoins; every vehicle lands."""
+    sw, before, after = orphan_run(tmp_path, """
+[[agent_event]]
+t_flock = 30.0
+agents = [4]
+action = "kill"
+
+[[agent_event]]
+t_flock = 45.0
+agents = [4]
+action = "restart"
+""")
+    closest, res, extra = check_orphan(sw, 4, 30.0, 60.0)
+    summary = {"closest_to_orphan_m": closest, "rejoined_s": after.get(Lifecycle.FLOCKING),
+               "min_sep_m": float(np.nanmin(res.metrics["min_separation"]))}
+    (tmp_path / "orphan_kill.json").write_text(json.dumps(summary))
+    print("kill:", summary)
+    assert closest >= GUARD_M, summary
+    assert after.get(Lifecycle.FLOCKING, np.inf) < 65.0, after  # the restarted agent flocks again
+    assert extra["all_landed"], extra
+    assert extra["agent_exit_codes"]["4"] == [-9, 0], extra["agent_exit_codes"]
+    assert all(c == [0] for k, c in extra["agent_exit_codes"].items() if k != "4")
+
+
+def test_link_lost_vehicle_is_an_obstacle_then_rejoins(tmp_path):
+    """Vehicle 4's MAVLink link cut at t = 30 s, back at 45 s: its agent publishes FAULT with
+    its last (ageing) position, the others keep clear of it, it re-enters OFFBOARD and rejoins."""
+    sw, before, after = orphan_run(tmp_path, """
+[[event]]
+t_flock = 30.0
+vehicles = [4]
+api_cut = true
+
+[[event]]
+t_flock = 45.0
+vehicles = [4]
+api_cut = false
+""")
+    closest, res, extra = check_orphan(sw, 4, 30.0, 60.0)
+    summary = {"closest_to_orphan_m": closest, "fault_s": after.get(Lifecycle.FAULT),
+               "rejoined_s": after.get(Lifecycle.FLOCKING),
+               "min_sep_m": float(np.nanmin(res.metrics["min_separation"]))}
+    (tmp_path / "orphan_link.json").write_text(json.dumps(summary))
+    print("link:", summary)
+    assert Lifecycle.FAULT in after, after  # published while its link was lost
+    assert closest >= GUARD_M, summary
+    assert after.get(Lifecycle.FLOCKING, np.inf) < 65.0, after
+    assert extra["all_landed"], extra
+    assert all(c == [0] for c in extra["agent_exit_codes"].values()), extra["agent_exit_codes"]
+
+
+def test_battery_swap_reserve_joins(tmp_path):
+    """Vehicle 2 lands at t = 25 s; reserve vehicle 6 (on its pad beside the flock) joins: within
+    20 s of flocking it is within r of a neighbour, the flock ends as one connected group, no
+    pair under 0.5 m, every vehicle lands."""
+    n, joiner = 6, 6
+    faults = fault_file(tmp_path, """
+[[agent_event]]
+t_flock = 25.0
+agents = [2]
+action = "land"
+
+[[agent_event]]
+t_flock = 25.0
+agents = [6]
+action = "join"
+""")
+    opts = SwarmOptions(vehicles=n, reserve=1, duration_s=90.0, out_dir=tmp_path, plots=False,
+                        faults=str(faults))
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            assert await sw.start()
+            seen = await fly_and_watch(sw, 90.0, joiner)
+            assert await sw.land()
+            return sw, seen
+
+    sw, seen = asyncio.run(scenario())
+    t, pos, air = truth_arrays(sw)
+    t_flock = seen.get(Lifecycle.FLOCKING)
+    assert t_flock is not None, seen
+    sel = (t >= t_flock) & (t <= t_flock + 20.0)
+    others = [i for i in range(sw.n) if i != joiner]
+    d = np.linalg.norm(pos[sel][:, others, :2] - pos[sel][:, [joiner], :2], axis=-1)
+    d = np.where(air[sel][:, others], d, np.inf)
+    first_in = np.flatnonzero(d.min(axis=1) <= R_M)
+    t_in = float(t[sel][first_in[0]] - t_flock) if first_in.size else np.inf
+    tail = (t >= 80.0) & (t <= 90.0)
+    groups = [connected(pos[s][air[s]], R_M) for s in np.flatnonzero(tail)]
+    flying = (t >= 0) & (t <= 90.0)
+    min_sep = np.inf
+    for s in np.flatnonzero(flying)[::2]:
+        p = pos[s][air[s]]
+        if len(p) >= 2:
+            dd = np.linalg.norm(p[:, None, :2] - p[None, :, :2], axis=-1)
+            min_sep = min(min_sep, float(dd[np.triu_indices(len(p), 1)].min()))
+    res, extra = sw.result()
+    summary = {"joiner_flocking_s": t_flock, "joiner_in_range_after_s": t_in,
+               "joiner_seen": {k.name: v for k, v in seen.items()},
+               "connected_last_10s": float(np.mean(groups)) if groups else 0.0, "min_sep_m": min_sep}
+    (tmp_path / "swap.json").write_text(json.dumps(summary))
+    print("swap:", summary)
+    assert t_in <= 20.0, summary
+    assert groups and all(groups), summary
+    assert min_sep >= 0.5, summary
+    assert extra["all_landed"], extra
+    assert not bool(air[-1].any())
