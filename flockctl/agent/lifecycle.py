@@ -17,7 +17,8 @@ place that says where each event leads; :func:`next_state` applies it and refuse
     flying --LAND--> LANDING, --RTL--> RTL; LANDING / RTL --LANDED--> LANDED
     --KILL--> KILLED; --REFUSED / DISARMED--> FAULT
 
-Terminal states: LANDED, KILLED, LOST, FAULT (each with its exit code, :data:`EXIT_CODES`).
+Terminal states: LANDED, KILLED, LOST, FAULT (the runner's ``EXIT_CODES`` gives each its exit
+code). :func:`mermaid` draws the table.
 """
 
 from __future__ import annotations
@@ -141,6 +142,15 @@ def next_state(state: State, event: Event) -> State:
         return TRANSITIONS[state][event]
     except KeyError:
         raise ValueError(f"no transition from {state.name} on {event.name}") from None
+
+
+def mermaid() -> str:
+    """The table as a Mermaid state diagram (docs/agent.md carries this text; a test checks it)."""
+    lines = ["stateDiagram-v2", "    [*] --> CONNECTING"]
+    for s, e, t in edges():
+        lines.append(f"    {s.name} --> {t.name}: {e.name}")
+    lines += [f"    {s.name} --> [*]" for s in State if s in TERMINAL]
+    return "\n".join(lines)
 
 
 def edges() -> list[tuple[State, Event, State]]:

@@ -471,3 +471,10 @@ async def test_walk_every_transition(tmp_path, kind, caplog):
     left = [m for m in msgs if "agent 0: vehicle left OFFBOARD" in m]
     assert len(left) == 2, left
     assert math.isfinite(np.sum([len(v.agents) for v in vehicles]))
+
+
+def test_docs_state_diagram_is_the_table():
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "agent.md").read_text()
+    from flockctl.agent.lifecycle import mermaid
+
+    assert "```mermaid\n" + mermaid() + "\n```" in doc
