@@ -3,6 +3,7 @@
     python benchmarks/study_pair.py --out docs/study/pair   # 20 seeds, ~1 min
     python benchmarks/study_pair.py --quick         # 4 seeds, short runs (smoke)
     python benchmarks/study_pair.py --plant-lag 1   # the same on a lagging vehicle
+    python benchmarks/study_pair.py --law field --plant-lag 1 --skip paper   # the field law's late join
 
 The paper's position law (eq. 2), n = 50, ideal plant (the paper's agents) unless ``--plant-lag``,
 initial placement with spawns >= 1 m apart (docs/model.md section 4), both references on the same
@@ -261,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--merge-speed", type=float, default=None, help="transit speed per half, m/s (default 1)")
     ap.add_argument("--engage", type=float, default=None,
                     help="transit kept on this long after the first contact, s (default 2)")
+    ap.add_argument("--law", choices=["position", "field"], default="position",
+                    help="the paper's position law (default) or the field law (issue 10)")
     ap.add_argument("--out", type=Path, help="write the per-seed figures (JSON) and the figures here")
     args = ap.parse_args(argv)
     if args.quick:
@@ -269,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     plant = PlantParams(lag_s=args.plant_lag) if args.plant_lag > 0 else PlantParams()
     base = SimConfig(model=ModelParams(model="position"), agents=args.agents, plant=plant,
-                     min_spacing_m=args.min_spacing or None)
+                     min_spacing_m=args.min_spacing or None, law=args.law)
     plant_txt = f"lag {args.plant_lag:g} s" if args.plant_lag > 0 else "ideal"
     out: dict = {"seeds": seeds, "plant": plant_txt}
     t_all = time.perf_counter()

@@ -91,10 +91,6 @@ class SimConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ParameterError(name, f"must be a finite number >= 0, got {v!r}")
-        if self.law == "field" and self.model.reference == "pair":
-            raise ParameterError("reference", "the field law uses the global reference")
-        if self.law == "field" and self.scenario == "merge":
-            raise ParameterError("scenario", "the merge transit is implemented for the paper's law only")
         if self.law not in LAWS:
             raise ParameterError("law", f"must be one of {', '.join(LAWS)}, got {self.law!r}")
         if self.law == "field":
@@ -349,6 +345,14 @@ def run_many(
     ]
 
 
+def _vec_rows(mig, n: int, m: int) -> np.ndarray:
+    """A common migration (m,) (or None) as rows (n, m)."""
+    out = np.zeros((n, m))
+    if mig is not None:
+        out += np.asarray(mig, dtype=np.float64).reshape(-1)[:m]
+    return out
+
+
 class _PairReference:
     """The ``pair`` reference: each candidate pair's offset and time origin, taken when the pair
     comes within r (at t = 0: the initial offset, as the global reference), and re-taken when it
@@ -543,11 +547,20 @@ def _run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[S
 
             ps = vl_law.pairs(ref_pos)
             gps = vl_guard.pairs(meas) if fp.guard_distance_m > 0 else None
+            d0 = tp = None
+            if pair_ref is not None:  # the pair reference on the references, once per tick
+                d0, tp = pair_ref.update(ps, ref_pos, t_tick)
+            mig_t = mig
+            if merge:  # the transit moves each half's reference world, as a migration does
+                v_int = ref_vel
+                if np.isnan(contact_s).any() or transit.any():
+                    check_contact(t_tick)
+                mig_t = _vec_rows(mig, N, m) + transit
             for j in range(sub):
                 ref_pos, ref_vel, cmd, last_info = field_batch_step(
                     ref_pos, ref_vel, meas, p0, t_tick + j * dt, base.model, fp,
-                    migrate_m_s=mig, held_ref_pos_m=held_at(j), guard_pos_m=meas, pairs=ps,
-                    guard_pairs=gps)
+                    migrate_m_s=mig_t, held_ref_pos_m=held_at(j), guard_pos_m=meas, pairs=ps,
+                    guard_pairs=gps, pair_d0_m=d0, pair_t_s=None if tp is None else tp + j * dt)
         else:
             if pair_ref is not None:
                 ps = vl_law.pairs(meas)

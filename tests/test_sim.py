@@ -169,9 +169,6 @@ def test_merge_halves_meet_in_every_seed_and_the_transit_stops():
 
 def test_merge_config_checked_and_ensembles_not_mixed():
     with pytest.raises(ParameterError) as exc:
-        SimConfig(scenario="merge", law="field")
-    assert exc.value.name == "scenario"
-    with pytest.raises(ParameterError) as exc:
         SimConfig(scenario="merge", merge_engage_s=-1.0)
     assert exc.value.name == "merge_engage_s"
     with pytest.raises(ParameterError):
@@ -229,3 +226,19 @@ def test_late_join_pair_reference_joins_where_the_global_one_repels():
         assert p["half_velocity_gap_m_s"] < 0.05
         assert p["collisions_after"] == 0
     assert np.median([g["half_velocity_gap_m_s"] for g in reps["global"]]) > 0.1
+
+
+def test_field_law_late_join_with_the_pair_reference():
+    """Issue 10: the field law's batch late join (two half-flocks, transit in the reference) -
+    the pair reference makes them one flock, the global one does not (n = 20, lagging plant)."""
+    from flockctl.model.plant import PlantParams
+
+    base = SimConfig(law="field", scenario="merge", agents=20, duration_s=45.0, seed=0,
+                     plant=PlantParams(lag_s=1.0), min_spacing_m=1.0, merge_gap_m=30.0)
+    out = {}
+    for ref in ("global", "pair"):
+        r = run(base.with_(model=base.model.with_(reference=ref)))
+        out[ref] = merge_report(r, settle_s=10.0, tail_s=5.0)
+    assert np.isfinite(out["pair"]["contact_s"])
+    assert out["pair"]["joined"] == 1.0 and out["global"]["joined"] < 1.0, out
+    assert out["pair"]["cross_pairs"] > out["global"]["cross_pairs"]

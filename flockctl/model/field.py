@@ -235,12 +235,14 @@ def field_agent_step(
 
 def _directed_accel(
     own: np.ndarray, held: np.ndarray, pos0: np.ndarray, t_s: float, params: ModelParams,
-    ps: PairSet,
+    ps: PairSet, pair_d0: np.ndarray | None = None, pair_t: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Paper acceleration of every agent at its own ``own[i]`` seeing the others at ``held[j]``.
 
     The candidate pairs ``ps`` must contain every pair with ``|held_j - own_i| <= r`` (either
     direction). Same numbers as ``accel_agent`` per agent. Returns ``(accel (N, m), counts (N,))``.
+    ``pair_d0`` (P, m) / ``pair_t`` (P,): the pair reference (offset J - I and its age) instead of
+    ``pos0[J] - pos0[I]`` and ``t``.
     """
     n, m = own.shape
     I, J = ps.I, ps.J
@@ -255,7 +257,10 @@ def _directed_accel(
         # As accel_agent and accel_batch: |d| / max(|d|, eps) <= 1, bounded and never NaN
         # when coincident (a hard zero below eps disagreed with them for pairs 1e-10 m apart).
         inv = np.divide(1.0, np.sqrt(np.maximum(d2, COINCIDENT_M ** 2)), out=np.zeros_like(d2), where=mask)
-        e = d - (pos0[b] - pos0[a])
+        if pair_d0 is None:
+            e = d - (pos0[b] - pos0[a])
+        else:
+            e = d - (pair_d0 if a is I else -pair_d0)
         e = np.where((mask & np.isfinite(e).all(axis=1))[:, None], e, 0.0)
         out.append((a, d, d * inv[:, None], e, mask))
     counts = np.zeros(n)
@@ -264,8 +269,9 @@ def _directed_accel(
     w = _alignment_weight(counts, t_s, params)
     acc = np.zeros((n, m))
     for a, d, u, e, _ in out:
+        wa = w[a] if pair_t is None else _alignment_weight(counts[a], pair_t, params)
         for c in range(m):
-            acc[:, c] += np.bincount(a, d[:, c] - counts[a] * u[:, c] + w[a] * e[:, c], minlength=n)
+            acc[:, c] += np.bincount(a, d[:, c] - counts[a] * u[:, c] + wa * e[:, c], minlength=n)
     return clip_norm(acc, params.accel_limit_m_s2), counts.astype(np.int64)
 
 
@@ -315,6 +321,8 @@ def field_batch_step(
     guard_pos_m: np.ndarray | None = None,
     pairs: PairSet | tuple[np.ndarray, np.ndarray] | None = None,
     guard_pairs: PairSet | tuple[np.ndarray, np.ndarray] | None = None,
+    pair_d0_m: np.ndarray | None = None,
+    pair_t_s: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, FieldBatchInfo]:
     """``field_agent_step`` for every agent at once (same numbers).
 
@@ -329,6 +337,9 @@ def field_batch_step(
         pairs: candidate pairs (I < J) containing every pair within r in the directed sense
             (found here when omitted); guard_pairs: candidates within d_g on ``guard_pos_m``.
         Agents in different ensemble groups must not share candidate pairs.
+        pair_d0_m, pair_t_s: the pair reference per candidate pair of ``pairs`` (offset J - I
+            (P, m), age (P,)), instead of the global ``p(0)`` and ``t`` (needs ``pairs``).
+        migrate_m_s: (m,) common, or (N, m) per agent (a transit).
 
     Returns:
         ``(ref_pos (N, m), ref_vel (N, m), v_cmd (N, m), FieldBatchInfo)``.
@@ -338,7 +349,10 @@ def field_batch_step(
     ref_vel = np.asarray(ref_vel_m_s, dtype=np.float64)
     meas = np.asarray(meas_pos_m, dtype=np.float64)
     n, m = ref_pos.shape
-    mig = _vec(migrate_m_s, m)
+    if migrate_m_s is not None and np.ndim(migrate_m_s) == 2:
+        mig = np.where(np.isfinite(migrate_m_s), np.asarray(migrate_m_s, dtype=np.float64), 0.0)
+    else:
+        mig = _vec(migrate_m_s, m)
     have = np.isfinite(meas).all(axis=1)
     bad_ref = ~(np.isfinite(ref_pos).all(axis=1) & np.isfinite(ref_vel).all(axis=1))
     if bad_ref.any():
@@ -359,7 +373,10 @@ def field_batch_step(
         ps = PairSet(*find_pairs(ref_pos, params.radius_m + shift + 1e-9), n)
     else:
         ps = pairs if isinstance(pairs, PairSet) else PairSet(pairs[0], pairs[1], n)
-    acc, counts = _directed_accel(own, held, np.asarray(pos0_m, dtype=np.float64), _finite_t(t_s), params, ps)
+    if pair_d0_m is not None and pairs is None:
+        raise ValueError("pair_d0_m needs the candidate pairs it belongs to (pairs=)")
+    acc, counts = _directed_accel(own, held, np.asarray(pos0_m, dtype=np.float64), _finite_t(t_s), params, ps,
+                                  pair_d0_m, pair_t_s)
     v_new = saturate_speed(ref_vel + acc * params.dt_s, params.max_speed_m_s)
     p_new = ref_pos + (v_new + mig) * params.dt_s
     gpos = meas if guard_pos_m is None else np.asarray(guard_pos_m, dtype=np.float64)
