@@ -87,7 +87,7 @@ class AgentParams:
     # field law: each pair's alignment reference taken when the pair meets (a late joiner, a
     # replacement merges); false = the paper's global p_j(0) - p_i(0) (docs/agent.md, join and leave)
     pair_reference: bool = True
-    join_speed_m_s: float = 1.5  # a late joiner with no member within 0.8 r flies to the nearest (0: off)
+    join_speed_m_s: float = 2.0  # a late joiner with no member within 0.8 r flies to the nearest (0: off)
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
