@@ -53,16 +53,14 @@ async def fly_and_watch(sw: Swarm, seconds: float, agent: int) -> dict[Lifecycle
     """Fly ``seconds``; the first flock time each lifecycle of ``agent`` was seen after t = 0."""
     first: dict[Lifecycle, float] = {}
 
-    def watch() -> bool:
-        st = sw.states.get(agent)
-        t = time.time() - sw.epoch.t0_unix_s
-        if st is not None and st.lifecycle not in first:
-            first[st.lifecycle] = t
-        return False
-
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        await sw._wait("watch", watch, min(0.5, end - time.monotonic()) + 1e-3)
+        sw._drain()
+        sw._collect_exits()
+        st = sw.states.get(agent)
+        if st is not None and st.lifecycle not in first:
+            first[st.lifecycle] = time.time() - sw.epoch.t0_unix_s
+        await asyncio.sleep(0.1)
     return first
 
 
