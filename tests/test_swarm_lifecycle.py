@@ -49,19 +49,23 @@ def connected(points: np.ndarray, r: float) -> bool:
     return len(seen) == n
 
 
-async def fly_and_watch(sw: Swarm, seconds: float, agent: int) -> dict[Lifecycle, float]:
-    """Fly ``seconds``; the first flock time each lifecycle of ``agent`` was seen after t = 0."""
-    first: dict[Lifecycle, float] = {}
-
+async def fly_and_watch(sw: Swarm, seconds: float, agent: int) -> list[tuple[float, Lifecycle]]:
+    """Fly ``seconds``; every change of ``agent``'s published lifecycle, as (flock time, new)."""
+    changes: list[tuple[float, Lifecycle]] = []
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         sw._drain()
         sw._collect_exits()
         st = sw.states.get(agent)
-        if st is not None and st.lifecycle not in first:
-            first[st.lifecycle] = time.time() - sw.epoch.t0_unix_s
+        if st is not None and (not changes or changes[-1][1] is not st.lifecycle):
+            changes.append((time.time() - sw.epoch.t0_unix_s, st.lifecycle))
         await asyncio.sleep(0.1)
-    return first
+    return changes
+
+
+def first(changes, lc: Lifecycle, after_s: float = -np.inf) -> float:
+    """The first flock time ``lc`` was entered after ``after_s`` (inf: never)."""
+    return next((t for t, c in changes if c is lc and t > after_s), np.inf)
 
 
 def orphan_run(tmp_path, faults: str, orphan: int = 4, n: int = 6, duration_s: float = 75.0):
@@ -71,18 +75,20 @@ def orphan_run(tmp_path, faults: str, orphan: int = 4, n: int = 6, duration_s: f
     async def scenario():
         async with Swarm(opts) as sw:
             assert await sw.start()
-            first = await fly_and_watch(sw, 30.0, orphan)  # before the fault
-            lost = await fly_and_watch(sw, duration_s - 30.0, orphan)
+            before = await fly_and_watch(sw, 30.0, orphan)  # before the fault
+            changes = await fly_and_watch(sw, duration_s - 30.0, orphan)
             assert await sw.land()
-            return sw, first, lost
+            return sw, before, changes
 
     return asyncio.run(scenario())
 
 
-def check_orphan(sw: Swarm, orphan: int, t_fault: float, rejoin_by: float):
+def check_orphan(sw: Swarm, orphan: int, t_fault: float, t_back: float):
+    """The closest any other airborne vehicle came to the orphan between the fault and its
+    return (ground truth, horizontal), the run's results."""
     t, pos, air = truth_arrays(sw)
     others = [i for i in range(sw.n) if i != orphan]
-    sel = (t >= t_fault) & air[:, orphan]
+    sel = (t >= t_fault) & (t <= min(t_back, t[-1])) & air[:, orphan]
     d = np.linalg.norm(pos[sel][:, others, :2] - pos[sel][:, [orphan], :2], axis=-1)
     d = np.where(air[sel][:, others], d, np.inf)
     closest = float(d.min())
@@ -93,7 +99,7 @@ def check_orphan(sw: Swarm, orphan: int, t_fault: float, rejoin_by: float):
 def test_killed_agent_is_an_obstacle_then_rejoins(tmp_path):
     """Agent 4 SIGKILLed at t = 30 s while flocking, restarted at 45 s: PX4 holds its vehicle;
     no other vehicle comes within the guard distance of it; it rejoins; every vehicle lands."""
-    sw, before, after = orphan_run(tmp_path, """
+    sw, _, after = orphan_run(tmp_path, """
 [[agent_event]]
 t_flock = 30.0
 agents = [4]
@@ -104,13 +110,14 @@ t_flock = 45.0
 agents = [4]
 action = "restart"
 """)
-    closest, res, extra = check_orphan(sw, 4, 30.0, 60.0)
-    summary = {"closest_to_orphan_m": closest, "rejoined_s": after.get(Lifecycle.FLOCKING),
+    rejoined = first(after, Lifecycle.FLOCKING, 45.0)
+    closest, res, extra = check_orphan(sw, 4, 30.0, rejoined)
+    summary = {"closest_to_orphan_m": closest, "rejoined_s": rejoined, "changes": after,
                "min_sep_m": float(np.nanmin(res.metrics["min_separation"]))}
-    (tmp_path / "orphan_kill.json").write_text(json.dumps(summary))
+    (tmp_path / "orphan_kill.json").write_text(json.dumps(summary, default=str))
     print("kill:", summary)
     assert closest >= GUARD_M, summary
-    assert after.get(Lifecycle.FLOCKING, np.inf) < 65.0, after  # the restarted agent flocks again
+    assert rejoined < 65.0, summary  # the restarted agent flocks again
     assert extra["all_landed"], extra
     assert extra["agent_exit_codes"]["4"] == [-9, 0], extra["agent_exit_codes"]
     assert all(c == [0] for k, c in extra["agent_exit_codes"].items() if k != "4")
@@ -119,7 +126,7 @@ action = "restart"
 def test_link_lost_vehicle_is_an_obstacle_then_rejoins(tmp_path):
     """Vehicle 4's MAVLink link cut at t = 30 s, back at 45 s: its agent publishes FAULT with
     its last (ageing) position, the others keep clear of it, it re-enters OFFBOARD and rejoins."""
-    sw, before, after = orphan_run(tmp_path, """
+    sw, _, after = orphan_run(tmp_path, """
 [[event]]
 t_flock = 30.0
 vehicles = [4]
@@ -130,15 +137,16 @@ t_flock = 45.0
 vehicles = [4]
 api_cut = false
 """)
-    closest, res, extra = check_orphan(sw, 4, 30.0, 60.0)
-    summary = {"closest_to_orphan_m": closest, "fault_s": after.get(Lifecycle.FAULT),
-               "rejoined_s": after.get(Lifecycle.FLOCKING),
+    rejoined = first(after, Lifecycle.FLOCKING, 45.0)
+    closest, res, extra = check_orphan(sw, 4, 30.0, rejoined)
+    summary = {"closest_to_orphan_m": closest, "fault_s": first(after, Lifecycle.FAULT, 30.0),
+               "rejoined_s": rejoined, "changes": after,
                "min_sep_m": float(np.nanmin(res.metrics["min_separation"]))}
-    (tmp_path / "orphan_link.json").write_text(json.dumps(summary))
+    (tmp_path / "orphan_link.json").write_text(json.dumps(summary, default=str))
     print("link:", summary)
-    assert Lifecycle.FAULT in after, after  # published while its link was lost
+    assert summary["fault_s"] < 40.0, summary  # published while its link was lost
     assert closest >= GUARD_M, summary
-    assert after.get(Lifecycle.FLOCKING, np.inf) < 65.0, after
+    assert rejoined < 65.0, summary
     assert extra["all_landed"], extra
     assert all(c == [0] for c in extra["agent_exit_codes"].values()), extra["agent_exit_codes"]
 
@@ -171,8 +179,8 @@ action = "join"
 
     sw, seen = asyncio.run(scenario())
     t, pos, air = truth_arrays(sw)
-    t_flock = seen.get(Lifecycle.FLOCKING)
-    assert t_flock is not None, seen
+    t_flock = first(seen, Lifecycle.FLOCKING)
+    assert np.isfinite(t_flock), seen
     sel = (t >= t_flock) & (t <= t_flock + 20.0)
     others = [i for i in range(sw.n) if i != joiner]
     d = np.linalg.norm(pos[sel][:, others, :2] - pos[sel][:, [joiner], :2], axis=-1)
@@ -190,9 +198,9 @@ action = "join"
             min_sep = min(min_sep, float(dd[np.triu_indices(len(p), 1)].min()))
     res, extra = sw.result()
     summary = {"joiner_flocking_s": t_flock, "joiner_in_range_after_s": t_in,
-               "joiner_seen": {k.name: v for k, v in seen.items()},
+               "joiner_changes": [(round(a, 1), b.name) for a, b in seen],
                "connected_last_10s": float(np.mean(groups)) if groups else 0.0, "min_sep_m": min_sep}
-    (tmp_path / "swap.json").write_text(json.dumps(summary))
+    (tmp_path / "swap.json").write_text(json.dumps(summary, default=str))
     print("swap:", summary)
     assert t_in <= 20.0, summary
     assert groups and all(groups), summary
