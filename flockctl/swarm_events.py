@@ -101,6 +101,12 @@ def parse_fault_plan(data: dict[str, Any], n_vehicles: int, where: str = "faults
             vehicles = _ids(ev.pop("vehicles", "all"), n_vehicles, "vehicles", loc)
             if not ev:
                 raise FaultFileError(f"{loc}: no fault to apply")
+            from sim_bridge.faults import FaultError, validate_fault_fields
+
+            try:
+                validate_fault_fields(dict(ev), loc)  # sim_bridge's own rules, checked up front
+            except FaultError as exc:
+                raise FaultFileError(str(exc)) from None
             vehicle_events.append(VehicleEvent(t, vehicles, ev))
         else:
             bridge.append(ev)  # sim_bridge validates its own events (and names the key)

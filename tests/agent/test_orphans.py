@@ -120,3 +120,17 @@ def test_fault_plan_splits_bridge_and_agent_events_and_names_bad_keys():
         parse_fault_plan({"agent_event": [{"agents": [1], "action": "kill"}]}, 3, "f")
     with pytest.raises(FaultFileError, match="unknown top-level"):
         parse_fault_plan({"agent_events": []}, 3, "f")
+
+
+def test_example_fault_files_parse():
+    from pathlib import Path
+
+    from flockctl.swarm_events import load_fault_plan
+
+    root = Path(__file__).resolve().parents[2] / "configs"
+    swap = load_fault_plan(root / "faults_swap.toml", 7)
+    assert [(e.action, e.agents) for e in swap.agent_events] == [("land", (2,)), ("join", (6,))]
+    orphans = load_fault_plan(root / "faults_orphans.toml", 6)
+    assert [e.changes for e in orphans.vehicle_events] == [{"api_cut": True}, {"api_cut": False}]
+    with pytest.raises(FaultFileError, match="event"):
+        parse_fault_plan({"event": [{"t_flock": 1.0, "vehicles": [0], "no_such_fault": 1}]}, 3, "f")
