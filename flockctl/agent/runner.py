@@ -239,7 +239,8 @@ class Agent:
         # Outside flocking the stamp is the time the position was measured: a receiver can tell
         # a stale position (our autopilot link lost) from a fresh one (orphans.py).
         t_stamp = self.clock.time() - min(max(self._fix_age_s(), 0.0), 3600.0)
-        if self.state is S.FLOCKING and self.s.ref_pos_m is not None and self.law.publishes_reference and self.s.epoch is not None:
+        flocking = self.state is S.FLOCKING and self.s.epoch is not None
+        if flocking and self.s.ref_pos_m is not None and self.law.publishes_reference:
             r = np.array(pos, dtype=float)
             r[: self.s.ref_pos_m.size] = self.s.ref_pos_m
             ref = tuple(float(x) for x in r)
