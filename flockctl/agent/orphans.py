@@ -52,7 +52,7 @@ class OrphanParams:
     #: the keep-out radius never grows beyond this
     max_radius_m: float = 5.0
     #: a flying member's position older than this is stale: it becomes an obstacle
-    stale_s: float = 0.5
+    stale_s: float = 1.0
     #: at or below this height (ENU z above the datum) a non-flying member is on the ground
     ground_height_m: float = 0.5
 

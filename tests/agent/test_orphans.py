@@ -51,8 +51,8 @@ def test_member_that_vanishes_or_faults_is_an_obstacle_until_seen_landed_or_back
 def test_stale_flying_member_is_an_obstacle():
     tr = OrphanTracker(0)
     tr.observe_state(state(1, (3, 0, 10), Lifecycle.FLOCKING, 100.0), 5.0, 100.0)
-    assert len(tr.obstacles(5.4, 1.2)) == 0
-    assert tr.obstacles(5.6, 1.2).ids.tolist() == [1]
+    assert len(tr.obstacles(5.9, 1.2)) == 0
+    assert tr.obstacles(6.1, 1.2).ids.tolist() == [1]
 
 
 def test_safety_layer_keeps_out_of_an_obstacle_not_of_the_law():
