@@ -670,7 +670,9 @@ class Agent:
         tel = self.link.telemetry()
         self._row.update(action="link_lost")
         now = self.clock.monotonic()
-        if tel.heartbeat_age_s <= a.link_timeout_s:
+        # Back: a HEARTBEAT within 2 s (two 1 Hz beats) and a fresh fix (the loss may have been
+        # declared on a silent link before link_timeout_s, by the fix).
+        if tel.heartbeat_age_s < 2.0 and self._fix_age_s() <= a.fix_timeout_s:
             log.warning("agent %d: autopilot link back after %.1f s", self.id, now - self._lost_since)
             self._update_own()
             if self._lost_from is S.HOLD:

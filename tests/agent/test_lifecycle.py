@@ -184,16 +184,17 @@ class Flight:
             return await asyncio.shield(self.task)
 
     async def stall(self, seconds: float) -> None:
-        """The agent's control loop stalls once (a saturated companion computer)."""
+        """The agent's control loop stalls once, before a setpoint (a saturated companion
+        computer): the link's staleness guard stops the stream and commands Hold."""
         agent = self.agent
-        handler = agent._on_flocking if agent.state is S.FLOCKING else agent._on_ready
+        send = agent._send
 
-        async def stalled():
-            agent.__dict__.pop(handler.__name__, None)
+        async def stalled(v):
+            del agent._send  # once
             await asyncio.sleep(seconds)
-            return await handler()
+            await send(v)
 
-        agent.__dict__[handler.__name__] = stalled
+        agent._send = stalled
 
 
 class Walk:
