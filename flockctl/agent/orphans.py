@@ -50,7 +50,7 @@ class OrphanParams:
     #: bound on a holding multicopter's drift (PX4 Hold on GNSS: well under 0.1 m/s)
     drift_m_s: float = 0.1
     #: the keep-out radius never grows beyond this
-    max_radius_m: float = 5.0
+    max_radius_m: float = 3.0
     #: a flying member's position older than this is stale: it becomes an obstacle
     stale_s: float = 1.0
     #: at or below this height (ENU z above the datum) a non-flying member is on the ground

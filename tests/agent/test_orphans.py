@@ -23,6 +23,7 @@ def state(i, pos, lc, t_s, seq=1):
 
 def test_keep_out_radius_grows_with_age_at_the_drift_bound_and_is_capped():
     p = OrphanParams(margin_m=1.0, drift_m_s=0.1, max_radius_m=5.0)
+    assert OrphanParams().max_radius_m == 3.0
     assert keep_out_radius_m(0.0, 1.2, p) == pytest.approx(2.2)
     assert keep_out_radius_m(10.0, 1.2, p) == pytest.approx(3.2)
     assert keep_out_radius_m(1e6, 1.2, p) == 5.0
