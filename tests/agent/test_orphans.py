@@ -31,7 +31,7 @@ def test_keep_out_radius_grows_with_age_at_the_drift_bound_and_is_capped():
 
 
 def test_member_that_vanishes_or_faults_is_an_obstacle_until_seen_landed_or_back():
-    tr = OrphanTracker(0)
+    tr = OrphanTracker(0, OrphanParams(max_radius_m=5.0))
     wall = 1000.0
     tr.observe_state(state(1, (5, 0, 10), Lifecycle.FLOCKING, wall), 0.0, wall)
     tr.observe_state(state(2, (0, 5, 10), Lifecycle.FLOCKING, wall), 0.0, wall)
