@@ -119,7 +119,8 @@ class Vehicle:
         self.bridge.commanders[self.i].disarm("Disarmed by pilot", _VehicleOutbox(self.bridge, self.i))
 
     @contextlib.asynccontextmanager
-    async def agent(self, *, hub: MemoryHub | None = None, **overrides):
+    async def agent(self, *, hub: MemoryHub | None = None, epoch: StartEpoch | None = None,
+                    **overrides):
         """A fresh agent on this vehicle (its own link) and a ground-station bus on its hub."""
         w = self.walk
         opts = dict(altitude_m=3.0, control_rate_hz=10.0, state_dir=str(w.tmp / f"v{self.i}"),
@@ -132,6 +133,8 @@ class Vehicle:
         datum = acfg.swarm.datum
         async with (link, MemoryBus(hub, acfg.swarm.name, self.i, datum) as bus,
                     MemoryBus(hub, acfg.swarm.name, None, datum) as gcs):
+            if epoch is not None:  # the ground station (re)announces a running flock's epoch
+                gcs.publish_start(epoch)
             agent = Agent(self.i, acfg, link, bus)
             self.agents.append(agent)
             task = asyncio.create_task(agent.run())
@@ -176,8 +179,10 @@ class Flight:
         await self.state(S.IDLE, 20.0)
         await self.command(CommandKind.START, S.READY, 60.0)
 
-    def epoch(self, delay_s: float = 0.5) -> None:
-        self.gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + delay_s))
+    def epoch(self, delay_s: float = 0.5) -> StartEpoch:
+        ep = StartEpoch(epoch_id=1, t0_unix_s=time.time() + delay_s)
+        self.gcs.publish_start(ep)
+        return ep
 
     async def end(self, timeout_s: float = 40.0) -> ExitCode:
         async with asyncio.timeout(timeout_s):
@@ -217,7 +222,7 @@ async def operator_path(v: Vehicle) -> None:
         await f.command(CommandKind.HOLD, S.HOLD)
         await asyncio.sleep(1.5)  # hold rows in the flight record
         await f.command(CommandKind.RESUME, S.READY)
-        f.epoch(1.0)
+        running = f.epoch(1.0)
         await f.state(S.FLOCKING, 10.0)
         await asyncio.sleep(1.0)
         await f.command(CommandKind.HOLD, S.HOLD)
@@ -242,7 +247,7 @@ async def operator_path(v: Vehicle) -> None:
         states = rec["state"]
         assert states.count("HOLD") >= 20  # rows while holding (3 s at 10 Hz), no hole
         assert "LANDING" in states and "FLOCKING" in states
-    async with v.agent() as f:  # the flock is running: a late joiner on the ground
+    async with v.agent(epoch=running) as f:  # the flock is running: a late joiner on the ground
         await f.state(S.FLOCKING, 60.0)
         assert f.agent.transitions[0] == (S.CONNECTING, E.JOIN, S.ARMING)
         await f.command(CommandKind.LAND, S.LANDING)
@@ -378,7 +383,7 @@ async def refusal_path(v: Vehicle) -> None:
         await f.state(S.IDLE, 20.0)
         f.send(CommandKind.START)
         await f.command(CommandKind.START, S.ARMING, 20.0)
-        assert await f.end(30.0) is ExitCode.FAULT
+        assert await f.end(120.0) is ExitCode.FAULT  # 3 tries, each after arm_ready_timeout_s
         assert f.agent.transitions[-1] == (S.ARMING, E.REFUSED, S.FAULT)
     v.fault(prearm_fail="")
     async with v.agent() as f:
