@@ -271,8 +271,13 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(args.seeds))
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     plant = PlantParams(lag_s=args.plant_lag) if args.plant_lag > 0 else PlantParams()
+    extra = {}
+    if args.law == "field":  # measured without issue 12's navigation term (it pins each half)
+        from flockctl.model.field import FieldParams
+
+        extra["field"] = FieldParams(nav_kx_s2=0.0, nav_kv_s=0.0)
     base = SimConfig(model=ModelParams(model="position"), agents=args.agents, plant=plant,
-                     min_spacing_m=args.min_spacing or None, law=args.law)
+                     min_spacing_m=args.min_spacing or None, law=args.law, **extra)
     plant_txt = f"lag {args.plant_lag:g} s" if args.plant_lag > 0 else "ideal"
     out: dict = {"seeds": seeds, "plant": plant_txt}
     t_all = time.perf_counter()

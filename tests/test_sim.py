@@ -233,8 +233,13 @@ def test_field_law_late_join_with_the_pair_reference():
     the pair reference makes them one flock, the global one does not (n = 20, lagging plant)."""
     from flockctl.model.plant import PlantParams
 
+    from flockctl.model.field import FieldParams
+
+    # Without the navigation term (issue 12 pins each half to its own p(0) anchor; the study of
+    # docs/model.md section 4 was measured without it).
     base = SimConfig(law="field", scenario="merge", agents=20, duration_s=45.0, seed=0,
-                     plant=PlantParams(lag_s=1.0), min_spacing_m=1.0, merge_gap_m=30.0)
+                     plant=PlantParams(lag_s=1.0), min_spacing_m=1.0, merge_gap_m=30.0,
+                     field=FieldParams(nav_kx_s2=0.0, nav_kv_s=0.0))
     out = {}
     for ref in ("global", "pair"):
         r = run(base.with_(model=base.model.with_(reference=ref)))

@@ -33,6 +33,7 @@ def test_field_law_n10_100s(tmp_path):
     r, x = summary["results"], summary["extra"]
     assert summary["ok"], summary
     assert r["velocity_dispersion_after_30s_m_s"] <= 0.15
+    assert r["centroid_drift_after_30s_m_s"] <= 0.05  # station keeping (issue 12)
     assert r["min_separation_m"] >= 0.5
     assert x["min_separation_3d_whole_flight_m"] >= 0.5
     assert x["all_landed"] and r["collisions_max"] == 0
@@ -60,13 +61,14 @@ def test_migration_aligns(tmp_path):
     assert summary["ok"]
     assert r["gamma_mean_after_30s"] >= 0.9
     assert r["min_separation_m"] >= 0.5
-    # the flock really went east (ground truth). Its speed is 1 m/s plus the drift the paper's
-    # model develops by itself from rest (~0.57 m/s here, in a direction set by the geometry).
+    # the flock really went east (ground truth), at the commanded 1 m/s: the drift the paper's
+    # model develops by itself (~0.57 m/s before issue 12) is gone
     npz = np.load(tmp_path / "trajectory.npz")
     c = npz["pos"].mean(axis=1)
     t = npz["t"]
     v_east = (c[-1, 0] - c[t >= 10][0, 0]) / (t[-1] - t[t >= 10][0])
-    assert 0.4 <= v_east <= 1.8, v_east
+    assert 0.95 <= v_east <= 1.05, v_east
+    assert r["centroid_drift_after_30s_m_s"] <= 0.05
 
 
 def test_paper_law_oscillates_on_px4_like_vehicles(tmp_path):
@@ -207,3 +209,57 @@ def test_operator_commands_from_the_ground_station(tmp_path):
     spawn = np.array(json.loads((tmp_path / "spawn.json").read_text()))
     final = sw.truth.latest()["pos"]
     assert np.all(np.linalg.norm(final[:2, :2] - spawn[:2], axis=1) < 3.0)
+
+
+def test_steering_station_migrate_restart_goto(tmp_path):
+    """Issue 12 in SITL: station keeping, a MIGRATE from the ground station, an agent killed and
+    restarted while migrating learns the current command from the others (their re-publication)
+    and flies with them, then a GOTO brings the centroid to the goal and the flock stops there."""
+    from flockctl.transport import CommandKind
+
+    opts = SwarmOptions(vehicles=6, duration_s=110.0, out_dir=tmp_path, plots=False)
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            assert await sw.start()
+            await sw.fly(20.0)
+            c0 = sw.truth.latest()["pos"][:, :2].mean(axis=0)
+            sw.command(CommandKind.MIGRATE, vel=(0.5, 0.0, 0.0))
+            await sw.fly(10.0)
+            sw.kill_agent(1, signal.SIGKILL)
+            await sw.fly(3.0)
+            await sw.start_agent_after_exit(1)
+            ok = await sw._wait("agent 1 rejoins",
+                                lambda: sw.states.get(1) is not None
+                                and sw.states[1].lifecycle is Lifecycle.FLOCKING, 60.0)
+            assert ok, "restarted agent did not rejoin"
+            sw.note("agent 1 rejoined")
+            await sw.fly(20.0)
+            goal = (float(c0[0]) + 5.0, float(c0[1]) + 10.0)
+            sw.command(CommandKind.GOTO, goal=(goal[0], goal[1], 0.0))
+            sw.note("goto")
+            await sw.fly(max(opts.duration_s - (time.time() - sw.epoch.t0_unix_s), 5.0))
+            await sw.land()
+            return sw, c0, goal
+
+    sw, c0, goal = asyncio.run(scenario())
+    res, extra = sw.result()
+    events = dict((e, t) for t, e in extra["events"] if t is not None)
+    c = res.pos.mean(axis=1)
+    vc = res.vel.mean(axis=1)
+    t = res.t
+    # station keeping before the command (after the formation settled)
+    still = (t >= 14.0) & (t <= 20.0)
+    assert np.linalg.norm(c[still][-1] - c[still][0]) / (t[still][-1] - t[still][0]) <= 0.05
+    # the restarted agent learnt the migration: the flock flies it, agent 1 with it (after the
+    # rejoin transient: its vehicle held for ~5 s, 2-3 m behind; measured ~10 s at N = 6)
+    rejoined = events["agent 1 rejoined"]
+    mig = (t >= rejoined + 10.0) & (t <= events["goto"])
+    assert np.linalg.norm(vc[mig].mean(axis=0) - (0.5, 0.0)) <= 0.05
+    assert np.linalg.norm(res.vel[mig][:, 1].mean(axis=0) - (0.5, 0.0)) <= 0.08
+    log = (tmp_path / "logs" / "agent_1.jsonl").read_text()
+    assert log.count("steering: migrate") >= 1
+    # the goto arrives and stops
+    assert np.linalg.norm(c[-1] - goal) <= 2.0, (c[-1], goal)
+    assert np.linalg.norm(vc[t >= t[-1] - 5.0].mean(axis=0)) < 0.1
+    assert np.nanmin(res.metrics["min_separation"]) >= 0.5
