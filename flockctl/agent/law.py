@@ -126,6 +126,7 @@ class FieldLaw:
         self._last_cmd: np.ndarray | None = None
         #: the pair reference (flockctl.model.pairref) instead of the paper's global p(0)
         self.pairs = PairReference(params.radius_m) if pair_reference else None
+        self._transit_disp = 0.0  # how far a late joiner's transit moved its frame (m,)
         # Without a Steering from the agent: its own, flying ``migrate_m_s`` as a command.
         self._own_steering: Steering | None = None
         self._nav = nav or NavParams()
@@ -171,8 +172,10 @@ class FieldLaw:
             disp, frame_v = steering.step(center0_m, p.dt_s)
             if disp is None:  # the frame is not known yet (a joiner alone): anchor where it is
                 disp = self.ref.pos_m - np.asarray(own_pos0_m, dtype=float)
-            if transit_m_s is not None:  # a late joiner's transit to the flock (pairref.py)
-                frame_v = frame_v + transit_m_s
+            if transit_m_s is not None:  # a late joiner's transit to the flock (pairref.py):
+                frame_v = frame_v + transit_m_s  # its frame moves, anchor included
+                self._transit_disp = self._transit_disp + transit_m_s * p.dt_s
+            disp = disp + self._transit_disp
             d0 = age = None
             if self.pairs is not None:
                 d0, age = self.pairs.update(nbrs.ids, self.ref.pos_m, nbr_ref, tk)
