@@ -88,7 +88,11 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
                     log.error("agent %d: preflight failed: not taking off", agent_id)
                     return report.exit_code()
             async with bus:
-                code = await Agent(agent_id, cfg, link, bus).run()
+                agent = Agent(agent_id, cfg, link, bus)
+                # SIGUSR1 / SIGUSR2: mute / unmute the agent's bus traffic (a lost network, for tests)
+                loop.add_signal_handler(signal.SIGUSR1, agent.set_muted, True)
+                loop.add_signal_handler(signal.SIGUSR2, agent.set_muted, False)
+                code = await agent.run()
     except asyncio.CancelledError:
         log.warning("agent %d: stopped by signal", agent_id)
         return 130
@@ -129,7 +133,8 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     from flockctl.swarm import SwarmOptions, print_summary, run_swarm
 
     opts = SwarmOptions(
-        vehicles=args.vehicles, duration_s=args.duration, out_dir=Path(args.out), link=args.link,
+        vehicles=args.vehicles, reserve=args.reserve, duration_s=args.duration,
+        out_dir=Path(args.out), link=args.link,
         config=args.config, law=args.law, migrate_m_s=args.migrate, goto_m=args.goto, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
@@ -240,7 +245,10 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--goto", type=_vec2,
                    help="at t0, send GOTO E,N (m, ENU about the datum; the spawn is centred on 0,0)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--faults", help="sim_bridge fault script (TOML/JSON)")
+    p.add_argument("--reserve", type=int, default=0, metavar="K",
+                   help="K more vehicles on the ground (ids N..N+K-1), agents started by a join event")
+    p.add_argument("--faults", help="fault file (TOML/JSON): sim_bridge's [[event]] tables and"
+                   " agent-side [[agent_event]] tables (docs/agent.md)")
     p.add_argument("--packet-loss", type=float, default=0.0,
                    help="loss ratio on every MAVLink link, both ways (0..1)")
     p.add_argument("--bridges", type=int, default=1,

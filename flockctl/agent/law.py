@@ -21,6 +21,7 @@ from flockctl.agent.navigation import Steering
 from flockctl.agent.table import NeighbourArrays
 from flockctl.model import ModelParams, accel_agent, integrate
 from flockctl.model.field import FieldParams, ReferenceState, field_agent_step
+from flockctl.model.pairref import PairReference
 from flockctl.model.navigation import NavParams, SteerCommand
 
 
@@ -87,7 +88,8 @@ class PaperLaw:
 
     def step(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
              migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None,
-             steering: Steering | None = None, center0_m: np.ndarray | None = None) -> LawOutput:
+             steering: Steering | None = None, center0_m: np.ndarray | None = None,
+             transit_m_s: np.ndarray | None = None) -> LawOutput:
         """``steering``: the commanded frame (its velocity is added, as a migration; the paper's
         law has no navigation term); without it, ``migrate_m_s`` as a constant frame velocity."""
         p = self.params
@@ -115,12 +117,16 @@ class FieldLaw:
 
     publishes_reference = True
 
-    def __init__(self, params: ModelParams, fparams: FieldParams, nav: NavParams | None = None):
+    def __init__(self, params: ModelParams, fparams: FieldParams, nav: NavParams | None = None,
+                 pair_reference: bool = False):
         self.params = params
         self.fparams = fparams
         self.ref: ReferenceState | None = None
         self.clock = ModelClock(params.dt_s)
         self._last_cmd: np.ndarray | None = None
+        #: the pair reference (flockctl.model.pairref) instead of the paper's global p(0)
+        self.pairs = PairReference(params.radius_m) if pair_reference else None
+        self._transit_disp = 0.0  # how far a late joiner's transit moved its frame (m,)
         # Without a Steering from the agent: its own, flying ``migrate_m_s`` as a command.
         self._own_steering: Steering | None = None
         self._nav = nav or NavParams()
@@ -132,10 +138,13 @@ class FieldLaw:
         self.ref = ReferenceState(pos_m=pos, vel_m_s=vel)
         self.clock.t_s = t_s
         self._last_cmd = None
+        if self.pairs is not None:
+            self.pairs.reset()
 
     def step(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
              migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None,
-             steering: Steering | None = None, center0_m: np.ndarray | None = None) -> LawOutput:
+             steering: Steering | None = None, center0_m: np.ndarray | None = None,
+             transit_m_s: np.ndarray | None = None) -> LawOutput:
         """``t0_swarm_s``: the epoch's swarm-clock time; given, neighbours' references are
         extrapolated to each model step's time (``NeighbourArrays.ref_at``).
 
@@ -163,9 +172,17 @@ class FieldLaw:
             disp, frame_v = steering.step(center0_m, p.dt_s)
             if disp is None:  # the frame is not known yet (a joiner alone): anchor where it is
                 disp = self.ref.pos_m - np.asarray(own_pos0_m, dtype=float)
+            if transit_m_s is not None:  # a late joiner's transit to the flock (pairref.py):
+                frame_v = frame_v + transit_m_s  # its frame moves, anchor included
+                self._transit_disp = self._transit_disp + transit_m_s * p.dt_s
+            disp = disp + self._transit_disp
+            d0 = age = None
+            if self.pairs is not None:
+                d0, age = self.pairs.update(nbrs.ids, self.ref.pos_m, nbr_ref, tk)
             self.ref, v_cmd, info = field_agent_step(
                 self.ref, own_pos_m, own_pos0_m, nbr_ref, nbrs.pos0_m, tk, p,
                 self.fparams, migrate_m_s=frame_v, nbr_meas_pos_m=nbrs.pos_m, frame_disp_m=disp,
+                nbr_d0_m=d0, nbr_t_s=age,
             )
             if info.tether_active:
                 flags.add("tether")
@@ -179,7 +196,10 @@ class FieldLaw:
         return LawOutput(np.asarray(v_cmd), self.ref.pos_m.copy(), acc, n_in, tuple(sorted(flags)))
 
 
-def make_law(name: str, params: ModelParams, fparams: FieldParams, nav: NavParams | None = None):
+def make_law(name: str, params: ModelParams, fparams: FieldParams, nav: NavParams | None = None,
+             pair_reference: bool = False):
+    """The agent's law; ``pair_reference`` (field law only): per-pair alignment references."""
     if name == "field":
-        return FieldLaw(params.with_(model="position"), fparams, nav)
+        return FieldLaw(params.with_(model="position"), fparams, nav,
+                        pair_reference=pair_reference or params.reference == "pair")
     return PaperLaw(params.with_(model=name))

@@ -207,6 +207,8 @@ def field_agent_step(
     *,
     migrate_m_s: np.ndarray | None = None,
     nbr_meas_pos_m: np.ndarray | None = None,
+    nbr_d0_m: np.ndarray | None = None,
+    nbr_t_s: np.ndarray | None = None,
     frame_disp_m: np.ndarray | None = None,
 ) -> tuple[ReferenceState, np.ndarray, FieldInfo]:
     """One agent, one model step ``params.dt_s``: the new reference and the velocity command.
@@ -225,6 +227,8 @@ def field_agent_step(
             ``flockctl.model.navigation``); default zero.
         nbr_meas_pos_m: the neighbours' measured positions (K', m) for the separation guard;
             default: no guard.
+        nbr_d0_m, nbr_t_s: the pair reference (``flockctl.model.pairref``): per-neighbour
+            offsets (K, m) and their ages (K,), used instead of ``p_j(0) - p_i(0)`` and ``t``.
         frame_disp_m: the frame's displacement X (m,) since the epoch; the navigation term pins
             the reference to ``own_pos0_m + X`` (default X = 0: station keeping about p(0)).
 
@@ -247,6 +251,7 @@ def field_agent_step(
         p_ref, np.asarray(nbr_ref_pos_m, dtype=np.float64).reshape(-1, m), _finite_t(t_s), params,
         own_pos0_m=np.asarray(own_pos0_m, dtype=np.float64).reshape(m),
         nbr_pos0_m=np.asarray(nbr_pos0_m, dtype=np.float64).reshape(-1, m),
+        nbr_d0_m=nbr_d0_m, nbr_t_s=nbr_t_s,
     )
     anchor = np.asarray(own_pos0_m, dtype=np.float64).reshape(m) + _vec(frame_disp_m, m)
     acc_nav = _nav_accel(p_ref[None], v_ref[None], anchor[None], fparams)[0]
@@ -271,12 +276,14 @@ def field_agent_step(
 
 def _directed_accel(
     own: np.ndarray, held: np.ndarray, pos0: np.ndarray, t_s: float, params: ModelParams,
-    ps: PairSet,
+    ps: PairSet, pair_d0: np.ndarray | None = None, pair_t: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Paper acceleration of every agent at its own ``own[i]`` seeing the others at ``held[j]``.
 
     The candidate pairs ``ps`` must contain every pair with ``|held_j - own_i| <= r`` (either
     direction). Same numbers as ``accel_agent`` per agent. Returns ``(accel (N, m), counts (N,))``.
+    ``pair_d0`` (P, m) / ``pair_t`` (P,): the pair reference (offset J - I and its age) instead of
+    ``pos0[J] - pos0[I]`` and ``t``.
     """
     n, m = own.shape
     I, J = ps.I, ps.J
@@ -291,7 +298,10 @@ def _directed_accel(
         # As accel_agent and accel_batch: |d| / max(|d|, eps) <= 1, bounded and never NaN
         # when coincident (a hard zero below eps disagreed with them for pairs 1e-10 m apart).
         inv = np.divide(1.0, np.sqrt(np.maximum(d2, COINCIDENT_M ** 2)), out=np.zeros_like(d2), where=mask)
-        e = d - (pos0[b] - pos0[a])
+        if pair_d0 is None:
+            e = d - (pos0[b] - pos0[a])
+        else:
+            e = d - (pair_d0 if a is I else -pair_d0)
         e = np.where((mask & np.isfinite(e).all(axis=1))[:, None], e, 0.0)
         out.append((a, d, d * inv[:, None], e, mask))
     counts = np.zeros(n)
@@ -300,8 +310,9 @@ def _directed_accel(
     w = _alignment_weight(counts, t_s, params)
     acc = np.zeros((n, m))
     for a, d, u, e, _ in out:
+        wa = w[a] if pair_t is None else _alignment_weight(counts[a], pair_t, params)
         for c in range(m):
-            acc[:, c] += np.bincount(a, d[:, c] - counts[a] * u[:, c] + w[a] * e[:, c], minlength=n)
+            acc[:, c] += np.bincount(a, d[:, c] - counts[a] * u[:, c] + wa * e[:, c], minlength=n)
     return clip_norm(acc, params.accel_limit_m_s2), counts.astype(np.int64)
 
 
@@ -351,6 +362,8 @@ def field_batch_step(
     guard_pos_m: np.ndarray | None = None,
     pairs: PairSet | tuple[np.ndarray, np.ndarray] | None = None,
     guard_pairs: PairSet | tuple[np.ndarray, np.ndarray] | None = None,
+    pair_d0_m: np.ndarray | None = None,
+    pair_t_s: np.ndarray | None = None,
     frame_disp_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, FieldBatchInfo]:
     """``field_agent_step`` for every agent at once (same numbers).
@@ -366,6 +379,8 @@ def field_batch_step(
         pairs: candidate pairs (I < J) containing every pair within r in the directed sense
             (found here when omitted); guard_pairs: candidates within d_g on ``guard_pos_m``.
         Agents in different ensemble groups must not share candidate pairs.
+        pair_d0_m, pair_t_s: the pair reference per candidate pair of ``pairs`` (offset J - I
+            (P, m), age (P,)), instead of the global ``p(0)`` and ``t`` (needs ``pairs``).
         migrate_m_s: the frame's velocity V, (m,) or per agent (N, m); frame_disp_m: its
             displacement X, (m,) or (N, m) (anchors ``pos0 + X``; default 0).
 
@@ -398,8 +413,10 @@ def field_batch_step(
         ps = PairSet(*find_pairs(ref_pos, params.radius_m + shift + 1e-9), n)
     else:
         ps = pairs if isinstance(pairs, PairSet) else PairSet(pairs[0], pairs[1], n)
+    if pair_d0_m is not None and pairs is None:
+        raise ValueError("pair_d0_m needs the candidate pairs it belongs to (pairs=)")
     pos0 = np.asarray(pos0_m, dtype=np.float64)
-    acc, counts = _directed_accel(own, held, pos0, _finite_t(t_s), params, ps)
+    acc, counts = _directed_accel(own, held, pos0, _finite_t(t_s), params, ps, pair_d0_m, pair_t_s)
     acc_nav = _nav_accel(ref_pos, ref_vel, pos0 + _rows(frame_disp_m, n, m), fparams)
     v_new = saturate_speed(ref_vel + (acc + acc_nav) * params.dt_s, params.max_speed_m_s)
     p_new = ref_pos + (v_new + mig) * params.dt_s
