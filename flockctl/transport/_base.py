@@ -10,6 +10,7 @@ both adapters behave alike.
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import time
 from collections.abc import AsyncIterator, Callable
@@ -18,9 +19,11 @@ from typing import Self
 
 from flockctl.errors import BusError, PayloadError
 from flockctl.frames import Datum
+from flockctl.transport.guard import BusLimits, StateGate, check_bounds, epoch_verdict
 from flockctl.transport.keys import KeySpace
 from flockctl.transport.payloads import (
     MAX_AGENT_ID,
+    MAX_DIGEST_BYTES,
     AgentState,
     Codec,
     Command,
@@ -46,6 +49,25 @@ logger = logging.getLogger(__name__)
 _KEY_CACHE_SIZE = 4096
 #: Interval of the rate-limited log lines (per reason), seconds of the bus clock.
 LOG_INTERVAL_S = 5.0
+#: Largest payload looked at (a digest plus the longest trailer); longer ones are not copied.
+MAX_RAW_BYTES = MAX_DIGEST_BYTES + 96
+#: The event iterator yields to the loop after this many events in a row (a flood never
+#: starves the control tick or the MAVLink reader sharing the loop).
+EVENTS_PER_YIELD = 32
+#: Command ids remembered for de-duplication (oldest forgotten first).
+MAX_COMMAND_IDS = 1024
+
+
+class _Rx:
+    """A decoded payload on its way to the loop: the message, its trailer time, the raw bytes."""
+
+    __slots__ = ("msg", "sent_unix_s", "verified", "raw")
+
+    def __init__(self, msg: Message, sent_unix_s: float | None, verified: bool, raw: bytes):
+        self.msg = msg
+        self.sent_unix_s = sent_unix_s
+        self.verified = verified
+        self.raw = raw
 
 
 _CLOSED = object()  # sentinel put in the event queue when the bus closes
@@ -88,6 +110,11 @@ class BusBase:
             per relay period instead of one per neighbour state).
         relay_period_s: if set, this bus (an observer, state_source "direct") is the relay:
             every period it publishes the states it received during it as one StateDigest.
+        limits: :class:`~flockctl.transport.guard.BusLimits` (default: bounded memory only).
+        auth: a :class:`~flockctl.security.Authenticator`: seals what this bus sends (states and
+            p(0) with the swarm key; commands and epochs if it holds the ground station's key)
+            and, if ``auth.required``, refuses every payload without a valid trailer.
+        wall_clock: the swarm clock (UNIX seconds) for time windows.
     """
 
     def __init__(
@@ -101,8 +128,16 @@ class BusBase:
         clock: Callable[[], float] = time.monotonic,
         state_source: str = "direct",
         relay_period_s: float | None = None,
+        limits: BusLimits | None = None,
+        auth: object | None = None,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         self._keys = KeySpace(swarm)
+        self._limits = limits if limits is not None else BusLimits()
+        self._auth = auth
+        self._wall = wall_clock
+        self._gate = StateGate(self._limits)
+        self._rejected: dict[str, int] = {}
         if state_source not in ("direct", "digest"):
             raise BusError(f"state_source must be 'direct' or 'digest', got {state_source!r}")
         if relay_period_s is not None:
@@ -135,7 +170,8 @@ class BusBase:
         # on foreign threads.
         self._init_snapshot: tuple[tuple[str, bytes], ...] = ()
         self._epoch_snapshot: tuple[str, bytes] | None = None
-        self._cmd_seen: dict[int, float] = {}
+        self._initial_raw: dict[int, bytes] = {}
+        self._cmd_seen: collections.OrderedDict[int, float] = collections.OrderedDict()
         self._key_cache: dict[str, tuple[MessageKind, int | None]] = {}
         self._received = {k: 0 for k in MessageKind}
         self._invalid = {k: 0 for k in MessageKind}
@@ -183,6 +219,18 @@ class BusBase:
     @property
     def state_source(self) -> str:
         return self._state_source
+
+    @property
+    def limits(self) -> BusLimits:
+        return self._limits
+
+    @property
+    def secure(self) -> bool:
+        """Whether this bus refuses unauthenticated payloads."""
+        return bool(getattr(self._auth, "required", False))
+
+    def _seal(self, data: bytes) -> bytes:
+        return self._auth.seal(data) if self._auth is not None else data  # type: ignore[attr-defined]
 
     def _wants_key(self, key: str) -> bool:
         """Whether this bus subscribes to ``key`` (a data key of its swarm)."""
@@ -243,7 +291,7 @@ class BusBase:
                 raise PayloadError(f"publish_state needs an AgentState, got {type(state).__name__}")
             if self._agent_id is not None and state.agent_id != self._agent_id:
                 raise PayloadError(f"state of agent {state.agent_id} published by agent {self._agent_id}")
-            data = self._codec.encode(state)
+            data = self._seal(self._codec.encode(state))
             self._put(self._keys.state(state.agent_id), data, reliable=False)
         except (PayloadError, BusError) as exc:
             self._rlog.warning("state-publish", "state not published: %s", exc)
@@ -255,7 +303,7 @@ class BusBase:
 
     def _publish(self, msg: Message, key: str) -> bytes:
         self._require_open()
-        data = self._codec.encode(msg)
+        data = self._seal(self._codec.encode(msg))
         self._put(key, data, reliable=True)
         self._published[kind_of(msg)] += 1
         return data
@@ -263,22 +311,22 @@ class BusBase:
     def publish_initial(self, initial: InitialPosition) -> None:
         if not isinstance(initial, InitialPosition):
             raise PayloadError(f"publish_initial needs an InitialPosition, got {type(initial).__name__}")
-        self._publish(initial, self._keys.init(initial.agent_id))
-        self._store_initial(initial)
+        data = self._publish(initial, self._keys.init(initial.agent_id))
+        self._store_initial(initial, data)
 
     def publish_start(self, epoch: StartEpoch) -> None:
         if not isinstance(epoch, StartEpoch):
             raise PayloadError(f"publish_start needs a StartEpoch, got {type(epoch).__name__}")
-        self._publish(epoch, self._keys.epoch)
-        if self._epoch is None or epoch.epoch_id >= self._epoch.epoch_id:
-            self._store_epoch(epoch)
+        data = self._publish(epoch, self._keys.epoch)
+        if epoch_verdict(self._epoch, epoch, self._limits, None) is None:
+            self._store_epoch(epoch, data)
 
     def publish_digest(self, digest: StateDigest) -> bool:
         """Publish a StateDigest (best effort; what a relay does). Returns False if not sent."""
         if not self._open:
             return False
         try:
-            data = self._codec.encode(digest)
+            data = self._seal(self._codec.encode(digest))
             self._put(self._keys.digest, data, reliable=False)
         except (PayloadError, BusError) as exc:
             self._rlog.warning("digest-publish", "digest not published: %s", exc)
@@ -307,18 +355,43 @@ class BusBase:
         self._publish(command, self._keys.cmd)
 
     # ------------------------------------------------------------------ caches
-    def _store_initial(self, initial: InitialPosition) -> None:
+    def _store_initial(self, initial: InitialPosition, raw: bytes) -> bool:
+        """Keep a p(0) and serve it as received (its trailer included). Bounded: when full, a
+        p(0) of another epoch than the current one makes room, else the new one is refused."""
+        if initial.agent_id not in self._initials and len(self._initials) >= self._limits.max_cached_initials:
+            current = self._epoch.epoch_id if self._epoch is not None else None
+            old = next((i for i, p in self._initials.items() if p.epoch_id != current), None)
+            if old is None:
+                self._reject("initial", "full", f"p(0) store full ({len(self._initials)})")
+                return False
+            del self._initials[old]
+            self._initial_raw.pop(old, None)
         self._initials[initial.agent_id] = initial
+        self._initial_raw[initial.agent_id] = raw
         self._init_snapshot = tuple(
-            (self._keys.init(aid), self._codec.encode(p)) for aid, p in sorted(self._initials.items())
+            (self._keys.init(aid), self._initial_raw[aid]) for aid in sorted(self._initials)
         )
+        return True
 
-    def _store_epoch(self, epoch: StartEpoch) -> None:
+    def _store_epoch(self, epoch: StartEpoch, raw: bytes) -> None:
+        old = self._epoch
         self._epoch = epoch
-        self._epoch_snapshot = (self._keys.epoch, self._codec.encode(epoch))
+        self._epoch_snapshot = (self._keys.epoch, raw)
+        if old is not None and old.epoch_id != epoch.epoch_id:  # the replaced epoch's p(0)s go
+            for aid in [a for a, p in self._initials.items() if p.epoch_id == old.epoch_id]:
+                del self._initials[aid]
+                self._initial_raw.pop(aid, None)
+            self._init_snapshot = tuple(
+                (self._keys.init(aid), self._initial_raw[aid]) for aid in sorted(self._initials)
+            )
+
+    def _reject(self, kind: str, reason: str, detail: str) -> None:
+        """Count and log (rate-limited) a payload refused after decoding."""
+        self._rejected[reason] = self._rejected.get(reason, 0) + 1
+        self._rlog.warning(f"reject-{reason}", "REJECTED %s (%s): %s", kind, reason, detail)
 
     # ------------------------------------------------------------------ receive path
-    def _decode_for_key(self, key: str, data: bytes) -> tuple[MessageKind | None, Message | PayloadError]:
+    def _decode_for_key(self, key: str, data: bytes) -> tuple[MessageKind | None, _Rx | PayloadError]:
         """Pure and thread-safe: (kind from the key, decoded message or the error)."""
         parsed = self._key_cache.get(key)
         if parsed is None:
@@ -330,20 +403,25 @@ class BusBase:
                 self._key_cache[key] = parsed
         kind, key_id = parsed
         try:
-            msg = self._codec.decode(data)
+            if len(data) > MAX_RAW_BYTES:
+                raise PayloadError(f"payload of {len(data)} bytes exceeds {MAX_RAW_BYTES}")
+            from flockctl.security.auth import open_payload
+
+            opened = open_payload(data, self._auth)  # type: ignore[arg-type]
+            msg = self._codec.decode(opened.data)
             if kind_of(msg) is not kind:
                 raise PayloadError(f"a {kind_of(msg).name.lower()} payload on a {kind.name.lower()} key")
             if key_id is not None and msg.agent_id != key_id:  # type: ignore[union-attr]
                 raise PayloadError(f"payload of agent {msg.agent_id} on the key of agent {key_id}")  # type: ignore[union-attr]
         except PayloadError as exc:
             return kind, exc
-        return kind, msg
+        return kind, _Rx(msg, opened.sent_unix_s, opened.verified, bytes(data))
 
     def _handle_raw(self, key: str, data: bytes) -> None:
         kind, result = self._decode_for_key(key, data)
         self._handle_decoded(key, kind, result)
 
-    def _handle_decoded(self, key: str, kind: MessageKind | None, result: Message | PayloadError) -> None:
+    def _handle_decoded(self, key: str, kind: MessageKind | None, result: _Rx | PayloadError) -> None:
         """Loop thread: count, validate against state, de-duplicate, deliver."""
         if not self._open or self._events is None:
             return
@@ -353,6 +431,10 @@ class BusBase:
                 logger.debug("ignored key %s: %s", key, result)
                 return
             self._invalid[kind] += 1
+            if getattr(result, "auth", False):
+                self._rejected["auth"] = self._rejected.get("auth", 0) + 1
+                self._rlog.warning(f"auth-{kind.name}", "REJECTED %s on %s: %s", kind.name.lower(), key, result)
+                return
             if isinstance(result, DatumMismatch):
                 self._datum_mismatch += 1
                 self._rlog.warning(
@@ -365,13 +447,26 @@ class BusBase:
                 )
             return
         self._received[kind] += 1
-        msg = result
+        msg = result.msg
+        lim = self._limits
+        wall = self._wall()
+        if (result.sent_unix_s is not None and kind in (MessageKind.STATE, MessageKind.DIGEST, MessageKind.COMMAND)
+                and abs(result.sent_unix_s - wall) > (lim.command_window_s if kind is MessageKind.COMMAND
+                                                      else (lim.state_window_s or lim.command_window_s))):
+            self._reject(kind.name.lower(), "replay", f"sent {result.sent_unix_s - wall:+.1f} s off the local clock")
+            return
+        why = check_bounds(msg, lim, wall)
+        if why is not None:
+            self._reject(kind.name.lower(), "bounds", why)
+            return
         if isinstance(msg, StateDigest):
             if self._state_source != "digest":
                 return  # a bus fed directly ignores digests (it has the states already)
             for st in msg.states:
                 if st.agent_id == self._agent_id:
                     continue  # our own state, relayed back
+                if not self._admit_state(st, wall):
+                    continue
                 if self._events.qsize() >= self._max_queued_states:
                     self._overflow += 1
                     self._rlog.warning("overflow", "event queue full: dropped a state of agent %d",
@@ -380,61 +475,90 @@ class BusBase:
                 self._events.put_nowait(st)
             return
         if isinstance(msg, AgentState):
-            if self._relay_period_s is not None:
-                self._relay_pending[msg.agent_id] = msg
             if msg.agent_id == self._agent_id:
                 self._rlog.warning(
                     "own-id", "state with this agent's own id %d from another bus on %s: "
                     "duplicate agent id in the swarm?", msg.agent_id, key,
                 )
                 return
+            if not self._admit_state(msg, None):
+                return
+            if self._relay_period_s is not None:
+                self._relay_pending[msg.agent_id] = msg
             if self._events.qsize() >= self._max_queued_states:
                 self._overflow += 1
                 self._rlog.warning("overflow", "event queue full: dropped a state of agent %d", msg.agent_id)
                 return
             self._events.put_nowait(msg)
         elif isinstance(msg, InitialPosition):
-            self._accept_initial(msg)
+            self._accept_initial(msg, result.raw)
         elif isinstance(msg, StartEpoch):
-            self._accept_epoch(msg)
+            self._accept_epoch(msg, result.raw)
         elif isinstance(msg, Command):
             if not msg.applies_to(self._agent_id):
                 return
             now = self._clock()
-            for cid, seen in list(self._cmd_seen.items()):
-                if now - seen > COMMAND_DEDUP_WINDOW_S:
-                    del self._cmd_seen[cid]
-            if msg.command_id in self._cmd_seen:
+            seen = self._cmd_seen
+            while seen and (now - next(iter(seen.values())) > COMMAND_DEDUP_WINDOW_S
+                            or len(seen) >= MAX_COMMAND_IDS):
+                seen.popitem(last=False)  # oldest first; bounded whatever strangers send
+            if msg.command_id in seen:
                 self._duplicates += 1
                 return
-            self._cmd_seen[msg.command_id] = now
+            seen[msg.command_id] = now
             logger.info("command %s (id %d, target %s) received", msg.kind.name, msg.command_id, msg.target)
-            self._events.put_nowait(msg)
+            self._put_event(msg)
 
-    def _accept_initial(self, msg: InitialPosition) -> bool:
+    def _put_event(self, ev: BusEvent) -> bool:
+        """Queue a non-state event; beyond ``limits.max_queued_events`` it is dropped (counted)."""
+        assert self._events is not None
+        if self._events.qsize() >= self._max_queued_states + self._limits.max_queued_events:
+            self._overflow += 1
+            self._rlog.warning("overflow-event", "event queue full: dropped a %s", type(ev).__name__)
+            return False
+        self._events.put_nowait(ev)
+        return True
+
+    def _admit_state(self, st: AgentState, wall: float | None) -> bool:
+        """The per-id gate (guard.StateGate); ``wall``: check the time stamp too (digests)."""
+        if wall is not None:
+            why = check_bounds(st, self._limits, wall)
+            if why is not None:
+                self._reject("state", "bounds", f"agent {st.agent_id}: {why}")
+                return False
+        why = self._gate.admit(st, self._clock())
+        if why is None:
+            return True
+        reason = "full" if why.startswith("neighbour table full") else (
+            "speed" if why.startswith("moved") else "sequence")
+        self._reject("state", reason, f"agent {st.agent_id}: {why}")
+        return False
+
+    def _accept_initial(self, msg: InitialPosition, raw: bytes) -> bool:
         known = self._initials.get(msg.agent_id)
         if known is not None and (known == msg or known.epoch_id > msg.epoch_id):
             self._duplicates += 1
             return False
-        self._store_initial(msg)
+        if not self._store_initial(msg, raw):
+            return False
         if self._events is not None:
-            self._events.put_nowait(msg)
+            self._put_event(msg)
         return True
 
-    def _accept_epoch(self, msg: StartEpoch) -> bool:
+    def _accept_epoch(self, msg: StartEpoch, raw: bytes) -> bool:
         known = self._epoch
-        if known is not None and msg.epoch_id <= known.epoch_id:
-            if msg.epoch_id == known.epoch_id and msg != known:
-                self._rlog.warning(
-                    "epoch-conflict", "conflicting announcements of epoch %d: kept t0=%.3f, ignored t0=%.3f",
-                    msg.epoch_id, known.t0_unix_s, msg.t0_unix_s,
-                )
-            self._duplicates += 1
+        why = epoch_verdict(known, msg, self._limits, self._wall())
+        if why is not None:
+            if why == "same":
+                self._duplicates += 1
+            else:
+                self._reject("epoch", "epoch", f"epoch {msg.epoch_id} t0={msg.t0_unix_s:.3f}: {why}"
+                             + (f" (held: epoch {known.epoch_id} t0={known.t0_unix_s:.3f})" if known else ""))
             return False
-        self._store_epoch(msg)
+        self._store_epoch(msg, raw)
         logger.info("start epoch %d at t0=%.3f", msg.epoch_id, msg.t0_unix_s)
         if self._events is not None:
-            self._events.put_nowait(msg)
+            self._put_event(msg)
         return True
 
     def _handle_alive(self, agent_id: int, alive: bool) -> None:
@@ -442,13 +566,17 @@ class BusBase:
         if not self._open or self._events is None or agent_id == self._agent_id:
             return
         if alive and agent_id not in self._members:
+            if len(self._members) >= self._limits.max_neighbors:
+                self._reject("liveliness", "full", f"member {agent_id}: {len(self._members)} members already")
+                return
             self._members.add(agent_id)
             logger.info("member %d joined swarm %s", agent_id, self.swarm)
-            self._events.put_nowait(MemberJoined(agent_id))
+            self._put_event(MemberJoined(agent_id))
         elif not alive and agent_id in self._members:
             self._members.discard(agent_id)
+            self._gate.forget(agent_id)
             logger.info("member %d left swarm %s", agent_id, self.swarm)
-            self._events.put_nowait(MemberLeft(agent_id))
+            self._put_event(MemberLeft(agent_id))
 
     # ------------------------------------------------------------------ consume
     async def next_event(self) -> BusEvent:
@@ -475,13 +603,19 @@ class BusBase:
         return out
 
     async def events(self) -> AsyncIterator[BusEvent]:
-        """Every event until the bus closes (then the iteration ends)."""
+        """Every event until the bus closes (then the iteration ends). Yields to the loop every
+        EVENTS_PER_YIELD events, so a backlog never starves the loop's other tasks."""
+        n = 0
         while True:
             try:
                 ev = await self.next_event()
             except BusError:
                 return
             yield ev
+            n += 1
+            if n >= EVENTS_PER_YIELD:
+                n = 0
+                await asyncio.sleep(0)
 
     def members(self) -> frozenset[int]:
         return frozenset(self._members)
@@ -514,4 +648,5 @@ class BusBase:
             duplicates=self._duplicates,
             overflow=self._overflow,
             published=dict(self._published),
+            rejected=dict(self._rejected),
         )

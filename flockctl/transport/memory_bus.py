@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
+from typing import Any
 
 from flockctl.errors import BusError
 from flockctl.frames import Datum
@@ -97,9 +98,11 @@ class MemoryBus(BusBase):
         clock: Callable[[], float] = time.monotonic,
         state_source: str = "direct",
         relay_period_s: float | None = None,
+        **guards: Any,
     ) -> None:
         super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states,
-                         clock=clock, state_source=state_source, relay_period_s=relay_period_s)
+                         clock=clock, state_source=state_source, relay_period_s=relay_period_s,
+                         **guards)
         self._hub = hub
 
     async def _open_transport(self) -> None:

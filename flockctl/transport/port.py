@@ -84,6 +84,11 @@ class BusCounters:
         duplicates: commands/epochs/p(0)s already delivered (resends), not delivered again.
         overflow: states dropped because the event queue was full (consumer too slow).
         published: messages this bus published, per kind.
+        rejected: well-formed payloads refused after decoding, by reason: "auth" (no or bad
+            trailer, security on), "replay" (trailer time off the window), "bounds" (a position,
+            time stamp or velocity beyond ``BusLimits``), "sequence" (older / far-ahead sequence
+            number: a second sender with that id), "speed" (a neighbour moving faster than a
+            vehicle flies), "full" (table bounds), "epoch" (not a later, plausible epoch).
     """
 
     received: Mapping[MessageKind, int] = field(default_factory=_zeros)
@@ -92,6 +97,7 @@ class BusCounters:
     duplicates: int = 0
     overflow: int = 0
     published: Mapping[MessageKind, int] = field(default_factory=_zeros)
+    rejected: Mapping[str, int] = field(default_factory=dict)
 
 
 @runtime_checkable

@@ -27,14 +27,19 @@ from typing import Any
 
 import zenoh
 
-from flockctl.errors import BusError
+from flockctl.errors import BusError, PayloadError
 from flockctl.frames import Datum
-from flockctl.transport._base import BusBase
+from flockctl.transport._base import MAX_RAW_BYTES, BusBase
 from flockctl.transport.config import ZenohConfig
 
 __all__ = ["ZenohBus", "zenoh_config"]
 
 logger = logging.getLogger(__name__)
+
+#: Payloads waiting for the loop beyond this many are dropped in the receiving thread.
+_MAX_INBOX = 8192
+#: Payloads handled per loop turn.
+_FLUSH_BATCH = 256
 
 
 def zenoh_config(config: ZenohConfig) -> zenoh.Config:
@@ -72,9 +77,11 @@ class ZenohBus(BusBase):
         clock: Callable[[], float] = time.monotonic,
         state_source: str = "direct",
         relay_period_s: float | None = None,
+        **guards: Any,
     ) -> None:
         super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states,
-                         clock=clock, state_source=state_source, relay_period_s=relay_period_s)
+                         clock=clock, state_source=state_source, relay_period_s=relay_period_s,
+                         **guards)
         self._config = config if config is not None else ZenohConfig()
         if not isinstance(handoff_window_s, (int, float)) or not 0.0 <= handoff_window_s <= 0.1:
             raise BusError(f"handoff_window_s must be in [0, 0.1] s, got {handoff_window_s!r}")
@@ -87,6 +94,7 @@ class ZenohBus(BusBase):
         self._inbox: collections.deque[tuple[str, Any, Any]] = collections.deque()
         self._inbox_lock = threading.Lock()
         self._flush_scheduled = False
+        self._inbox_dropped = 0
 
     @property
     def config(self) -> ZenohConfig:
@@ -226,10 +234,18 @@ class ZenohBus(BusBase):
             return
         try:
             key = str(sample.key_expr)
-            data = sample.payload.to_bytes()
+            payload = sample.payload
+            size = len(payload)
+            if size > MAX_RAW_BYTES:  # never copy a huge payload: refuse it by its length
+                kind, result = self.keys.segment_kind(key), PayloadError(
+                    f"payload of {size} bytes exceeds {MAX_RAW_BYTES}")
+            else:
+                kind, result = self._decode_for_key(key, payload.to_bytes())
         except Exception:  # noqa: BLE001 - never raise into zenoh
             return
-        kind, result = self._decode_for_key(key, data)
+        if len(self._inbox) >= _MAX_INBOX:  # the loop is behind: drop here, not in memory
+            self._inbox_dropped += 1
+            return
         self._inbox.append((key, kind, result))  # deque.append is atomic
         with self._inbox_lock:
             if self._flush_scheduled:
@@ -241,12 +257,26 @@ class ZenohBus(BusBase):
             _call_soon(loop, self._flush_inbox)
 
     def _flush_inbox(self) -> None:
-        """Loop thread: handle everything the callbacks handed off since the last flush."""
+        """Loop thread: handle what the callbacks handed off since the last flush, at most
+        _FLUSH_BATCH per loop turn (a flood never holds the loop: the rest waits a turn)."""
         with self._inbox_lock:
             self._flush_scheduled = False
         inbox = self._inbox
-        while inbox:
+        if self._inbox_dropped:
+            n, self._inbox_dropped = self._inbox_dropped, 0
+            self._overflow += n
+            self._rlog.warning("inbox", "receive backlog full: dropped %d payloads", n)
+        for _ in range(_FLUSH_BATCH):
+            if not inbox:
+                return
             self._handle_decoded(*inbox.popleft())
+        with self._inbox_lock:
+            if self._flush_scheduled:
+                return
+            self._flush_scheduled = True
+        loop = self._loop
+        if loop is not None:
+            loop.call_soon(self._flush_inbox)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         loop = self._loop

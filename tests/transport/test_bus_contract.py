@@ -383,12 +383,12 @@ async def test_states_through_a_relay_digest(net):
         await asyncio.sleep(0.1)
         boxes[1].pull()
         n_before = len([s for s in boxes[1].events if isinstance(s, AgentState) and s.agent_id == 2])
-        for _ in range(10):
-            c.publish_state(state(3, 10_000))
+        for k in range(10):  # (a sequence continuing c's: a far-ahead one would be refused)
+            c.publish_state(state(3, seq + 1 + k))
             await asyncio.sleep(0.02)
         n_after = len([s for s in boxes[1].of(AgentState) if s.agent_id == 2])
         assert n_after == n_before
-        assert any(s.agent_id == 3 and s.seq == 10_000 for s in boxes[1].of(AgentState))
+        assert any(s.agent_id == 3 and s.seq > seq for s in boxes[1].of(AgentState))
 
 
 async def test_closing_ends_event_iteration(net):
