@@ -3,6 +3,7 @@
     flockctl agent --id ID [--config FILE] [--mavlink URL] [--link pymavlink|mavsdk]
     flockctl swarm [--vehicles N] [--config FILE] [--duration S] [--out DIR] [--link ...]
     flockctl gcs   status|start|hold|resume|land|rtl|kill|migrate VX,VY  [--config FILE]
+    flockctl keys  init [--out DIR] [--swarm NAME] [--agents N]
 """
 
 from __future__ import annotations
@@ -41,7 +42,18 @@ def _zenoh_overrides(cfg, args):
     return cfg.with_(zenoh=replace(z, **changes)) if changes else cfg
 
 
+def _security_overrides(cfg, args):
+    """``--keys DIR``: security on with the keys in DIR (overrides the config's [security])."""
+    keys = getattr(args, "keys", None)
+    if not keys:
+        return cfg
+    return cfg.with_(security=cfg.security.with_(enabled=True, keys_dir=str(Path(keys).resolve()),
+                                                 base_dir=""))
+
+
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--keys", metavar="DIR",
+                   help="security on with the swarm's keys in DIR (flockctl keys init)")
     p.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
     p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable)")
@@ -57,7 +69,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
                             state_dir=args.state_dir)
-    cfg = _zenoh_overrides(cfg, args)
+    cfg = _security_overrides(_zenoh_overrides(cfg, args), args)
     return asyncio.run(_run_agent(args.id, cfg, args.mavlink, args.link,
                                   "digest" if args.zenoh_digest else "direct"))
 
@@ -65,6 +77,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct") -> int:
     from flockctl.agent import Agent
     from flockctl.autopilot import open_link
+    from flockctl.security import bus_options
     from flockctl.transport import ZenohBus
 
     task = asyncio.current_task()
@@ -73,7 +86,9 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
         loop.add_signal_handler(sig, task.cancel)
     link = open_link(url, kind, options=cfg.link)
     bus = ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3,
-                   state_source=state_source)
+                   state_source=state_source, **bus_options(cfg))
+    if bus.secure:
+        log.info("agent %d: security on (keys %s)", agent_id, cfg.security.keys_path)
     try:
         async with link, bus:
             code = await Agent(agent_id, cfg, link, bus).run()
@@ -95,8 +110,9 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
+        secure=args.secure,
     )
-    summary = asyncio.run(run_swarm(opts))
+    summary = asyncio.run(run_swarm(opts, announce=lambda line: print(line, flush=True)))
     print_summary(summary)
     return 0 if summary["ok"] else 1
 
@@ -107,16 +123,18 @@ def cmd_swarm(args: argparse.Namespace) -> int:
 def cmd_gcs(args: argparse.Namespace) -> int:
     from flockctl.agent import load_agent_config
 
-    cfg = _zenoh_overrides(load_agent_config(args.config), args)
+    cfg = _security_overrides(_zenoh_overrides(load_agent_config(args.config), args), args)
     return asyncio.run(_gcs(cfg, args))
 
 
 async def _gcs(cfg, args) -> int:
     import time
 
+    from flockctl.security import bus_options
     from flockctl.transport import AgentState, Command, CommandKind, StartEpoch, ZenohBus, new_command_id
 
-    async with ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3) as bus:
+    async with ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
+                        **bus_options(cfg, ground_station=True)) as bus:
         if args.action == "status":
             seen: dict[int, AgentState] = {}
             end = time.monotonic() + args.wait
@@ -185,6 +203,9 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
                    help="Zenoh state relay (one digest per 50 ms instead of N states): auto = N > 20")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--secure", action="store_true",
+                   help="security on: fresh keys in OUT/keys, signed commands and epochs, "
+                        "authenticated states (docs/security.md)")
     p.set_defaults(func=cmd_swarm)
 
     p = sub.add_parser("gcs", help="ground station: watch and command a swarm over Zenoh")
@@ -198,3 +219,28 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--delay", type=float, default=2.0, help="epoch: t0 = now + delay")
     _add_zenoh_args(p)
     p.set_defaults(func=cmd_gcs)
+
+    p = sub.add_parser("keys", help="the swarm's keys: Ed25519 ground-station key, swarm key, TLS")
+    p.add_argument("action", choices=["init"])
+    p.add_argument("--out", default="keys", help="directory to write (default: keys/)")
+    p.add_argument("--swarm", default="demo", help="swarm name (TLS names, ACL key space)")
+    p.add_argument("--agents", type=int, default=10, help="agent certificates and ACL rules 0..N-1")
+    p.add_argument("--router", default="tls/127.0.0.1:7447", help="the router's TLS endpoint")
+    p.add_argument("--host", action="append", help="router host name / IP in the certificates")
+    p.add_argument("--no-tls", action="store_true", help="only the application keys")
+    p.add_argument("--force", action="store_true", help="replace existing keys")
+    p.set_defaults(func=cmd_keys)
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from flockctl.security import init_keys
+
+    files = init_keys(args.out, swarm=args.swarm, agents=args.agents, tls=not args.no_tls,
+                      hosts=tuple(args.host or ("127.0.0.1", "localhost")),
+                      router_endpoint=args.router, force=args.force)
+    print(f"flockctl keys: {len(files)} files in {args.out}/")
+    print(f"  ground station only : {args.out}/gcs.key (Ed25519 private; keep it off the drones)")
+    print(f"  every agent         : {args.out}/gcs.pub, {args.out}/swarm.key"
+          f"{', ' + args.out + '/tls/agent-<id>.*' if not args.no_tls else ''}")
+    print("  then [security] enabled = true, keys_dir = ... in the swarm config (docs/security.md)")
+    return 0

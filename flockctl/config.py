@@ -53,6 +53,11 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError("file not found", file=str(p)) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"invalid TOML: {exc}", file=str(p)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not UTF-8 text (byte {exc.start}): a TOML file must be UTF-8",
+                          file=str(p)) from None
+    except IsADirectoryError:
+        raise ConfigError("is a directory, not a TOML file", file=str(p)) from None
     except OSError as exc:
         raise ConfigError(f"cannot read: {exc}", file=str(p)) from None
 

@@ -78,6 +78,9 @@ class SwarmOptions:
     relay: bool | None = None
     #: PX4 parameters for the simulated vehicles (sim_bridge --param), e.g. {"RTL_RETURN_ALT": 15}
     px4_params: tuple[tuple[str, float], ...] = ()
+    #: security on (docs/security.md): fresh keys in out_dir/keys, the ground station signs
+    #: commands and epochs, agents authenticate states and p(0) with the swarm key
+    secure: bool = False
 
     @property
     def use_relay(self) -> bool:
@@ -228,6 +231,15 @@ class Swarm:
         self.bridge = None
         self._log_files: list[Any] = []
 
+    @property
+    def zenoh_endpoint(self) -> str:
+        """The router's endpoint (the runner's ground-station bus is the swarm's router)."""
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    @property
+    def keys_dir(self) -> Path:
+        return self.out / "keys"
+
     # ---------------------------------------------------------------- set-up
     async def __aenter__(self) -> "Swarm":
         from sim_bridge.process import BridgeProcess
@@ -261,11 +273,20 @@ class Swarm:
         if self.opts.packet_loss > 0:
             await self.bridge_request({"cmd": "fault", "vehicles": "all",
                                        "set": {"api_loss": self.opts.packet_loss}})
-        zc = ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{self.zenoh_port}",),
+        zc = ZenohConfig(mode="router", listen=(self.zenoh_endpoint,),
                          multicast_scouting=False, gossip_scouting=False)
+        guards: dict[str, Any] = {}
+        if self.opts.secure:
+            from flockctl.security import bus_options, init_keys
+
+            init_keys(self.keys_dir, swarm=sw.name, agents=self.n, tls=False, force=True)
+            self.cfg = self.cfg.with_(security=self.cfg.security.with_(
+                enabled=True, keys_dir=str(self.keys_dir.resolve()), base_dir=""))
+            guards = bus_options(self.cfg, ground_station=True)
+            self.note(f"security on: keys in {self.keys_dir}")
         self.bus = await self._stack.enter_async_context(
             ZenohBus(sw.name, None, sw.datum, config=zc, dims=3,
-                     relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None))
+                     relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards))
         self._stack.push_async_callback(self._stop_agents)
         for i in range(self.n):
             await self.start_agent(i)
@@ -309,6 +330,8 @@ class Swarm:
             cmd += ["--law", self.opts.law]
         if self.opts.use_relay:
             cmd += ["--zenoh-digest"]
+        if self.opts.secure:
+            cmd += ["--keys", str(self.keys_dir.resolve())]
         logf = open(self.out / "logs" / f"agent_{i}.jsonl", "ab")
         self._log_files.append(logf)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -485,13 +508,19 @@ def _counters(bus) -> dict:
         return {}
     c = bus.counters()
     return {"received": {k.name: v for k, v in c.received.items()},
-            "invalid": {k.name: v for k, v in c.invalid.items()}, "duplicates": c.duplicates}
+            "invalid": {k.name: v for k, v in c.invalid.items()}, "duplicates": c.duplicates,
+            "rejected": dict(c.rejected)}
 
 
-async def run_swarm(opts: SwarmOptions) -> dict:
-    """The default script: take off, start, flock ``duration_s``, land; write the outputs."""
+async def run_swarm(opts: SwarmOptions, announce=None) -> dict:
+    """The default script: take off, start, flock ``duration_s``, land; write the outputs.
+
+    ``announce(line)``: called once the router is up with ``zenoh: <endpoint>`` (the CLI
+    prints it, so that a monitor or a test can join the run's bus)."""
     t0 = time.monotonic()
     async with Swarm(opts) as sw:
+        if announce is not None:
+            announce(f"zenoh: {sw.zenoh_endpoint}")
         started = await sw.start()
         await sw.fly(opts.duration_s)
         landed = await sw.land()

@@ -52,7 +52,10 @@ class SwarmParams:
         try:
             self.datum
         except (ValueError, TypeError) as exc:
-            raise ParameterError("datum_lat_deg", str(exc)) from None
+            text = str(exc)  # name the key the datum refused (lat, lon or alt)
+            name = next((f"datum_{k}" for k in ("lon_deg", "alt_m", "lat_deg") if k in text),
+                        "datum_lat_deg")
+            raise ParameterError(name, text) from None
 
     @property
     def datum(self) -> Datum:
@@ -145,12 +148,16 @@ class AgentConfig:
     safety: SafetyParams = field(default_factory=SafetyParams)
     zenoh: Any = None  # ZenohConfig
     link: Any = None  # LinkOptions
+    security: Any = None  # flockctl.security.SecurityParams (TOML section [security])
 
     def __post_init__(self) -> None:
         from flockctl.autopilot import LinkOptions
         from flockctl.model.field import FieldParams
+        from flockctl.security import SecurityParams
         from flockctl.transport import ZenohConfig
 
+        if self.security is None:
+            object.__setattr__(self, "security", SecurityParams())
         if self.field_ is None:
             object.__setattr__(self, "field_", FieldParams())
         if self.zenoh is None:
@@ -175,7 +182,7 @@ class AgentConfig:
 # COM_OF_LOSS_T (1 s) re-sends the last setpoint rather than switching to Hold.
 LINK_DEFAULTS = {"setpoint_timeout_s": 1.0}
 
-SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link")
+SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link", "security")
 
 
 def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentConfig:
@@ -184,6 +191,8 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     from flockctl.config import build, load_toml
     from flockctl.model.field import FieldParams
     from flockctl.transport import ZenohConfig
+
+    from flockctl.security import SecurityParams
 
     data: dict[str, Any] = {}
     file = None
@@ -194,6 +203,9 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
         if unknown:
             raise ConfigError(f"unknown section (expected one of: {', '.join(SECTIONS)})",
                               key=unknown[0], file=file)
+        for sec in SECTIONS:
+            if sec in data and not isinstance(data[sec], dict):
+                raise ConfigError(f"expected a table [{sec}], got {data[sec]!r}", key=sec, file=file)
     swarm = build(SwarmParams, data.get("swarm", {}), section="swarm", file=file)
     agent = build(AgentParams, data.get("agent", {}), section="agent", file=file)
     if agent_overrides:
@@ -210,5 +222,66 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     link_tab.setdefault("max_vertical_speed_m_s", safety.max_vertical_speed_m_s)
     link_tab.setdefault("setpoint_rate_hz", agent.control_rate_hz)  # the stream follows the loop
     link = build(LinkOptions, link_tab, section="link", file=file, skip=("clock", "message_rates_hz"))
-    return AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
-                       zenoh=zen, link=link)
+    sec_tab = dict(data.get("security", {}))
+    if "base_dir" in sec_tab:
+        raise ConfigError("unknown key (set by the loader)", key="security.base_dir", file=file)
+    sec_tab["base_dir"] = str(Path(file).parent) if file else ""
+    security = build(SecurityParams, sec_tab, section="security", file=file)
+    cfg = AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
+                      zenoh=zen, link=link, security=security)
+    check_flight_bounds(cfg, file)
+    return cfg
+
+
+#: Values beyond these can only fail in flight (section.key -> (low, high), inclusive).
+FLIGHT_BOUNDS: dict[str, tuple[float, float]] = {
+    "model.radius_m": (0.5, 1000.0),
+    "model.max_speed_m_s": (0.1, 30.0),
+    "model.time_to_max_speed_s": (0.05, 60.0),
+    "model.threshold_k": (0.0, 100.0),
+    "field.kp_s": (0.0, 20.0),
+    "field.tether_m": (0.0, 1000.0),
+    "field.guard_distance_m": (0.0, 100.0),
+    "field.guard_gain_s": (0.0, 100.0),
+    "field.max_cmd_speed_m_s": (0.1, 30.0),
+    "safety.max_speed_m_s": (0.1, 30.0),
+    "safety.max_vertical_speed_m_s": (0.1, 10.0),
+    "safety.max_accel_m_s2": (0.1, 30.0),
+    "safety.min_altitude_m": (0.0, 10_000.0),
+    "safety.max_altitude_m": (0.5, 10_000.0),
+    "safety.geofence_radius_m": (1.0, 100_000.0),
+    "safety.geofence_margin_m": (0.0, 100_000.0),
+    "safety.guard_distance_m": (0.05, 100.0),
+    "safety.guard_gain_s": (0.01, 100.0),
+    "safety.breach_distance_m": (0.01, 100.0),
+    "agent.altitude_m": (0.5, 10_000.0),
+    "agent.altitude_gain_s": (0.01, 20.0),
+    "agent.publish_rate_hz": (0.5, 200.0),
+    "agent.neighbor_timeout_s": (0.05, 600.0),
+    "agent.fix_timeout_s": (0.05, 600.0),
+    "agent.fix_lost_hold_s": (0.05, 3600.0),
+    "agent.link_timeout_s": (0.1, 3600.0),
+    "agent.link_lost_exit_s": (0.1, 86400.0),
+    "agent.stale_neighbors_hold_s": (0.05, 3600.0),
+    "agent.takeoff_timeout_s": (1.0, 3600.0),
+    "agent.hover_gain_s": (0.01, 20.0),
+    "agent.connect_timeout_s": (0.1, 3600.0),
+}
+
+
+def check_flight_bounds(cfg: AgentConfig, file: str | None = None) -> None:
+    """Refuse values that pass type checks but can only fail in flight (radius 1e300, speed
+    bounds of 1e300, ...): ConfigError naming the key and the file."""
+    sections = {"model": cfg.model, "field": cfg.field_, "safety": cfg.safety, "agent": cfg.agent}
+    for key, (lo, hi) in FLIGHT_BOUNDS.items():
+        sec, name = key.split(".")
+        v = getattr(sections[sec], name, None)
+        if v is None:
+            continue
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+            raise ConfigError(f"{v!r} is outside the flyable range [{lo:g}, {hi:g}]", key=key, file=file)
+    if cfg.safety.geofence_radius_m > cfg.security.max_distance_m:
+        raise ConfigError(
+            f"geofence_radius_m {cfg.safety.geofence_radius_m:g} m exceeds security.max_distance_m "
+            f"{cfg.security.max_distance_m:g} m (positions beyond it are refused)",
+            key="safety.geofence_radius_m", file=file)

@@ -152,8 +152,8 @@ class Agent:
         elif isinstance(ev, InitialPosition):
             if self.s.epoch is not None and ev.epoch_id == self.s.epoch.epoch_id:
                 self.table.update_initial(ev)
-        elif isinstance(ev, StartEpoch):
-            if self.s.epoch is None or ev.epoch_id > self.s.epoch.epoch_id:
+        elif isinstance(ev, StartEpoch):  # the bus delivers only later, plausible (signed) epochs
+            if ev != self.s.epoch:
                 self._set_epoch(ev)
         elif isinstance(ev, Command):
             self._on_command(ev)
@@ -300,7 +300,7 @@ class Agent:
 
         # A running flock (late join / restart)?
         epoch = await self.bus.query_epoch(timeout_s=1.0)
-        if epoch is not None and (self.s.epoch is None or epoch.epoch_id > self.s.epoch.epoch_id):
+        if epoch is not None and epoch != self.s.epoch:
             self._set_epoch(epoch)
         joining = self.s.epoch is not None
         if not joining:
@@ -535,6 +535,9 @@ class Agent:
             acc = np.zeros(self.dim)
             n_in = 0
             if ep is not None and pos is not None and self._p0_epoch != ep.epoch_id:
+                if flocking:  # a new epoch: the law restarts at its t0 (never a frozen clock)
+                    flocking, fetched_pos0, hold_point = False, False, pos.copy()
+                    hold_point[2] = a.altitude_m
                 self._announce_p0(pos)
             if ep is not None and now_wall >= ep.t0_unix_s and pos is not None:
                 if not fetched_pos0:

@@ -61,8 +61,11 @@ def _seq_newer(new: int, old: int) -> bool:
 
 
 class NeighbourTable:
-    def __init__(self, own_id: int, dim: int, timeout_s: float, max_ref_speed_m_s: float = 10.0):
+    def __init__(self, own_id: int, dim: int, timeout_s: float, max_ref_speed_m_s: float = 10.0,
+                 max_entries: int = 256):
         self.own_id = own_id
+        self.max_entries = max_entries  # bounded whatever the bus delivers (expired ones first)
+        self.full_refused = 0
         self.max_ref_speed_m_s = max_ref_speed_m_s
         self.dim = dim
         self.timeout_s = timeout_s
@@ -85,6 +88,11 @@ class NeighbourTable:
         if st.agent_id == self.own_id:
             return False
         old = self.entries.get(st.agent_id)
+        if old is None and len(self.entries) >= self.max_entries:
+            self.expire(now_s)
+            if len(self.entries) >= self.max_entries:
+                self.full_refused += 1
+                return False
         if old is not None and not _seq_newer(st.seq, old.seq):
             # A restarted sender starts again from a low sequence: accept if the old one is stale.
             if now_s - old.received_s < self.timeout_s:
@@ -109,6 +117,9 @@ class NeighbourTable:
 
     def update_initial(self, init: InitialPosition) -> bool:
         if self.epoch_id is not None and init.epoch_id != self.epoch_id:
+            return False
+        if init.agent_id not in self.pos0 and len(self.pos0) >= self.max_entries:
+            self.full_refused += 1
             return False
         self.pos0[init.agent_id] = self._vec(init.pos0_enu_m)
         return True
