@@ -43,12 +43,15 @@ def _zenoh_overrides(cfg, args):
 
 
 def _security_overrides(cfg, args):
-    """``--keys DIR``: security on with the keys in DIR (overrides the config's [security])."""
+    """``--keys DIR``: security on with the keys in DIR (overrides the config's [security]);
+    ``--mavlink-signing``: sign the autopilot link with DIR/mavlink.key."""
     keys = getattr(args, "keys", None)
-    if not keys:
-        return cfg
-    return cfg.with_(security=cfg.security.with_(enabled=True, keys_dir=str(Path(keys).resolve()),
-                                                 base_dir=""))
+    if keys:
+        cfg = cfg.with_(security=cfg.security.with_(enabled=True, keys_dir=str(Path(keys).resolve()),
+                                                    base_dir=""))
+    if getattr(args, "mavlink_signing", False):
+        cfg = cfg.with_(security=cfg.security.with_(mavlink_signing=True))
+    return cfg
 
 
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
@@ -84,7 +87,16 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, task.cancel)
-    link = open_link(url, kind, options=cfg.link)
+    from flockctl.security.keys import load_mavlink_key
+
+    signing_key = load_mavlink_key(cfg.security)
+    if signing_key is not None and kind != "pymavlink":
+        from flockctl.errors import ConfigError
+
+        raise ConfigError("MAVLink signing needs the pymavlink link (MAVSDK cannot sign, "
+                          "docs/security.md)", key="security.mavlink_signing")
+    link = (open_link(url, kind, options=cfg.link) if signing_key is None else
+            open_link(url, kind, options=cfg.link, signing_key=signing_key, accept_unsigned=False))
     bus = ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3,
                    state_source=state_source, **bus_options(cfg))
     if bus.secure:
@@ -185,6 +197,8 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--state-dir", help="where p(0) is persisted for restarts")
     p.add_argument("--zenoh-digest", action="store_true",
                    help="take neighbours' states from the router's relay digest (large swarms)")
+    p.add_argument("--mavlink-signing", action="store_true",
+                   help="MAVLink 2 signing with the autopilot (key: KEYS/mavlink.key; pymavlink only)")
     _add_zenoh_args(p)
     p.set_defaults(func=cmd_agent)
 

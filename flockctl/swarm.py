@@ -266,6 +266,13 @@ class Swarm:
         ]
         if self.opts.faults:
             args += ["--faults", str(self.opts.faults)]
+        if self.opts.secure:  # keys first: the vehicles sign MAVLink with the swarm's key
+            from flockctl.security import init_keys
+
+            init_keys(self.keys_dir, swarm=sw.name, agents=self.n, tls=False, force=True)
+            if self.opts.link == "pymavlink":  # MAVSDK cannot sign (docs/security.md)
+                key_hex = (self.keys_dir / "mavlink.key").read_text().strip()
+                args += ["--signing-key", key_hex, "--signing-required"]
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
         self.bridge = await self._stack.enter_async_context(BridgeProcess(args, startup_timeout_s=60.0))
@@ -277,9 +284,8 @@ class Swarm:
                          multicast_scouting=False, gossip_scouting=False)
         guards: dict[str, Any] = {}
         if self.opts.secure:
-            from flockctl.security import bus_options, init_keys
+            from flockctl.security import bus_options
 
-            init_keys(self.keys_dir, swarm=sw.name, agents=self.n, tls=False, force=True)
             self.cfg = self.cfg.with_(security=self.cfg.security.with_(
                 enabled=True, keys_dir=str(self.keys_dir.resolve()), base_dir=""))
             guards = bus_options(self.cfg, ground_station=True)
@@ -332,6 +338,8 @@ class Swarm:
             cmd += ["--zenoh-digest"]
         if self.opts.secure:
             cmd += ["--keys", str(self.keys_dir.resolve())]
+            if self.opts.link == "pymavlink":
+                cmd += ["--mavlink-signing"]
         logf = open(self.out / "logs" / f"agent_{i}.jsonl", "ab")
         self._log_files.append(logf)
         env = dict(os.environ, PYTHONUNBUFFERED="1")

@@ -197,7 +197,8 @@ class Agent:
             return
         ref = None
         t_stamp = self.clock.time()
-        if self.s.ref_pos_m is not None and self.law.publishes_reference and self.s.epoch is not None:
+        if (self.s.ref_pos_m is not None and self.law.publishes_reference and self.s.epoch is not None
+                and self.s.lifecycle is Lifecycle.FLOCKING):  # the law's time stands still otherwise
             r = np.array(pos, dtype=float)
             r[: self.s.ref_pos_m.size] = self.s.ref_pos_m
             ref = tuple(float(x) for x in r)
