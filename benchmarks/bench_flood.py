@@ -1,0 +1,157 @@
+"""A hostile flood against real agents: 10^4 fake agent ids at 10^4 messages/s; tick deadline.
+
+    flock /tmp/flockctl-rt.lock python benchmarks/bench_flood.py [--vehicles 3] [--rate 10000]
+        [--ids 10000] [--flood-s 20] [--secure] [--out out/bench_flood]
+
+A SITL swarm (``flockctl.swarm.Swarm``: sim_bridge + real agent processes + the router) takes
+off and flocks; after a quiet baseline a separate flooder process, a plain Zenoh client of the
+router, publishes valid states of ``--ids`` fake agents (positions inside the flock's area,
+current time stamps) at ``--rate`` messages/s. From the agents' flight records: the control
+tick interval (p50 / p99 / max; the deadline is one period, 50 ms at 20 Hz), ticks late by more
+than a period, neighbours known (must stay the real ones), and whether any agent lost its
+autopilot link or left the flock. Baseline and flood phases are measured in the same run (the
+machine is shared: compare the two, not absolute figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+FLOODER = r"""
+import sys, time, zenoh
+from flockctl.transport import AgentState, Codec, Lifecycle
+from flockctl.frames import Datum
+endpoint, swarm, lat, lon, alt, rate, ids, seconds = sys.argv[1:9]
+rate, ids, seconds = float(rate), int(ids), float(seconds)
+codec = Codec(swarm, Datum(float(lat), float(lon), float(alt)).tag, 3)
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"client"')
+cfg.insert_json5("connect/endpoints", f'["{endpoint}"]')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(cfg)
+pubs = {}
+sent, seq, t0 = 0, 0, time.monotonic()
+batch = max(1, int(rate / 200))
+while time.monotonic() - t0 < seconds:
+    for _ in range(batch):
+        i = 1000 + sent % ids
+        seq += 1
+        st = AgentState(agent_id=i, seq=seq, t_s=time.time(), lifecycle=Lifecycle.FLOCKING,
+                        pos_enu_m=((i % 100) * 0.3 - 15.0, (i // 100 % 100) * 0.3 - 15.0, 10.0))
+        s.put(f"flock/{swarm}/state/{i}", codec.encode(st))
+        sent += 1
+    lag = sent / rate - (time.monotonic() - t0)
+    if lag > 0:
+        time.sleep(lag)
+print(sent, time.monotonic() - t0, flush=True)
+s.close()
+"""
+
+
+def read_record(path: Path) -> dict[str, np.ndarray]:
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cols = {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows])
+            for k in ("wall_s", "n_known")}
+    cols["state"] = np.array([r["state"] for r in rows])
+    return cols
+
+
+def phase_stats(recs, lo: float, hi: float, period: float) -> dict:
+    dts, known, states = [], [], set()
+    for r in recs:
+        m = (r["wall_s"] >= lo) & (r["wall_s"] < hi)
+        w = r["wall_s"][m]
+        dts.append(np.diff(w))
+        known.append(r["n_known"][m])
+        states |= set(r["state"][m])
+    dt = np.concatenate(dts) if dts else np.array([])
+    kn = np.concatenate(known) if known else np.array([])
+    if dt.size == 0:
+        return {"ticks": 0}
+    return {"ticks": int(dt.size + len(recs)), "tick_p50_ms": float(np.median(dt) * 1e3),
+            "tick_p99_ms": float(np.percentile(dt, 99) * 1e3), "tick_max_ms": float(dt.max() * 1e3),
+            "late_ticks": int((dt > 2 * period).sum()), "late_pct": float((dt > 2 * period).mean() * 100),
+            "neighbours_known_max": int(np.nanmax(kn)) if kn.size else 0, "states": sorted(states)}
+
+
+async def main_async(args) -> int:
+    from flockctl.swarm import Swarm, SwarmOptions
+
+    opts = SwarmOptions(vehicles=args.vehicles, duration_s=args.flood_s, out_dir=Path(args.out),
+                        plots=False, secure=args.secure, relay=False)
+    async with Swarm(opts) as sw:
+        print(f"zenoh: {sw.zenoh_endpoint}", flush=True)
+        if not await sw.start():
+            print("swarm did not start", file=sys.stderr)
+            return 1
+        await sw.fly(args.baseline_s)
+        t_flood = time.time()
+        sw_cfg = sw.cfg.swarm
+        proc = subprocess.Popen(
+            [sys.executable, "-c", FLOODER, sw.zenoh_endpoint, sw_cfg.name, str(sw_cfg.datum_lat_deg),
+             str(sw_cfg.datum_lon_deg), str(sw_cfg.datum_alt_m), str(args.rate), str(args.ids),
+             str(args.flood_s)], stdout=subprocess.PIPE, text=True)
+        await sw.fly(args.flood_s)
+        out, _ = await asyncio.to_thread(proc.communicate, timeout=30)
+        t_end = time.time()
+        sent, flood_wall = out.split()
+        await sw.fly(3.0)
+        counters = sw.bus.counters()
+        landed = await sw.land()
+    period = 1.0 / sw.cfg.agent.control_rate_hz
+    recs = [read_record(p) for p in sorted((sw.out / "records").glob("agent_*.csv"))]
+    base = phase_stats(recs, t_flood - args.baseline_s + 1.0, t_flood, period)
+    flood = phase_stats(recs, t_flood + 1.0, t_end, period)
+    lost = []
+    for p in sorted((sw.out / "logs").glob("agent_*.jsonl")):
+        lost += [p.stem for line in p.read_text().splitlines() if "autopilot link lost" in line]
+    rej = {}
+    for p in sorted((sw.out / "logs").glob("agent_*.jsonl")):
+        for line in p.read_text().splitlines():
+            if "REJECTED state (full)" in line:
+                rej[p.stem] = rej.get(p.stem, 0) + 1
+    result = {"vehicles": args.vehicles, "secure": args.secure, "rate_msgs_s": int(sent) / float(flood_wall),
+              "fake_ids": args.ids, "baseline": base, "flood": flood, "link_lost": sorted(set(lost)),
+              "landed": landed, "gcs_rejected": dict(counters.rejected), "gcs_overflow": counters.overflow}
+    (sw.out / "flood.json").write_text(json.dumps(result, indent=2) + "\n")
+    print("| phase | ticks | p50 ms | p99 ms | max ms | late (> 2 periods) | neighbours known max |")
+    print("|---|---|---|---|---|---|---|")
+    for name, s in (("baseline", base), ("flood", flood)):
+        if s.get("ticks"):
+            print(f"| {name} | {s['ticks']} | {s['tick_p50_ms']:.1f} | {s['tick_p99_ms']:.1f} | "
+                  f"{s['tick_max_ms']:.0f} | {s['late_ticks']} ({s['late_pct']:.2f} %) | {s['neighbours_known_max']} |")
+    print(f"flood: {int(sent)} states of {args.ids} fake ids in {float(flood_wall):.1f} s "
+          f"({result['rate_msgs_s']:.0f}/s); autopilot link lost: {result['link_lost'] or 'none'}; "
+          f"landed: {landed}; lifecycle during the flood: {flood.get('states')}")
+    # secure: no fake id gets in; open bus: at most security.max_neighbors ids (bounded, not
+    # prevented: an open bus cannot tell a fake id from a real one)
+    cap = args.vehicles - 1 if args.secure else sw.cfg.security.max_neighbors
+    ok = (landed and not result["link_lost"] and flood.get("neighbours_known_max", 10**6) <= cap
+          and flood.get("states") == ["FLOCKING"])
+    return 0 if ok else 1
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--vehicles", type=int, default=3)
+    ap.add_argument("--rate", type=float, default=10_000.0)
+    ap.add_argument("--ids", type=int, default=10_000)
+    ap.add_argument("--baseline-s", type=float, default=10.0)
+    ap.add_argument("--flood-s", type=float, default=20.0)
+    ap.add_argument("--secure", action="store_true")
+    ap.add_argument("--out", default="out/bench_flood")
+    return asyncio.run(main_async(ap.parse_args()))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
