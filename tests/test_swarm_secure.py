@@ -1,0 +1,103 @@
+"""SITL with security on: `flockctl swarm --secure`, and a hostile node that changes nothing.
+
+Real agent processes, real Zenoh through the runner's router, sim_bridge over MAVLink/UDP with
+signing required. The hostile node is a plain Zenoh client on the swarm's key space sending
+well-formed, unsigned KILL / HOLD / LAND commands, a later start epoch, and states that
+impersonate agent 0 right next to agent 1 (issue 11's attacks, which used to be obeyed).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from flockctl.swarm import Swarm, SwarmOptions
+from flockctl.transport import AgentState, Codec, Command, CommandKind, Lifecycle, StartEpoch
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
+
+
+def test_swarm_secure_cli_prints_its_router_and_flies(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "flockctl", "swarm", "--secure", "--vehicles", "2", "--duration", "5",
+         "--no-plots", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    lines = proc.stdout.splitlines()
+    assert re.fullmatch(r"zenoh: tcp/127\.0\.0\.1:\d+", lines[0]), proc.stdout
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
+    assert "result: OK" in proc.stdout
+    logs = (tmp_path / "logs" / "agent_0.jsonl").read_text()
+    assert "security on" in logs
+    assert (tmp_path / "keys" / "gcs.key").exists()
+
+
+async def _hostile(port: int, swarm: str, datum_tag: int, near: list, stop: asyncio.Event) -> int:
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    codec = Codec(swarm, datum_tag, 3)
+    session = await asyncio.to_thread(zenoh.open, conf)
+    sent, k = 0, 0
+    try:
+        while not stop.is_set():
+            k += 1
+            for kind in (CommandKind.KILL, CommandKind.HOLD, CommandKind.LAND):
+                session.put(f"flock/{swarm}/cmd", codec.encode(Command(kind=kind, command_id=90_000 + 3 * k + kind)))
+            session.put(f"flock/{swarm}/epoch", codec.encode(StartEpoch(epoch_id=2 + k, t0_unix_s=time.time())))
+            if near:
+                x, y = near[0]
+                session.put(f"flock/{swarm}/state/0", codec.encode(AgentState(
+                    agent_id=0, seq=0x7FFF0000 + k, t_s=time.time(), pos_enu_m=(x + 0.3, y, 10.0),
+                    lifecycle=Lifecycle.FLOCKING, ref_enu_m=(x + 0.3, y, 10.0))))
+            sent += 5
+            await asyncio.sleep(0.1)
+    finally:
+        await asyncio.to_thread(session.close)
+    return sent
+
+
+def test_hostile_node_on_a_secure_swarm_changes_nothing(tmp_path):
+    opts = SwarmOptions(vehicles=3, duration_s=20.0, out_dir=tmp_path, plots=False, secure=True)
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            assert await sw.start()
+            await sw.fly(4.0)
+            near: list = []
+            st1 = sw.states.get(1)
+            if st1 is not None:
+                near.append(st1.pos_enu_m[:2])
+            stop = asyncio.Event()
+            hostile = asyncio.create_task(
+                _hostile(sw.zenoh_port, sw.cfg.swarm.name, sw.cfg.swarm.datum.tag, near, stop))
+            await sw.fly(12.0)
+            during = sw.truth.latest()
+            lifecycles = {i: s.lifecycle for i, s in sw.states.items()}
+            stop.set()
+            sent = await hostile
+            await sw.fly(2.0)
+            landed = await sw.land()
+            return sw, sent, during, lifecycles, landed
+
+    sw, sent, during, lifecycles, landed = asyncio.run(scenario())
+    res, extra = sw.result()
+    assert sent > 300
+    assert bool(np.all(during["armed"])) and set(during["modes"]) == {"OFFBOARD"}, during["modes"]
+    assert all(lc is Lifecycle.FLOCKING for lc in lifecycles.values()), lifecycles
+    assert landed and extra["all_landed"]
+    assert all(codes == [0] for codes in extra["agent_exit_codes"].values()), extra["agent_exit_codes"]
+    assert np.nanmin(res.metrics["min_separation"]) >= 0.5
+    assert extra["bus_counters"]["rejected"].get("auth", 0) > 100
+    for i in range(3):
+        log = (tmp_path / "logs" / f"agent_{i}.jsonl").read_text()
+        assert "REJECTED" in log and "not authenticated" in log
+        assert "KILL by operator" not in log and "epoch 3" not in log
