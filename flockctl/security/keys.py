@@ -272,21 +272,30 @@ def zenoh_fragments(swarm: str, agents: int, router_endpoint: str,
         return {"transport": {"link": {"tls": t}}}
 
     rules = [
-        {"id": "read-all", "permission": "allow", "flows": ["egress", "ingress"],
+        # the router delivers everything of the swarm to every authenticated identity
+        {"id": "deliver", "permission": "allow", "flows": ["egress"],
          "messages": ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable",
                       "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
          "key_exprs": [f"{root}/**"]},
+        # everyone may subscribe, query, and serve the p(0)/epoch caches (signed payloads)
+        {"id": "listen", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "declare_queryable", "query", "liveliness_query",
+                      "declare_liveliness_subscriber"],
+         "key_exprs": [f"{root}/**"]},
+        {"id": "serve-caches", "permission": "allow", "flows": ["ingress"], "messages": ["reply"],
+         "key_exprs": [f"{root}/init/**", f"{root}/epoch"]},
         {"id": "gcs-commands", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
          "key_exprs": [f"{root}/cmd", f"{root}/epoch", f"{root}/digest"]},
     ]
     subjects = [{"id": "gcs", "cert_common_names": ["gcs"]}]
-    policies = [{"rules": ["read-all", "gcs-commands"], "subjects": ["gcs"]}]
+    common = ["deliver", "listen", "serve-caches"]
+    policies = [{"rules": [*common, "gcs-commands"], "subjects": ["gcs"]}]
     for i in range(agents):
         rules.append({"id": f"own-{i}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "liveliness_token"],
                       "key_exprs": [f"{root}/state/{i}", f"{root}/init/{i}", f"{root}/alive/{i}"]})
         subjects.append({"id": f"agent-{i}", "cert_common_names": [f"agent-{i}"]})
-        policies.append({"rules": ["read-all", f"own-{i}"], "subjects": [f"agent-{i}"]})
+        policies.append({"rules": [*common, f"own-{i}"], "subjects": [f"agent-{i}"]})
     router = {"mode": "router", "listen": {"endpoints": [router_endpoint]}, **tls("router", True),
               "access_control": {"enabled": True, "default_permission": "deny", "rules": rules,
                                  "subjects": subjects, "policies": policies}}

@@ -42,6 +42,11 @@ class ZenohConfig:
         lease_ms: transport lease; a vanished peer is detected within about this time.
         open_timeout_s: bound on opening the session.
         close_timeout_s: bound on closing the session (never hang at exit).
+        tls_root_ca_certificate: the swarm CA (PEM) that TLS peers' certificates must chain to;
+            set, TLS links are mutually authenticated (``flockctl keys init`` writes
+            ``keys/tls/ca.pem`` and one certificate per identity; docs/security.md).
+        tls_certificate / tls_private_key: this identity's certificate and key (PEM), used both
+            to connect and to listen on ``tls/...`` endpoints.
     """
 
     mode: Mode = "peer"
@@ -53,6 +58,9 @@ class ZenohConfig:
     lease_ms: int = 10_000
     open_timeout_s: float = 10.0
     close_timeout_s: float = 3.0
+    tls_root_ca_certificate: str = ""
+    tls_certificate: str = ""
+    tls_private_key: str = ""
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -85,6 +93,15 @@ class ZenohConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v <= 600.0:
                 raise ConfigError(f"must be a number of seconds in (0, 600], got {v!r}", key=name)
+        for name in ("tls_root_ca_certificate", "tls_certificate", "tls_private_key"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"must be a file path, got {getattr(self, name)!r}", key=name)
+        if bool(self.tls_certificate) != bool(self.tls_private_key):
+            raise ConfigError("give both tls_certificate and tls_private_key, or neither",
+                              key="tls_private_key" if self.tls_certificate else "tls_certificate")
+        if self.tls_certificate and not self.tls_root_ca_certificate:
+            raise ConfigError("a TLS identity needs the swarm CA (mutual authentication)",
+                              key="tls_root_ca_certificate")
         if self.mode == "client" and not self.connect and not self.multicast_scouting:
             raise ConfigError(
                 "client mode needs a router: give 'connect' endpoints or enable multicast_scouting",
@@ -120,4 +137,13 @@ class ZenohConfig:
         ]
         if self.listen:
             items.append(("listen/endpoints", json.dumps(list(self.listen))))
+        if self.tls_root_ca_certificate:
+            items.append(("transport/link/tls/root_ca_certificate", json.dumps(self.tls_root_ca_certificate)))
+        if self.tls_certificate:
+            for k, v in (("connect_certificate", self.tls_certificate),
+                         ("connect_private_key", self.tls_private_key),
+                         ("listen_certificate", self.tls_certificate),
+                         ("listen_private_key", self.tls_private_key)):
+                items.append((f"transport/link/tls/{k}", json.dumps(v)))
+            items.append(("transport/link/tls/enable_mtls", "true"))
         return items
