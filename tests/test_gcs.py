@@ -3,6 +3,7 @@
 import asyncio
 import socket
 import sys
+import time
 
 import pytest
 
@@ -40,7 +41,7 @@ def test_gcs_commands_and_status():
                 seq = 0
                 while not stop.is_set():
                     seq += 1
-                    bus.publish_state(AgentState(agent_id=5, seq=seq, t_s=0.0,
+                    bus.publish_state(AgentState(agent_id=5, seq=seq, t_s=time.time(),
                                                  pos_enu_m=(1.0, 2.0, 10.0),
                                                  lifecycle=Lifecycle.FLOCKING))
                     await asyncio.sleep(0.1)
