@@ -352,6 +352,9 @@ class Session:
             "[swarm]\nname = \"latbench\"\n"
             f"[agent]\ncontrol_rate_hz = {self.rate}\npublish_rate_hz = 20.0\n"
             f"[link]\nsetpoint_rate_hz = {self.rate}\n"
+            # the fake neighbour teleports 29 m in and out for each trial: the bus's speed gate
+            # (docs/security.md) would refuse a real neighbour that did so
+            "[security]\nmax_neighbor_speed_m_s = 100.0\n"
         )
 
     # -------------------------------------------------------------- bus side
