@@ -121,6 +121,8 @@ def check_bounds(msg: object, limits: BusLimits, now_unix_s: float | None) -> st
     elif isinstance(msg, Command):
         if _fast(msg.vel_enu_m_s, limits.max_command_speed_m_s):
             return f"command velocity above {limits.max_command_speed_m_s:g} m/s"
+        if _far(getattr(msg, "goal_enu_m", None), limits.max_distance_m):  # GOTO (issue 12)
+            return f"goal beyond {limits.max_distance_m:g} m of the datum"
     return None
 
 
