@@ -52,7 +52,7 @@ class SecurityParams:
     max_neighbors: int = 128
     max_distance_m: float = 5000.0
     max_neighbor_speed_m_s: float = 15.0
-    epoch_max_lead_s: float = 300.0
+    epoch_max_lead_s: float = 60.0
     epoch_max_age_s: float = 86400.0
     mavlink_signing: bool = False
     base_dir: str = ""  # set by the loader: the config file's directory

@@ -40,6 +40,8 @@ logger = logging.getLogger(__name__)
 _MAX_INBOX = 8192
 #: Payloads handled per loop turn.
 _FLUSH_BATCH = 256
+#: Replies kept per query (p(0)s of a large swarm, from several caches).
+_MAX_REPLIES = 8192
 
 
 def zenoh_config(config: ZenohConfig) -> zenoh.Config:
@@ -201,8 +203,8 @@ class ZenohBus(BusBase):
 
         def on_reply(reply: zenoh.Reply) -> None:  # foreign thread: copy out, hand off
             sample = reply.ok
-            if sample is None:
-                return
+            if sample is None or len(replies) >= _MAX_REPLIES or len(sample.payload) > MAX_RAW_BYTES:
+                return  # bounded: a stranger answering with a flood cannot grow it
             item = (str(sample.key_expr), sample.payload.to_bytes())
             _call_soon(loop, replies.append, item)
 
