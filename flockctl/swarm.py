@@ -564,4 +564,7 @@ def print_summary(summary: dict) -> None:
     bad = {k: v for k, v in codes.items() if any(c != 0 for c in v)}
     print(f"  agents exited cleanly               {len(codes) - len(bad)}/{len(codes)}"
           + (f"   (others: {bad})" if bad else ""))
+    rejected = x.get("bus_counters", {}).get("rejected") or {}
+    if rejected:  # what the ground station's bus refused (docs/security.md)
+        print(f"  bus inputs rejected (ground station) {', '.join(f'{k} {v}' for k, v in sorted(rejected.items()))}")
     print(f"  result: {'OK' if summary['ok'] else 'NOT OK'}   outputs in {summary.get('out_dir')}/")
