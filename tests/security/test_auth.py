@@ -247,3 +247,20 @@ def test_zenoh_fragments_are_accepted_by_zenoh(tmp_path):
     own = {r["id"]: r["key_exprs"] for r in acl["rules"]}
     assert own["own-1"] == ["flock/alpha/state/1", "flock/alpha/init/1", "flock/alpha/alive/1"]
     assert "flock/alpha/cmd" in own["gcs-commands"]
+
+
+def test_a_flood_of_signed_looking_commands_costs_bounded_cpu():
+    """Ed25519 checks are rate-limited (200/s per bus): 2000 forged commands are refused, most
+    without the ~100 us check; a real command later in the flood's second may be refused too
+    (the ground station resends)."""
+    forger = gcs_auth(Ed25519PrivateKey.generate())
+    forged = [forger.seal(CODEC.encode(Command(kind=CommandKind.KILL, command_id=i))) for i in range(2000)]
+    rx = agent_auth()
+    reasons: dict[str, int] = {}
+    for data in forged:
+        try:
+            rx.open(data)
+        except AuthError as exc:
+            key = "rate" if "rate limit" in str(exc) else "sig"
+            reasons[key] = reasons.get(key, 0) + 1
+    assert reasons["sig"] <= 400 and reasons["rate"] >= 1600
