@@ -73,7 +73,7 @@ def phase_stats(recs, lo: float, hi: float, period: float) -> dict:
         w = r["wall_s"][m]
         dts.append(np.diff(w))
         known.append(r["n_known"][m])
-        states |= set(r["state"][m])
+        states |= {str(x) for x in r["state"][m]}
     dt = np.concatenate(dts) if dts else np.array([])
     kn = np.concatenate(known) if known else np.array([])
     if dt.size == 0:
@@ -109,9 +109,21 @@ async def main_async(args) -> int:
         counters = sw.bus.counters()
         landed = await sw.land()
     period = 1.0 / sw.cfg.agent.control_rate_hz
+    wall = np.asarray(sw.truth.wall)
+
+    def min_sep(lo: float, hi: float) -> float:  # true 3D distances of the airborne vehicles
+        out = np.inf
+        for k in np.flatnonzero((wall >= lo) & (wall < hi)):
+            p = sw.truth.pos[k]
+            d = np.linalg.norm(p[:, None] - p[None], axis=-1)[np.triu_indices(len(p), 1)]
+            out = min(out, float(d.min()))
+        return out
+
     recs = [read_record(p) for p in sorted((sw.out / "records").glob("agent_*.csv"))]
     base = phase_stats(recs, t_flood - args.baseline_s + 1.0, t_flood, period)
     flood = phase_stats(recs, t_flood + 1.0, t_end, period)
+    base["min_separation_m"] = min_sep(t_flood - args.baseline_s + 1.0, t_flood)
+    flood["min_separation_m"] = min_sep(t_flood + 1.0, t_end)
     lost = []
     for p in sorted((sw.out / "logs").glob("agent_*.jsonl")):
         lost += [p.stem for line in p.read_text().splitlines() if "autopilot link lost" in line]
@@ -124,12 +136,13 @@ async def main_async(args) -> int:
               "fake_ids": args.ids, "baseline": base, "flood": flood, "link_lost": sorted(set(lost)),
               "landed": landed, "gcs_rejected": dict(counters.rejected), "gcs_overflow": counters.overflow}
     (sw.out / "flood.json").write_text(json.dumps(result, indent=2) + "\n")
-    print("| phase | ticks | p50 ms | p99 ms | max ms | late (> 2 periods) | neighbours known max |")
-    print("|---|---|---|---|---|---|---|")
+    print("| phase | ticks | p50 ms | p99 ms | max ms | late (> 2 periods) | neighbours known max | min separation m |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, s in (("baseline", base), ("flood", flood)):
         if s.get("ticks"):
             print(f"| {name} | {s['ticks']} | {s['tick_p50_ms']:.1f} | {s['tick_p99_ms']:.1f} | "
-                  f"{s['tick_max_ms']:.0f} | {s['late_ticks']} ({s['late_pct']:.2f} %) | {s['neighbours_known_max']} |")
+                  f"{s['tick_max_ms']:.0f} | {s['late_ticks']} ({s['late_pct']:.2f} %) | {s['neighbours_known_max']} | "
+                  f"{s['min_separation_m']:.2f} |")
     print(f"flood: {int(sent)} states of {args.ids} fake ids in {float(flood_wall):.1f} s "
           f"({result['rate_msgs_s']:.0f}/s); autopilot link lost: {result['link_lost'] or 'none'}; "
           f"landed: {landed}; lifecycle during the flood: {flood.get('states')}")
@@ -142,6 +155,9 @@ async def main_async(args) -> int:
 
 
 def main() -> int:
+    import logging
+
+    logging.getLogger("flockctl.transport").setLevel(logging.ERROR)  # the runner's own bus
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--vehicles", type=int, default=3)
     ap.add_argument("--rate", type=float, default=10_000.0)

@@ -102,7 +102,8 @@ class Agent:
         a = cfg.agent
         self.s.migrate_m_s = np.array([a.migrate_east_m_s, a.migrate_north_m_s, 0.0])
         self.dim = a.dim
-        self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s)
+        self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s,
+                                    max_entries=cfg.security.max_neighbors)  # = the bus's cap
         self.law = make_law(a.law, cfg.model_params, cfg.field_)
         self.pos0: np.ndarray | None = None
         self._p0_epoch: int | None = None
