@@ -57,6 +57,21 @@ s.close()
 """
 
 
+def cpu_s(pids) -> float:
+    """User + system CPU seconds of these processes so far (Linux /proc)."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        try:
+            f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(f[11]) + int(f[12])) / tick
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
+
+
 def read_record(path: Path) -> dict[str, np.ndarray]:
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
@@ -94,7 +109,10 @@ async def main_async(args) -> int:
         if not await sw.start():
             print("swarm did not start", file=sys.stderr)
             return 1
+        pids = [p.pid for p in sw.procs.values()]
+        c0, w0 = cpu_s(pids), time.monotonic()
         await sw.fly(args.baseline_s)
+        c1, w1 = cpu_s(pids), time.monotonic()
         t_flood = time.time()
         sw_cfg = sw.cfg.swarm
         proc = subprocess.Popen(
@@ -102,6 +120,7 @@ async def main_async(args) -> int:
              str(sw_cfg.datum_lon_deg), str(sw_cfg.datum_alt_m), str(args.rate), str(args.ids),
              str(args.flood_s)], stdout=subprocess.PIPE, text=True)
         await sw.fly(args.flood_s)
+        c2, w2 = cpu_s(pids), time.monotonic()
         out, _ = await asyncio.to_thread(proc.communicate, timeout=30)
         t_end = time.time()
         sent, flood_wall = out.split()
@@ -122,6 +141,9 @@ async def main_async(args) -> int:
     recs = [read_record(p) for p in sorted((sw.out / "records").glob("agent_*.csv"))]
     base = phase_stats(recs, t_flood - args.baseline_s + 1.0, t_flood, period)
     flood = phase_stats(recs, t_flood + 1.0, t_end, period)
+    n = max(len(pids), 1)
+    base["agent_cpu_pct"] = (c1 - c0) / (w1 - w0) / n * 100.0  # of one core, per agent
+    flood["agent_cpu_pct"] = (c2 - c1) / (w2 - w1) / n * 100.0
     base["min_separation_m"] = min_sep(t_flood - args.baseline_s + 1.0, t_flood)
     flood["min_separation_m"] = min_sep(t_flood + 1.0, t_end)
     lost = []
@@ -136,13 +158,14 @@ async def main_async(args) -> int:
               "fake_ids": args.ids, "baseline": base, "flood": flood, "link_lost": sorted(set(lost)),
               "landed": landed, "gcs_rejected": dict(counters.rejected), "gcs_overflow": counters.overflow}
     (sw.out / "flood.json").write_text(json.dumps(result, indent=2) + "\n")
-    print("| phase | ticks | p50 ms | p99 ms | max ms | late (> 2 periods) | neighbours known max | min separation m |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| phase | ticks | p50 ms | p99 ms | max ms | late (> 2 periods) | neighbours known max "
+          "| min separation m | agent CPU % of a core |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, s in (("baseline", base), ("flood", flood)):
         if s.get("ticks"):
             print(f"| {name} | {s['ticks']} | {s['tick_p50_ms']:.1f} | {s['tick_p99_ms']:.1f} | "
                   f"{s['tick_max_ms']:.0f} | {s['late_ticks']} ({s['late_pct']:.2f} %) | {s['neighbours_known_max']} | "
-                  f"{s['min_separation_m']:.2f} |")
+                  f"{s['min_separation_m']:.2f} | {s['agent_cpu_pct']:.0f} |")
     print(f"flood: {int(sent)} states of {args.ids} fake ids in {float(flood_wall):.1f} s "
           f"({result['rate_msgs_s']:.0f}/s); autopilot link lost: {result['link_lost'] or 'none'}; "
           f"landed: {landed}; lifecycle during the flood: {flood.get('states')}")
