@@ -27,7 +27,7 @@ from flockctl.transport import (
 )
 from flockctl.transport.guard import BusLimits
 
-from tests.transport._nets import DATUM, ZenohNet, opened, wait_for
+from tests.transport._nets import DATUM, ZenohNet, opened
 
 pytestmark = pytest.mark.timeout(60)
 
