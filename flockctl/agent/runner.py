@@ -117,7 +117,8 @@ class Agent:
         a = cfg.agent
         self.s.migrate_m_s = np.array([a.migrate_east_m_s, a.migrate_north_m_s, 0.0])
         self.dim = a.dim
-        self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s)
+        self.table = NeighbourTable(agent_id, a.dim, a.neighbor_timeout_s,
+                                    max_entries=cfg.security.max_neighbors)  # = the bus's cap
         self.law = make_law(a.law, cfg.model_params, cfg.field_, cfg.nav,
                             pair_reference=a.pair_reference)
         # the operator's current command and the commanded frame (agent/navigation.py)
@@ -142,6 +143,7 @@ class Agent:
         self._why = ""  # the reason of the event being returned (logged with the transition)
         self._hold_point = np.zeros(3)  # READY hovers here (ENU m), taken on entering OFFBOARD
         self._law_epoch: int | None = None  # the epoch the law was started for
+        self._hover_epoch: int | None = None  # a new epoch we hover for until its t0
         self._last_tick_m = self._next_tick_m = 0.0
         self._interrupted_at = -math.inf  # when our own setpoint stream last had a gap
         self._stale_seen = 0  # the link's stale_events seen so far
@@ -197,8 +199,8 @@ class Agent:
         elif isinstance(ev, InitialPosition):
             if self.s.epoch is not None and ev.epoch_id == self.s.epoch.epoch_id:
                 self.table.update_initial(ev)
-        elif isinstance(ev, StartEpoch):
-            if self.s.epoch is None or ev.epoch_id > self.s.epoch.epoch_id:
+        elif isinstance(ev, StartEpoch):  # the bus delivers only later, plausible (signed) epochs
+            if ev != self.s.epoch:
                 self._set_epoch(ev)
         elif isinstance(ev, Command):
             self._on_command(ev)
@@ -437,7 +439,7 @@ class Agent:
         if a.set_px4_params:
             await self._check_px4_params()
         epoch = await self.bus.query_epoch(timeout_s=1.0)  # a running flock (late join / restart)?
-        if epoch is not None and (self.s.epoch is None or epoch.epoch_id > self.s.epoch.epoch_id):
+        if epoch is not None and epoch != self.s.epoch:  # the bus's guard orders epochs
             self._set_epoch(epoch)
         if self.s.epoch is None:
             return Event.LINK_UP
@@ -579,6 +581,19 @@ class Agent:
         assert ep is not None
         if self._p0_epoch != ep.epoch_id and pos is not None:
             self._announce_p0(pos)
+        if self._law_epoch not in (None, ep.epoch_id) and self.clock.time() < ep.t0_unix_s:
+            # A new epoch while flocking: hover where we are until its t0, then the law restarts
+            # from rest at that t0 (its model clock never runs backwards nor stands still).
+            if self._hover_epoch != ep.epoch_id and pos is not None:
+                self._hover_epoch = ep.epoch_id
+                self._hold_point = pos.copy()
+                self._hold_point[2] = a.altitude_m
+            cmd_v = np.zeros(3)
+            if pos is not None and self._hover_epoch == ep.epoch_id:
+                cmd_v = a.hover_gain_s * (self._hold_point - pos)
+                cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
+            nbrs = self.table.arrays(self.clock.monotonic())
+            return await self._guard_and_send(cmd_v, pos, fix_age, nbrs, flocking=True)
         if self._law_epoch != ep.epoch_id:  # first tick of this epoch: p(0)s, the law from rest
             await self._fetch_pos0()
             if pos is not None:
