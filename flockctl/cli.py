@@ -196,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     from flockctl import cli_fleet  # agent, swarm, ground station: the flying side
 
     cli_fleet.add_commands(sub)
+    from flockctl.gcs import cli as gcs_cli  # ground station: gcs serve / commands, replay
+
+    gcs_cli.add_commands(sub)
     return parser
 
 

@@ -2,7 +2,8 @@
 
     flockctl agent --id ID [--config FILE] [--mavlink URL] [--link pymavlink|mavsdk]
     flockctl swarm [--vehicles N] [--config FILE] [--duration S] [--out DIR] [--link ...]
-    flockctl gcs   status|start|hold|resume|land|rtl|kill|migrate VX,VY  [--config FILE]
+
+The ground station's commands (``flockctl gcs ...``, ``flockctl replay``) are in flockctl/gcs/cli.py.
 """
 
 from __future__ import annotations
@@ -95,62 +96,11 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
+        monitor=args.monitor, record=not args.no_record,
     )
     summary = asyncio.run(run_swarm(opts))
     print_summary(summary)
     return 0 if summary["ok"] else 1
-
-
-# ---------------------------------------------------------------------------------- gcs
-
-
-def cmd_gcs(args: argparse.Namespace) -> int:
-    from flockctl.agent import load_agent_config
-
-    cfg = _zenoh_overrides(load_agent_config(args.config), args)
-    return asyncio.run(_gcs(cfg, args))
-
-
-async def _gcs(cfg, args) -> int:
-    import time
-
-    from flockctl.transport import AgentState, Command, CommandKind, StartEpoch, ZenohBus, new_command_id
-
-    async with ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3) as bus:
-        if args.action == "status":
-            seen: dict[int, AgentState] = {}
-            end = time.monotonic() + args.wait
-            while time.monotonic() < end:
-                for ev in bus.poll_events():
-                    if isinstance(ev, AgentState):
-                        seen[ev.agent_id] = ev
-                await asyncio.sleep(0.1)
-            epoch = await bus.query_epoch(timeout_s=1.0)
-            print(f"swarm {cfg.swarm.name}: {len(seen)} agents heard, members {sorted(bus.members())}, "
-                  f"epoch {epoch.epoch_id if epoch else '-'}")
-            for i, st in sorted(seen.items()):
-                p = ", ".join(f"{x:7.1f}" for x in st.pos_enu_m)
-                print(f"  agent {i:3d}  {st.lifecycle.name:9s}  pos ENU [{p}] m")
-            return 0
-        if args.action == "epoch":
-            ep = StartEpoch(epoch_id=args.epoch_id, t0_unix_s=time.time() + args.delay)
-            bus.publish_start(ep)
-            print(f"announced epoch {ep.epoch_id} at t0 = {ep.t0_unix_s:.3f}")
-        else:
-            kind = CommandKind[args.action.upper()]
-            vel = None
-            if kind is CommandKind.MIGRATE:
-                if args.velocity is None:
-                    raise SystemExit("flockctl: error: migrate needs VX,VY (m/s, east and north)")
-                vel = (float(args.velocity[0]), float(args.velocity[1]), 0.0)
-            target = args.target if args.target is not None else None
-            cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel)
-            for _ in range(3):  # reliable put, resent: agents de-duplicate by command id
-                bus.publish_command(cmd)
-                await asyncio.sleep(0.2)
-            print(f"sent {kind.name} to {'all' if target is None else f'agent {target}'}")
-        await asyncio.sleep(0.5)
-    return 0
 
 
 def add_commands(sub: "argparse._SubParsersAction") -> None:
@@ -185,16 +135,8 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
                    help="Zenoh state relay (one digest per 50 ms instead of N states): auto = N > 20")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--monitor", metavar="[HOST:]PORT",
+                   help="serve the ground station's live page for the run (e.g. 8470: loopback)")
+    p.add_argument("--no-record", action="store_true",
+                   help="do not record the swarm traffic to <out>/recording.mcap")
     p.set_defaults(func=cmd_swarm)
-
-    p = sub.add_parser("gcs", help="ground station: watch and command a swarm over Zenoh")
-    p.add_argument("action", choices=["status", "start", "hold", "resume", "land", "rtl", "kill",
-                                      "migrate", "epoch"])
-    p.add_argument("velocity", nargs="?", type=_vec2, help="for migrate: VX,VY m/s")
-    p.add_argument("--config", type=Path)
-    p.add_argument("--target", type=int, help="one agent id (default: all)")
-    p.add_argument("--wait", type=float, default=2.0, help="status: listen this long, s")
-    p.add_argument("--epoch-id", type=int, default=1)
-    p.add_argument("--delay", type=float, default=2.0, help="epoch: t0 = now + delay")
-    _add_zenoh_args(p)
-    p.set_defaults(func=cmd_gcs)

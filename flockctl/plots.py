@@ -78,7 +78,7 @@ def gamma_history(t, metrics, path: Path, *, title: str = "") -> Path:
     ax.set_ylabel(r"alignment $\gamma$")
     ax.set_ylim(-1.05, 1.05)
     ax.grid(alpha=0.3)
-    ax.set_title(f"(a) alignment {title}".strip())
+    ax.set_title(f"(a) alignment: {title}" if title else "(a) alignment")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -96,7 +96,7 @@ def separation_history(t, metrics, path: Path, *, title: str = "") -> Path:
     ax2.fill_between(t, metrics["neighbors_min"], metrics["neighbors_max"], color="tab:green",
                      alpha=0.15, label=r"min-max $|N_i|$")
     ax2.set_ylabel(r"neighbourhood size $|N_i|$", color="tab:green")
-    ax.set_title(f"(b) separation and neighbourhood {title}".strip())
+    ax.set_title(f"(b) separation and neighbourhood: {title}" if title else "(b) separation and neighbourhood")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

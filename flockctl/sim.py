@@ -746,8 +746,11 @@ def config_dict(cfg: SimConfig) -> dict:
     return d
 
 
-def write_outputs(result: SimResult, out_dir: Path, *, plots: bool = True) -> dict:
-    """Write metrics.csv, trajectory.npz, summary.json (and the figures). Returns the summary."""
+def write_outputs(result: SimResult, out_dir: Path, *, plots: bool = True,
+                  title: str | None = None) -> dict:
+    """Write metrics.csv, trajectory.npz, summary.json (and the figures). Returns the summary.
+
+    ``title``: what was flown, for the figures (default "<law> law, batch, N = <n>")."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_metrics_csv(out / "metrics.csv", result.t, result.metrics)
@@ -762,8 +765,9 @@ def write_outputs(result: SimResult, out_dir: Path, *, plots: bool = True) -> di
     if plots:
         from flockctl import plots as plotting  # matplotlib only when figures are wanted
 
-        plotting.paper_figures(result.t, result.pos, result.vel, result.metrics, out,
-                               title=result.config.model.model)
+        if title is None:
+            title = f"{result.config.label} law, batch, N = {result.config.agents}"
+        plotting.paper_figures(result.t, result.pos, result.vel, result.metrics, out, title=title)
     return summary
 
 

@@ -78,6 +78,10 @@ class SwarmOptions:
     relay: bool | None = None
     #: PX4 parameters for the simulated vehicles (sim_bridge --param), e.g. {"RTL_RETURN_ALT": 15}
     px4_params: tuple[tuple[str, float], ...] = ()
+    #: serve the ground station's live page for the run at [HOST:]PORT (flockctl/gcs/)
+    monitor: str | None = None
+    #: record all swarm traffic and the ground truth to <out>/recording.mcap
+    record: bool = True
 
     @property
     def use_relay(self) -> bool:
@@ -167,6 +171,7 @@ class TruthRecorder(asyncio.DatagramProtocol):
         self._dec = msgspec.json.Decoder(_TruthDecoder)
         self.transport: asyncio.DatagramTransport | None = None
         self.bad = 0
+        self.on_sample = None  # (wall time, {"t_s", "vehicles"}) of each sample: the recorder
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -197,6 +202,8 @@ class TruthRecorder(asyncio.DatagramProtocol):
         self.landed.append(np.array([int(v["landed_state"]) for v in vs]))
         self.failed.append(np.array([bool(v.get("motor_failed", False)) for v in vs]))
         self.modes.append([str(v["mode"]) for v in vs])
+        if self.on_sample is not None:
+            self.on_sample(self.wall[-1], {"t_s": msg.t_s, "vehicles": vs})
 
     def latest(self) -> dict[str, Any] | None:
         if not self.wall:
@@ -227,6 +234,10 @@ class Swarm:
         self.truth = TruthRecorder(self.n)
         self.bridge = None
         self._log_files: list[Any] = []
+        self.observers: list[Any] = []  # called with every bus event the runner drains
+        self.phase = "spawning"
+        self.gcs = None  # flockctl.gcs.swarm_hook.SwarmGroundStation
+        self.gcs_port = 0
 
     # ---------------------------------------------------------------- set-up
     async def __aenter__(self) -> "Swarm":
@@ -244,10 +255,12 @@ class Swarm:
         transport, _ = await loop.create_datagram_endpoint(lambda: self.truth, local_addr=("127.0.0.1", 0))
         self._stack.callback(transport.close)
         truth_port = transport.get_extra_info("sockname")[1]
+        if self.opts.monitor:  # the vehicles' own telemetry for the monitor (PX4's GCS link)
+            self.gcs_port = free_udp_ports(1)
         sw = self.cfg.swarm
         args = [
             "--vehicles", str(self.n), "--base-port", str(self.base_port), "--api-bind-base", "0",
-            "--gcs-port", "0", "--spawn", str(self.out / "spawn.json"),
+            "--gcs-port", str(self.gcs_port), "--spawn", str(self.out / "spawn.json"),
             "--home", f"{sw.datum_lat_deg},{sw.datum_lon_deg},{sw.datum_alt_m}",
             "--truth-port", str(truth_port), "--truth-rate", str(1.0 / self.opts.sample_period_s),
             "--seed", str(self.opts.seed), "--log-level", "WARNING",
@@ -266,6 +279,10 @@ class Swarm:
         self.bus = await self._stack.enter_async_context(
             ZenohBus(sw.name, None, sw.datum, config=zc, dims=3,
                      relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None))
+        if self.opts.record or self.opts.monitor:
+            from flockctl.gcs.swarm_hook import SwarmGroundStation
+
+            self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
         self._stack.push_async_callback(self._stop_agents)
         for i in range(self.n):
             await self.start_agent(i)
@@ -364,6 +381,8 @@ class Swarm:
         for ev in self.bus.poll_events():
             if isinstance(ev, AgentState):
                 self.states[ev.agent_id] = ev
+            for obs in self.observers:
+                obs(ev)
 
     async def _wait(self, what: str, pred, timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
@@ -388,6 +407,7 @@ class Swarm:
     async def start(self) -> bool:
         """All agents up -> START -> all hovering in OFFBOARD -> announce the epoch."""
         ok = await self._wait("agents", lambda: len(self.states) >= self.n, self.opts.join_timeout_s)
+        self.phase = "take-off"
         self.command(CommandKind.START)
         ready = (Lifecycle.READY, Lifecycle.FLOCKING)
         ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n,
@@ -401,6 +421,7 @@ class Swarm:
         self.bus.publish_start(self.epoch)
         self.note(f"epoch 1 announced, t0 in {self.opts.epoch_delay_s:.1f} s")
         await asyncio.sleep(self.opts.epoch_delay_s)
+        self.phase = "flocking"
         return ok
 
     async def fly(self, seconds: float) -> None:
@@ -408,6 +429,7 @@ class Swarm:
         await self._wait("flight", lambda: time.monotonic() >= end, seconds + 1.0)
 
     async def land(self) -> bool:
+        self.phase = "landing"
         for _ in range(3):
             self.command(CommandKind.LAND)
             await asyncio.sleep(0.3)
@@ -496,11 +518,14 @@ async def run_swarm(opts: SwarmOptions) -> dict:
         await sw.fly(opts.duration_s)
         landed = await sw.land()
     res, extra = sw.result()
-    summary = write_outputs(res, sw.out, plots=opts.plots)
+    title = f"{extra['law']} law, SITL, N = {opts.vehicles}"
+    summary = write_outputs(res, sw.out, plots=opts.plots, title=title)
     crashed = {k: v for k, v in sw.exit_codes.items() if any(c not in (0,) for c in v)}
     summary["ok"] = bool(started and landed and extra["all_landed"] and not crashed)
     summary["wall_s"] = time.monotonic() - t0
     summary["out_dir"] = str(sw.out)
+    if sw.gcs is not None and sw.gcs.recorder is not None:
+        summary["recording"] = sw.gcs.recorder.path.name  # relative to the run's folder
     (sw.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
     return summary
 

@@ -143,6 +143,7 @@ class BusBase:
         self._datum_mismatch = 0
         self._duplicates = 0
         self._overflow = 0
+        self._taps: tuple[Callable[[str, bytes, bool], None], ...] = ()
 
     # ------------------------------------------------------------------ adapter hooks
     async def _open_transport(self) -> None:
@@ -188,6 +189,19 @@ class BusBase:
         """Whether this bus subscribes to ``key`` (a data key of its swarm)."""
         # direct: everything (digests are counted and ignored); digest: everything but state/*
         return self._state_source == "direct" or self._keys.segment_kind(key) is not MessageKind.STATE
+
+    def add_tap(self, tap: Callable[[str, bytes, bool], None]) -> None:
+        """Also hand every raw payload to ``tap(key, data, sent)``: each one received (valid or
+        not, before decoding; on the transport's thread, so it must only queue) and each one this
+        bus sends (``sent`` True). The ground station's recorder uses it."""
+        self._taps = (*self._taps, tap)
+
+    def _tap(self, key: str, data: bytes, sent: bool) -> None:
+        for tap in self._taps:
+            try:
+                tap(key, data, sent)
+            except Exception:  # noqa: BLE001 - a recorder never breaks the bus
+                logger.exception("bus tap failed")
 
     # ------------------------------------------------------------------ lifecycle
     async def __aenter__(self) -> Self:
@@ -245,6 +259,8 @@ class BusBase:
                 raise PayloadError(f"state of agent {state.agent_id} published by agent {self._agent_id}")
             data = self._codec.encode(state)
             self._put(self._keys.state(state.agent_id), data, reliable=False)
+            if self._taps:
+                self._tap(self._keys.state(state.agent_id), data, True)
         except (PayloadError, BusError) as exc:
             self._rlog.warning("state-publish", "state not published: %s", exc)
             return False
@@ -258,6 +274,8 @@ class BusBase:
         data = self._codec.encode(msg)
         self._put(key, data, reliable=True)
         self._published[kind_of(msg)] += 1
+        if self._taps:
+            self._tap(key, data, True)
         return data
 
     def publish_initial(self, initial: InitialPosition) -> None:
@@ -280,6 +298,8 @@ class BusBase:
         try:
             data = self._codec.encode(digest)
             self._put(self._keys.digest, data, reliable=False)
+            if self._taps:
+                self._tap(self._keys.digest, data, True)
         except (PayloadError, BusError) as exc:
             self._rlog.warning("digest-publish", "digest not published: %s", exc)
             return False
@@ -340,6 +360,8 @@ class BusBase:
         return kind, msg
 
     def _handle_raw(self, key: str, data: bytes) -> None:
+        if self._taps:
+            self._tap(key, data, False)
         kind, result = self._decode_for_key(key, data)
         self._handle_decoded(key, kind, result)
 

@@ -229,6 +229,8 @@ class ZenohBus(BusBase):
             data = sample.payload.to_bytes()
         except Exception:  # noqa: BLE001 - never raise into zenoh
             return
+        if self._taps:
+            self._tap(key, data, False)
         kind, result = self._decode_for_key(key, data)
         self._inbox.append((key, kind, result))  # deque.append is atomic
         with self._inbox_lock:

@@ -1,0 +1,464 @@
+"""The ground station's picture of the swarm: agents, vehicles, metrics, alerts, commands.
+
+``Monitor`` is the core shared by ``flockctl gcs serve``, ``flockctl swarm --monitor`` and
+``flockctl replay --serve``: it is fed bus events (``on_event``), vehicle telemetry
+(``on_vehicle``) and ticks (``tick``), always with the time as an argument (UNIX seconds), and
+answers ``snapshot()`` - the JSON of ``GET /api/state``. It does no I/O and reads no clock, so
+the tests drive it with simulated time and a replay drives it with recorded time.
+
+What it derives (nothing here is exchanged between agents):
+- each agent's velocity, heading and speed from its successive published positions (over about
+  ``VEL_WINDOW_S``, on the publisher's time stamps);
+- stale (no state for ``stale_s``, or its liveliness token vanished) and then left (no state
+  for ``expiry_s``, the agents' own neighbour expiry);
+- the flock's metrics (gamma, minimum separation, velocity dispersion, neighbourhood size) over
+  the fresh airborne agents, with the model's interaction radius, as ``flockctl sim`` does;
+- alerts that stay until acknowledged; command records with each target's acknowledgement, read
+  from its published lifecycle (the agents publish no explicit acknowledgement).
+"""
+
+from __future__ import annotations
+
+import collections
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flockctl.model import flock_metrics
+from flockctl.transport import (
+    AgentState,
+    Command,
+    CommandKind,
+    InitialPosition,
+    Lifecycle,
+    MemberJoined,
+    MemberLeft,
+    StartEpoch,
+)
+
+__all__ = ["Monitor", "MonitorParams", "ACK_STATES", "AIRBORNE"]
+
+#: Velocity is estimated over the positions of about this long (publisher's clock).
+VEL_WINDOW_S = 0.6
+#: Metric history kept (for ``/api/state?history=1`` and a late page).
+HISTORY_S = 180.0
+#: A command's acknowledgement not seen within this long is reported as "no ack".
+ACK_TIMEOUT_S = 15.0
+
+#: Lifecycle states in which an agent's vehicle is in the air and counts in the metrics.
+AIRBORNE = frozenset({Lifecycle.TAKEOFF, Lifecycle.READY, Lifecycle.FLOCKING, Lifecycle.HOLD,
+                      Lifecycle.LANDING, Lifecycle.RTL})
+#: A target has acknowledged a command when it publishes one of these states.
+ACK_STATES: dict[CommandKind, frozenset[Lifecycle]] = {
+    CommandKind.START: frozenset({Lifecycle.ARMING, Lifecycle.TAKEOFF, Lifecycle.READY,
+                                  Lifecycle.FLOCKING}),
+    CommandKind.HOLD: frozenset({Lifecycle.HOLD}),
+    CommandKind.RESUME: frozenset({Lifecycle.FLOCKING, Lifecycle.READY}),
+    CommandKind.LAND: frozenset({Lifecycle.LANDING, Lifecycle.LANDED}),
+    CommandKind.RTL: frozenset({Lifecycle.RTL, Lifecycle.LANDED}),
+    CommandKind.KILL: frozenset({Lifecycle.FAULT}),
+    CommandKind.MIGRATE: frozenset(),  # not observable in a lifecycle: "sent"
+}
+_FAILSAFE = frozenset({Lifecycle.HOLD, Lifecycle.LANDING, Lifecycle.RTL, Lifecycle.FAULT})
+
+
+@dataclass(frozen=True)
+class MonitorParams:
+    """What the monitor judges by (from the swarm config; see ``from_config``)."""
+
+    radius_m: float = 8.4
+    guard_distance_m: float = 1.2
+    geofence_radius_m: float = 300.0
+    stale_s: float = 0.5
+    expiry_s: float = 1.5
+    trail_s: float = 20.0
+    datum: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    swarm: str = "flock"
+    #: MAVLink system id of agent i's vehicle is i + sysid_offset (PX4 multi-vehicle convention)
+    sysid_offset: int = 1
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> "MonitorParams":
+        """From an AgentConfig: the model's radius, the safety layer's distances, the datum."""
+        sw = cfg.swarm
+        return cls(
+            radius_m=float(cfg.model_params.radius_m),
+            guard_distance_m=float(cfg.safety.guard_distance_m),
+            geofence_radius_m=float(cfg.safety.geofence_radius_m),
+            stale_s=max(0.5, 10.0 / cfg.agent.publish_rate_hz),
+            expiry_s=float(cfg.agent.neighbor_timeout_s),
+            datum=(sw.datum_lat_deg, sw.datum_lon_deg, sw.datum_alt_m),
+            swarm=sw.name,
+        )
+
+
+@dataclass
+class _Agent:
+    id: int
+    lifecycle: Lifecycle = Lifecycle.IDLE
+    pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    ref: np.ndarray | None = None
+    t_s: float = math.nan
+    seq: int = 0
+    rx_s: float = math.nan
+    member: bool = False
+    member_seen: bool = False  # a liveliness token was seen once (so its loss means something)
+    left_s: float | None = None  # time it was judged gone
+    hist: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    since_s: float = math.nan  # when it entered its lifecycle state
+    states: int = 0
+
+    @property
+    def left(self) -> bool:
+        return self.left_s is not None
+
+
+@dataclass
+class _Alert:
+    id: int
+    kind: str
+    text: str
+    t_s: float
+    agent: int | None = None
+    active: bool = True
+    acked: bool = False
+    count: int = 1
+
+    def as_dict(self) -> dict:
+        return {"id": self.id, "kind": self.kind, "text": self.text, "t_unix_s": self.t_s,
+                "agent": self.agent, "active": self.active, "acked": self.acked, "count": self.count}
+
+
+@dataclass
+class CommandRecord:
+    """One operator command: its id, the wire commands it went out as, each target's ack."""
+
+    id: str
+    kind: CommandKind
+    targets: list[int] | None  # None = all
+    velocity: tuple[float, float] | None
+    issued_s: float
+    wire: list[Command]
+    acks: dict[int, dict] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"id": self.id, "kind": self.kind.name.lower(), "targets": self.targets,
+                "velocity": list(self.velocity) if self.velocity else None,
+                "issued_unix_s": self.issued_s, "wire_ids": [c.command_id for c in self.wire],
+                "acks": {str(k): v for k, v in sorted(self.acks.items())}}
+
+
+class Monitor:
+    """The ground station's state. Single-threaded: call it from one event loop."""
+
+    def __init__(self, params: MonitorParams | None = None):
+        self.p = params or MonitorParams()
+        self.agents: dict[int, _Agent] = {}
+        self.vehicles: dict[int, dict] = {}
+        self.epoch: StartEpoch | None = None
+        self.initials: dict[int, tuple[float, ...]] = {}
+        self.metrics: dict[str, float] = {}
+        self.history: collections.deque = collections.deque()
+        self.alerts: list[_Alert] = []
+        self._active: dict[tuple[str, int | None], _Alert] = {}
+        self._alert_ids = itertools.count(1)
+        self.commands: dict[str, CommandRecord] = {}
+        self._command_order: collections.deque[str] = collections.deque()
+        self.bad_payloads = 0
+        self.bad_by_kind: dict[str, int] = {}
+        self.bus_counters: dict = {}
+        self.now_s = 0.0
+        self.version = 0  # bumped on every change the page should see
+        self.info: dict[str, Any] = {}
+
+    def reset(self) -> None:
+        """Forget everything but the parameters and ``info`` (a replay seeking backwards)."""
+        info, version = self.info, self.version
+        self.__init__(self.p)
+        self.info, self.version = info, version + 1
+
+    # ---------------------------------------------------------------- inputs
+    def on_event(self, ev: Any, now_s: float) -> None:
+        """A bus event (AgentState, MemberJoined/Left, StartEpoch, InitialPosition, Command)."""
+        self.now_s = max(self.now_s, now_s)
+        if isinstance(ev, AgentState):
+            self._on_state(ev, now_s)
+        elif isinstance(ev, MemberJoined):
+            a = self._agent(ev.agent_id)
+            a.member = True
+            a.member_seen = True
+            if a.left and (math.isnan(a.rx_s) or now_s - a.rx_s < self.p.expiry_s):
+                a.left_s = None
+        elif isinstance(ev, MemberLeft):
+            a = self.agents.get(ev.agent_id)
+            if a is not None and not a.left:
+                a.member = False  # stale at once; left when silent for expiry_s (tick)
+                self._raise("stale", a.id, f"agent {a.id} stale: its liveliness token vanished", now_s)
+        elif isinstance(ev, StartEpoch):
+            self.epoch = ev
+        elif isinstance(ev, InitialPosition):
+            self.initials[ev.agent_id] = tuple(ev.pos0_enu_m)
+        self.version += 1
+
+    def on_bad_payload(self, counts: dict[str, int]) -> None:
+        """The bus's invalid-payload counters (per kind), cumulative."""
+        total = sum(counts.values())
+        if total > self.bad_payloads:
+            self.bad_by_kind = dict(counts)
+            new = total - self.bad_payloads
+            self.bad_payloads = total
+            al = self._raise("bad_payload", None, f"{total} bad payload(s) dropped "
+                             f"({', '.join(f'{k.lower()} {v}' for k, v in counts.items() if v)})",
+                             self.now_s)
+            if al is not None and al.count < total:
+                al.count = total
+            del new
+            self.version += 1
+
+    def on_vehicle(self, sysid: int, info: dict, now_s: float) -> None:
+        """Telemetry heard from a vehicle's own autopilot (MAVLink GCS link)."""
+        v = self.vehicles.setdefault(sysid, {"sysid": sysid})
+        v.update(info)
+        v["rx_s"] = now_s
+        self.version += 1
+
+    def _agent(self, agent_id: int) -> _Agent:
+        a = self.agents.get(agent_id)
+        if a is None:
+            a = self.agents[agent_id] = _Agent(agent_id)
+        return a
+
+    def _on_state(self, st: AgentState, now_s: float) -> None:
+        a = self._agent(st.agent_id)
+        pos = np.zeros(3)
+        pos[: len(st.pos_enu_m)] = st.pos_enu_m
+        if st.lifecycle is not a.lifecycle or a.states == 0:
+            a.since_s = now_s
+            if st.lifecycle is Lifecycle.FAULT:
+                self._raise("failsafe", a.id, f"agent {a.id} in FAULT", now_s)
+            elif st.lifecycle in _FAILSAFE and not self._commanded(a.id, st.lifecycle, now_s):
+                self._raise("failsafe", a.id, f"agent {a.id} entered {st.lifecycle.name} "
+                            "without an operator command", now_s)
+        a.lifecycle = st.lifecycle
+        a.pos = pos
+        a.ref = None if st.ref_enu_m is None else np.asarray(st.ref_enu_m, dtype=float)
+        a.seq = st.seq
+        a.states += 1
+        t_pub = st.t_s if math.isfinite(st.t_s) else now_s
+        if a.hist and t_pub <= a.hist[-1][0]:
+            t_pub = now_s  # a publisher's clock that jumped back: use receipt time
+            a.hist.clear()
+        a.t_s = t_pub
+        a.rx_s = now_s
+        a.hist.append((t_pub, pos))
+        while len(a.hist) > 2 and t_pub - a.hist[1][0] >= VEL_WINDOW_S:
+            a.hist.popleft()
+        t0, p0 = a.hist[0]
+        a.vel = (pos - p0) / (t_pub - t0) if t_pub - t0 >= 0.05 else np.zeros(3)
+        if a.left:
+            a.left_s = None  # it came back
+            self._clear("left", a.id)
+        self._check_acks(a, now_s)
+
+    def _commanded(self, agent_id: int, state: Lifecycle, now_s: float) -> bool:
+        for cid in reversed(self._command_order):
+            rec = self.commands[cid]
+            if now_s - rec.issued_s > ACK_TIMEOUT_S:
+                break
+            if state in ACK_STATES[rec.kind] and (rec.targets is None or agent_id in rec.targets):
+                return True
+        return False
+
+    def _mark_left(self, a: _Agent, now_s: float, why: str) -> None:
+        if a.left:
+            return
+        a.left_s = now_s
+        self._raise("left", a.id, f"agent {a.id} left the swarm ({why})", now_s)
+        self.version += 1
+
+    # ---------------------------------------------------------------- commands
+    def add_command(self, rec: CommandRecord) -> None:
+        """A command just sent: each target starts "pending" (or "acked" if already there)."""
+        self.commands[rec.id] = rec
+        self._command_order.append(rec.id)
+        while len(self._command_order) > 200:
+            self.commands.pop(self._command_order.popleft(), None)
+        targets = rec.targets if rec.targets is not None else [
+            i for i, a in self.agents.items() if not a.left]
+        want = ACK_STATES[rec.kind]
+        for i in targets:
+            a = self.agents.get(i)
+            if not want:
+                rec.acks[i] = {"state": "sent"}
+            elif a is not None and a.lifecycle in want and not a.left:
+                rec.acks[i] = {"state": "acked", "lifecycle": a.lifecycle.name, "latency_s": 0.0}
+            else:
+                rec.acks[i] = {"state": "pending"}
+        self.version += 1
+
+    def _check_acks(self, a: _Agent, now_s: float) -> None:
+        for cid in reversed(self._command_order):
+            rec = self.commands[cid]
+            if now_s - rec.issued_s > ACK_TIMEOUT_S:
+                break
+            ack = rec.acks.get(a.id)
+            if ack is not None and ack["state"] == "pending" and a.lifecycle in ACK_STATES[rec.kind]:
+                rec.acks[a.id] = {"state": "acked", "lifecycle": a.lifecycle.name,
+                                  "latency_s": round(now_s - rec.issued_s, 4)}
+
+    # ---------------------------------------------------------------- alerts
+    def _raise(self, kind: str, agent: int | None, text: str, now_s: float) -> _Alert | None:
+        key = (kind, agent)
+        al = self._active.get(key)
+        if al is not None:
+            al.text = text
+            return al
+        al = _Alert(next(self._alert_ids), kind, text, now_s, agent)
+        self._active[key] = al
+        self.alerts.append(al)
+        if len(self.alerts) > 500:  # bounded: the oldest acknowledged go first
+            for old in [x for x in self.alerts if x.acked and not x.active][:100]:
+                self.alerts.remove(old)
+        self.version += 1
+        return al
+
+    def _clear(self, kind: str, agent: int | None) -> None:
+        al = self._active.pop((kind, agent), None)
+        if al is not None:
+            al.active = False
+            self.version += 1
+
+    def acknowledge(self, ids: list[int] | None = None) -> int:
+        """Acknowledge alerts (None = all). Returns how many were acknowledged."""
+        n = 0
+        for al in self.alerts:
+            if not al.acked and (ids is None or al.id in ids):
+                al.acked = True
+                n += 1
+        self.version += 1
+        return n
+
+    # ---------------------------------------------------------------- periodic
+    def tick(self, now_s: float) -> None:
+        """Judge ages, compute the metrics, raise/clear alerts (call at ~5-10 Hz)."""
+        self.now_s = max(self.now_s, now_s)
+        now_s = self.now_s
+        for a in self.agents.values():
+            age = now_s - a.rx_s if math.isfinite(a.rx_s) else math.inf
+            if a.left:
+                continue
+            if age > self.p.expiry_s:
+                self._mark_left(a, now_s, f"silent for {age:.1f} s")
+                self._clear("stale", a.id)
+            elif age > self.p.stale_s:
+                self._raise("stale", a.id, f"agent {a.id} stale: no state for {age:.1f} s", now_s)
+            elif a.member_seen and not a.member:
+                self._raise("stale", a.id, f"agent {a.id} stale: its liveliness token vanished", now_s)
+            else:
+                self._clear("stale", a.id)
+            r = float(np.hypot(a.pos[0], a.pos[1]))
+            if r > self.p.geofence_radius_m:
+                self._raise("geofence", a.id, f"agent {a.id} outside the geofence "
+                            f"({r:.0f} m > {self.p.geofence_radius_m:.0f} m)", now_s)
+            else:
+                self._clear("geofence", a.id)
+        for rec in self.commands.values():
+            if now_s - rec.issued_s > ACK_TIMEOUT_S:
+                for i, ack in rec.acks.items():
+                    if ack["state"] == "pending":
+                        rec.acks[i] = {"state": "no ack"}
+        fresh = [a for a in self.agents.values() if not a.left and now_s - a.rx_s <= self.p.stale_s
+                 and a.lifecycle in AIRBORNE]
+        m: dict[str, float] = {"agents": len([a for a in self.agents.values() if not a.left]),
+                               "airborne": len(fresh)}
+        if len(fresh) >= 2:
+            pos = np.array([a.pos[:2] for a in fresh])
+            vel = np.array([a.vel[:2] for a in fresh])
+            fm = flock_metrics(pos, vel, self.p.radius_m)
+            m.update(gamma=fm.gamma, min_separation_m=fm.min_separation,
+                     velocity_dispersion_m_s=fm.velocity_dispersion,
+                     neighbors_mean=fm.neighbors_mean, neighbors_min=float(fm.neighbors_min))
+            d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+            np.fill_diagonal(d, np.inf)
+            i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+            if d[i, j] < self.p.guard_distance_m:
+                pair = tuple(sorted((fresh[i].id, fresh[j].id)))
+                self._raise("separation", None, f"agents {pair[0]} and {pair[1]} {d[i, j]:.2f} m "
+                            f"apart (guard {self.p.guard_distance_m:g} m)", now_s)
+            else:
+                self._clear("separation", None)
+        self.metrics = {k: (round(v, 4) if math.isfinite(v) else None) for k, v in m.items()}
+        self.history.append((now_s, self.metrics))
+        while self.history and now_s - self.history[0][0] > HISTORY_S:
+            self.history.popleft()
+        self.version += 1
+
+    # ---------------------------------------------------------------- output
+    def agent_dict(self, a: _Agent) -> dict:
+        now = self.now_s
+        speed = float(np.hypot(a.vel[0], a.vel[1]))
+        heading = (math.degrees(math.atan2(a.vel[0], a.vel[1])) % 360.0) if speed > 0.05 else None
+        age = now - a.rx_s if math.isfinite(a.rx_s) else None
+        neigh = []
+        if not a.left:
+            for b in self.agents.values():
+                if b is not a and not b.left and math.dist(a.pos[:2], b.pos[:2]) <= self.p.radius_m:
+                    neigh.append(b.id)
+        veh = self.vehicles.get(a.id + self.p.sysid_offset)
+        return {
+            "id": a.id,
+            "lifecycle": a.lifecycle.name,
+            "pos_enu_m": [round(float(x), 3) for x in a.pos],
+            "ref_enu_m": None if a.ref is None else [round(float(x), 3) for x in a.ref],
+            "alt_m": round(float(a.pos[2]), 2),
+            "vel_est_enu_m_s": [round(float(x), 3) for x in a.vel],
+            "speed_m_s": round(speed, 3),
+            "heading_deg": None if heading is None else round(heading, 1),
+            "age_s": None if age is None else round(age, 3),
+            "t_s": a.t_s if math.isfinite(a.t_s) else None,
+            "seq": a.seq,
+            "neighbors": sorted(neigh),
+            "member": a.member,
+            "stale": (not a.left) and ((age is not None and age > self.p.stale_s)
+                                       or (a.member_seen and not a.member)),
+            "fault": a.lifecycle is Lifecycle.FAULT,
+            "left": a.left,
+            "left_ago_s": None if a.left_s is None else round(now - a.left_s, 2),
+            "in_state_s": round(now - a.since_s, 2) if math.isfinite(a.since_s) else None,
+            "vehicle": None if veh is None else veh.get("sysid"),
+        }
+
+    def snapshot(self, history: bool = False) -> dict:
+        """The JSON of ``GET /api/state``."""
+        now = self.now_s
+        out = {
+            "t_unix_s": now,
+            "swarm": self.p.swarm,
+            "agents": [self.agent_dict(a) for _, a in sorted(self.agents.items())],
+            "vehicles": [
+                {**{k: v for k, v in veh.items() if k != "rx_s"},
+                 "age_s": round(now - veh["rx_s"], 3)} for _, veh in sorted(self.vehicles.items())
+            ],
+            "metrics": self.metrics,
+            "alerts": [al.as_dict() for al in self.alerts if not al.acked],
+            "alerts_acknowledged": sum(1 for al in self.alerts if al.acked),
+            "commands": [self.commands[c].as_dict() for c in list(self._command_order)[-10:]][::-1],
+            "bad_payloads": {"total": self.bad_payloads, "by_kind": self.bad_by_kind},
+            "epoch": None if self.epoch is None else {
+                "id": self.epoch.epoch_id, "t0_unix_s": self.epoch.t0_unix_s,
+                "t_s": round(now - self.epoch.t0_unix_s, 2),
+                "migration_vel_enu_m_s": self.epoch.migration_vel_enu_m_s},
+            "frame": {"datum": {"lat_deg": self.p.datum[0], "lon_deg": self.p.datum[1],
+                                "alt_m": self.p.datum[2]},
+                      "geofence_radius_m": self.p.geofence_radius_m, "radius_m": self.p.radius_m,
+                      "guard_distance_m": self.p.guard_distance_m, "stale_s": self.p.stale_s,
+                      "expiry_s": self.p.expiry_s, "trail_s": self.p.trail_s},
+            "info": self.info,
+        }
+        if history:
+            out["history"] = [{"t_unix_s": t, **m} for t, m in self.history]
+        return out

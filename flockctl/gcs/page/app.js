@@ -1,0 +1,445 @@
+// flockctl ground station page: plain JavaScript and canvas, no library, nothing fetched
+// from anywhere but the ground station itself. State arrives on /api/ws (polling /api/state
+// if WebSockets fail); commands go to POST /api/command. Every text from the swarm is put in
+// the page with textContent, never as HTML.
+"use strict";
+
+const TOKEN = new URLSearchParams(location.search).get("token");
+const HEADERS = TOKEN ? { "Authorization": "Bearer " + TOKEN } : {};
+const COLORS = {
+  IDLE: "#8a96a3", ARMING: "#c8a2ff", TAKEOFF: "#b48cff", READY: "#6fb7ff", FLOCKING: "#4fd17a",
+  HOLD: "#ffc857", LANDING: "#ff9f43", LANDED: "#7d8a99", FAULT: "#ff4d4d", RTL: "#ff7ab8",
+};
+const SERIES_S = 120;
+
+const flock = window.__flock = {
+  state: null, updates: 0, latencies: [], lastSeq: {}, selected: new Set(), trails: {},
+  series: { t: [], gamma: [], sep: [], disp: [], nb: [] }, rateTimes: [], errors: 0,
+};
+const view = { cx: 0, cy: 0, scale: 8, fitted: false, drag: null };
+const $ = (id) => document.getElementById(id);
+
+// ------------------------------------------------------------------------- data in
+function apply(s) {
+  flock.state = s;
+  flock.updates += 1;
+  const nowMs = Date.now();
+  flock.rateTimes.push(nowMs);
+  while (flock.rateTimes.length && nowMs - flock.rateTimes[0] > 2000) flock.rateTimes.shift();
+  const trailS = (s.frame && s.frame.trail_s) || 20;
+  for (const a of s.agents) {
+    if (a.seq !== flock.lastSeq[a.id] && a.t_s) {
+      flock.lastSeq[a.id] = a.seq;
+      flock.latencies.push(nowMs / 1000 - a.t_s);
+      if (flock.latencies.length > 5000) flock.latencies.splice(0, 1000);
+    }
+    const tr = flock.trails[a.id] || (flock.trails[a.id] = []);
+    const last = tr[tr.length - 1];
+    if (!a.left && (!last || s.t_unix_s - last[0] >= 0.2)) tr.push([s.t_unix_s, a.pos_enu_m[0], a.pos_enu_m[1]]);
+    while (tr.length && s.t_unix_s - tr[0][0] > trailS) tr.shift();
+  }
+  const m = s.metrics || {};
+  const ser = flock.series;
+  if (!ser.t.length || s.t_unix_s - ser.t[ser.t.length - 1] >= 0.2) {
+    ser.t.push(s.t_unix_s); ser.gamma.push(m.gamma ?? null); ser.sep.push(m.min_separation_m ?? null);
+    ser.disp.push(m.velocity_dispersion_m_s ?? null); ser.nb.push(m.neighbors_mean ?? null);
+    while (ser.t.length && s.t_unix_s - ser.t[0] > SERIES_S) for (const k in ser) ser[k].shift();
+  }
+  renderHeader(s); renderTable(s); renderAlerts(s); renderCommands(s); renderReplay(s);
+  scheduleDraw();
+}
+
+function loadHistory(h) {
+  const ser = flock.series;
+  for (const m of h || []) {
+    ser.t.push(m.t_unix_s); ser.gamma.push(m.gamma ?? null); ser.sep.push(m.min_separation_m ?? null);
+    ser.disp.push(m.velocity_dispersion_m_s ?? null); ser.nb.push(m.neighbors_mean ?? null);
+  }
+}
+
+function setConn(text, cls) { const c = $("conn"); c.textContent = text; c.className = cls; }
+
+function connect() {
+  fetch("api/state?history=1" + (TOKEN ? "&token=" + encodeURIComponent(TOKEN) : ""), { headers: HEADERS })
+    .then((r) => r.json()).then((s) => { loadHistory(s.history); delete s.history; apply(s); })
+    .catch(() => {});
+  openSocket(0);
+}
+
+function openSocket(failures) {
+  const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host +
+    location.pathname.replace(/[^/]*$/, "") + "api/ws" + (TOKEN ? "?token=" + encodeURIComponent(TOKEN) : "");
+  let opened = false;
+  let ws;
+  try { ws = new WebSocket(url); } catch (e) { return poll(); }
+  ws.binaryType = "arraybuffer";
+  const dec = new TextDecoder();
+  ws.onopen = () => { opened = true; setConn("live", "ok"); };
+  ws.onmessage = (ev) => {
+    try { apply(JSON.parse(typeof ev.data === "string" ? ev.data : dec.decode(ev.data))); }
+    catch (e) { flock.errors += 1; console.error(e); }
+  };
+  ws.onclose = () => {
+    setConn("disconnected - retrying", "bad");
+    if (!opened && failures >= 2) return poll();
+    setTimeout(() => openSocket(opened ? 0 : failures + 1), 1000);
+  };
+}
+
+function poll() {
+  setConn("live (polling)", "warn");
+  const tick = () => fetch("api/state", { headers: HEADERS }).then((r) => r.json()).then(apply)
+    .catch(() => setConn("disconnected - retrying", "bad")).finally(() => setTimeout(tick, 150));
+  tick();
+}
+
+// ------------------------------------------------------------------------- header, table
+function fmt(x, d) { return x === null || x === undefined ? "-" : Number(x).toFixed(d); }
+
+function renderHeader(s) {
+  $("swarm").textContent = "swarm " + s.swarm;
+  const live = s.agents.filter((a) => !a.left).length;
+  $("counts").textContent = live + " agents" + (s.agents.length > live ? ", " + (s.agents.length - live) + " left" : "")
+    + (s.vehicles.length ? ", " + s.vehicles.length + " vehicles heard" : "");
+  $("epoch").textContent = s.epoch ? "epoch " + s.epoch.id + "  t = " + fmt(s.epoch.t_s, 1) + " s" : "epoch -";
+  $("rate").textContent = (flock.rateTimes.length / 2).toFixed(0) + " updates/s";
+  const bp = $("bad-payloads");
+  bp.textContent = "bad payloads " + s.bad_payloads.total;
+  bp.className = s.bad_payloads.total ? "warn" : "";
+  const sel = [...flock.selected];
+  $("target-label").textContent = sel.length ? "to selected: " + sel.sort((a, b) => a - b).join(", ") : "to all agents";
+}
+
+function renderTable(s) {
+  const tbody = document.querySelector("#agents tbody");
+  const rows = new Map([...tbody.children].map((tr) => [Number(tr.dataset.id), tr]));
+  const veh = new Map(s.vehicles.map((v) => [v.sysid, v]));
+  let prev = null;
+  for (const a of s.agents) {
+    let tr = rows.get(a.id);
+    if (!tr) {
+      tr = document.createElement("tr");
+      tr.dataset.id = a.id;
+      for (let k = 0; k < 10; k++) tr.appendChild(document.createElement("td"));
+      const cb = document.createElement("input");
+      cb.type = "checkbox"; cb.className = "sel";
+      cb.addEventListener("change", () => { toggleSelect(a.id, cb.checked); });
+      tr.children[0].appendChild(cb);
+      tr.children[2].className = "lifecycle";
+    }
+    rows.delete(a.id);
+    if (tr.previousSibling !== prev || tr.parentNode !== tbody) tbody.insertBefore(tr, prev ? prev.nextSibling : tbody.firstChild);
+    prev = tr;
+    const c = tr.children;
+    c[1].textContent = a.id;
+    c[2].textContent = a.lifecycle;
+    c[2].style.color = a.left ? "" : (COLORS[a.lifecycle] || "");
+    c[3].textContent = fmt(a.alt_m, 1);
+    c[4].textContent = fmt(a.speed_m_s, 2);
+    c[5].textContent = a.heading_deg === null ? "-" : fmt(a.heading_deg, 0);
+    c[6].textContent = fmt(a.age_s, 2);
+    c[7].textContent = a.left ? "-" : a.neighbors.length;
+    const v = a.vehicle !== null ? veh.get(a.vehicle) : null;
+    c[8].textContent = v ? (v.mode || "?") + (v.armed ? " armed" : "") : "-";
+    c[9].textContent = "";
+    const flag = (cls, text) => { const f = document.createElement("span"); f.className = "flag " + cls; f.textContent = text; c[9].appendChild(f); };
+    if (a.left) flag("left", "left " + fmt(a.left_ago_s, 0) + " s ago");
+    else if (a.stale) flag("stale", "STALE");
+    if (a.fault) flag("fault", "FAULT");
+    tr.className = (a.left ? "left" : a.fault ? "fault" : a.stale ? "stale" : "") + (flock.selected.has(a.id) ? " selected" : "");
+    tr.children[0].firstChild.checked = flock.selected.has(a.id);
+  }
+  for (const tr of rows.values()) tr.remove();
+}
+
+function toggleSelect(id, on) {
+  if (on) flock.selected.add(id); else flock.selected.delete(id);
+  if (flock.state) { renderHeader(flock.state); renderTable(flock.state); scheduleDraw(); }
+}
+
+function renderAlerts(s) {
+  const ul = $("alerts");
+  ul.textContent = "";
+  for (const al of s.alerts.slice().reverse()) {
+    const li = document.createElement("li");
+    li.className = "alert " + al.kind + (al.active ? " active" : " cleared");
+    li.dataset.id = al.id;
+    const t = document.createElement("span");
+    t.textContent = new Date(al.t_unix_s * 1000).toLocaleTimeString() + "  " + al.text + (al.active ? "" : " (cleared)");
+    const b = document.createElement("button");
+    b.className = "small ack"; b.textContent = "ack";
+    b.addEventListener("click", () => ackAlerts([al.id]));
+    li.appendChild(t); li.appendChild(b);
+    ul.appendChild(li);
+  }
+  $("alertbox").className = "panel" + (s.alerts.some((a) => a.active) ? " warn" : "");
+}
+
+function renderCommands(s) {
+  const ul = $("cmdlog");
+  ul.textContent = "";
+  for (const c of s.commands) {
+    const li = document.createElement("li");
+    li.dataset.id = c.id;
+    const head = document.createElement("span");
+    head.textContent = new Date(c.issued_unix_s * 1000).toLocaleTimeString() + " " + c.kind.toUpperCase() +
+      (c.velocity ? " [" + c.velocity.join(", ") + "]" : "") + " #" + c.id + " -> " +
+      (c.targets ? c.targets.join(",") : "all") + ":  ";
+    li.appendChild(head);
+    for (const [id, ack] of Object.entries(c.acks)) {
+      const sp = document.createElement("span");
+      sp.className = "ack-" + ack.state.replace(" ", "");
+      sp.dataset.agent = id;
+      sp.textContent = id + (ack.state === "acked" ? "\u2713 " : ack.state === "pending" ? "\u2026 " : ack.state === "sent" ? "\u2192 " : "\u2717 ");
+      sp.title = ack.state + (ack.latency_s !== undefined ? " in " + ack.latency_s + " s" : "");
+      li.appendChild(sp);
+    }
+    ul.appendChild(li);
+  }
+}
+
+let sliding = false;
+function renderReplay(s) {
+  const rp = s.info && s.info.replay;
+  if (!rp) return;
+  $("replay").classList.remove("hidden");
+  $("commands").classList.add("hidden");
+  const sl = $("rp-slider");
+  sl.max = rp.duration_s;
+  if (!sliding) sl.value = rp.t_s;
+  $("rp-time").textContent = rp.t_s.toFixed(1) + " / " + rp.duration_s.toFixed(0) + " s";
+  $("rp-play").textContent = rp.paused ? "play" : "pause";
+}
+
+function replayControl(body) {
+  return fetch("api/replay", { method: "POST", headers: { ...HEADERS, "Content-Type": "application/json" }, body: JSON.stringify(body) });
+}
+
+function setupReplay() {
+  const sl = $("rp-slider");
+  sl.addEventListener("input", () => { sliding = true; });
+  sl.addEventListener("change", () => {
+    sliding = false;
+    for (const k in flock.trails) delete flock.trails[k];
+    for (const k in flock.series) flock.series[k].length = 0;
+    replayControl({ seek_s: Number(sl.value) });
+  });
+  $("rp-play").addEventListener("click", () => replayControl({ paused: $("rp-play").textContent === "pause" }));
+  $("rp-speed").addEventListener("change", () => replayControl({ speed: Number($("rp-speed").value) }));
+}
+
+// ------------------------------------------------------------------------- commands
+function sendCommand(kind) {
+  const body = { kind, id: "p" + Date.now().toString(36) + Math.random().toString(36).slice(2, 8) };
+  const sel = [...flock.selected];
+  if (sel.length) body.targets = sel;
+  if (kind === "migrate") body.velocity = [Number($("mig-vx").value), Number($("mig-vy").value)];
+  $("cmd-error").textContent = "";
+  return fetch("api/command", { method: "POST", headers: { ...HEADERS, "Content-Type": "application/json" }, body: JSON.stringify(body) })
+    .then((r) => r.json().then((j) => { if (!r.ok) throw new Error(j.error || r.statusText); return j; }))
+    .catch((e) => { $("cmd-error").textContent = "command not sent: " + e.message; });
+}
+
+function ackAlerts(ids) {
+  return fetch("api/alerts/ack", { method: "POST", headers: { ...HEADERS, "Content-Type": "application/json" },
+    body: JSON.stringify(ids ? { ids } : {}) });
+}
+
+function setupControls() {
+  for (const b of document.querySelectorAll("button[data-kind]")) {
+    b.addEventListener("click", () => {
+      const kind = b.dataset.kind;
+      if (kind === "kill") {
+        const sel = [...flock.selected];
+        $("confirm-text").textContent = "KILL (motors off, vehicles fall) " + (sel.length ? "agents " + sel.join(", ") : "ALL agents") + "?";
+        $("confirm").classList.remove("hidden");
+        return;
+      }
+      sendCommand(kind);
+    });
+  }
+  $("confirm-yes").addEventListener("click", () => { $("confirm").classList.add("hidden"); sendCommand("kill"); });
+  $("confirm-no").addEventListener("click", () => $("confirm").classList.add("hidden"));
+  $("ack-all").addEventListener("click", () => ackAlerts(null));
+  $("sel-none").addEventListener("click", () => { flock.selected.clear(); if (flock.state) toggleSelect(-1, false); });
+  const cv = $("map");
+  cv.addEventListener("wheel", (e) => {
+    e.preventDefault();
+    const f = Math.exp(-e.deltaY * 0.0015);
+    view.scale = Math.min(400, Math.max(0.05, view.scale * f)); view.fitted = true; scheduleDraw();
+  }, { passive: false });
+  cv.addEventListener("mousedown", (e) => { view.drag = [e.clientX, e.clientY, view.cx, view.cy, false]; });
+  window.addEventListener("mouseup", (e) => {
+    if (view.drag && !view.drag[4]) pickAgent(e);
+    view.drag = null;
+  });
+  window.addEventListener("mousemove", (e) => {
+    if (!view.drag) return;
+    const dx = e.clientX - view.drag[0], dy = e.clientY - view.drag[1];
+    if (Math.abs(dx) + Math.abs(dy) > 3) view.drag[4] = true;
+    view.cx = view.drag[2] - dx / view.scale; view.cy = view.drag[3] + dy / view.scale;
+    view.fitted = true; scheduleDraw();
+  });
+  cv.addEventListener("dblclick", () => { view.fitted = false; scheduleDraw(); });
+}
+
+function pickAgent(e) {
+  const s = flock.state; if (!s) return;
+  const r = $("map").getBoundingClientRect();
+  const x = e.clientX - r.left, y = e.clientY - r.top;
+  let best = null, bd = 14;
+  for (const a of s.agents) {
+    const [px, py] = toPx(a.pos_enu_m[0], a.pos_enu_m[1]);
+    const d = Math.hypot(px - x, py - y);
+    if (d < bd) { bd = d; best = a; }
+  }
+  if (best) toggleSelect(best.id, !flock.selected.has(best.id));
+}
+
+// ------------------------------------------------------------------------- map
+let drawPending = false;
+function scheduleDraw() { if (!drawPending) { drawPending = true; requestAnimationFrame(draw); } }
+let W = 800, H = 600;
+function toPx(e, n) { return [W / 2 + (e - view.cx) * view.scale, H / 2 - (n - view.cy) * view.scale]; }
+
+function niceStep(minM) {
+  const p = Math.pow(10, Math.floor(Math.log10(minM)));
+  for (const k of [1, 2, 5, 10]) if (k * p >= minM) return k * p;
+  return 10 * p;
+}
+
+function fit(s) {
+  const pts = s.agents.filter((a) => !a.left).map((a) => a.pos_enu_m).concat(s.vehicles.filter((v) => v.pos_enu_m).map((v) => v.pos_enu_m));
+  if (!pts.length) return;
+  let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
+  for (const p of pts) { x0 = Math.min(x0, p[0]); x1 = Math.max(x1, p[0]); y0 = Math.min(y0, p[1]); y1 = Math.max(y1, p[1]); }
+  view.cx = (x0 + x1) / 2; view.cy = (y0 + y1) / 2;
+  view.scale = Math.min(60, 0.8 * Math.min(W / Math.max(x1 - x0, 10), H / Math.max(y1 - y0, 10)));
+  view.fitted = true;
+}
+
+function draw() {
+  drawPending = false;
+  const cv = $("map");
+  const dpr = window.devicePixelRatio || 1;
+  const r = cv.getBoundingClientRect();
+  W = r.width; H = r.height;
+  if (cv.width !== Math.round(W * dpr) || cv.height !== Math.round(H * dpr)) { cv.width = Math.round(W * dpr); cv.height = Math.round(H * dpr); }
+  const g = cv.getContext("2d");
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.fillStyle = "#0c1014"; g.fillRect(0, 0, W, H);
+  const s = flock.state;
+  if (!s) { drawPlots(); return; }
+  if (!view.fitted) fit(s);
+  // metric grid
+  const step = niceStep(60 / view.scale);
+  g.strokeStyle = "#1c252f"; g.lineWidth = 1; g.fillStyle = "#4d5a68"; g.font = "10px sans-serif";
+  const e0 = view.cx - W / 2 / view.scale, e1 = view.cx + W / 2 / view.scale;
+  const n0 = view.cy - H / 2 / view.scale, n1 = view.cy + H / 2 / view.scale;
+  for (let e = Math.ceil(e0 / step) * step; e <= e1; e += step) {
+    const [x] = toPx(e, 0); g.beginPath(); g.moveTo(x, 0); g.lineTo(x, H); g.stroke(); g.fillText(+e.toFixed(3) + " E", x + 2, H - 4);
+  }
+  for (let n = Math.ceil(n0 / step) * step; n <= n1; n += step) {
+    const [, y] = toPx(0, n); g.beginPath(); g.moveTo(0, y); g.lineTo(W, y); g.stroke(); g.fillText(+n.toFixed(3) + " N", 2, y - 2);
+  }
+  // geofence and datum
+  const fr = s.frame;
+  const [ox, oy] = toPx(0, 0);
+  g.strokeStyle = "#a33"; g.setLineDash([6, 4]); g.beginPath(); g.arc(ox, oy, fr.geofence_radius_m * view.scale, 0, 2 * Math.PI); g.stroke(); g.setLineDash([]);
+  g.strokeStyle = "#9aa7b5"; g.beginPath(); g.moveTo(ox - 7, oy); g.lineTo(ox + 7, oy); g.moveTo(ox, oy - 7); g.lineTo(ox, oy + 7); g.stroke();
+  g.fillStyle = "#9aa7b5";
+  g.fillText("datum " + fr.datum.lat_deg.toFixed(6) + ", " + fr.datum.lon_deg.toFixed(6), ox + 8, oy + 12);
+  // trails
+  g.lineWidth = 1.2;
+  for (const a of s.agents) {
+    const tr = flock.trails[a.id]; if (!tr || tr.length < 2) continue;
+    g.strokeStyle = a.left ? "#333a42" : "rgba(120,170,220,0.45)";
+    g.beginPath();
+    tr.forEach((p, k) => { const [x, y] = toPx(p[1], p[2]); if (k) g.lineTo(x, y); else g.moveTo(x, y); });
+    g.stroke();
+  }
+  // neighbour links
+  const live = s.agents.filter((a) => !a.left);
+  const byId = new Map(live.map((a) => [a.id, a]));
+  g.strokeStyle = "rgba(79,209,122,0.25)"; g.lineWidth = 1;
+  for (const a of live) for (const j of a.neighbors) if (j > a.id && byId.has(j)) {
+    const b = byId.get(j);
+    const [x0, y0] = toPx(a.pos_enu_m[0], a.pos_enu_m[1]), [x1, y1] = toPx(b.pos_enu_m[0], b.pos_enu_m[1]);
+    g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke();
+  }
+  // vehicles' own telemetry (autopilot positions)
+  for (const v of s.vehicles) {
+    if (!v.pos_enu_m) continue;
+    const [x, y] = toPx(v.pos_enu_m[0], v.pos_enu_m[1]);
+    g.strokeStyle = v.age_s > 2 ? "#555" : "#6fb7ff"; g.lineWidth = 1;
+    g.strokeRect(x - 6, y - 6, 12, 12);
+    g.fillStyle = "#6fb7ff"; g.fillText("v" + v.sysid + " " + (v.mode || ""), x + 8, y + 14);
+  }
+  // agents
+  for (const a of s.agents) {
+    const [x, y] = toPx(a.pos_enu_m[0], a.pos_enu_m[1]);
+    const col = a.left ? "#4a525c" : a.stale ? "#ffc857" : (COLORS[a.lifecycle] || "#ccc");
+    g.fillStyle = col; g.strokeStyle = flock.selected.has(a.id) ? "#fff" : "#000"; g.lineWidth = flock.selected.has(a.id) ? 2 : 1;
+    g.beginPath();
+    if (a.heading_deg !== null && !a.left) {
+      const h = a.heading_deg * Math.PI / 180, sx = Math.sin(h), sy = -Math.cos(h);
+      g.moveTo(x + 9 * sx, y + 9 * sy); g.lineTo(x - 6 * sx + 5 * sy, y - 6 * sy - 5 * sx); g.lineTo(x - 6 * sx - 5 * sy, y - 6 * sy + 5 * sx);
+      g.closePath();
+    } else g.arc(x, y, 5, 0, 2 * Math.PI);
+    g.fill(); g.stroke();
+    g.fillStyle = a.left ? "#5d6671" : "#e6edf3"; g.font = "11px sans-serif";
+    g.fillText(a.id + (a.left ? " (left)" : a.speed_m_s > 0.05 ? "  " + a.speed_m_s.toFixed(1) + " m/s" : ""), x + 9, y - 7);
+  }
+  // scale bar
+  const bar = niceStep(100 / view.scale), px = bar * view.scale;
+  g.strokeStyle = "#d8dee6"; g.lineWidth = 2; g.beginPath(); g.moveTo(14, H - 22); g.lineTo(14 + px, H - 22); g.stroke();
+  g.fillStyle = "#d8dee6"; g.fillText(bar + " m", 14, H - 28);
+  g.fillText("N \u2191  (ENU)", W - 70, 16);
+  drawPlots();
+}
+
+// ------------------------------------------------------------------------- plots
+function plot(id, t, y, opts) {
+  const cv = $(id);
+  const dpr = window.devicePixelRatio || 1;
+  const r = cv.getBoundingClientRect();
+  const w = r.width, h = r.height;
+  if (cv.width !== Math.round(w * dpr)) { cv.width = Math.round(w * dpr); cv.height = Math.round(h * dpr); }
+  const g = cv.getContext("2d");
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.fillStyle = "#0c1014"; g.fillRect(0, 0, w, h);
+  const vals = y.filter((v) => v !== null && isFinite(v));
+  let lo = opts.lo ?? Math.min(...vals, opts.line ?? Infinity), hi = opts.hi ?? Math.max(...vals, opts.line ?? -Infinity);
+  if (!vals.length) { lo = 0; hi = 1; }
+  if (hi - lo < 1e-6) { hi += 0.5; lo -= 0.5; }
+  const tEnd = t.length ? t[t.length - 1] : 0;
+  const X = (tt) => w - 4 - (tEnd - tt) / SERIES_S * (w - 8), Y = (v) => h - 12 - (v - lo) / (hi - lo) * (h - 22);
+  g.fillStyle = "#6b7785"; g.font = "10px sans-serif";
+  g.fillText(+hi.toFixed(2), 2, 10); g.fillText(+lo.toFixed(2), 2, h - 2); g.fillText("-" + SERIES_S + " s", w / 2 - 14, h - 2);
+  if (opts.line !== undefined) { g.strokeStyle = "#a33"; g.setLineDash([4, 3]); g.beginPath(); g.moveTo(0, Y(opts.line)); g.lineTo(w, Y(opts.line)); g.stroke(); g.setLineDash([]); }
+  g.strokeStyle = opts.color; g.lineWidth = 1.5; g.beginPath();
+  let pen = false;
+  for (let k = 0; k < t.length; k++) {
+    if (y[k] === null || !isFinite(y[k])) { pen = false; continue; }
+    const x = X(t[k]), yy = Y(y[k]);
+    if (pen) g.lineTo(x, yy); else g.moveTo(x, yy);
+    pen = true;
+  }
+  g.stroke();
+  const last = vals.length ? y[y.length - 1] : null;
+  g.fillStyle = opts.color; g.font = "12px sans-serif";
+  g.fillText(last === null ? "-" : Number(last).toFixed(2), w - 40, 12);
+}
+
+function drawPlots() {
+  const s = flock.series, fr = flock.state && flock.state.frame;
+  plot("plot-gamma", s.t, s.gamma, { color: "#4fd17a", lo: -1, hi: 1 });
+  plot("plot-sep", s.t, s.sep, { color: "#6fb7ff", lo: 0, line: fr ? fr.guard_distance_m : undefined });
+  plot("plot-disp", s.t, s.disp, { color: "#ffc857", lo: 0 });
+  plot("plot-nb", s.t, s.nb, { color: "#c8a2ff", lo: 0 });
+}
+
+window.addEventListener("resize", scheduleDraw);
+setupControls();
+setupReplay();
+connect();

@@ -1,0 +1,214 @@
+"""The ground station process's core: one bus, the monitor, the recorder, commands.
+
+``GroundStation`` owns the tasks that move data (the bus's events into the monitor, the
+monitor's ticks, the bus's counters, the vehicles' telemetry) and sends commands through the
+bus API (``publish_command``), so whatever the transport adds to a command (signing) applies.
+It runs in two ways:
+- ``gcs serve``: it owns its bus and pumps the events itself;
+- ``flockctl swarm --monitor``: the swarm runner owns the bus and drains it; the station is
+  handed each event (``feed``) and calls the runner's drain every tick (``pull``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import json
+import logging
+import math
+import secrets
+import time
+from collections.abc import Callable
+from typing import Any
+
+from flockctl.gcs.monitor import CommandRecord, Monitor
+from flockctl.transport import (
+    MAX_AGENT_ID,
+    Command,
+    CommandKind,
+    new_command_id,
+)
+from flockctl.transport.payloads import MAX_ABS_VEL_M_S
+
+log = logging.getLogger(__name__)
+
+__all__ = ["GroundStation", "CommandError", "parse_command", "KINDS"]
+
+KINDS = ("start", "hold", "resume", "land", "rtl", "kill", "migrate")
+#: Each command is put this many times, RESEND_PERIOD_S apart (reliable puts; the agents
+#: de-duplicate by command id, so a resend does no harm).
+RESENDS = 3
+RESEND_PERIOD_S = 0.2
+TICK_PERIOD_S = 0.1
+
+
+class CommandError(ValueError):
+    """A command request that cannot be sent (the API answers 400 with its text)."""
+
+
+def parse_command(body: Any) -> tuple[CommandKind, list[int] | None, tuple[float, float] | None, str | None]:
+    """Validate ``POST /api/command``'s JSON. Returns (kind, targets or None, velocity, client id)."""
+    if not isinstance(body, dict):
+        raise CommandError("expected a JSON object")
+    kind = body.get("kind")
+    if kind not in KINDS:
+        raise CommandError(f"kind must be one of {', '.join(KINDS)}")
+    targets = body.get("targets")
+    if targets is not None:
+        if not isinstance(targets, list) or not targets or len(targets) > 1024 or not all(
+                isinstance(t, int) and not isinstance(t, bool) and 0 <= t <= MAX_AGENT_ID for t in targets):
+            raise CommandError(f"targets must be a non-empty list of agent ids 0..{MAX_AGENT_ID} "
+                               "(omit it for all)")
+        targets = sorted(set(targets))
+    vel = body.get("velocity")
+    if kind == "migrate" or vel is not None:
+        if (not isinstance(vel, list) or len(vel) != 2 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                and abs(v) <= MAX_ABS_VEL_M_S for v in vel)):
+            raise CommandError(f"velocity must be [vx, vy] in m/s (east, north), |v| <= {MAX_ABS_VEL_M_S:g}")
+        vel = (float(vel[0]), float(vel[1]))
+    cid = body.get("id")
+    if cid is not None and (not isinstance(cid, str) or not 1 <= len(cid) <= 64
+                            or not all(c.isalnum() or c in "-_." for c in cid)):
+        raise CommandError("id must be 1-64 characters of [A-Za-z0-9-_.]")
+    return CommandKind[kind.upper()], targets, vel, cid
+
+
+class GroundStation:
+    """See the module docstring.
+
+    Args:
+        bus: an open NeighborBus (observer: ``agent_id`` None).
+        monitor: the Monitor it feeds.
+        recorder: optional Recorder (tapped on the bus by the caller; it gets membership here).
+        own_pump: consume the bus's events itself (``gcs serve``); else call ``feed``.
+        pull: called every tick (the swarm runner's drain, which then calls ``feed``).
+        clock: UNIX seconds.
+    """
+
+    def __init__(self, bus: Any, monitor: Monitor, *, recorder: Any = None, own_pump: bool = True,
+                 pull: Callable[[], None] | None = None, clock: Callable[[], float] = time.time):
+        self.bus = bus
+        self.monitor = monitor
+        self.recorder = recorder
+        self.own_pump = own_pump
+        self.pull = pull
+        self.clock = clock
+        self._tasks: list[asyncio.Task] = []
+        self._ids = itertools.count(1)
+        self._prefix = secrets.token_hex(2)
+        self._by_client_id: dict[str, str] = {}
+        self._cache: tuple[int, bytes] | None = None
+        self.replay: Any = None  # a replay Player (flockctl replay --serve): no bus, no commands
+
+    # ---------------------------------------------------------------- inputs
+    def feed(self, ev: Any) -> None:
+        self.monitor.on_event(ev, self.clock())
+        if self.recorder is not None:
+            self.recorder.on_event(ev)
+
+    def on_vehicle(self, sysid: int, info: dict) -> None:
+        self.monitor.on_vehicle(sysid, info, self.clock())
+
+    async def _pump(self) -> None:
+        async for ev in self.bus.events():
+            self.feed(ev)
+
+    async def _ticker(self) -> None:
+        last_alerts = 0
+        while True:
+            if self.pull is not None:
+                self.pull()
+            c = self.bus.counters()
+            self.monitor.on_bad_payload({k.name: v for k, v in c.invalid.items()})
+            self.monitor.tick(self.clock())
+            if self.recorder is not None and len(self.monitor.alerts) > last_alerts:
+                for al in self.monitor.alerts[last_alerts:]:
+                    self.recorder.log_event(f"ALERT {al.kind}: {al.text}", level="warning", name="alert")
+                last_alerts = len(self.monitor.alerts)
+            await asyncio.sleep(TICK_PERIOD_S if self.pull is None else 0.05)
+
+    async def __aenter__(self) -> "GroundStation":
+        if self.own_pump:
+            self._tasks.append(asyncio.create_task(self._pump(), name="gcs-pump"))
+        self._tasks.append(asyncio.create_task(self._ticker(), name="gcs-tick"))
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks.clear()
+
+    # ---------------------------------------------------------------- commands
+    def command(self, kind: CommandKind, targets: list[int] | None = None,
+                velocity: tuple[float, float] | None = None, client_id: str | None = None) -> CommandRecord:
+        """Send a command now (and resend it twice); returns its record (id, acks).
+
+        A repeated ``client_id`` resends the same wire commands (same ids: the agents do not act
+        twice) and returns the first record."""
+        if self.bus is None:
+            raise CommandError("this ground station replays a recording: commands are off")
+        if client_id is not None and client_id in self._by_client_id:
+            rec = self.monitor.commands.get(self._by_client_id[client_id])
+            if rec is not None:
+                self._send(rec.wire)
+                return rec
+        vel3 = (velocity[0], velocity[1], 0.0) if velocity is not None else None
+        if targets is None:
+            wire = [Command(kind=kind, command_id=new_command_id(), target=None, vel_enu_m_s=vel3)]
+        else:
+            wire = [Command(kind=kind, command_id=new_command_id(), target=t, vel_enu_m_s=vel3)
+                    for t in targets]
+        cid = client_id or f"{self._prefix}-{next(self._ids)}"
+        rec = CommandRecord(cid, kind, targets, velocity, self.clock(), wire)
+        self.monitor.add_command(rec)
+        if client_id is not None:
+            self._by_client_id[client_id] = cid
+        self._send(wire)
+        if self.recorder is not None:
+            self.recorder.log_event(f"command {cid} {kind.name} -> "
+                                    f"{'all' if targets is None else targets}"
+                                    + (f" velocity {list(velocity)}" if velocity else ""), name="command")
+        log.info("command %s %s -> %s", cid, kind.name, "all" if targets is None else targets)
+        return rec
+
+    def _send(self, wire: list[Command]) -> None:
+        for c in wire:
+            self.bus.publish_command(c)
+        task = asyncio.create_task(self._resend(wire), name="gcs-resend")
+        self._tasks.append(task)
+        task.add_done_callback(lambda t: self._tasks.remove(t) if t in self._tasks else None)
+
+    async def _resend(self, wire: list[Command]) -> None:
+        for _ in range(RESENDS - 1):
+            await asyncio.sleep(RESEND_PERIOD_S)
+            for c in wire:
+                try:
+                    self.bus.publish_command(c)
+                except Exception as exc:  # noqa: BLE001 - the bus closed under us
+                    log.warning("command resend failed: %s", exc)
+                    return
+
+    # ---------------------------------------------------------------- output
+    def state_json(self, history: bool = False) -> bytes:
+        """The snapshot as JSON bytes (cached per monitor version)."""
+        m = self.monitor
+        if not history and self._cache is not None and self._cache[0] == m.version:
+            return self._cache[1]
+        data = json.dumps(m.snapshot(history=history), separators=(",", ":"),
+                          default=_json_default).encode()
+        if not history:
+            self._cache = (m.version, data)
+        return data
+
+
+def _json_default(o: Any) -> Any:
+    if hasattr(o, "item"):
+        return o.item()
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,316 @@
+"""The ground station's JSON API and page over real HTTP on loopback, fed by in-memory agents.
+
+The agents here are MemoryBus publishers that answer commands the way the real agent's
+lifecycle does (HOLD -> HOLD, RESUME -> FLOCKING, ...); the real agents are in
+test_browser_swarm.py. One test drives the page in headless Chromium (skips without it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+import time
+
+import aiohttp
+import pytest
+
+from flockctl.frames import Datum
+from flockctl.gcs.monitor import Monitor, MonitorParams
+from flockctl.gcs.server import WebServer, is_loopback, parse_bind
+from flockctl.gcs.station import GroundStation
+from flockctl.transport import AgentState, Command, CommandKind, Lifecycle, MemoryBus, MemoryHub
+
+DATUM = Datum(47.397742, 8.545594, 488.0)
+SWARM = "demo"
+REACT = {CommandKind.HOLD: Lifecycle.HOLD, CommandKind.RESUME: Lifecycle.FLOCKING,
+         CommandKind.LAND: Lifecycle.LANDING, CommandKind.RTL: Lifecycle.RTL,
+         CommandKind.KILL: Lifecycle.FAULT, CommandKind.START: Lifecycle.ARMING}
+
+
+class FakeAgents:
+    """n agents on a MemoryHub publishing at rate_hz; they obey commands (lifecycle only)."""
+
+    def __init__(self, hub: MemoryHub, n: int, rate_hz: float = 20.0):
+        self.hub, self.n, self.rate_hz = hub, n, rate_hz
+        self.life = {i: Lifecycle.FLOCKING for i in range(n)}
+        self.got: dict[int, list[Command]] = {i: [] for i in range(n)}
+        self.silent: set[int] = set()
+
+    async def run(self) -> None:
+        async with contextlib_stack(MemoryBus(self.hub, SWARM, i, DATUM) for i in range(self.n)) as buses:
+            seq = 0
+            while True:
+                seq += 1
+                t = time.time()
+                for i, b in enumerate(buses):
+                    for ev in b.poll_events():
+                        if isinstance(ev, Command):
+                            self.got[i].append(ev)
+                            if ev.kind in REACT:
+                                self.life[i] = REACT[ev.kind]
+                    if i not in self.silent:
+                        b.publish_state(AgentState(agent_id=i, seq=seq, t_s=t,
+                                                   pos_enu_m=(3.0 * i + 0.5 * seq / self.rate_hz, 0.0, 10.0),
+                                                   lifecycle=self.life[i]))
+                await asyncio.sleep(1.0 / self.rate_hz)
+
+
+class contextlib_stack:
+    def __init__(self, cms):
+        import contextlib
+
+        self._cms = list(cms)
+        self._stack = contextlib.AsyncExitStack()
+
+    async def __aenter__(self):
+        return [await self._stack.enter_async_context(c) for c in self._cms]
+
+    async def __aexit__(self, *exc):
+        await self._stack.aclose()
+
+
+async def started(n: int = 4, token: str | None = None):
+    hub = MemoryHub()
+    agents = FakeAgents(hub, n)
+    bus = MemoryBus(hub, SWARM, None, DATUM)
+    await bus.__aenter__()
+    station = GroundStation(bus, Monitor(MonitorParams(swarm=SWARM, datum=(47.397742, 8.545594, 488.0))))
+    await station.__aenter__()
+    web = WebServer(station, "127.0.0.1", 0, token)
+    await web.__aenter__()
+    task = asyncio.create_task(agents.run())
+
+    async def stop():
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await web.__aexit__(None, None, None)
+        await station.__aexit__(None, None, None)
+        await bus.__aexit__(None, None, None)
+
+    return hub, agents, station, web, stop
+
+
+async def wait_until(pred, timeout_s=5.0, what="condition"):
+    async with asyncio.timeout(timeout_s):
+        while not await pred():
+            await asyncio.sleep(0.05)
+
+
+async def test_state_and_commands_over_http():
+    hub, agents, station, web, stop = await started(4)
+    base = f"http://127.0.0.1:{web.port}"
+    try:
+        async with aiohttp.ClientSession() as http:
+            async def state():
+                async with http.get(base + "/api/state") as r:
+                    assert r.status == 200
+                    return await r.json()
+
+            async def four():
+                return len((await state())["agents"]) == 4
+            await wait_until(four)
+            st = await state()
+            a = st["agents"][0]
+            assert a["id"] == 0 and a["lifecycle"] == "FLOCKING" and len(a["pos_enu_m"]) == 3
+            assert 0 <= a["age_s"] < 1.0 and {"metrics", "alerts"} <= set(st)
+            # hold all: one wire command, de-duplicated resends, acknowledged by every agent
+            async with http.post(base + "/api/command", json={"kind": "hold"}) as r:
+                assert r.status == 200
+                cid = (await r.json())["id"]
+
+            async def acked():
+                async with http.get(f"{base}/api/command/{cid}") as r:
+                    rec = await r.json()
+                return [v["state"] for v in rec["acks"].values()] == ["acked"] * 4
+            await wait_until(acked)
+            await asyncio.sleep(0.6)  # the resends have gone out
+            assert all(len(agents.got[i]) == 1 for i in range(4)), agents.got  # de-duplicated
+            # a repeat with the client's id does no harm: same id, no second delivery
+            body = {"kind": "resume", "targets": [1, 2], "id": "op-7"}
+            async with http.post(base + "/api/command", json=body) as r:
+                first = await r.json()
+            async with http.post(base + "/api/command", json=body) as r:
+                again = await r.json()
+            assert first["id"] == again["id"] == "op-7"
+            assert first["command"]["wire_ids"] == again["command"]["wire_ids"]
+            await asyncio.sleep(0.8)
+            assert [len(agents.got[i]) for i in range(4)] == [1, 2, 2, 1]
+            assert agents.life == {0: Lifecycle.HOLD, 1: Lifecycle.FLOCKING, 2: Lifecycle.FLOCKING,
+                                   3: Lifecycle.HOLD}
+            # migrate carries its velocity
+            async with http.post(base + "/api/command", json={"kind": "migrate", "velocity": [1, -0.5]}) as r:
+                assert r.status == 200
+            await asyncio.sleep(0.3)
+            mig = agents.got[0][-1]
+            assert mig.kind is CommandKind.MIGRATE and mig.vel_enu_m_s[:2] == (1.0, -0.5)
+            # bad requests: 400 with a reason, nothing sent
+            sent = sum(len(v) for v in agents.got.values())
+            for bad in ({"kind": "explode"}, {"kind": "migrate"}, {"kind": "hold", "targets": []},
+                        {"kind": "hold", "targets": [70000]}, {"kind": "migrate", "velocity": [1e9, 0]},
+                        [1, 2], {"kind": "hold", "id": "<script>"}):
+                async with http.post(base + "/api/command", json=bad) as r:
+                    assert r.status == 400, bad
+                    assert "error" in await r.json()
+            async with http.post(base + "/api/command", data=b"{not json") as r:
+                assert r.status == 400
+            await asyncio.sleep(0.3)
+            assert sum(len(v) for v in agents.got.values()) == sent
+            # alerts: acknowledge all
+            agents.silent.add(3)
+            async def has_alert():
+                return any(al["agent"] == 3 for al in (await state())["alerts"])
+            await wait_until(has_alert, 5.0)
+            async with http.post(base + "/api/alerts/ack", json={}) as r:
+                assert (await r.json())["acknowledged"] >= 1
+            assert not [al for al in (await state())["alerts"] if al["agent"] == 3 and al["kind"] == "stale"]
+            # the WebSocket pushes the same JSON, at least 5 times a second
+            async with http.ws_connect(base + "/api/ws") as ws:
+                t0 = time.monotonic()
+                n = 0
+                while time.monotonic() - t0 < 1.0:
+                    msg = await ws.receive(timeout=1.0)
+                    json.loads(msg.data)
+                    n += 1
+                assert n >= 5
+    finally:
+        await stop()
+
+
+async def test_token_required_off_loopback_and_when_set():
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.5") and not is_loopback("")
+    assert parse_bind("8470") == ("127.0.0.1", 8470) and parse_bind("0.0.0.0:1") == ("0.0.0.0", 1)
+    assert WebServer(None, "0.0.0.0", 1).token  # another interface: a token is made up
+    assert WebServer(None, "127.0.0.1", 1).token is None
+    hub, agents, station, web, stop = await started(1, token="s3cret")
+    base = f"http://127.0.0.1:{web.port}"
+    try:
+        async with aiohttp.ClientSession() as http:
+            for path in ("/", "/api/state"):
+                async with http.get(base + path) as r:
+                    assert r.status == 401
+            async with http.post(base + "/api/command", json={"kind": "kill"}) as r:
+                assert r.status == 401
+            async with http.get(base + "/api/state?token=wrong") as r:
+                assert r.status == 401
+            async with http.get(base + "/api/state", headers={"Authorization": "Bearer s3cret"}) as r:
+                assert r.status == 200
+            async with http.get(base + "/?token=s3cret") as r:
+                assert r.status == 200 and "flockctl ground station" in await r.text()
+            async with http.get(base + "/static/app.js") as r:  # no data in it: served freely
+                assert r.status == 200
+            await asyncio.sleep(0.3)
+            assert agents.got[0] == []  # the unauthorised kill never went out
+            assert web.url.endswith("?token=s3cret")
+    finally:
+        await stop()
+
+
+async def test_cli_commands_go_through_a_running_ground_station():
+    hub, agents, station, web, stop = await started(2)
+    base = f"http://127.0.0.1:{web.port}"
+    try:
+        await asyncio.sleep(0.5)
+        # the config's swarm name must match the station's: write a config for "demo"
+        cfg = f"/tmp/flockctl-gcs-test-{web.port}.toml"
+        with open(cfg, "w") as fh:
+            fh.write('[swarm]\nname = "demo"\n')
+        t0 = time.monotonic()
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "flockctl", "gcs", "land", "--target", "1", "--via", base,
+            "--config", cfg, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+        out, _ = await proc.communicate()
+        assert proc.returncode == 0, out
+        assert b"via" in out and b"LAND" in out
+        await asyncio.sleep(0.3)
+        assert [c.kind for c in agents.got[1]] == [CommandKind.LAND] and agents.got[0] == []
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "flockctl", "gcs", "status", "--via", base, "--config", cfg,
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+        out, _ = await proc.communicate()
+        assert proc.returncode == 0 and b"agent   1  LANDING" in out, out
+        del t0
+    finally:
+        await stop()
+
+
+def test_page_in_headless_chromium(tmp_path):
+    """The page with fake agents: table, map, selection, kill confirmation, hostile payloads."""
+    from .browser import browser_or_skip, close, wait_for
+
+    drv = browser_or_skip()
+    rows = "[...document.querySelectorAll('#agents tbody tr')]"
+
+    async def main():
+        hub, agents, station, web, stop = await started(5)
+        try:
+            await asyncio.to_thread(drv.get, web.url)
+            await asyncio.to_thread(wait_for, drv, f"{rows}.length === 5", 10, "5 rows")
+            # select agents 1 and 3, then Kill: nothing happens before the confirmation
+            for i in (1, 3):
+                await asyncio.to_thread(lambda i=i: drv.find_element(
+                    "css selector", f"#agents tbody tr[data-id='{i}'] input.sel").click())
+            assert "1, 3" in drv.find_element("id", "target-label").text
+            await asyncio.to_thread(lambda: drv.find_element("id", "cmd-kill").click())
+            await asyncio.sleep(0.5)
+            assert all(v == [] for v in agents.got.values())
+            assert "agents 1, 3" in drv.find_element("id", "confirm-text").text
+            await asyncio.to_thread(lambda: drv.find_element("id", "confirm-yes").click())
+            await asyncio.to_thread(
+                wait_for, drv, f"{rows}.filter(r => r.className.includes('fault')).length === 2", 5, "2 FAULT")
+            assert [len(agents.got[i]) for i in range(5)] == [0, 1, 0, 1, 0]
+            # hostile payloads on the key space: counted, shown, the page keeps updating
+            u0 = drv.execute_script("return window.__flock.updates")
+            for data in (b"", b"\x00" * 300, b"<img src=x onerror=alert(1)>", bytes(range(40))):
+                hub.put(f"flock/{SWARM}/state/2", data)
+            hub.put(f"flock/{SWARM}/state/<b>x</b>", b"garbage")
+            hub.put(f"flock/{SWARM}/cmd", b"\x01\x04\x00\x01")
+            await asyncio.to_thread(wait_for, drv,
+                                    "document.getElementById('bad-payloads').textContent === 'bad payloads 6'",
+                                    5, "6 bad payloads shown")
+            await asyncio.sleep(1.0)
+            assert drv.execute_script("return window.__flock.updates") > u0 + 5
+            assert drv.execute_script("return window.__flock.errors") == 0
+            assert not drv.find_elements("css selector", "#alerts b, #alerts img")
+            drv.save_screenshot(str(tmp_path / "gcs_page_fake.png"))
+        finally:
+            await stop()
+
+    try:
+        asyncio.run(main())
+    finally:
+        close(drv)
+    assert (tmp_path / "gcs_page_fake.png").stat().st_size > 10_000
+
+
+@pytest.mark.timeout(60)
+def test_gcs_serve_process_starts_and_stops(tmp_path):
+    """``flockctl gcs serve`` as a process: prints its URL, answers, records, stops on SIGTERM."""
+    import signal
+    import socket
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec = tmp_path / "gcs.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "flockctl", "gcs", "serve", "--bind", f"127.0.0.1:{port}",
+                             "--no-multicast", "--zenoh-mode", "peer", "--mavlink-port", "0",
+                             "--record", str(rec)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert f"http://127.0.0.1:{port}/" in line, line
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=5) as r:
+            st = json.loads(r.read())
+        assert st["agents"] == [] and st["info"]["recording"] == str(rec)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+    assert proc.returncode == 0
+    from flockctl.gcs.recorder import read_recording
+
+    meta, msgs = read_recording(rec)
+    assert meta["swarm"] == "demo"
