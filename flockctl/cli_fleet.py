@@ -96,7 +96,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
-        monitor=args.monitor, record=not args.no_record,
+        monitor=args.monitor, record=not args.no_record, status=not args.no_status,
     )
     summary = asyncio.run(run_swarm(opts))
     print_summary(summary)
@@ -139,4 +139,5 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
                    help="serve the ground station's live page for the run (e.g. 8470: loopback)")
     p.add_argument("--no-record", action="store_true",
                    help="do not record the swarm traffic to <out>/recording.mcap")
+    p.add_argument("--no-status", action="store_true", help="no live status on stderr while it runs")
     p.set_defaults(func=cmd_swarm)

@@ -82,6 +82,8 @@ class SwarmOptions:
     monitor: str | None = None
     #: record all swarm traffic and the ground truth to <out>/recording.mcap
     record: bool = True
+    #: a live status on stderr while the run goes on (rich on a TTY, plain lines otherwise)
+    status: bool = False
 
     @property
     def use_relay(self) -> bool:
@@ -279,7 +281,7 @@ class Swarm:
         self.bus = await self._stack.enter_async_context(
             ZenohBus(sw.name, None, sw.datum, config=zc, dims=3,
                      relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None))
-        if self.opts.record or self.opts.monitor:
+        if self.opts.record or self.opts.monitor or self.opts.status:
             from flockctl.gcs.swarm_hook import SwarmGroundStation
 
             self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
@@ -552,4 +554,7 @@ def print_summary(summary: dict) -> None:
     bad = {k: v for k, v in codes.items() if any(c != 0 for c in v)}
     print(f"  agents exited cleanly               {len(codes) - len(bad)}/{len(codes)}"
           + (f"   (others: {bad})" if bad else ""))
+    if summary.get("recording"):
+        print(f"  recording                           {summary['recording']} "
+              f"(flockctl replay {summary.get('out_dir')}/{summary['recording']})")
     print(f"  result: {'OK' if summary['ok'] else 'NOT OK'}   outputs in {summary.get('out_dir')}/")

@@ -39,15 +39,16 @@ class SwarmGroundStation:
         self._listener = None
         self.station: GroundStation | None = None
         self.record = getattr(opts, "record", True)
+        self._status = None
 
     async def __aenter__(self) -> "SwarmGroundStation":
         sw = self.swarm
         if self.record:
             self.recorder = Recorder(sw.out / RECORDING_NAME, sw.cfg.swarm.name, sw.cfg.swarm.datum,
                                      info={"source": "flockctl swarm", "vehicles": sw.n,
-                                           "law": sw.cfg.agent.law, "duration_s": opts.duration_s,
-                                           "sample_period_s": opts.sample_period_s,
-                                           "seed": opts.seed,
+                                           "law": sw.cfg.agent.law, "duration_s": sw.opts.duration_s,
+                                           "sample_period_s": sw.opts.sample_period_s,
+                                           "seed": sw.opts.seed,
                                            "radius_m": sw.cfg.model_params.radius_m})
             sw.bus.add_tap(self.recorder.tap)
             sw.truth.on_sample = self.recorder.truth
@@ -70,10 +71,18 @@ class SwarmGroundStation:
                 lst = VehicleListener(sw.cfg.swarm.datum, self.station.on_vehicle,
                                       self.recorder.vehicle_fix if self.recorder else None)
                 self._listener = await open_listener("127.0.0.1", sw.gcs_port, lst)
-            log.warning("swarm monitor at %s", self.url)
+            log.info("swarm monitor at %s", self.url)
+        if getattr(sw.opts, "status", False):
+            from flockctl.gcs.status import SwarmStatus
+
+            self._status = SwarmStatus(sw, self.monitor, self.url,
+                                       str(self.recorder.path) if self.recorder else None)
+            await self._status.__aenter__()
         return self
 
     async def __aexit__(self, *exc: Any) -> None:
+        if self._status is not None:
+            await self._status.__aexit__(None, None, None)
         if self._listener is not None:
             self._listener.close()
         if self.web is not None:

@@ -208,13 +208,13 @@ async def test_token_required_off_loopback_and_when_set():
         await stop()
 
 
-async def test_cli_commands_go_through_a_running_ground_station():
+async def test_cli_commands_go_through_a_running_ground_station(tmp_path):
     hub, agents, station, web, stop = await started(2)
     base = f"http://127.0.0.1:{web.port}"
     try:
         await asyncio.sleep(0.5)
         # the config's swarm name must match the station's: write a config for "demo"
-        cfg = f"/tmp/flockctl-gcs-test-{web.port}.toml"
+        cfg = str(tmp_path / "demo.toml")
         with open(cfg, "w") as fh:
             fh.write('[swarm]\nname = "demo"\n')
         t0 = time.monotonic()

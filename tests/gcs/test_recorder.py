@@ -1,0 +1,124 @@
+"""MCAP recording: every payload with its receive time, readable by mcap's own reader, after a
+crash too; replay of a recording without ground truth (the agents' published positions)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+
+from flockctl.frames import Datum
+from flockctl.gcs.recorder import RAW_ENCODING, Recorder, read_recording
+from flockctl.gcs.replay import Recording, replay_outputs
+from flockctl.transport import AgentState, Codec, Lifecycle, MemoryBus, MemoryHub, StartEpoch
+
+DATUM = Datum(47.397742, 8.545594, 488.0)
+
+
+async def test_bus_tap_records_everything_with_receive_times(tmp_path):
+    hub = MemoryHub()
+    path = tmp_path / "r.mcap"
+    rec = Recorder(path, "demo", DATUM, info={"source": "test"})
+    observer = MemoryBus(hub, "demo", None, DATUM)
+    observer.add_tap(rec.tap)
+    async with rec, observer, MemoryBus(hub, "demo", 3, DATUM) as agent:
+        t0 = time.time()
+        observer.publish_start(StartEpoch(epoch_id=1, t0_unix_s=t0))  # sent: recorded too
+        for k in range(20):
+            agent.publish_state(AgentState(agent_id=3, seq=k, t_s=t0 + 0.05 * k,
+                                           pos_enu_m=(1.0 * k, 2.0, 10.0), lifecycle=Lifecycle.FLOCKING))
+            await asyncio.sleep(0.005)
+        hub.put("flock/demo/state/3", b"garbage")
+        await asyncio.sleep(0.2)
+    meta, msgs = read_recording(path)
+    msgs = list(msgs)
+    assert meta["swarm"] == "demo" and meta["source"] == "test"
+    raw = [m for m in msgs if m.topic == "flock/demo/state/3"]
+    assert len(raw) == 21 and all(m.encoding == RAW_ENCODING for m in raw)
+    assert raw[-1].data == b"garbage"  # invalid payloads are kept, byte for byte
+    codec = Codec("demo", DATUM.tag, 3)
+    st = codec.decode(raw[5].data)
+    assert st.seq == 5 and raw[5].publish_time_ns == int(st.t_s * 1e9)
+    assert all(a.log_time_ns <= b.log_time_ns for a, b in zip(raw, raw[1:]))
+    assert abs(raw[0].log_time_ns * 1e-9 - t0) < 1.0
+    assert [m.topic for m in msgs if m.topic == "flock/demo/epoch"]
+    fixes = [json.loads(m.data) for m in msgs if m.topic == "/agents/3/fix"]
+    assert len(fixes) == 20 and abs(fixes[0]["latitude"] - DATUM.lat_deg - 2.0 / 111_200) < 1e-6
+    # the mcap library's own reader sees the same file (finished: summary and footer)
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        schemas = {s.name for s in reader.get_summary().schemas.values()}
+        assert "foxglove.LocationFix" in schemas
+        assert sum(1 for _ in reader.iter_messages()) == len(msgs)
+
+
+def test_a_crash_loses_at_most_the_last_flush(tmp_path):
+    """A recorder process killed with SIGKILL: the file reads up to the last complete record."""
+    path = tmp_path / "crash.mcap"
+    script = textwrap.dedent(f"""
+        import asyncio, sys, time
+        from flockctl.frames import Datum
+        from flockctl.gcs.recorder import Recorder
+        from flockctl.transport import AgentState, Codec
+        d = Datum(47.397742, 8.545594, 488.0)
+        c = Codec("demo", d.tag, 3)
+        async def main():
+            async with Recorder({str(path)!r}, "demo", d) as rec:
+                k = 0
+                while True:
+                    k += 1
+                    rec.tap("flock/demo/state/1", c.encode(AgentState(agent_id=1, seq=k, t_s=time.time(),
+                                                                      pos_enu_m=(0.0, 0.0, 1.0))))
+                    if k == 200:
+                        print("ready", flush=True)
+                    await asyncio.sleep(0.001)
+        asyncio.run(main())
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.3)
+    finally:
+        t_kill = time.time()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    meta, msgs = read_recording(path)
+    raw = [m for m in msgs if m.topic == "flock/demo/state/1"]
+    assert meta["swarm"] == "demo" and len(raw) >= 200
+    seqs = [Codec("demo", DATUM.tag, 3).decode(m.data).seq for m in raw]
+    assert seqs == list(range(1, len(seqs) + 1))  # nothing lost in the middle
+    assert t_kill - raw[-1].log_time_ns * 1e-9 < 0.5  # the loss is the last fraction of a second
+
+
+def test_replay_from_published_positions(tmp_path):
+    """No ground truth: a rigid row translating at 1 m/s east -> gamma 1, no dispersion."""
+    path = tmp_path / "field.mcap"
+    rec = Recorder(path, "demo", DATUM)
+    codec = Codec("demo", DATUM.tag, 3)
+    t0 = 1_800_000_000.0
+    rec._queue.append(("raw", "flock/demo/epoch", codec.encode(StartEpoch(epoch_id=1, t0_unix_s=t0)),
+                       int((t0 - 1) * 1e9)))
+    for k in range(int(40 / 0.05)):
+        t = t0 + 0.05 * k
+        for i in range(5):
+            st = AgentState(agent_id=i, seq=k, t_s=t, pos_enu_m=(3.0 * i + 1.0 * (t - t0), 0.5 * i, 10.0),
+                            lifecycle=Lifecycle.FLOCKING)
+            rec._queue.append(("raw", f"flock/demo/state/{i}", codec.encode(st), int((t + 0.01) * 1e9)))
+    rec.close()
+    r = Recording(path)
+    assert r.epoch.t0_unix_s == t0 and sorted(r.states) == list(range(5)) and not r.truth
+    summary = replay_outputs(path, tmp_path / "out", plots=False)
+    assert summary["extra"]["source"] == "agents' published positions"
+    res = summary["results"]
+    assert res["gamma_mean_after_30s"] > 0.999
+    assert res["velocity_dispersion_after_30s_m_s"] < 1e-6
+    assert abs(res["min_separation_m"] - np.hypot(3.0, 0.5)) < 1e-3
+    assert (tmp_path / "out" / "metrics.csv").exists() and (tmp_path / "out" / "summary.json").exists()
