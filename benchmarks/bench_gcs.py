@@ -19,7 +19,8 @@ real headless Chromium showing the page (Debian's chromium + chromedriver, via S
   until ``GET /api/command/<id>`` reports every agent acknowledged (polled every 5 ms), p50 / p99;
   and the server's own issue -> last acknowledgement.
 - Today's CLI (``flockctl gcs hold --via off``: a new process and a new Zenoh session) from its
-  start until the fake swarm receives the command, p50 / p99, with the same swarm.
+  start until the fake swarm receives the command, and until the command returns (it resends
+  for 0.6 s and lingers 0.5 s), p50 / p99, with the same swarm.
 """
 
 from __future__ import annotations
@@ -222,13 +223,14 @@ def measure_commands(n: int, trials: int, cli_trials: int, tmp: Path) -> dict:
             time.sleep(0.6)  # the resends are done
         while not heard.empty():
             heard.get()
-        cli = []
+        cli, cli_total = [], []
         for k in range(cli_trials):
             t0 = time.time()
             subprocess.run([sys.executable, "-m", "flockctl", "gcs", "hold" if k % 2 == 0 else "resume",
                             "--via", "off", "--zenoh-mode", "client", "--no-multicast",
                             "--zenoh-connect", f"tcp/127.0.0.1:{srv.zport}"],
                            check=True, capture_output=True, cwd=ROOT)
+            cli_total.append(time.time() - t0)
             first = None
             while True:
                 try:
@@ -243,6 +245,7 @@ def measure_commands(n: int, trials: int, cli_trials: int, tmp: Path) -> dict:
                 "server_ack_p50_ms": 1000 * pct(server_side, 50),
                 "server_ack_p99_ms": 1000 * pct(server_side, 99),
                 "cli_p50_ms": 1000 * pct(cli, 50), "cli_p99_ms": 1000 * pct(cli, 99),
+                "cli_total_p50_ms": 1000 * pct(cli_total, 50), "cli_total_p99_ms": 1000 * pct(cli_total, 99),
                 "trials": trials, "cli_trials": len(cli)}
     finally:
         fake.kill()
@@ -277,7 +280,9 @@ def main() -> int:
               f"p99 {c['api_p99_ms']:.0f} ms (server: issue -> last ack p50 {c['server_ack_p50_ms']:.0f} ms, "
               f"p99 {c['server_ack_p99_ms']:.0f} ms; {c['trials']} trials)")
         print(f"  today's CLI (flockctl gcs hold --via off): start -> agents receive p50 "
-              f"{c['cli_p50_ms']:.0f} ms, p99 {c['cli_p99_ms']:.0f} ms ({c['cli_trials']} trials)")
+              f"{c['cli_p50_ms']:.0f} ms, p99 {c['cli_p99_ms']:.0f} ms; the command's whole run (until the "
+              f"prompt returns) p50 {c['cli_total_p50_ms']:.0f} ms, p99 {c['cli_total_p99_ms']:.0f} ms "
+              f"({c['cli_trials']} trials)")
     return 0
 
 

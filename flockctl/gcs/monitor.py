@@ -348,9 +348,9 @@ class Monitor:
         self.now_s = max(self.now_s, now_s)
         now_s = self.now_s
         for a in self.agents.values():
-            age = now_s - a.rx_s if math.isfinite(a.rx_s) else math.inf
-            if a.left:
+            if a.left or a.states == 0:  # a member not heard yet is neither stale nor gone
                 continue
+            age = now_s - a.rx_s
             if age > self.p.expiry_s:
                 self._mark_left(a, now_s, f"silent for {age:.1f} s")
                 self._clear("stale", a.id)
@@ -398,16 +398,26 @@ class Monitor:
         self.version += 1
 
     # ---------------------------------------------------------------- output
-    def agent_dict(self, a: _Agent) -> dict:
+    def _neighbours(self) -> dict[int, list[int]]:
+        """Ids within the interaction radius of each agent still in the swarm (numpy, O(n^2))."""
+        live = [a for _, a in sorted(self.agents.items()) if not a.left]
+        if len(live) < 2:
+            return {}
+        pos = np.array([a.pos[:2] for a in live])
+        d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(axis=-1)
+        near = d2 <= self.p.radius_m ** 2
+        np.fill_diagonal(near, False)
+        ids = np.array([a.id for a in live])
+        return {a.id: ids[near[k]].tolist() for k, a in enumerate(live)}
+
+    def agent_dict(self, a: _Agent, neighbours: dict[int, list[int]] | None = None) -> dict:
         now = self.now_s
         speed = float(np.hypot(a.vel[0], a.vel[1]))
         heading = (math.degrees(math.atan2(a.vel[0], a.vel[1])) % 360.0) if speed > 0.05 else None
         age = now - a.rx_s if math.isfinite(a.rx_s) else None
-        neigh = []
-        if not a.left:
-            for b in self.agents.values():
-                if b is not a and not b.left and math.dist(a.pos[:2], b.pos[:2]) <= self.p.radius_m:
-                    neigh.append(b.id)
+        if neighbours is None:
+            neighbours = self._neighbours()
+        neigh = neighbours.get(a.id, []) if not a.left else []
         veh = self.vehicles.get(a.id + self.p.sysid_offset)
         return {
             "id": a.id,
@@ -423,8 +433,8 @@ class Monitor:
             "seq": a.seq,
             "neighbors": sorted(neigh),
             "member": a.member,
-            "stale": (not a.left) and ((age is not None and age > self.p.stale_s)
-                                       or (a.member_seen and not a.member)),
+            "stale": (not a.left) and a.states > 0 and ((age is not None and age > self.p.stale_s)
+                                                        or (a.member_seen and not a.member)),
             "fault": a.lifecycle is Lifecycle.FAULT,
             "left": a.left,
             "left_ago_s": None if a.left_s is None else round(now - a.left_s, 2),
@@ -435,10 +445,11 @@ class Monitor:
     def snapshot(self, history: bool = False) -> dict:
         """The JSON of ``GET /api/state``."""
         now = self.now_s
+        nb = self._neighbours()
         out = {
             "t_unix_s": now,
             "swarm": self.p.swarm,
-            "agents": [self.agent_dict(a) for _, a in sorted(self.agents.items())],
+            "agents": [self.agent_dict(a, nb) for _, a in sorted(self.agents.items())],
             "vehicles": [
                 {**{k: v for k, v in veh.items() if k != "rx_s"},
                  "age_s": round(now - veh["rx_s"], 3)} for _, veh in sorted(self.vehicles.items())

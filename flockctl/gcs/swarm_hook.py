@@ -55,7 +55,7 @@ class SwarmGroundStation:
             await self.recorder.__aenter__()
             self.monitor.info["recording"] = str(self.recorder.path)
         self.station = GroundStation(sw.bus, self.monitor, recorder=self.recorder, own_pump=False,
-                                     pull=sw._drain)
+                                     pull=self._pull)
         sw.observers.append(self.station.feed)
         await self.station.__aenter__()
         if self.bind:
@@ -79,6 +79,13 @@ class SwarmGroundStation:
                                        str(self.recorder.path) if self.recorder else None)
             await self._status.__aenter__()
         return self
+
+    def _pull(self) -> None:
+        """Every station tick: the runner's drain (which feeds the station), and the epoch the
+        runner announced itself (a bus does not hear its own publications)."""
+        self.swarm._drain()
+        if self.swarm.epoch is not None and self.monitor.epoch is not self.swarm.epoch:
+            self.monitor.epoch = self.swarm.epoch
 
     async def __aexit__(self, *exc: Any) -> None:
         if self._status is not None:

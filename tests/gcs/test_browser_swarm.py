@@ -41,7 +41,7 @@ def states_js() -> str:
 def test_page_against_sitl_swarm_of_6(tmp_path):
     drv = browser_or_skip()
     out = tmp_path / "swarm"
-    opts = SwarmOptions(vehicles=6, duration_s=30.0, out_dir=out, plots=False,
+    opts = SwarmOptions(vehicles=6, duration_s=32.0, out_dir=out, plots=False,
                         monitor=f"127.0.0.1:{free_port()}", seed=3)
     seen: dict = {}
 
@@ -107,8 +107,8 @@ def test_page_against_sitl_swarm_of_6(tmp_path):
             shot = out / "gcs_page.png"
             await asyncio.to_thread(drv.save_screenshot, str(shot))
             seen["shot"] = shot
-            # the others fly on; land them
-            sw.phase = "landing"
+            # the others fly on until the run's duration (its metrics need 30 s), then land
+            await sw.fly(max(0.0, sw.epoch.t0_unix_s + opts.duration_s - time.time()))
             await sw.land()
         return sw
 

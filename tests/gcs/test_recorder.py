@@ -122,3 +122,60 @@ def test_replay_from_published_positions(tmp_path):
     assert res["velocity_dispersion_after_30s_m_s"] < 1e-6
     assert abs(res["min_separation_m"] - np.hypot(3.0, 0.5)) < 1e-3
     assert (tmp_path / "out" / "metrics.csv").exists() and (tmp_path / "out" / "summary.json").exists()
+
+
+def _field_recording(path, seconds=40.0):
+    rec = Recorder(path, "demo", DATUM)
+    codec = Codec("demo", DATUM.tag, 3)
+    t0 = 1_800_000_000.0
+    rec._queue.append(("raw", "flock/demo/epoch", codec.encode(StartEpoch(epoch_id=1, t0_unix_s=t0)),
+                       int(t0 * 1e9)))
+    for k in range(int(seconds / 0.05)):
+        t = t0 + 0.05 * k
+        for i in range(3):
+            st = AgentState(agent_id=i, seq=k, t_s=t, pos_enu_m=(3.0 * i + (t - t0), 0.0, 10.0),
+                            lifecycle=Lifecycle.FLOCKING)
+            rec._queue.append(("raw", f"flock/demo/state/{i}", codec.encode(st), int((t + 0.01) * 1e9)))
+    rec.close()
+    return t0
+
+
+async def test_replay_served_into_the_monitor_with_seek(tmp_path):
+    import aiohttp
+
+    from flockctl.gcs.monitor import Monitor, MonitorParams
+    from flockctl.gcs.replay import Player
+    from flockctl.gcs.server import WebServer
+    from flockctl.gcs.station import GroundStation
+
+    path = tmp_path / "f.mcap"
+    _field_recording(path)
+    monitor = Monitor(MonitorParams(swarm="demo"))
+    player = Player(Recording(path), monitor, speed=10.0)
+    station = GroundStation(None, monitor, own_pump=False)
+    station.replay = player
+    async with WebServer(station, "127.0.0.1", 0) as web, aiohttp.ClientSession() as http:
+        base = f"http://127.0.0.1:{web.port}"
+        async with http.post(base + "/api/replay", json={"seek_s": 20.0, "paused": True}) as r:
+            st = await r.json()
+        assert st["t_s"] == 20.0 and st["paused"] and st["duration_s"] >= 39.9
+        async with http.get(base + "/api/state") as r:
+            snap = await r.json()
+        assert [a["id"] for a in snap["agents"]] == [0, 1, 2]
+        assert abs(snap["agents"][0]["pos_enu_m"][0] - 20.0) < 0.1
+        assert abs(snap["agents"][0]["speed_m_s"] - 1.0) < 0.01
+        async with http.post(base + "/api/replay", json={"seek_s": 5.0}) as r:  # backwards
+            assert (await r.json())["t_s"] == 5.0
+        async with http.get(base + "/api/state") as r:
+            assert abs((await r.json())["agents"][0]["pos_enu_m"][0] - 5.0) < 0.1
+        async with http.post(base + "/api/command", json={"kind": "hold"}) as r:
+            assert r.status == 400 and "replay" in (await r.json())["error"]
+        async with http.post(base + "/api/replay", json={"speed": 1e6}) as r:
+            assert r.status == 400
+        task = asyncio.create_task(player.run())
+        async with http.post(base + "/api/replay", json={"paused": False}) as r:
+            pass
+        await asyncio.sleep(0.6)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        assert 8.0 <= player.status()["t_s"] <= 12.0  # 10x for ~0.6 s from 5 s

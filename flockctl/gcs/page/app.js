@@ -16,7 +16,8 @@ const flock = window.__flock = {
   state: null, updates: 0, latencies: [], lastSeq: {}, selected: new Set(), trails: {},
   series: { t: [], gamma: [], sep: [], disp: [], nb: [] }, rateTimes: [], errors: 0,
 };
-const view = { cx: 0, cy: 0, scale: 8, fitted: false, drag: null };
+// auto: the view follows the flock until the operator zooms or pans (double-click: follow again)
+const view = { cx: 0, cy: 0, scale: 8, auto: true, drag: null };
 const $ = (id) => document.getElementById(id);
 
 // ------------------------------------------------------------------------- data in
@@ -140,7 +141,9 @@ function renderTable(s) {
     c[6].textContent = fmt(a.age_s, 2);
     c[7].textContent = a.left ? "-" : a.neighbors.length;
     const v = a.vehicle !== null ? veh.get(a.vehicle) : null;
-    c[8].textContent = v ? (v.mode || "?") + (v.armed ? " armed" : "") : "-";
+    c[8].textContent = v ? (v.mode || "?") : "-";
+    c[8].title = v ? "vehicle " + v.sysid + (v.armed ? ", armed" : ", disarmed") + ", heard " + fmt(v.age_s, 1) + " s ago" : "";
+    c[8].className = v && !v.armed ? "disarmed" : "";
     c[9].textContent = "";
     const flag = (cls, text) => { const f = document.createElement("span"); f.className = "flag " + cls; f.textContent = text; c[9].appendChild(f); };
     if (a.left) flag("left", "left " + fmt(a.left_ago_s, 0) + " s ago");
@@ -266,7 +269,7 @@ function setupControls() {
   cv.addEventListener("wheel", (e) => {
     e.preventDefault();
     const f = Math.exp(-e.deltaY * 0.0015);
-    view.scale = Math.min(400, Math.max(0.05, view.scale * f)); view.fitted = true; scheduleDraw();
+    view.scale = Math.min(400, Math.max(0.05, view.scale * f)); view.auto = false; scheduleDraw();
   }, { passive: false });
   cv.addEventListener("mousedown", (e) => { view.drag = [e.clientX, e.clientY, view.cx, view.cy, false]; });
   window.addEventListener("mouseup", (e) => {
@@ -278,9 +281,9 @@ function setupControls() {
     const dx = e.clientX - view.drag[0], dy = e.clientY - view.drag[1];
     if (Math.abs(dx) + Math.abs(dy) > 3) view.drag[4] = true;
     view.cx = view.drag[2] - dx / view.scale; view.cy = view.drag[3] + dy / view.scale;
-    view.fitted = true; scheduleDraw();
+    view.auto = false; scheduleDraw();
   });
-  cv.addEventListener("dblclick", () => { view.fitted = false; scheduleDraw(); });
+  cv.addEventListener("dblclick", () => { view.auto = true; scheduleDraw(); });
 }
 
 function pickAgent(e) {
@@ -313,9 +316,11 @@ function fit(s) {
   if (!pts.length) return;
   let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
   for (const p of pts) { x0 = Math.min(x0, p[0]); x1 = Math.max(x1, p[0]); y0 = Math.min(y0, p[1]); y1 = Math.max(y1, p[1]); }
-  view.cx = (x0 + x1) / 2; view.cy = (y0 + y1) / 2;
-  view.scale = Math.min(60, 0.8 * Math.min(W / Math.max(x1 - x0, 10), H / Math.max(y1 - y0, 10)));
-  view.fitted = true;
+  const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+  const scale = Math.min(60, 0.75 * Math.min(W / Math.max(x1 - x0, 10), H / Math.max(y1 - y0, 10)));
+  // follow smoothly; re-zoom only when the flock no longer fits or became much smaller
+  view.cx += 0.3 * (cx - view.cx); view.cy += 0.3 * (cy - view.cy);
+  if (scale < view.scale || scale > 1.6 * view.scale) view.scale = scale;
 }
 
 function draw() {
@@ -330,7 +335,7 @@ function draw() {
   g.fillStyle = "#0c1014"; g.fillRect(0, 0, W, H);
   const s = flock.state;
   if (!s) { drawPlots(); return; }
-  if (!view.fitted) fit(s);
+  if (view.auto) fit(s);
   // metric grid
   const step = niceStep(60 / view.scale);
   g.strokeStyle = "#1c252f"; g.lineWidth = 1; g.fillStyle = "#4d5a68"; g.font = "10px sans-serif";
