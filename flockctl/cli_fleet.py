@@ -21,7 +21,7 @@ def _vec2(text: str) -> tuple[float, float]:
     try:
         vx, vy = (float(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError("expected VX,VY (m/s, east and north)") from None
+        raise argparse.ArgumentTypeError("expected two numbers: VX,VY (m/s) or E,N (m), east and north") from None
     return vx, vy
 
 
@@ -77,7 +77,11 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
                    state_source=state_source)
     try:
         async with link, bus:
-            code = await Agent(agent_id, cfg, link, bus).run()
+            agent = Agent(agent_id, cfg, link, bus)
+            # SIGUSR1 / SIGUSR2: mute / unmute the agent's bus traffic (a lost network, for tests)
+            loop.add_signal_handler(signal.SIGUSR1, agent.set_muted, True)
+            loop.add_signal_handler(signal.SIGUSR2, agent.set_muted, False)
+            code = await agent.run()
     except asyncio.CancelledError:
         log.warning("agent %d: stopped by signal", agent_id)
         return 130
@@ -92,8 +96,9 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     from flockctl.swarm import SwarmOptions, print_summary, run_swarm
 
     opts = SwarmOptions(
-        vehicles=args.vehicles, duration_s=args.duration, out_dir=Path(args.out), link=args.link,
-        config=args.config, law=args.law, migrate_m_s=args.migrate, seed=args.seed,
+        vehicles=args.vehicles, reserve=args.reserve, duration_s=args.duration,
+        out_dir=Path(args.out), link=args.link,
+        config=args.config, law=args.law, migrate_m_s=args.migrate, goto_m=args.goto, seed=args.seed,
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
         monitor=args.monitor, record=not args.no_record, status=not args.no_status,
@@ -129,8 +134,13 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--link", choices=["pymavlink", "mavsdk"], default="pymavlink")
     p.add_argument("--law", choices=["field", "position", "nothreshold"])
     p.add_argument("--migrate", type=_vec2, help="migration velocity VX,VY (m/s, east, north)")
+    p.add_argument("--goto", type=_vec2,
+                   help="at t0, send GOTO E,N (m, ENU about the datum; the spawn is centred on 0,0)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--faults", help="sim_bridge fault script (TOML/JSON)")
+    p.add_argument("--reserve", type=int, default=0, metavar="K",
+                   help="K more vehicles on the ground (ids N..N+K-1), agents started by a join event")
+    p.add_argument("--faults", help="fault file (TOML/JSON): sim_bridge's [[event]] tables and"
+                   " agent-side [[agent_event]] tables (docs/agent.md)")
     p.add_argument("--packet-loss", type=float, default=0.0,
                    help="loss ratio on every MAVLink link, both ways (0..1)")
     p.add_argument("--bridges", type=int, default=1,

@@ -36,6 +36,7 @@ from flockctl.agent import load_agent_config
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
 from flockctl.sim import SimConfig, SimResult, write_outputs
+from flockctl.swarm_events import FaultPlan, VehicleEvent, load_fault_plan
 from flockctl.transport import (
     AgentState,
     Command,
@@ -57,12 +58,17 @@ RELAY_PERIOD_S = 0.05
 @dataclass(frozen=True)
 class SwarmOptions:
     vehicles: int = 10
+    #: K more vehicles (ids vehicles..vehicles+K-1) on the ground beside the flock, their agents
+    #: started only by a ``join`` agent event (--faults)
+    reserve: int = 0
     duration_s: float = 100.0
     out_dir: Path = Path("out/swarm")
     link: str = "pymavlink"
     config: Path | None = None
     law: str | None = None
     migrate_m_s: tuple[float, float] | None = None
+    #: a GOTO (E, N in the shared frame, m) published on the bus at the epoch's t0
+    goto_m: tuple[float, float] | None = None
     seed: int = 0
     faults: str | None = None
     plots: bool = True
@@ -95,10 +101,14 @@ class SwarmOptions:
     def __post_init__(self) -> None:
         if not isinstance(self.vehicles, int) or self.vehicles < 1:
             raise ValueError("vehicles must be an integer >= 1")
+        if not isinstance(self.reserve, int) or self.reserve < 0:
+            raise ValueError("reserve must be an integer >= 0")
         if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
             raise ValueError("duration must be > 0")
         if not 0.0 <= self.packet_loss < 1.0:
             raise ValueError("packet loss must be in [0, 1)")
+        if self.migrate_m_s is not None and self.goto_m is not None:
+            raise ValueError("give either a migration or a goto, not both")
         if not isinstance(self.bridges, int) or not 1 <= self.bridges <= self.vehicles:
             raise ValueError("bridges must be an integer in 1..vehicles")
         if self.bridges > 1 and self.faults:
@@ -245,7 +255,10 @@ class Swarm:
         if opts.migrate_m_s is not None:
             overrides.update(migrate_east_m_s=opts.migrate_m_s[0], migrate_north_m_s=opts.migrate_m_s[1])
         self.cfg = load_agent_config(opts.config, **overrides)
-        self.n = opts.vehicles
+        self.n_flock = opts.vehicles  # agents started at once
+        self.n = opts.vehicles + opts.reserve  # vehicles in sim_bridge (the reserve last)
+        self.plan: FaultPlan | None = None
+        self.muted: set[int] = set()
         self.states: dict[int, AgentState] = {}
         self.procs: dict[int, asyncio.subprocess.Process] = {}
         self.exit_codes: dict[int, list[int]] = {}
@@ -270,7 +283,12 @@ class Swarm:
         for d in ("logs", "records", "state"):
             (self.out / d).mkdir(exist_ok=True)
         rng = np.random.default_rng(self.opts.seed)
-        spawn = spawn_square(self.n, rng, self.opts.min_spawn_spacing_m)
+        spawn = spawn_square(self.n_flock, rng, self.opts.min_spawn_spacing_m)
+        if self.opts.reserve:  # a row of pads just west of the flock's square
+            k = np.arange(self.opts.reserve)
+            pads = np.stack([np.full(k.size, spawn[:, 0].min() - 4.0),
+                             spawn[:, 1].min() + 3.0 * k], axis=1)
+            spawn = np.concatenate([spawn, pads])
         (self.out / "spawn.json").write_text(json.dumps(spawn.round(3).tolist()))
         self.base_port = free_udp_ports(self.n)
         self.zenoh_port = free_tcp_port()
@@ -289,7 +307,11 @@ class Swarm:
             "--seed", str(self.opts.seed), "--log-level", "WARNING",
         ]
         if self.opts.faults:
-            args += ["--faults", str(self.opts.faults)]
+            self.plan = load_fault_plan(self.opts.faults, self.n)
+            if self.plan.bridge:  # sim_bridge gets its own [[event]] tables (timed by t)
+                bridge_faults = self.out / "faults_bridge.json"
+                bridge_faults.write_text(json.dumps(self.plan.bridge))
+                args += ["--faults", str(bridge_faults)]
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
         self.bridges = []
@@ -321,7 +343,7 @@ class Swarm:
 
             self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
         self._stack.push_async_callback(self._stop_agents)
-        for i in range(self.n):
+        for i in range(self.n_flock):
             await self.start_agent(i)
         return self
 
@@ -435,19 +457,19 @@ class Swarm:
     def lifecycle_count(self, *states: Lifecycle) -> int:
         return sum(1 for s in self.states.values() if s.lifecycle in states)
 
-    def command(self, kind: CommandKind, target: int | None = None, vel=None) -> None:
+    def command(self, kind: CommandKind, target: int | None = None, vel=None, goal=None) -> None:
         assert self.bus is not None
         self.bus.publish_command(Command(kind=kind, command_id=new_command_id(), target=target,
-                                         vel_enu_m_s=vel))
+                                         vel_enu_m_s=vel, goal_enu_m=goal))
         self.note(f"command {kind.name} -> {'all' if target is None else target}")
 
     async def start(self) -> bool:
         """All agents up -> START -> all hovering in OFFBOARD -> announce the epoch."""
-        ok = await self._wait("agents", lambda: len(self.states) >= self.n, self.opts.join_timeout_s)
+        ok = await self._wait("agents", lambda: len(self.states) >= self.n_flock, self.opts.join_timeout_s)
         self.phase = "take-off"
         self.command(CommandKind.START)
         ready = (Lifecycle.READY, Lifecycle.FLOCKING)
-        ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n,
+        ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n_flock,
                                self.opts.ready_timeout_s)
         mig = None
         if self.opts.migrate_m_s is not None:
@@ -457,9 +479,52 @@ class Swarm:
         assert self.bus is not None
         self.bus.publish_start(self.epoch)
         self.note(f"epoch 1 announced, t0 in {self.opts.epoch_delay_s:.1f} s")
+        if self.plan is not None and (self.plan.agent_events or self.plan.vehicle_events):
+            events = asyncio.create_task(self._run_fault_plan(self.plan), name="swarm-faults")
+            self._stack.callback(events.cancel)
         await asyncio.sleep(self.opts.epoch_delay_s)
         self.phase = "flocking"
+        if self.opts.goto_m is not None:
+            self.command(CommandKind.GOTO, goal=(float(self.opts.goto_m[0]), float(self.opts.goto_m[1]), 0.0))
         return ok
+
+    async def _run_fault_plan(self, plan: FaultPlan) -> None:
+        """The file's events timed by t_flock: agent events and sim_bridge faults, in time order."""
+        assert self.epoch is not None
+        timeline = sorted([(e.t_flock_s, 0, e) for e in plan.vehicle_events]
+                          + [(e.t_flock_s, 1, e) for e in plan.agent_events], key=lambda x: x[:2])
+        for t, _, ev in timeline:
+            await asyncio.sleep(max(self.epoch.t0_unix_s + t - time.time(), 0.0))
+            if isinstance(ev, VehicleEvent):
+                which = "all" if ev.vehicles is None else list(ev.vehicles)
+                reply = await self.bridge_request({"cmd": "fault", "vehicles": which, "set": ev.changes})
+                self.note(f"fault {ev.changes} -> vehicles {which}: {'ok' if reply.get('ok') else reply}")
+                continue
+            ids = range(self.n) if ev.agents is None else ev.agents
+            for i in ids:
+                await self.agent_event(i, ev.action)
+
+    async def agent_event(self, i: int, action: str) -> None:
+        """One agent-side event (--faults [[agent_event]]): kill | restart | mute | unmute | land | join."""
+        p = self.procs.get(i)
+        running = p is not None and p.returncode is None
+        if action == "kill":
+            self.kill_agent(i, signal.SIGKILL)
+        elif action == "restart":
+            if running:
+                self.kill_agent(i, signal.SIGKILL)
+            await self.start_agent_after_exit(i)
+        elif action in ("mute", "unmute"):
+            if running:  # the agent's SIGUSR1 / SIGUSR2 handlers (cli_fleet): its bus goes quiet / back
+                p.send_signal(signal.SIGUSR1 if action == "mute" else signal.SIGUSR2)
+                (self.muted.add if action == "mute" else self.muted.discard)(i)
+                self.note(f"agent {i} {action}d")
+        elif action == "land":
+            self.command(CommandKind.LAND, target=i)
+        elif action == "join":
+            if not running:
+                await self.start_agent(i)
+                self.note(f"agent {i} joins")
 
     async def fly(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -505,8 +570,12 @@ class Swarm:
             fm = flock_metrics(pos[s][a, :2], vel[s][a, :2], model.radius_m)
             for k, v in fm.as_dict().items():
                 cols[k][s] = v
+        field_law = self.cfg.agent.law == "field"
         cfg = SimConfig(model=model, agents=max(self.n, 2), duration_s=dur,
-                        sample_period_s=self.opts.sample_period_s, seed=self.opts.seed)
+                        sample_period_s=self.opts.sample_period_s, seed=self.opts.seed,
+                        law="field" if field_law else "paper",
+                        migrate_m_s=tuple(map(float, self.opts.migrate_m_s)) if self.opts.migrate_m_s else None,
+                        goto_m=tuple(map(float, self.opts.goto_m)) if self.opts.goto_m and field_law else None)
         res = SimResult(cfg, grid, pos[:, :, :2], vel[:, :, :2], cols)
         # Whole-flight safety figures (take-off and landing included), 3D true distances.
         min3d = math.inf
@@ -521,9 +590,11 @@ class Swarm:
             ~last["armed"] & (last["landed"] == ON_GROUND) & ~last["failed"])] if last else []
         extra = {
             "vehicles": self.n,
+            "reserve": self.opts.reserve,
             "link": self.opts.link,
             "law": self.cfg.agent.law,
             "migrate_m_s": self.opts.migrate_m_s,
+            "goto_m": self.opts.goto_m,
             "packet_loss": self.opts.packet_loss,
             "zenoh_relay": self.opts.use_relay,
             "min_separation_3d_whole_flight_m": min3d,
@@ -584,6 +655,12 @@ def print_summary(summary: dict) -> None:
     print(f"  min separation while flocking       {r['min_separation_m']:.2f} m   "
           f"(whole flight, 3D: {x.get('min_separation_3d_whole_flight_m', float('nan')):.2f} m)")
     print(f"  collisions (pairs < 0.5 m)          {r['collisions_max']}")
+    if "goto_error_final_m" in r:
+        print(f"  goto: centroid to the goal at end   {r['goto_error_final_m']:.2f} m   "
+              f"(speed {r['centroid_speed_final_m_s']:.3f} m/s)")
+    elif "centroid_drift_after_30s_m_s" in r:
+        print(f"  centroid velocity - command, 30 s+  {r['centroid_drift_after_30s_m_s']:.3f} m/s mean   "
+              f"({r['centroid_vel_error_max_after_30s_m_s']:.3f} max)")
     print(f"  landed                              {len(x.get('landed', []))}/{x.get('vehicles')}")
     codes = x.get("agent_exit_codes", {})
     bad = {k: v for k, v in codes.items() if any(c != 0 for c in v)}

@@ -1,7 +1,7 @@
 """``flockctl gcs`` and ``flockctl replay``: the ground station's command line.
 
     flockctl gcs serve [--bind [HOST:]PORT] [--router ENDPOINT] [--mavlink-port 14550] [--record FILE]
-    flockctl gcs status|start|hold|resume|land|rtl|kill|migrate VX,VY|epoch [--target ID] [--via URL]
+    flockctl gcs status|start|hold|resume|land|rtl|kill|migrate VX,VY|goto E,N|station|epoch [--target ID] [--via URL]
     flockctl replay FILE [--out DIR] [--serve [HOST:]PORT] [--speed X]
 
 The one-shot commands talk to a running ``gcs serve`` when there is one (``--via``, default:
@@ -27,7 +27,10 @@ from pathlib import Path
 log = logging.getLogger("flockctl")
 
 DEFAULT_BIND = "127.0.0.1:8470"
-ACTIONS = ["serve", "status", "start", "hold", "resume", "land", "rtl", "kill", "migrate", "epoch"]
+ACTIONS = ["serve", "status", "start", "hold", "resume", "land", "rtl", "kill", "migrate", "goto",
+           "station", "epoch"]
+#: actions a running ``gcs serve`` takes (POST /api/command); the others open their own session
+VIA_SERVER = ("status", "start", "hold", "resume", "land", "rtl", "kill", "migrate")
 
 
 def _cfg(args):
@@ -41,7 +44,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     cfg = _cfg(args)
     if args.action == "serve":
         return asyncio.run(_serve(cfg, args))
-    if args.action != "epoch":
+    if args.action in VIA_SERVER:
         url = _find_server(args, cfg.swarm.name)
         if url is not None:
             return _via_server(url, args)
@@ -210,14 +213,21 @@ async def _gcs(cfg, args) -> int:
             bus.publish_start(ep)
             print(f"announced epoch {ep.epoch_id} at t0 = {ep.t0_unix_s:.3f}")
         else:
-            kind = CommandKind[args.action.upper()]
-            vel = None
+            # station = keep station where the flock is (a migration at 0 m/s: the frame ramps to rest)
+            kind = CommandKind.MIGRATE if args.action == "station" else CommandKind[args.action.upper()]
+            vel = goal = None
             if kind is CommandKind.MIGRATE:
-                if args.velocity is None:
+                if args.velocity is None and args.action != "station":
                     raise SystemExit("flockctl: error: migrate needs VX,VY (m/s, east and north)")
-                vel = (float(args.velocity[0]), float(args.velocity[1]), 0.0)
+                v = args.velocity or (0.0, 0.0)
+                vel = (float(v[0]), float(v[1]), 0.0)
+            if kind is CommandKind.GOTO:
+                if args.velocity is None:
+                    raise SystemExit("flockctl: error: goto needs E,N (m, in the swarm's ENU frame)")
+                goal = (float(args.velocity[0]), float(args.velocity[1]), 0.0)
             target = args.target if args.target is not None else None
-            cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel)
+            cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel,
+                          goal_enu_m=goal)
             for _ in range(3):  # reliable put, resent: agents de-duplicate by command id
                 bus.publish_command(cmd)
                 await asyncio.sleep(0.2)
@@ -255,7 +265,8 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
 
     p = sub.add_parser("gcs", help="ground station: serve the live monitor, or watch and command a swarm")
     p.add_argument("action", choices=ACTIONS)
-    p.add_argument("velocity", nargs="?", type=_vec2, help="for migrate: VX,VY m/s")
+    p.add_argument("velocity", nargs="?", type=_vec2,
+                   help="for migrate: VX,VY m/s; for goto: E,N m (ENU about the swarm's datum)")
     p.add_argument("--config", type=Path)
     p.add_argument("--target", type=int, help="one agent id (default: all)")
     p.add_argument("--wait", type=float, default=2.0, help="status: listen this long, s")

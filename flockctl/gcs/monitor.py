@@ -62,6 +62,8 @@ ACK_STATES: dict[CommandKind, frozenset[Lifecycle]] = {
     CommandKind.KILL: frozenset({Lifecycle.FAULT}),
     CommandKind.MIGRATE: frozenset(),  # not observable in a lifecycle: "sent"
 }
+for _k in CommandKind:  # kinds without a lifecycle of their own (goto, ...): "sent"
+    ACK_STATES.setdefault(_k, frozenset())
 _FAILSAFE = frozenset({Lifecycle.HOLD, Lifecycle.LANDING, Lifecycle.RTL, Lifecycle.FAULT})
 
 
