@@ -2,9 +2,10 @@
 
     flockctl agent --id ID [--config FILE] [--mavlink URL] [--link pymavlink|mavsdk]
     flockctl swarm [--vehicles N] [--config FILE] [--duration S] [--out DIR] [--link ...]
-    flockctl gcs   status|start|hold|resume|land|rtl|kill|migrate VX,VY|goto E,N|station  [--config FILE]
     flockctl preflight [--config FILE] --mavlink URL [--id ID]
     flockctl keys  init [--out DIR] [--swarm NAME] [--agents N]
+
+The ground station's commands (``flockctl gcs ...``, ``flockctl replay``) are in flockctl/gcs/cli.py.
 """
 
 from __future__ import annotations
@@ -166,72 +167,12 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         faults=args.faults, plots=not args.no_plots, packet_loss=args.packet_loss,
         relay={"auto": None, "on": True, "off": False}[args.relay],
         secure=args.secure,
+        monitor=args.monitor, record=not args.no_record, status=not args.no_status,
         bridges=args.bridges,
     )
     summary = asyncio.run(run_swarm(opts, announce=lambda line: print(line, flush=True)))
     print_summary(summary)
     return 0 if summary["ok"] else 1
-
-
-# ---------------------------------------------------------------------------------- gcs
-
-
-def cmd_gcs(args: argparse.Namespace) -> int:
-    from flockctl.agent import load_agent_config
-
-    cfg = _security_overrides(_zenoh_overrides(load_agent_config(args.config), args), args)
-    return asyncio.run(_gcs(cfg, args))
-
-
-async def _gcs(cfg, args) -> int:
-    import time
-
-    from flockctl.security import bus_options
-    from flockctl.transport import AgentState, Command, CommandKind, StartEpoch, ZenohBus, new_command_id
-
-    async with ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
-                        **bus_options(cfg, ground_station=True)) as bus:
-        if args.action == "status":
-            seen: dict[int, AgentState] = {}
-            end = time.monotonic() + args.wait
-            while time.monotonic() < end:
-                for ev in bus.poll_events():
-                    if isinstance(ev, AgentState):
-                        seen[ev.agent_id] = ev
-                await asyncio.sleep(0.1)
-            epoch = await bus.query_epoch(timeout_s=1.0)
-            print(f"swarm {cfg.swarm.name}: {len(seen)} agents heard, members {sorted(bus.members())}, "
-                  f"epoch {epoch.epoch_id if epoch else '-'}")
-            for i, st in sorted(seen.items()):
-                p = ", ".join(f"{x:7.1f}" for x in st.pos_enu_m)
-                print(f"  agent {i:3d}  {st.lifecycle.name:9s}  pos ENU [{p}] m")
-            return 0
-        if args.action == "epoch":
-            ep = StartEpoch(epoch_id=args.epoch_id, t0_unix_s=time.time() + args.delay)
-            bus.publish_start(ep)
-            print(f"announced epoch {ep.epoch_id} at t0 = {ep.t0_unix_s:.3f}")
-        else:
-            # station = keep station where the flock is (a migration at 0 m/s: the frame ramps to rest)
-            kind = CommandKind.MIGRATE if args.action == "station" else CommandKind[args.action.upper()]
-            vel = goal = None
-            if kind is CommandKind.MIGRATE:
-                if args.velocity is None and args.action != "station":
-                    raise SystemExit("flockctl: error: migrate needs VX,VY (m/s, east and north)")
-                v = args.velocity or (0.0, 0.0)
-                vel = (float(v[0]), float(v[1]), 0.0)
-            if kind is CommandKind.GOTO:
-                if args.velocity is None:
-                    raise SystemExit("flockctl: error: goto needs E,N (m, in the swarm's ENU frame)")
-                goal = (float(args.velocity[0]), float(args.velocity[1]), 0.0)
-            target = args.target if args.target is not None else None
-            cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel,
-                          goal_enu_m=goal)
-            for _ in range(3):  # reliable put, resent: agents de-duplicate by command id
-                bus.publish_command(cmd)
-                await asyncio.sleep(0.2)
-            print(f"sent {kind.name} to {'all' if target is None else f'agent {target}'}")
-        await asyncio.sleep(0.5)
-    return 0
 
 
 def add_commands(sub: "argparse._SubParsersAction") -> None:
@@ -292,20 +233,12 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--secure", action="store_true",
                    help="security on: fresh keys in OUT/keys, signed commands and epochs, "
                         "authenticated states (docs/security.md)")
+    p.add_argument("--monitor", metavar="[HOST:]PORT",
+                   help="serve the ground station's live page for the run (e.g. 8470: loopback)")
+    p.add_argument("--no-record", action="store_true",
+                   help="do not record the swarm traffic to <out>/recording.mcap")
+    p.add_argument("--no-status", action="store_true", help="no live status on stderr while it runs")
     p.set_defaults(func=cmd_swarm)
-
-    p = sub.add_parser("gcs", help="ground station: watch and command a swarm over Zenoh")
-    p.add_argument("action", choices=["status", "start", "hold", "resume", "land", "rtl", "kill",
-                                      "migrate", "goto", "station", "epoch"])
-    p.add_argument("velocity", nargs="?", type=_vec2,
-                   help="for migrate: VX,VY m/s; for goto: E,N m (ENU about the swarm's datum)")
-    p.add_argument("--config", type=Path)
-    p.add_argument("--target", type=int, help="one agent id (default: all)")
-    p.add_argument("--wait", type=float, default=2.0, help="status: listen this long, s")
-    p.add_argument("--epoch-id", type=int, default=1)
-    p.add_argument("--delay", type=float, default=2.0, help="epoch: t0 = now + delay")
-    _add_zenoh_args(p)
-    p.set_defaults(func=cmd_gcs)
 
     p = sub.add_parser("keys", help="the swarm's keys: Ed25519 ground-station key, swarm key, TLS")
     p.add_argument("action", choices=["init"])

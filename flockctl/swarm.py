@@ -87,6 +87,12 @@ class SwarmOptions:
     #: security on (docs/security.md): fresh keys in out_dir/keys, the ground station signs
     #: commands and epochs, agents authenticate states and p(0) with the swarm key
     secure: bool = False
+    #: serve the ground station's live page for the run at [HOST:]PORT (flockctl/gcs/)
+    monitor: str | None = None
+    #: record all swarm traffic and the ground truth to <out>/recording.mcap
+    record: bool = True
+    #: a live status on stderr while the run goes on (rich on a TTY, plain lines otherwise)
+    status: bool = False
     #: sim_bridge processes the vehicles are split over (contiguous id ranges, --first-id): one
     #: swarm served by several bridges, as across machines (docs/sim_bridge.md)
     bridges: int = 1
@@ -194,6 +200,7 @@ class TruthRecorder(asyncio.DatagramProtocol):
         self._dec = msgspec.json.Decoder(_TruthDecoder)
         self.transport: asyncio.DatagramTransport | None = None
         self.bad = 0
+        self.on_sample = None  # (wall time, {"t_s", "vehicles"}) of each sample: the recorder
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -235,6 +242,8 @@ class TruthRecorder(asyncio.DatagramProtocol):
         self.landed.append(np.array([int(v["landed_state"]) for v in vs]))
         self.failed.append(np.array([bool(v.get("motor_failed", False)) for v in vs]))
         self.modes.append([str(v["mode"]) for v in vs])
+        if self.on_sample is not None:
+            self.on_sample(self.wall[-1], {"t_s": msg.t_s, "vehicles": vs})
 
     def latest(self) -> dict[str, Any] | None:
         if not self.wall:
@@ -268,6 +277,10 @@ class Swarm:
         self.truth = TruthRecorder(self.n)
         self.bridge = None
         self._log_files: list[Any] = []
+        self.observers: list[Any] = []  # called with every bus event the runner drains
+        self.phase = "spawning"
+        self.gcs = None  # flockctl.gcs.swarm_hook.SwarmGroundStation
+        self.gcs_port = 0
 
     @property
     def zenoh_endpoint(self) -> str:
@@ -302,10 +315,12 @@ class Swarm:
         transport, _ = await loop.create_datagram_endpoint(lambda: self.truth, local_addr=("127.0.0.1", 0))
         self._stack.callback(transport.close)
         truth_port = transport.get_extra_info("sockname")[1]
+        if self.opts.monitor:  # the vehicles' own telemetry for the monitor (PX4's GCS link)
+            self.gcs_port = free_udp_ports(1)
         sw = self.cfg.swarm
         args = [
             "--vehicles", str(self.n), "--base-port", str(self.base_port), "--api-bind-base", "0",
-            "--gcs-port", "0", "--spawn", str(self.out / "spawn.json"),
+            "--gcs-port", str(self.gcs_port), "--spawn", str(self.out / "spawn.json"),
             "--home", f"{sw.datum_lat_deg},{sw.datum_lon_deg},{sw.datum_alt_m}",
             "--truth-port", str(truth_port), "--truth-rate", str(1.0 / self.opts.sample_period_s),
             "--seed", str(self.opts.seed), "--log-level", "WARNING",
@@ -358,6 +373,10 @@ class Swarm:
         self.bus = await self._stack.enter_async_context(
             ZenohBus(sw.name, None, sw.datum, config=zc, dims=3,
                      relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards))
+        if self.opts.record or self.opts.monitor or self.opts.status:
+            from flockctl.gcs.swarm_hook import SwarmGroundStation
+
+            self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
         self._stack.push_async_callback(self._stop_agents)
         for i in range(self.n_flock):
             await self.start_agent(i)
@@ -460,6 +479,8 @@ class Swarm:
         for ev in self.bus.poll_events():
             if isinstance(ev, AgentState):
                 self.states[ev.agent_id] = ev
+            for obs in self.observers:
+                obs(ev)
 
     async def _wait(self, what: str, pred, timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
@@ -484,6 +505,7 @@ class Swarm:
     async def start(self) -> bool:
         """All agents up -> START -> all hovering in OFFBOARD -> announce the epoch."""
         ok = await self._wait("agents", lambda: len(self.states) >= self.n_flock, self.opts.join_timeout_s)
+        self.phase = "take-off"
         self.command(CommandKind.START)
         ready = (Lifecycle.READY, Lifecycle.FLOCKING)
         ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n_flock,
@@ -500,6 +522,7 @@ class Swarm:
             events = asyncio.create_task(self._run_fault_plan(self.plan), name="swarm-faults")
             self._stack.callback(events.cancel)
         await asyncio.sleep(self.opts.epoch_delay_s)
+        self.phase = "flocking"
         if self.opts.goto_m is not None:
             self.command(CommandKind.GOTO, goal=(float(self.opts.goto_m[0]), float(self.opts.goto_m[1]), 0.0))
         return ok
@@ -547,6 +570,7 @@ class Swarm:
         await self._wait("flight", lambda: time.monotonic() >= end, seconds + 1.0)
 
     async def land(self) -> bool:
+        self.phase = "landing"
         for _ in range(3):
             self.command(CommandKind.LAND)
             await asyncio.sleep(0.3)
@@ -647,11 +671,14 @@ async def run_swarm(opts: SwarmOptions, announce=None) -> dict:
         await sw.fly(opts.duration_s)
         landed = await sw.land()
     res, extra = sw.result()
-    summary = write_outputs(res, sw.out, plots=opts.plots)
+    title = f"{extra['law']} law, SITL, N = {opts.vehicles}"
+    summary = write_outputs(res, sw.out, plots=opts.plots, title=title)
     crashed = {k: v for k, v in sw.exit_codes.items() if any(c not in (0,) for c in v)}
     summary["ok"] = bool(started and landed and extra["all_landed"] and not crashed)
     summary["wall_s"] = time.monotonic() - t0
     summary["out_dir"] = str(sw.out)
+    if sw.gcs is not None and sw.gcs.recorder is not None:
+        summary["recording"] = sw.gcs.recorder.path.name  # relative to the run's folder
     (sw.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
     return summary
 
@@ -687,4 +714,7 @@ def print_summary(summary: dict) -> None:
     rejected = x.get("bus_counters", {}).get("rejected") or {}
     if rejected:  # what the ground station's bus refused (docs/security.md)
         print(f"  bus inputs rejected (ground station) {', '.join(f'{k} {v}' for k, v in sorted(rejected.items()))}")
+    if summary.get("recording"):
+        print(f"  recording                           {summary['recording']} "
+              f"(flockctl replay {summary.get('out_dir')}/{summary['recording']})")
     print(f"  result: {'OK' if summary['ok'] else 'NOT OK'}   outputs in {summary.get('out_dir')}/")

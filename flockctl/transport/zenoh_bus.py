@@ -238,13 +238,17 @@ class ZenohBus(BusBase):
             key = str(sample.key_expr)
             payload = sample.payload
             size = len(payload)
+            data = None
             if size > MAX_RAW_BYTES:  # never copy a huge payload: refuse it by its length
                 kind, result = self.keys.segment_kind(key), PayloadError(
                     f"payload of {size} bytes exceeds {MAX_RAW_BYTES}")
             else:
-                kind, result = self._decode_for_key(key, payload.to_bytes())
+                data = payload.to_bytes()
+                kind, result = self._decode_for_key(key, data)
         except Exception:  # noqa: BLE001 - never raise into zenoh
             return
+        if self._taps and data is not None:  # the recorder: raw bytes as received
+            self._tap(key, data, False)
         if len(self._inbox) >= _MAX_INBOX:  # the loop is behind: drop here, not in memory
             self._inbox_dropped += 1
             return
