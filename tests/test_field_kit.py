@@ -55,3 +55,22 @@ def test_install_command_puts_the_files_in_place(tmp_path):
     problems = [ln for ln in (r.stdout + r.stderr).splitlines()
                 if ln.strip() and "/usr/local/bin/flockctl is not executable" not in ln]
     assert not problems, problems
+
+
+def test_field_profile_has_security_on_and_refuses_to_fly_without_keys(tmp_path):
+    """configs/field.toml turns security on; an agent without the swarm's keys exits 2 (a bad
+    config: systemd does not retry it) with a line naming the missing key file."""
+    import shutil
+    import subprocess
+    import sys
+
+    cfg = load_agent_config(ROOT / "configs" / "field.toml")
+    assert cfg.security.enabled
+    field = tmp_path / "field.toml"
+    shutil.copy(ROOT / "configs" / "field.toml", field)
+    out = subprocess.run(
+        [sys.executable, "-m", "flockctl", "agent", "--id", "0", "--config", str(field),
+         "--mavlink", "udpin:127.0.0.1:9"],
+        capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert "swarm.key" in out.stderr
