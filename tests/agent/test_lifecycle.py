@@ -255,7 +255,8 @@ async def operator_path(v: Vehicle) -> None:
 
 
 async def link_path(v: Vehicle) -> None:
-    """Link lost in READY (back: re-enter), in FLOCKING (never back: LOST); a new agent over the
+    """Link lost in READY (back: re-enter), in FLOCKING (never back: LOST); the agent restarted
+    over its vehicle in the air while the flock runs (JOIN_IN_AIR); a new agent over the
     holding vehicle with no flock (IDLE -> START_IN_AIR); link lost while landing and in RTL."""
     async with v.agent(link_lost_exit_s=4.0) as f:
         await f.start()
@@ -264,13 +265,21 @@ async def link_path(v: Vehicle) -> None:
         await asyncio.sleep(1.0)
         v.fault(api_cut=False)
         await f.state(S.READY, 20.0)
-        f.epoch(0.5)
+        running = f.epoch(0.5)
         await f.state(S.FLOCKING, 10.0)
         v.fault(api_cut=True)
         await f.state(S.LINK_LOST, 10.0)
         assert await f.end(20.0) is ExitCode.LINK_LOST
     v.fault(api_cut=False)
     assert v.truth()["armed"] and v.truth()["z"] > 1.0  # PX4 holds it
+    # The agent restarted over its vehicle, still in the air, while the flock runs: it rejoins.
+    async with v.agent(epoch=running, link_lost_exit_s=4.0) as f:
+        await f.state(S.FLOCKING, 30.0)
+        assert f.agent.transitions[0] == (S.CONNECTING, E.JOIN_IN_AIR, S.ENTERING)
+        v.fault(api_cut=True)
+        assert await f.end(20.0) is ExitCode.LINK_LOST
+    v.fault(api_cut=False)
+    assert v.truth()["armed"] and v.truth()["z"] > 1.0
     hub = MemoryHub()  # no flock running
     async with v.agent(hub=hub, link_lost_exit_s=3.0) as f:
         await f.state(S.IDLE, 20.0)
@@ -387,10 +396,17 @@ async def refusal_path(v: Vehicle) -> None:
         assert f.agent.transitions[-1] == (S.ARMING, E.REFUSED, S.FAULT)
     v.fault(prearm_fail="")
     async with v.agent() as f:
+        takeoff = f.link.takeoff
+
+        async def takeoff_without_fix(alt_m: float) -> None:
+            # Armed, and the fix lost just before the take-off goes out (deterministic: polling
+            # the vehicle for "armed" raced the agent's own take-off): PX4 cannot take off.
+            v.fault(gps="lost")
+            await takeoff(alt_m)
+
+        f.link.takeoff = takeoff_without_fix
         await f.state(S.IDLE, 20.0)
-        await f.command(CommandKind.START, S.ARMING, 20.0)
-        await until(lambda: v.truth()["armed"], 20.0)
-        v.fault(gps="lost")  # armed, the take-off not yet sent: PX4 cannot take off
+        f.send(CommandKind.START)  # it listens in IDLE; ARMING may be over before we look
         assert await f.end(30.0) is ExitCode.FAULT
         assert f.agent.transitions[-1] == (S.TAKEOFF, E.REFUSED, S.FAULT)
     v.fault(gps="ok")
