@@ -41,6 +41,7 @@ from flockctl.agent.orphans import OrphanTracker
 from flockctl.agent.navigation import Steering
 from flockctl.model.navigation import SteerCommand
 from flockctl.agent.record import FlightRecorder
+from flockctl.autopilot.port import LandedState
 from flockctl.agent.table import NeighbourTable
 from flockctl.errors import CommandRejected, FlockctlError, LinkError
 from flockctl.frames import enu_to_ned, fix_to_enu
@@ -441,6 +442,11 @@ class Agent:
         epoch = await self.bus.query_epoch(timeout_s=1.0)  # a running flock (late join / restart)?
         if epoch is not None and epoch != self.s.epoch:  # the bus's guard orders epochs
             self._set_epoch(epoch)
+        # In the air or on the ground decides the way in (JOIN / JOIN_IN_AIR here, START /
+        # START_IN_AIR in IDLE): wait (bounded) until the autopilot has said which (MAVSDK's
+        # landed state arrives after the first position).
+        with contextlib.suppress(TimeoutError):
+            await self.link.wait_for(lambda t: t.landed_state is not LandedState.UNDEFINED, 3.0)
         if self.s.epoch is None:
             return Event.LINK_UP
         return Event.JOIN_IN_AIR if self._in_air() else Event.JOIN
@@ -750,8 +756,9 @@ class Agent:
 
     # ------------------------------------------------------------------ helpers of the states
     def _in_air(self) -> bool:
-        tel = self.link.telemetry()
-        return bool(tel.armed and tel.in_air)
+        """The autopilot's landed state says flying (not "armed": a MAVSDK link may not have
+        read the armed flag of a vehicle that was armed before it connected)."""
+        return bool(self.link.telemetry().in_air)
 
     def _take_command(self) -> Command | None:
         cmd, self.s.command = self.s.command, None
