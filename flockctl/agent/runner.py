@@ -414,7 +414,7 @@ class Agent:
         if now - self._last_tick_m > 0.8:  # this process stalled: the setpoint stream had a gap
             self._interrupted_at = now
         self._last_tick_m = now
-        self._row = {}
+        self._row = {"wall": self.clock.time()}  # the row's wall_s: the tick's start
         event = await handler()
         self._write_record()
         self.counters["ticks"] += 1
@@ -771,7 +771,7 @@ class Agent:
         if nbrs is None:
             nbrs = self.table.arrays(self.clock.monotonic())
         pos = self.s.own_pos_m if self.s.own_pos_m is not None else np.full(3, np.nan)
-        now_wall = self.clock.time()
+        now_wall = r.get("wall", self.clock.time())
         acc = r.get("acc", np.zeros(2))
         ref = self.s.ref_pos_m
         self.recorder.write(
