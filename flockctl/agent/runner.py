@@ -512,17 +512,8 @@ class Agent:
         """READY and FLOCKING, first in every tick: link health, operator commands, the mode."""
         a = self.cfg.agent
         tel = self.link.telemetry()
-        if tel.heartbeat_age_s > a.link_timeout_s:
-            self._why = f"no HEARTBEAT for {tel.heartbeat_age_s:.1f} s"
-            log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
-            return Event.LINK_LOST
-        cmd = self._take_command()
-        if cmd is not None and (ev := self._command_event(cmd)) is not None:
+        if (ev := self._vehicle_checks(tel)) is not None:
             return ev
-        if not tel.armed:
-            self._why = f"mode {tel.mode.name}"
-            log.error("agent %d: vehicle disarmed in flight phase (mode %s)", self.id, tel.mode.name)
-            return Event.DISARMED
         now = self.clock.monotonic()
         stale_now = getattr(self.link, "stale_events", 0)
         if stale_now != self._stale_seen:  # the link's own guard stopped our stream
@@ -682,10 +673,15 @@ class Agent:
     async def _on_holding(self) -> Event | None:
         """HOLD (we commanded PX4 Hold) and PASSIVE (someone else's mode): the vehicle is not ours
         to fly; no setpoint, no automatic re-entry. Only RESUME / LAND / RTL / KILL leave it."""
-        a = self.cfg.agent
         tel = self.link.telemetry()
         self._update_own()
         self._row.update(action="passive" if self.state is S.PASSIVE else "hold")
+        return self._vehicle_checks(tel)
+
+    def _vehicle_checks(self, tel) -> Event | None:
+        """Every tick with the vehicle in the air and ours or held: the link's health, an
+        operator command, the vehicle disarmed by someone else (in that order)."""
+        a = self.cfg.agent
         if tel.heartbeat_age_s > a.link_timeout_s:
             self._why = f"no HEARTBEAT for {tel.heartbeat_age_s:.1f} s"
             log.error("agent %d: autopilot link lost (%.1f s)", self.id, tel.heartbeat_age_s)
