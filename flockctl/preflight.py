@@ -170,6 +170,9 @@ PARAMS = ("COM_OBL_RC_ACT", "COM_OF_LOSS_T", "NAV_DLL_ACT", "GF_ACTION", "GF_MAX
 
 
 def judge_autopilot(autopilot_type: int | None, version: str | None) -> Check:
+    if autopilot_type is None:  # the link does not report it (MAVSDK hides HEARTBEAT.autopilot)
+        return Check("autopilot", Level.WARN,
+                     "autopilot type not reported by this link (MAVSDK): PX4 assumed, not verified")
     if autopilot_type != MAV_AUTOPILOT_PX4:
         return Check("autopilot", Level.FAIL,
                      f"HEARTBEAT says MAV_AUTOPILOT {autopilot_type}, not PX4 (12): the agent speaks "

@@ -287,3 +287,13 @@ def test_params_against_the_swarm():
     assert lv["param MIS_TAKEOFF_ALT"] is Level.WARN and lv["param NAV_DLL_ACT"] is Level.WARN
     unread = judge_params({**good, "COM_OBL_RC_ACT": None}, cfg, home, 10.0)
     assert unread[0].level is Level.WARN and "not readable" in unread[0].detail
+
+
+def test_autopilot_type_unknown_is_a_warning_not_a_failure():
+    """A MAVSDK link does not report HEARTBEAT.autopilot: that is unverified (WARN), whereas a
+    HEARTBEAT that names another autopilot is a FAIL."""
+    from flockctl.preflight import Level, judge_autopilot
+
+    assert judge_autopilot(None, None).level is Level.WARN
+    assert judge_autopilot(3, "v4.5.0").level is Level.FAIL  # ArduPilot
+    assert judge_autopilot(12, "v1.16.0").level is Level.PASS
