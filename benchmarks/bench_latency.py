@@ -71,7 +71,12 @@ MSG_SET_POSITION_TARGET_LOCAL_NED = 84
 NEIGHBOUR_ID = 1
 BACKGROUND_FIRST_ID = 100
 EPOCH_ID = 1  # flockctl.swarm.Swarm announces epoch 1
-FAR_M = 30.0  # out of the model radius (7.5 m) and of the guards (1.2 m)
+# Out of the model radius (7.5 m) and of the guards (1.2 m), and near enough that the bus's speed
+# gate lets each trial's teleport in and out through: at the 100 m/s the config allows, a move of
+# d metres costs d/100 s of a 0.5 s credit refilled at real time. From 30 m the pair of moves cost
+# 0.59 s, so on a loaded machine (a short settle) the move in was refused and the agent never
+# reacted (4 of 40 trials missed); from 12 m it is 0.23 s.
+FAR_M = 12.0
 NEAR_M = 0.7  # inside the guards (1.2 m), outside the safety layer's breach distance (0.6 m)
 
 
@@ -308,6 +313,9 @@ class Trial:
     jump_m_s: float = math.nan
     setpoints_before: int = 0  # setpoints on the wire after the publish that did not jump
     settled: bool = True
+    # a missed trial: (ms after the publish, step along the away direction m/s) of each new
+    # setpoint seen in the detection window, so a miss says what the wire did instead
+    missed_steps: list[tuple[float, float]] = field(default_factory=list)
 
     @property
     def latency_s(self) -> float:
@@ -432,7 +440,10 @@ class Session:
                     if tr.t_wire_ns is None:
                         await asyncio.sleep(0.002)
         except TimeoutError:
-            pass
+            tr.missed_steps = self.steps_after(tr, tap.setpoints[k:])
+            log.warning("%s: trial seq %d not detected within 1 s (threshold %.3f m/s); steps "
+                        "along away after the publish (ms, m/s): %s", self.name, seq, threshold,
+                        [(round(a, 1), round(b, 3)) for a, b in tr.missed_steps])
         # Step back out and let the setpoint settle (the acceleration bound ramps it back).
         nb.pos = nb.far.copy()
         _, t_out = nb.publish_now()
@@ -462,6 +473,16 @@ class Session:
                 tr.setpoints_before = before
                 return
             before += 1
+
+    @staticmethod
+    def steps_after(tr: Trial, sps: list[WireSetpoint]) -> list[tuple[float, float]]:
+        out, prev = [], None
+        for sp in sps:
+            v = horizontal_enu(sp)
+            if prev is not None and not np.array_equal(v, prev) and sp.t_ns > tr.t_pub_ns:
+                out.append(((sp.t_ns - tr.t_pub_ns) * 1e-6, float((v - prev) @ tr.away_enu)))
+            prev = v
+        return out
 
     async def settle(self, sw: Swarm, tap: WireTap, t_out_ns: int, threshold: float) -> bool:
         min_s, quiet_n = max(0.15, 4.0 / self.rate), 3
