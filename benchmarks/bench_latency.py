@@ -15,7 +15,7 @@ How a trial works
   kernel on receipt (SO_TIMESTAMPNS; on loopback that is the agent's ``sendto``), so the stamps do
   not depend on this process's own scheduling.
 - Neighbour 1 publishes a valid 20 Hz AgentState stream (FLOCKING, its p(0) served for the
-  epoch), measured position and reference 30 m away: out of the model's radius and of every guard.
+  epoch), measured position and reference 12 m away: out of the model's radius and of every guard.
   At a random instant (seeded) it publishes a state whose *measured* position is 0.7 m from the
   agent's latest published position (its reference stays out of range, so only the separation
   guards see it). The field law's guard adds ~1.5 m/s away from it and the safety layer its own
