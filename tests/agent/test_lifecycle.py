@@ -101,7 +101,8 @@ class Vehicle:
 
     def truth(self):
         t = self.bridge.truth()
-        return {"armed": bool(t.armed[self.i]), "z": float(t.pos_enu_m[self.i, 2])}
+        return {"armed": bool(t.armed[self.i]), "z": float(t.pos_enu_m[self.i, 2]),
+                "mode": t.mode[self.i]}
 
     def fault(self, **changes) -> None:
         self.bridge.set_fault(self.i, **changes)
@@ -286,6 +287,9 @@ async def link_path(v: Vehicle) -> None:
         await f.command(CommandKind.START, S.READY, 30.0)
         assert (S.IDLE, E.START_IN_AIR, S.ENTERING) in f.agent.transitions
         await f.command(CommandKind.LAND, S.LANDING)
+        # LANDING is entered, then its first tick sends LAND: cut the link once the vehicle has
+        # it (on a loaded machine the cut otherwise came first and nothing landed the vehicle)
+        await until(lambda: v.truth()["mode"] == "AUTO_LAND", 10.0)
         v.fault(api_cut=True)
         assert await f.end(20.0) is ExitCode.LINK_LOST
     v.fault(api_cut=False)
@@ -293,6 +297,7 @@ async def link_path(v: Vehicle) -> None:
     async with v.agent(hub=hub, link_lost_exit_s=3.0) as f:
         await f.start()
         await f.command(CommandKind.RTL, S.RTL)
+        await until(lambda: v.truth()["mode"] in ("AUTO_RTL", "AUTO_LAND"), 10.0)
         v.fault(api_cut=True)
         assert await f.end(20.0) is ExitCode.LINK_LOST
     v.fault(api_cut=False)
@@ -468,8 +473,6 @@ SCENARIOS = (operator_path, link_path, hold_link_path, kill_path, hold_exits_pat
 
 @pytest.mark.slow
 @pytest.mark.timeout(420)
-@pytest.mark.xfail(strict=False, reason="passes alone (4 of 5 runs) but failed twice inside the "
-                   "full suite on a clean clone; cause not found yet (issue 10 stays open)")
 @pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
 async def test_walk_every_transition(tmp_path, kind, caplog):
     from sim_bridge.bridge import SimBridge
