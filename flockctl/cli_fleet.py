@@ -76,10 +76,43 @@ def cmd_agent(args: argparse.Namespace) -> int:
                             state_dir=args.state_dir)
     cfg = _security_overrides(_zenoh_overrides(cfg, args), args)
     return asyncio.run(_run_agent(args.id, cfg, args.mavlink, args.link,
-                                  "digest" if args.zenoh_digest else "direct"))
+                                  "digest" if args.zenoh_digest else "direct", args.bus_faults))
 
 
-async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct") -> int:
+def _apply_bus_faults(bus, path: Path) -> None:
+    """(Re)read the bus fault file (SIGHUP) and apply it; a bad file is logged, never fatal."""
+    from flockctl.errors import ConfigError
+    from flockctl.transport.faults import load_bus_faults
+
+    try:
+        bus.set_faults(load_bus_faults(path))
+    except ConfigError as exc:
+        log.error("bus faults not applied: %s", exc)
+
+
+def _write_bus_counters(bus, agent_id: int, record_dir: str | None) -> None:
+    """Append the bus's counters (what it refused) to RECORD_DIR/agent_<id>_bus.jsonl at exit:
+    the chaos report's 'bad inputs rejected' (flockctl/chaos.py)."""
+    if not record_dir:
+        return
+    import json
+    import time
+
+    c = bus.counters()
+    row = {"agent": agent_id, "t_unix_s": time.time(),
+           "invalid": {k.name: v for k, v in c.invalid.items() if v},
+           "rejected": dict(c.rejected), "datum_mismatch": c.datum_mismatch,
+           "duplicates": c.duplicates, "overflow": c.overflow,
+           "received": {k.name: v for k, v in c.received.items() if v}}
+    try:
+        with open(Path(record_dir) / f"agent_{agent_id}_bus.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+    except OSError as exc:
+        log.warning("agent %d: bus counters not written: %s", agent_id, exc)
+
+
+async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct",
+                     bus_faults: Path | None = None) -> int:
     from flockctl.agent import Agent
     from flockctl.autopilot import open_link
     from flockctl.security import bus_options
@@ -120,7 +153,13 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
                 # SIGUSR1 / SIGUSR2: mute / unmute the agent's bus traffic (a lost network, for tests)
                 loop.add_signal_handler(signal.SIGUSR1, agent.set_muted, True)
                 loop.add_signal_handler(signal.SIGUSR2, agent.set_muted, False)
-                code = await agent.run()
+                if bus_faults is not None:  # chaos tests: receive-path faults, re-read on SIGHUP
+                    _apply_bus_faults(bus, bus_faults)
+                    loop.add_signal_handler(signal.SIGHUP, _apply_bus_faults, bus, bus_faults)
+                try:
+                    code = await agent.run()
+                finally:
+                    _write_bus_counters(bus, agent_id, cfg.agent.record_dir)
     except asyncio.CancelledError:
         log.warning("agent %d: stopped by signal", agent_id)
         return 130
@@ -191,6 +230,9 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
                    help="take neighbours' states from the router's relay digest (large swarms)")
     p.add_argument("--mavlink-signing", action="store_true",
                    help="MAVLink 2 signing with the autopilot (key: KEYS/mavlink.key; pymavlink only)")
+    p.add_argument("--bus-faults", type=Path, metavar="FILE",
+                   help="chaos tests: loss / delay / partition of the bus's receive path from this "
+                        "JSON file, re-read on SIGHUP (docs/reliability.md)")
     _add_zenoh_args(p)
     p.set_defaults(func=cmd_agent)
 

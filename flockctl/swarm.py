@@ -36,7 +36,7 @@ from flockctl.agent import load_agent_config
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
 from flockctl.sim import SimConfig, SimResult, write_outputs
-from flockctl.swarm_events import FaultPlan, VehicleEvent, load_fault_plan
+from flockctl.swarm_events import FaultPlan, HostileSpec, VehicleEvent, load_fault_plan
 from flockctl.transport import (
     AgentState,
     Command,
@@ -281,6 +281,16 @@ class Swarm:
         self.phase = "spawning"
         self.gcs = None  # flockctl.gcs.swarm_hook.SwarmGroundStation
         self.gcs_port = 0
+        #: every change of an agent's published lifecycle: (flock time s, agent, lifecycle name)
+        self.lifecycle_log: list[tuple[float, int, str]] = []
+        #: per agent, the receive-path faults its bus has now (transport/faults.py), and the
+        #: partition's blocked ids: written to state/bus_faults_<i>.json, sent with SIGHUP
+        self.bus_faults: dict[int, dict[str, Any]] = {}
+        self.hostile_sent: list[dict[str, int]] = []
+        self._hostile_tasks: list[asyncio.Task] = []
+        self.setpoint_stats: list[dict] | None = None  # sim_bridge's (spstats.py), at the end
+        self.restarts: list[tuple[float, int]] = []  # (flock time, agent) of each fault restart
+        self._started_at: dict[int, float] = {}  # agent -> UNIX time its process started
 
     @property
     def zenoh_endpoint(self) -> str:
@@ -298,6 +308,8 @@ class Swarm:
         self.out.mkdir(parents=True, exist_ok=True)
         for d in ("logs", "records", "state"):
             (self.out / d).mkdir(exist_ok=True)
+        for old in (self.out / "records").glob("agent_*_bus.jsonl"):  # a reused out dir
+            old.unlink()
         rng = np.random.default_rng(self.opts.seed)
         if self.opts.spawn_enu_m is not None:  # a study's own spawn points
             spawn = np.asarray(self.opts.spawn_enu_m, dtype=float)
@@ -354,6 +366,10 @@ class Swarm:
                 BridgeProcess(a, startup_timeout_s=60.0)))
         self.bridge = self.bridges[0]
         self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
+        sp_bound = [self.cfg.safety.max_speed_m_s, self.cfg.safety.max_vertical_speed_m_s]
+        for b in self.bridges:  # count setpoints above the agents' own bounds (spstats.py)
+            with contextlib.suppress(OSError, TimeoutError, ValueError):
+                await self._request_to(b, {"cmd": "setpoints", "bound": sp_bound})
         if self.opts.packet_loss > 0:
             for b in self.bridges:
                 self.truth_control = ("127.0.0.1", b.ready["truth"]["control"])
@@ -386,6 +402,27 @@ class Swarm:
         await self._stack.aclose()
         for f in self._log_files:
             f.close()
+
+    async def _request_to(self, bridge, obj: dict) -> dict:
+        saved = self.truth_control
+        self.truth_control = ("127.0.0.1", bridge.ready["truth"]["control"])
+        try:
+            return await self.bridge_request(obj)
+        finally:
+            self.truth_control = saved
+
+    async def fetch_setpoint_stats(self) -> list[dict] | None:
+        """What every vehicle received as setpoints (sim_bridge's spstats), all bridges."""
+        out: list[dict] = []
+        try:
+            for b in self.bridges:
+                reply = await self._request_to(b, {"cmd": "setpoints"})
+                out += reply.get("setpoints", [])
+        except (OSError, TimeoutError, ValueError) as exc:
+            self.note(f"setpoint stats not fetched: {exc}")
+            return None
+        self.setpoint_stats = sorted(out, key=lambda r: r["id"])
+        return self.setpoint_stats
 
     async def bridge_request(self, obj: dict) -> dict:
         """One request to sim_bridge's ground-truth control socket (faults, snapshots)."""
@@ -420,16 +457,40 @@ class Swarm:
             cmd += ["--law", self.opts.law]
         if self.opts.use_relay:
             cmd += ["--zenoh-digest"]
+        if self.plan is not None and self.plan.bus_faults:  # zenoh / partition events
+            self._write_bus_faults(i)
+            cmd += ["--bus-faults", str(self._bus_faults_path(i))]
         if self.opts.secure:
             cmd += ["--keys", str(self.keys_dir.resolve())]
             if self.opts.link == "pymavlink":
                 cmd += ["--mavlink-signing"]
+        self._started_at[i] = time.time()
+        self.states.pop(i, None)  # the new process's first state is a lifecycle change
         logf = open(self.out / "logs" / f"agent_{i}.jsonl", "ab")
         self._log_files.append(logf)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.procs[i] = await asyncio.create_subprocess_exec(
             *cmd, stdout=logf, stderr=logf, stdin=asyncio.subprocess.DEVNULL, env=env)
         self.note(f"agent {i} started (pid {self.procs[i].pid})")
+
+    def _bus_faults_path(self, i: int) -> Path:
+        return self.out / "state" / f"bus_faults_{i}.json"
+
+    def _write_bus_faults(self, i: int) -> None:
+        f = self.bus_faults.get(i, {})
+        tmp = self._bus_faults_path(i).with_suffix(".tmp")
+        tmp.write_text(json.dumps({"loss": f.get("loss", 0.0), "delay_s": f.get("delay_s", 0.0),
+                                   "blocked": sorted(f.get("blocked", ()))}))
+        os.replace(tmp, self._bus_faults_path(i))  # the agent never reads half a file
+
+    def set_bus_faults(self, i: int, **changes: Any) -> None:
+        """Change agent i's receive-path faults (loss, delay_s, blocked) and tell it (SIGHUP)."""
+        self.bus_faults.setdefault(i, {}).update(changes)
+        self._write_bus_faults(i)
+        p = self.procs.get(i)
+        if p is not None and p.returncode is None:
+            p.send_signal(signal.SIGHUP)
+        self.note(f"agent {i} bus faults {self.bus_faults[i]}")
 
     def kill_agent(self, i: int, sig: int = signal.SIGKILL) -> None:
         """Kill an agent process (SIGKILL: a crash; no chance to hold)."""
@@ -478,6 +539,12 @@ class Swarm:
         assert self.bus is not None
         for ev in self.bus.poll_events():
             if isinstance(ev, AgentState):
+                if ev.t_s < self._started_at.get(ev.agent_id, -math.inf):
+                    continue  # a state of the process before a restart, drained late
+                old = self.states.get(ev.agent_id)
+                if old is None or old.lifecycle is not ev.lifecycle:
+                    t = time.time() - self.epoch.t0_unix_s if self.epoch else math.nan
+                    self.lifecycle_log.append((t, ev.agent_id, ev.lifecycle.name))
                 self.states[ev.agent_id] = ev
             for obs in self.observers:
                 obs(ev)
@@ -518,7 +585,8 @@ class Swarm:
         assert self.bus is not None
         self.bus.publish_start(self.epoch)
         self.note(f"epoch 1 announced, t0 in {self.opts.epoch_delay_s:.1f} s")
-        if self.plan is not None and (self.plan.agent_events or self.plan.vehicle_events):
+        if self.plan is not None and (self.plan.agent_events or self.plan.vehicle_events
+                                      or self.plan.hostile):
             events = asyncio.create_task(self._run_fault_plan(self.plan), name="swarm-faults")
             self._stack.callback(events.cancel)
         await asyncio.sleep(self.opts.epoch_delay_s)
@@ -531,17 +599,59 @@ class Swarm:
         """The file's events timed by t_flock: agent events and sim_bridge faults, in time order."""
         assert self.epoch is not None
         timeline = sorted([(e.t_flock_s, 0, e) for e in plan.vehicle_events]
-                          + [(e.t_flock_s, 1, e) for e in plan.agent_events], key=lambda x: x[:2])
+                          + [(e.t_flock_s, 1, e) for e in plan.agent_events]
+                          + [(e.t_flock_s, 2, e) for e in plan.hostile], key=lambda x: x[:2])
         for t, _, ev in timeline:
             await asyncio.sleep(max(self.epoch.t0_unix_s + t - time.time(), 0.0))
+            if isinstance(ev, HostileSpec):
+                self._start_hostile(ev)
+                continue
             if isinstance(ev, VehicleEvent):
                 which = "all" if ev.vehicles is None else list(ev.vehicles)
                 reply = await self.bridge_request({"cmd": "fault", "vehicles": which, "set": ev.changes})
                 self.note(f"fault {ev.changes} -> vehicles {which}: {'ok' if reply.get('ok') else reply}")
                 continue
             ids = range(self.n) if ev.agents is None else ev.agents
-            for i in ids:
-                await self.agent_event(i, ev.action)
+            if ev.action == "zenoh":
+                changes = {k: v for k, v in (("loss", ev.zenoh_loss), ("delay_s", ev.zenoh_delay_s))
+                           if v is not None}
+                for i in ids:
+                    self.set_bus_faults(i, **changes)
+            elif ev.action == "partition":  # each group drops every other group's traffic
+                everyone = {i for g in ev.groups for i in g}
+                for g in ev.groups:
+                    for i in g:
+                        self.set_bus_faults(i, blocked=sorted(everyone - set(g)))
+                self.note(f"partition {[list(g) for g in ev.groups]}")
+            elif ev.action == "heal":
+                for i in ids:
+                    if self.bus_faults.get(i, {}).get("blocked"):
+                        self.set_bus_faults(i, blocked=[])
+                self.note("partition healed")
+            else:
+                for i in ids:
+                    await self.agent_event(i, ev.action)
+
+    def _start_hostile(self, spec: HostileSpec) -> None:
+        """A hostile Zenoh client with no keys (flockctl/hostile.py), owned by this runner."""
+        from flockctl.hostile import run_hostile
+
+        def near():
+            st = self.states.get(spec.near)
+            return None if st is None else st.pos_enu_m
+
+        async def go():
+            try:
+                self.hostile_sent.append(await run_hostile(
+                    spec, self.zenoh_endpoint, self.cfg.swarm.name, self.cfg.swarm.datum.tag, near,
+                    seed=self.opts.seed + len(self._hostile_tasks)))
+                self.note(f"hostile node stopped: sent {self.hostile_sent[-1]}")
+            except Exception as exc:  # noqa: BLE001 - the hostile node never breaks the run
+                self.note(f"hostile node failed: {exc!r}")
+
+        self._hostile_tasks.append(asyncio.create_task(go(), name="swarm-hostile"))
+        self._stack.callback(self._hostile_tasks[-1].cancel)
+        self.note(f"hostile node starts: {', '.join(spec.attacks)} for {spec.duration_s:g} s")
 
     async def agent_event(self, i: int, action: str) -> None:
         """One agent-side event (--faults [[agent_event]]): kill | restart | mute | unmute | land | join."""
@@ -553,6 +663,7 @@ class Swarm:
             if running:
                 self.kill_agent(i, signal.SIGKILL)
             await self.start_agent_after_exit(i)
+            self.restarts.append((time.time() - self.epoch.t0_unix_s if self.epoch else math.nan, i))
         elif action in ("mute", "unmute"):
             if running:  # the agent's SIGUSR1 / SIGUSR2 handlers (cli_fleet): its bus goes quiet / back
                 p.send_signal(signal.SIGUSR1 if action == "mute" else signal.SIGUSR2)
@@ -585,6 +696,31 @@ class Swarm:
         return ok
 
     # ---------------------------------------------------------------- results
+    def trace(self):
+        """The ground truth recorded so far as a chaos.Trace (flock time)."""
+        from flockctl.chaos import Trace
+
+        if self.epoch is None or not self.truth.wall:
+            raise RuntimeError("no flight to evaluate")
+        return Trace(np.asarray(self.truth.wall) - self.epoch.t0_unix_s, np.stack(self.truth.pos),
+                     np.stack(self.truth.vel), np.stack(self.truth.armed), np.stack(self.truth.landed),
+                     np.stack(self.truth.failed), list(self.truth.modes))
+
+    def chaos_report(self) -> dict:
+        """The chaos report of this run (flockctl/chaos.py); needs a fault plan."""
+        from flockctl.chaos import chaos_report, read_bus_counters
+
+        assert self.plan is not None
+        return chaos_report(
+            self.trace(), self.plan, duration_s=self.opts.duration_s,
+            radius_m=self.cfg.model_params.radius_m, lifecycle_log=self.lifecycle_log,
+            setpoint_stats=self.setpoint_stats, bus_counters=read_bus_counters(self.out / "records"),
+            hostile_sent=self.hostile_sent, restarts=self.restarts,
+            flock_ids=tuple(sorted(self.procs)),
+            extra={"faults": str(self.opts.faults), "vehicles": self.n, "secure": self.opts.secure,
+                   "migrate_m_s": self.opts.migrate_m_s, "seed": self.opts.seed,
+                   "ground_station_rejected": _counters(self.bus).get("rejected", {})})
+
     def result(self) -> tuple[SimResult, dict]:
         """Metrics from ground truth over [t0, t0 + duration] on the flock's airborne vehicles."""
         if self.epoch is None or not self.truth.wall:
@@ -670,11 +806,20 @@ async def run_swarm(opts: SwarmOptions, announce=None) -> dict:
         started = await sw.start()
         await sw.fly(opts.duration_s)
         landed = await sw.land()
+        await sw.fetch_setpoint_stats()
     res, extra = sw.result()
+    if sw.plan is not None:  # --faults: the chaos report (docs/reliability.md)
+        from flockctl.chaos import write_report
+
+        rep = sw.chaos_report()
+        write_report(sw.out, rep, title=f"chaos report: {Path(str(opts.faults)).name}, N = {opts.vehicles}")
+        extra["chaos"] = {"ok": rep["ok"], "must_hold": rep["must_hold"]}
     title = f"{extra['law']} law, SITL, N = {opts.vehicles}"
     summary = write_outputs(res, sw.out, plots=opts.plots, title=title)
     crashed = {k: v for k, v in sw.exit_codes.items() if any(c not in (0,) for c in v)}
     summary["ok"] = bool(started and landed and extra["all_landed"] and not crashed)
+    if "chaos" in extra:  # a fault run is judged by its must-holds (killed agents, dead motors)
+        summary["ok"] = bool(started and extra["chaos"]["ok"])
     summary["wall_s"] = time.monotonic() - t0
     summary["out_dir"] = str(sw.out)
     if sw.gcs is not None and sw.gcs.recorder is not None:
@@ -714,6 +859,11 @@ def print_summary(summary: dict) -> None:
     rejected = x.get("bus_counters", {}).get("rejected") or {}
     if rejected:  # what the ground station's bus refused (docs/security.md)
         print(f"  bus inputs rejected (ground station) {', '.join(f'{k} {v}' for k, v in sorted(rejected.items()))}")
+    chaos = x.get("chaos")
+    if chaos:
+        for k, v in chaos["must_hold"].items():
+            print(f"  {v:<5} {k}")
+        print(f"  chaos report                        {summary.get('out_dir')}/report.md")
     if summary.get("recording"):
         print(f"  recording                           {summary['recording']} "
               f"(flockctl replay {summary.get('out_dir')}/{summary['recording']})")

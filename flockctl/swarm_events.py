@@ -18,6 +18,30 @@ One TOML (or JSON) file holds both sides::
     action = "kill"        # kill (SIGKILL) | restart | mute (stop its Zenoh traffic) | unmute
                            # | land (LAND to that agent) | join (start the agent of a reserve)
 
+    [[agent_event]]        # faults of the agents' Zenoh receive path (transport/faults.py)
+    t_flock = 20.0
+    agents = "all"
+    action = "zenoh"
+    zenoh_loss = 0.3       # fraction of received payloads dropped (0 heals)
+    zenoh_delay_s = 0.2    # every received payload delayed (0 heals)
+
+    [[agent_event]]        # a partition: each group drops the other groups' states and p(0)
+    t_flock = 30.0
+    action = "partition"
+    groups = [[0, 1, 2], [3, 4, 5]]
+
+    [[agent_event]]
+    t_flock = 45.0
+    action = "heal"        # the partition ends
+
+    [[hostile]]            # a hostile Zenoh client with no keys (flockctl/hostile.py)
+    t_flock = 20.0
+    duration_s = 20.0
+    rate_hz = 10.0
+    attacks = ["garbage", "nan", "impersonate", "forged_command", "wrong_key", "forged_epoch"]
+    impersonate = 0        # the id it claims
+    near = 1               # its fake position: 0.3 m from this agent
+
 Pure: parsing and validation only; errors name the file and the key (``FaultFileError``).
 """
 
@@ -32,7 +56,8 @@ from typing import Any
 
 from flockctl.errors import ConfigError
 
-ACTIONS = ("kill", "restart", "mute", "unmute", "land", "join")
+ACTIONS = ("kill", "restart", "mute", "unmute", "land", "join", "zenoh", "partition", "heal")
+ATTACKS = ("garbage", "nan", "impersonate", "forged_command", "wrong_key", "forged_epoch")
 
 
 class FaultFileError(ConfigError):
@@ -44,6 +69,22 @@ class AgentEvent:
     t_flock_s: float
     agents: tuple[int, ...] | None  # None = all
     action: str
+    zenoh_loss: float | None = None  # action "zenoh": None = unchanged
+    zenoh_delay_s: float | None = None
+    groups: tuple[tuple[int, ...], ...] = ()  # action "partition"
+
+
+@dataclass(frozen=True)
+class HostileSpec:
+    """A hostile node (``[[hostile]]``): from ``t_flock_s`` for ``duration_s`` it sends, at
+    ``rate_hz`` rounds a second, one payload of each of its ``attacks``."""
+
+    t_flock_s: float
+    duration_s: float
+    rate_hz: float = 10.0
+    attacks: tuple[str, ...] = ATTACKS
+    impersonate: int = 0
+    near: int = 1
 
 
 @dataclass(frozen=True)
@@ -60,6 +101,12 @@ class FaultPlan:
     bridge: dict[str, Any]  # what sim_bridge gets ({"event": [...]} with ``t`` timing), may be empty
     vehicle_events: tuple[VehicleEvent, ...]  # sorted by time
     agent_events: tuple[AgentEvent, ...]  # sorted by time
+    hostile: tuple[HostileSpec, ...] = ()
+
+    @property
+    def bus_faults(self) -> bool:
+        """Whether the agents need their bus fault file (zenoh / partition events)."""
+        return any(e.action in ("zenoh", "partition", "heal") for e in self.agent_events)
 
 
 def _ids(value: Any, n: int, key: str, where: str) -> tuple[int, ...] | None:
@@ -81,10 +128,10 @@ def _time(value: Any, key: str, where: str) -> float:
 
 def parse_fault_plan(data: dict[str, Any], n_vehicles: int, where: str = "faults") -> FaultPlan:
     """Split a parsed fault file; ``n_vehicles`` counts the reserve too."""
-    unknown = set(data) - {"event", "events", "agent_event"}
+    unknown = set(data) - {"event", "events", "agent_event", "hostile"}
     if unknown:
         raise FaultFileError(f"{where}: unknown top-level keys {sorted(unknown)}"
-                             " (expected event, agent_event)")
+                             " (expected event, agent_event, hostile)")
     raw = data.get("event", data.get("events", []))
     if not isinstance(raw, list):
         raise FaultFileError(f"{where}: 'event' must be a list of tables")
@@ -118,19 +165,82 @@ def parse_fault_plan(data: dict[str, Any], n_vehicles: int, where: str = "faults
         loc = f"{where}: agent_event[{k}]"
         if not isinstance(ev, dict):
             raise FaultFileError(f"{loc} must be a table")
-        extra = set(ev) - {"t_flock", "agents", "action"}
-        if extra:
-            raise FaultFileError(f"{loc}: unknown keys {sorted(extra)} (expected t_flock, agents, action)")
-        if "t_flock" not in ev:
-            raise FaultFileError(f"{loc}: t_flock (s since the flocking epoch) is required")
         action = ev.get("action")
         if action not in ACTIONS:
             raise FaultFileError(f"{loc}: action must be one of {', '.join(ACTIONS)}, got {action!r}")
+        allowed = {"t_flock", "agents", "action"} | (
+            {"zenoh_loss", "zenoh_delay_s"} if action == "zenoh" else
+            {"groups"} if action == "partition" else set())
+        extra = set(ev) - allowed
+        if extra:
+            raise FaultFileError(f"{loc}: unknown keys {sorted(extra)} for action {action!r}"
+                                 f" (expected {', '.join(sorted(allowed))})")
+        if "t_flock" not in ev:
+            raise FaultFileError(f"{loc}: t_flock (s since the flocking epoch) is required")
+        extra_fields: dict[str, Any] = {}
+        if action == "zenoh":
+            if "zenoh_loss" not in ev and "zenoh_delay_s" not in ev:
+                raise FaultFileError(f"{loc}: action 'zenoh' needs zenoh_loss and/or zenoh_delay_s")
+            if "zenoh_loss" in ev:
+                extra_fields["zenoh_loss"] = _bounded(ev["zenoh_loss"], "zenoh_loss", 0.0, 1.0, loc)
+            if "zenoh_delay_s" in ev:
+                extra_fields["zenoh_delay_s"] = _bounded(ev["zenoh_delay_s"], "zenoh_delay_s", 0.0, 10.0, loc)
+        elif action == "partition":
+            extra_fields["groups"] = _groups(ev.get("groups"), n_vehicles, loc)
         agent_events.append(AgentEvent(_time(ev["t_flock"], "t_flock", loc),
-                                       _ids(ev.get("agents", "all"), n_vehicles, "agents", loc), action))
+                                       _ids(ev.get("agents", "all"), n_vehicles, "agents", loc), action,
+                                       **extra_fields))
+    raw_h = data.get("hostile", [])
+    if not isinstance(raw_h, list):
+        raise FaultFileError(f"{where}: 'hostile' must be a list of tables ([[hostile]])")
+    hostile = tuple(_hostile(h, n_vehicles, f"{where}: hostile[{k}]") for k, h in enumerate(raw_h))
     return FaultPlan({"event": bridge} if bridge else {},
                      tuple(sorted(vehicle_events, key=lambda e: e.t_flock_s)),
-                     tuple(sorted(agent_events, key=lambda e: e.t_flock_s)))
+                     tuple(sorted(agent_events, key=lambda e: e.t_flock_s)), hostile)
+
+
+def _bounded(value: Any, key: str, lo: float, hi: float, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not lo <= value <= hi:
+        raise FaultFileError(f"{where}: {key} must be a number in [{lo:g}, {hi:g}], got {value!r}")
+    return float(value)
+
+
+def _groups(value: Any, n: int, where: str) -> tuple[tuple[int, ...], ...]:
+    if not isinstance(value, list) or len(value) < 2 or not all(isinstance(g, list) and g for g in value):
+        raise FaultFileError(f"{where}: groups must be a list of at least two non-empty lists of ids,"
+                             f" got {value!r}")
+    groups = tuple(_ids(g, n, "groups", where) or () for g in value)
+    flat = [i for g in groups for i in g]
+    if len(flat) != len(set(flat)):
+        raise FaultFileError(f"{where}: groups overlap: {value!r}")
+    return groups
+
+
+def _hostile(h: Any, n: int, where: str) -> HostileSpec:
+    if not isinstance(h, dict):
+        raise FaultFileError(f"{where} must be a table")
+    allowed = {"t_flock", "duration_s", "rate_hz", "attacks", "impersonate", "near"}
+    extra = set(h) - allowed
+    if extra:
+        raise FaultFileError(f"{where}: unknown keys {sorted(extra)} (expected {', '.join(sorted(allowed))})")
+    for key in ("t_flock", "duration_s"):
+        if key not in h:
+            raise FaultFileError(f"{where}: {key} is required")
+    attacks = h.get("attacks", list(ATTACKS))
+    if not isinstance(attacks, list) or not attacks or any(a not in ATTACKS for a in attacks):
+        raise FaultFileError(f"{where}: attacks must be a non-empty list of {', '.join(ATTACKS)},"
+                             f" got {attacks!r}")
+    ids = {}
+    for key, default in (("impersonate", 0), ("near", 1)):
+        v = h.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < n:
+            raise FaultFileError(f"{where}: {key} must be a vehicle id 0..{n - 1}, got {v!r}")
+        ids[key] = v
+    return HostileSpec(_time(h["t_flock"], "t_flock", where),
+                       _bounded(h["duration_s"], "duration_s", 0.1, 3600.0, where),
+                       _bounded(h.get("rate_hz", 10.0), "rate_hz", 0.1, 1000.0, where),
+                       tuple(attacks), ids["impersonate"], ids["near"])
 
 
 def load_fault_plan(path: str | Path, n_vehicles: int) -> FaultPlan:

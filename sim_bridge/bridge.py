@@ -45,7 +45,8 @@ from .faults import (
 )
 from .geo import geodetic_to_ned, ned_to_geodetic
 from .groundtruth import Truth, TruthServer
-from .px4 import MAV_RESULT, Commander, ParamStore, VehicleGeo, statustext_chunks
+from .spstats import SetpointStats
+from .px4 import MAV_RESULT, Commander, Mode, ParamStore, VehicleGeo, statustext_chunks
 from .vehicle import (
     Dynamics,
     DynamicsParams,
@@ -194,6 +195,8 @@ class SimBridge:
         self.api_links: list[Link] = []
         self.gcs_links: list[Link | None] = []
         self.sp_channels: list[FaultyChannel] = []
+        self.sp_stats = [SetpointStats() for _ in range(n)]  # spstats.py: what each received
+        self.sp_bound: tuple[float, float] | None = None  # set by the "setpoints" request
         self.dirty_links: set[Link] = set()
         # telemetry schedule: per stream id, arrays over all links (interval s, -1 = off; next due)
         self._iv: dict[int, np.ndarray] = {}
@@ -745,6 +748,10 @@ class SimBridge:
         if msg.target_system not in (c.sysid, 0) or msg.target_component not in (1, 0):
             return
         now = self.clock_now()
+        self.sp_stats[link.vehicle].add(
+            now, msg.type_mask, (msg.x, msg.y, msg.z) if msg.get_msgId() == 84 else
+            (msg.lat_int, msg.lon_int, msg.alt), (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
+            msg.yaw, msg.yaw_rate, c.mode == Mode.OFFBOARD, self.sp_bound)
         if msg.get_msgId() == 84:
             c.handle_local_setpoint(
                 msg.coordinate_frame,

@@ -20,7 +20,10 @@ and answers each with ``{"ok": true, ...}`` or ``{"ok": false, "error": "..."}``
 * ``{"cmd": "subscribe"}``: stream truth to the sender's address from now on;
 * ``{"cmd": "unsubscribe"}``;
 * ``{"cmd": "fault", "vehicles": [0, 3] | "all", "set": {"api_loss": 0.2, ...}}``;
-* ``{"cmd": "truth"}``: one snapshot in the reply (``"truth": [...]`` of vehicle objects).
+* ``{"cmd": "truth"}``: one snapshot in the reply (``"truth": [...]`` of vehicle objects);
+* ``{"cmd": "setpoints", "bound": [h_m_s, v_m_s]}``: what each vehicle received as setpoints
+  (``spstats.py``; ``"setpoints": [...]`` per vehicle); ``bound``, optional, sets the speeds above
+  which a setpoint is counted ``over_bound`` from now on.
 """
 
 from __future__ import annotations
@@ -186,6 +189,17 @@ class TruthServer:
         if cmd == "truth":
             t = self.bridge.truth()
             return {"ok": True, "cmd": cmd, "t_s": t.t_s, "truth": t.records()}
+        if cmd == "setpoints":
+            bound = req.get("bound")
+            if bound is not None:
+                ok = (isinstance(bound, list) and len(bound) == 2 and all(
+                    isinstance(b, (int, float)) and not isinstance(b, bool) and b > 0 for b in bound))
+                if not ok:
+                    return {"ok": False, "error": "bound must be [h_m_s, v_m_s], both > 0"}
+                self.bridge.sp_bound = (float(bound[0]), float(bound[1]))
+            return {"ok": True, "cmd": cmd, "bound": self.bridge.sp_bound,
+                    "setpoints": [dict(s.as_dict(), id=self.bridge.cfg.first_id + i)
+                                  for i, s in enumerate(self.bridge.sp_stats)]}
         if cmd == "fault":
             veh = req.get("vehicles", "all")
             n = self.bridge.n

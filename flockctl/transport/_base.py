@@ -19,6 +19,7 @@ from typing import Self
 
 from flockctl.errors import BusError, PayloadError
 from flockctl.frames import Datum
+from flockctl.transport.faults import BusFaults, FaultyInbox
 from flockctl.transport.guard import BusLimits, StateGate, check_bounds, epoch_verdict
 from flockctl.transport.keys import KeySpace
 from flockctl.transport.payloads import (
@@ -68,6 +69,14 @@ class _Rx:
         self.sent_unix_s = sent_unix_s
         self.verified = verified
         self.raw = raw
+
+
+def _source_of(key: str, result: object) -> int | None:
+    """The agent id a received payload comes from (None: a command, an epoch, a digest)."""
+    msg = getattr(result, "msg", None)
+    if isinstance(msg, (AgentState, InitialPosition)):
+        return msg.agent_id
+    return None
 
 
 _CLOSED = object()  # sentinel put in the event queue when the bus closes
@@ -180,6 +189,7 @@ class BusBase:
         self._duplicates = 0
         self._overflow = 0
         self._taps: tuple[Callable[[str, bytes, bool], None], ...] = ()
+        self._faulty: FaultyInbox | None = None  # set_faults
 
     # ------------------------------------------------------------------ adapter hooks
     async def _open_transport(self) -> None:
@@ -443,7 +453,26 @@ class BusBase:
         kind, result = self._decode_for_key(key, data)
         self._handle_decoded(key, kind, result)
 
+    def set_faults(self, faults: BusFaults) -> None:
+        """Apply receive-path faults (loss, delay, a partition: transport/faults.py) from now on;
+        ``BusFaults()`` heals. A chaos-test hook (``flockctl agent --bus-faults``)."""
+        from flockctl.transport.faults import FaultyInbox
+
+        if self._faulty is None:
+            loop = self._loop or asyncio.get_event_loop()
+            self._faulty = FaultyInbox(self._deliver_decoded, _source_of, loop.call_later,
+                                       seed=self._agent_id or 0)
+        self._faulty.faults = faults
+        logger.warning("bus faults now %s", faults.as_dict())
+
     def _handle_decoded(self, key: str, kind: MessageKind | None, result: _Rx | PayloadError) -> None:
+        """Loop thread: through the fault wrapper if one is set, then :meth:`_deliver_decoded`."""
+        if self._faulty is not None:
+            self._faulty(key, kind, result)
+        else:
+            self._deliver_decoded(key, kind, result)
+
+    def _deliver_decoded(self, key: str, kind: MessageKind | None, result: _Rx | PayloadError) -> None:
         """Loop thread: count, validate against state, de-duplicate, deliver."""
         if not self._open or self._events is None:
             return

@@ -1,0 +1,129 @@
+"""Faults of a bus's receive path: loss, delay and a partition, as one wrapper (chaos tests).
+
+:class:`BusFaults` is what is applied; :class:`FaultyInbox` wraps a bus's delivery of received
+payloads (``deliver(key, kind, result)``, the loop thread's ``_handle_decoded``): a payload is
+dropped with probability ``loss``, dropped if it comes from an agent id outside the bus's
+partition group (``blocked``), else delivered after ``delay_s``. There is no second code path:
+a healthy :class:`BusFaults` delivers at once, and the wrapper is the same object either way.
+
+Only what the bus *receives* is affected (every hop of a swarm's traffic enters one bus, so a
+loss of 0.3 here is a 30 % loss on each link, not twice that); the ground station's own
+commands (``cmd``, no agent id) are lost and delayed like the rest but never blocked by a
+partition (the operator still reaches both halves).
+
+Used by ``flockctl agent --bus-faults FILE`` (a test hook; ``flockctl swarm`` writes the file
+and sends SIGHUP at the times of its ``[[agent_event]]`` tables, docs/reliability.md).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from flockctl.errors import ConfigError
+
+__all__ = ["BusFaults", "FaultyInbox", "load_bus_faults"]
+
+
+@dataclass(frozen=True, slots=True)
+class BusFaults:
+    """Faults of one bus's receive path. Defaults = healthy.
+
+    Attributes:
+        loss: fraction of received payloads dropped, 0-1.
+        delay_s: constant delay of every received payload, 0-10 s.
+        blocked: agent ids whose payloads (states, p(0)) are dropped: the other side of a
+            partition.
+    """
+
+    loss: float = 0.0
+    delay_s: float = 0.0
+    blocked: frozenset[int] = frozenset()
+
+    def __post_init__(self) -> None:
+        for name, hi in (("loss", 1.0), ("delay_s", 10.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or not 0.0 <= v <= hi:
+                raise ConfigError(f"must be a number in [0, {hi:g}], got {v!r}", key=name)
+
+    @property
+    def healthy(self) -> bool:
+        return self.loss == 0.0 and self.delay_s == 0.0 and not self.blocked
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "bus faults") -> "BusFaults":
+        extra = set(d) - {"loss", "delay_s", "blocked"}
+        if extra:
+            raise ConfigError(f"{where}: unknown keys {sorted(extra)} (expected loss, delay_s, blocked)")
+        blocked = d.get("blocked", [])
+        if not isinstance(blocked, list) or not all(
+                isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in blocked):
+            raise ConfigError(f"{where}: blocked must be a list of agent ids, got {blocked!r}")
+        try:
+            return cls(float(d.get("loss", 0.0)), float(d.get("delay_s", 0.0)), frozenset(blocked))
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"loss": self.loss, "delay_s": self.delay_s, "blocked": sorted(self.blocked)}
+
+
+def load_bus_faults(path: str | Path) -> BusFaults:
+    """The JSON file ``{"loss": .., "delay_s": .., "blocked": [..]}``; a missing file = healthy."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        return BusFaults()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read bus faults: {exc}") from exc
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise ConfigError(f"{p}: not JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: top level must be an object")
+    return BusFaults.from_dict(data, str(p))
+
+
+class FaultyInbox:
+    """``deliver(key, kind, result)`` through :class:`BusFaults` (loop thread only).
+
+    ``source_of(key, result)`` gives the agent id a payload comes from (None: no agent, e.g. a
+    command); ``call_later(delay_s, fn, *args)`` schedules a delayed delivery (the loop's).
+    Randomness: a seeded ``random.Random`` (deterministic for a given sequence of payloads).
+    """
+
+    def __init__(self, deliver: Callable[..., None], source_of: Callable[[str, Any], int | None],
+                 call_later: Callable[..., Any], seed: int = 0):
+        self.deliver = deliver
+        self.source_of = source_of
+        self.call_later = call_later
+        self.faults = BusFaults()
+        self.rng = random.Random(seed)
+        self.dropped = 0
+        self.blocked = 0
+
+    def __call__(self, key: str, kind: Any, result: Any) -> None:
+        f = self.faults
+        if f.healthy:
+            self.deliver(key, kind, result)
+            return
+        if f.blocked:
+            src = self.source_of(key, result)
+            if src is not None and src in f.blocked:
+                self.blocked += 1
+                return
+        if f.loss > 0.0 and self.rng.random() < f.loss:
+            self.dropped += 1
+            return
+        if f.delay_s > 0.0:
+            self.call_later(f.delay_s, self.deliver, key, kind, result)
+        else:
+            self.deliver(key, kind, result)
