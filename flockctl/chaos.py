@@ -13,11 +13,12 @@ dict; ``write_report`` writes it as ``report.json`` and ``report.md``. Definitio
   over the whole flight (take-off and landing included); **pairs under 0.5 m**: how many
   distinct pairs ever came closer than 0.5 m.
 - **time to recover** after a fault: from the fault's end (its clearing event; for a permanent
-  fault - a kill never undone, a motor failure - its onset) to the first time the flock is
-  healthy for ``HOLD_S`` in a row; healthy = velocity dispersion (mean speed relative to the
-  group's mean velocity) at most ``max(2 x baseline, baseline + 0.1 m/s)`` and alignment at least
-  baseline - 0.05, the baselines being the medians over ``[SETTLE_S, first fault)``. ``None``
-  when the flock was not healthy again before the flocking window ended.
+  fault - a kill never undone, a motor failure - its onset) to the time from which the flock
+  stays healthy until the next fault's onset (or the flocking window's end), at least ``HOLD_S``;
+  healthy = velocity dispersion (mean speed relative to the group's mean velocity) at most
+  ``max(2 x baseline, baseline + 0.1 m/s)`` and alignment at least baseline - 0.05, the
+  baselines being the medians over ``[SETTLE_S, first fault)``. 0 if the flock never left
+  health; ``None`` when it was not healthy again for ``HOLD_S`` before that next onset.
 - **setpoint-stream gaps**: the largest time between two setpoints a vehicle received (sim_bridge
   time), overall and for gaps that began in OFFBOARD, and how many gaps exceeded 0.5 s.
 - **bad inputs rejected**: the agents' bus counters (written by each agent process at exit:
@@ -191,19 +192,23 @@ def _separation(trace: Trace) -> tuple[float, list[list[int]]]:
     return best, [list(p) for p in sorted(pairs)]
 
 
-def _recovery(t: np.ndarray, healthy: np.ndarray, t_from: float, t_end: float) -> float | None:
-    """Seconds from ``t_from`` to the first time ``healthy`` holds for HOLD_S (None: never)."""
-    sel = np.flatnonzero((t >= t_from) & (t <= t_end))
-    run_start = None
-    for k in sel:
-        if healthy[k]:
-            if run_start is None:
-                run_start = t[k]
-            if t[k] - run_start >= HOLD_S:
-                return max(float(run_start - t_from), 0.0)
-        else:
-            run_start = None
-    return None
+def _recovery(t: np.ndarray, healthy: np.ndarray, t_from: float, t_stop: float) -> float | None:
+    """Seconds from ``t_from`` until the flock is healthy for good: healthy at every sample from
+    then to ``t_stop`` (the next fault's onset or the window's end), for at least HOLD_S. 0 if
+    never unhealthy in ``[t_from, t_stop)``; None if the last healthy stretch is too short."""
+    sel = np.flatnonzero((t >= t_from) & (t < t_stop))
+    if sel.size == 0:
+        return None
+    bad = sel[~healthy[sel]]
+    if bad.size == 0:
+        return 0.0
+    after = sel[sel > bad[-1]]
+    if after.size == 0:
+        return None
+    back = float(t[after[0]])
+    if t_stop - back < HOLD_S or float(t[after[-1]]) - back < HOLD_S - 0.5:
+        return None
+    return back - t_from
 
 
 def read_bus_counters(records_dir: Path) -> dict[int, list[dict]]:
@@ -268,9 +273,11 @@ def chaos_report(
         return None if x is None or not math.isfinite(x) else round(float(x), nd)
 
     faults = []
+    onsets = sorted({e.onset_s for e in episodes})
     for e in episodes:
         during = (t >= e.onset_s) & (t <= e.end_s + HOLD_S)
-        rec = _recovery(t, healthy, e.end_s, duration_s)
+        t_stop = next((o for o in onsets if o > e.end_s), duration_s)
+        rec = _recovery(t, healthy, e.end_s, min(t_stop, duration_s))
         faults.append({
             "fault": e.label, "targets": "all" if e.targets is None else list(e.targets),
             "onset_s": fnum(e.onset_s, 2), "clear_s": fnum(e.clear_s, 2),

@@ -205,6 +205,19 @@ def test_report_recovery_separation_landing(tmp_path):
     assert "PASS: zero pairs under 0.5 m" in (tmp_path / "report.md").read_text()
 
 
+def test_report_a_late_effect_counts_until_the_next_fault():
+    """A dip 4 s after a permanent fault's onset (the flock reacting late) delays its recovery;
+    a dip after the next fault's onset belongs to that fault."""
+    plan = _plan({"event": [{"t_flock": 20, "vehicles": [2], "motor_failure": True},
+                            {"t_flock": 40, "vehicles": [3], "motor_failure": True}]})
+    rep = chaos_report(synthetic_trace(jitter_from=24.0, jitter_to=26.0), plan, duration_s=60.0, radius_m=7.5)
+    first, second = rep["faults"]
+    assert 5.8 <= first["recover_s"] <= 6.2 and second["recover_s"] == 0.0
+    rep = chaos_report(synthetic_trace(jitter_from=38.5, jitter_to=99.0), plan, duration_s=60.0, radius_m=7.5)
+    first, second = rep["faults"]
+    assert first["recover_s"] is None and second["recover_s"] is None  # 1.5 s of health: too short
+
+
 def test_report_never_recovered_is_none():
     plan = _plan({"agent_event": [{"t_flock": 20, "action": "partition", "groups": [[0, 1], [2, 3]]}]})
     rep = chaos_report(synthetic_trace(jitter_from=20.0, jitter_to=99.0), plan, duration_s=60.0, radius_m=7.5)
@@ -227,7 +240,7 @@ def test_report_a_failed_vehicle_is_not_a_survivor():
     assert rep["landing"]["motor_failed"] == [2] and rep["landing"]["survivors"] == [0, 1, 3]
     assert rep["must_hold"]["every surviving vehicle landed"] == "PASS"
     (f,) = rep["faults"]
-    assert f["clear_s"] is None and f["recover_s"] <= 0.15  # permanent: from its onset (one sample)
+    assert f["clear_s"] is None and f["recover_s"] == 0.0  # permanent: from its onset, never unhealthy
 
 
 def test_report_setpoints_rejoin_and_counters(tmp_path):
