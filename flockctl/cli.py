@@ -160,7 +160,7 @@ def _plant_text(cfg) -> str:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from flockctl.compare import all_variants, compare_plants, run_comparison, write_comparison
+    from flockctl.sim.compare import all_variants, compare_plants, run_comparison, write_comparison
     from flockctl.config import load_sim_config
 
     base = load_sim_config(

@@ -185,7 +185,7 @@ def test_compare_cli_has_field_law_on_both_plants(tmp_path, capsys):
 
 def test_pair_reference_taken_on_entry_and_retaken_after_a_gap():
     from flockctl.model import PairSet
-    from flockctl.sim import _PairReference
+    from flockctl.sim.plant import _PairReference
 
     pr = _PairReference(7.5, 1.0, 3)
     ps = PairSet(np.array([0, 0, 1]), np.array([1, 2, 2]), 3)

@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 
-from flockctl.compare import all_variants, format_markdown, run_comparison, table
 from flockctl.errors import ParameterError
 from flockctl.model import ModelParams
 from flockctl.sim import (
@@ -18,6 +17,7 @@ from flockctl.sim import (
     run_many,
     write_outputs,
 )
+from flockctl.sim.compare import all_variants, format_markdown, run_comparison, table
 
 SEEDS = [0, 1, 2, 3, 4]
 

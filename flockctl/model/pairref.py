@@ -1,4 +1,4 @@
-"""The pair reference for one agent (per-agent form of ``flockctl.sim._PairReference``). Pure.
+"""The pair reference for one agent (per-agent form of ``flockctl.sim.plant._PairReference``). Pure.
 
 The paper's alignment term compares each pair's offset with the global ``p_j(0) - p_i(0)`` and
 weighs it with the flock's time ``t``. A pair that first meets long after ``t = 0`` - a late

@@ -17,7 +17,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from flockctl.model.plant import PlantParams
-from flockctl.sim import SimConfig, SimResult, run_many
+from flockctl.sim.config import SimConfig
+from flockctl.sim.result import SimResult
+from flockctl.sim.runner import run_many
 
 OVERLAY_METRICS = {
     "gamma": r"alignment $\gamma$",
@@ -37,7 +39,7 @@ TABLE_ROWS = (
     ("Collisions (max pairs < 0.5 m)", "collisions_max", "{:.0f}"),
 )
 
-# Rows added for the merge (late-join) scenario: figures from contact on (flockctl.sim.merge_report).
+# Rows added for the merge (late-join) scenario: figures from contact on (flockctl.sim.latejoin.merge_report).
 MERGE_ROWS = (
     ("Late join: first contact of the halves (s)", "merge_contact_s", "{:.1f}"),
     ("Late join: joined (share of the last 10 s with one connected flock)", "merge_joined", "{:.2f}"),
@@ -189,7 +191,7 @@ def write_comparison(
                 continue
             w.writerow([key, *(f"{tab[lab][key]['median']:.6g}" for lab in tab)])
     if plots:
-        from flockctl import plots as plotting
+        from flockctl.sim import plots as plotting
 
         plants = list(dict.fromkeys(_plant_of(lab) for lab in results))
         for metric, ylabel in OVERLAY_METRICS.items():

@@ -1,0 +1,105 @@
+"""The ideal path: the paper's laws flying ideal agents on exact positions (``Flock``, or its
+compiled form ``flockctl.fast``), every flock of an ensemble in one kernel call per step."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from flockctl.errors import ParameterError
+from flockctl.model import Flock, flock_metrics
+from flockctl.model.metrics import METRIC_COLUMNS, SERIES_DENSE_MAX_N, flock_metrics_series
+from flockctl.sim.config import SimConfig
+from flockctl.sim.result import ProgressFn, SimResult
+from flockctl.sim.scenario import initial_conditions
+
+
+def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
+              kernel: str = "numpy") -> list[SimResult]:
+    """Integrate an ensemble (checked by ``run_many``) on the ``Flock`` path, numpy or numba."""
+    base = cfgs[0]
+    k, n, m = len(cfgs), base.agents, base.dim
+    inits = [initial_conditions(c, np.random.default_rng(c.seed)) for c in cfgs]
+    pos0 = np.concatenate([p for p, _ in inits])
+    vel0 = np.concatenate([v for _, v in inits])
+    if kernel == "numba":
+        return run_numba(cfgs, pos0, vel0, progress)
+    groups = np.repeat(np.arange(k), n) if k > 1 else None
+    flock = Flock(pos0, vel0, base.model, groups=groups)
+
+    steps, every = base.steps, base.sample_every
+    n_samples = steps // every + 1
+    t = np.empty(n_samples)
+    pos = np.empty((k, n_samples, n, m))
+    vel = np.empty((k, n_samples, n, m))
+    metrics = {c: np.empty((k, n_samples)) for c in METRIC_COLUMNS}
+    after = n <= SERIES_DENSE_MAX_N  # small flocks: every sample's metrics at once, at the end
+
+    def sample(s: int) -> None:
+        t[s] = flock.t
+        if after:
+            pos[:, s], vel[:, s] = flock.pos.reshape(k, n, m), flock.vel.reshape(k, n, m)
+            return
+        split = _group_pairs(flock.current_pairs(), k, n)  # the kernel's candidates, if valid
+        for g in range(k):
+            sl = slice(g * n, (g + 1) * n)
+            pos[g, s], vel[g, s] = flock.pos[sl], flock.vel[sl]
+            fm = flock_metrics(flock.pos[sl], flock.vel[sl], base.model.radius_m,
+                               collision_m=cfgs[g].collision_m,
+                               pairs=split[g] if split is not None else None)
+            for name, value in fm.as_dict().items():
+                metrics[name][g, s] = value
+
+    sample(0)
+    for step in range(1, steps + 1):
+        flock.step()
+        if step % every == 0:
+            sample(step // every)
+            if progress is not None:
+                progress(step, steps)
+    if after:
+        for g in range(k):
+            for name, col in flock_metrics_series(pos[g], vel[g], base.model.radius_m,
+                                                  collision_m=cfgs[g].collision_m).items():
+                metrics[name][g] = col
+    return [
+        SimResult(c, t.copy(), pos[g], vel[g], {name: col[g] for name, col in metrics.items()})
+        for g, c in enumerate(cfgs)
+    ]
+
+
+def run_numba(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
+              progress: ProgressFn | None) -> list[SimResult]:
+    """The ``Flock`` path compiled (flockctl.fast), then every sample's metrics."""
+    from flockctl import fast
+
+    if not fast.available():
+        raise ParameterError("kernel", fast.NUMBA_ERROR or "numba is not available")
+    base = cfgs[0]
+    k, n, m = len(cfgs), base.agents, base.dim
+    steps, every = base.steps, base.sample_every
+    P, V = fast.run_flock(pos0, vel0, base.model, steps, every, n_group=n, progress=progress)
+    t = (np.arange(P.shape[0]) * every) * base.model.dt_s  # as Flock.t: steps * dt
+    out = []
+    for g, c in enumerate(cfgs):
+        pos = np.ascontiguousarray(P[:, g * n:(g + 1) * n])
+        vel = np.ascontiguousarray(V[:, g * n:(g + 1) * n])
+        mt = flock_metrics_series(pos, vel, base.model.radius_m, collision_m=c.collision_m)
+        out.append(SimResult(c, t.copy(), pos, vel, mt))
+    return out
+
+
+def _group_pairs(ps, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """Candidate pairs of an ensemble (groups of n agents; no pair crosses groups) split into
+    each group's local ``(I, J)``; None if ``ps`` is None."""
+    if ps is None:
+        return None
+    if k == 1:
+        return [(ps.I, ps.J)]
+    g = ps.I // n
+    order = np.argsort(g, kind="stable")
+    bounds = np.searchsorted(g[order], np.arange(k + 1))
+    I, J = ps.I[order], ps.J[order]
+    return [(I[a:b] - q * n, J[a:b] - q * n) for q, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
+
