@@ -247,3 +247,25 @@ def test_field_law_late_join_with_the_pair_reference():
     assert np.isfinite(out["pair"]["contact_s"])
     assert out["pair"]["joined"] == 1.0 and out["global"]["joined"] < 1.0, out
     assert out["pair"]["cross_pairs"] > out["global"]["cross_pairs"]
+
+
+def test_public_names_of_the_package():
+    """``flockctl.sim`` is a package (config, scenario, runner, ideal, plant, result, summary,
+    latejoin, outputs, compare, plots); its public names stay importable from the package, and
+    importing it does not import matplotlib (only figures need it)."""
+    import subprocess
+    import sys
+
+    import flockctl.sim as sim
+
+    assert sorted(sim.__all__) == sorted([
+        "CSV_COLUMNS", "KERNELS", "LAWS", "PAPER_N", "PAPER_SQUARE_M", "PLANT_COLUMNS", "SCENARIOS",
+        "ProgressFn", "SimConfig", "SimResult", "config_dict", "formation_rigidity",
+        "initial_conditions", "merge_halves", "merge_report", "merge_transit", "run", "run_many",
+        "steering_report", "summarize", "write_metrics_csv", "write_outputs",
+    ])
+    assert all(hasattr(sim, name) for name in sim.__all__)
+    assert callable(sim.run) and sim.run.__module__ == "flockctl.sim.runner"
+    code = "import sys, flockctl.sim, flockctl.sim.compare; print('matplotlib' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
