@@ -103,62 +103,78 @@ class Episode:
 
 
 def fault_episodes(plan: FaultPlan) -> list[Episode]:
-    """The plan's faults as episodes (onset, clearing), per fault key and target group."""
-    open_: dict[tuple[str, Any], float] = {}
-    out: list[Episode] = []
+    """The plan's faults as episodes (onset, clearing). Tracked per fault key and target (a
+    vehicle cleared alone ends its own episode; a new value of an open key - GPS degraded, then
+    lost - ends the old episode and starts a new one), then merged: the targets of episodes with
+    the same fault, onset and clearing form one episode."""
+    open_: dict[tuple[str, Any], tuple[str, float]] = {}  # (key, target) -> (label, onset)
+    raw: list[tuple[str, Any, float, float | None]] = []
 
-    def start(label: str, who: Any, t: float) -> None:
-        open_.setdefault((label, who), t)
+    def start(key: str, who: Any, t: float, label: str | None = None) -> None:
+        label = label or key
+        held = open_.get((key, who))
+        if held is not None and held[0] == label:
+            return
+        if held is not None:
+            stop(key, who, t)
+        open_[(key, who)] = (label, t)
 
-    def stop(label: str, who: Any, t: float) -> None:
-        if (label, who) in open_:
-            out.append(Episode(label, who, open_.pop((label, who)), t))
+    def stop(key: str, who: Any, t: float) -> None:
+        held = open_.pop((key, who), None)
+        if held is not None:
+            raw.append((held[0], who, held[1], t))
 
     timeline = sorted([(e.t_flock_s, 0, e) for e in plan.vehicle_events]
                       + [(e.t_flock_s, 1, e) for e in plan.agent_events]
                       + [(e.t_flock_s, 2, e) for e in plan.hostile], key=lambda x: x[:2])
     for t, kind, ev in timeline:
         if kind == 0:
+            whos = ev.vehicles if ev.vehicles is not None else (None,)
             for key, value in ev.changes.items():
-                label = f"{key}"
-                if value != _HEALTHY.get(key):
-                    if key in _PERMANENT:
-                        out.append(Episode(f"{key}", ev.vehicles, t, None))
+                label = f"{key}={value}" if isinstance(value, str) else key
+                for who in whos:
+                    if value == _HEALTHY.get(key):
+                        stop(key, who, t)
+                    elif key in _PERMANENT:
+                        raw.append((key, who, t, None))
                     else:
-                        start(label, ev.vehicles, t)
-                else:
-                    stop(label, ev.vehicles, t)
+                        start(key, who, t, label)
         elif kind == 1:
             a = ev.action
+            whos = ev.agents if ev.agents is not None else (None,)
             if a in ("kill", "mute"):
-                for i in (ev.agents or ()):
-                    start(a, (i,), t)
-                if ev.agents is None:
-                    start(a, None, t)
+                for who in whos:
+                    start(a, who, t)
             elif a in ("restart", "join", "unmute"):
                 base = "mute" if a == "unmute" else "kill"
-                for i in (ev.agents or ()):
-                    if (base, (i,)) in open_:
-                        stop(base, (i,), t)
+                for who in whos:
+                    if (base, who) in open_:
+                        stop(base, who, t)
                     elif a == "restart":
-                        out.append(Episode("restart", (i,), t, t))
-                if ev.agents is None:
-                    stop(base, None, t)
+                        raw.append(("restart", who, t, t))
             elif a == "zenoh":
                 for key, v in (("zenoh_loss", ev.zenoh_loss), ("zenoh_delay_s", ev.zenoh_delay_s)):
                     if v is None:
                         continue
-                    (start if v > 0 else stop)(key, ev.agents, t)
+                    for who in whos:
+                        (start if v > 0 else stop)(key, who, t)
             elif a == "partition":
                 start("partition", None, t)
             elif a == "heal":
                 stop("partition", None, t)
             elif a == "land":
-                out.append(Episode("land", ev.agents, t, t))
+                for who in whos:
+                    raw.append(("land", who, t, t))
         else:
-            out.append(Episode("hostile", None, t, t + ev.duration_s))
-    out += [Episode(label, who, t, None) for (label, who), t in open_.items()]
-    return sorted(out, key=lambda e: (e.onset_s, e.label))
+            raw.append(("hostile", None, t, t + ev.duration_s))
+    raw += [(label, who, t, None) for (_key, who), (label, t) in open_.items()]
+    merged: dict[tuple[str, float, float | None], set] = {}
+    for label, who, t0, t1 in raw:
+        merged.setdefault((label, t0, t1), set()).add(who)
+    out = [Episode(label, None if None in whos else tuple(sorted(whos)), t0, t1)
+           for (label, t0, t1), whos in merged.items()]
+    return sorted(out, key=lambda e: (e.onset_s, e.label, math.inf if e.clear_s is None else e.clear_s,
+                                      e.targets or ()))
 
 
 def _series(trace: Trace, radius_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -218,6 +218,18 @@ def test_report_a_late_effect_counts_until_the_next_fault():
     assert first["recover_s"] is None and second["recover_s"] is None  # 1.5 s of health: too short
 
 
+def test_episodes_per_vehicle_and_value():
+    """GPS degraded on 1 and 4, lost on 4, back on 1: each vehicle's episode ends on its own."""
+    plan = load_fault_plan(REPO / "configs" / "faults" / "gps.toml", 6)
+    eps = [(e.label, e.targets, e.onset_s, e.clear_s) for e in fault_episodes(plan)]
+    assert eps == [("gps=degraded", (4,), 20.0, 35.0), ("gps=degraded", (1,), 20.0, 50.0),
+                   ("gps=lost", (4,), 35.0, None)]
+    plan = load_fault_plan(REPO / "configs" / "faults" / "lossy.toml", 6)
+    assert [(e.label, e.targets, e.clear_s) for e in fault_episodes(plan)] == [
+        ("api_delay_s", None, 45.0), ("api_loss", None, 45.0),
+        ("zenoh_delay_s", None, 45.0), ("zenoh_loss", None, 45.0)]
+
+
 def test_report_never_recovered_is_none():
     plan = _plan({"agent_event": [{"t_flock": 20, "action": "partition", "groups": [[0, 1], [2, 3]]}]})
     rep = chaos_report(synthetic_trace(jitter_from=20.0, jitter_to=99.0), plan, duration_s=60.0, radius_m=7.5)
