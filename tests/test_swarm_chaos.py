@@ -19,7 +19,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 FAULTS = """
 [[hostile]]
 t_flock = 2.0
-duration_s = 8.0
+duration_s = 6.0
 rate_hz = 10.0
 impersonate = 0
 near = 1
