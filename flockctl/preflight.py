@@ -550,10 +550,12 @@ async def run_preflight(cfg: Any, link: Any, agent_id: int | None, *,
         vehicle, extra = await _vehicle_checks(cfg, link, p)
         checks += vehicle
     if bus_factory is None:
+        from flockctl.security import bus_options
         from flockctl.transport import ZenohBus
 
-        def bus_factory():
-            return ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3)
+        def bus_factory():  # the agent's keys and limits: with security on it must read MACs
+            return ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
+                            **bus_options(cfg))
     offsets: dict[int, float] = {}
     mode = getattr(cfg.zenoh, "mode", "?")
     try:
