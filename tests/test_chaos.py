@@ -298,3 +298,27 @@ def test_report_forged_command():
     rep = chaos_report(synthetic_trace(), plan, duration_s=60.0, radius_m=7.5,
                        lifecycle_log=[(22.0, 2, "HOLDING")], bus_counters=counters)
     assert rep["must_hold"]["a forged command changes nothing"] == "FAIL"
+
+
+async def test_agent_hooks_apply_the_fault_file_and_write_the_counters(tmp_path, caplog):
+    """flockctl agent --bus-faults: the file applied (SIGHUP re-reads it), a bad file logged and
+    ignored; at exit the bus's counters appended to RECORD_DIR/agent_<id>_bus.jsonl."""
+    from flockctl.cli_fleet import _apply_bus_faults, _write_bus_counters
+
+    hub = MemoryHub()
+    path = tmp_path / "bus_faults_1.json"
+    async with MemoryBus(hub, "alpha", 1, DATUM) as bus:
+        path.write_text(json.dumps({"loss": 0.0, "delay_s": 0.0, "blocked": [2]}))
+        _apply_bus_faults(bus, path)
+        assert bus._faulty.faults.blocked == frozenset({2})
+        path.write_text("{not json")
+        _apply_bus_faults(bus, path)  # logged, the faults unchanged
+        assert bus._faulty.faults.blocked == frozenset({2})
+        assert "bus faults not applied" in caplog.text and str(path) in caplog.text
+        hub.put("flock/alpha/cmd", b"\x00garbage")
+        for _ in range(3):
+            await asyncio.sleep(0)
+        _write_bus_counters(bus, 1, str(tmp_path))
+        _write_bus_counters(bus, 1, str(tmp_path))
+    rows = read_bus_counters(tmp_path)[1]
+    assert len(rows) == 2 and rows[0]["invalid"] == {"COMMAND": 1}
