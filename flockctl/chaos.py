@@ -47,7 +47,8 @@ import numpy as np
 from flockctl.model import flock_metrics
 from flockctl.swarm_events import FaultPlan
 
-__all__ = ["Trace", "Episode", "fault_episodes", "chaos_report", "write_report", "read_bus_counters"]
+__all__ = ["Trace", "Episode", "fault_episodes", "chaos_report", "write_report", "read_bus_counters",
+           "trace_from_recording", "report_from_run"]
 
 ON_GROUND = 1
 SETTLE_S = 10.0  # the flock's first seconds (the stiff start) are not a baseline
@@ -441,6 +442,39 @@ def write_report(out_dir: Path, rep: dict[str, Any], title: str = "chaos report"
     out = Path(out_dir)
     (out / "report.json").write_text(json.dumps(rep, indent=2, default=_json) + "\n")
     (out / "report.md").write_text(report_markdown(rep, title))
+
+
+def trace_from_recording(path: Path) -> Trace:
+    """The ground truth of a ``flockctl swarm`` recording (``recording.mcap``) as a Trace."""
+    from flockctl.gcs.replay import Recording
+
+    rec = Recording(Path(path))
+    if not rec.truth or rec.epoch is None:
+        raise ValueError(f"{path}: no ground truth or no epoch in the recording")
+    vs = rec.truth
+    return Trace(np.asarray(rec.truth_t) - rec.epoch.t0_unix_s,
+                 np.array([[v["pos_enu_m"] for v in s] for s in vs], dtype=float),
+                 np.array([[v["vel_enu_m_s"] for v in s] for s in vs], dtype=float),
+                 np.array([[bool(v["armed"]) for v in s] for s in vs]),
+                 np.array([[int(v["landed_state"]) for v in s] for s in vs]),
+                 np.array([[bool(v.get("motor_failed", False)) for v in s] for s in vs]),
+                 [[str(v["mode"]) for v in s] for s in vs])
+
+
+def report_from_run(out_dir: Path) -> dict[str, Any]:
+    """Recompute a run's report from its out dir: the recording's ground truth and the inputs
+    the runner saved (``chaos_inputs.json``), e.g. after a change of a definition."""
+    from flockctl.swarm_events import load_fault_plan
+
+    out = Path(out_dir)
+    inp = json.loads((out / "chaos_inputs.json").read_text())
+    plan = load_fault_plan(inp["faults"], inp["vehicles"])
+    return chaos_report(
+        trace_from_recording(out / "recording.mcap"), plan, duration_s=inp["duration_s"],
+        radius_m=inp["radius_m"], lifecycle_log=[tuple(x) for x in inp["lifecycle_log"]],
+        setpoint_stats=inp["setpoint_stats"], bus_counters=read_bus_counters(out / "records"),
+        hostile_sent=inp["hostile_sent"], restarts=[tuple(x) for x in inp["restarts"]],
+        flock_ids=tuple(inp["flock_ids"]), extra=inp.get("extra"))
 
 
 def _json(o: Any) -> Any:

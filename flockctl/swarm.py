@@ -711,15 +711,22 @@ class Swarm:
         from flockctl.chaos import chaos_report, read_bus_counters
 
         assert self.plan is not None
+        extra = {"faults": str(self.opts.faults), "vehicles": self.n, "secure": self.opts.secure,
+                 "migrate_m_s": self.opts.migrate_m_s, "seed": self.opts.seed,
+                 "ground_station_rejected": _counters(self.bus).get("rejected", {})}
+        inputs = {"faults": str(Path(str(self.opts.faults)).resolve()), "vehicles": self.n,
+                  "duration_s": self.opts.duration_s, "radius_m": self.cfg.model_params.radius_m,
+                  "lifecycle_log": self.lifecycle_log,  # NaN before the epoch (JSON's NaN)
+                  "restarts": self.restarts, "setpoint_stats": self.setpoint_stats,
+                  "hostile_sent": self.hostile_sent, "flock_ids": sorted(self.procs), "extra": extra}
+        # what report_from_run needs beside the recording (a definition changed: recompute)
+        (self.out / "chaos_inputs.json").write_text(json.dumps(inputs, default=_json) + "\n")
         return chaos_report(
             self.trace(), self.plan, duration_s=self.opts.duration_s,
             radius_m=self.cfg.model_params.radius_m, lifecycle_log=self.lifecycle_log,
             setpoint_stats=self.setpoint_stats, bus_counters=read_bus_counters(self.out / "records"),
             hostile_sent=self.hostile_sent, restarts=self.restarts,
-            flock_ids=tuple(sorted(self.procs)),
-            extra={"faults": str(self.opts.faults), "vehicles": self.n, "secure": self.opts.secure,
-                   "migrate_m_s": self.opts.migrate_m_s, "seed": self.opts.seed,
-                   "ground_station_rejected": _counters(self.bus).get("rejected", {})})
+            flock_ids=tuple(sorted(self.procs)), extra=extra)
 
     def result(self) -> tuple[SimResult, dict]:
         """Metrics from ground truth over [t0, t0 + duration] on the flock's airborne vehicles."""

@@ -322,3 +322,24 @@ async def test_agent_hooks_apply_the_fault_file_and_write_the_counters(tmp_path,
         _write_bus_counters(bus, 1, str(tmp_path))
     rows = read_bus_counters(tmp_path)[1]
     assert len(rows) == 2 and rows[0]["invalid"] == {"COMMAND": 1}
+
+
+def test_report_from_run_recomputes_from_the_saved_inputs(tmp_path, monkeypatch):
+    """report_from_run: the saved inputs and the recording's truth give the same report."""
+    import flockctl.chaos as chaos
+
+    tr = synthetic_trace(jitter_from=20.0, jitter_to=24.0)
+    faults = tmp_path / "f.toml"
+    faults.write_text("[[agent_event]]\nt_flock = 20.0\nagents = [1]\naction = \"restart\"\n")
+    (tmp_path / "records").mkdir()
+    life = [(float("nan"), 1, "IDLE"), (23.0, 1, "FLOCKING")]
+    inputs = {"faults": str(faults), "vehicles": 4, "duration_s": 60.0, "radius_m": 7.5,
+              "lifecycle_log": life, "restarts": [(20.0, 1)], "setpoint_stats": None,
+              "hostile_sent": [], "flock_ids": [0, 1, 2, 3], "extra": {"seed": 0}}
+    (tmp_path / "chaos_inputs.json").write_text(json.dumps(inputs))
+    monkeypatch.setattr(chaos, "trace_from_recording", lambda path: tr)
+    rep = chaos.report_from_run(tmp_path)
+    direct = chaos_report(tr, load_fault_plan(faults, 4), duration_s=60.0, radius_m=7.5,
+                          lifecycle_log=life, restarts=[(20.0, 1)], flock_ids=(0, 1, 2, 3),
+                          bus_counters={}, extra={"seed": 0})
+    assert rep == direct and rep["rejoins"][0]["rejoin_s"] == 3.0
