@@ -444,15 +444,19 @@ def write_report(out_dir: Path, rep: dict[str, Any], title: str = "chaos report"
     (out / "report.md").write_text(report_markdown(rep, title))
 
 
-def trace_from_recording(path: Path) -> Trace:
-    """The ground truth of a ``flockctl swarm`` recording (``recording.mcap``) as a Trace."""
+def trace_from_recording(path: Path, t0_unix_s: float | None = None) -> Trace:
+    """The ground truth of a ``flockctl swarm`` recording (``recording.mcap``) as a Trace, in
+    flock time about ``t0_unix_s`` (default: the recording's epoch - which, with a hostile node
+    on the bus, may be a forged one: the recorder keeps every payload, signed or not)."""
     from flockctl.gcs.replay import Recording
 
     rec = Recording(Path(path))
-    if not rec.truth or rec.epoch is None:
+    if t0_unix_s is None and rec.epoch is not None:
+        t0_unix_s = rec.epoch.t0_unix_s
+    if not rec.truth or t0_unix_s is None:
         raise ValueError(f"{path}: no ground truth or no epoch in the recording")
     vs = rec.truth
-    return Trace(np.asarray(rec.truth_t) - rec.epoch.t0_unix_s,
+    return Trace(np.asarray(rec.truth_t) - t0_unix_s,
                  np.array([[v["pos_enu_m"] for v in s] for s in vs], dtype=float),
                  np.array([[v["vel_enu_m_s"] for v in s] for s in vs], dtype=float),
                  np.array([[bool(v["armed"]) for v in s] for s in vs]),
@@ -470,7 +474,7 @@ def report_from_run(out_dir: Path) -> dict[str, Any]:
     inp = json.loads((out / "chaos_inputs.json").read_text())
     plan = load_fault_plan(inp["faults"], inp["vehicles"])
     return chaos_report(
-        trace_from_recording(out / "recording.mcap"), plan, duration_s=inp["duration_s"],
+        trace_from_recording(out / "recording.mcap", inp.get("t0_unix_s")), plan, duration_s=inp["duration_s"],
         radius_m=inp["radius_m"], lifecycle_log=[tuple(x) for x in inp["lifecycle_log"]],
         setpoint_stats=inp["setpoint_stats"], bus_counters=read_bus_counters(out / "records"),
         hostile_sent=inp["hostile_sent"], restarts=[tuple(x) for x in inp["restarts"]],

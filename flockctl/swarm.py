@@ -716,6 +716,7 @@ class Swarm:
                  "ground_station_rejected": _counters(self.bus).get("rejected", {})}
         inputs = {"faults": str(Path(str(self.opts.faults)).resolve()), "vehicles": self.n,
                   "duration_s": self.opts.duration_s, "radius_m": self.cfg.model_params.radius_m,
+                  "t0_unix_s": self.epoch.t0_unix_s if self.epoch else None,
                   "lifecycle_log": self.lifecycle_log,  # NaN before the epoch (JSON's NaN)
                   "restarts": self.restarts, "setpoint_stats": self.setpoint_stats,
                   "hostile_sent": self.hostile_sent, "flock_ids": sorted(self.procs), "extra": extra}

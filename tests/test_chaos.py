@@ -337,7 +337,7 @@ def test_report_from_run_recomputes_from_the_saved_inputs(tmp_path, monkeypatch)
               "lifecycle_log": life, "restarts": [(20.0, 1)], "setpoint_stats": None,
               "hostile_sent": [], "flock_ids": [0, 1, 2, 3], "extra": {"seed": 0}}
     (tmp_path / "chaos_inputs.json").write_text(json.dumps(inputs))
-    monkeypatch.setattr(chaos, "trace_from_recording", lambda path: tr)
+    monkeypatch.setattr(chaos, "trace_from_recording", lambda path, t0=None: tr)
     rep = chaos.report_from_run(tmp_path)
     direct = chaos_report(tr, load_fault_plan(faults, 4), duration_s=60.0, radius_m=7.5,
                           lifecycle_log=life, restarts=[(20.0, 1)], flock_ids=(0, 1, 2, 3),
