@@ -276,6 +276,10 @@ class Agent:
             # While flocking the control loop publishes after each tick (exact time stamps).
             if (self.s.lifecycle is not Lifecycle.FLOCKING
                     and self.clock.monotonic() - self._last_pub >= 0.9 * period):
+                # The position as measured now: states without a tick (take-off waits for the
+                # climb) would otherwise publish a frozen position that then jumps metres (the
+                # neighbours' speed gate refused every such jump: docs/reliability.md).
+                self._update_own()
                 self._publish()
             await asyncio.sleep(period)
 
