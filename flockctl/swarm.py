@@ -369,13 +369,11 @@ class Swarm:
         sp_bound = [self.cfg.safety.max_speed_m_s, self.cfg.safety.max_vertical_speed_m_s]
         for b in self.bridges:  # count setpoints above the agents' own bounds (spstats.py)
             with contextlib.suppress(OSError, TimeoutError, ValueError):
-                await self._request_to(b, {"cmd": "setpoints", "bound": sp_bound})
+                await self.bridge_request({"cmd": "setpoints", "bound": sp_bound}, bridge=b)
         if self.opts.packet_loss > 0:
             for b in self.bridges:
-                self.truth_control = ("127.0.0.1", b.ready["truth"]["control"])
                 await self.bridge_request({"cmd": "fault", "vehicles": "all",
-                                           "set": {"api_loss": self.opts.packet_loss}})
-            self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
+                                           "set": {"api_loss": self.opts.packet_loss}}, bridge=b)
         zc = ZenohConfig(mode="router", listen=(self.zenoh_endpoint,),
                          multicast_scouting=False, gossip_scouting=False)
         guards: dict[str, Any] = {}
@@ -403,20 +401,12 @@ class Swarm:
         for f in self._log_files:
             f.close()
 
-    async def _request_to(self, bridge, obj: dict) -> dict:
-        saved = self.truth_control
-        self.truth_control = ("127.0.0.1", bridge.ready["truth"]["control"])
-        try:
-            return await self.bridge_request(obj)
-        finally:
-            self.truth_control = saved
-
     async def fetch_setpoint_stats(self) -> list[dict] | None:
         """What every vehicle received as setpoints (sim_bridge's spstats), all bridges."""
         out: list[dict] = []
         try:
             for b in self.bridges:
-                reply = await self._request_to(b, {"cmd": "setpoints"})
+                reply = await self.bridge_request({"cmd": "setpoints"}, bridge=b)
                 out += reply.get("setpoints", [])
         except (OSError, TimeoutError, ValueError) as exc:
             self.note(f"setpoint stats not fetched: {exc}")
@@ -424,8 +414,9 @@ class Swarm:
         self.setpoint_stats = sorted(out, key=lambda r: r["id"])
         return self.setpoint_stats
 
-    async def bridge_request(self, obj: dict) -> dict:
-        """One request to sim_bridge's ground-truth control socket (faults, snapshots)."""
+    async def bridge_request(self, obj: dict, bridge=None) -> dict:
+        """One request to a sim_bridge's ground-truth control socket (faults, snapshots);
+        ``bridge``: which of ``self.bridges`` (default: the first, ``truth_control``)."""
         loop = asyncio.get_running_loop()
         fut: asyncio.Future = loop.create_future()
 
@@ -434,7 +425,9 @@ class Swarm:
                 if not fut.done():
                     fut.set_result(json.loads(data))
 
-        tr, _ = await loop.create_datagram_endpoint(P, remote_addr=self.truth_control)
+        addr = (self.truth_control if bridge is None
+                else ("127.0.0.1", bridge.ready["truth"]["control"]))
+        tr, _ = await loop.create_datagram_endpoint(P, remote_addr=addr)
         try:
             tr.sendto(json.dumps(obj).encode())
             async with asyncio.timeout(3.0):
