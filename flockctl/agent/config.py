@@ -81,6 +81,10 @@ class AgentParams:
     link_lost_exit_s: float = 30.0  # ... and not back after this long -> the agent exits
     max_auto_resumes: int = 3  # re-enter OFFBOARD after *our own* stream gap, at most this often
     stale_neighbors_hold_s: float = 3.0  # flocking with neighbours known, then none for this long -> hold
+    # flock loss (a partition, most likely): this share of the flying members silent at once ->
+    # brake where we are (0: off), for at most flock_loss_hold_s, then PX4 Hold (orphans.py)
+    flock_loss_fraction: float = 0.5
+    flock_loss_hold_s: float = 30.0
     takeoff_timeout_s: float = 40.0
     hover_gain_s: float = 0.8  # position hold before the epoch: v = gain x (p_hold - p)
     connect_timeout_s: float = 30.0
@@ -100,9 +104,12 @@ class AgentParams:
         if self.dim not in (2, 3):
             raise ParameterError("dim", f"must be 2 or 3, got {self.dim!r}")
         _positive(self, "altitude_m", "altitude_gain_s", "control_rate_hz", "publish_rate_hz",
-                  "neighbor_timeout_s", "fix_timeout_s", "fix_lost_hold_s", "link_timeout_s", "link_lost_exit_s", "stale_neighbors_hold_s",
+                  "neighbor_timeout_s", "fix_timeout_s", "fix_lost_hold_s", "link_timeout_s", "link_lost_exit_s", "stale_neighbors_hold_s", "flock_loss_hold_s",
                   "takeoff_timeout_s", "hover_gain_s", "connect_timeout_s")
         _positive(self, "join_speed_m_s", allow_zero=True)
+        if isinstance(self.flock_loss_fraction, bool) or not isinstance(self.flock_loss_fraction, (int, float)) \
+                or not 0.0 <= self.flock_loss_fraction <= 1.0:
+            raise ParameterError("flock_loss_fraction", f"must be within 0..1 (0: off), got {self.flock_loss_fraction!r}")
         if isinstance(self.max_auto_resumes, bool) or not isinstance(self.max_auto_resumes, int) \
                 or not 0 <= self.max_auto_resumes <= 100:
             raise ParameterError("max_auto_resumes", f"must be an integer 0..100, got {self.max_auto_resumes!r}")
@@ -286,6 +293,7 @@ FLIGHT_BOUNDS: dict[str, tuple[float, float]] = {
     "agent.link_timeout_s": (0.1, 3600.0),
     "agent.link_lost_exit_s": (0.1, 86400.0),
     "agent.stale_neighbors_hold_s": (0.05, 3600.0),
+    "agent.flock_loss_hold_s": (0.05, 3600.0),
     "agent.takeoff_timeout_s": (1.0, 3600.0),
     "agent.hover_gain_s": (0.01, 20.0),
     "agent.connect_timeout_s": (0.1, 3600.0),

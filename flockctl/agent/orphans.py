@@ -23,6 +23,20 @@ an obstacle at the height it was last seen until its agent reports it landed. Th
 horizontal (the flock flies at one altitude) and capped, so an old orphan keeps at most a
 ``max_radius_m`` region clear.
 
+**Flock loss** (``FlockLoss``): one member falling silent is an agent that died (its vehicle
+holds), but when at least ``loss_fraction`` of the flock's flying members fall silent at once
+(within ``loss_window_s`` of each other; two at least) the likeliest cause is a network
+partition, and the members on the other side are not holding: they fly on, on their own
+flocking, and no disc at their last position bounds them. Then the agent brakes (the runner
+hovers where it is, the law keeps stepping) until enough of them are back, or seen landed, or
+for at most ``agent.flock_loss_hold_s`` (then PX4 Hold). Why this is enough: split a flock of
+``n`` into two sides of ``a`` and ``b`` members; a member of the first side sees ``b`` silent of
+``n - 1``; if neither side brakes then ``a < (n - 1)/2`` and ``b < (n - 1)/2``, which cannot be
+(``a + b = n``) - so at least one side brakes (a lone member always does), and a side that flies
+on sees the braking side exactly where its keep-out discs assume: holding at its last position.
+Both sides brake in an even split. The same argument holds for more sides: a side flies on only
+if fewer than half of the others vanished from it.
+
 Time: ``now_s`` is the caller's monotonic clock; a position's time is its receipt time minus its
 age at receipt (``pos_age_s``, from the sender's stamp; the swarm clocks are synchronised).
 """
@@ -55,6 +69,10 @@ class OrphanParams:
     stale_s: float = 1.0
     #: at or below this height (ENU z above the datum) a non-flying member is on the ground
     ground_height_m: float = 0.5
+    #: flock loss: this share of the flying members silent at once -> brake (0: never)
+    loss_fraction: float = 0.5
+    #: flock loss: members count as lost "at once" if they fell silent within this window
+    loss_window_s: float = 3.0
 
 
 @dataclass
@@ -78,6 +96,16 @@ class Obstacles:
         return int(self.ids.size)
 
 
+@dataclass(frozen=True)
+class FlockLoss:
+    """A flock loss in progress: since when (monotonic s), the members lost (ids) and how many
+    flying members are still live."""
+
+    since_s: float
+    lost: tuple[int, ...]
+    n_live: int
+
+
 def keep_out_radius_m(age_s: float, guard_distance_m: float, p: OrphanParams) -> float:
     """``r(age)``: guard distance + margin + drift x age, capped at ``max_radius_m``."""
     base = guard_distance_m + p.margin_m
@@ -96,6 +124,7 @@ class OrphanTracker:
         self.own_id = own_id
         self.params = params or OrphanParams()
         self.last: dict[int, _Last] = {}
+        self._loss: FlockLoss | None = None
 
     def observe_state(self, st: AgentState, now_s: float, now_wall_s: float) -> None:
         """A received state: ``now_s`` our monotonic clock, ``now_wall_s`` the swarm clock. The
@@ -135,3 +164,34 @@ class OrphanTracker:
         k = len(ids)
         return Obstacles(np.asarray(ids, dtype=np.int64), np.asarray(pos, dtype=np.float64).reshape(k, 3),
                          np.asarray(rad, dtype=np.float64), np.asarray(ages, dtype=np.float64))
+
+    def flock_loss(self, now_s: float) -> FlockLoss | None:
+        """The flock loss in progress, or None (module docstring). Call once per tick.
+
+        Lost: a member last seen flying whose position went stale (silent) and is not on the
+        ground. A loss starts when at least two members, and at least ``loss_fraction`` of the
+        flying members (lost + live), fell silent within ``loss_window_s`` of now; it lasts,
+        with the members it counts, while that share still holds - a member lost later joins
+        it, one that is back (a fresh flying state) or seen on the ground leaves it."""
+        p = self.params
+        if not p.loss_fraction > 0:
+            return None
+        live, silent, recent = 0, set(), set()
+        for i, last in self.last.items():
+            if last.lifecycle not in FLYING or self.on_ground(last):
+                continue
+            age = now_s - last.seen_s
+            if age <= p.stale_s:
+                live += 1
+                continue
+            silent.add(i)
+            if age - p.stale_s <= p.loss_window_s:  # fell silent within the window
+                recent.add(i)
+        held = set(self._loss.lost) & silent if self._loss is not None else set()
+        lost = held | recent if held else recent
+        if len(lost) >= 2 and len(lost) >= p.loss_fraction * (len(lost) + live):
+            since = self._loss.since_s if self._loss is not None else now_s
+            self._loss = FlockLoss(since, tuple(sorted(lost)), live)
+        else:
+            self._loss = None
+        return self._loss

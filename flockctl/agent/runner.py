@@ -37,7 +37,7 @@ from flockctl.agent import safety
 from flockctl.agent.config import AgentConfig
 from flockctl.agent.law import make_law
 from flockctl.agent.lifecycle import TERMINAL, TICKED, Event, State, next_state, published
-from flockctl.agent.orphans import OrphanTracker
+from flockctl.agent.orphans import OrphanParams, OrphanTracker
 from flockctl.agent.navigation import Steering
 from flockctl.model.navigation import SteerCommand
 from flockctl.agent.record import FlightRecorder
@@ -135,8 +135,8 @@ class Agent:
         rec = Path(a.record_dir) / f"agent_{agent_id}.csv" if a.record_dir else None
         self.recorder = FlightRecorder(rec)
         self.counters = {"ticks": 0, "overruns": 0, "holds": 0, "guard": 0, "breach": 0, "clamped": 0,
-                         "auto_resumes": 0}
-        self.orphans = OrphanTracker(agent_id)
+                         "auto_resumes": 0, "flock_loss_brakes": 0}
+        self.orphans = OrphanTracker(agent_id, OrphanParams(loss_fraction=cfg.agent.flock_loss_fraction))
         self.muted = False  # set_muted
         # the state machine (lifecycle.py) and the bookkeeping its handlers share
         self.state = State.CONNECTING
@@ -150,6 +150,7 @@ class Agent:
         self._stale_seen = 0  # the link's stale_events seen so far
         self._stale_since: float | None = None  # flocking without any neighbour since
         self._had_neighbours = False
+        self._brake_point: np.ndarray | None = None  # braking here for a flock loss (orphans.py)
         self._joined = False  # a late joiner has met the flock (join transit off)
         self._lost_from, self._lost_since = State.FLOCKING, 0.0  # LINK_LOST: entered from, at
         self._next_try_m = -math.inf  # LANDING / RTL: when to send the command again
@@ -625,6 +626,25 @@ class Agent:
                 self._why = f"no neighbour for {a.stale_neighbors_hold_s:.1f} s"
                 log.warning("agent %d: no neighbour for %.1f s: holding", self.id, a.stale_neighbors_hold_s)
                 return Event.HOLD
+        # Half the flock silent at once (a partition, most likely): brake where we are (orphans.py)
+        if (loss := self.orphans.flock_loss(now)) is not None:
+            if self._brake_point is None:
+                self._brake_point = pos.copy()
+                self._brake_point[2] = a.altitude_m
+                self.counters["flock_loss_brakes"] += 1
+                log.warning("agent %d: flock loss: %d of %d flying members silent at once (%s): braking",
+                            self.id, len(loss.lost), len(loss.lost) + loss.n_live,
+                            ", ".join(map(str, loss.lost)))
+            if now - loss.since_s > a.flock_loss_hold_s:
+                self._why = f"flock loss for {a.flock_loss_hold_s:.1f} s (members {', '.join(map(str, loss.lost))} silent)"
+                log.warning("agent %d: %s: holding", self.id, self._why)
+                return Event.HOLD
+            cmd_v = a.hover_gain_s * (self._brake_point - pos)
+            cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
+            self._row.setdefault("flags", []).append("flock_loss")
+        elif self._brake_point is not None:
+            self._brake_point = None
+            log.warning("agent %d: flock loss over: flocking again", self.id)
         ev = await self._guard_and_send(cmd_v, pos, fix_age, nbrs, flocking=True)
         if ev is None and self.state is S.FLOCKING:
             self._publish()  # right after the tick, stamped with the reference's model time

@@ -135,3 +135,74 @@ def test_example_fault_files_parse():
     assert [e.changes for e in orphans.vehicle_events] == [{"api_cut": True}, {"api_cut": False}]
     with pytest.raises(FaultFileError, match="event"):
         parse_fault_plan({"event": [{"t_flock": 1.0, "vehicles": [0], "no_such_fault": 1}]}, 3, "f")
+
+
+def _flock(tr, ids, t_mono, wall, lc=Lifecycle.FLOCKING, seq=1):
+    for i in ids:
+        tr.observe_state(state(i, (3.0 * i, 0, 10), lc, wall, seq=seq), t_mono, wall)
+
+
+def test_flock_loss_half_silent_at_once_brakes_until_they_are_back():
+    tr = OrphanTracker(0)  # a flock of 6: members 1..5
+    _flock(tr, range(1, 6), 0.0, 1000.0)
+    assert tr.flock_loss(0.5) is None
+    # a partition: 3, 4, 5 fall silent together; 1 and 2 keep publishing
+    for k in range(1, 40):
+        _flock(tr, (1, 2), 0.1 * k, 1000.0 + 0.1 * k, seq=1 + k)
+    loss = tr.flock_loss(3.9)
+    assert loss is not None and loss.lost == (3, 4, 5) and loss.n_live == 2 and loss.since_s == 3.9
+    # it lasts while they stay silent, long after the window, with the time it began
+    _flock(tr, (1, 2), 30.0, 1030.0, seq=100)
+    later = tr.flock_loss(30.0)
+    assert later is not None and later.since_s == 3.9 and later.lost == (3, 4, 5)
+    # healed: 4 and 5 back, only 3 still silent: 1 of 5 is not a flock loss
+    _flock(tr, (4, 5), 30.1, 1030.1, seq=100)
+    assert tr.flock_loss(30.1) is None
+    assert tr.obstacles(30.1, 1.2).ids.tolist() == [3]  # 3 stays an obstacle at its last position
+
+
+def test_flock_loss_not_for_one_member_nor_for_losses_spread_in_time():
+    tr = OrphanTracker(0)
+    _flock(tr, range(1, 6), 0.0, 1000.0)
+    # 5 dies at 0 s (silent from 1 s): one of five
+    for k in range(1, 60):
+        _flock(tr, (1, 2, 3, 4), 0.1 * k, 1000.0 + 0.1 * k, seq=1 + k)
+        assert tr.flock_loss(0.1 * k) is None
+    # 4 and 3 die at 6 s: with 5 long gone, 2 of 4 fell silent at once: a loss (2 >= 0.5 x 4)
+    for k in range(60, 100):
+        _flock(tr, (1, 2), 0.1 * k, 1000.0 + 0.1 * k, seq=1 + k)
+    loss = tr.flock_loss(9.9)
+    assert loss is not None and loss.lost == (3, 4) and loss.n_live == 2  # 5 counts in neither
+    # a member seen landed leaves it
+    tr.observe_state(state(4, (0, 0, 0.1), Lifecycle.LANDED, 1010.0, seq=200), 10.0, 1010.0)
+    _flock(tr, (1, 2), 10.0, 1010.0, seq=200)
+    assert tr.flock_loss(10.0) is None
+
+
+def test_flock_loss_off_and_on_the_ground_members_do_not_count():
+    tr = OrphanTracker(0, OrphanParams(loss_fraction=0.0))
+    _flock(tr, (1, 2, 3), 0.0, 1000.0)
+    assert tr.flock_loss(3.0) is None  # all silent, but the rule is off
+    tr = OrphanTracker(0)
+    _flock(tr, (1, 2), 0.0, 1000.0, lc=Lifecycle.IDLE)  # reserves on the ground
+    for i in (1, 2):
+        tr.observe_state(state(i, (3.0 * i, 0, 0.0), Lifecycle.IDLE, 1000.0), 0.0, 1000.0)
+    _flock(tr, (3, 4), 0.0, 1000.0)
+    assert tr.flock_loss(3.0) is not None  # 3 and 4 (flying) silent: 2 of 2
+    assert tr.flock_loss(3.0).lost == (3, 4)
+
+
+@pytest.mark.parametrize("n, a", [(n, a) for n in range(3, 13) for a in range(1, n)])
+def test_flock_loss_in_any_two_way_split_one_side_brakes(n, a):
+    """The module's argument, checked: split n members (ids 0..n-1) into a side of a and one of
+    n - a; at least one side brakes, and a lone member always does."""
+    brakes = []
+    for side, other in ((range(a), range(a, n)), (range(a, n), range(a))):
+        me = side[0]
+        tr = OrphanTracker(me)
+        _flock(tr, [i for i in range(n) if i != me], 0.0, 1000.0)
+        _flock(tr, [i for i in side if i != me], 2.0, 1002.0, seq=2)  # the other side silent
+        brakes.append(tr.flock_loss(2.0) is not None)
+        if len(side) == 1 and n - 1 >= 2:
+            assert brakes[-1]
+    assert any(brakes), (n, a)
