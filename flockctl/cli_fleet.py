@@ -143,7 +143,8 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
 
                 report = await run_preflight(cfg, link, agent_id, bus_factory=lambda: ZenohBus(
                     cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
-                    state_source=state_source))  # a large swarm's relay: one digest, not N states
+                    state_source=state_source, **bus_options(cfg)),  # a large swarm's relay:
+                    early_listen=True)  # one digest, not N states; the keys: it must read MACs
                 log_report(report, log, prefix=f"agent {agent_id}: ")
                 if not report.ok:
                     log.error("agent %d: preflight failed: not taking off", agent_id)

@@ -502,15 +502,26 @@ async def _vehicle_checks(cfg: Any, link: Any, p: PreflightParams) -> tuple[list
     return checks, {"vehicle_offset_s": tel.vehicle_time_offset_s}
 
 
+#: an early listen ends once every live member was heard this often, after at least MIN_LISTEN_S
+EARLY_HEARD = 3
+MIN_LISTEN_S = 0.5
+
+
 async def _bus_listen(bus: Any, agent_id: int | None, listen_s: float,
-                      clock: Callable[[], float] = time.time) -> tuple[dict[int, float], int]:
+                      clock: Callable[[], float] = time.time,
+                      early: bool = False) -> tuple[dict[int, float], int]:
     """Listen ``listen_s``: per neighbour the smallest (our clock - its stamp), and how many
-    states carried our own id."""
+    states carried our own id. ``early``: end as soon as every live member (liveliness) was
+    heard ``EARLY_HEARD`` times, or our id is among them, after at least ``MIN_LISTEN_S`` (an agent restarted
+    in the air rejoins sooner; a taken id shows at once by its liveliness token, and its states
+    come as often as the others')."""
     from flockctl.transport import AgentState
 
     offsets: dict[int, float] = {}
+    heard: dict[int, int] = {}
     own = 0
-    end = time.monotonic() + listen_s
+    start = time.monotonic()
+    end = start + listen_s
     while time.monotonic() < end:
         for ev in bus.poll_events():
             if isinstance(ev, AgentState):
@@ -519,6 +530,13 @@ async def _bus_listen(bus: Any, agent_id: int | None, listen_s: float,
                     continue
                 off = clock() - ev.t_s
                 offsets[ev.agent_id] = min(off, offsets.get(ev.agent_id, math.inf))
+                heard[ev.agent_id] = heard.get(ev.agent_id, 0) + 1
+        if early and time.monotonic() - start >= MIN_LISTEN_S:
+            members = set(bus.members())
+            if agent_id in members:  # taken: the check fails whatever else is heard
+                break
+            if members and all(heard.get(m, 0) >= EARLY_HEARD for m in members):
+                break
         await asyncio.sleep(0.05)
     return offsets, own
 
@@ -536,9 +554,12 @@ def _zenoh_counts(bus: Any) -> tuple[int, int]:
 
 async def run_preflight(cfg: Any, link: Any, agent_id: int | None, *,
                         bus_factory: Callable[[], Any] | None = None,
-                        chrony: Callable[[], dict | None] = chrony_tracking) -> Report:
+                        chrony: Callable[[], dict | None] = chrony_tracking,
+                        early_listen: bool = False) -> Report:
     """The whole checklist. ``link``: an open AutopilotLink (connected here if it is not);
-    ``bus_factory()``: an unopened observer NeighborBus (default: a ZenohBus with ``cfg.zenoh``)."""
+    ``bus_factory()``: an unopened observer NeighborBus (default: a ZenohBus with ``cfg.zenoh``);
+    ``early_listen``: the bus listen ends once every live member was heard (the agent's start-up
+    check; ``flockctl preflight`` listens ``listen_s``)."""
     p = cfg.preflight
     checks: list[Check] = []
     extra: dict[str, Any] = {"vehicle_offset_s": math.nan}
@@ -560,7 +581,7 @@ async def run_preflight(cfg: Any, link: Any, agent_id: int | None, *,
     mode = getattr(cfg.zenoh, "mode", "?")
     try:
         async with bus_factory() as bus:
-            offsets, own = await _bus_listen(bus, agent_id, p.listen_s)
+            offsets, own = await _bus_listen(bus, agent_id, p.listen_s, early=early_listen)
             peers, routers = _zenoh_counts(bus)
             if getattr(bus, "session", None) is None:  # an in-memory bus: always "connected"
                 peers = max(peers, 1)

@@ -6,6 +6,7 @@ embedded defaults; the agent refusing to take off on a FAIL; the exit codes."""
 from __future__ import annotations
 
 import asyncio
+import time
 import contextlib
 import math
 import socket
@@ -72,10 +73,10 @@ def items(report, level):
     return {c.item: c.detail for c in report.checks if c.level is level}
 
 
-async def preflight(cfg, link, agent_id=1, zenoh=None):
+async def preflight(cfg, link, agent_id=1, zenoh=None, early_listen=False):
     zc = zenoh or zenoh_peer(listen=free_port())
     return await run_preflight(
-        cfg, link, agent_id, chrony=lambda: None,
+        cfg, link, agent_id, chrony=lambda: None, early_listen=early_listen,
         bus_factory=lambda: ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=zc, dims=3))
 
 
@@ -150,6 +151,15 @@ async def test_an_id_taken_by_a_live_member_fails_and_a_free_one_passes():
         try:
             taken = await preflight(cfg, link, agent_id=4, zenoh=zenoh_peer(connect=port))
             free = await preflight(cfg, link, agent_id=5, zenoh=zenoh_peer(connect=port))
+            # the agent's start-up listen ends once every live member was heard, not after
+            # listen_s (here 20 s); the taken id still shows (its liveliness token)
+            long = cfg.with_(preflight=replace(cfg.preflight, listen_s=20.0))
+            t = time.monotonic()
+            early_free = await preflight(long, link, agent_id=5, zenoh=zenoh_peer(connect=port),
+                                         early_listen=True)
+            early_s = time.monotonic() - t
+            early_taken = await preflight(long, link, agent_id=4, zenoh=zenoh_peer(connect=port),
+                                          early_listen=True)
         finally:
             stop.set()
             await pub
@@ -159,6 +169,10 @@ async def test_an_id_taken_by_a_live_member_fails_and_a_free_one_passes():
     assert "1 peers" in items(free, Level.PASS)["zenoh"]
     clock = {c.item: c for c in free.checks}["clock"]
     assert "against 1 neighbours" in clock.detail and clock.level is Level.PASS
+    assert early_s < 15.0, early_s  # a full listen alone would take 20 s
+    assert items(early_free, Level.PASS)["zenoh id"] == "agent id 5 free (1 live members: 4)"
+    assert "against 1 neighbours" in {c.item: c for c in early_free.checks}["clock"].detail
+    assert "agent id 4 is taken" in items(early_taken, Level.FAIL)["zenoh id"]
 
 
 # ------------------------------------------------------------------ the CLI and the agent
