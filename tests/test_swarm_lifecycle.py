@@ -207,3 +207,61 @@ action = "join"
     assert min_sep >= 0.5, summary
     assert extra["all_landed"], extra
     assert not bool(air[-1].any())
+
+
+def test_partition_brakes_both_halves_then_heals(tmp_path):
+    """A migrating flock of 4 split in two at t = 15 s (each half drops the other's states),
+    healed at 30 s: every agent sees half the flock fall silent at once and brakes where it is
+    (orphans.py, flock loss), the halves stand still instead of flying into each other, and fly
+    on once healed; no pair under 1 m, every vehicle lands."""
+    n = 4
+    faults = fault_file(tmp_path, """
+[[agent_event]]
+t_flock = 15.0
+action = "partition"
+groups = [[0, 1], [2, 3]]
+
+[[agent_event]]
+t_flock = 30.0
+action = "heal"
+""")
+    opts = SwarmOptions(vehicles=n, duration_s=45.0, out_dir=tmp_path, plots=False,
+                        migrate_m_s=(0.5, 0.0), faults=str(faults))
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            assert await sw.start()
+            await fly_and_watch(sw, 45.0, 0)
+            assert await sw.land()
+            return sw
+
+    sw = asyncio.run(scenario())
+    t, pos, air = truth_arrays(sw)
+    dt = np.diff(t)
+    vel = np.diff(pos[:, :, :2], axis=0) / np.maximum(dt, 1e-3)[:, None, None]
+    speed = np.linalg.norm(vel, axis=-1).mean(axis=1)  # the flock's mean horizontal speed
+    tm = t[1:]
+    before = float(np.median(speed[(tm > 8.0) & (tm < 15.0)]))
+    after = float(np.median(speed[(tm > 38.0) & (tm < 45.0)]))
+    # while split the centroid stands (each half is also pushed away from the other's discs)
+    c = pos[:, :, :2].mean(axis=1)
+    i20, i30 = np.searchsorted(t, 20.0), np.searchsorted(t, 30.0)
+    braked = float(np.linalg.norm(c[i30] - c[i20]))  # migrating, it would move 5 m
+    flying = np.flatnonzero((t >= 0) & (t <= 45.0))
+    d = np.linalg.norm(pos[flying][:, :, None, :2] - pos[flying][:, None, :, :2], axis=-1)
+    iu = np.triu_indices(n, 1)
+    min_sep = float(d[:, iu[0], iu[1]].min())
+    logs = {i: (tmp_path / "logs" / f"agent_{i}.jsonl").read_text() for i in range(n)}
+    braking = {i: "flock loss: 2 of 3 flying members silent at once" in s for i, s in logs.items()}
+    over = {i: "flock loss over" in s for i, s in logs.items()}
+    res, extra = sw.result()
+    summary = {"speed_before": before, "centroid_moved_20_30_m": braked, "speed_after": after,
+               "min_sep_m": min_sep, "braking": braking, "over": over}
+    (tmp_path / "partition.json").write_text(json.dumps(summary, default=str))
+    print("partition:", summary)
+    assert all(braking.values()) and all(over.values()), summary
+    assert before > 0.35 and after > 0.35, summary  # migrating at 0.5 m/s, before and after
+    assert braked < 1.0, summary  # both halves stood still while split
+    assert min_sep >= 1.0, summary
+    assert extra["all_landed"], extra
+    assert all(c == [0] for c in extra["agent_exit_codes"].values()), extra["agent_exit_codes"]
