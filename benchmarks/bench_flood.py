@@ -1,6 +1,6 @@
 """A hostile flood against real agents: 10^4 fake agent ids at 10^4 messages/s; tick deadline.
 
-    flock /tmp/flockctl-rt.lock python benchmarks/bench_flood.py [--vehicles 3] [--rate 10000]
+    python benchmarks/bench_flood.py [--vehicles 3] [--rate 10000]
         [--ids 10000] [--flood-s 20] [--secure] [--out out/bench_flood]
 
 A SITL swarm (``flockctl.swarm.Swarm``: sim_bridge + real agent processes + the router) takes

@@ -3,7 +3,7 @@
 impersonated id and forged (unsigned / wrongly signed) commands and epochs - on 3 real agents
 flying sim_bridge; prints the chaos report's must-holds and exits 1 if one failed.
 
-    flock /tmp/flockctl-rt.lock python benchmarks/chaos_hostile.py [--out DIR]
+    python benchmarks/chaos_hostile.py [--out DIR]
 
 Real time: 12 s of flocking, about 1 minute wall. It is the candidate SITL test of issue 11's
 chaos section; it is a benchmark until it has been run green on the loaded CI machine.

@@ -5,7 +5,7 @@
 with --baseline, with every realism option off: the "sim_bridge before" column).
 
 Run (real time, one at a time on a shared machine):
-    flock /tmp/flockctl-rt.lock python benchmarks/study_px4_match.py [--baseline] [--seeds 1]
+    python benchmarks/study_px4_match.py [--baseline] [--seeds 1]
 """
 
 from __future__ import annotations
