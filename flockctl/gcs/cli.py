@@ -83,7 +83,11 @@ async def _serve(cfg, args) -> int:
     recorder = None
     if not args.no_record:
         path = Path(args.record) if args.record else default_recording(Path("out/gcs"))
-        recorder = Recorder(path, cfg.swarm.name, cfg.swarm.datum, info={"source": "gcs serve"})
+        from flockctl.security import gcs_public_hex
+
+        pub = gcs_public_hex(cfg.security)  # replay believes only the epochs this key signed
+        recorder = Recorder(path, cfg.swarm.name, cfg.swarm.datum,
+                            info={"source": "gcs serve", **({"gcs_public_key": pub} if pub else {})})
         bus.add_tap(recorder.tap)
     monitor = Monitor(MonitorParams.from_config(cfg))
     token = args.token or os.environ.get("FLOCKCTL_GCS_TOKEN") or None

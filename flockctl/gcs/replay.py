@@ -27,6 +27,7 @@ import numpy as np
 from flockctl.errors import FlockctlError, PayloadError
 from flockctl.frames import Datum
 from flockctl.gcs.recorder import RAW_ENCODING, read_recording
+from flockctl.security.auth import AuthError, Authenticator, open_payload
 from flockctl.transport import AgentState, Codec, MemberJoined, MemberLeft, StartEpoch
 
 log = logging.getLogger(__name__)
@@ -59,13 +60,18 @@ class Recording:
         from flockctl.transport import KeySpace
 
         keys = KeySpace(self.swarm)
+        gcs_key = _gcs_public(meta)  # security on: the ground station's key
+        #: start epochs refused: not signed by the recording's ground-station key
+        self.forged_epochs = 0
         for m in msgs:
             t = m.log_time_ns * 1e-9
             if m.encoding == RAW_ENCODING and m.topic.startswith(root):
                 kind = keys.segment_kind(m.topic)
                 try:
                     k, key_id = keys.parse(m.topic)
-                    msg = codec.decode(m.data)
+                    # a secure swarm's payloads carry a trailer (MAC or signature): stripped
+                    # here; a recording holds no secret, so only epochs are verified (below)
+                    msg = codec.decode(open_payload(m.data, None).data)
                     if key_id is not None and getattr(msg, "agent_id", key_id) != key_id:
                         raise PayloadError("agent id does not match the key")
                 except PayloadError:
@@ -76,6 +82,10 @@ class Recording:
                 if isinstance(msg, AgentState):
                     self.states.setdefault(msg.agent_id, []).append((t, msg))
                 elif isinstance(msg, StartEpoch):
+                    if gcs_key is not None and not _signed_by(m.data, gcs_key):
+                        self.forged_epochs += 1  # a stranger's epoch: never believed
+                        self.events.append((t, ("bad", "EPOCH")))
+                        continue
                     if self.epoch is None or msg.epoch_id > self.epoch.epoch_id:
                         self.epoch = msg
                 self.events.append((t, msg))
@@ -99,6 +109,29 @@ class Recording:
             raise FlockctlError(f"{self.path}: the recording holds no messages")
         ts = [e[0] for e in self.events[:1] + self.events[-1:]] + self.truth_t[:1] + self.truth_t[-1:]
         return min(ts), max(ts)
+
+
+def _gcs_public(meta: dict):
+    """The ground station's Ed25519 public key from the recording's metadata, or None (a
+    recording of an open swarm: every well-formed epoch is believed, the highest id wins)."""
+    text = meta.get("gcs_public_key")
+    if not text:
+        return None
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+    try:
+        return Ed25519PublicKey.from_public_bytes(bytes.fromhex(text))
+    except ValueError as exc:
+        raise FlockctlError(f"recording metadata: gcs_public_key is not an Ed25519 key: {exc}") from None
+
+
+def _signed_by(data: bytes, key) -> bool:
+    """Whether a payload carries a valid signature of ``key`` (a fresh verifier each time:
+    replay reads a flood at once, the live rate limit must not drop the real epoch)."""
+    try:
+        return open_payload(data, Authenticator(gcs_public=key, required=False)).verified
+    except (AuthError, PayloadError):  # a bad or missing signature, a malformed trailer
+        return False
 
 
 def load_recording(path: Path) -> Recording:

@@ -49,7 +49,8 @@ class SwarmGroundStation:
                                            "law": sw.cfg.agent.law, "duration_s": sw.opts.duration_s,
                                            "sample_period_s": sw.opts.sample_period_s,
                                            "seed": sw.opts.seed,
-                                           "radius_m": sw.cfg.model_params.radius_m})
+                                           "radius_m": sw.cfg.model_params.radius_m,
+                                           **_gcs_key(sw.cfg)})
             sw.bus.add_tap(self.recorder.tap)
             sw.truth.on_sample = self.recorder.truth
             await self.recorder.__aenter__()
@@ -99,3 +100,11 @@ class SwarmGroundStation:
         if self.recorder is not None:
             self.swarm.truth.on_sample = None
             await self.recorder.__aexit__(None, None, None)
+
+
+def _gcs_key(cfg) -> dict:
+    """The ground station's public key for the recording's metadata (security on)."""
+    from flockctl.security import gcs_public_hex
+
+    pub = gcs_public_hex(cfg.security)
+    return {"gcs_public_key": pub} if pub else {}

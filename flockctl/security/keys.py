@@ -142,6 +142,19 @@ def load_gcs_public(path: Path):
     return key
 
 
+def gcs_public_hex(sec: SecurityParams) -> str | None:
+    """The ground station's Ed25519 public key, raw bytes in hex (security off: None): what a
+    recording keeps so that replay believes only the epochs the ground station signed."""
+    if not sec.enabled:
+        return None
+    from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
+
+    d = sec.keys_path
+    pub = load_gcs_public(d / "gcs.pub") if (d / "gcs.pub").exists() else \
+        load_gcs_private(d / "gcs.key").public_key()
+    return pub.public_bytes(Encoding.Raw, PublicFormat.Raw).hex()
+
+
 def load_gcs_private(path: Path):
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
     from cryptography.hazmat.primitives.serialization import load_pem_private_key

@@ -179,3 +179,41 @@ async def test_replay_served_into_the_monitor_with_seek(tmp_path):
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         assert 8.0 <= player.status()["t_s"] <= 12.0  # 10x for ~0.6 s from 5 s
+
+
+def test_replay_believes_only_epochs_the_ground_station_signed(tmp_path):
+    """A recording of a secure swarm under attack holds the real, signed epoch and strangers'
+    later ones (unsigned, wrongly signed, higher ids): replay takes the real one, counts the
+    others as bad; without the key in the metadata (an open swarm) the highest id still wins."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
+
+    from flockctl.security import Authenticator
+
+    gcs, stranger = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
+    pub = gcs.public_key().public_bytes(Encoding.Raw, PublicFormat.Raw).hex()
+    codec = Codec("demo", DATUM.tag, 3)
+    t0 = 1_800_000_000.0
+    real = Authenticator(gcs_private=gcs, required=False).seal(
+        codec.encode(StartEpoch(epoch_id=7, t0_unix_s=t0)))
+    forged = [codec.encode(StartEpoch(epoch_id=343, t0_unix_s=t0 + 20.0)),  # unsigned
+              Authenticator(gcs_private=stranger, required=False).seal(
+                  codec.encode(StartEpoch(epoch_id=0xFFFFFFFF, t0_unix_s=t0 + 25.0))),
+              real[:-20] + bytes([real[-20] ^ 1]) + real[-19:]]  # the real one, one bit of its tag flipped
+    for name, info in (("secure", {"gcs_public_key": pub}), ("open", {})):
+        path = tmp_path / f"{name}.mcap"
+        rec = Recorder(path, "demo", DATUM, info=info)
+        rec._queue.append(("raw", "flock/demo/epoch", real, int(t0 * 1e9)))
+        for k, data in enumerate(forged):
+            rec._queue.append(("raw", "flock/demo/epoch", data, int((t0 + 20.0 + k) * 1e9)))
+        st = AgentState(agent_id=1, seq=1, t_s=t0 + 1, pos_enu_m=(0.0, 0.0, 10.0),
+                        lifecycle=Lifecycle.FLOCKING)
+        rec._queue.append(("raw", "flock/demo/state/1", codec.encode(st), int((t0 + 1) * 1e9)))
+        rec.close()
+        r = Recording(path)
+        if name == "secure":
+            assert r.epoch.epoch_id == 7 and r.epoch.t0_unix_s == t0
+            assert r.forged_epochs == 3
+            assert sum(1 for _, e in r.events if e == ("bad", "EPOCH")) >= 3
+        else:
+            assert r.epoch.epoch_id == 0xFFFFFFFF and r.forged_epochs == 0
