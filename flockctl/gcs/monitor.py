@@ -172,6 +172,9 @@ class Monitor:
         self._command_order: collections.deque[str] = collections.deque()
         self.bad_payloads = 0
         self.bad_by_kind: dict[str, int] = {}
+        #: well-formed payloads the bus refused (auth, replay, bounds, sequence, speed, ...)
+        self.refused = 0
+        self.refused_by_reason: dict[str, int] = {}
         self.bus_counters: dict = {}
         self.now_s = 0.0
         self.version = 0  # bumped on every change the page should see
@@ -219,6 +222,20 @@ class Monitor:
             if al is not None and al.count < total:
                 al.count = total
             del new
+            self.version += 1
+
+    def on_refused(self, counts: dict[str, int]) -> None:
+        """The bus's refusals of well-formed payloads (per reason: auth, replay, bounds,
+        sequence, speed, full, epoch), cumulative: a stranger without the keys, an impersonator."""
+        total = sum(counts.values())
+        if total > self.refused:
+            self.refused_by_reason = dict(counts)
+            self.refused = total
+            al = self._raise("refused", None, f"{total} payload(s) refused "
+                             f"({', '.join(f'{k} {v}' for k, v in sorted(counts.items()) if v)})",
+                             self.now_s)
+            if al is not None and al.count < total:
+                al.count = total
             self.version += 1
 
     def on_vehicle(self, sysid: int, info: dict, now_s: float) -> None:
@@ -461,6 +478,7 @@ class Monitor:
             "alerts_acknowledged": sum(1 for al in self.alerts if al.acked),
             "commands": [self.commands[c].as_dict() for c in list(self._command_order)[-10:]][::-1],
             "bad_payloads": {"total": self.bad_payloads, "by_kind": self.bad_by_kind},
+            "refused": {"total": self.refused, "by_reason": self.refused_by_reason},
             "epoch": None if self.epoch is None else {
                 "id": self.epoch.epoch_id, "t0_unix_s": self.epoch.t0_unix_s,
                 "t_s": round(now - self.epoch.t0_unix_s, 2),

@@ -122,6 +122,7 @@ class GroundStation:
                 self.pull()
             c = self.bus.counters()
             self.monitor.on_bad_payload({k.name: v for k, v in c.invalid.items()})
+            self.monitor.on_refused(dict(c.rejected))
             self.monitor.tick(self.clock())
             if self.recorder is not None and len(self.monitor.alerts) > last_alerts:
                 for al in self.monitor.alerts[last_alerts:]:

@@ -138,6 +138,19 @@ def test_bad_payloads_counted_into_one_alert():
     assert len(bad) == 1 and "4 bad payload" in bad[0]["text"]
 
 
+def test_refused_payloads_counted_per_reason_into_one_alert():
+    m = Monitor()
+    m.on_refused({})
+    assert m.snapshot()["refused"] == {"total": 0, "by_reason": {}}
+    assert not [al for al in m.snapshot()["alerts"] if al["kind"] == "refused"]
+    m.on_refused({"auth": 3})
+    m.on_refused({"auth": 729, "speed": 1})
+    snap = m.snapshot()
+    assert snap["refused"] == {"total": 730, "by_reason": {"auth": 729, "speed": 1}}
+    al = [al for al in snap["alerts"] if al["kind"] == "refused"]
+    assert len(al) == 1 and "730 payload(s) refused (auth 729, speed 1)" in al[0]["text"]
+
+
 def test_clock_jump_and_nan_never_reach_the_json():
     m = Monitor()
     m.on_event(state(0, T0, (0.0, 0.0, 10.0)), T0)

@@ -20,7 +20,7 @@ from flockctl.frames import Datum
 from flockctl.gcs.monitor import Monitor, MonitorParams
 from flockctl.gcs.server import WebServer, is_loopback, parse_bind
 from flockctl.gcs.station import GroundStation
-from flockctl.transport import AgentState, Command, CommandKind, Lifecycle, MemoryBus, MemoryHub
+from flockctl.transport import AgentState, Codec, Command, CommandKind, Lifecycle, MemoryBus, MemoryHub
 
 DATUM = Datum(47.397742, 8.545594, 488.0)
 SWARM = "demo"
@@ -270,6 +270,16 @@ def test_page_in_headless_chromium(tmp_path):
             await asyncio.to_thread(wait_for, drv,
                                     "document.getElementById('bad-payloads').textContent === 'bad payloads 6'",
                                     5, "6 bad payloads shown")
+            # well-formed, but a second sender on agent 2's id (a sequence number far ahead of
+            # the live one's): refused, not bad
+            forged = Codec(SWARM, DATUM.tag, 3).encode(AgentState(
+                agent_id=2, seq=10**6, t_s=time.time(), pos_enu_m=(1.0, 0.0, 10.0),
+                lifecycle=Lifecycle.FLOCKING))
+            hub.put(f"flock/{SWARM}/state/2", forged)
+            await asyncio.to_thread(wait_for, drv,
+                                    "document.getElementById('refused').textContent === 'refused 1'",
+                                    5, "1 refused shown")
+            assert "sequence: 1" in drv.find_element("id", "refused").get_attribute("title")
             await asyncio.sleep(1.0)
             assert drv.execute_script("return window.__flock.updates") > u0 + 5
             assert drv.execute_script("return window.__flock.errors") == 0

@@ -107,6 +107,11 @@ function renderHeader(s) {
   const bp = $("bad-payloads");
   bp.textContent = "bad payloads " + s.bad_payloads.total;
   bp.className = s.bad_payloads.total ? "warn" : "";
+  const rf = $("refused"), why = (s.refused && s.refused.by_reason) || {};
+  rf.textContent = "refused " + ((s.refused && s.refused.total) || 0);
+  rf.className = s.refused && s.refused.total ? "warn" : "";
+  rf.title = "well-formed payloads the ground station's bus refused"
+    + Object.keys(why).sort().filter((k) => why[k]).map((k) => "\n" + k + ": " + why[k]).join("");
   const sel = [...flock.selected];
   $("target-label").textContent = sel.length ? "to selected: " + sel.sort((a, b) => a - b).join(", ") : "to all agents";
 }
