@@ -402,8 +402,12 @@ class Agent:
             with contextlib.suppress(FlockctlError, TimeoutError):
                 await self.link.kill()
         elif state is S.READY:
-            self._interrupted_at = -math.inf  # OFFBOARD (re-)entered: the stream is ours again
-            self._stale_seen = getattr(self.link, "stale_events", 0)
+            # OFFBOARD (re-)entered: the stream is ours again - unless the link's guard stopped
+            # it while we were away (LINK_LOST): the Hold it commanded may still be on its way
+            # (a lossy, delayed link: measured landing 1 s after the re-entry), and is ours.
+            stale_now = getattr(self.link, "stale_events", 0)
+            self._interrupted_at = self.clock.monotonic() if stale_now != self._stale_seen else -math.inf
+            self._stale_seen = stale_now
         elif state is S.FLOCKING:
             self._stale_since = None
         elif state is S.LINK_LOST:
