@@ -7,9 +7,11 @@ measured in the same run (ratios: the machine may be shared).
     python benchmarks/bench_sim.py --only paper     # n = 50, 100 s vs a numpy O(n^2) baseline
     python benchmarks/bench_sim.py --only kernel    # --kernel numba vs numpy, per model step
     python benchmarks/bench_sim.py --baseline-src DIR   # also time the command from another
-                                                    # source tree (e.g. `git archive` of main)
+                                                    # source tree (e.g. `git archive` of main;
+                                                    # --only scale and --only paper)
 
-Every command runs as a child process (start-up, imports and output files included); wall time
+Every command runs as a child process (start-up, imports and output files included), once
+untimed first (the children share a bytecode cache, as an installed package has one); wall time
 from this process, peak RSS from the child's rusage (ru_maxrss). Nothing here is asserted.
 """
 
@@ -77,9 +79,18 @@ def child(cmd: list[str], env: dict | None = None) -> tuple[float, float, int]:
     return wall, ru.ru_maxrss / 1024.0, proc.returncode
 
 
+PYCACHE: Path | None = None  # set by main: the children's bytecode cache (a temporary dir)
+
+
 def env_for(src: Path | None) -> dict:
+    """The child's environment: ``src`` (default: this tree) first on the path, and bytecode
+    cached as an installed package has it (PYTHONDONTWRITEBYTECODE, if set here, would make every
+    child recompile every flockctl module: ~0.1 s of a small run)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(src if src is not None else REPO)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    if PYCACHE is not None:
+        env["PYTHONPYCACHEPREFIX"] = str(PYCACHE)
     return env
 
 
@@ -108,6 +119,7 @@ def scale(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
         args = ["--agents", str(n), "--duration", "2"] + (["--kernel", kernel] if kernel != "numpy" else [])
         if kernel == "numba":  # compile (or load the cache) once outside the timing
             child(sim_cmd(tmp / "warm", "--agents", "60", "--duration", "0.1", "--kernel", "numba"), env_for(src))
+        child(sim_cmd(tmp / "warm", "--agents", "60", "--duration", "0.1"), env_for(src))  # bytecode
         reps = repeat if n <= 10_000 else 1
         res = [child(sim_cmd(tmp / f"s{n}", *args), env_for(src)) for _ in range(reps)]
         wall = statistics.median(r[0] for r in res)
@@ -150,28 +162,32 @@ def metrics(tmp: Path) -> None:
               f" {t_ud * 1e3:>15.1f} {t_u * 1e3:>8.1f} {t_ud / t_u:>5.1f}x")
 
 
-def paper(tmp: Path, repeat: int) -> None:
+def paper(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
     print("paper scenario (n = 50, 100 s, 10,000 steps) as one command, against the numpy O(n^2) "
           "baseline run alongside (each a fresh process; runs interleaved, medians):")
     base_cmd = [sys.executable, "-c", BASELINE, "10000", str(tmp / "base_final.npy")]
-    variants = [("baseline numpy O(n^2)", base_cmd),
-                ("flockctl sim", sim_cmd(tmp / "p_numpy"))]
+    variants = [("baseline numpy O(n^2)", base_cmd, None),
+                ("flockctl sim", sim_cmd(tmp / "p_numpy"), None)]
+    if baseline_src is not None:
+        variants.append(("flockctl sim, --baseline-src", sim_cmd(tmp / "p_before"), baseline_src))
     if have_numba():
         child(sim_cmd(tmp / "warm", "--agents", "50", "--duration", "0.1", "--kernel", "numba"), env_for(None))
-        variants.append(("flockctl sim --kernel numba", sim_cmd(tmp / "p_numba", "--kernel", "numba")))
-    times: dict[str, list[float]] = {name: [] for name, _ in variants}
+        variants.append(("flockctl sim --kernel numba", sim_cmd(tmp / "p_numba", "--kernel", "numba"), None))
+    for name, cmd, src in variants:  # once untimed: the bytecode cache, the page cache
+        child(cmd, env_for(src))
+    times: dict[str, list[float]] = {name: [] for name, _, _ in variants}
     for _ in range(repeat):
-        for name, cmd in variants:
-            wall, _, rc = child(cmd, env_for(None))
+        for name, cmd, src in variants:
+            wall, _, rc = child(cmd, env_for(src))
             if rc == 0:
                 times[name].append(wall)
     base = statistics.median(times[variants[0][0]])
-    for name, _ in variants:
+    for name, _, _ in variants:
         w = statistics.median(times[name])
         print(f"  {name:<30} {w:6.2f} s  (runs {', '.join(f'{x:.2f}' for x in times[name])})"
               f"   {w / base:.2f}x the baseline")
     final = np.load(tmp / "base_final.npy")
-    for tag in ("p_numpy", "p_numba"):
+    for tag in ("p_numpy", "p_before", "p_numba"):
         f = tmp / tag / "trajectory.npz"
         if f.exists():
             print(f"  {tag[2:]}: final positions vs the baseline's: max |diff| "
@@ -215,14 +231,16 @@ def main() -> None:
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
           f"(shared: compare ratios, not absolute times)")
+    global PYCACHE
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        PYCACHE = tmp / "pycache"
         if args.only in (None, "metrics"):
             metrics(tmp)
         if args.only in (None, "scale"):
             scale(tmp, args.repeat, args.baseline_src)
         if args.only in (None, "paper"):
-            paper(tmp, args.repeat)
+            paper(tmp, args.repeat, args.baseline_src)
         if args.only in (None, "kernel"):
             kernel()
     load = os.getloadavg()

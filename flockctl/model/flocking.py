@@ -297,6 +297,107 @@ def saturate_speed(vel_m_s: np.ndarray, max_speed_m_s: float) -> np.ndarray:
     return v * (max_speed_m_s * np.tanh(speed / max_speed_m_s) / speed)[..., None]
 
 
+DENSE_STEP_MAX_N = 96  # at or below, ``Flock`` steps on all pairs (benchmarks/bench_model.py)
+
+
+class DenseStep:
+    """One model step of ``Flock`` for a small flock, on all n x n pairs at once.
+
+    The same maths as ``accel_batch`` + ``integrate`` (global reference), written as n x n
+    matrices so that a step is ~40 numpy calls on contiguous arrays instead of ~80 on pair lists:
+    the offsets ``d_ij = p_j - p_i`` are the same subtractions (so the same distances and the
+    same neighbour sets), and
+
+        a_i = sum_j M_ij d_ij - w_i (sum_j A_ij p0_j - c_i p0_i),  M_ij = A_ij (1 + w_i - c_i / |d_ij|)
+
+    for the position laws (``posvel``: ``M_ij = A_ij (1 - c_i / |d_ij|)`` plus
+    ``(1 / c_i) (sum_j A_ij v_j - c_i v_i)``), ``A`` the adjacency within ``r`` (no self pair, no
+    pair across ``groups``); the sums of ``A`` are one matrix product with ``[p0 | 1]``. Only the
+    summation order differs from the pair form: ``tests/model/test_flocking.py`` pins the two to
+    1e-9 m over thousands of steps. State is kept as (m, N) rows; finite in, finite out (``Flock``
+    hands a non-finite state to the pair kernel, whose guards handle it).
+    """
+
+    def __init__(self, pos0: np.ndarray, params: ModelParams, groups: np.ndarray | None):
+        n, m = pos0.shape
+        self.n, self.m, self.params = n, m, params
+        self.r2, self.dt, self.s = params.radius_m**2, params.dt_s, params.accel_limit_m_s2
+        self.vmax, self.k, self.model = params.max_speed_m_s, params.threshold_k, params.model
+        self.D = np.empty((m, n, n))
+        self.SQ = np.empty((m, n, n))
+        self.d2 = np.empty((n, n))
+        self.W = np.empty((2, n, n))  # A, A / |d|
+        self.Ab = np.empty((n, n), dtype=bool)
+        self.E = np.empty((2, m, n))
+        self.R = np.empty((m + 1, n))
+        # no self pair, no pair across flocks: +inf on those distances (then A = 0, 1/|d| = 0)
+        off = np.zeros((n, n))
+        if groups is not None:
+            g = np.asarray(groups)
+            off[g[:, None] != g[None, :]] = np.inf
+        np.fill_diagonal(off, np.inf)
+        self.floor = np.maximum(off, COINCIDENT_M**2)
+        # p0 centred (the sums of A p0 are differences of ~flock-size numbers), and a row of ones
+        self.X = np.empty((m + 1, n))
+        c0 = pos0.mean(axis=0)
+        self.p0c = np.ascontiguousarray((pos0 - c0).T)
+        self.X[:m] = self.p0c
+        self.X[m] = 1.0
+
+    def step(self, x: np.ndarray, v: np.ndarray, t_s: float) -> tuple:
+        """From finite rows ``x``, ``v`` (m, N) at time ``t_s``: ``(x', v', accel (m, N),
+        counts (N,))``, all finite (every quotient is guarded, the speed bounded)."""
+        D, SQ, d2, W, E, R, m, model = self.D, self.SQ, self.d2, self.W, self.E, self.R, self.m, self.model
+        np.subtract(x[:, None, :], x[:, :, None], out=D)  # D[k, i, j] = x_kj - x_ki
+        np.multiply(D, D, out=SQ)
+        np.add(SQ[0], SQ[1], out=d2)
+        if m == 3:
+            d2 += SQ[2]
+        # max(|d|^2, eps^2), and +inf on the excluded pairs (the guard does not move the mask)
+        np.maximum(d2, self.floor, out=d2)
+        A = W[0]
+        np.less_equal(d2, self.r2, out=self.Ab)
+        np.copyto(A, self.Ab)  # (a bool compare and a cast are faster than a float compare)
+        np.sqrt(d2, out=d2)
+        np.divide(A, d2, out=W[1])  # A / max(|d|, eps); 0 on the excluded pairs
+        posvel = model == "posvel"
+        if posvel:
+            self.X[:m] = v
+        np.dot(self.X, A, out=R)  # A symmetric: R[:m] = (A X)^T, R[m] = c
+        c = R[m]
+        np.einsum("aij,kij->aki", W, D, out=E)  # sum_j A_ij d_ij, sum_j A_ij d_ij / |d_ij|
+        acc = E[0] - c * E[1]
+        # alignment: posvel + w (sum A v - c v); position laws + w (sum A d - (sum A p0 - c p0))
+        if posvel:
+            w = np.divide(1.0, c, out=np.zeros(self.n), where=c > 0)
+            al = R[:m] - c * v
+        else:
+            w = c / max(t_s, self.dt)
+            if model == "position":
+                np.maximum(w, self.k * c, out=w)
+            al = E[0] - R[:m]
+            al += c * self.p0c
+        al *= w
+        acc += al
+        norm = self._norm(acc)
+        s = self.s
+        if norm.max() > s:  # else every factor below is exactly 1
+            acc *= np.minimum(1.0, s / np.maximum(norm, 1e-300))
+        vmax, dt = self.vmax, self.dt
+        vn = acc * dt
+        vn += v
+        speed = np.maximum(self._norm(vn), 1e-12)
+        vn *= vmax * np.tanh(speed / vmax) / speed
+        xn = vn * dt
+        xn += x
+        return xn, vn, acc, c
+
+    def _norm(self, rows: np.ndarray) -> np.ndarray:
+        if self.m == 2:
+            return np.hypot(rows[0], rows[1])
+        return np.sqrt(np.add.reduce(rows * rows, axis=0))
+
+
 class Flock:
     """Stateful batch integrator over the pure kernels (filterpy pattern).
 
@@ -317,6 +418,7 @@ class Flock:
         skin_m: float = 1.0,
         neighbor_method: str = "auto",
         groups: np.ndarray | None = None,
+        step_method: str = "auto",
     ):
         self.params = params
         self.pos0 = np.array(pos0_m, dtype=np.float64)
@@ -333,6 +435,12 @@ class Flock:
         self._d0_version = -1
         self._d0: np.ndarray | None = None
         self.last = AccelResult(np.zeros_like(self.pos), np.zeros(self.pos.shape[0], dtype=np.int64))
+        if step_method not in ("auto", "dense", "pairs"):
+            raise ValueError(f"unknown step method {step_method!r}")
+        n = self.pos.shape[0]
+        dense = step_method == "dense" or (step_method == "auto" and n <= DENSE_STEP_MAX_N)
+        self._dense = DenseStep(self.pos0, params, groups) if dense else None
+        self._rows: tuple | None = None  # (pos, vel, x, v): the dense state and its (N, m) views
 
     def pairs(self) -> "PairSet":
         return self.verlet.pairs(self.pos, self._moved_m)
@@ -363,6 +471,10 @@ class Flock:
         )
 
     def step(self) -> AccelResult:
+        if self._dense is not None:
+            res = self._step_dense()
+            if res is not None:
+                return res
         res = self.accel()
         self.pos, self.vel = integrate(self.pos, self.vel, res.accel, self.params)
         # |v| <= v_max tanh(.) < v_max; the exact max speed bounds every agent's displacement.
@@ -370,4 +482,32 @@ class Flock:
         self.steps += 1
         self.t = self.steps * self.params.dt_s
         self.last = res
+        return res
+
+    def advance(self, k: int) -> None:
+        """``k`` steps, as ``k`` calls of ``step`` (``last`` is the k-th step's result), without
+        building the intermediate results: what a batch run between two samples needs."""
+        if self._dense is None or k < 1 or self._step_dense(k) is None:
+            for _ in range(k):
+                self.step()
+
+    def _step_dense(self, k: int = 1) -> AccelResult | None:
+        rows = self._rows
+        if rows is not None and rows[0] is self.pos and rows[1] is self.vel:
+            x, v = rows[2], rows[3]
+        else:  # first step, or pos / vel were assigned from outside
+            if not (np.isfinite(self.pos).all() and np.isfinite(self.vel).all()):
+                return None  # the pair kernel's guards handle non-finite agents
+            x, v = np.ascontiguousarray(self.pos.T), np.ascontiguousarray(self.vel.T)
+        step, dt, n0 = self._dense.step, self.params.dt_s, self.steps
+        for s in range(n0, n0 + k):
+            x, v, acc, c = step(x, v, s * dt)  # t = steps * dt, as step() keeps it
+        if self.verlet._pairs is not None:  # an earlier pair-kernel step's list is stale now
+            self.verlet.invalidate()
+        self._moved_m = None
+        self.pos, self.vel = x.T, v.T  # (N, m) views of the (m, N) rows
+        self._rows = (self.pos, self.vel, x, v)
+        self.steps = n0 + k
+        self.t = self.steps * dt
+        self.last = res = AccelResult(acc.T, c.astype(np.int64))
         return res

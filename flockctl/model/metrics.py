@@ -262,40 +262,46 @@ def flock_metrics_series(
             for k, v in flock_metrics(pos_T[s], vel_T[s], radius_m, collision_m=collision_m).as_dict().items():
                 out[k][s] = v
         return out
-    iu, ju = np.triu_indices(n, 1)
     C = max(1, chunk_elems // (n * n))
+    diag = np.arange(n)
     for lo in range(0, T, C):
         p, v = pos_T[lo:lo + C], vel_T[lo:lo + C]
         sl = slice(lo, lo + p.shape[0])
-        d = p[:, ju] - p[:, iu]  # (C, P, m), pairs i < j as find_pairs' (I, J)
-        d2 = d[..., 0] * d[..., 0]
+        # all ordered pairs, component rows: D[t, k, i, j] = p_j - p_i (the i < j half are
+        # find_pairs' differences; the other half their exact negatives, so d2 is symmetric)
+        pT = np.ascontiguousarray(p.transpose(0, 2, 1))
+        D = pT[:, :, None, :] - pT[:, :, :, None]
+        d2 = D[:, 0] * D[:, 0]
         for c in range(1, m):
-            d2 += d[..., c] * d[..., c]
-        inr = d2 <= radius_m ** 2
-        A = np.zeros((p.shape[0], n, n), dtype=bool)
-        A[:, iu, ju] = inr
-        A[:, ju, iu] = inr
+            d2 += D[:, c] * D[:, c]
+        del D
+        d2[:, diag, diag] = np.inf  # no self pair
+        A = d2 <= radius_m ** 2
         counts = A.sum(axis=2)
         speed = np.sqrt(np.einsum("tij,tij->ti", v, v))
         unit = v / np.where(speed > 1e-12, speed, np.inf)[..., None]
-        cos = np.einsum("tim,tjm->tij", unit, unit)
-        per = np.where(A, cos, 0.0).sum(axis=2)
+        cos = np.matmul(unit, unit.transpose(0, 2, 1))
+        cos *= A
+        per = cos.sum(axis=2)
         has = counts > 0
         with np.errstate(invalid="ignore", divide="ignore"):
             g = np.where(has, per / np.where(has, counts, 1), 0.0).sum(axis=1) / has.sum(axis=1)
-        out["gamma"][sl] = np.where(inr.any(axis=1), g, np.nan)
-        out["min_separation"][sl] = np.sqrt(d2.min(axis=1))
+        out["gamma"][sl] = np.where(has.any(axis=1), g, np.nan)
+        flat = d2.reshape(d2.shape[0], -1)
+        out["min_separation"][sl] = np.sqrt(flat.min(axis=1))
         out["neighbors_mean"][sl] = counts.mean(axis=1)
         out["neighbors_min"][sl] = counts.min(axis=1)
         out["neighbors_max"][sl] = counts.max(axis=1)
         out["velocity_dispersion"][sl] = np.linalg.norm(v - v.mean(axis=1, keepdims=True), axis=2).mean(axis=1)
-        out["collisions"][sl] = np.count_nonzero(d2 < collision_m ** 2, axis=1)
+        out["collisions"][sl] = np.count_nonzero(flat < collision_m ** 2, axis=1) // 2
         out["cohesion_radius"][sl] = np.linalg.norm(p - p.mean(axis=1, keepdims=True), axis=2).max(axis=1)
         out["speed_mean"][sl] = speed.mean(axis=1)
         # largest component: min-label propagation over the adjacency, with pointer jumping
-        label = np.broadcast_to(np.arange(n), (p.shape[0], n)).copy()
+        lt = np.uint8 if n < 255 else np.int64  # small labels: 8x less memory per round
+        label = np.broadcast_to(np.arange(n, dtype=lt), (p.shape[0], n)).copy()
+        big = lt(n)
         while True:
-            new = np.minimum(label, np.where(A, label[:, None, :], n).min(axis=2))
+            new = np.minimum(label, np.where(A, label[:, None, :], big).min(axis=2))
             new = np.take_along_axis(new, new, axis=1)
             if np.array_equal(new, label):
                 break

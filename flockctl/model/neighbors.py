@@ -170,6 +170,12 @@ class VerletList:
             self.version += 1
         return self._pairs
 
+    def invalidate(self) -> None:
+        """Forget the candidates: the next ``pairs`` call rebuilds (the positions moved unseen)."""
+        self._ref = None
+        self._pairs = None
+        self._moved_m = 0.0
+
     def _needs_rebuild(self, pos: np.ndarray, have_bound: bool) -> bool:
         ref = self._ref
         if ref is None or ref.shape != pos.shape or self.skin == 0:

@@ -52,12 +52,12 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
                 metrics[name][g, s] = value
 
     sample(0)
-    for step in range(1, steps + 1):
-        flock.step()
-        if step % every == 0:
-            sample(step // every)
-            if progress is not None:
-                progress(step, steps)
+    for s in range(1, n_samples):
+        flock.advance(every)
+        sample(s)
+        if progress is not None:
+            progress(s * every, steps)
+    flock.advance(steps - (n_samples - 1) * every)  # the steps after the last sample, if any
     if after:
         for g in range(k):
             for name, col in flock_metrics_series(pos[g], vel[g], base.model.radius_m,

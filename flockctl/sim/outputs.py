@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from dataclasses import asdict
 from pathlib import Path
 
@@ -54,18 +53,14 @@ def write_metrics_csv(path: Path, t: np.ndarray, metrics: dict[str, np.ndarray])
     cols = [c for c in METRIC_COLUMNS if c in metrics] + [
         c for c in metrics if c not in METRIC_COLUMNS
     ]
+    # the csv module's dialect (comma, CRLF; no field here needs quoting), one format per row:
+    # "%.6g" prints nan as "nan"
+    fmt = ",".join(["%.3f"] + ["%.6g"] * len(cols)) + "\r\n"
+    columns = [np.asarray(t, dtype=np.float64).tolist()] + [
+        np.asarray(metrics[c], dtype=np.float64).tolist() for c in cols]
     with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(("t", *cols))
-        for s in range(len(t)):
-            w.writerow([f"{t[s]:.3f}"] + [_fmt(metrics[c][s]) for c in cols])
-
-
-def _fmt(x: float) -> str:
-    x = float(x)
-    if math.isnan(x):
-        return "nan"
-    return f"{x:.6g}"
+        csv.writer(fh).writerow(("t", *cols))
+        fh.write("".join(fmt % row for row in zip(*columns)))
 
 
 def _json_default(o):

@@ -43,7 +43,7 @@ def summarize(result: SimResult) -> dict:
             result.extra.get("min_separation_steps_m", np.nan)])),
         "min_separation_after_5s_m": float(np.nanmin(mt["min_separation"][_after(result, 5.0)])),
         "min_separation_after_20s_m": float(np.nanmin(mt["min_separation"][s20])),
-        "min_separation_median_after_20s_m": float(np.nanmedian(mt["min_separation"][s20])),
+        "min_separation_median_after_20s_m": _nanmedian(mt["min_separation"][s20]),
         "velocity_dispersion_after_30s_m_s": float(np.nanmean(mt["velocity_dispersion"][s30])),
         "velocity_dispersion_max_after_30s_m_s": float(np.nanmax(mt["velocity_dispersion"][s30])),
         "collisions_max": int(np.nanmax(mt["collisions"])),
@@ -61,6 +61,16 @@ def summarize(result: SimResult) -> dict:
            if result.config.scenario == "merge" else {}),
         **steering_report(result),
     }
+
+
+def _nanmedian(x: np.ndarray) -> float:
+    """``np.nanmedian`` (nan if all are nan, the same value), without importing ``numpy.ma``
+    as ``np.median`` does on its first call (~15 ms of a small run's start-up)."""
+    x = np.sort(np.asarray(x, dtype=np.float64)[~np.isnan(x)])
+    k = x.size
+    if k == 0:
+        return float("nan")
+    return float(x[k // 2]) if k % 2 else float((x[k // 2 - 1] + x[k // 2]) / 2.0)
 
 
 def steering_report(result: SimResult, t_from: float = 30.0) -> dict:
