@@ -445,6 +445,16 @@ class Flock:
     def pairs(self) -> "PairSet":
         return self.verlet.pairs(self.pos, self._moved_m)
 
+    def sample_pairs(self) -> "PairSet | None":
+        """The candidate pairs at the current positions, rebuilt now if the next step would
+        rebuild them (the same list that step then uses: the motion is counted once), for a
+        caller's metrics; None on the all-pairs path (``DenseStep``), which keeps no list."""
+        if self._dense is not None:
+            return None
+        ps = self.verlet.pairs(self.pos, self._moved_m)
+        self._moved_m = 0.0 if self._moved_m is not None else None
+        return ps
+
     def current_pairs(self) -> "PairSet | None":
         """The candidate pairs if they still cover every pair within ``r`` at the current
         positions (the displacement bound since the last build, this step's included, is within

@@ -41,7 +41,7 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
         if after:
             pos[:, s], vel[:, s] = flock.pos.reshape(k, n, m), flock.vel.reshape(k, n, m)
             return
-        split = _group_pairs(flock.current_pairs(), k, n)  # the kernel's candidates, if valid
+        split = _group_pairs(flock.sample_pairs(), k, n)  # the kernel's candidates
         for g in range(k):
             sl = slice(g * n, (g + 1) * n)
             pos[g, s], vel[g, s] = flock.pos[sl], flock.vel[sl]
