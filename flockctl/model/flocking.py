@@ -56,10 +56,19 @@ def _alignment_weight(counts: np.ndarray, t_s: float | np.ndarray, params: Model
     return np.zeros_like(counts, dtype=np.float64)
 
 
+def _sumsq_last(vec: np.ndarray) -> np.ndarray:
+    """``np.add.reduce(vec * vec, axis=-1)`` with the same arithmetic (the squares summed in
+    order), one component at a time: a reduction over a last axis of 2 or 3 is ~10x slower."""
+    acc = vec[..., 0] * vec[..., 0]
+    for c in range(1, vec.shape[-1]):
+        acc = acc + vec[..., c] * vec[..., c]
+    return acc
+
+
 def clip_norm(vec: np.ndarray, limit: float) -> np.ndarray:
     """Scale rows of ``vec`` (..., m) so that each norm is <= ``limit``; non-finite rows -> 0."""
     vec = np.where(np.isfinite(vec), vec, 0.0)
-    norm = np.sqrt(np.add.reduce(vec * vec, axis=-1))
+    norm = np.sqrt(_sumsq_last(vec))
     return vec * np.minimum(1.0, limit / np.maximum(norm, 1e-300))[..., None]
 
 
@@ -70,12 +79,22 @@ class PairSet:
     for every step until the candidate list is rebuilt (see ``VerletList``).
     """
 
-    __slots__ = ("I", "J", "n")
+    __slots__ = ("I", "J", "n", "_ws")
 
     def __init__(self, I: np.ndarray, J: np.ndarray, n: int):
         self.I = np.ascontiguousarray(I, dtype=np.intp)
         self.J = np.ascontiguousarray(J, dtype=np.intp)
         self.n = int(n)
+        self._ws: dict = {}
+
+    def work(self, key: str, shape: tuple, dtype=np.float64) -> np.ndarray:
+        """A scratch array of the kernel, kept with the pairs (reused at every step until the
+        list is rebuilt): fresh temporaries of P elements cost more in page faults than in
+        arithmetic at n = 10,000. Never part of a result."""
+        a = self._ws.get(key)
+        if a is None or a.shape != shape or a.dtype != dtype:
+            a = self._ws[key] = np.empty(shape, dtype=dtype)
+        return a
 
     def antisym_sum(self, x: np.ndarray) -> np.ndarray:
         """Per agent: sum of +x over pairs where it is I and -x where it is J.
@@ -134,14 +153,18 @@ def accel_batch(
     P = I.size
     # Structure of arrays: one contiguous (P,) row per component (fast on long arrays).
     posT = np.ascontiguousarray(pos.T)
-    rows = np.empty((3 * m, P))
-    d2 = np.zeros(P)
+    rows = ps.work("rows", (3 * m, P))
+    d2, tmp, ta, tb = (ps.work(k, (P,)) for k in ("d2", "tmp", "ta", "tb"))
     for c in range(m):
-        np.subtract(posT[c].take(J), posT[c].take(I), out=rows[c])
-        d2 += rows[c] * rows[c]
-    mask = d2 <= params.radius_m**2  # NaN compares False: a non-finite agent has no neighbour
-    maskf = mask.astype(np.float64)
-    finite = bool(np.isfinite(d2).all())
+        np.subtract(posT[c].take(J, out=ta), posT[c].take(I, out=tb), out=rows[c])
+        if c == 0:
+            np.multiply(rows[0], rows[0], out=d2)
+        else:
+            d2 += np.multiply(rows[c], rows[c], out=tmp)
+    mask = np.less_equal(d2, params.radius_m**2, out=ps.work("mask", (P,), bool))  # NaN: False
+    maskf = ps.work("maskf", (P,))
+    np.copyto(maskf, mask)
+    finite = bool(np.isfinite(d2, out=ps.work("fin", (P,), bool)).all())
     if finite:
         rows[:m] *= maskf
     else:
@@ -149,7 +172,7 @@ def accel_batch(
     counts = ps.sym_count(maskf)
     # |d| / max(|d|, eps) <= 1: a coincident pair gets a bounded, never a NaN, direction.
     if finite:  # d is already 0 outside the radius, so is d / |d|
-        inv = np.maximum(d2, COINCIDENT_M**2)
+        inv = np.maximum(d2, COINCIDENT_M**2, out=ps.work("inv", (P,)))
         np.sqrt(inv, out=inv)
         np.divide(1.0, inv, out=inv)
     else:
@@ -161,7 +184,7 @@ def accel_batch(
             raise ValueError("posvel needs vel_m_s")
         velT = np.ascontiguousarray(np.where(np.isfinite(vel_m_s), vel_m_s, 0.0).T)
         for c in range(m):
-            np.subtract(velT[c].take(J), velT[c].take(I), out=rows[2 * m + c])
+            np.subtract(velT[c].take(J, out=ta), velT[c].take(I, out=tb), out=rows[2 * m + c])
         rows[2 * m :] *= maskf
     else:
         if pair_d0_m is not None:
@@ -172,7 +195,7 @@ def accel_batch(
         else:
             raise ValueError(f"{params.model} needs pos0_m or pair_d0_m")
         np.subtract(rows[:m], d0, out=rows[2 * m :])
-        if bool(np.isfinite(rows[2 * m :]).all()):
+        if bool(np.isfinite(rows[2 * m :], out=ps.work("fin2", (m, P), bool)).all()):
             rows[2 * m :] *= maskf
         else:
             keep = mask & np.isfinite(d0).all(axis=0)  # no reference, no alignment term
@@ -186,9 +209,10 @@ def accel_batch(
         # a_i = S1_i - c_i S2_i + w_i S3_i, summed per pair with each side's own c and w:
         # agent I gets +(d - c_I u + w_I e), agent J -(d - c_J u + w_J e) (2 m weighted
         # bincounts instead of 6 m; the same sums up to rounding)
-        cI, cJ, wI, wJ = counts.take(I), counts.take(J), w.take(I), w.take(J)
+        cI, cJ, wI, wJ = (x.take(K, out=ps.work(k, (P,)))
+                          for x, K, k in ((counts, I, "cI"), (counts, J, "cJ"), (w, I, "wI"), (w, J, "wJ")))
         acc = np.empty((n, m))
-        xI, xJ, tmp = np.empty(P), np.empty(P), np.empty(P)
+        xI, xJ = ps.work("ta", (P,)), ps.work("tb", (P,))
         for c in range(m):
             dc, uc, ec = rows[c], rows[m + c], rows[2 * m + c]
             np.multiply(wI, ec, out=xI)
@@ -292,7 +316,7 @@ def integrate(
 def saturate_speed(vel_m_s: np.ndarray, max_speed_m_s: float) -> np.ndarray:
     """``v_max tanh(|v|/v_max) v/|v|`` row-wise (the paper's smooth speed constraint)."""
     v = np.where(np.isfinite(vel_m_s), vel_m_s, 0.0)
-    speed = np.maximum(np.sqrt(np.add.reduce(v * v, axis=-1)), 1e-12)
+    speed = np.maximum(np.sqrt(_sumsq_last(v)), 1e-12)
     # tanh(x)/x -> 1 as x -> 0; at |v| <= 1e-12 the scale is 1 - O(1e-26): no special case.
     return v * (max_speed_m_s * np.tanh(speed / max_speed_m_s) / speed)[..., None]
 
@@ -488,7 +512,7 @@ class Flock:
         res = self.accel()
         self.pos, self.vel = integrate(self.pos, self.vel, res.accel, self.params)
         # |v| <= v_max tanh(.) < v_max; the exact max speed bounds every agent's displacement.
-        self._moved_m = float(np.sqrt(np.add.reduce(self.vel * self.vel, axis=1).max())) * self.params.dt_s
+        self._moved_m = float(np.sqrt(_sumsq_last(self.vel).max())) * self.params.dt_s
         self.steps += 1
         self.t = self.steps * self.params.dt_s
         self.last = res

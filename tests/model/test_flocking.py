@@ -216,3 +216,82 @@ def test_near_coincident_pair_batch_equals_per_agent():
     assert c0 == 1
     np.testing.assert_allclose(a0, res.accel[0], atol=1e-12)
     assert np.isfinite(res.accel).all()
+
+
+# --- the all-pairs step of small flocks (DenseStep) against the pair kernel ----------------------
+
+def _paper_start(n, m, seed):
+    from flockctl.sim import SimConfig, initial_conditions
+
+    return initial_conditions(SimConfig(agents=n, dim=m), np.random.default_rng(seed))
+
+
+# steps: as many as the law keeps rounding differences below 1e-9 m (the unstable laws amplify
+# them exponentially, whichever form computes the sums: ~1e-12 m after 1,000 steps of posvel)
+@pytest.mark.parametrize("model,steps", [("position", 4000), ("nothreshold", 1500), ("posvel", 800)])
+@pytest.mark.parametrize("n,m", [(50, 2), (40, 3)])
+def test_dense_step_same_trajectories_as_pair_kernel(model, steps, n, m):
+    p = ModelParams(model=model)
+    pos, vel = _paper_start(n, m, n + m)
+    dense = Flock(pos, vel, p, step_method="dense")
+    pairs = Flock(pos, vel, p, step_method="pairs")
+    assert dense._dense is not None and pairs._dense is None
+    worst, clipped, changed = 0.0, 0, set()
+    for _ in range(steps):
+        a, b = dense.step(), pairs.step()
+        np.testing.assert_array_equal(a.n_neighbors, b.n_neighbors)  # the same neighbour sets
+        worst = max(worst, float(np.abs(dense.pos - pairs.pos).max()))
+        clipped += bool(np.linalg.norm(b.accel, axis=1).max() >= p.accel_limit_m_s2 * (1 - 1e-12))
+        changed.add(tuple(b.n_neighbors))
+    assert worst <= 1e-9, worst
+    np.testing.assert_allclose(dense.vel, pairs.vel, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(dense.last.accel, pairs.last.accel, rtol=0, atol=1e-8)
+    assert dense.t == pairs.t and dense.steps == pairs.steps == steps
+    # the run exercised the law: the limit bit, neighbourhoods changed, the flock moved
+    assert clipped > 0 and len(changed) > 10
+    assert np.abs(pairs.pos - pos).max() > 1.0
+
+
+def test_dense_step_ensemble_and_coincident_agents():
+    p = ModelParams()
+    pos, vel = _paper_start(20, 2, 3)
+    pos[1] = pos[0]  # a coincident pair: the bounded direction, never NaN
+    both_p, both_v = np.concatenate([pos, pos]), np.concatenate([vel, vel])  # overlapping flocks
+    groups = np.repeat([0, 1], 20)
+    dense = Flock(both_p, both_v, p, groups=groups, step_method="dense")
+    pairs = Flock(both_p, both_v, p, groups=groups, step_method="pairs")
+    alone = Flock(pos, vel, p, step_method="dense")
+    for _ in range(600):
+        dense.step(), pairs.step(), alone.step()
+    assert np.isfinite(dense.pos).all()
+    np.testing.assert_allclose(dense.pos, pairs.pos, rtol=0, atol=1e-11)
+    # no pair across the groups (sums over 40 columns instead of 20: the same up to rounding)
+    np.testing.assert_allclose(dense.pos[:20], alone.pos, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(dense.pos[20:], alone.pos, rtol=0, atol=1e-11)
+
+
+def test_dense_step_advance_and_outside_assignment():
+    p = ModelParams()
+    pos, vel = _paper_start(30, 2, 5)
+    one, many = Flock(pos, vel, p), Flock(pos, vel, p)
+    assert one._dense is not None  # n = 30: the all-pairs path by default
+    for _ in range(37):
+        one.step()
+    many.advance(30)
+    many.advance(7)
+    np.testing.assert_array_equal(one.pos, many.pos)
+    np.testing.assert_array_equal(one.last.accel, many.last.accel)
+    assert one.t == many.t and many.steps == 37
+    # a state set from outside is taken up; a non-finite agent goes through the pair kernel's
+    # guards (no neighbour, zero acceleration) exactly as there
+    ref = Flock(pos, vel, p, step_method="pairs")
+    for f in (one, ref):
+        f.pos = np.array(many.pos)
+        f.vel = np.array(many.vel)
+        f.pos[4] = np.nan
+        f.steps, f.t = many.steps, many.t
+        f.step()
+    assert one.last.n_neighbors[4] == 0 and np.isfinite(one.pos[np.arange(30) != 4]).all()
+    np.testing.assert_allclose(one.pos, ref.pos, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="step method"):
+        Flock(pos, vel, p, step_method="fast")
