@@ -72,12 +72,22 @@ def paper_scenario(quick: bool) -> None:
             f.step()
         return f
 
+    def pair_kernel():
+        f = Flock(pos, vel, p, step_method="pairs")
+        for _ in range(steps):
+            f.step()
+        return f
+
     t_ours, f = timed(ours)
+    t_pairs, fp = timed(pair_kernel)
     err = float(np.abs(f.pos - pb).max())
     print(f"paper scenario: n=50, {steps * p.dt_s:.0f} s simulated, dt {p.dt_s} s ({steps} steps)")
     print(f"  baseline numpy O(n^2):       {t_base:7.2f} s   ({t_base / steps * 1e6:6.1f} us/step)")
     print(f"  flockctl Flock (one run):    {t_ours:7.2f} s   ({t_ours / steps * 1e6:6.1f} us/step)"
           f"   speed-up x{t_base / t_ours:.1f}   max |pos diff| {err:.1e} m")
+    print(f"  the same, pair kernel:       {t_pairs:7.2f} s   ({t_pairs / steps * 1e6:6.1f} us/step)"
+          f"   speed-up x{t_base / t_pairs:.1f}   max |pos diff| {np.abs(fp.pos - pb).max():.1e} m"
+          f"   (step_method='pairs', what n > DENSE_STEP_MAX_N runs)")
     for k in (10, 20, 40):
         cfgs = [cfg.with_(seed=s) for s in range(k)]
         inits = [initial_conditions(c, np.random.default_rng(c.seed)) for c in cfgs]
@@ -119,6 +129,21 @@ def scaling(quick: bool) -> None:
         base_rate = base_rate or rate
         ppa = f.last.n_neighbors.mean()
         print(f"  {n:6d} {dt * 1e3:9.3f} {rate:14.3g} {ppa:12.1f} {rate / base_rate:20.2f}")
+    # small flocks: the all-pairs step (DenseStep) against the pair kernel, per step
+    print("small flocks, us per step: all pairs (DenseStep) vs the pair kernel (Verlet list), "
+          "interleaved, best of 5:")
+    for n in (20, 50, 96, 128, 200):
+        cfg = SimConfig(agents=n)
+        pos, vel = initial_conditions(cfg, np.random.default_rng(0))
+        best = {"dense": math.inf, "pairs": math.inf}
+        for _ in range(5):
+            for method in best:
+                f = Flock(pos, vel, p, step_method=method)
+                t0 = time.perf_counter()
+                f.advance(300)
+                best[method] = min(best[method], (time.perf_counter() - t0) / 300)
+        print(f"  n={n:4d}  dense {best['dense'] * 1e6:7.1f}  pairs {best['pairs'] * 1e6:7.1f}"
+              f"  ratio {best['dense'] / best['pairs']:.2f}")
     # neighbour search alone: dense vs cells
     print("neighbour search (one call, pairs within 8.5 m):")
     for n in (50, 128, 400, 1000, 5000):

@@ -371,23 +371,25 @@ class DenseStep:
     def step(self, x: np.ndarray, v: np.ndarray, t_s: float) -> tuple:
         """From finite rows ``x``, ``v`` (m, N) at time ``t_s``: ``(x', v', accel (m, N),
         counts (N,))``, all finite (every quotient is guarded, the speed bounded)."""
+        # (outputs passed positionally: a call is ~40 % numpy's argument parsing at this size)
         D, SQ, d2, W, E, R, m, model = self.D, self.SQ, self.d2, self.W, self.E, self.R, self.m, self.model
-        np.subtract(x[:, None, :], x[:, :, None], out=D)  # D[k, i, j] = x_kj - x_ki
-        np.multiply(D, D, out=SQ)
-        np.add(SQ[0], SQ[1], out=d2)
+        sub, mul, add = np.subtract, np.multiply, np.add
+        sub(x[:, None, :], x[:, :, None], D)  # D[k, i, j] = x_kj - x_ki
+        mul(D, D, SQ)
+        add(SQ[0], SQ[1], d2)
         if m == 3:
             d2 += SQ[2]
         # max(|d|^2, eps^2), and +inf on the excluded pairs (the guard does not move the mask)
-        np.maximum(d2, self.floor, out=d2)
+        np.maximum(d2, self.floor, d2)
         A = W[0]
-        np.less_equal(d2, self.r2, out=self.Ab)
+        np.less_equal(d2, self.r2, self.Ab)
         np.copyto(A, self.Ab)  # (a bool compare and a cast are faster than a float compare)
-        np.sqrt(d2, out=d2)
-        np.divide(A, d2, out=W[1])  # A / max(|d|, eps); 0 on the excluded pairs
+        np.sqrt(d2, d2)
+        np.divide(A, d2, W[1])  # A / max(|d|, eps); 0 on the excluded pairs
         posvel = model == "posvel"
         if posvel:
             self.X[:m] = v
-        np.dot(self.X, A, out=R)  # A symmetric: R[:m] = (A X)^T, R[m] = c
+        np.dot(self.X, A, R)  # A symmetric: R[:m] = (A X)^T, R[m] = c
         c = R[m]
         np.einsum("aij,kij->aki", W, D, out=E)  # sum_j A_ij d_ij, sum_j A_ij d_ij / |d_ij|
         acc = E[0] - c * E[1]
@@ -398,7 +400,7 @@ class DenseStep:
         else:
             w = c / max(t_s, self.dt)
             if model == "position":
-                np.maximum(w, self.k * c, out=w)
+                np.maximum(w, self.k * c, w)
             al = E[0] - R[:m]
             al += c * self.p0c
         al *= w

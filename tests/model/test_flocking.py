@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from flockctl.errors import ParameterError
-from flockctl.model import Flock, ModelParams, accel_agent, accel_batch, find_pairs, integrate
+from flockctl.model import Flock, ModelParams, PairSet, accel_agent, accel_batch, find_pairs, integrate
 
 MODELS = ["position", "nothreshold", "posvel"]
 coord = st.floats(-30, 30, allow_nan=False, allow_infinity=False)
@@ -295,3 +295,45 @@ def test_dense_step_advance_and_outside_assignment():
     np.testing.assert_allclose(one.pos, ref.pos, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="step method"):
         Flock(pos, vel, p, step_method="fast")
+
+
+def test_pair_kernel_scratch_reused_never_in_results():
+    """The P-element scratch arrays live with the PairSet: a second call on the same pairs gives
+    the same numbers bit for bit, and no result is a view of a scratch array."""
+    rng = np.random.default_rng(8)
+    pos = rng.uniform(0, 40, (300, 3))
+    pos0 = pos + rng.uniform(-1, 1, pos.shape)
+    vel = rng.uniform(-2, 2, pos.shape)
+    for model in MODELS:
+        p = ModelParams(model=model)
+        ps = PairSet(*find_pairs(pos, p.radius_m + 1.0), 300)
+        d0 = (pos0[ps.J] - pos0[ps.I])
+        first = accel_batch(pos, 3.0, p, vel_m_s=vel, pairs=ps, pair_d0_m=d0)
+        kept = first.accel.copy(), first.n_neighbors.copy()
+        assert ps._ws  # scratch kept
+        again = accel_batch(pos * 1.01, 3.0, p, vel_m_s=vel, pairs=ps, pair_d0_m=d0)  # overwrites it
+        np.testing.assert_array_equal(first.accel, kept[0])
+        np.testing.assert_array_equal(first.n_neighbors, kept[1])
+        for a in ps._ws.values():
+            assert not np.shares_memory(a, again.accel) and not np.shares_memory(a, again.n_neighbors)
+        fresh = accel_batch(pos, 3.0, p, vel_m_s=vel, pairs=(ps.I, ps.J), pair_d0_m=d0)
+        np.testing.assert_array_equal(accel_batch(pos, 3.0, p, vel_m_s=vel, pairs=ps, pair_d0_m=d0).accel,
+                                      fresh.accel)
+
+
+def test_sample_pairs_cover_every_pair_and_leave_the_rebuilds_unchanged():
+    p = ModelParams()
+    pos, vel = _paper_start(200, 2, 9)  # n > DENSE_STEP_MAX_N: the pair kernel
+    sampled, plain = Flock(pos, vel, p), Flock(pos, vel, p)
+    assert sampled._dense is None
+    for k in range(300):
+        sampled.step(), plain.step()
+        if k % 7 == 0:
+            ps = sampled.sample_pairs()
+            d = np.linalg.norm(sampled.pos[ps.J] - sampled.pos[ps.I], axis=1)
+            within = {(i, j) for i, j, dd in zip(ps.I, ps.J, d) if dd <= p.radius_m}
+            I, J = find_pairs(sampled.pos, p.radius_m, "dense")
+            assert within == set(zip(I.tolist(), J.tolist()))
+    np.testing.assert_array_equal(sampled.pos, plain.pos)  # the same list at every step
+    assert sampled.verlet.rebuilds == plain.verlet.rebuilds > 3
+    assert Flock(pos[:30], vel[:30], p).sample_pairs() is None  # all pairs: no list
