@@ -380,7 +380,7 @@ class DenseStep:
         if m == 3:
             d2 += SQ[2]
         # max(|d|^2, eps^2), and +inf on the excluded pairs (the guard does not move the mask)
-        np.maximum(d2, self.floor, d2)
+        np.maximum(d2, self.floor, out=d2)
         A = W[0]
         np.less_equal(d2, self.r2, self.Ab)
         np.copyto(A, self.Ab)  # (a bool compare and a cast are faster than a float compare)
@@ -400,7 +400,7 @@ class DenseStep:
         else:
             w = c / max(t_s, self.dt)
             if model == "position":
-                np.maximum(w, self.k * c, w)
+                np.maximum(w, self.k * c, out=w)
             al = E[0] - R[:m]
             al += c * self.p0c
         al *= w
