@@ -26,7 +26,10 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
     if kernel == "numba":
         return run_numba(cfgs, pos0, vel0, progress)
     groups = np.repeat(np.arange(k), n) if k > 1 else None
-    flock = Flock(pos0, vel0, base.model, groups=groups)
+    # one small flock: all pairs at once (DenseStep, the same to ~1e-13 m); an ensemble stays on
+    # the pair kernel the vehicle-model path uses, which an ideal plant then reproduces bit for
+    # bit (tests/test_field_sim.py)
+    flock = Flock(pos0, vel0, base.model, groups=groups, step_method="auto" if k == 1 else "pairs")
 
     steps, every = base.steps, base.sample_every
     n_samples = steps // every + 1

@@ -220,7 +220,8 @@ def run_plant(cfgs: Sequence[SimConfig], progress: ProgressFn | None) -> list[Si
       3. the plant advances ``substeps`` model steps with that command held.
     Metrics, ``pos`` and ``vel`` are the vehicles' actual state. With the ideal plant, exact
     measurements, no migration and one step per tick, the paper's law gives exactly the ``Flock``
-    path's numbers (a test pins it).
+    path's numbers on the pair kernel (a test pins it: ensembles take it; one flock of at most
+    ``DENSE_STEP_MAX_N`` agents takes the all-pairs step, the same to ~1e-13 m).
     """
     base = cfgs[0]
     k, n, m = len(cfgs), base.agents, base.dim
