@@ -433,6 +433,11 @@ class Flock:
     ``sum_k max_i |v_i| dt`` on how far any agent moved; the global reference offsets
     ``p_J(0) - p_I(0)`` are cached per candidate list. ``groups`` (N,) labels independent flocks
     stepped together (an ensemble of seeds): no agent sees another group's.
+
+    ``step_method``: ``pairs`` (the above), ``dense`` (``DenseStep``: all n x n pairs at once, the
+    same maths summed in another order; ``pos`` and ``vel`` are then (N, m) views of its rows,
+    replaced at every step as before), or ``auto``: dense at or below ``DENSE_STEP_MAX_N`` agents,
+    where it is the faster (benchmarks/bench_model.py). ``advance(k)`` is ``k`` steps.
     """
 
     def __init__(
