@@ -13,13 +13,17 @@ import argparse
 import math
 import os
 import platform
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from flockctl.model import Flock, ModelParams
-from flockctl.model.neighbors import find_pairs
-from flockctl.sim import SimConfig, initial_conditions, run
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this tree, not an installed one
+
+from flockctl.model import Flock, ModelParams  # noqa: E402
+from flockctl.model.neighbors import find_pairs  # noqa: E402
+from flockctl.sim import SimConfig, initial_conditions, run  # noqa: E402
 
 
 def baseline_run(pos: np.ndarray, vel: np.ndarray, steps: int, p: ModelParams) -> tuple[np.ndarray, np.ndarray]:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # the in-process parts (--only metrics, kernel) time this tree too
 
 # The paper scenario written the straightforward way: dense O(n^2) numpy, the same initial
 # conditions as flockctl.sim.initial_conditions(seed 0), saves the final positions.
