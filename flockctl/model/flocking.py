@@ -56,10 +56,19 @@ def _alignment_weight(counts: np.ndarray, t_s: float | np.ndarray, params: Model
     return np.zeros_like(counts, dtype=np.float64)
 
 
+def _sumsq_last(vec: np.ndarray) -> np.ndarray:
+    """``np.add.reduce(vec * vec, axis=-1)`` with the same arithmetic (the squares summed in
+    order), one component at a time: a reduction over a last axis of 2 or 3 is ~10x slower."""
+    acc = vec[..., 0] * vec[..., 0]
+    for c in range(1, vec.shape[-1]):
+        acc = acc + vec[..., c] * vec[..., c]
+    return acc
+
+
 def clip_norm(vec: np.ndarray, limit: float) -> np.ndarray:
     """Scale rows of ``vec`` (..., m) so that each norm is <= ``limit``; non-finite rows -> 0."""
     vec = np.where(np.isfinite(vec), vec, 0.0)
-    norm = np.sqrt(np.add.reduce(vec * vec, axis=-1))
+    norm = np.sqrt(_sumsq_last(vec))
     return vec * np.minimum(1.0, limit / np.maximum(norm, 1e-300))[..., None]
 
 
@@ -70,12 +79,22 @@ class PairSet:
     for every step until the candidate list is rebuilt (see ``VerletList``).
     """
 
-    __slots__ = ("I", "J", "n")
+    __slots__ = ("I", "J", "n", "_ws")
 
     def __init__(self, I: np.ndarray, J: np.ndarray, n: int):
         self.I = np.ascontiguousarray(I, dtype=np.intp)
         self.J = np.ascontiguousarray(J, dtype=np.intp)
         self.n = int(n)
+        self._ws: dict = {}
+
+    def work(self, key: str, shape: tuple, dtype=np.float64) -> np.ndarray:
+        """A scratch array of the kernel, kept with the pairs (reused at every step until the
+        list is rebuilt): fresh temporaries of P elements cost more in page faults than in
+        arithmetic at n = 10,000. Never part of a result."""
+        a = self._ws.get(key)
+        if a is None or a.shape != shape or a.dtype != dtype:
+            a = self._ws[key] = np.empty(shape, dtype=dtype)
+        return a
 
     def antisym_sum(self, x: np.ndarray) -> np.ndarray:
         """Per agent: sum of +x over pairs where it is I and -x where it is J.
@@ -134,14 +153,18 @@ def accel_batch(
     P = I.size
     # Structure of arrays: one contiguous (P,) row per component (fast on long arrays).
     posT = np.ascontiguousarray(pos.T)
-    rows = np.empty((3 * m, P))
-    d2 = np.zeros(P)
+    rows = ps.work("rows", (3 * m, P))
+    d2, tmp, ta, tb = (ps.work(k, (P,)) for k in ("d2", "tmp", "ta", "tb"))
     for c in range(m):
-        np.subtract(posT[c].take(J), posT[c].take(I), out=rows[c])
-        d2 += rows[c] * rows[c]
-    mask = d2 <= params.radius_m**2  # NaN compares False: a non-finite agent has no neighbour
-    maskf = mask.astype(np.float64)
-    finite = bool(np.isfinite(d2).all())
+        np.subtract(posT[c].take(J, out=ta), posT[c].take(I, out=tb), out=rows[c])
+        if c == 0:
+            np.multiply(rows[0], rows[0], out=d2)
+        else:
+            d2 += np.multiply(rows[c], rows[c], out=tmp)
+    mask = np.less_equal(d2, params.radius_m**2, out=ps.work("mask", (P,), bool))  # NaN: False
+    maskf = ps.work("maskf", (P,))
+    np.copyto(maskf, mask)
+    finite = bool(np.isfinite(d2, out=ps.work("fin", (P,), bool)).all())
     if finite:
         rows[:m] *= maskf
     else:
@@ -149,7 +172,7 @@ def accel_batch(
     counts = ps.sym_count(maskf)
     # |d| / max(|d|, eps) <= 1: a coincident pair gets a bounded, never a NaN, direction.
     if finite:  # d is already 0 outside the radius, so is d / |d|
-        inv = np.maximum(d2, COINCIDENT_M**2)
+        inv = np.maximum(d2, COINCIDENT_M**2, out=ps.work("inv", (P,)))
         np.sqrt(inv, out=inv)
         np.divide(1.0, inv, out=inv)
     else:
@@ -161,7 +184,7 @@ def accel_batch(
             raise ValueError("posvel needs vel_m_s")
         velT = np.ascontiguousarray(np.where(np.isfinite(vel_m_s), vel_m_s, 0.0).T)
         for c in range(m):
-            np.subtract(velT[c].take(J), velT[c].take(I), out=rows[2 * m + c])
+            np.subtract(velT[c].take(J, out=ta), velT[c].take(I, out=tb), out=rows[2 * m + c])
         rows[2 * m :] *= maskf
     else:
         if pair_d0_m is not None:
@@ -172,7 +195,7 @@ def accel_batch(
         else:
             raise ValueError(f"{params.model} needs pos0_m or pair_d0_m")
         np.subtract(rows[:m], d0, out=rows[2 * m :])
-        if bool(np.isfinite(rows[2 * m :]).all()):
+        if bool(np.isfinite(rows[2 * m :], out=ps.work("fin2", (m, P), bool)).all()):
             rows[2 * m :] *= maskf
         else:
             keep = mask & np.isfinite(d0).all(axis=0)  # no reference, no alignment term
@@ -186,9 +209,10 @@ def accel_batch(
         # a_i = S1_i - c_i S2_i + w_i S3_i, summed per pair with each side's own c and w:
         # agent I gets +(d - c_I u + w_I e), agent J -(d - c_J u + w_J e) (2 m weighted
         # bincounts instead of 6 m; the same sums up to rounding)
-        cI, cJ, wI, wJ = counts.take(I), counts.take(J), w.take(I), w.take(J)
+        cI, cJ, wI, wJ = (x.take(K, out=ps.work(k, (P,)))
+                          for x, K, k in ((counts, I, "cI"), (counts, J, "cJ"), (w, I, "wI"), (w, J, "wJ")))
         acc = np.empty((n, m))
-        xI, xJ, tmp = np.empty(P), np.empty(P), np.empty(P)
+        xI, xJ = ps.work("ta", (P,)), ps.work("tb", (P,))
         for c in range(m):
             dc, uc, ec = rows[c], rows[m + c], rows[2 * m + c]
             np.multiply(wI, ec, out=xI)
@@ -292,9 +316,112 @@ def integrate(
 def saturate_speed(vel_m_s: np.ndarray, max_speed_m_s: float) -> np.ndarray:
     """``v_max tanh(|v|/v_max) v/|v|`` row-wise (the paper's smooth speed constraint)."""
     v = np.where(np.isfinite(vel_m_s), vel_m_s, 0.0)
-    speed = np.maximum(np.sqrt(np.add.reduce(v * v, axis=-1)), 1e-12)
+    speed = np.maximum(np.sqrt(_sumsq_last(v)), 1e-12)
     # tanh(x)/x -> 1 as x -> 0; at |v| <= 1e-12 the scale is 1 - O(1e-26): no special case.
     return v * (max_speed_m_s * np.tanh(speed / max_speed_m_s) / speed)[..., None]
+
+
+DENSE_STEP_MAX_N = 96  # at or below, ``Flock`` steps on all pairs (benchmarks/bench_model.py)
+
+
+class DenseStep:
+    """One model step of ``Flock`` for a small flock, on all n x n pairs at once.
+
+    The same maths as ``accel_batch`` + ``integrate`` (global reference), written as n x n
+    matrices so that a step is ~40 numpy calls on contiguous arrays instead of ~80 on pair lists:
+    the offsets ``d_ij = p_j - p_i`` are the same subtractions (so the same distances and the
+    same neighbour sets), and
+
+        a_i = sum_j M_ij d_ij - w_i (sum_j A_ij p0_j - c_i p0_i),  M_ij = A_ij (1 + w_i - c_i / |d_ij|)
+
+    for the position laws (``posvel``: ``M_ij = A_ij (1 - c_i / |d_ij|)`` plus
+    ``(1 / c_i) (sum_j A_ij v_j - c_i v_i)``), ``A`` the adjacency within ``r`` (no self pair, no
+    pair across ``groups``); the sums of ``A`` are one matrix product with ``[p0 | 1]``. Only the
+    summation order differs from the pair form: ``tests/model/test_flocking.py`` pins the two to
+    1e-9 m over thousands of steps. State is kept as (m, N) rows; finite in, finite out (``Flock``
+    hands a non-finite state to the pair kernel, whose guards handle it).
+    """
+
+    def __init__(self, pos0: np.ndarray, params: ModelParams, groups: np.ndarray | None):
+        n, m = pos0.shape
+        self.n, self.m, self.params = n, m, params
+        self.r2, self.dt, self.s = params.radius_m**2, params.dt_s, params.accel_limit_m_s2
+        self.vmax, self.k, self.model = params.max_speed_m_s, params.threshold_k, params.model
+        self.D = np.empty((m, n, n))
+        self.SQ = np.empty((m, n, n))
+        self.d2 = np.empty((n, n))
+        self.W = np.empty((2, n, n))  # A, A / |d|
+        self.Ab = np.empty((n, n), dtype=bool)
+        self.E = np.empty((2, m, n))
+        self.R = np.empty((m + 1, n))
+        # no self pair, no pair across flocks: +inf on those distances (then A = 0, 1/|d| = 0)
+        off = np.zeros((n, n))
+        if groups is not None:
+            g = np.asarray(groups)
+            off[g[:, None] != g[None, :]] = np.inf
+        np.fill_diagonal(off, np.inf)
+        self.floor = np.maximum(off, COINCIDENT_M**2)
+        # p0 centred (the sums of A p0 are differences of ~flock-size numbers), and a row of ones
+        self.X = np.empty((m + 1, n))
+        c0 = pos0.mean(axis=0)
+        self.p0c = np.ascontiguousarray((pos0 - c0).T)
+        self.X[:m] = self.p0c
+        self.X[m] = 1.0
+
+    def step(self, x: np.ndarray, v: np.ndarray, t_s: float) -> tuple:
+        """From finite rows ``x``, ``v`` (m, N) at time ``t_s``: ``(x', v', accel (m, N),
+        counts (N,))``, all finite (every quotient is guarded, the speed bounded)."""
+        # (outputs passed positionally: a call is ~40 % numpy's argument parsing at this size)
+        D, SQ, d2, W, E, R, m, model = self.D, self.SQ, self.d2, self.W, self.E, self.R, self.m, self.model
+        sub, mul, add = np.subtract, np.multiply, np.add
+        sub(x[:, None, :], x[:, :, None], D)  # D[k, i, j] = x_kj - x_ki
+        mul(D, D, SQ)
+        add(SQ[0], SQ[1], d2)
+        if m == 3:
+            d2 += SQ[2]
+        # max(|d|^2, eps^2), and +inf on the excluded pairs (the guard does not move the mask)
+        np.maximum(d2, self.floor, out=d2)
+        A = W[0]
+        np.less_equal(d2, self.r2, self.Ab)
+        np.copyto(A, self.Ab)  # (a bool compare and a cast are faster than a float compare)
+        np.sqrt(d2, d2)
+        np.divide(A, d2, W[1])  # A / max(|d|, eps); 0 on the excluded pairs
+        posvel = model == "posvel"
+        if posvel:
+            self.X[:m] = v
+        np.dot(self.X, A, R)  # A symmetric: R[:m] = (A X)^T, R[m] = c
+        c = R[m]
+        np.einsum("aij,kij->aki", W, D, out=E)  # sum_j A_ij d_ij, sum_j A_ij d_ij / |d_ij|
+        acc = E[0] - c * E[1]
+        # alignment: posvel + w (sum A v - c v); position laws + w (sum A d - (sum A p0 - c p0))
+        if posvel:
+            w = np.divide(1.0, c, out=np.zeros(self.n), where=c > 0)
+            al = R[:m] - c * v
+        else:
+            w = c / max(t_s, self.dt)
+            if model == "position":
+                np.maximum(w, self.k * c, out=w)
+            al = E[0] - R[:m]
+            al += c * self.p0c
+        al *= w
+        acc += al
+        norm = self._norm(acc)
+        s = self.s
+        if norm.max() > s:  # else every factor below is exactly 1
+            acc *= np.minimum(1.0, s / np.maximum(norm, 1e-300))
+        vmax, dt = self.vmax, self.dt
+        vn = acc * dt
+        vn += v
+        speed = np.maximum(self._norm(vn), 1e-12)
+        vn *= vmax * np.tanh(speed / vmax) / speed
+        xn = vn * dt
+        xn += x
+        return xn, vn, acc, c
+
+    def _norm(self, rows: np.ndarray) -> np.ndarray:
+        if self.m == 2:
+            return np.hypot(rows[0], rows[1])
+        return np.sqrt(np.add.reduce(rows * rows, axis=0))
 
 
 class Flock:
@@ -306,6 +433,11 @@ class Flock:
     ``sum_k max_i |v_i| dt`` on how far any agent moved; the global reference offsets
     ``p_J(0) - p_I(0)`` are cached per candidate list. ``groups`` (N,) labels independent flocks
     stepped together (an ensemble of seeds): no agent sees another group's.
+
+    ``step_method``: ``pairs`` (the above), ``dense`` (``DenseStep``: all n x n pairs at once, the
+    same maths summed in another order; ``pos`` and ``vel`` are then (N, m) views of its rows,
+    replaced at every step as before), or ``auto``: dense at or below ``DENSE_STEP_MAX_N`` agents,
+    where it is the faster (benchmarks/bench_model.py). ``advance(k)`` is ``k`` steps.
     """
 
     def __init__(
@@ -317,6 +449,7 @@ class Flock:
         skin_m: float = 1.0,
         neighbor_method: str = "auto",
         groups: np.ndarray | None = None,
+        step_method: str = "auto",
     ):
         self.params = params
         self.pos0 = np.array(pos0_m, dtype=np.float64)
@@ -333,9 +466,25 @@ class Flock:
         self._d0_version = -1
         self._d0: np.ndarray | None = None
         self.last = AccelResult(np.zeros_like(self.pos), np.zeros(self.pos.shape[0], dtype=np.int64))
+        if step_method not in ("auto", "dense", "pairs"):
+            raise ValueError(f"unknown step method {step_method!r}")
+        n = self.pos.shape[0]
+        dense = step_method == "dense" or (step_method == "auto" and n <= DENSE_STEP_MAX_N)
+        self._dense = DenseStep(self.pos0, params, groups) if dense else None
+        self._rows: tuple | None = None  # (pos, vel, x, v): the dense state and its (N, m) views
 
     def pairs(self) -> "PairSet":
         return self.verlet.pairs(self.pos, self._moved_m)
+
+    def sample_pairs(self) -> "PairSet | None":
+        """The candidate pairs at the current positions, rebuilt now if the next step would
+        rebuild them (the same list that step then uses: the motion is counted once), for a
+        caller's metrics; None on the all-pairs path (``DenseStep``), which keeps no list."""
+        if self._dense is not None:
+            return None
+        ps = self.verlet.pairs(self.pos, self._moved_m)
+        self._moved_m = 0.0 if self._moved_m is not None else None
+        return ps
 
     def current_pairs(self) -> "PairSet | None":
         """The candidate pairs if they still cover every pair within ``r`` at the current
@@ -363,11 +512,43 @@ class Flock:
         )
 
     def step(self) -> AccelResult:
+        if self._dense is not None:
+            res = self._step_dense()
+            if res is not None:
+                return res
         res = self.accel()
         self.pos, self.vel = integrate(self.pos, self.vel, res.accel, self.params)
         # |v| <= v_max tanh(.) < v_max; the exact max speed bounds every agent's displacement.
-        self._moved_m = float(np.sqrt(np.add.reduce(self.vel * self.vel, axis=1).max())) * self.params.dt_s
+        self._moved_m = float(np.sqrt(_sumsq_last(self.vel).max())) * self.params.dt_s
         self.steps += 1
         self.t = self.steps * self.params.dt_s
         self.last = res
+        return res
+
+    def advance(self, k: int) -> None:
+        """``k`` steps, as ``k`` calls of ``step`` (``last`` is the k-th step's result), without
+        building the intermediate results: what a batch run between two samples needs."""
+        if self._dense is None or k < 1 or self._step_dense(k) is None:
+            for _ in range(k):
+                self.step()
+
+    def _step_dense(self, k: int = 1) -> AccelResult | None:
+        rows = self._rows
+        if rows is not None and rows[0] is self.pos and rows[1] is self.vel:
+            x, v = rows[2], rows[3]
+        else:  # first step, or pos / vel were assigned from outside
+            if not (np.isfinite(self.pos).all() and np.isfinite(self.vel).all()):
+                return None  # the pair kernel's guards handle non-finite agents
+            x, v = np.ascontiguousarray(self.pos.T), np.ascontiguousarray(self.vel.T)
+        step, dt, n0 = self._dense.step, self.params.dt_s, self.steps
+        for s in range(n0, n0 + k):
+            x, v, acc, c = step(x, v, s * dt)  # t = steps * dt, as step() keeps it
+        if self.verlet._pairs is not None:  # an earlier pair-kernel step's list is stale now
+            self.verlet.invalidate()
+        self._moved_m = None
+        self.pos, self.vel = x.T, v.T  # (N, m) views of the (m, N) rows
+        self._rows = (self.pos, self.vel, x, v)
+        self.steps = n0 + k
+        self.t = self.steps * dt
+        self.last = res = AccelResult(acc.T, c.astype(np.int64))
         return res

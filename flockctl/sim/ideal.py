@@ -26,7 +26,10 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
     if kernel == "numba":
         return run_numba(cfgs, pos0, vel0, progress)
     groups = np.repeat(np.arange(k), n) if k > 1 else None
-    flock = Flock(pos0, vel0, base.model, groups=groups)
+    # one small flock: all pairs at once (DenseStep, the same to ~1e-13 m); an ensemble stays on
+    # the pair kernel the vehicle-model path uses, which an ideal plant then reproduces bit for
+    # bit (tests/test_field_sim.py)
+    flock = Flock(pos0, vel0, base.model, groups=groups, step_method="auto" if k == 1 else "pairs")
 
     steps, every = base.steps, base.sample_every
     n_samples = steps // every + 1
@@ -41,7 +44,7 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
         if after:
             pos[:, s], vel[:, s] = flock.pos.reshape(k, n, m), flock.vel.reshape(k, n, m)
             return
-        split = _group_pairs(flock.current_pairs(), k, n)  # the kernel's candidates, if valid
+        split = _group_pairs(flock.sample_pairs(), k, n)  # the kernel's candidates
         for g in range(k):
             sl = slice(g * n, (g + 1) * n)
             pos[g, s], vel[g, s] = flock.pos[sl], flock.vel[sl]
@@ -52,12 +55,12 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
                 metrics[name][g, s] = value
 
     sample(0)
-    for step in range(1, steps + 1):
-        flock.step()
-        if step % every == 0:
-            sample(step // every)
-            if progress is not None:
-                progress(step, steps)
+    for s in range(1, n_samples):
+        flock.advance(every)
+        sample(s)
+        if progress is not None:
+            progress(s * every, steps)
+    flock.advance(steps - (n_samples - 1) * every)  # the steps after the last sample, if any
     if after:
         for g in range(k):
             for name, col in flock_metrics_series(pos[g], vel[g], base.model.radius_m,
