@@ -11,9 +11,7 @@ The ground station's commands (``flockctl gcs ...``, ``flockctl replay``) are in
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
-import signal
 from pathlib import Path
 
 log = logging.getLogger("flockctl")
@@ -70,6 +68,7 @@ def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
+    import asyncio
     from flockctl.agent import load_agent_config
 
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
@@ -113,6 +112,8 @@ def _write_bus_counters(bus, agent_id: int, record_dir: str | None) -> None:
 
 async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct",
                      bus_faults: Path | None = None) -> int:
+    import asyncio
+    import signal
     from flockctl.agent import Agent
     from flockctl.autopilot import open_link
     from flockctl.security import bus_options
@@ -172,6 +173,7 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
 
 
 def cmd_preflight(args: argparse.Namespace) -> int:
+    import asyncio
     from flockctl.agent import load_agent_config
 
     cfg = _zenoh_overrides(load_agent_config(args.config), args)
@@ -198,6 +200,7 @@ async def _preflight(cfg, args) -> int:
 
 
 def cmd_swarm(args: argparse.Namespace) -> int:
+    import asyncio
     from flockctl.swarm import SwarmOptions, print_summary, run_swarm
 
     opts = SwarmOptions(

@@ -13,15 +13,11 @@ own session, as before.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import logging
 import os
-import signal
 import sys
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 log = logging.getLogger("flockctl")
@@ -41,6 +37,7 @@ def _cfg(args):
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:
+    import asyncio
     cfg = _cfg(args)
     if args.action == "serve":
         return asyncio.run(_serve(cfg, args))
@@ -59,6 +56,8 @@ def default_recording(folder: Path) -> Path:
 
 
 async def _serve(cfg, args) -> int:
+    import asyncio
+    import signal
     from dataclasses import replace
 
     from flockctl.gcs.monitor import Monitor, MonitorParams
@@ -151,6 +150,8 @@ def _find_server(args, swarm: str) -> str | None:
 
 
 def _http(url: str, path: str, body: dict | None, args, timeout: float = 3.0) -> dict:
+    import urllib.error
+    import urllib.request
     token = args.token or os.environ.get("FLOCKCTL_GCS_TOKEN")
     headers = {"Content-Type": "application/json"}
     if token:
@@ -197,6 +198,7 @@ def _via_server(url: str, args) -> int:
 
 
 async def _gcs(cfg, args) -> int:
+    import asyncio
     from flockctl.security import bus_options
     from flockctl.transport import AgentState, Command, CommandKind, StartEpoch, ZenohBus, new_command_id
 
@@ -249,6 +251,7 @@ async def _gcs(cfg, args) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    import asyncio
     from flockctl.gcs.replay import replay_outputs, serve_replay
 
     if args.serve:
