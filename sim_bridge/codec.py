@@ -59,12 +59,14 @@ class LinkCodec:
         signing_key: bytes | None = None,
         accept_unsigned: Callable[[int], bool] | None = None,
         link_id: int = 0,
+        clock: Callable[[], float] = time.time,
     ) -> None:
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.sysid = sysid
         self.compid = compid
         self.rx_bad = 0
+        self._clock = clock
         if signing_key is not None:
             if len(signing_key) != 32:
                 raise ValueError("MAVLink signing key must be 32 bytes")
@@ -82,8 +84,20 @@ class LinkCodec:
     def signing(self) -> bool:
         return self.mav.signing.sign_outgoing
 
+    def _clock_timestamp(self) -> None:
+        """The signing timestamp follows the clock (MAVLink 2 signing: the current time in
+        10 us units since 2015-01-01 where the system has one, else last + 1 per message, as
+        PX4 does). Incrementing by one per message alone fell behind real time by ~1 s per
+        second at telemetry rates, and a client that connected later (a restarted agent)
+        refused every frame as more than a minute old (pymavlink's replay check)."""
+        now = int((self._clock() - 1420070400.0) * 1e5)
+        if now > self.mav.signing.timestamp:
+            self.mav.signing.timestamp = now
+
     def pack(self, msg: Any) -> bytes:
         """Encode a pymavlink message object (slow path; signs when configured)."""
+        if self.mav.signing.sign_outgoing:
+            self._clock_timestamp()
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         return buf
@@ -112,6 +126,7 @@ class LinkCodec:
         frame = body + _CRC_REV[crc >> 8] + _CRC_REV[crc & 0xFF]
         if not flags:
             return frame
+        self._clock_timestamp()
         frame += _SIG.pack(signing.link_id, signing.timestamp)[:7]
         signing.timestamp += 1
         return frame + hashlib.sha256(signing.secret_key + frame).digest()[:6]

@@ -212,11 +212,16 @@ class PymavlinkLink(LinkCore):
         try:
             await self.wait_for(lambda t: t.link_alive, timeout_s)
         except TimeoutError:
+            sig = self._mav.signing
+            why = ""
+            if sig.secret_key is not None and (sig.badsig_count or sig.reject_count):
+                why = (f"; signing: {sig.badsig_count} bad signatures, {sig.reject_count} refused"
+                       " (a wrong key, or the autopilot's signing clock more than 60 s behind ours)")
             raise LinkError(
                 f"{self.url}: no HEARTBEAT from an autopilot (compid {self.options.target_component}"
                 f"{', sysid ' + str(self.options.target_system) if self.options.target_system else ''})"
                 f" within {timeout_s:g} s (received {self._transport.bytes_in} bytes, {self.rx_bad} bad,"
-                f" {self.rx_foreign} frames from other systems)"
+                f" {self.rx_foreign} frames from other systems{why})"
             ) from None
         self._connected = True
         self._send_gcs_heartbeat()

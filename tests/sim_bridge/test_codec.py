@@ -56,9 +56,8 @@ def _ctor_args(cls, wire_values):
 @pytest.mark.parametrize("signed", [False, True])
 def test_pack_fast_equals_pymavlink(cls, values, signed):
     key = bytes(range(32)) if signed else None
-    fast, slow = LinkCodec(7, 1, key), LinkCodec(7, 1, key)
-    if signed:
-        slow.mav.signing.timestamp = fast.mav.signing.timestamp
+    clock = lambda: 1_800_000_000.0  # noqa: E731 - one instant for both packers
+    fast, slow = LinkCodec(7, 1, key, clock=clock), LinkCodec(7, 1, key, clock=clock)
     for _ in range(3):  # sequence numbers advance identically
         a = fast.pack_fast(cls, values)
         b = slow.pack(cls(*_ctor_args(cls, values)))
@@ -131,3 +130,28 @@ def test_batch_packing_equals_per_message_packing():
             a, b = LinkCodec(i + 1, 1), LinkCodec(i + 1, 1)
             built = build_message(msgid, snap, i, bridge.commanders[i], bridge)
             assert a.frame(cls, payload) == b.pack_fast(*built), (msgid, i)
+
+
+def test_signing_timestamp_follows_the_clock_so_a_late_client_accepts_it():
+    """A vehicle that has sent for minutes still signs with the current time: a client that
+    connects now (a restarted agent, a fresh pymavlink stream table) accepts its frames. One
+    increment per message alone fell ~1 s behind per second at telemetry rates, and pymavlink
+    refuses a new stream's frames more than a minute older than its own clock."""
+    key = bytes([9]) * 32
+    now = [1_800_000_000.0]
+    vehicle = LinkCodec(1, 1, key, clock=lambda: now[0])
+    hb = M.MAVLink_heartbeat_message(2, 12, 157, 4, 3, 3)
+    for _ in range(200 * 60 * 3):  # three minutes at 200 frames/s
+        vehicle.pack_fast(type(hb), [0, 2, 12, 157, 4, 3])
+        now[0] += 0.005
+    ts = vehicle.mav.signing.timestamp
+    assert abs(ts - (now[0] - 0.005 - 1420070400.0) * 1e5) < 10  # the last frame's instant
+    late = LinkCodec(255, 190, key)  # its own clock: the wall clock
+    late.mav.signing.timestamp = int((now[0] - 1420070400.0) * 1e5)
+    for frame in (vehicle.pack_fast(type(hb), [0, 2, 12, 157, 4, 3]), vehicle.pack(hb)):
+        assert [m.get_type() for m in late.decode(frame)] == ["HEARTBEAT"]
+    # monotonic when the clock steps back (never reuses a timestamp)
+    now[0] -= 100.0
+    a = vehicle.mav.signing.timestamp
+    vehicle.pack(hb)
+    assert vehicle.mav.signing.timestamp == a + 1
