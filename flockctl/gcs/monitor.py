@@ -211,32 +211,32 @@ class Monitor:
 
     def on_bad_payload(self, counts: dict[str, int]) -> None:
         """The bus's invalid-payload counters (per kind), cumulative."""
-        total = sum(counts.values())
-        if total > self.bad_payloads:
-            self.bad_by_kind = dict(counts)
-            new = total - self.bad_payloads
-            self.bad_payloads = total
-            al = self._raise("bad_payload", None, f"{total} bad payload(s) dropped "
-                             f"({', '.join(f'{k.lower()} {v}' for k, v in counts.items() if v)})",
-                             self.now_s)
-            if al is not None and al.count < total:
-                al.count = total
-            del new
-            self.version += 1
+        total = self._count_alert("bad_payload", counts, self.bad_payloads, "bad payload(s) dropped",
+                                  {k: k.lower() for k in counts})
+        if total is not None:
+            self.bad_by_kind, self.bad_payloads = dict(counts), total
 
     def on_refused(self, counts: dict[str, int]) -> None:
         """The bus's refusals of well-formed payloads (per reason: auth, replay, bounds,
         sequence, speed, full, epoch), cumulative: a stranger without the keys, an impersonator."""
+        total = self._count_alert("refused", dict(sorted(counts.items())), self.refused,
+                                  "payload(s) refused", {})
+        if total is not None:
+            self.refused_by_reason, self.refused = dict(counts), total
+
+    def _count_alert(self, kind: str, counts: dict[str, int], seen: int, what: str,
+                     names: dict[str, str]) -> int | None:
+        """One alert for cumulative counters: raised (or updated) when their total grew past
+        ``seen``; the new total, or None if it did not grow."""
         total = sum(counts.values())
-        if total > self.refused:
-            self.refused_by_reason = dict(counts)
-            self.refused = total
-            al = self._raise("refused", None, f"{total} payload(s) refused "
-                             f"({', '.join(f'{k} {v}' for k, v in sorted(counts.items()) if v)})",
-                             self.now_s)
-            if al is not None and al.count < total:
-                al.count = total
-            self.version += 1
+        if total <= seen:
+            return None
+        detail = ", ".join(f"{names.get(k, k)} {v}" for k, v in counts.items() if v)
+        al = self._raise(kind, None, f"{total} {what} ({detail})", self.now_s)
+        if al is not None and al.count < total:
+            al.count = total
+        self.version += 1
+        return total
 
     def on_vehicle(self, sysid: int, info: dict, now_s: float) -> None:
         """Telemetry heard from a vehicle's own autopilot (MAVLink GCS link)."""
