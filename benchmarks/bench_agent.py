@@ -1,16 +1,19 @@
 """Onboard-agent benchmarks: control-tick latency (neighbour table -> setpoint) at 10/50/200
-neighbours, p50/p99, for the field law and the paper's law, against the bare kernel call as the
-baseline in the same run.
+neighbours, p50/p99, for the field law (the agent's configuration: pair references) and the
+paper's law, against two baselines in the same run: the field law's reference path
+(``FieldLaw.step_reference``, the composition of the model kernels the agent ran before the fused
+tick) and the bare kernel call.
 
-    python benchmarks/bench_agent.py
+    python benchmarks/bench_agent.py [--ticks 400]
 
 The tick measured here is what the agent does per control period besides I/O: neighbour table
-to arrays, the law's sub-steps (5 model steps at 20 Hz), the safety layer. End-to-end latency
-and per-process CPU/memory come from a SITL swarm run (docs/agent.md).
+to arrays, the law's sub-steps (5 model steps at 20 Hz), the safety layer. The agent process's
+CPU and memory: benchmarks/bench_agent_cpu.py.
 """
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import time
 
@@ -44,19 +47,26 @@ def percentiles(xs: list[float]) -> tuple[float, float]:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ticks", type=int, default=400)
+    args = ap.parse_args()
     cfg = AgentConfig()
     rng = np.random.default_rng(0)
     print("agent control tick at 20 Hz (5 model sub-steps), microseconds:")
-    print(f"  {'neighbours':>10} {'law':>9} {'p50':>8} {'p99':>8} {'kernel call p50 (baseline)':>28}")
+    print(f"  {'neighbours':>10} {'law':>17} {'p50':>8} {'p99':>8} {'kernel call p50 (baseline)':>28}")
+    summary = {}
     for k in (10, 50, 200):
         table = build_table(k, rng)
-        for law_name in ("field", "position"):
-            law = make_law(law_name, cfg.model_params, cfg.field_)
+        for law_name in ("field", "field-reference", "position"):
+            law = make_law(law_name.split("-")[0], cfg.model_params, cfg.field_,
+                           pair_reference=cfg.agent.pair_reference)
+            if law_name == "field-reference":
+                law.fused = False
             own = np.zeros(2)
             law.reset(own, t_s=20.0)
             t_model = 20.0
             times = []
-            for _ in range(400):
+            for _ in range(args.ticks):
                 t0 = time.perf_counter()
                 nb = table.arrays(0.0)
                 t_model += 0.05
@@ -66,13 +76,18 @@ def main() -> None:
                 times.append((time.perf_counter() - t0) * 1e6)
             nb = table.arrays(0.0)
             base = []
-            for _ in range(400):
+            for _ in range(args.ticks):
                 t0 = time.perf_counter()
                 accel_agent(own, nb.pos_m, 20.0, cfg.model_params, own_pos0_m=own, nbr_pos0_m=nb.pos0_m)
                 base.append((time.perf_counter() - t0) * 1e6)
             p50, p99 = percentiles(times)
-            print(f"  {k:>10} {law_name:>9} {p50:8.0f} {p99:8.0f} {statistics.median(base):28.0f}")
-    print("  (a tick's budget at 20 Hz is 50,000 us)")
+            summary[(k, law_name)] = (p50, p99)
+            print(f"  {k:>10} {law_name:>17} {p50:8.0f} {p99:8.0f} {statistics.median(base):28.0f}")
+    print("  (a tick's budget at 20 Hz is 50,000 us; field-reference: the same law through")
+    print("   FieldLaw.step_reference, the tick before the fused path)")
+    for k in (10, 50, 200):
+        (a50, a99), (b50, b99) = summary[(k, "field")], summary[(k, "field-reference")]
+        print(f"  {k:>3} neighbours: field / field-reference p50 {a50 / b50:.2f}, p99 {a99 / b99:.2f}")
 
 
 if __name__ == "__main__":

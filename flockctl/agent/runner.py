@@ -240,6 +240,14 @@ class Agent:
         async for ev in self.bus.events():
             self._on_event(ev)
 
+    def _take_bus_events(self) -> None:
+        """At a tick's start: what the bus has received by now (a polled receive holds samples
+        until drained, ZenohBus), handled here, so the tick sees every state received before it."""
+        drain = getattr(self.bus, "drain", None)
+        if drain is not None and drain():
+            for ev in self.bus.poll_events():
+                self._on_event(ev)
+
     def _publish(self) -> None:
         """Own state on the bus. While flocking with a reference, the time stamp is the swarm
         time the reference belongs to (t0 + the law's model time), so that receivers can
@@ -418,6 +426,7 @@ class Agent:
         if now - self._last_tick_m > 0.8:  # this process stalled: the setpoint stream had a gap
             self._interrupted_at = now
         self._last_tick_m = now
+        self._take_bus_events()
         self._row = {"wall": self.clock.time()}  # the row's wall_s: the tick's start
         event = await handler()
         self._write_record()

@@ -8,6 +8,7 @@ Pure Python + numpy; no I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +78,8 @@ class NeighbourTable:
 
     def _vec(self, v, dim: int | None = None) -> np.ndarray:
         dim = self.dim if dim is None else dim
+        if type(v) is tuple and len(v) >= dim:  # a decoded payload's tuple: one conversion
+            return np.array(v[:dim], dtype=np.float64)
         a = np.asarray(v, dtype=np.float64)
         if a.shape[0] >= dim:
             return a[:dim].copy()
@@ -107,7 +110,7 @@ class NeighbourTable:
                 rate = old.ref_vel_m_s
             elif gap <= 1.0:
                 rate = (ref - old.ref_m) / gap
-                speed = float(np.linalg.norm(rate))
+                speed = math.sqrt(rate.dot(rate))  # np.linalg.norm's own computation, less its overhead
                 if not np.isfinite(speed) or speed > self.max_ref_speed_m_s:
                     rate = None
         self.entries[st.agent_id] = Entry(
@@ -146,22 +149,21 @@ class NeighbourTable:
         es = [e for e in self.entries.values() if not flying_only or e.lifecycle in FLYING]
         k, m = len(es), self.dim
         ids = np.fromiter((e.agent_id for e in es), dtype=np.int64, count=k)
-        pos3 = np.empty((k, 3))
-        ref = np.empty((k, m))
-        pos0 = np.full((k, m), np.nan)
-        age = np.empty(k)
-        ref_t = np.empty(k)
-        ref_v = np.zeros((k, m))
-        for r, e in enumerate(es):
-            pos3[r] = e.pos_m
-            ref[r] = e.ref_m if e.ref_m is not None else e.pos_m[:m]
-            p0 = self.pos0.get(e.agent_id)
-            if p0 is not None:
-                pos0[r] = p0
-            age[r] = now_s - e.received_s
-            ref_t[r] = e.t_s
-            if e.ref_vel_m_s is not None and e.ref_m is not None:
-                ref_v[r] = e.ref_vel_m_s
+        if k == 0:
+            z = np.empty(0)
+            return NeighbourArrays(ids, np.empty((0, m)), np.empty((0, 3)), np.empty((0, m)),
+                                   np.empty((0, m)), z, z.copy(), np.zeros((0, m)))
+        # one array per column from the rows (a row assignment per entry and column cost
+        # ~K x 6 numpy calls per tick); the same values
+        nan_m, zero_m = np.full(m, np.nan), np.zeros(m)
+        get0 = self.pos0.get
+        pos3 = np.array([e.pos_m for e in es], dtype=np.float64)
+        ref = np.array([e.ref_m if e.ref_m is not None else e.pos_m[:m] for e in es], dtype=np.float64)
+        pos0 = np.array([get0(e.agent_id, nan_m) for e in es], dtype=np.float64)
+        age = now_s - np.fromiter((e.received_s for e in es), dtype=np.float64, count=k)
+        ref_t = np.fromiter((e.t_s for e in es), dtype=np.float64, count=k)
+        ref_v = np.array([e.ref_vel_m_s if e.ref_vel_m_s is not None and e.ref_m is not None else zero_m
+                          for e in es], dtype=np.float64)
         return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, pos0, age, ref_t, ref_v)
 
     def __len__(self) -> int:

@@ -640,6 +640,12 @@ class BusBase:
             raise BusError("bus closed")
         return ev
 
+    def drain(self) -> int:
+        """Deliver what the transport holds received but not yet handed to the event queue
+        (a polled receive, ``ZenohBus(receive_poll_s=...)``); returns how many samples. Loop
+        thread only. Adapters that deliver at once have nothing to drain: 0."""
+        return 0
+
     def poll_events(self, max_events: int | None = None) -> list[BusEvent]:
         out: list[BusEvent] = []
         q = self._events

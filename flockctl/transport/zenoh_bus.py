@@ -11,6 +11,13 @@ Threading: Zenoh runs callbacks on its own threads. They only decode (pure) and 
 bus's event loop with ``loop.call_soon_threadsafe``; queryables reply from a snapshot tuple that
 the loop replaces atomically. No callback blocks or touches loop state; the only Zenoh call made
 in a callback is a queryable answering its own query.
+
+Polled receive (``receive_poll_s``, what the agent uses): the data subscribers queue samples in
+a Zenoh ring channel instead (bounded, the oldest dropped first) and the loop thread takes them
+out, decodes and delivers them: in ``drain()`` (the agent calls it at the start of every control
+tick, so the tick sees everything received before it) and at least every ``receive_poll_s`` from
+a task of the bus. No Python thread per sample and no loop wake-up per sample: measured, this is
+most of the agent's receive cost (docs/performance.md, "Agent process CPU").
 Opening and closing run in a worker thread, bounded by ``ZenohConfig.open_timeout_s`` /
 ``close_timeout_s``.
 """
@@ -19,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import threading
 import time
@@ -32,7 +40,7 @@ from flockctl.frames import Datum
 from flockctl.transport._base import MAX_RAW_BYTES, BusBase
 from flockctl.transport.config import ZenohConfig
 
-__all__ = ["ZenohBus", "zenoh_config"]
+__all__ = ["AGENT_POLL_S", "ZenohBus", "zenoh_config"]
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +48,12 @@ logger = logging.getLogger(__name__)
 _MAX_INBOX = 8192
 #: Payloads handled per loop turn.
 _FLUSH_BATCH = 256
+#: Polled receive (receive_poll_s): samples taken per drain() call at most (the rest wait for
+#: the next, so a flood never holds one control tick long); the ring channel holds _MAX_INBOX.
+_DRAIN_BATCH = 1024
+#: The poll period of an agent's bus ("auto"): well under a 20 Hz control period; the agent
+#: drains at every tick anyway, this serves the states without a tick (IDLE, CONNECTING).
+AGENT_POLL_S = 0.02
 #: Replies kept per query (p(0)s of a large swarm, from several caches).
 _MAX_REPLIES = 8192
 
@@ -64,6 +78,10 @@ class ZenohBus(BusBase):
         handoff_window_s: received samples are handed to the loop in batches: one loop wake-up
             per burst (default 0), or at most one per this window (fewer wake-ups under heavy
             fan-in, at most this much added latency; measured: 5 ms cut receive CPU ~20 %).
+        receive_poll_s: None: data samples arrive by callbacks (above); a period in
+            [0.001, 0.1] s: polled receive, at least this often and on every ``drain()``;
+            "auto" (default): polled every AGENT_POLL_S for a bus with its own agent id (an
+            agent's), callbacks for an observer (ground station, relay, recorder).
     """
 
     def __init__(
@@ -79,6 +97,7 @@ class ZenohBus(BusBase):
         clock: Callable[[], float] = time.monotonic,
         state_source: str = "direct",
         relay_period_s: float | None = None,
+        receive_poll_s: float | str | None = "auto",
         **guards: Any,
     ) -> None:
         super().__init__(swarm, agent_id, datum, dims=dims, max_queued_states=max_queued_states,
@@ -88,6 +107,15 @@ class ZenohBus(BusBase):
         if not isinstance(handoff_window_s, (int, float)) or not 0.0 <= handoff_window_s <= 0.1:
             raise BusError(f"handoff_window_s must be in [0, 0.1] s, got {handoff_window_s!r}")
         self._handoff_window_s = float(handoff_window_s)
+        if receive_poll_s == "auto":
+            receive_poll_s = AGENT_POLL_S if agent_id is not None else None
+        if receive_poll_s is not None and (isinstance(receive_poll_s, bool)
+                                           or not isinstance(receive_poll_s, (int, float))
+                                           or not 0.001 <= receive_poll_s <= 0.1):
+            raise BusError(f"receive_poll_s must be None or in [0.001, 0.1] s, got {receive_poll_s!r}")
+        self._receive_poll_s = None if receive_poll_s is None else float(receive_poll_s)
+        self._polled: list[Any] = []  # the data subscribers with a ring channel (polled receive)
+        self._poll_task: asyncio.Task[None] | None = None
         self._session: zenoh.Session | None = None
         self._state_pub: zenoh.Publisher | None = None
         self._declared: list[Any] = []
@@ -126,6 +154,8 @@ class ZenohBus(BusBase):
         except zenoh.ZError as exc:
             await self._close_transport()
             raise BusError(f"zenoh declarations failed: {exc}") from None
+        if self._polled:
+            self._poll_task = asyncio.get_running_loop().create_task(self._poll_loop(), name="bus-poll")
 
     def _declare(self, s: zenoh.Session) -> None:
         keys = self.keys
@@ -135,9 +165,12 @@ class ZenohBus(BusBase):
         else:  # neighbours' states come from the relay's digest only
             data_keys = [keys.init_all, keys.epoch, keys.cmd, keys.digest]
         for key in data_keys:
-            self._declared.append(
-                s.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample), allowed_origin=remote)
-            )
+            if self._receive_poll_s is not None:
+                sub = s.declare_subscriber(key, zenoh.handlers.RingChannel(_MAX_INBOX), allowed_origin=remote)
+                self._polled.append(sub)
+            else:
+                sub = s.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample), allowed_origin=remote)
+            self._declared.append(sub)
         self._declared.append(
             s.declare_queryable(keys.init_all, zenoh.handlers.Callback(self._on_query_init), allowed_origin=remote)
         )
@@ -158,8 +191,14 @@ class ZenohBus(BusBase):
             self._declared.append(self._state_pub)
 
     async def _close_transport(self) -> None:
+        task, self._poll_task = self._poll_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
         session, self._session = self._session, None
         declared, self._declared = self._declared, []
+        self._polled = []
         self._state_pub = None
         if session is None:
             return
@@ -261,6 +300,60 @@ class ZenohBus(BusBase):
             _call_soon(loop, loop.call_later, self._handoff_window_s, self._flush_inbox)
         else:
             _call_soon(loop, self._flush_inbox)
+
+    # ------------------------------------------------------------------ polled receive (loop thread)
+    @property
+    def receive_poll_s(self) -> float | None:
+        """The polled receive's period (None: callbacks)."""
+        return self._receive_poll_s
+
+    def drain(self) -> int:
+        """Loop thread: take the samples the polled subscribers hold now (at most _DRAIN_BATCH),
+        decode and deliver them as the callbacks would. Returns how many; 0 without polling."""
+        n = 0
+        for sub in self._polled:
+            while n < _DRAIN_BATCH:
+                try:
+                    sample = sub.try_recv()
+                except zenoh.ZError:  # undeclared meanwhile (closing)
+                    break
+                if sample is None:
+                    break
+                n += 1
+                self._take_sample(sample)
+        return n
+
+    def _take_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            key = str(sample.key_expr)
+            payload = sample.payload
+            size = len(payload)
+            data = None
+            if size > MAX_RAW_BYTES:  # never copy a huge payload: refuse it by its length
+                kind, result = self.keys.segment_kind(key), PayloadError(
+                    f"payload of {size} bytes exceeds {MAX_RAW_BYTES}")
+            else:
+                data = payload.to_bytes()
+                kind, result = self._decode_for_key(key, data)
+        except Exception:  # noqa: BLE001 - a malformed sample never breaks the loop
+            return
+        if self._taps and data is not None:
+            self._tap(key, data, False)
+        self._handle_decoded(key, kind, result)
+
+    async def _poll_loop(self) -> None:
+        period = self._receive_poll_s
+        assert period is not None
+        backlog = False
+        while True:
+            await asyncio.sleep(0.0 if backlog else period)  # a full batch: the rest next turn
+            try:
+                backlog = self.drain() >= _DRAIN_BATCH
+            except Exception:  # noqa: BLE001 - the poller never dies of one bad sample
+                logger.exception("bus poll failed")
+                backlog = False
 
     def _flush_inbox(self) -> None:
         """Loop thread: handle what the callbacks handed off since the last flush, at most
