@@ -160,3 +160,52 @@ def test_config_from_mapping():
     with pytest.raises(ConfigError) as info:
         ZenohConfig.from_mapping({"lease_ms": "long"}, file="swarm.toml")
     assert info.value.key == "zenoh.lease_ms"
+
+
+def test_receive_mode_follows_the_bus_role_and_is_validated():
+    """An agent's bus (own id) polls by default, an observer's takes callbacks; bad periods refused."""
+    from flockctl.transport.zenoh_bus import AGENT_POLL_S
+
+    assert ZenohBus("alpha", 3, DATUM).receive_poll_s == AGENT_POLL_S
+    assert ZenohBus("alpha", None, DATUM).receive_poll_s is None
+    assert ZenohBus("alpha", 3, DATUM, receive_poll_s=None).receive_poll_s is None
+    assert ZenohBus("alpha", None, DATUM, receive_poll_s=0.005).receive_poll_s == 0.005
+    for bad in (0.0, 0.5, True, "fast", -1.0):
+        with pytest.raises(BusError):
+            ZenohBus("alpha", 3, DATUM, receive_poll_s=bad)
+
+
+async def test_polled_receive_holds_samples_until_drained_and_delivers_them_in_order():
+    """With a long poll period, nothing reaches the event queue until ``drain()`` (the agent's
+    tick), which then delivers every sample held, in the order sent; the poller delivers the
+    rest on its own."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = ZenohBus("alpha", None, DATUM, config=ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False))
+    client = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
+    rx = ZenohBus("alpha", 1, DATUM, config=client, receive_poll_s=0.1)
+    tx = ZenohBus("alpha", 2, DATUM, config=client)
+    async with opened(router, rx, tx):
+        await wait_for(lambda: 2 in rx.members() and 1 in tx.members())
+        await asyncio.sleep(0.3)  # the subscriptions are known to the router
+        rx.drain()
+        rx.poll_events()
+        # wait right after a poll, so that the poller stays asleep while we look
+        drained = 0
+        async with asyncio.timeout(10):
+            while drained == 0:
+                for seq in range(1, 6):
+                    tx.publish_state(st(2, seq))
+                t_sent = time.monotonic()
+                await asyncio.sleep(0.02)
+                if time.monotonic() - t_sent > 0.05:
+                    continue
+                queued = [e for e in rx.poll_events() if isinstance(e, AgentState)]
+                drained = rx.drain()
+                got = [e for e in rx.poll_events() if isinstance(e, AgentState)]
+        assert drained >= 1 and got  # held in the ring until drain(), delivered by it
+        assert [e.seq for e in got] == sorted(e.seq for e in got) and got[-1].seq <= 5
+        assert len(queued) <= 5  # at most what the poller took before we looked
+        # the poller alone delivers too (no drain() calls)
+        tx.publish_state(st(2, 100))
+        await wait_for(lambda: any(isinstance(e, AgentState) and e.seq == 100 for e in rx.poll_events()), 5.0)
+        assert rx.drain() == 0  # nothing left
