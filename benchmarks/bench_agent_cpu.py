@@ -154,8 +154,11 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
     opts = SwarmOptions(vehicles=1, duration_s=1.0, out_dir=out, config=cfg_path, seed=seed,
                         plots=False, join_timeout_s=60.0, ready_timeout_s=90.0, epoch_delay_s=1.0,
                         sample_period_s=0.5, law="field", link="pymavlink")
-    old_pp = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = str(tree)  # the children (sim_bridge, agent) run this tree's code
+    old_pp, old_cwd = os.environ.get("PYTHONPATH"), os.getcwd()
+    # The children (sim_bridge, agent: ``python -m``, which puts the working directory first on
+    # sys.path) run this tree's code: both the path and the working directory are the tree.
+    os.environ["PYTHONPATH"] = str(tree)
+    os.chdir(tree)
     phases: list[Phase] = []
     sw = Swarm(opts)
     try:
@@ -179,6 +182,10 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
                 if not ok:
                     raise RuntimeError(f"{label}: not FLOCKING; log:\n{tail(out / 'logs' / 'agent_0.jsonl')}")
                 pid, bpid = sw.procs[0].pid, sw.bridge.proc.pid
+                env = dict(kv.split("=", 1) for kv in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in kv)
+                ran = (Path(os.readlink(f"/proc/{pid}/cwd")), env.get("PYTHONPATH"))
+                if ran != (tree, str(tree)):
+                    raise RuntimeError(f"{label}: the agent does not run {tree} (cwd, PYTHONPATH = {ran})")
                 for k in COUNTS:
                     nb.count = k
                     await sw._wait("settle", lambda: False, settle_s)
@@ -217,6 +224,7 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
                         ph.extra["profile"] = str(dest)
                 task.cancel()
     finally:
+        os.chdir(old_cwd)
         if old_pp is None:
             os.environ.pop("PYTHONPATH", None)
         else:
@@ -290,14 +298,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     with contextlib.ExitStack() as stack:
         tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bench_agent_cpu_")))
-        out = args.out or tmp
+        out = (args.out or tmp).resolve()
         trees: dict[str, Path] = {}
         desc: dict[str, str] = {}
         if not args.no_baseline:
             ref = args.baseline or subprocess.run(["git", "-C", str(REPO), "merge-base", "HEAD", "main"],
                                                   check=True, capture_output=True, text=True).stdout.strip()
             commit = archive_tree(ref, tmp)
-            trees["baseline"], desc["baseline"] = tmp / "tree", f"git archive {commit[:10]}"
+            trees["baseline"], desc["baseline"] = (tmp / "tree").resolve(), f"git archive {commit[:10]}"
         head = subprocess.run(["git", "-C", str(args.tree), "rev-parse", "--short", "HEAD"], capture_output=True,
                               text=True).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(args.tree), "status", "--porcelain", "--untracked-files=no"],
