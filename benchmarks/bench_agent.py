@@ -53,7 +53,8 @@ def main() -> None:
     cfg = AgentConfig()
     rng = np.random.default_rng(0)
     print("agent control tick at 20 Hz (5 model sub-steps), microseconds:")
-    print(f"  {'neighbours':>10} {'law':>17} {'p50':>8} {'p99':>8} {'kernel call p50 (baseline)':>28}")
+    print(f"  {'neighbours':>10} {'law':>17} {'p50':>8} {'p99':>8} {'CPU p50':>8} {'CPU p99':>8}"
+          f" {'kernel call p50 (baseline)':>28}")
     summary = {}
     for k in (10, 50, 200):
         table = build_table(k, rng)
@@ -65,8 +66,9 @@ def main() -> None:
             own = np.zeros(2)
             law.reset(own, t_s=20.0)
             t_model = 20.0
-            times = []
+            times, cpu = [], []
             for _ in range(args.ticks):
+                c0 = time.thread_time()
                 t0 = time.perf_counter()
                 nb = table.arrays(0.0)
                 t_model += 0.05
@@ -74,6 +76,7 @@ def main() -> None:
                 cmd = np.array([*out.vel_cmd_m_s, 0.0])
                 safety.check(cmd, np.array([0.0, 0.0, 10.0]), np.zeros(3), nb.pos3_m, 0.05, cfg.safety)
                 times.append((time.perf_counter() - t0) * 1e6)
+                cpu.append((time.thread_time() - c0) * 1e6)
             nb = table.arrays(0.0)
             base = []
             for _ in range(args.ticks):
@@ -81,13 +84,17 @@ def main() -> None:
                 accel_agent(own, nb.pos_m, 20.0, cfg.model_params, own_pos0_m=own, nbr_pos0_m=nb.pos0_m)
                 base.append((time.perf_counter() - t0) * 1e6)
             p50, p99 = percentiles(times)
-            summary[(k, law_name)] = (p50, p99)
-            print(f"  {k:>10} {law_name:>17} {p50:8.0f} {p99:8.0f} {statistics.median(base):28.0f}")
-    print("  (a tick's budget at 20 Hz is 50,000 us; field-reference: the same law through")
-    print("   FieldLaw.step_reference, the tick before the fused path)")
+            c50, c99 = percentiles(cpu)
+            summary[(k, law_name)] = (p50, p99, c50, c99)
+            print(f"  {k:>10} {law_name:>17} {p50:8.0f} {p99:8.0f} {c50:8.0f} {c99:8.0f}"
+                  f" {statistics.median(base):28.0f}")
+    print("  (a tick's budget at 20 Hz is 50,000 us; p50 / p99: wall time (perf_counter), CPU: the")
+    print("   thread's CPU time (thread_time: without the time other processes take the core);")
+    print("   field-reference: the same law through FieldLaw.step_reference, the tick before the fused path)")
     for k in (10, 50, 200):
-        (a50, a99), (b50, b99) = summary[(k, "field")], summary[(k, "field-reference")]
-        print(f"  {k:>3} neighbours: field / field-reference p50 {a50 / b50:.2f}, p99 {a99 / b99:.2f}")
+        a, b = summary[(k, "field")], summary[(k, "field-reference")]
+        print(f"  {k:>3} neighbours: field / field-reference p50 {a[0] / b[0]:.2f}, p99 {a[1] / b[1]:.2f}, "
+              f"CPU p50 {a[2] / b[2]:.2f}, CPU p99 {a[3] / b[3]:.2f}")
 
 
 if __name__ == "__main__":
