@@ -48,8 +48,9 @@ logger = logging.getLogger(__name__)
 _MAX_INBOX = 8192
 #: Payloads handled per loop turn.
 _FLUSH_BATCH = 256
-#: Polled receive (receive_poll_s): samples taken per drain() call at most (the rest wait for
-#: the next, so a flood never holds one control tick long); the ring channel holds _MAX_INBOX.
+#: Polled receive (receive_poll_s): samples taken per subscriber (key) and drain() call at most
+#: (the rest wait for the next, so a flood never holds one control tick long, and a flood on one
+#: key never starves another: commands); each ring channel holds _MAX_INBOX.
 _DRAIN_BATCH = 1024
 #: The poll period of an agent's bus ("auto"): well under a 20 Hz control period; the agent
 #: drains at every tick anyway, this serves the states without a tick (IDLE, CONNECTING).
@@ -308,11 +309,11 @@ class ZenohBus(BusBase):
         return self._receive_poll_s
 
     def drain(self) -> int:
-        """Loop thread: take the samples the polled subscribers hold now (at most _DRAIN_BATCH),
+        """Loop thread: take the samples the polled subscribers hold now (at most _DRAIN_BATCH each),
         decode and deliver them as the callbacks would. Returns how many; 0 without polling."""
         n = 0
-        for sub in self._polled:
-            while n < _DRAIN_BATCH:
+        for sub in self._polled:  # a budget per key: a flood of states never starves commands
+            for _ in range(_DRAIN_BATCH):
                 try:
                     sample = sub.try_recv()
                 except zenoh.ZError:  # undeclared meanwhile (closing)
