@@ -161,6 +161,15 @@ class FieldLaw:
         The computation is ``_step_fused`` where it applies (2D, the frame known, no join
         transit: the steady state), else ``step_reference``, the plain composition of the
         model's kernels; the two give the same numbers (tests/agent/test_law_fused.py)."""
+        steering = self._prepare(own_pos_m, t_s, migrate_m_s, steering)
+        if self.fused and _fused_applies(self, own_pos_m, own_pos0_m, steering, transit_m_s):
+            return self._step_fused(own_pos_m, own_pos0_m, nbrs, t_s, t0_swarm_s, steering, center0_m)
+        return self.step_reference(own_pos_m, own_pos0_m, nbrs, t_s, tick_dt_s, migrate_m_s, t0_swarm_s,
+                                   steering, center0_m, transit_m_s)
+
+    def _prepare(self, own_pos_m, t_s: float, migrate_m_s, steering: Steering | None) -> Steering:
+        """The frame to fly (the agent's, or the law's own flying ``migrate_m_s``), and the
+        reference (re-)seeded at the vehicle when it has none or a non-finite one."""
         if steering is None:
             if self._own_steering is None:
                 self._own_steering = Steering(self._nav, np.asarray(own_pos_m).size)
@@ -170,10 +179,7 @@ class FieldLaw:
             steering = self._own_steering
         if self.ref is None or not np.isfinite(self.ref.pos_m).all():
             self.reset(own_pos_m, t_s=t_s)
-        if self.fused and _fused_applies(self, own_pos_m, own_pos0_m, steering, transit_m_s):
-            return self._step_fused(own_pos_m, own_pos0_m, nbrs, t_s, t0_swarm_s, steering, center0_m)
-        return self.step_reference(own_pos_m, own_pos0_m, nbrs, t_s, tick_dt_s, migrate_m_s, t0_swarm_s,
-                                   steering, center0_m, transit_m_s)
+        return steering
 
     def step_reference(self, own_pos_m, own_pos0_m, nbrs: NeighbourArrays, t_s: float, tick_dt_s: float,
                        migrate_m_s: np.ndarray | None = None, t0_swarm_s: float | None = None,
@@ -182,15 +188,7 @@ class FieldLaw:
         """``step`` as the composition of the model's kernels (``field_agent_step`` per model
         step, ``PairReference.update``, ``Steering.step``): the reference of ``_step_fused``."""
         p = self.params
-        if steering is None:
-            if self._own_steering is None:
-                self._own_steering = Steering(self._nav, np.asarray(own_pos_m).size)
-            want = SteerCommand.migrate(migrate_m_s) if migrate_m_s is not None else SteerCommand()
-            if want != self._own_steering.command:
-                self._own_steering.command = want
-            steering = self._own_steering
-        if self.ref is None or not np.isfinite(self.ref.pos_m).all():
-            self.reset(own_pos_m, t_s=t_s)
+        steering = self._prepare(own_pos_m, t_s, migrate_m_s, steering)
         flags: set[str] = set()
         info = None
         v_cmd = self._last_cmd

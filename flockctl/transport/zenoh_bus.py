@@ -272,23 +272,9 @@ class ZenohBus(BusBase):
     # ------------------------------------------------------------------ callbacks (foreign threads)
     def _on_sample(self, sample: zenoh.Sample) -> None:
         loop = self._loop
-        if loop is None or sample.kind != zenoh.SampleKind.PUT:
+        if loop is None or (got := self._decode_sample(sample)) is None:
             return
-        try:
-            key = str(sample.key_expr)
-            payload = sample.payload
-            size = len(payload)
-            data = None
-            if size > MAX_RAW_BYTES:  # never copy a huge payload: refuse it by its length
-                kind, result = self.keys.segment_kind(key), PayloadError(
-                    f"payload of {size} bytes exceeds {MAX_RAW_BYTES}")
-            else:
-                data = payload.to_bytes()
-                kind, result = self._decode_for_key(key, data)
-        except Exception:  # noqa: BLE001 - never raise into zenoh
-            return
-        if self._taps and data is not None:  # the recorder: raw bytes as received
-            self._tap(key, data, False)
+        key, kind, result = got
         if len(self._inbox) >= _MAX_INBOX:  # the loop is behind: drop here, not in memory
             self._inbox_dropped += 1
             return
@@ -325,8 +311,15 @@ class ZenohBus(BusBase):
         return n
 
     def _take_sample(self, sample: zenoh.Sample) -> None:
+        if (got := self._decode_sample(sample)) is not None:
+            self._handle_decoded(*got)
+
+    def _decode_sample(self, sample: zenoh.Sample) -> tuple[str, Any, Any] | None:
+        """Any thread: a PUT sample decoded for its key, ``(key, kind, message or error)``, and
+        its raw bytes handed to the taps (the recorder); None for anything else. Never raises
+        (into Zenoh's thread or the loop)."""
         if sample.kind != zenoh.SampleKind.PUT:
-            return
+            return None
         try:
             key = str(sample.key_expr)
             payload = sample.payload
@@ -338,11 +331,11 @@ class ZenohBus(BusBase):
             else:
                 data = payload.to_bytes()
                 kind, result = self._decode_for_key(key, data)
-        except Exception:  # noqa: BLE001 - a malformed sample never breaks the loop
-            return
-        if self._taps and data is not None:
+        except Exception:  # noqa: BLE001 - a malformed sample never breaks a thread or the loop
+            return None
+        if self._taps and data is not None:  # the recorder: raw bytes as received
             self._tap(key, data, False)
-        self._handle_decoded(key, kind, result)
+        return key, kind, result
 
     async def _poll_loop(self) -> None:
         period = self._receive_poll_s
