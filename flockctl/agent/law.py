@@ -21,7 +21,7 @@ import numpy as np
 from flockctl.agent.navigation import Steering
 from flockctl.agent.table import NeighbourArrays
 from flockctl.model import ModelParams, accel_agent, integrate
-from flockctl.model.field import FieldParams, ReferenceState, field_agent_step
+from flockctl.model.field import FieldParams, ReferenceState, field_agent_step, guard_push
 from flockctl.model.flocking import COINCIDENT_M
 from flockctl.model.navigation import FrameState
 from flockctl.model.pairref import PairReference
@@ -246,16 +246,9 @@ class FieldLaw:
         # the guard: measured positions only, the same every model step of this tick
         gx = gy = 0.0
         guard = False
-        if fp.guard_distance_m > 0 and fp.guard_gain_s > 0 and k:
-            q = np.array((mx, my)) - np.asarray(nbrs.pos_m, dtype=np.float64).reshape(-1, 2)
-            with np.errstate(invalid="ignore"):
-                d = np.sqrt(np.einsum("ij,ij->i", q, q))
-                close = (d < fp.guard_distance_m) & (d >= COINCIDENT_M)
-            if close.any():
-                guard = True
-                qc, dc = q[close], d[close]
-                push = fp.guard_gain_s * (((fp.guard_distance_m - dc) / dc)[:, None] * qc).sum(axis=0)
-                gx, gy = float(push[0]), float(push[1])
+        if k:
+            push, guard = guard_push(np.array((mx, my)), nbrs.pos_m, fp)
+            gx, gy = float(push[0]), float(push[1])
         if pair:
             ps = self.pairs
             t0d, lastd, d0d = ps.t0, ps.last_in, ps.d0

@@ -188,7 +188,7 @@ class OrphanTracker:
             if age - p.stale_s <= p.loss_window_s:  # fell silent within the window
                 recent.add(i)
         held = set(self._loss.lost) & silent if self._loss is not None else set()
-        lost = held | recent if held else recent
+        lost = held | recent
         if len(lost) >= 2 and len(lost) >= p.loss_fraction * (len(lost) + live):
             since = self._loss.since_s if self._loss is not None else now_s
             self._loss = FlockLoss(since, tuple(sorted(lost)), live)

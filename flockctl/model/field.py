@@ -195,6 +195,22 @@ def _tether_and_command(
     return ref_pos, ref_vel, clip_norm(cmd, fparams.max_cmd_speed_m_s), dist, tethered
 
 
+def guard_push(meas: np.ndarray, nbr_meas_pos_m, fparams: FieldParams) -> tuple[np.ndarray, bool]:
+    """The separation guard ``g_i`` on measured positions: ``(push (m,), whether it acted)``.
+    Non-finite and coincident rows push nothing."""
+    m = meas.shape[-1]
+    if nbr_meas_pos_m is None or not (fparams.guard_distance_m > 0 and fparams.guard_gain_s > 0):
+        return np.zeros(m), False
+    q = meas - np.asarray(nbr_meas_pos_m, dtype=np.float64).reshape(-1, m)
+    with np.errstate(invalid="ignore"):
+        d = np.sqrt(np.einsum("ij,ij->i", q, q))
+        close = (d < fparams.guard_distance_m) & (d >= COINCIDENT_M)
+    if not close.any():
+        return np.zeros(m), False
+    qc, dc = q[close], d[close]
+    return fparams.guard_gain_s * (((fparams.guard_distance_m - dc) / dc)[:, None] * qc).sum(axis=0), True
+
+
 def field_agent_step(
     ref: ReferenceState,
     own_meas_pos_m: np.ndarray,
@@ -257,17 +273,7 @@ def field_agent_step(
     acc_nav = _nav_accel(p_ref[None], v_ref[None], anchor[None], fparams)[0]
     v_new = saturate_speed(v_ref + (acc + acc_nav) * params.dt_s, params.max_speed_m_s)
     p_new = p_ref + (v_new + mig) * params.dt_s
-    push = np.zeros(m)
-    guard = False
-    if nbr_meas_pos_m is not None and fparams.guard_distance_m > 0 and fparams.guard_gain_s > 0:
-        q = meas - np.asarray(nbr_meas_pos_m, dtype=np.float64).reshape(-1, m)
-        with np.errstate(invalid="ignore"):
-            d = np.sqrt(np.einsum("ij,ij->i", q, q))
-            close = (d < fparams.guard_distance_m) & (d >= COINCIDENT_M)
-        if close.any():
-            guard = True
-            qc, dc = q[close], d[close]
-            push = fparams.guard_gain_s * (((fparams.guard_distance_m - dc) / dc)[:, None] * qc).sum(axis=0)
+    push, guard = guard_push(meas, nbr_meas_pos_m, fparams)
     p_out, v_out, cmd, err, teth = _tether_and_command(
         p_new[None], v_new[None], meas[None], mig, push[None], fparams)
     info = FieldInfo(int(count), acc, float(err[0]), bool(teth[0]), guard)
