@@ -16,13 +16,16 @@ memory from ``/proc`` over the flocking window, and reads the agents' flight rec
 - every agent stays FLOCKING throughout, and every vehicle lands at the end;
 - sim_bridge's physics keeps wall-clock time (ground-truth time / wall time >= 0.98).
 
-The baseline is the smallest N of the same run: per-agent CPU and memory are quoted as ratios to it.
+The baseline is the first case of the same run: per-agent CPU and memory are quoted as ratios
+to it. ``--agents-per-process K`` hosts K agents in each agent process (each its own link and Zenoh
+session, one event loop): per-agent CPU and memory are then the process's divided by K.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import json
 import logging
 import math
@@ -147,13 +150,15 @@ def record_figures(records_dir: Path, n: int, t_from_s: float, t_to_s: float, ra
     }
 
 
-async def fly_one(n: int, duration_s: float, out: Path, seed: int, relay: bool | None = None) -> dict:
+async def fly_one(n: int, duration_s: float, out: Path, seed: int, relay: bool | None = None,
+                  per_process: int = 1) -> dict:
     opts = SwarmOptions(vehicles=n, duration_s=duration_s, out_dir=out, seed=seed, plots=False,
-                        relay=relay)
+                        relay=relay, agents_per_process=per_process)
     t_wall = time.monotonic()
     async with Swarm(opts) as sw:
         started = await sw.start()
-        pids = {f"agent_{i}": p.pid for i, p in sw.procs.items()}
+        hosted = {p.pid: [i for i, q in sw.procs.items() if q is p] for p in sw.processes()}
+        pids = {f"proc_{pid}": pid for pid in hosted}
         pids["sim_bridge"] = sw.bridge.proc.pid
         pids["runner"] = os.getpid()
         win = Window(pids)
@@ -170,15 +175,20 @@ async def fly_one(n: int, duration_s: float, out: Path, seed: int, relay: bool |
     rtf = math.nan
     if len(truth_t) > 10:
         rtf = float((truth_t[-1] - truth_t[0]) / (truth_wall[-1] - truth_wall[0]))
-    agent_cpu = [win.cpu_pct(f"agent_{i}") for i in range(n)]
-    agent_rss = [win.rss_mb.get(f"agent_{i}", math.nan) for i in range(n)]
-    agent_hwm = [win.hwm_mb.get(f"agent_{i}", math.nan) for i in range(n)]
+    # per agent: its process's figure shared by the agents it hosts
+    agent_cpu = [win.cpu_pct(f"proc_{pid}") / len(ids) for pid, ids in hosted.items() for _ in ids]
+    agent_rss = [win.rss_mb.get(f"proc_{pid}", math.nan) / len(ids)
+                 for pid, ids in hosted.items() for _ in ids]
+    agent_hwm = [win.hwm_mb.get(f"proc_{pid}", math.nan) / len(ids)
+                 for pid, ids in hosted.items() for _ in ids]
     t = res.t
     late = t >= max(0.0, duration_s - 10.0)
     disp = res.metrics["velocity_dispersion"][late]
     fig = {
         "vehicles": n,
         "relay": opts.use_relay,
+        "agents_per_process": per_process,
+        "agent_processes": len(hosted),
         "started": bool(started),
         "all_landed": bool(landed and extra["all_landed"]),
         "crashed_agents": sorted(k for k, v in sw.exit_codes.items() if any(c != 0 for c in v)),
@@ -228,6 +238,9 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None, help="keep the runs here (default: a temp dir)")
     ap.add_argument("--relay", choices=("auto", "on", "off"), default="auto",
                     help="the Zenoh state relay (auto: flockctl swarm's choice, on above 10 vehicles)")
+    ap.add_argument("--agents-per-process", default="1", metavar="K[,K...]",
+                    help="agents hosted per process (flockctl swarm --agents-per-process); a list "
+                         "is crossed with --sizes, each size flown with each K")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -237,20 +250,22 @@ def main() -> int:
     print(f"SITL swarm scaling, field law, pymavlink, {args.duration:g} s flocking per size, "
           f"{cores} cores, load before {os.getloadavg()[0]:.2f}")
     figures = []
-    for n in sizes:
-        relay = {"auto": None, "on": True, "off": False}[args.relay]
-        f = asyncio.run(fly_one(n, args.duration, root / f"n{n}", args.seed, relay))
+    per_process = [int(x) for x in args.agents_per_process.split(",")]
+    relay = {"auto": None, "on": True, "off": False}[args.relay]
+    for n, k in itertools.product(sizes, per_process):
+        f = asyncio.run(fly_one(n, args.duration, root / f"n{n}_k{k}", args.seed, relay, k))
         figures.append(f)
-        print(f"  N = {n}{' (relay)' if f['relay'] else ''}: {'holds' if f['holds_realtime'] else 'FAILS'} real time "
+        print(f"  N = {n}, {k} per process{' (relay)' if f['relay'] else ''}: "
+              f"{'holds' if f['holds_realtime'] else 'FAILS'} real time "
               f"({f['wall_s']:.0f} s wall){'; ' + '; '.join(f['why_not']) if f['why_not'] else ''}",
               flush=True)
     base = figures[0]
     print()
-    print(f"{'N':>4} {'relay':>5} {'agent CPU % p50/max':>20} {'x base':>7} {'RSS MB':>7} {'HWM MB':>7} "
+    print(f"{'N':>4} {'K':>3} {'relay':>5} {'agent CPU % p50/max':>20} {'x base':>7} {'RSS MB':>7} {'HWM MB':>7} "
           f"{'bridge %':>8} {'machine %':>9} {'tick Hz min':>11} {'gap p99 ms':>10} {'gap max s':>9} "
           f"{'ref age p50/p99 ms':>18} {'RTF':>6} {'disp m/s':>8} {'min sep m':>9} {'real time':>9}")
     for f in figures:
-        print(f"{f['vehicles']:>4} {'on' if f['relay'] else 'off':>5} {f['agent_cpu_pct_median']:>12.1f} / {f['agent_cpu_pct_max']:<5.1f}"
+        print(f"{f['vehicles']:>4} {f['agents_per_process']:>3} {'on' if f['relay'] else 'off':>5} {f['agent_cpu_pct_median']:>12.1f} / {f['agent_cpu_pct_max']:<5.1f}"
               f" {f['agent_cpu_pct_median'] / base['agent_cpu_pct_median']:>7.2f}"
               f" {f['agent_rss_mb_median']:>7.1f} {f['agent_hwm_mb_max']:>7.1f}"
               f" {f['bridge_cpu_pct']:>8.1f} {f['machine_cpu_pct']:>9.1f}"
@@ -258,9 +273,11 @@ def main() -> int:
               f" {f['nbr_delay_p50_s'] * 1e3:>9.0f} / {f['nbr_delay_p99_s'] * 1e3:<6.0f}"
               f" {f['bridge_realtime_factor']:>6.3f} {f['dispersion_last10s_median_m_s']:>8.3f}"
               f" {f['min_separation_m']:>9.2f} {'yes' if f['holds_realtime'] else 'no':>9}")
-    held = [f["vehicles"] for f in figures if f["holds_realtime"]]
     print()
-    print(f"largest N holding real time: {max(held) if held else 'none'} (of {sizes})")
+    for k in sorted({f["agents_per_process"] for f in figures}):
+        held = [f["vehicles"] for f in figures if f["holds_realtime"] and f["agents_per_process"] == k]
+        print(f"largest N holding real time, {k} agent(s) per process: "
+              f"{max(held) if held else 'none'} (of {sizes})")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")
     return 0

@@ -13,8 +13,11 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import Any, Callable
 
 log = logging.getLogger("flockctl")
+
+DEFAULT_MAVLINK = "udpin:0.0.0.0:14540"
 
 
 def _vec2(text: str) -> tuple[float, float]:
@@ -71,11 +74,34 @@ def cmd_agent(args: argparse.Namespace) -> int:
     import asyncio
     from flockctl.agent import load_agent_config
 
+    targets = _agent_targets(args)
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
                             state_dir=args.state_dir)
     cfg = _security_overrides(_zenoh_overrides(cfg, args), args)
-    return asyncio.run(_run_agent(args.id, cfg, args.mavlink, args.link,
-                                  "digest" if args.zenoh_digest else "direct", args.bus_faults))
+    source = "digest" if args.zenoh_digest else "direct"
+    return asyncio.run(_host_agents(targets, cfg, args.link, source, args.bus_faults))
+
+
+def _agent_targets(args: argparse.Namespace) -> list[tuple[int, str]]:
+    """``--id`` / ``--mavlink`` pairs: one agent (the onboard case), or several hosted in this
+    process (SITL swarms at scale: docs/performance.md), the k-th --id flying the k-th --mavlink."""
+    from flockctl.errors import ConfigError
+
+    ids = args.id
+    urls = args.mavlink or [DEFAULT_MAVLINK]
+    if len(ids) != len(urls):
+        raise ConfigError(f"{len(ids)} --id but {len(urls)} --mavlink: hosting several agents "
+                          "needs one --mavlink per --id, in the same order", key="--mavlink")
+    if len(set(ids)) != len(ids):
+        raise ConfigError("an id is given twice", key="--id")
+    if len(set(urls)) != len(urls):
+        raise ConfigError("two agents cannot fly one autopilot link", key="--mavlink")
+    bad = [i for i in ids if not 0 <= i <= 65534]
+    if bad:
+        raise ConfigError(f"must be in 0..65534, got {bad[0]}", key="--id")
+    if len(ids) > 1 and args.bus_faults is not None:
+        raise ConfigError("is for one agent per process", key="--bus-faults")
+    return list(zip(ids, urls))
 
 
 def _apply_bus_faults(bus, path: Path) -> None:
@@ -110,19 +136,79 @@ def _write_bus_counters(bus, agent_id: int, record_dir: str | None) -> None:
         log.warning("agent %d: bus counters not written: %s", agent_id, exc)
 
 
-async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct",
-                     bus_faults: Path | None = None) -> int:
+class _Host:
+    """The agents of this process, for the process-wide signal handlers."""
+
+    def __init__(self) -> None:
+        self.agents: dict[int, Any] = {}
+        self.on_hup: list[Callable[[], None]] = []
+
+    def set_muted(self, muted: bool) -> None:
+        for agent in self.agents.values():
+            agent.set_muted(muted)
+
+    def hup(self) -> None:
+        for fn in self.on_hup:
+            fn()
+
+
+async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_source: str = "direct",
+                       bus_faults: Path | None = None) -> int:
+    """Run the agents of ``targets`` in this process until each ends; the exit code is the
+    agent's (one agent), else 0 if every agent's is 0, else the largest.
+
+    One agent is the onboard case. Several (a SITL swarm's host, ``flockctl swarm
+    --agents-per-process``) each run ``_run_agent`` unchanged: their own autopilot link, their own
+    Zenoh session and bus, their own tasks, sharing this process's event loop (so their ticks
+    take turns on one core), Zenoh's runtime threads and the signals: SIGTERM / SIGINT stop them
+    all, SIGUSR1 / SIGUSR2 mute / unmute them all (--bus-faults: one agent only). One agent's failure does not stop the others."""
     import asyncio
     import signal
+
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    host = _Host()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, task.cancel)
+    # SIGUSR1 / SIGUSR2: mute / unmute the agents' bus traffic (a lost network, for tests)
+    loop.add_signal_handler(signal.SIGUSR1, host.set_muted, True)
+    loop.add_signal_handler(signal.SIGUSR2, host.set_muted, False)
+    if bus_faults is not None:  # chaos tests: SIGHUP re-reads the fault file (else: as ever)
+        loop.add_signal_handler(signal.SIGHUP, host.hup)
+    if len(targets) == 1:
+        (agent_id, url), = targets
+        return await _run_agent(agent_id, cfg, url, kind, state_source, bus_faults, host)
+    log.info("hosting %d agents: %s", len(targets), ", ".join(str(i) for i, _ in targets))
+    runs = [asyncio.create_task(_run_agent(i, cfg, url, kind, state_source, None, host),
+                                name=f"agent-{i}") for i, url in targets]
+    try:
+        codes = await asyncio.gather(*runs, return_exceptions=True)
+    except asyncio.CancelledError:  # a signal: every agent stops as a lone one would
+        for r in runs:
+            r.cancel()
+        await asyncio.gather(*runs, return_exceptions=True)
+        return 130
+    out = []
+    for (agent_id, _), code in zip(targets, codes):
+        if isinstance(code, BaseException):  # as main() would have exited for a lone agent
+            from flockctl.errors import FlockctlError
+            from flockctl.exitcodes import exit_code_for
+
+            log.error("agent %d: failed: %r", agent_id, code, exc_info=code)
+            code = exit_code_for(code) if isinstance(code, FlockctlError) else 1
+        out.append(int(code))
+    return max(out)
+
+
+async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct",
+                     bus_faults: Path | None = None, host: _Host | None = None) -> int:
+    import asyncio
     from flockctl.agent import Agent
     from flockctl.autopilot import open_link
     from flockctl.security import bus_options
     from flockctl.transport import ZenohBus
 
-    task = asyncio.current_task()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, task.cancel)
+    host = host if host is not None else _Host()
     from flockctl.security.keys import load_mavlink_key
 
     signing_key = load_mavlink_key(cfg.security)
@@ -151,16 +237,14 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
                     log.error("agent %d: preflight failed: not taking off", agent_id)
                     return report.exit_code()
             async with bus:
-                agent = Agent(agent_id, cfg, link, bus)
-                # SIGUSR1 / SIGUSR2: mute / unmute the agent's bus traffic (a lost network, for tests)
-                loop.add_signal_handler(signal.SIGUSR1, agent.set_muted, True)
-                loop.add_signal_handler(signal.SIGUSR2, agent.set_muted, False)
+                agent = host.agents[agent_id] = Agent(agent_id, cfg, link, bus)
                 if bus_faults is not None:  # chaos tests: receive-path faults, re-read on SIGHUP
                     _apply_bus_faults(bus, bus_faults)
-                    loop.add_signal_handler(signal.SIGHUP, _apply_bus_faults, bus, bus_faults)
+                    host.on_hup.append(lambda: _apply_bus_faults(bus, bus_faults))
                 try:
                     code = await agent.run()
                 finally:
+                    host.agents.pop(agent_id, None)
                     _write_bus_counters(bus, agent_id, cfg.agent.record_dir)
     except asyncio.CancelledError:
         log.warning("agent %d: stopped by signal", agent_id)
@@ -211,7 +295,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         relay={"auto": None, "on": True, "off": False}[args.relay],
         secure=args.secure,
         monitor=args.monitor, record=not args.no_record, status=not args.no_status,
-        bridges=args.bridges,
+        bridges=args.bridges, agents_per_process=args.agents_per_process,
     )
     summary = asyncio.run(run_swarm(opts, announce=lambda line: print(line, flush=True)))
     print_summary(summary)
@@ -221,10 +305,13 @@ def cmd_swarm(args: argparse.Namespace) -> int:
 def add_commands(sub: "argparse._SubParsersAction") -> None:
     """Register the flying-side subcommands on the ``flockctl`` parser."""
     p = sub.add_parser("agent", help="the onboard agent: fly one drone in the flock")
-    p.add_argument("--id", type=int, required=True, help="agent id (0..65534), unique in the swarm")
+    p.add_argument("--id", type=int, required=True, action="append",
+                   help="agent id (0..65534), unique in the swarm; repeat --id and --mavlink to host "
+                        "several agents in this process (SITL swarms, docs/performance.md)")
     p.add_argument("--config", type=Path, help="swarm TOML (default: embedded defaults)")
-    p.add_argument("--mavlink", default="udpin:0.0.0.0:14540",
-                   help="autopilot URL: udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/ttyX:BAUD")
+    p.add_argument("--mavlink", action="append",
+                   help="autopilot URL: udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/ttyX:BAUD "
+                        f"(default {DEFAULT_MAVLINK})")
     p.add_argument("--link", choices=["pymavlink", "mavsdk"], default="pymavlink")
     p.add_argument("--law", choices=["field", "position", "nothreshold"],
                    help="flocking law (default: the config's, else field)")
@@ -273,6 +360,9 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--bridges", type=int, default=1,
                    help="sim_bridge processes to split the vehicles over (--first-id ranges; "
                         "docs/sim_bridge.md)")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                   help="host K agents in each agent process (default 1, as on vehicles): a large "
+                        "SITL swarm on few cores (docs/performance.md)")
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
                    help="Zenoh state relay (one digest per 50 ms instead of N states): auto = on above 10 vehicles")
     p.add_argument("--no-plots", action="store_true")

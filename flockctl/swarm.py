@@ -100,6 +100,10 @@ class SwarmOptions:
     spawn_enu_m: tuple[tuple[float, float], ...] | None = None
     #: extra sim-bridge arguments, e.g. ("--no-estimator-error",)
     sim_args: tuple[str, ...] = ()
+    #: agents hosted per process (``flockctl agent --id A --mavlink U --id B ...``): 1 = one
+    #: process per agent, as on vehicles; more lets a 2-core machine fly a larger swarm
+    #: (docs/performance.md). Agents a fault script addresses always get a process of their own.
+    agents_per_process: int = 1
 
     @property
     def use_relay(self) -> bool:
@@ -120,6 +124,8 @@ class SwarmOptions:
             raise ValueError("bridges must be an integer in 1..vehicles")
         if self.bridges > 1 and self.faults:
             raise ValueError("a fault script addresses one bridge's vehicles: use bridges = 1")
+        if not isinstance(self.agents_per_process, int) or self.agents_per_process < 1:
+            raise ValueError("agents per process must be an integer >= 1")
 
 
 def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.ndarray:
@@ -269,7 +275,7 @@ class Swarm:
         self.states: dict[int, AgentState] = {}
         self.procs: dict[int, asyncio.subprocess.Process] = {}
         self.exit_codes: dict[int, list[int]] = {}
-        self._exited: set[int] = set()
+        self._exited: set[tuple[int, int]] = set()  # (agent, pid) exits recorded
         self.epoch: StartEpoch | None = None
         self.events_log: list[tuple[float, str]] = []
         self._stack = contextlib.AsyncExitStack()
@@ -392,9 +398,27 @@ class Swarm:
 
             self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
         self._stack.push_async_callback(self._stop_agents)
-        for i in range(self.n_flock):
-            await self.start_agent(i)
+        for group in self.host_groups():
+            await self.start_agents(group)
         return self
+
+    def host_groups(self) -> list[tuple[int, ...]]:
+        """The flock's agents by process: ``agents_per_process`` ids a process, in id order, but
+        every agent a fault script addresses (kill, restart, mute, bus faults) alone, since its
+        events are signals to its process."""
+        k = self.opts.agents_per_process
+        alone: set[int] = set()
+        if k > 1 and self.plan is not None:
+            for ev in self.plan.agent_events:
+                if ev.action in ("land", "join", "heal"):  # a bus command; a reserve agent
+                    continue  # starts alone; a heal reaches the partition's (alone already)
+                if ev.action == "partition":
+                    alone |= {i for g in ev.groups for i in g}
+                else:
+                    alone |= set(range(self.n) if ev.agents is None else ev.agents)
+        ids = [i for i in range(self.n_flock) if i not in alone]
+        return ([(i,) for i in sorted(alone) if i < self.n_flock]
+                + [tuple(ids[j:j + k]) for j in range(0, len(ids), k)])
 
     async def __aexit__(self, *exc: Any) -> None:
         await self._stack.aclose()
@@ -437,9 +461,15 @@ class Swarm:
 
     # ---------------------------------------------------------------- agents
     async def start_agent(self, i: int) -> None:
-        cmd = [
-            sys.executable, "-m", "flockctl", "-v", "--log-format", "json", "agent", "--id", str(i),
-            "--mavlink", f"udpin:127.0.0.1:{self.base_port + i}", "--link", self.opts.link,
+        await self.start_agents((i,))
+
+    async def start_agents(self, ids: tuple[int, ...]) -> None:
+        """One agent process flying ``ids`` (one id: ``flockctl agent`` as on a vehicle)."""
+        cmd = [sys.executable, "-m", "flockctl", "-v", "--log-format", "json", "agent"]
+        for i in ids:
+            cmd += ["--id", str(i), "--mavlink", f"udpin:127.0.0.1:{self.base_port + i}"]
+        cmd += [
+            "--link", self.opts.link,
             "--record-dir", str(self.out / "records"), "--state-dir", str(self.out / "state"),
             "--zenoh-mode", "client", "--zenoh-connect", f"tcp/127.0.0.1:{self.zenoh_port}",
             "--no-multicast",
@@ -450,21 +480,26 @@ class Swarm:
             cmd += ["--law", self.opts.law]
         if self.opts.use_relay:
             cmd += ["--zenoh-digest"]
-        if self.plan is not None and self.plan.bus_faults:  # zenoh / partition events
-            self._write_bus_faults(i)
-            cmd += ["--bus-faults", str(self._bus_faults_path(i))]
+        if len(ids) == 1 and self.plan is not None and self.plan.bus_faults:  # zenoh / partition
+            self._write_bus_faults(ids[0])
+            cmd += ["--bus-faults", str(self._bus_faults_path(ids[0]))]
         if self.opts.secure:
             cmd += ["--keys", str(self.keys_dir.resolve())]
             if self.opts.link == "pymavlink":
                 cmd += ["--mavlink-signing"]
-        self._started_at[i] = time.time()
-        self.states.pop(i, None)  # the new process's first state is a lifecycle change
-        logf = open(self.out / "logs" / f"agent_{i}.jsonl", "ab")
+        for i in ids:
+            self._started_at[i] = time.time()
+            self.states.pop(i, None)  # the new process's first state is a lifecycle change
+        name = f"agent_{ids[0]}" if len(ids) == 1 else f"agents_{ids[0]}-{ids[-1]}"
+        logf = open(self.out / "logs" / f"{name}.jsonl", "ab")
         self._log_files.append(logf)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.procs[i] = await asyncio.create_subprocess_exec(
+        proc = await asyncio.create_subprocess_exec(
             *cmd, stdout=logf, stderr=logf, stdin=asyncio.subprocess.DEVNULL, env=env)
-        self.note(f"agent {i} started (pid {self.procs[i].pid})")
+        for i in ids:
+            self.procs[i] = proc
+        self.note(f"agent{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))} started "
+                  f"(pid {proc.pid})")
 
     def _bus_faults_path(self, i: int) -> Path:
         return self.out / "state" / f"bus_faults_{i}.json"
@@ -488,6 +523,9 @@ class Swarm:
     def kill_agent(self, i: int, sig: int = signal.SIGKILL) -> None:
         """Kill an agent process (SIGKILL: a crash; no chance to hold)."""
         p = self.procs.get(i)
+        if p is not None and sum(q is p for q in self.procs.values()) > 1:
+            raise ValueError(f"agent {i} shares its process with other agents: its signals "
+                             "would reach them too (agents_per_process)")
         if p is not None and p.returncode is None:
             p.send_signal(sig)
             self.note(f"agent {i} killed with signal {sig}")
@@ -499,12 +537,16 @@ class Swarm:
             self._collect_exits()
         await self.start_agent(i)
 
+    def processes(self) -> list[asyncio.subprocess.Process]:
+        """Every agent process of the run, once each (a host flies several ids)."""
+        return list({id(p): p for p in self.procs.values()}.values())
+
     async def _stop_agents(self) -> None:
-        for i, p in self.procs.items():
+        for p in self.processes():
             if p.returncode is None:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
-        for i, p in self.procs.items():
+        for p in self.processes():
             try:
                 async with asyncio.timeout(10.0):
                     await p.wait()
@@ -517,8 +559,8 @@ class Swarm:
     def _collect_exits(self) -> None:
         """Record each agent process's exit code once (a restarted agent has several)."""
         for i, p in self.procs.items():
-            if p.returncode is not None and p.pid not in self._exited:
-                self._exited.add(p.pid)
+            if p.returncode is not None and (i, p.pid) not in self._exited:
+                self._exited.add((i, p.pid))  # a host's exit code is each of its agents'
                 self.exit_codes.setdefault(i, []).append(p.returncode)
                 self.note(f"agent {i} exited with {p.returncode}")
 
