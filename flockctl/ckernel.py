@@ -1,0 +1,81 @@
+"""Ahead-of-time compiled batch integrator (C): ``flockctl.fast``'s kernel without numba's start-up.
+
+``flockctl sim --kernel c``. The extension ``flockctl._ckernel`` (``flockctl/_ckernel.c``, plain
+CPython C API and the buffer protocol) is built at install when a C compiler is present and is
+optional: without it this module imports, ``available()`` is False and ``run_flock`` raises with
+how to build it. numpy stays the default and the reference: the C functions are ``fast.py``'s
+``_neighbours``, ``_step`` and ``_run`` line for line (the same quantities per model step as
+``flockctl.model.flocking.accel_batch`` + ``integrate``, pairs summed in the same order), so
+trajectories agree with ``Flock`` to rounding (``tests/model/test_ckernel.py``). The onboard agent
+never uses it (STYLE rule 2: its kernel is ``accel_agent``).
+
+Why: one ``flockctl sim`` of 50 agents is ~0.07 s of compiled steps, but ``import numba`` and
+loading its cache take 0.7-1.3 s; this module costs an ``import`` of a small shared library.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # built by setup.py at install; optional
+    from flockctl import _ckernel
+
+    CKERNEL_ERROR: str | None = None
+except ImportError as exc:  # pragma: no cover - depends on the build
+    _ckernel = None
+    CKERNEL_ERROR = (f"the C kernel flockctl._ckernel is not built ({exc}); it is compiled at "
+                     "install when a C compiler and the Python headers are present: install them, "
+                     "then reinstall flockctl (pip install -e .), or in a source tree run "
+                     "python setup.py build_ext --inplace")
+
+MODEL_CODES = {"position": 0, "nothreshold": 1, "posvel": 2}  # as flockctl.fast
+DENSE_MAX_N = 64  # at or below, all pairs of a group are tested (no cell list), as flockctl.fast
+
+
+def available() -> bool:
+    return _ckernel is not None
+
+
+def run_flock(pos0_m: np.ndarray, vel0_m_s: np.ndarray, params, steps: int, every: int,
+              n_group: int | None = None, progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate ``steps`` model steps from (pos0, vel0) (N, m); sample every ``every`` steps.
+
+    The same contract as ``flockctl.fast.run_flock``: ``n_group`` agents per independent flock
+    (contiguous groups; default one flock); returns (pos, vel), each (steps // every + 1, N, m),
+    sample 0 the start; ``params`` a ``ModelParams`` (global reference). A non-finite initial
+    state is refused (ValueError), as ``Flock`` refuses it.
+    """
+    if _ckernel is None:
+        raise RuntimeError(CKERNEL_ERROR)
+    if params.model not in MODEL_CODES:
+        raise ValueError(f"unknown model {params.model!r}")
+    p = np.array(pos0_m, dtype=np.float64, order="C")
+    v = np.array(vel0_m_s, dtype=np.float64, order="C")
+    if p.ndim != 2 or p.shape != v.shape or p.shape[1] not in (2, 3):
+        raise ValueError("pos0 and vel0 must both be (N, 2) or (N, 3)")
+    if not (np.isfinite(p).all() and np.isfinite(v).all()):
+        raise ValueError("initial positions and velocities must be finite")
+    p0 = p.copy()
+    N, m = p.shape
+    n_group = N if n_group is None else int(n_group)
+    if n_group < 1 or N % n_group:
+        raise ValueError("N must be a multiple of n_group")
+    steps, every = int(steps), int(every)
+    if steps < 0 or every < 1:
+        raise ValueError("steps must be >= 0 and every >= 1")
+    n_samples = steps // every + 1
+    out_p = np.empty((n_samples, N, m))
+    out_v = np.empty((n_samples, N, m))
+    out_p[0], out_v[0] = p, v
+    dense = n_group <= DENSE_MAX_N
+    k, s = 0, 1
+    chunk = max(every, (200_000 // max(N, 1)) // every * every) if progress else steps
+    while k < steps:
+        todo = min(chunk, steps - k)
+        s = _ckernel.run(p, v, p0, out_p, out_v, k, todo, every, s, n_group, params.radius_m,
+                         params.max_speed_m_s, params.accel_limit_m_s2, params.threshold_k,
+                         params.dt_s, MODEL_CODES[params.model], dense)
+        k += todo
+        if progress is not None:
+            progress(k, steps)
+    return out_p, out_v
