@@ -216,9 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_args(p)
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--out", default="out/sim", help="output directory (default out/sim)")
-    p.add_argument("--kernel", choices=["numpy", "numba"], default="numpy",
-                   help="numpy (default, the reference) or numba: the ideal path of the paper's laws "
-                        "compiled, pip install 'flockctl[fast]' (docs/performance.md)")
+    p.add_argument("--kernel", choices=["numpy", "numba", "c"], default="numpy",
+                   help="numpy (default, the reference); numba: the ideal path of the paper's laws "
+                        "compiled, pip install 'flockctl[fast]'; c: the same compiled at install "
+                        "(optional, needs a C compiler then) (docs/performance.md)")
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("compare", help="all laws on the same seeds: the paper's Table 1, measured")

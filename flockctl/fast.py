@@ -227,6 +227,7 @@ def run_flock(pos0_m: np.ndarray, vel0_m_s: np.ndarray, params, steps: int, ever
     ``n_group``: agents per independent flock (an ensemble of N / n_group groups, contiguous);
     default one flock. Returns (pos, vel), each (steps // every + 1, N, m): sample 0 the start.
     ``params``: ``ModelParams`` (global reference). Same numbers as ``Flock`` + ``integrate``.
+    A non-finite initial state is refused (ValueError), as ``Flock`` refuses it.
     """
     if numba is None:
         raise RuntimeError(NUMBA_ERROR)
@@ -234,6 +235,8 @@ def run_flock(pos0_m: np.ndarray, vel0_m_s: np.ndarray, params, steps: int, ever
         raise ValueError(f"unknown model {params.model!r}")
     p = np.array(pos0_m, dtype=np.float64, order="C")
     v = np.array(vel0_m_s, dtype=np.float64, order="C")
+    if not (np.isfinite(p).all() and np.isfinite(v).all()):
+        raise ValueError("initial positions and velocities must be finite")  # as Flock
     p0 = p.copy()
     N, m = p.shape
     n_group = N if n_group is None else int(n_group)

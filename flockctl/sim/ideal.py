@@ -1,5 +1,6 @@
 """The ideal path: the paper's laws flying ideal agents on exact positions (``Flock``, or its
-compiled form ``flockctl.fast``), every flock of an ensemble in one kernel call per step."""
+compiled forms ``flockctl.fast`` (numba) and ``flockctl.ckernel`` (C)), every flock of an ensemble
+in one kernel call per step."""
 
 from __future__ import annotations
 
@@ -17,14 +18,14 @@ from flockctl.sim.scenario import initial_conditions
 
 def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
               kernel: str = "numpy") -> list[SimResult]:
-    """Integrate an ensemble (checked by ``run_many``) on the ``Flock`` path, numpy or numba."""
+    """Integrate an ensemble (checked by ``run_many``) on the ``Flock`` path: numpy, numba or c."""
     base = cfgs[0]
     k, n, m = len(cfgs), base.agents, base.dim
     inits = [initial_conditions(c, np.random.default_rng(c.seed)) for c in cfgs]
     pos0 = np.concatenate([p for p, _ in inits])
     vel0 = np.concatenate([v for _, v in inits])
-    if kernel == "numba":
-        return run_numba(cfgs, pos0, vel0, progress)
+    if kernel != "numpy":
+        return run_compiled(cfgs, pos0, vel0, progress, kernel)
     groups = np.repeat(np.arange(k), n) if k > 1 else None
     # one small flock: all pairs at once (DenseStep, the same to ~1e-13 m); an ensemble stays on
     # the pair kernel the vehicle-model path uses, which an ideal plant then reproduces bit for
@@ -72,17 +73,24 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
     ]
 
 
-def run_numba(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
-              progress: ProgressFn | None) -> list[SimResult]:
-    """The ``Flock`` path compiled (flockctl.fast), then every sample's metrics."""
-    from flockctl import fast
+def run_compiled(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
+                 progress: ProgressFn | None, kernel: str) -> list[SimResult]:
+    """The ``Flock`` path compiled (``numba``: flockctl.fast; ``c``: flockctl.ckernel, the same
+    kernel built at install), then every sample's metrics."""
+    if kernel == "numba":
+        from flockctl import fast as compiled
 
-    if not fast.available():
-        raise ParameterError("kernel", fast.NUMBA_ERROR or "numba is not available")
+        error = compiled.NUMBA_ERROR
+    else:
+        from flockctl import ckernel as compiled
+
+        error = compiled.CKERNEL_ERROR
+    if not compiled.available():
+        raise ParameterError("kernel", error or f"the {kernel} kernel is not available")
     base = cfgs[0]
-    k, n, m = len(cfgs), base.agents, base.dim
+    n = base.agents
     steps, every = base.steps, base.sample_every
-    P, V = fast.run_flock(pos0, vel0, base.model, steps, every, n_group=n, progress=progress)
+    P, V = compiled.run_flock(pos0, vel0, base.model, steps, every, n_group=n, progress=progress)
     t = (np.arange(P.shape[0]) * every) * base.model.dt_s  # as Flock.t: steps * dt
     out = []
     for g, c in enumerate(cfgs):

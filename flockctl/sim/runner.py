@@ -11,7 +11,7 @@ from flockctl.sim.ideal import run_ideal
 from flockctl.sim.plant import run_plant
 from flockctl.sim.result import ProgressFn, SimResult
 
-KERNELS: tuple[str, ...] = ("numpy", "numba")
+KERNELS: tuple[str, ...] = ("numpy", "numba", "c")
 
 
 def run(cfg: SimConfig, progress: ProgressFn | None = None, *, kernel: str = "numpy") -> SimResult:
@@ -28,8 +28,9 @@ def run_many(
     Runs with an ideal plant, exact measurements, no migration and the paper's law take the
     ``Flock`` path; anything else (or ``plant_path=True``) the vehicle-model path, which also
     tracks the minimum separation at every model step (``extra["min_separation_steps_m"]``).
-    ``kernel="numba"`` runs the ``Flock`` path compiled (``flockctl.fast``, the optional extra;
-    pinned to numpy by tests); numpy is the default and the reference.
+    ``kernel="numba"`` runs the ``Flock`` path compiled (``flockctl.fast``, the optional extra),
+    ``kernel="c"`` the same kernel compiled at install (``flockctl.ckernel``, an optional
+    extension); both pinned to numpy by tests. numpy is the default and the reference.
     """
     if not cfgs:
         return []
@@ -44,7 +45,7 @@ def run_many(
         raise ParameterError("kernel", f"must be one of {', '.join(KERNELS)}, got {kernel!r}")
     if base.uses_plant or plant_path:
         if kernel != "numpy":
-            raise ParameterError("kernel", "the numba kernel runs the ideal path of the paper's laws "
-                                 "only (no plant, noise, control rate, migration, pair reference)")
+            raise ParameterError("kernel", f"the {kernel} kernel runs the ideal path of the paper's "
+                                 "laws only (no plant, noise, control rate, migration, pair reference)")
         return run_plant(cfgs, progress)
     return run_ideal(cfgs, progress, kernel=kernel)

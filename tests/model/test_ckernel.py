@@ -1,0 +1,230 @@
+"""The C kernel (flockctl._ckernel, built at install, optional) is pinned to the numpy Flock on the
+same trajectories as the numba kernel is (the cases and tolerances of test_fast.py), to the numba
+kernel number for number, and refuses bad input with a clear error. numpy stays the reference.
+Skipped where the extension is not built."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from flockctl import ckernel, fast
+from flockctl.errors import ParameterError
+from flockctl.model import Flock, ModelParams
+from flockctl.sim import SimConfig, initial_conditions, run, run_many
+
+needs_c = pytest.mark.skipif(not ckernel.available(), reason=ckernel.CKERNEL_ERROR or "")
+needs_numba = pytest.mark.skipif(not fast.available(), reason=fast.NUMBA_ERROR or "")
+
+
+def numpy_samples(pos, vel, p, steps, every, groups=None):
+    f = Flock(pos, vel, p, groups=groups)
+    P, V = [f.pos.copy()], [f.vel.copy()]
+    for k in range(steps):
+        f.step()
+        if (k + 1) % every == 0:
+            P.append(f.pos.copy())
+            V.append(f.vel.copy())
+    return np.array(P), np.array(V)
+
+
+@needs_c
+@pytest.mark.parametrize("model", ["position", "nothreshold", "posvel"])
+@pytest.mark.parametrize("n,m", [(30, 2), (150, 2), (40, 3)])  # all pairs / cell list; 2D, 3D
+def test_same_trajectories_as_numpy(model, n, m):
+    p = ModelParams(model=model)
+    pos, vel = initial_conditions(SimConfig(agents=n, dim=m), np.random.default_rng(n))
+    P, V = ckernel.run_flock(pos, vel, p, 600, 20)
+    Pn, Vn = numpy_samples(pos, vel, p, 600, 20)
+    assert P.shape == Pn.shape == (31, n, m)
+    tol = 1e-8 if model == "posvel" else 1e-11  # posvel amplifies rounding faster
+    np.testing.assert_allclose(P, Pn, rtol=0, atol=tol)
+    np.testing.assert_allclose(V, Vn, rtol=0, atol=tol)
+    assert np.abs(Pn[-1] - Pn[0]).max() > 0.5  # the flock did move
+
+
+@needs_c
+@needs_numba
+@pytest.mark.parametrize("model", ["position", "posvel"])
+@pytest.mark.parametrize("n,m,n_group", [(30, 2, 30), (150, 2, 150), (120, 3, 40), (400, 3, 200)])
+def test_same_numbers_as_the_numba_kernel(model, n, m, n_group):
+    """The same operations in the same order (no fused multiply-adds, no fast-math): equal."""
+    p = ModelParams(model=model)
+    pos, vel = initial_conditions(SimConfig(agents=n, dim=m), np.random.default_rng(n + m))
+    P, V = ckernel.run_flock(pos, vel, p, 300, 30, n_group=n_group)
+    Pf, Vf = fast.run_flock(pos, vel, p, 300, 30, n_group=n_group)
+    np.testing.assert_array_equal(P, Pf)
+    np.testing.assert_array_equal(V, Vf)
+
+
+@needs_c
+def test_ensemble_groups_do_not_interact_and_coincident_agents_stay_finite():
+    p = ModelParams()
+    pos, vel = initial_conditions(SimConfig(agents=20), np.random.default_rng(3))
+    pos[1] = pos[0]  # a coincident pair: the bounded direction guard, never NaN
+    both_p = np.concatenate([pos, pos + 0.0])  # two identical flocks, overlapping in space
+    both_v = np.concatenate([vel, vel])
+    P, _ = ckernel.run_flock(both_p, both_v, p, 300, 50, n_group=20)
+    one, _ = ckernel.run_flock(pos, vel, p, 300, 50)
+    assert np.isfinite(P).all()
+    np.testing.assert_array_equal(P[:, :20], one)
+    np.testing.assert_array_equal(P[:, 20:], one)
+    Pn, _ = numpy_samples(both_p, both_v, p, 300, 50, groups=np.repeat([0, 1], 20))
+    np.testing.assert_allclose(P, Pn, atol=1e-11)
+
+
+@needs_c
+@pytest.mark.parametrize("case", ["crowded", "sparse"])
+def test_work_arrays_grow_and_still_match_numpy(case):
+    """More than 32 neighbours per agent (the rows widen, the step is redone), and a cloud so
+    sparse that the cell table would be huge (the kernel falls back to all pairs)."""
+    p = ModelParams()
+    rng = np.random.default_rng(7)
+    if case == "crowded":
+        pos = rng.uniform(0, 6.0, (150, 2))
+    else:
+        pos = rng.uniform(0, 1e9, (100, 2))
+        pos[1] = pos[0] + [3.0, 0.0]  # one real pair among them
+    vel = rng.normal(0, 1, pos.shape)
+    P, V = ckernel.run_flock(pos, vel, p, 120, 10)
+    Pn, Vn = numpy_samples(pos, vel, p, 120, 10)
+    # crowded: |N_i| ~ 150 multiplies the rounding (the numba kernel differs from numpy alike)
+    np.testing.assert_allclose(P, Pn, rtol=0, atol=1e-6 if case == "sparse" else 1e-9)
+    np.testing.assert_allclose(V, Vn, rtol=0, atol=1e-9)
+    assert np.abs(P[-1] - P[0]).max() > 0.1
+
+
+@needs_c
+def test_progress_chunks_give_the_same_numbers():
+    p = ModelParams()
+    pos, vel = initial_conditions(SimConfig(agents=50), np.random.default_rng(5))
+    seen = []
+    P, V = ckernel.run_flock(pos, vel, p, 9_000, 10, progress=lambda k, n: seen.append((k, n)))
+    P1, V1 = ckernel.run_flock(pos, vel, p, 9_000, 10)
+    assert len(seen) > 1 and seen[-1] == (9_000, 9_000)
+    np.testing.assert_array_equal(P, P1)
+    np.testing.assert_array_equal(V, V1)
+
+
+@needs_c
+def test_sim_kernel_c_equals_numpy():
+    cfgs = [SimConfig(agents=24, duration_s=8.0, seed=s) for s in (1, 2)]
+    a = run_many(cfgs, kernel="c")
+    b = run_many(cfgs)
+    for ra, rb in zip(a, b):
+        np.testing.assert_array_equal(ra.t, rb.t)
+        np.testing.assert_allclose(ra.pos, rb.pos, atol=1e-11)
+        for k, v in rb.summary().items():
+            assert ra.summary()[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+
+
+def test_c_kernel_refuses_what_it_does_not_cover():
+    from flockctl.model.plant import NoiseParams, PlantParams
+
+    for extra in ({"law": "field"}, {"plant": PlantParams(lag_s=0.5)},
+                  {"noise": NoiseParams(white_m=0.1)}, {"control_rate_hz": 10.0},
+                  {"migrate_m_s": (1.0, 0.0)}, {"model": ModelParams(reference="pair")}):
+        with pytest.raises(ParameterError) as exc:
+            run(SimConfig(agents=5, duration_s=1.0, **extra), kernel="c")
+        assert exc.value.name == "kernel" and "c kernel" in str(exc.value), extra
+
+
+def test_absent_extension_gives_a_clear_error():
+    """Where the extension was not built, --kernel c says how to get it (and nothing else
+    breaks: the module imports, numpy runs)."""
+    code = ("import sys; sys.modules['flockctl._ckernel'] = None\n"
+            "from flockctl.sim import SimConfig, run\n"
+            "from flockctl import ckernel\n"
+            "assert not ckernel.available()\n"
+            "run(SimConfig(agents=5, duration_s=0.1))\n"
+            "try:\n"
+            "    run(SimConfig(agents=5, duration_s=0.1), kernel='c')\n"
+            "except ValueError as e:\n"
+            "    print(e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "parameter 'kernel'" in out.stdout and "not built" in out.stdout
+    assert "pip install -e ." in out.stdout and "build_ext --inplace" in out.stdout
+
+
+@pytest.mark.parametrize("what", ["pos", "vel"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_initial_state_is_refused_as_numpy_refuses_it(what, bad):
+    p = ModelParams()
+    pos, vel = initial_conditions(SimConfig(agents=20), np.random.default_rng(1))
+    (pos if what == "pos" else vel)[3, 1] = bad
+    runners = [lambda: Flock(pos, vel, p)]
+    if ckernel.available():
+        runners.append(lambda: ckernel.run_flock(pos, vel, p, 10, 5))
+    if fast.available():
+        runners.append(lambda: fast.run_flock(pos, vel, p, 10, 5))
+    for go in runners:
+        with pytest.raises(ValueError, match="must be finite"):
+            go()
+
+
+@needs_c
+@pytest.mark.parametrize("n", [30, 150])  # all pairs / cell list
+def test_the_c_core_given_a_nan_agent_isolates_it_and_stays_in_bounds(n):
+    """Called directly (past the wrapper's check), a NaN position takes part in no pair (as in
+    accel_batch's mask): the others fly exactly as the flock without it does."""
+    from flockctl import _ckernel
+
+    p = ModelParams()
+    pos, vel = initial_conditions(SimConfig(agents=n), np.random.default_rng(n))
+    for bad in (0, n // 2):  # the first agent of the group (the cell grid's origin) or another
+        q = pos.copy()
+        q[bad] = np.nan
+        v = vel.copy()
+        out_p, out_v = np.zeros((3, n, 2)), np.zeros((3, n, 2))
+        s = _ckernel.run(q, v, q.copy(), out_p, out_v, 0, 200, 100, 1, n, p.radius_m,
+                         p.max_speed_m_s, p.accel_limit_m_s2, p.threshold_k, p.dt_s, 0, n <= 64)
+        assert s == 3
+        keep = np.arange(n) != bad
+        ref, _ = ckernel.run_flock(pos[keep], vel[keep], p, 200, 100)
+        assert np.isfinite(out_p[1:, keep]).all() and np.isnan(out_p[1:, bad]).all()
+        np.testing.assert_allclose(out_p[1:, keep], ref[1:], rtol=0, atol=1e-11)
+
+
+@needs_c
+def test_wrong_buffers_raise_a_clear_error():
+    from flockctl import _ckernel
+
+    p = ModelParams()
+    n = 10
+
+    def call(**kw):
+        a = dict(p=np.zeros((n, 2)), v=np.zeros((n, 2)), p0=np.zeros((n, 2)),
+                 out_p=np.zeros((3, n, 2)), out_v=np.zeros((3, n, 2)), step0=0, steps=20, every=10,
+                 s0=1, n_group=n, r=p.radius_m, vmax=p.max_speed_m_s, s_lim=p.accel_limit_m_s2,
+                 k_thr=p.threshold_k, dt=p.dt_s, model=0, dense=True)
+        a.update(kw)
+        return _ckernel.run(*a.values())
+
+    assert call() == 3  # the good call writes samples 1 and 2
+    ro = np.zeros((n, 2))
+    ro.flags.writeable = False
+    cases = {
+        "float64": dict(p=np.zeros((n, 2), dtype=np.float32)),
+        "float64, got format l": dict(v=np.zeros((n, 2), dtype=np.int64)),
+        "C-contiguous": dict(p=np.zeros((2, n)).T),
+        "writable": dict(v=ro),
+        "dimensions": dict(p0=np.zeros(2 * n)),
+        "(N, 2) or (N, 3)": dict(p=np.zeros((n, 4)), v=np.zeros((n, 4)), p0=np.zeros((n, 4))),
+        "same shape": dict(v=np.zeros((n + 1, 2))),
+        "(S, N, m)": dict(out_v=np.zeros((3, n, 3))),
+        "this run writes 2 from 2": dict(s0=2),
+        "this run writes 3 from 1": dict(steps=30),
+        "multiple of n_group": dict(n_group=3),
+        "every must be": dict(every=0),
+        "unknown model": dict(model=3),
+        "must be finite and > 0": dict(r=float("nan")),
+    }
+    for msg, kw in cases.items():
+        with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+            call(**kw)
+    with pytest.raises(ValueError, match="p must be a writable C-contiguous float64 array"):
+        call(p=[[0.0, 0.0]] * n)  # a list exports no buffer
+    with pytest.raises(ValueError):
+        ckernel.run_flock(np.zeros((n, 4)), np.zeros((n, 4)), p, 10, 5)
