@@ -5,7 +5,7 @@ measured in the same run (ratios: the machine may be shared).
     python benchmarks/bench_sim.py --only scale     # n = 10,000 and 100,000 end to end
     python benchmarks/bench_sim.py --only metrics   # O(n) metrics vs their dense forms
     python benchmarks/bench_sim.py --only paper     # n = 50, 100 s vs a numpy O(n^2) baseline
-    python benchmarks/bench_sim.py --only kernel    # --kernel numba vs numpy, per model step
+    python benchmarks/bench_sim.py --only kernel    # --kernel c and numba vs numpy, per model step
     python benchmarks/bench_sim.py --baseline-src DIR   # also time the command from another
                                                     # source tree (e.g. `git archive` of main;
                                                     # --only scale and --only paper)
@@ -107,6 +107,13 @@ def have_numba() -> bool:
     return True
 
 
+def have_c() -> bool:
+    """The C kernel is built in this tree (setup.py build_ext --inplace, or pip install -e .)."""
+    from flockctl import ckernel
+
+    return ckernel.available()
+
+
 def scale(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
     print("end to end: flockctl sim --agents N --duration 2 --no-plots (200 steps, 21 samples; "
           "start-up and outputs included)")
@@ -174,6 +181,10 @@ def paper(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
     if have_numba():
         child(sim_cmd(tmp / "warm", "--agents", "50", "--duration", "0.1", "--kernel", "numba"), env_for(None))
         variants.append(("flockctl sim --kernel numba", sim_cmd(tmp / "p_numba", "--kernel", "numba"), None))
+    if have_c():
+        variants.append(("flockctl sim --kernel c", sim_cmd(tmp / "p_c", "--kernel", "c"), None))
+    else:
+        print("  (the C kernel is not built: python setup.py build_ext --inplace; its row skipped)")
     for name, cmd, src in variants:  # once untimed: the bytecode cache, the page cache
         child(cmd, env_for(src))
     times: dict[str, list[float]] = {name: [] for name, _, _ in variants}
@@ -188,7 +199,7 @@ def paper(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
         print(f"  {name:<30} {w:6.2f} s  (runs {', '.join(f'{x:.2f}' for x in times[name])})"
               f"   {w / base:.2f}x the baseline")
     final = np.load(tmp / "base_final.npy")
-    for tag in ("p_numpy", "p_before", "p_numba"):
+    for tag in ("p_numpy", "p_before", "p_numba", "p_c"):
         f = tmp / tag / "trajectory.npz"
         if f.exists():
             print(f"  {tag[2:]}: final positions vs the baseline's: max |diff| "
@@ -196,31 +207,39 @@ def paper(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
 
 
 def kernel() -> None:
-    """The compiled kernel against the numpy Flock, per model step, in this process."""
-    if not have_numba():
-        print("kernel: numba is not installed (pip install 'flockctl[fast]'): skipped")
-        return
-    from flockctl import fast
+    """The compiled kernels (C, numba) against the numpy Flock, per model step, in this process."""
+    from flockctl import ckernel, fast
     from flockctl.model import Flock, ModelParams
     from flockctl.sim import SimConfig, initial_conditions
 
+    kernels = [(name, mod.run_flock) for name, mod, ok in
+               (("c", ckernel, ckernel.available()), ("numba", fast, have_numba())) if ok]
+    if not kernels:
+        print("kernel: neither the C kernel (python setup.py build_ext --inplace) nor numba "
+              "(pip install 'flockctl[fast]') is available: skipped")
+        return
     p = ModelParams()
-    print("kernel per model step, in process (numba compiled once before): --kernel numba vs numpy Flock")
-    print(f"  {'n':>6} {'numba us/step':>14} {'numpy us/step':>14} {'ratio':>6}")
+    print("kernel per model step, in process (numba compiled once before): "
+          + ", ".join(f"--kernel {name}" for name, _ in kernels) + " vs numpy Flock")
+    print(f"  {'n':>6} " + "".join(f"{name + ' us/step':>14} " for name, _ in kernels)
+          + f"{'numpy us/step':>14} " + "".join(f"{name + ' ratio':>12}" for name, _ in kernels))
     for n in (50, 200, 2_000, 10_000):
         pos, vel = initial_conditions(SimConfig(agents=n), np.random.default_rng(0))
-        fast.run_flock(pos, vel, p, 2, 1)
         steps = max(200, int(2e6 / n))
-        t0 = time.perf_counter()
-        fast.run_flock(pos, vel, p, steps, 10)
-        a = (time.perf_counter() - t0) / steps
+        per = []
+        for _, fn in kernels:
+            fn(pos, vel, p, 2, 1)
+            t0 = time.perf_counter()
+            fn(pos, vel, p, steps, 10)
+            per.append((time.perf_counter() - t0) / steps)
         f = Flock(pos, vel, p)
         ns = min(steps, 2000)
         t0 = time.perf_counter()
         for _ in range(ns):
             f.step()
         b = (time.perf_counter() - t0) / ns
-        print(f"  {n:>6} {a * 1e6:>14.1f} {b * 1e6:>14.1f} {a / b:>6.2f}")
+        print(f"  {n:>6} " + "".join(f"{a * 1e6:>14.1f} " for a in per) + f"{b * 1e6:>14.1f} "
+              + "".join(f"{a / b:>12.2f}" for a in per))
 
 
 def main() -> None:
