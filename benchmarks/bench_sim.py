@@ -219,19 +219,21 @@ def kernel() -> None:
               "(pip install 'flockctl[fast]') is available: skipped")
         return
     p = ModelParams()
-    print("kernel per model step, in process (numba compiled once before): "
+    print("kernel per model step, in process (numba compiled once before; best of 3): "
           + ", ".join(f"--kernel {name}" for name, _ in kernels) + " vs numpy Flock")
     print(f"  {'n':>6} " + "".join(f"{name + ' us/step':>14} " for name, _ in kernels)
           + f"{'numpy us/step':>14} " + "".join(f"{name + ' ratio':>12}" for name, _ in kernels))
     for n in (50, 200, 2_000, 10_000):
         pos, vel = initial_conditions(SimConfig(agents=n), np.random.default_rng(0))
         steps = max(200, int(2e6 / n))
-        per = []
         for _, fn in kernels:
             fn(pos, vel, p, 2, 1)
-            t0 = time.perf_counter()
-            fn(pos, vel, p, steps, 10)
-            per.append((time.perf_counter() - t0) / steps)
+        per = [float("inf")] * len(kernels)
+        for _ in range(3):  # interleaved, the best of 3 (a shared machine: one run is noisy)
+            for q, (_, fn) in enumerate(kernels):
+                t0 = time.perf_counter()
+                fn(pos, vel, p, steps, 10)
+                per[q] = min(per[q], (time.perf_counter() - t0) / steps)
         f = Flock(pos, vel, p)
         ns = min(steps, 2000)
         t0 = time.perf_counter()
