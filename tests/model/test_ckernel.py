@@ -228,3 +228,22 @@ def test_wrong_buffers_raise_a_clear_error():
         call(p=[[0.0, 0.0]] * n)  # a list exports no buffer
     with pytest.raises(ValueError):
         ckernel.run_flock(np.zeros((n, 4)), np.zeros((n, 4)), p, 10, 5)
+
+
+@needs_c
+def test_flockctl_sim_kernel_c_writes_numpys_outputs(tmp_path):
+    """The command a user types: the same files as the default kernel, to rounding."""
+    def sim(tag, *extra):
+        out = subprocess.run([sys.executable, "-m", "flockctl", "sim", "--agents", "20",
+                              "--duration", "3", "--no-plots", "--no-progress",
+                              "--out", str(tmp_path / tag), *extra],
+                             capture_output=True, text=True, timeout=120)
+        return out
+
+    assert sim("c", "--kernel", "c").returncode == 0
+    assert sim("numpy").returncode == 0
+    a, b = np.load(tmp_path / "c" / "trajectory.npz"), np.load(tmp_path / "numpy" / "trajectory.npz")
+    assert a["pos"].shape == b["pos"].shape == (31, 20, 2)
+    np.testing.assert_allclose(a["pos"], b["pos"], rtol=0, atol=1e-11)
+    refused = sim("field", "--kernel", "c", "--model", "field")
+    assert refused.returncode != 0 and "the c kernel runs the ideal path" in refused.stderr
