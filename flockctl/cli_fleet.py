@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
 log = logging.getLogger("flockctl")
 
 DEFAULT_MAVLINK = "udpin:0.0.0.0:14540"
+HOST_SWITCH_INTERVAL_S = 0.001  # several agents in one process: see _host_agents
 
 
 def _vec2(text: str) -> tuple[float, float]:
@@ -179,6 +181,11 @@ async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_sou
         (agent_id, url), = targets
         return await _run_agent(agent_id, cfg, url, kind, state_source, bus_faults, host)
     log.info("hosting %d agents: %s", len(targets), ", ".join(str(i) for i, _ in targets))
+    # Zenoh hands query replies, queryables and liveliness to Python on its own threads, each
+    # call waiting for the GIL; with many agents busy on the loop thread every hand-over waited
+    # the default 5 ms switch interval (at t0 every agent queries every p(0): ticks stalled
+    # 1.2-1.7 s in a host of 15). 1 ms: the loop thread yields the GIL to them sooner.
+    sys.setswitchinterval(HOST_SWITCH_INTERVAL_S)
     runs = [asyncio.create_task(_run_agent(i, cfg, url, kind, state_source, None, host),
                                 name=f"agent-{i}") for i, url in targets]
     try:
