@@ -99,7 +99,9 @@ async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, c
             lambda: any("PX4 refused OFFBOARD" in r.getMessage() for r in caplog.records), 40
         )
         await until(lambda: agent.s.lifecycle is Lifecycle.HOLD, 5.0)
-        assert not link.setpoint_streaming  # no stream left running (stale or zero)
+        # the lifecycle is published before the entry action (link.hold(): the mode change, then
+        # the stream stops): no stream left running (stale or zero) once the hold is done
+        await until(lambda: not link.setpoint_streaming, 5.0)
         tr = bridge.truth()
         assert tr.armed[0] and tr.pos_enu_m[0, 2] > 1.0 and truth_mode(bridge) is FlightMode.HOLD
         await asyncio.sleep(2.0)  # passive: no retry storm, no OFFBOARD attempt
