@@ -262,13 +262,13 @@ def main() -> int:
     base = figures[0]
     print()
     print(f"{'N':>4} {'K':>3} {'relay':>5} {'agent CPU % p50/max':>20} {'x base':>7} {'RSS MB':>7} {'HWM MB':>7} "
-          f"{'bridge %':>8} {'machine %':>9} {'tick Hz min':>11} {'gap p99 ms':>10} {'gap max s':>9} "
+          f"{'bridge %':>8} {'runner %':>8} {'machine %':>9} {'tick Hz min':>11} {'gap p99 ms':>10} {'gap max s':>9} "
           f"{'ref age p50/p99 ms':>18} {'RTF':>6} {'disp m/s':>8} {'min sep m':>9} {'real time':>9}")
     for f in figures:
         print(f"{f['vehicles']:>4} {f['agents_per_process']:>3} {'on' if f['relay'] else 'off':>5} {f['agent_cpu_pct_median']:>12.1f} / {f['agent_cpu_pct_max']:<5.1f}"
               f" {f['agent_cpu_pct_median'] / base['agent_cpu_pct_median']:>7.2f}"
               f" {f['agent_rss_mb_median']:>7.1f} {f['agent_hwm_mb_max']:>7.1f}"
-              f" {f['bridge_cpu_pct']:>8.1f} {f['machine_cpu_pct']:>9.1f}"
+              f" {f['bridge_cpu_pct']:>8.1f} {f['runner_cpu_pct']:>8.1f} {f['machine_cpu_pct']:>9.1f}"
               f" {f['tick_rate_min_hz']:>11.1f} {f['tick_gap_p99_s'] * 1e3:>10.0f} {f['tick_gap_max_s']:>9.2f}"
               f" {f['nbr_delay_p50_s'] * 1e3:>9.0f} / {f['nbr_delay_p99_s'] * 1e3:<6.0f}"
               f" {f['bridge_realtime_factor']:>6.3f} {f['dispersion_last10s_median_m_s']:>8.3f}"
