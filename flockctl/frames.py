@@ -6,7 +6,8 @@ swarm's :class:`Datum` (WGS84 latitude/longitude in degrees, ellipsoidal altitud
 PX4's own LOCAL_POSITION_NED origin differs per vehicle and must never be mixed across vehicles;
 only positions in this frame go on the bus.
 
-Geodesy is done by ``pymap3d`` (``geodetic2enu`` / ``enu2geodetic``, WGS84 ellipsoid).
+Geodesy is done by ``pymap3d`` (``geodetic2enu`` / ``enu2geodetic``, WGS84 ellipsoid); the
+flight loop's one-point ``fix_to_enu`` uses the same formulas in scalar floats.
 
 Every message on the bus carries :attr:`Datum.tag`, a stable 32-bit hash of the datum, so that a
 message produced about another datum is rejected (see ``flockctl.transport.payloads``).
@@ -20,6 +21,7 @@ Functions:
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 from dataclasses import dataclass
@@ -147,17 +149,46 @@ def enu_to_geodetic(pos_enu_m, datum: Datum) -> tuple[np.ndarray, np.ndarray, np
     )
 
 
+# WGS84 (pymap3d's Ellipsoid "wgs84"): semi-major and semi-minor axes, metres
+_WGS84_A = 6378137.0
+_WGS84_B = 6356752.31424518
+
+
+def _ecef(lat_rad: float, lon_rad: float, alt_m: float) -> tuple[float, float, float]:
+    """pymap3d.geodetic2ecef on one point, in Python floats (the same formulas)."""
+    a, b = _WGS84_A, _WGS84_B
+    c, s = math.cos(lat_rad), math.sin(lat_rad)
+    n = a * a / math.hypot(a * c, b * s)  # radius of curvature of the prime vertical
+    return (n + alt_m) * c * math.cos(lon_rad), (n + alt_m) * c * math.sin(lon_rad), (n * (b / a) ** 2 + alt_m) * s
+
+
+@functools.lru_cache(maxsize=16)
+def _datum_frame(datum: Datum) -> tuple[float, ...]:
+    """The datum's ECEF point and the sines / cosines of its latitude and longitude."""
+    lat0, lon0 = math.radians(datum.lat_deg), math.radians(datum.lon_deg)
+    return (*_ecef(lat0, lon0, datum.alt_m), math.sin(lat0), math.cos(lat0), math.sin(lon0), math.cos(lon0))
+
+
 def fix_to_enu(lat_deg: float, lon_deg: float, alt_m: float, datum: Datum) -> np.ndarray | None:
     """One own WGS84 fix -> ENU position (3,) in metres, or ``None`` if the fix is unusable.
 
     For the flight path: never raises. ``None`` means "no fix" (non-finite or out-of-range
-    input), on which the agent holds.
+    input), on which the agent holds. The same geodesy as :func:`geodetic_to_enu` (pymap3d's
+    formulas, WGS84) in scalar floats: the agent converts its fix every tick, and pymap3d's
+    numpy path costs ~20x more for one point (equal to 1e-8 m, ECEF round-off: ``tests/transport/test_frames.py``).
     """
     try:
-        pos = geodetic_to_enu(lat_deg, lon_deg, alt_m, datum)
-    except FrameError:
+        lat, lon, alt = float(lat_deg), float(lon_deg), float(alt_m)
+    except (TypeError, ValueError):
         return None
-    if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+    if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)) or abs(lat) > 90.0:
+        return None
+    x0, y0, z0, slat0, clat0, slon0, clon0 = _datum_frame(datum)
+    x, y, z = _ecef(math.radians(lat), math.radians(lon), alt)
+    u, v, w = x - x0, y - y0, z - z0
+    t = clon0 * u + slon0 * v
+    pos = np.array((-slon0 * u + clon0 * v, -slat0 * t + clat0 * w, clat0 * t + slat0 * w))
+    if not np.isfinite(pos).all():
         return None
     return pos
 

@@ -90,6 +90,21 @@ def test_good_fix_gives_a_finite_position():
     assert pos[0] == pytest.approx(7.54, abs=0.05)
 
 
+def test_fix_to_enu_equals_geodetic_to_enu():
+    """The scalar path of the flight loop is pymap3d's geodesy: the same to 1e-8 m within 10 km (ECEF round-off),
+    at several datums (poles and the antimeridian included)."""
+    rng = np.random.default_rng(5)
+    for datum in (DATUM, Datum(-33.9, 151.2, 30.0), Datum(89.9, -179.9, 0.0), Datum(0.0, 0.0, -10.0)):
+        for _ in range(200):
+            lat = float(np.clip(datum.lat_deg + rng.uniform(-0.1, 0.1), -90.0, 90.0))
+            lon = datum.lon_deg + rng.uniform(-0.1, 0.1)
+            alt = datum.alt_m + rng.uniform(-50.0, 500.0)
+            fast = fix_to_enu(lat, lon, alt, datum)
+            ref = geodetic_to_enu(lat, lon, alt, datum)
+            assert fast is not None and fast.shape == (3,) and fast.dtype == np.float64
+            np.testing.assert_allclose(fast, ref, rtol=0.0, atol=1e-8)
+
+
 def test_enu_to_geodetic_rejects_nan_and_bad_shape():
     with pytest.raises(FrameError):
         enu_to_geodetic([1.0, math.nan, 0.0], DATUM)
