@@ -159,14 +159,16 @@ def _ecef(lat_rad: float, lon_rad: float, alt_m: float) -> tuple[float, float, f
     a, b = _WGS84_A, _WGS84_B
     c, s = math.cos(lat_rad), math.sin(lat_rad)
     n = a * a / math.hypot(a * c, b * s)  # radius of curvature of the prime vertical
-    return (n + alt_m) * c * math.cos(lon_rad), (n + alt_m) * c * math.sin(lon_rad), (n * (b / a) ** 2 + alt_m) * s
+    return ((n + alt_m) * c * math.cos(lon_rad), (n + alt_m) * c * math.sin(lon_rad),
+            (n * (b / a) ** 2 + alt_m) * s)
 
 
 @functools.lru_cache(maxsize=16)
 def _datum_frame(datum: Datum) -> tuple[float, ...]:
     """The datum's ECEF point and the sines / cosines of its latitude and longitude."""
     lat0, lon0 = math.radians(datum.lat_deg), math.radians(datum.lon_deg)
-    return (*_ecef(lat0, lon0, datum.alt_m), math.sin(lat0), math.cos(lat0), math.sin(lon0), math.cos(lon0))
+    return (*_ecef(lat0, lon0, datum.alt_m), math.sin(lat0), math.cos(lat0), math.sin(lon0),
+            math.cos(lon0))
 
 
 def fix_to_enu(lat_deg: float, lon_deg: float, alt_m: float, datum: Datum) -> np.ndarray | None:
@@ -175,7 +177,8 @@ def fix_to_enu(lat_deg: float, lon_deg: float, alt_m: float, datum: Datum) -> np
     For the flight path: never raises. ``None`` means "no fix" (non-finite or out-of-range
     input), on which the agent holds. The same geodesy as :func:`geodetic_to_enu` (pymap3d's
     formulas, WGS84) in scalar floats: the agent converts its fix every tick, and pymap3d's
-    numpy path costs ~20x more for one point (equal to 1e-8 m, ECEF round-off: ``tests/transport/test_frames.py``).
+    numpy path costs ~10x more for one point (equal to 1e-8 m, ECEF round-off:
+    ``tests/transport/test_frames.py``).
     """
     try:
         lat, lon, alt = float(lat_deg), float(lon_deg), float(alt_m)

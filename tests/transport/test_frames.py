@@ -91,10 +91,11 @@ def test_good_fix_gives_a_finite_position():
 
 
 def test_fix_to_enu_equals_geodetic_to_enu():
-    """The scalar path of the flight loop is pymap3d's geodesy: the same to 1e-8 m within 10 km (ECEF round-off),
-    at several datums (poles and the antimeridian included)."""
+    """The flight loop's scalar path is pymap3d's geodesy: the same to 1e-8 m (ECEF round-off)
+    within 10 km, at several datums (near a pole and the antimeridian too)."""
     rng = np.random.default_rng(5)
-    for datum in (DATUM, Datum(-33.9, 151.2, 30.0), Datum(89.9, -179.9, 0.0), Datum(0.0, 0.0, -10.0)):
+    datums = (DATUM, Datum(-33.9, 151.2, 30.0), Datum(89.9, -179.9, 0.0), Datum(0.0, 0.0, -10.0))
+    for datum in datums:
         for _ in range(200):
             lat = float(np.clip(datum.lat_deg + rng.uniform(-0.1, 0.1), -90.0, 90.0))
             lon = datum.lon_deg + rng.uniform(-0.1, 0.1)
