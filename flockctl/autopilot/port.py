@@ -203,9 +203,11 @@ class Telemetry:
         return self.landed_state in (LandedState.IN_AIR, LandedState.TAKEOFF, LandedState.LANDING)
 
 
-# Streams the pymavlink adapter asks for on connect (SET_MESSAGE_INTERVAL, per link).
-# Rate 0 = stop the stream (sent as interval -1). PX4's ONBOARD defaults are ~24 kB/s and
-# ~450 msg/s: a Python client should not parse what it does not use.
+# Streams the pymavlink adapter asks for on connect and after a link loss (SET_MESSAGE_INTERVAL,
+# per link). Rate 0 = stop the stream (sent as interval -1). PX4's ONBOARD defaults are ~24 kB/s
+# and ~450 msg/s: a Python client should not parse what it does not use, so every stream the
+# adapter does not decode is off (ATTITUDE and LOCAL_POSITION_NED included: the agent's position
+# is GLOBAL_POSITION_INT in the swarm's frame, and nothing reads the attitude).
 DEFAULT_MESSAGE_RATES_HZ: Mapping[str, float] = MappingProxyType(
     {
         "GLOBAL_POSITION_INT": 20.0,
@@ -214,8 +216,8 @@ DEFAULT_MESSAGE_RATES_HZ: Mapping[str, float] = MappingProxyType(
         "GPS_RAW_INT": 2.0,
         "HOME_POSITION": 0.5,
         "BATTERY_STATUS": 0.5,
-        "ATTITUDE": 2.0,
-        "LOCAL_POSITION_NED": 2.0,
+        "ATTITUDE": 0.0,
+        "LOCAL_POSITION_NED": 0.0,
         "ATTITUDE_QUATERNION": 0.0,
         "HIGHRES_IMU": 0.0,
         "ODOMETRY": 0.0,

@@ -219,13 +219,22 @@ async def test_decodes_telemetry_and_latches_partner(peer):
         assert t.home.alt_amsl_m == pytest.approx(488.0) and t.gps_fix_type == 3
         assert t.battery_remaining_frac == pytest.approx(0.73)
         assert t.link_alive and t.heartbeat_age_s < 0.5 and t.in_air
-        # stream setup: SET_MESSAGE_INTERVAL for GLOBAL_POSITION_INT at 20 Hz (50 000 us), others off
+        # stream setup: SET_MESSAGE_INTERVAL for GLOBAL_POSITION_INT at 20 Hz (50 000 us); what the
+        # link does not decode off (ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED)
         n_rates = len(link.options.message_rates_hz)
         await peer.wait_for(
             lambda: len([c for c in peer.of_type("COMMAND_LONG") if c.command == 511]) >= n_rates
         )
         cmds = [(int(c.param1), c.param2) for c in peer.of_type("COMMAND_LONG") if c.command == 511]
-        assert (33, 50000.0) in cmds and (31, -1.0) in cmds
+        assert (33, 50000.0) in cmds and {(31, -1.0), (30, -1.0), (32, -1.0)} <= set(cmds)
+        # this peer never answers them (an autopilot ignoring SET_MESSAGE_INTERVAL): the setup
+        # gives up after its wait, the link stays up and telemetry keeps flowing
+        await asyncio.sleep(1.7)
+        assert link.message_intervals_acked == 0
+        peer.send(peer.heartbeat(OFFBOARD, armed=True, status=4))
+        peer.send(peer.position(rel_m=4.5))
+        t = await link.wait_for(lambda t: t.rel_alt_m == pytest.approx(4.5), 2.0)
+        assert t.link_alive and link.rx_bad == 0
     finally:
         await link.close()
 
