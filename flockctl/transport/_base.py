@@ -15,7 +15,7 @@ import logging
 import time
 from collections.abc import AsyncIterator, Callable
 from types import TracebackType
-from typing import Self
+from typing import Any, Self
 
 from flockctl.errors import BusError, PayloadError
 from flockctl.frames import Datum
@@ -57,6 +57,24 @@ MAX_RAW_BYTES = MAX_DIGEST_BYTES + 96
 EVENTS_PER_YIELD = 32
 #: Command ids remembered for de-duplication (oldest forgotten first).
 MAX_COMMAND_IDS = 1024
+
+
+#: The trailer flag of a payload's flags byte (security/auth.py's AUTH_FLAG, a wire constant:
+#: ``tests/transport`` pins the two equal).
+_AUTH_FLAG = 0x04
+
+
+def _open_payload() -> Callable[..., Any]:
+    """security.auth.open_payload, imported on first use (it imports ``cryptography``)."""
+    global _OPEN_PAYLOAD
+    if _OPEN_PAYLOAD is None:
+        from flockctl.security.auth import open_payload
+
+        _OPEN_PAYLOAD = open_payload
+    return _OPEN_PAYLOAD
+
+
+_OPEN_PAYLOAD: Callable[..., Any] | None = None
 
 
 class _Rx:
@@ -435,17 +453,20 @@ class BusBase:
         try:
             if len(data) > MAX_RAW_BYTES:
                 raise PayloadError(f"payload of {len(data)} bytes exceeds {MAX_RAW_BYTES}")
-            from flockctl.security.auth import open_payload
-
-            opened = open_payload(data, self._auth)  # type: ignore[arg-type]
-            msg = self._codec.decode(opened.data)
+            auth = self._auth
+            if len(data) >= 3 and not data[2] & _AUTH_FLAG and not (auth is not None and auth.required):
+                # no trailer and none required: what open_payload returns, without its object
+                msg, sent_unix_s, verified = self._codec.decode(data), None, False
+            else:
+                opened = _open_payload()(data, auth)
+                msg, sent_unix_s, verified = self._codec.decode(opened.data), opened.sent_unix_s, opened.verified
             if kind_of(msg) is not kind:
                 raise PayloadError(f"a {kind_of(msg).name.lower()} payload on a {kind.name.lower()} key")
             if key_id is not None and msg.agent_id != key_id:  # type: ignore[union-attr]
                 raise PayloadError(f"payload of agent {msg.agent_id} on the key of agent {key_id}")  # type: ignore[union-attr]
         except PayloadError as exc:
             return kind, exc
-        return kind, _Rx(msg, opened.sent_unix_s, opened.verified, bytes(data))
+        return kind, _Rx(msg, sent_unix_s, verified, bytes(data))
 
     def _handle_raw(self, key: str, data: bytes) -> None:
         if self._taps:
@@ -645,6 +666,10 @@ class BusBase:
         (a polled receive, ``ZenohBus(receive_poll_s=...)``); returns how many samples. Loop
         thread only. Adapters that deliver at once have nothing to drain: 0."""
         return 0
+
+    def defer_poll(self, within_s: float) -> None:
+        """The caller drains again within ``within_s`` (an agent's control tick): a polled
+        receive need not poll on its own until then. Adapters that deliver at once: nothing."""
 
     def poll_events(self, max_events: int | None = None) -> list[BusEvent]:
         out: list[BusEvent] = []

@@ -15,9 +15,12 @@ in a callback is a queryable answering its own query.
 Polled receive (``receive_poll_s``, what the agent uses): the data subscribers queue samples in
 a Zenoh ring channel instead (bounded, the oldest dropped first) and the loop thread takes them
 out, decodes and delivers them: in ``drain()`` (the agent calls it at the start of every control
-tick, so the tick sees everything received before it) and at least every ``receive_poll_s`` from
-a task of the bus. No Python thread per sample and no loop wake-up per sample: measured, this is
-most of the agent's receive cost (docs/performance.md, "Agent process CPU").
+tick, so the tick sees everything received before it) and from the bus's own poll, a loop timer
+due ``receive_poll_s`` after the last drain. A consumer that drains on its own schedule (the
+agent's control tick) pushes that poll back with ``defer_poll(s)``: the poll then runs only if
+the consumer falls silent for ``s``, not between its drains. No Python thread per sample and no
+loop wake-up per sample: measured, this is most of the agent's receive cost
+(docs/performance.md, "Agent process CPU").
 Opening and closing run in a worker thread, bounded by ``ZenohConfig.open_timeout_s`` /
 ``close_timeout_s``.
 """
@@ -26,7 +29,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import logging
 import threading
 import time
@@ -116,7 +118,7 @@ class ZenohBus(BusBase):
             raise BusError(f"receive_poll_s must be None or in [0.001, 0.1] s, got {receive_poll_s!r}")
         self._receive_poll_s = None if receive_poll_s is None else float(receive_poll_s)
         self._polled: list[Any] = []  # the data subscribers with a ring channel (polled receive)
-        self._poll_task: asyncio.Task[None] | None = None
+        self._poll_timer: asyncio.TimerHandle | None = None  # the bus's own poll, when due
         self._session: zenoh.Session | None = None
         self._state_pub: zenoh.Publisher | None = None
         self._declared: list[Any] = []
@@ -156,7 +158,7 @@ class ZenohBus(BusBase):
             await self._close_transport()
             raise BusError(f"zenoh declarations failed: {exc}") from None
         if self._polled:
-            self._poll_task = asyncio.get_running_loop().create_task(self._poll_loop(), name="bus-poll")
+            self._arm_poll(self._receive_poll_s or 0.0)
 
     def _declare(self, s: zenoh.Session) -> None:
         keys = self.keys
@@ -192,11 +194,9 @@ class ZenohBus(BusBase):
             self._declared.append(self._state_pub)
 
     async def _close_transport(self) -> None:
-        task, self._poll_task = self._poll_task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        timer, self._poll_timer = self._poll_timer, None
+        if timer is not None:
+            timer.cancel()
         session, self._session = self._session, None
         declared, self._declared = self._declared, []
         self._polled = []
@@ -296,19 +296,52 @@ class ZenohBus(BusBase):
 
     def drain(self) -> int:
         """Loop thread: take the samples the polled subscribers hold now (at most _DRAIN_BATCH each),
-        decode and deliver them as the callbacks would. Returns how many; 0 without polling."""
+        decode and deliver them as the callbacks would. Returns how many; 0 without polling. The
+        bus's own poll is then due ``receive_poll_s`` later (at once if a batch was full)."""
         n = 0
+        full = False
         for sub in self._polled:  # a budget per key: a flood of states never starves commands
-            for _ in range(_DRAIN_BATCH):
+            k = 0
+            while k < _DRAIN_BATCH:
                 try:
                     sample = sub.try_recv()
                 except zenoh.ZError:  # undeclared meanwhile (closing)
                     break
                 if sample is None:
                     break
-                n += 1
+                k += 1
                 self._take_sample(sample)
+            n += k
+            full = full or k >= _DRAIN_BATCH
+        if self._polled and self._session is not None:
+            self._arm_poll(0.0 if full else self._receive_poll_s or 0.0)  # a full batch: the rest next turn
         return n
+
+    def defer_poll(self, within_s: float) -> None:
+        """Loop thread: the caller drains again within ``within_s`` (an agent's control tick): the
+        bus's own poll waits until then (never less than ``receive_poll_s``), so it runs only if
+        the caller falls silent. Without polled receive: nothing."""
+        if self._poll_timer is not None and self._receive_poll_s is not None:
+            self._arm_poll(max(float(within_s), self._receive_poll_s))
+
+    def _arm_poll(self, delay_s: float) -> None:
+        loop = self._loop
+        if loop is None:
+            return
+        if self._poll_timer is not None:
+            self._poll_timer.cancel()  # a cancelled timer never wakes the loop
+        self._poll_timer = loop.call_later(delay_s, self._poll)
+
+    def _poll(self) -> None:
+        """The bus's own poll (a loop timer): drain, which arms the next one."""
+        self._poll_timer = None
+        if self._session is None:
+            return
+        try:
+            self.drain()
+        except Exception:  # noqa: BLE001 - the poller never dies of one bad sample
+            logger.exception("bus poll failed")
+            self._arm_poll(self._receive_poll_s or 0.0)
 
     def _take_sample(self, sample: zenoh.Sample) -> None:
         if (got := self._decode_sample(sample)) is not None:
@@ -336,18 +369,6 @@ class ZenohBus(BusBase):
         if self._taps and data is not None:  # the recorder: raw bytes as received
             self._tap(key, data, False)
         return key, kind, result
-
-    async def _poll_loop(self) -> None:
-        period = self._receive_poll_s
-        assert period is not None
-        backlog = False
-        while True:
-            await asyncio.sleep(0.0 if backlog else period)  # a full batch: the rest next turn
-            try:
-                backlog = self.drain() >= _DRAIN_BATCH
-            except Exception:  # noqa: BLE001 - the poller never dies of one bad sample
-                logger.exception("bus poll failed")
-                backlog = False
 
     def _flush_inbox(self) -> None:
         """Loop thread: handle what the callbacks handed off since the last flush, at most

@@ -79,6 +79,30 @@ def test_seal_open_roundtrip_and_tampering():
                 CODEC.decode(agent_auth().open(bytes(bad)).data)
 
 
+def test_the_bus_skips_open_payload_only_for_plain_payloads_it_may_accept():
+    """The receive path's shortcut (no trailer, none required: decode directly) gives what
+    open_payload gives; a sealed payload still goes through it (trailer stripped, its time
+    kept), and a bus that requires authentication still refuses a plain one."""
+    from flockctl.security.auth import AUTH_FLAG
+    from flockctl.transport import _base
+
+    assert _base._AUTH_FLAG == AUTH_FLAG  # the wire constant, defined twice (lazy import)
+    key = "flock/alpha/state/2"
+    plain = CODEC.encode(state(2, 1))
+    sealed = agent_auth().seal(plain)
+    for auth in (None, Authenticator(swarm_key=SWARM_KEY, clock=clock, required=False)):
+        bus = MemoryBus(MemoryHub(), "alpha", 1, DATUM, auth=auth)
+        kind, rx = bus._decode_for_key(key, plain)
+        ref = open_payload(plain, auth)
+        assert (rx.msg, rx.sent_unix_s, rx.verified) == (CODEC.decode(ref.data), ref.sent_unix_s, ref.verified)
+        kind, rx = bus._decode_for_key(key, sealed)
+        assert rx.msg == state(2, 1) and rx.sent_unix_s == NOW[0] and rx.verified is (auth is not None)
+    strict = MemoryBus(MemoryHub(), "alpha", 1, DATUM, auth=agent_auth())
+    assert agent_auth().required
+    kind, err = strict._decode_for_key(key, plain)
+    assert isinstance(err, PayloadError)
+
+
 def test_agents_cannot_sign_commands_and_strangers_cannot_forge():
     cmd = CODEC.encode(Command(kind=CommandKind.KILL, command_id=1))
     assert agent_auth().seal(cmd) == cmd  # an agent holds no signing key for commands

@@ -209,3 +209,37 @@ async def test_polled_receive_holds_samples_until_drained_and_delivers_them_in_o
         tx.publish_state(st(2, 100))
         await wait_for(lambda: any(isinstance(e, AgentState) and e.seq == 100 for e in rx.poll_events()), 5.0)
         assert rx.drain() == 0  # nothing left
+
+
+async def test_defer_poll_holds_the_bus_poll_until_the_consumer_falls_silent():
+    """After ``defer_poll(s)`` (what the agent's tick does) the bus's own poll does not run for
+    ``s`` even though its period is shorter: samples wait for the consumer's next drain; if that
+    never comes, the poll delivers them once ``s`` is over."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = ZenohBus("alpha", None, DATUM, config=ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False))
+    client = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
+    rx = ZenohBus("alpha", 1, DATUM, config=client, receive_poll_s=0.02)
+    tx = ZenohBus("alpha", 2, DATUM, config=client)
+    async with opened(router, rx, tx):
+        await wait_for(lambda: 2 in rx.members() and 1 in tx.members())
+        await asyncio.sleep(0.3)  # the subscriptions are known to the router
+        held = None
+        seq = 0
+        async with asyncio.timeout(10):
+            while held is None:  # a loaded machine may oversleep the deferral: try again
+                rx.drain()
+                rx.poll_events()
+                rx.defer_poll(0.5)
+                t0 = time.monotonic()
+                seq += 1
+                tx.publish_state(st(2, seq))
+                await asyncio.sleep(0.15)  # several poll periods, well inside the deferral
+                queued = [e for e in rx.poll_events() if isinstance(e, AgentState)]
+                if time.monotonic() - t0 < 0.4:
+                    held = queued
+        assert held == []  # the poll stayed asleep: the sample waits in the ring
+        t1 = time.monotonic()
+        await wait_for(lambda: any(isinstance(e, AgentState) and e.seq == seq for e in rx.poll_events()), 5.0)
+        assert time.monotonic() - t1 < 4.0  # the poll ran on its own once the deferral ended
+        rx.defer_poll(0.001)  # never below the poll period: no busy loop
+        assert rx.drain() == 0
