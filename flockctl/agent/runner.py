@@ -125,12 +125,14 @@ class Agent:
         # the operator's current command and the commanded frame (agent/navigation.py)
         self.steering = Steering(cfg.nav, a.dim, SteerCommand.migrate(self.s.migrate_m_s[: a.dim]))
         self.pos0: np.ndarray | None = None
+        self._center0_version, self._center0_m = -1, None  # Steering.center0 of the table's p(0)s
         self._p0_epoch: int | None = None
         self._p0_late = False
         self.prev_cmd = np.zeros(3)
         self._seq = 0
         self._last_pub = -math.inf
         self._event = asyncio.Event()
+        self._lifecycle_changed = asyncio.Event()  # set when the published lifecycle changes
         self.exit_code: ExitCode | None = None
         rec = Path(a.record_dir) / f"agent_{agent_id}.csv" if a.record_dir else None
         self.recorder = FlightRecorder(rec)
@@ -248,6 +250,9 @@ class Agent:
         if drain is not None and drain():
             for ev in self.bus.poll_events():
                 self._on_event(ev)
+        defer = getattr(self.bus, "defer_poll", None)
+        if defer is not None:  # the next tick drains: the bus's own poll only if it does not come
+            defer(1.5 / self.cfg.agent.control_rate_hz)
 
     def _publish(self) -> None:
         """Own state on the bus. While flocking with a reference, the time stamp is the swarm
@@ -282,9 +287,13 @@ class Agent:
         """Publishes when the control loop does not (before take-off, in hold, landing)."""
         period = 1.0 / self.cfg.agent.publish_rate_hz
         while True:
-            # While flocking the control loop publishes after each tick (exact time stamps).
-            if (self.s.lifecycle is not Lifecycle.FLOCKING
-                    and self.clock.monotonic() - self._last_pub >= 0.9 * period):
+            # While flocking the control loop publishes after each tick (exact time stamps):
+            # nothing to do here until the lifecycle changes (no wake-up per period).
+            if self.s.lifecycle is Lifecycle.FLOCKING:
+                self._lifecycle_changed.clear()
+                await self._lifecycle_changed.wait()
+                continue
+            if self.clock.monotonic() - self._last_pub >= 0.9 * period:
                 # The position as measured now: states without a tick (take-off waits for the
                 # climb) would otherwise publish a frozen position that then jumps metres (the
                 # neighbours' speed gate refused every such jump: docs/reliability.md).
@@ -297,6 +306,7 @@ class Agent:
         if lc is not self.s.lifecycle:
             log.debug("agent %d: publishing %s (was %s)", self.id, lc.name, self.s.lifecycle.name)
             self.s.lifecycle = lc
+            self._lifecycle_changed.set()
             self._publish()
 
     def _fix_age_s(self) -> float:
@@ -621,7 +631,7 @@ class Agent:
         transit = self._join_transit(pos, nbrs)
         out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, 1.0 / a.control_rate_hz,
                             self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s,
-                            steering=self.steering, center0_m=Steering.center0(self.table.pos0),
+                            steering=self.steering, center0_m=self._center0(),
                             transit_m_s=transit if transit.any() else None)
         self.s.ref_pos_m = out.ref_pos_m
         self._row.update(acc=out.accel_m_s2, n_in=out.n_neighbors, flags=list(out.flags))
@@ -662,6 +672,13 @@ class Agent:
         if ev is None and self.state is S.FLOCKING:
             self._publish()  # right after the tick, stamped with the reference's model time
         return ev
+
+    def _center0(self) -> np.ndarray | None:
+        """``Steering.center0`` of the table's p(0)s, computed again only when they change."""
+        if self.table.pos0_version != self._center0_version:
+            self._center0_version = self.table.pos0_version
+            self._center0_m = Steering.center0(self.table.pos0)
+        return self._center0_m
 
     def _join_transit(self, pos: np.ndarray, nbrs) -> np.ndarray:
         """A late joiner far from the flock flies to its nearest member until it meets it (then
@@ -892,7 +909,7 @@ class Agent:
         self._p0_epoch = ep.epoch_id
         self._p0_late = late
         self._persist_p0(ep.epoch_id, self.pos0)
-        self.table.pos0[self.id] = self.pos0
+        self.table.set_pos0(self.id, self.pos0)
         p0_wire = np.array(pos, dtype=float)  # the bus carries 3D vectors: z = own altitude
         p0_wire[:m] = self.pos0
         try:

@@ -72,6 +72,7 @@ class NeighbourTable:
         self.timeout_s = timeout_s
         self.entries: dict[int, Entry] = {}
         self.pos0: dict[int, np.ndarray] = {}
+        self.pos0_version = 0  # changes whenever ``pos0`` does (set it through the methods)
         self.epoch_id: int | None = None
         self.stale_dropped = 0
         self.out_of_order = 0
@@ -124,13 +125,19 @@ class NeighbourTable:
         if init.agent_id not in self.pos0 and len(self.pos0) >= self.max_entries:
             self.full_refused += 1
             return False
-        self.pos0[init.agent_id] = self._vec(init.pos0_enu_m)
+        self.set_pos0(init.agent_id, self._vec(init.pos0_enu_m))
         return True
+
+    def set_pos0(self, agent_id: int, pos0_m: np.ndarray) -> None:
+        """p(0) of ``agent_id`` (own included), shape (dim,)."""
+        self.pos0[agent_id] = pos0_m
+        self.pos0_version += 1
 
     def set_epoch(self, epoch_id: int) -> None:
         if epoch_id != self.epoch_id:
             self.epoch_id = epoch_id
             self.pos0.clear()
+            self.pos0_version += 1
 
     def remove(self, agent_id: int) -> None:
         self.entries.pop(agent_id, None)
