@@ -75,9 +75,9 @@ class OrphanParams:
     loss_window_s: float = 3.0
 
 
-@dataclass
+@dataclass(slots=True)
 class _Last:
-    pos_m: np.ndarray  # (3,) ENU, last known
+    pos_m: tuple[float, float, float]  # ENU, last known
     seen_s: float  # monotonic time that position was measured (receipt minus its age)
     lifecycle: Lifecycle
 
@@ -132,8 +132,10 @@ class OrphanTracker:
         with its reference's model time (about now)."""
         if st.agent_id == self.own_id:
             return
-        pos = np.asarray(st.pos_enu_m, dtype=np.float64).reshape(-1)
-        if pos.size != 3 or not np.isfinite(pos).all():
+        pos = st.pos_enu_m  # a decoded payload's tuple of floats (Python: called per state)
+        if type(pos) is not tuple:
+            pos = tuple(np.asarray(pos, dtype=np.float64).reshape(-1).tolist())
+        if len(pos) != 3 or not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])):
             return
         age = now_wall_s - st.t_s
         seen = now_s - (min(age, 1e6) if age > 0 else 0.0)  # NaN compares False: age 0
