@@ -70,6 +70,9 @@ def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
 def cmd_agent(args: argparse.Namespace) -> int:
     import asyncio
     from flockctl.agent import load_agent_config
+    from flockctl.transport.zenoh_bus import AGENT_RUNTIME, use_runtime
+
+    use_runtime(AGENT_RUNTIME)  # one agent in this process: one Zenoh worker thread
 
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
                             state_dir=args.state_dir)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -42,7 +43,7 @@ from flockctl.frames import Datum
 from flockctl.transport._base import MAX_RAW_BYTES, BusBase
 from flockctl.transport.config import ZenohConfig
 
-__all__ = ["AGENT_POLL_S", "ZenohBus", "zenoh_config"]
+__all__ = ["AGENT_POLL_S", "AGENT_RUNTIME", "ZenohBus", "use_runtime", "zenoh_config"]
 
 logger = logging.getLogger(__name__)
 
@@ -59,6 +60,27 @@ _DRAIN_BATCH = 1024
 AGENT_POLL_S = 0.02
 #: Replies kept per query (p(0)s of a large swarm, from several caches).
 _MAX_REPLIES = 8192
+#: Zenoh's runtime layout for a process that hosts one agent (``flockctl agent``): the network
+#: receive and transmit work handed over to the app runtime, so one Zenoh worker thread does it
+#: all instead of four (rx-0, rx-1, tx-0, app-0). Measured: the agent process ~1 point of a core
+#: less, 20 % (docs/performance.md, "Agent process CPU"); one agent's session carries ~1000
+#: samples/s at most, far below one thread's capacity. Observers (ground station, router,
+#: relay) keep Zenoh's defaults.
+AGENT_RUNTIME = "(rx: (handover: app), tx: (handover: app))"
+_sessions_opened = False  # whether this process opened a Zenoh session (its runtime is fixed)
+
+
+def use_runtime(spec: str) -> bool:
+    """Set Zenoh's runtime layout (the ``ZENOH_RUNTIME`` environment variable, read when the
+    process opens its first session) for this process. An operator's own ``ZENOH_RUNTIME`` wins;
+    after a session was opened it is too late. Returns whether ``spec`` is now in force."""
+    current = os.environ.get("ZENOH_RUNTIME")
+    if current is not None:
+        return current == spec
+    if _sessions_opened:
+        return False
+    os.environ["ZENOH_RUNTIME"] = spec
+    return True
 
 
 def zenoh_config(config: ZenohConfig) -> zenoh.Config:
@@ -144,6 +166,8 @@ class ZenohBus(BusBase):
             self._inbox.clear()
             self._flush_scheduled = False
         zc = zenoh_config(self._config)
+        global _sessions_opened
+        _sessions_opened = True
         try:
             async with asyncio.timeout(self._config.open_timeout_s):
                 session = await asyncio.to_thread(zenoh.open, zc)

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 
@@ -243,3 +244,50 @@ async def test_defer_poll_holds_the_bus_poll_until_the_consumer_falls_silent():
         assert time.monotonic() - t1 < 4.0  # the poll ran on its own once the deferral ended
         rx.defer_poll(0.001)  # never below the poll period: no busy loop
         assert rx.drain() == 0
+
+
+_RUNTIME_PROBE = """
+import asyncio, os, sys
+from flockctl.frames import Datum
+from flockctl.transport import ZenohConfig
+from flockctl.transport.zenoh_bus import AGENT_RUNTIME, ZenohBus, use_runtime
+
+preset = os.environ.get("ZENOH_RUNTIME")
+ok = use_runtime(AGENT_RUNTIME)
+
+async def main():
+    ep = sys.argv[1]
+    router = ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False)
+    client = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
+    datum = Datum(47.4, 8.5, 488.0)
+    async with ZenohBus("alpha", None, datum, config=router), ZenohBus("alpha", 1, datum, config=client):
+        await asyncio.sleep(0.5)  # a link up: Zenoh's receive and transmit tasks running
+        names = sorted(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task"))
+    os.environ.pop("ZENOH_RUNTIME", None)
+    late = use_runtime(AGENT_RUNTIME)  # a session is open: too late, and nothing set
+    print(ok, late and "ZENOH_RUNTIME" in os.environ, " ".join(names))
+
+asyncio.run(main())
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="thread names from /proc")
+@pytest.mark.parametrize("preset", [None, "(app: (worker_threads: 1))"])
+def test_use_runtime_gives_an_agent_process_one_zenoh_worker_thread(preset):
+    """``use_runtime(AGENT_RUNTIME)`` before the first session: Zenoh's receive and transmit run
+    on its app thread (no rx-*/tx-* threads); an operator's ZENOH_RUNTIME wins (the default
+    threads then); once a session is open it is too late (False). In a fresh process: a
+    process's Zenoh runtime is fixed by its first session."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if preset is not None:
+        env["ZENOH_RUNTIME"] = preset
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    out = subprocess.run([sys.executable, "-c", _RUNTIME_PROBE, ep], env=env, capture_output=True, text=True,
+                         timeout=60, check=True).stdout.split()
+    ok, after, threads = out[0], out[1], out[2:]
+    assert "app-0" in threads
+    if preset is None:
+        assert (ok, after) == ("True", "False")
+        assert not [t for t in threads if t.startswith(("rx-", "tx-"))], threads
+    else:
+        assert (ok, after) == ("False", "False") and any(t.startswith("rx-") for t in threads), threads
