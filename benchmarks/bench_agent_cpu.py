@@ -24,6 +24,12 @@ temporary directory (``--baseline REF`` for another commit); the code measured i
 
 ``--profile DIR``: additionally attach ``py-spy record`` (a dev tool, not a dependency) to the
 current tree's agent for one extra window per phase (not counted in the CPU figures).
+
+``--breakdown``: the current tree's agent runs with thread-CPU counters around its event loop's
+callbacks and the named parts of its tick and receive path (``agent_cpu_counters.py``, loaded
+by a ``sitecustomize`` on the agent's path only); the report then lists, per phase, what each
+costs (% of a core, calls/s, us per call). The counters cost ~1 us per wrapped call: that
+session's CPU figures include them.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
 import math
 import os
 import shutil
@@ -146,9 +153,25 @@ def write_config(path: Path) -> None:
                     "[link]\nsetpoint_rate_hz = 20.0\n")
 
 
+_SITECUSTOMIZE = """import sys
+if "agent" in sys.argv and "--mavlink" in sys.argv:  # the agent process only (not sim_bridge)
+    sys.path.insert(0, {bench!r})
+    import agent_cpu_counters
+    agent_cpu_counters.start()
+"""
+
+
 async def run_session(tree: Path, label: str, out: Path, window_s: float, settle_s: float, seed: int,
-                      profile: Path | None) -> list[Phase]:
+                      profile: Path | None, breakdown: bool = False) -> list[Phase]:
     out.mkdir(parents=True, exist_ok=True)
+    counters = out / "counters.jsonl"
+    pythonpath = str(tree)
+    if breakdown:
+        site = out / "sitecustomize"
+        site.mkdir(exist_ok=True)
+        (site / "sitecustomize.py").write_text(_SITECUSTOMIZE.format(bench=str(Path(__file__).resolve().parent)))
+        pythonpath += os.pathsep + str(site)
+        os.environ["BENCH_AGENT_CPU_COUNTERS"] = str(counters)
     cfg_path = out / "swarm.toml"
     write_config(cfg_path)
     opts = SwarmOptions(vehicles=1, duration_s=1.0, out_dir=out, config=cfg_path, seed=seed,
@@ -157,7 +180,7 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
     old_pp, old_cwd = os.environ.get("PYTHONPATH"), os.getcwd()
     # The children (sim_bridge, agent: ``python -m``, which puts the working directory first on
     # sys.path) run this tree's code: both the path and the working directory are the tree.
-    os.environ["PYTHONPATH"] = str(tree)
+    os.environ["PYTHONPATH"] = pythonpath
     os.chdir(tree)
     phases: list[Phase] = []
     sw = Swarm(opts)
@@ -184,7 +207,7 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
                 pid, bpid = sw.procs[0].pid, sw.bridge.proc.pid
                 env = dict(kv.split("=", 1) for kv in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in kv)
                 ran = (Path(os.readlink(f"/proc/{pid}/cwd")), env.get("PYTHONPATH"))
-                if ran != (tree, str(tree)):
+                if ran != (tree, pythonpath):
                     raise RuntimeError(f"{label}: the agent does not run {tree} (cwd, PYTHONPATH = {ran})")
                 for k in COUNTS:
                     nb.count = k
@@ -197,6 +220,7 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
                     c1 = (time.monotonic(), proc_cpu_s(pid), proc_cpu_s(bpid), time.process_time())
                     th1 = thread_cpu_s(pid)
                     ph.t1_wall = time.time()
+                    ph.extra["mono"] = (c0[0], c1[0])
                     if sw.procs[0].returncode is not None or sw.states[0].lifecycle is not Lifecycle.FLOCKING:
                         raise RuntimeError(f"{label}: the agent left FLOCKING ({sw.states[0].lifecycle}); "
                                            f"log:\n{tail(out / 'logs' / 'agent_0.jsonl')}")
@@ -224,11 +248,15 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
                         ph.extra["profile"] = str(dest)
                 task.cancel()
     finally:
+        os.environ.pop("BENCH_AGENT_CPU_COUNTERS", None)
         os.chdir(old_cwd)
         if old_pp is None:
             os.environ.pop("PYTHONPATH", None)
         else:
             os.environ["PYTHONPATH"] = old_pp
+    if breakdown:
+        for ph in phases:
+            ph.extra["breakdown"] = counter_rows(counters, *ph.extra["mono"])
     rec = read_record(out / "records" / "agent_0.csv")
     wall = rec["wall_s"]
     for ph in phases:
@@ -237,6 +265,23 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
         ph.n_known = float(np.mean(rec["n_known"][sel])) if sel.any() else math.nan
         ph.n_in = float(np.mean(rec["n_neighbors"][sel])) if sel.any() else math.nan
     return phases
+
+
+def counter_rows(path: Path, t0: float, t1: float) -> list[tuple[float, float, float, str]]:
+    """(% of a core, calls/s, us per call, name) of each counter over [t0, t1], from the
+    counters' snapshots nearest inside the window; biggest first."""
+    snaps = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    inside = [s for s in snaps if t0 <= s["t"] <= t1]
+    if len(inside) < 2:
+        return []
+    a, b = inside[0], inside[-1]
+    dt = b["t"] - a["t"]
+    rows = []
+    for k, v in b["cpu"].items():
+        d, n = v - a["cpu"].get(k, 0.0), b["calls"][k] - a["calls"].get(k, 0)
+        if n:
+            rows.append((100 * d / dt, n / dt, 1e6 * d / n, k))
+    return sorted(rows, reverse=True)
 
 
 def archive_tree(ref: str, dest: Path) -> str:
@@ -268,6 +313,14 @@ def report(phases: list[Phase], trees: dict[str, str], load: tuple, wall_s: floa
     print("  per thread (% of one core; thread id - pid, name): ")
     for ph in phases:
         print(f"  {ph.tree:<9}{ph.neighbours:>4}  " + ", ".join(f"{c:.1f} {n}[{t}]" for c, t, n in ph.extra["threads"][:10]))
+    for ph in phases:
+        rows = ph.extra.get("breakdown")
+        if rows:
+            print()
+            print(f"  {ph.tree} K = {ph.neighbours}: the agent's main thread by part (thread CPU, counters included;")
+            print("  parts nest: a tick's parts are inside 'task _run_agent'; '_run_once (all)' is the whole loop)")
+            for pct, rate, us, name in rows[:24]:
+                print(f"    {pct:6.2f} %  {rate:7.1f}/s  {us:8.1f} us  {name}")
     labels = list(trees)
     if len(labels) == 2:
         print()
@@ -291,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--tree", type=Path, default=REPO, help="the tree measured as 'current' (default: this one)")
     ap.add_argument("--profile", type=Path, help="py-spy raw profiles of the current agent here")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="thread-CPU counters by part inside the current agent (their overhead included)")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -317,7 +372,8 @@ def main(argv: list[str] | None = None) -> int:
             for label, tree in trees.items():
                 try:
                     phases += asyncio.run(run_session(tree, label, out / f"{label}_{r}", args.window, args.settle,
-                                                      args.seed + r, args.profile if label == "current" else None))
+                                                      args.seed + r, args.profile if label == "current" else None,
+                                                      args.breakdown and label == "current"))
                 except* (RuntimeError, TimeoutError) as eg:
                     failed.extend(eg.exceptions)
                 if failed:
