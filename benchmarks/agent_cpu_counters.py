@@ -19,6 +19,7 @@ import asyncio.base_events
 import asyncio.events
 import collections
 import importlib
+import itertools
 import json
 import os
 import selectors
@@ -40,7 +41,7 @@ PARTS = (
     ("flockctl.agent.table", "NeighbourTable", "arrays"),
     ("flockctl.agent.table", "NeighbourTable", "update_state"),
     ("flockctl.agent.orphans", "OrphanTracker", "observe_state"),
-    ("flockctl.autopilot.pymavlink_link", "PymavlinkLink", "_on_bytes"),
+    ("flockctl.autopilot.pymavlink_link", "PymavlinkLink", "_handle"),
     ("flockctl.autopilot.pymavlink_link", "PymavlinkLink", "_send_setpoint"),
     ("flockctl.autopilot._core", "LinkCore", "telemetry"),
     ("flockctl.transport.zenoh_bus", "ZenohBus", "drain"),
@@ -97,27 +98,28 @@ def _install_loop() -> None:
 
 
 def _install_parts(pending: list) -> list:
+    """Wrap the parts whose module is imported (completely: its class or function is there);
+    returns the others."""
     left = []
     for mod, cls, fn in pending:
         m = sys.modules.get(mod)
-        if m is None:
+        owner = None if m is None else (getattr(m, cls, None) if cls else m)
+        if owner is None or not hasattr(owner, fn):
             left.append((mod, cls, fn))
             continue
-        owner = getattr(m, cls, None) if cls else m
-        if owner is not None and hasattr(owner, fn):  # renamed meanwhile: not counted
-            setattr(owner, fn, _count(f"{cls or mod.rsplit('.', 1)[-1]}.{fn}", getattr(owner, fn)))
+        setattr(owner, fn, _count(f"{cls or mod.rsplit('.', 1)[-1]}.{fn}", getattr(owner, fn)))
     return left
 
 
 def _run() -> None:
     pending = list(PARTS)
-    while True:
-        time.sleep(0.2 if pending else 1.0)
-        if pending:
+    for n in itertools.count(1):
+        time.sleep(0.2)
+        if pending and n <= 100:  # what is still missing after 20 s does not exist here
             pending = _install_parts(pending)
-            continue
-        with open(OUT, "a") as fh:  # noqa: PTH123 - a dev tool
-            fh.write(json.dumps({"t": time.monotonic(), "cpu": dict(_cpu), "calls": dict(_calls)}) + "\n")
+        if n % 5 == 0:
+            with open(OUT, "a") as fh:  # noqa: PTH123 - a dev tool
+                fh.write(json.dumps({"t": time.monotonic(), "cpu": dict(_cpu), "calls": dict(_calls)}) + "\n")
 
 
 def start() -> None:
