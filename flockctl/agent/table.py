@@ -18,22 +18,16 @@ from flockctl.transport import AgentState, InitialPosition, Lifecycle
 FLYING = (Lifecycle.FLOCKING, Lifecycle.READY, Lifecycle.HOLD, Lifecycle.TAKEOFF, Lifecycle.RTL)
 
 
-Vec = tuple[float, ...]
-
-
-@dataclass(slots=True)
+@dataclass
 class Entry:
-    """One neighbour's latest state. Vectors are tuples of Python floats: an entry is made per
-    received state (1000/s at 50 neighbours), the arrays once per tick (:meth:`arrays`)."""
-
     agent_id: int
     seq: int
     t_s: float  # sender's swarm-clock stamp
-    pos_m: Vec  # measured, shared ENU frame, (3,) (z = 0 if the sender is 2D)
-    ref_m: Vec | None  # the law's reference position (dim,), if the sender has one
+    pos_m: np.ndarray  # measured, shared ENU frame, (3,) (z = 0 if the sender is 2D)
+    ref_m: np.ndarray | None  # the law's reference position, if the sender has one
     lifecycle: Lifecycle
     received_s: float  # our monotonic clock
-    ref_vel_m_s: Vec | None = None  # rate of the reference (dim,), from its last two samples
+    ref_vel_m_s: np.ndarray | None = None  # rate of the reference, from its last two samples
 
 
 @dataclass(frozen=True)
@@ -94,18 +88,6 @@ class NeighbourTable:
         out[: a.shape[0]] = a
         return out
 
-    @staticmethod
-    def _tup(v, dim: int) -> Vec:
-        """``v`` as ``dim`` Python floats (cut, or padded with zeros)."""
-        if type(v) is not tuple:
-            v = tuple(np.asarray(v, dtype=np.float64).reshape(-1).tolist())
-        n = len(v)
-        if n == dim:
-            return tuple(map(float, v))
-        if n > dim:
-            return tuple(map(float, v[:dim]))
-        return (*map(float, v), *(0.0,) * (dim - n))
-
     def update_state(self, st: AgentState, now_s: float) -> bool:
         if st.agent_id == self.own_id:
             return False
@@ -121,19 +103,19 @@ class NeighbourTable:
                 self.out_of_order += 1
                 return False
             old = None
-        ref = None if st.ref_enu_m is None else self._tup(st.ref_enu_m, self.dim)
+        ref = None if st.ref_enu_m is None else self._vec(st.ref_enu_m)
         rate = None
         if ref is not None and old is not None and old.ref_m is not None:
             gap = st.t_s - old.t_s
             if gap < 0.005:  # a re-send of the same reference sample: keep the estimate
                 rate = old.ref_vel_m_s
             elif gap <= 1.0:
-                rate = tuple([(a - b) / gap for a, b in zip(ref, old.ref_m)])
-                speed = math.sqrt(sum([r * r for r in rate]))
-                if not math.isfinite(speed) or speed > self.max_ref_speed_m_s:
+                rate = (ref - old.ref_m) / gap
+                speed = math.sqrt(rate.dot(rate))  # np.linalg.norm's own computation, less its overhead
+                if not np.isfinite(speed) or speed > self.max_ref_speed_m_s:
                     rate = None
         self.entries[st.agent_id] = Entry(
-            st.agent_id, st.seq, st.t_s, self._tup(st.pos_enu_m, 3), ref, st.lifecycle, now_s, rate,
+            st.agent_id, st.seq, st.t_s, self._vec(st.pos_enu_m, 3), ref, st.lifecycle, now_s, rate,
         )
         return True
 
