@@ -62,10 +62,10 @@ AGENT_POLL_S = 0.02
 _MAX_REPLIES = 8192
 #: Zenoh's runtime layout for a process that hosts one agent (``flockctl agent``): the network
 #: receive and transmit work handed over to the app runtime, so one Zenoh worker thread does it
-#: all instead of four (rx-0, rx-1, tx-0, app-0). Measured: the agent process ~1 point of a core
-#: less, 20 % (docs/performance.md, "Agent process CPU"); one agent's session carries ~1000
-#: samples/s at most, far below one thread's capacity. Observers (ground station, router,
-#: relay) keep Zenoh's defaults.
+#: all instead of four (rx-0, rx-1, tx-0, app-0). Measured on a quiet machine: the agent process
+#: ~1 point of a core less (~20 %; within the noise on a loaded one: docs/performance.md, "Agent
+#: process CPU"); one agent's session carries ~1000 samples/s, far below one thread's capacity.
+#: Observers (ground station, router, relay) keep Zenoh's defaults.
 AGENT_RUNTIME = "(rx: (handover: app), tx: (handover: app))"
 _sessions_opened = False  # whether this process opened a Zenoh session (its runtime is fixed)
 
