@@ -75,6 +75,12 @@ def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
 def cmd_agent(args: argparse.Namespace) -> int:
     import asyncio
     from flockctl.agent import load_agent_config
+    from flockctl.transport.zenoh_bus import AGENT_RUNTIME, use_runtime
+
+    if not isinstance(args.id, list) or len(args.id) == 1:
+        # one agent in this process: one Zenoh worker thread (docs/zenoh.md); a process hosting
+        # many agents keeps Zenoh's defaults (measure before changing that)
+        use_runtime(AGENT_RUNTIME)
 
     targets = _agent_targets(args)
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
