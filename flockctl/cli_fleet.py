@@ -77,12 +77,11 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from flockctl.agent import load_agent_config
     from flockctl.transport.zenoh_bus import AGENT_RUNTIME, use_runtime
 
-    if not isinstance(args.id, list) or len(args.id) == 1:
+    targets = _agent_targets(args)
+    if len(targets) == 1:
         # one agent in this process: one Zenoh worker thread (docs/zenoh.md); a process hosting
         # many agents keeps Zenoh's defaults (measure before changing that)
         use_runtime(AGENT_RUNTIME)
-
-    targets = _agent_targets(args)
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
                             state_dir=args.state_dir)
     cfg = _security_overrides(_zenoh_overrides(cfg, args), args)
