@@ -1,6 +1,7 @@
 """The C kernel (flockctl._ckernel, built at install, optional) is pinned to the numpy Flock on the
 same trajectories as the numba kernel is (the cases and tolerances of test_fast.py), to the numba
-kernel number for number, and refuses bad input with a clear error. numpy stays the reference.
+kernel number for number, and refuses bad input (the trajectories against numpy: test_fast.py's
+``test_same_trajectories_as_numpy``, parametrized over both kernels) with a clear error. numpy stays the reference.
 Skipped where the extension is not built."""
 
 import subprocess
@@ -8,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from flock_samples import numpy_samples
 
 from flockctl import ckernel, fast
 from flockctl.errors import ParameterError
@@ -16,32 +18,6 @@ from flockctl.sim import SimConfig, initial_conditions, run, run_many
 
 needs_c = pytest.mark.skipif(not ckernel.available(), reason=ckernel.CKERNEL_ERROR or "")
 needs_numba = pytest.mark.skipif(not fast.available(), reason=fast.NUMBA_ERROR or "")
-
-
-def numpy_samples(pos, vel, p, steps, every, groups=None):
-    f = Flock(pos, vel, p, groups=groups)
-    P, V = [f.pos.copy()], [f.vel.copy()]
-    for k in range(steps):
-        f.step()
-        if (k + 1) % every == 0:
-            P.append(f.pos.copy())
-            V.append(f.vel.copy())
-    return np.array(P), np.array(V)
-
-
-@needs_c
-@pytest.mark.parametrize("model", ["position", "nothreshold", "posvel"])
-@pytest.mark.parametrize("n,m", [(30, 2), (150, 2), (40, 3)])  # all pairs / cell list; 2D, 3D
-def test_same_trajectories_as_numpy(model, n, m):
-    p = ModelParams(model=model)
-    pos, vel = initial_conditions(SimConfig(agents=n, dim=m), np.random.default_rng(n))
-    P, V = ckernel.run_flock(pos, vel, p, 600, 20)
-    Pn, Vn = numpy_samples(pos, vel, p, 600, 20)
-    assert P.shape == Pn.shape == (31, n, m)
-    tol = 1e-8 if model == "posvel" else 1e-11  # posvel amplifies rounding faster
-    np.testing.assert_allclose(P, Pn, rtol=0, atol=tol)
-    np.testing.assert_allclose(V, Vn, rtol=0, atol=tol)
-    assert np.abs(Pn[-1] - Pn[0]).max() > 0.5  # the flock did move
 
 
 @needs_c

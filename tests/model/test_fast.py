@@ -1,36 +1,32 @@
 """The compiled integrator (flockctl.fast, the [fast] extra) is pinned to the numpy Flock on the
-same trajectories; numpy stays the reference. Skipped where numba is absent."""
+same trajectories (and the C kernel beside it, where a test names both); numpy stays the
+reference. Skipped where a kernel is absent."""
 
 import numpy as np
 import pytest
 
-from flockctl import fast
+from flock_samples import numpy_samples
+
+from flockctl import ckernel, fast
 from flockctl.errors import ParameterError
-from flockctl.model import Flock, ModelParams
+from flockctl.model import ModelParams
 from flockctl.model.metrics import flock_metrics, flock_metrics_series
 from flockctl.sim import SimConfig, initial_conditions, run, run_many
 
 needs_numba = pytest.mark.skipif(not fast.available(), reason=fast.NUMBA_ERROR or "")
+needs_c = pytest.mark.skipif(not ckernel.available(), reason=ckernel.CKERNEL_ERROR or "")
+#: the compiled kernels, each pinned to numpy on the same cases
+KERNELS = [pytest.param(fast, marks=needs_numba, id="numba"),
+           pytest.param(ckernel, marks=needs_c, id="c")]
 
 
-def numpy_samples(pos, vel, p, steps, every, groups=None):
-    f = Flock(pos, vel, p, groups=groups)
-    P, V = [f.pos.copy()], [f.vel.copy()]
-    for k in range(steps):
-        f.step()
-        if (k + 1) % every == 0:
-            P.append(f.pos.copy())
-            V.append(f.vel.copy())
-    return np.array(P), np.array(V)
-
-
-@needs_numba
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("model", ["position", "nothreshold", "posvel"])
 @pytest.mark.parametrize("n,m", [(30, 2), (150, 2), (40, 3)])  # all pairs / cell list; 2D, 3D
-def test_same_trajectories_as_numpy(model, n, m):
+def test_same_trajectories_as_numpy(kernel, model, n, m):
     p = ModelParams(model=model)
     pos, vel = initial_conditions(SimConfig(agents=n, dim=m), np.random.default_rng(n))
-    P, V = fast.run_flock(pos, vel, p, 600, 20)
+    P, V = kernel.run_flock(pos, vel, p, 600, 20)
     Pn, Vn = numpy_samples(pos, vel, p, 600, 20)
     assert P.shape == Pn.shape == (31, n, m)
     tol = 1e-8 if model == "posvel" else 1e-11  # posvel amplifies rounding faster
