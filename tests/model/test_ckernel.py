@@ -35,22 +35,6 @@ def test_same_numbers_as_the_numba_kernel(model, n, m, n_group):
 
 
 @needs_c
-def test_ensemble_groups_do_not_interact_and_coincident_agents_stay_finite():
-    p = ModelParams()
-    pos, vel = initial_conditions(SimConfig(agents=20), np.random.default_rng(3))
-    pos[1] = pos[0]  # a coincident pair: the bounded direction guard, never NaN
-    both_p = np.concatenate([pos, pos + 0.0])  # two identical flocks, overlapping in space
-    both_v = np.concatenate([vel, vel])
-    P, _ = ckernel.run_flock(both_p, both_v, p, 300, 50, n_group=20)
-    one, _ = ckernel.run_flock(pos, vel, p, 300, 50)
-    assert np.isfinite(P).all()
-    np.testing.assert_array_equal(P[:, :20], one)
-    np.testing.assert_array_equal(P[:, 20:], one)
-    Pn, _ = numpy_samples(both_p, both_v, p, 300, 50, groups=np.repeat([0, 1], 20))
-    np.testing.assert_allclose(P, Pn, atol=1e-11)
-
-
-@needs_c
 @pytest.mark.parametrize("case", ["crowded", "sparse"])
 def test_work_arrays_grow_and_still_match_numpy(case):
     """More than 32 neighbours per agent (the rows widen, the step is redone), and a cloud so

@@ -35,15 +35,15 @@ def test_same_trajectories_as_numpy(kernel, model, n, m):
     assert np.abs(Pn[-1] - Pn[0]).max() > 0.5  # the flock did move
 
 
-@needs_numba
-def test_ensemble_groups_do_not_interact_and_coincident_agents_stay_finite():
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_ensemble_groups_do_not_interact_and_coincident_agents_stay_finite(kernel):
     p = ModelParams()
     pos, vel = initial_conditions(SimConfig(agents=20), np.random.default_rng(3))
     pos[1] = pos[0]  # a coincident pair: the bounded direction guard, never NaN
     both_p = np.concatenate([pos, pos + 0.0])  # two identical flocks, overlapping in space
     both_v = np.concatenate([vel, vel])
-    P, _ = fast.run_flock(both_p, both_v, p, 300, 50, n_group=20)
-    one, _ = fast.run_flock(pos, vel, p, 300, 50)
+    P, _ = kernel.run_flock(both_p, both_v, p, 300, 50, n_group=20)
+    one, _ = kernel.run_flock(pos, vel, p, 300, 50)
     assert np.isfinite(P).all()
     np.testing.assert_array_equal(P[:, :20], one)
     np.testing.assert_array_equal(P[:, 20:], one)
