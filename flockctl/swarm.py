@@ -398,8 +398,8 @@ class Swarm:
 
             self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
         self._stack.push_async_callback(self._stop_agents)
-        for group in self.host_groups():
-            await self.start_agents(group)
+        for group in self.host_groups():  # one id: start_agent, the hook subclasses override
+            await (self.start_agent(group[0]) if len(group) == 1 else self.start_agents(group))
         return self
 
     def host_groups(self) -> list[tuple[int, ...]]:
