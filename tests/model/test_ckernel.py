@@ -14,7 +14,7 @@ from flock_samples import numpy_samples
 from flockctl import ckernel, fast
 from flockctl.errors import ParameterError
 from flockctl.model import Flock, ModelParams
-from flockctl.sim import SimConfig, initial_conditions, run, run_many
+from flockctl.sim import SimConfig, initial_conditions, run
 
 needs_c = pytest.mark.skipif(not ckernel.available(), reason=ckernel.CKERNEL_ERROR or "")
 needs_numba = pytest.mark.skipif(not fast.available(), reason=fast.NUMBA_ERROR or "")
@@ -65,18 +65,6 @@ def test_progress_chunks_give_the_same_numbers():
     assert len(seen) > 1 and seen[-1] == (9_000, 9_000)
     np.testing.assert_array_equal(P, P1)
     np.testing.assert_array_equal(V, V1)
-
-
-@needs_c
-def test_sim_kernel_c_equals_numpy():
-    cfgs = [SimConfig(agents=24, duration_s=8.0, seed=s) for s in (1, 2)]
-    a = run_many(cfgs, kernel="c")
-    b = run_many(cfgs)
-    for ra, rb in zip(a, b):
-        np.testing.assert_array_equal(ra.t, rb.t)
-        np.testing.assert_allclose(ra.pos, rb.pos, atol=1e-11)
-        for k, v in rb.summary().items():
-            assert ra.summary()[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
 
 
 def test_c_kernel_refuses_what_it_does_not_cover():

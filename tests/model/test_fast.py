@@ -51,10 +51,11 @@ def test_ensemble_groups_do_not_interact_and_coincident_agents_stay_finite(kerne
     np.testing.assert_allclose(P, Pn, atol=1e-11)
 
 
-@needs_numba
-def test_sim_kernel_numba_equals_numpy():
+@pytest.mark.parametrize("name", [pytest.param("numba", marks=needs_numba),
+                                  pytest.param("c", marks=needs_c)])
+def test_sim_kernel_equals_numpy(name):
     cfgs = [SimConfig(agents=24, duration_s=8.0, seed=s) for s in (1, 2)]
-    a = run_many(cfgs, kernel="numba")
+    a = run_many(cfgs, kernel=name)
     b = run_many(cfgs)
     for ra, rb in zip(a, b):
         np.testing.assert_array_equal(ra.t, rb.t)
