@@ -14,7 +14,7 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 log = logging.getLogger("flockctl")
 
@@ -148,15 +148,10 @@ class _Host:
 
     def __init__(self) -> None:
         self.agents: dict[int, Any] = {}
-        self.on_hup: list[Callable[[], None]] = []
 
     def set_muted(self, muted: bool) -> None:
         for agent in self.agents.values():
             agent.set_muted(muted)
-
-    def hup(self) -> None:
-        for fn in self.on_hup:
-            fn()
 
 
 async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_source: str = "direct",
@@ -168,7 +163,8 @@ async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_sou
     --agents-per-process``) each run ``_run_agent`` unchanged: their own autopilot link, their own
     Zenoh session and bus, their own tasks, sharing this process's event loop (so their ticks
     take turns on one core), Zenoh's runtime threads and the signals: SIGTERM / SIGINT stop them
-    all, SIGUSR1 / SIGUSR2 mute / unmute them all (--bus-faults: one agent only). One agent's failure does not stop the others."""
+    all, SIGUSR1 / SIGUSR2 mute / unmute them all (--bus-faults: one agent only). One agent's
+    failure does not stop the others."""
     import asyncio
     import signal
 
@@ -180,8 +176,6 @@ async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_sou
     # SIGUSR1 / SIGUSR2: mute / unmute the agents' bus traffic (a lost network, for tests)
     loop.add_signal_handler(signal.SIGUSR1, host.set_muted, True)
     loop.add_signal_handler(signal.SIGUSR2, host.set_muted, False)
-    if bus_faults is not None:  # chaos tests: SIGHUP re-reads the fault file (else: as ever)
-        loop.add_signal_handler(signal.SIGHUP, host.hup)
     if len(targets) == 1:
         (agent_id, url), = targets
         return await _run_agent(agent_id, cfg, url, kind, state_source, bus_faults, host)
@@ -215,6 +209,7 @@ async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_sou
 async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct",
                      bus_faults: Path | None = None, host: _Host | None = None) -> int:
     import asyncio
+    import signal
     from flockctl.agent import Agent
     from flockctl.autopilot import open_link
     from flockctl.security import bus_options
@@ -252,7 +247,8 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
                 agent = host.agents[agent_id] = Agent(agent_id, cfg, link, bus)
                 if bus_faults is not None:  # chaos tests: receive-path faults, re-read on SIGHUP
                     _apply_bus_faults(bus, bus_faults)
-                    host.on_hup.append(lambda: _apply_bus_faults(bus, bus_faults))
+                    asyncio.get_running_loop().add_signal_handler(
+                        signal.SIGHUP, _apply_bus_faults, bus, bus_faults)
                 try:
                     code = await agent.run()
                 finally:
