@@ -899,7 +899,9 @@ class Commander:
         return float(self.params["COM_SPOOLUP_TIME"]) + 0.75 * float(self.params["MPC_TKO_RAMP_T"])
 
     def _landed_state(self, on_ground: bool) -> None:
-        if on_ground:
+        # PX4's land detector: "when not armed, consider to be landed" (a killed vehicle still
+        # falling says ON_GROUND; an agent must not read it as a vehicle to fly)
+        if on_ground or not self.armed:
             self.landed_state = LANDED_ON_GROUND
         elif self.mode == Mode.AUTO_TAKEOFF:
             self.landed_state = LANDED_TAKEOFF

@@ -61,6 +61,9 @@ async def test_arming_rules_and_takeoff_altitude_semantics(ports, raw_client_fac
         await cl.wait_statustext("Already higher than takeoff altitude")
         # kill = forced disarm in flight: motors stop, vehicle falls
         assert (await cl.command(1, 400, 0, 21196)).result == 0
+        # PX4's land detector says landed as soon as it is disarmed, still falling or not
+        await cl.wait_type("EXTENDED_SYS_STATE", landed_state=1)
+        assert bridge.truth().pos_enu_m[0, 2] > 1.0
         async with asyncio.timeout(5):
             while bridge.truth().pos_enu_m[0, 2] > 0.0:
                 await asyncio.sleep(0.01)
