@@ -72,6 +72,13 @@ _TRUTH = {
     "properties": {"t_s": {"type": "number"}, "vehicles": {"type": "array"}},
 }
 _LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+#: An agent's LocationFix as ``json.dumps`` writes its dict (``_fix``), formatted directly: one
+#: per received state, ~4x cheaper. Finite floats only (``%r`` is json's float repr).
+_AGENT_FIX = ('{"timestamp": {"sec": %d, "nsec": %d}, "frame_id": "agent_%d", "latitude": %r, '
+              '"longitude": %r, "altitude": %r, "position_covariance": [0.0, 0.0, 0.0, 0.0, 0.0, '
+              '0.0, 0.0, 0.0, 0.0], "position_covariance_type": 0}')
+_UNDECODED = object()  # tap() without the bus's decoded message
+_AUTH_FLAG = 0x04  # security.auth.AUTH_FLAG (a wire constant; not imported: it needs cryptography)
 
 
 def _local_geodetic(datum: Datum):
@@ -123,6 +130,7 @@ class Recorder:
                             ("flockctl.SimTruth", _TRUTH))
         }
         self._channels: dict[str, int] = {}
+        self._fix_topics: dict[int, str] = {}
         self._seq: dict[int, int] = {}
         self._queue: collections.deque = collections.deque()
         self._lock = threading.Lock()
@@ -131,9 +139,15 @@ class Recorder:
         self.messages = 0
 
     # ------------------------------------------------------------------ inputs (any thread)
-    def tap(self, key: str, data: bytes, sent: bool = False) -> None:
-        """A raw bus payload (the NeighborBus tap): queued with its receive time."""
-        self._queue.append(("raw", key, bytes(data), time.time_ns()))
+    def tap(self, key: str, data: bytes, sent: bool = False, msg: Any = _UNDECODED) -> None:
+        """A raw bus payload (the NeighborBus tap): queued with its receive time. ``msg``: for a
+        received payload, the message the bus decoded from ``data`` (None: invalid) with the
+        recorder's swarm, datum and dims; without it (or for a sent one) the recorder decodes a
+        state's payload itself."""
+        if sent or msg is _UNDECODED:
+            self._queue.append(("raw", key, bytes(data), time.time_ns()))
+        else:
+            self._queue.append(("decoded", key, (bytes(data), msg), time.time_ns()))
 
     def log_event(self, text: str, level: str = "info", name: str = "gcs") -> None:
         self._queue.append(("log", name, (text, level), time.time_ns()))
@@ -184,8 +198,10 @@ class Recorder:
             while q:
                 kind, a, b, t_ns = q.popleft()
                 try:
-                    if kind == "raw":
-                        self._raw(a, b, t_ns)
+                    if kind == "decoded":
+                        self._raw(a, *b, t_ns)
+                    elif kind == "raw":
+                        self._raw(a, b, _UNDECODED, t_ns)
                     elif kind == "log":
                         text, level = b
                         body = {"timestamp": _stamp(t_ns), "level": _LEVEL.get(level, 2),
@@ -200,21 +216,34 @@ class Recorder:
                     log.exception("recorder: could not write a %s record", kind)
             self._fh.flush()
 
-    def _raw(self, key: str, data: bytes, t_ns: int) -> None:
-        pub_ns = None
-        msg = None
-        try:
-            msg = self._codec.decode(data)
-        except PayloadError:
-            pass
-        if isinstance(msg, AgentState) and key.endswith(f"/state/{msg.agent_id}"):
-            pub_ns = int(msg.t_s * 1e9) if math.isfinite(msg.t_s) and msg.t_s > 0 else None
-        self._write(key, RAW_ENCODING, None, data, t_ns, pub_ns)
-        if isinstance(msg, AgentState) and key.endswith(f"/state/{msg.agent_id}"):
-            p = list(msg.pos_enu_m) + [0.0] * (3 - len(msg.pos_enu_m))
-            lat, lon, alt = self._to_wgs84(p)
-            self._fix(f"/agents/{msg.agent_id}/fix", t_ns, lat, lon, alt,
-                      frame=f"agent_{msg.agent_id}")
+    def _raw(self, key: str, data: bytes, msg: Any, t_ns: int) -> None:
+        if len(data) > 2 and data[2] & _AUTH_FLAG:
+            msg = None  # a sealed payload: kept raw only (the recorder holds no keys)
+        elif msg is _UNDECODED:
+            msg = None
+            if "/state/" in key:  # only a state makes a fix: nothing else is decoded
+                try:
+                    msg = self._codec.decode(data)
+                except PayloadError:
+                    pass
+        if type(msg) is not AgentState or not key.endswith(f"/state/{msg.agent_id}"):
+            self._write(key, RAW_ENCODING, None, data, t_ns)
+            return
+        t_s = msg.t_s
+        self._write(key, RAW_ENCODING, None, data, t_ns,
+                    int(t_s * 1e9) if math.isfinite(t_s) and t_s > 0 else None)
+        p = msg.pos_enu_m
+        lat, lon, alt = self._to_wgs84(p if len(p) == 3 else [*p, 0.0, 0.0, 0.0][:3])
+        aid = msg.agent_id
+        topic = self._fix_topics.get(aid)
+        if topic is None:
+            topic = self._fix_topics[aid] = f"/agents/{aid}/fix"
+        if math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt):
+            body = (_AGENT_FIX % (t_ns // 1_000_000_000, t_ns % 1_000_000_000, aid,
+                                  float(lat), float(lon), float(alt))).encode()
+            self._write(topic, "json", "foxglove.LocationFix", body, t_ns)
+        else:  # never from a decoded state (its positions are bounded): json's NaN spelling
+            self._fix(topic, t_ns, lat, lon, alt, frame=f"agent_{aid}")
 
     async def _run(self) -> None:
         while True:

@@ -206,7 +206,7 @@ class BusBase:
         self._datum_mismatch = 0
         self._duplicates = 0
         self._overflow = 0
-        self._taps: tuple[Callable[[str, bytes, bool], None], ...] = ()
+        self._taps: tuple[Callable[[str, bytes, bool, Message | None], None], ...] = ()
         self._faulty: FaultyInbox | None = None  # set_faults
 
     # ------------------------------------------------------------------ adapter hooks
@@ -266,16 +266,19 @@ class BusBase:
         # direct: everything (digests are counted and ignored); digest: everything but state/*
         return self._state_source == "direct" or self._keys.segment_kind(key) is not MessageKind.STATE
 
-    def add_tap(self, tap: Callable[[str, bytes, bool], None]) -> None:
-        """Also hand every raw payload to ``tap(key, data, sent)``: each one received (valid or
-        not, before decoding; on the transport's thread, so it must only queue) and each one this
-        bus sends (``sent`` True). The ground station's recorder uses it."""
+    def add_tap(self, tap: Callable[[str, bytes, bool, Message | None], None]) -> None:
+        """Also hand every raw payload to ``tap(key, data, sent, msg)``: each one received (valid
+        or not; on the transport's thread, so it must only queue) and each one this bus sends
+        (``sent`` True). ``msg``: for a received payload, the message this bus decoded from
+        ``data`` (None: invalid for it), so a tap need not decode it again; None for a sent one
+        (the message it was encoded from is not what the wire holds: float32 positions). The
+        ground station's recorder uses it."""
         self._taps = (*self._taps, tap)
 
-    def _tap(self, key: str, data: bytes, sent: bool) -> None:
+    def _tap(self, key: str, data: bytes, sent: bool, msg: Message | None) -> None:
         for tap in self._taps:
             try:
-                tap(key, data, sent)
+                tap(key, data, sent, msg)
             except Exception:  # noqa: BLE001 - a recorder never breaks the bus
                 logger.exception("bus tap failed")
 
@@ -336,7 +339,7 @@ class BusBase:
             data = self._seal(self._codec.encode(state))
             self._put(self._keys.state(state.agent_id), data, reliable=False)
             if self._taps:
-                self._tap(self._keys.state(state.agent_id), data, True)
+                self._tap(self._keys.state(state.agent_id), data, True, None)
         except (PayloadError, BusError) as exc:
             self._rlog.warning("state-publish", "state not published: %s", exc)
             return False
@@ -351,7 +354,7 @@ class BusBase:
         self._put(key, data, reliable=True)
         self._published[kind_of(msg)] += 1
         if self._taps:
-            self._tap(key, data, True)
+            self._tap(key, data, True, None)
         return data
 
     def publish_initial(self, initial: InitialPosition) -> None:
@@ -375,7 +378,7 @@ class BusBase:
             data = self._seal(self._codec.encode(digest))
             self._put(self._keys.digest, data, reliable=False)
             if self._taps:
-                self._tap(self._keys.digest, data, True)
+                self._tap(self._keys.digest, data, True, None)
         except (PayloadError, BusError) as exc:
             self._rlog.warning("digest-publish", "digest not published: %s", exc)
             return False
@@ -469,9 +472,9 @@ class BusBase:
         return kind, _Rx(msg, sent_unix_s, verified, bytes(data))
 
     def _handle_raw(self, key: str, data: bytes) -> None:
-        if self._taps:
-            self._tap(key, data, False)
         kind, result = self._decode_for_key(key, data)
+        if self._taps:
+            self._tap(key, data, False, getattr(result, "msg", None))
         self._handle_decoded(key, kind, result)
 
     def set_faults(self, faults: BusFaults) -> None:

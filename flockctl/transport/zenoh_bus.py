@@ -373,7 +373,7 @@ class ZenohBus(BusBase):
 
     def _decode_sample(self, sample: zenoh.Sample) -> tuple[str, Any, Any] | None:
         """Any thread: a PUT sample decoded for its key, ``(key, kind, message or error)``, and
-        its raw bytes handed to the taps (the recorder); None for anything else. Never raises
+        its raw bytes (and that message) handed to the taps (the recorder); None for anything else. Never raises
         (into Zenoh's thread or the loop)."""
         if sample.kind != zenoh.SampleKind.PUT:
             return None
@@ -390,8 +390,8 @@ class ZenohBus(BusBase):
                 kind, result = self._decode_for_key(key, data)
         except Exception:  # noqa: BLE001 - a malformed sample never breaks a thread or the loop
             return None
-        if self._taps and data is not None:  # the recorder: raw bytes as received
-            self._tap(key, data, False)
+        if self._taps and data is not None:  # the recorder: raw bytes as received, decoded once
+            self._tap(key, data, False, getattr(result, "msg", None))
         return key, kind, result
 
     def _flush_inbox(self) -> None:

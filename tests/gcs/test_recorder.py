@@ -16,7 +16,8 @@ import numpy as np
 from flockctl.frames import Datum
 from flockctl.gcs.recorder import RAW_ENCODING, Recorder, read_recording
 from flockctl.gcs.replay import Recording, replay_outputs
-from flockctl.transport import AgentState, Codec, Lifecycle, MemoryBus, MemoryHub, StartEpoch
+from flockctl.errors import PayloadError
+from flockctl.transport import AgentState, Codec, Lifecycle, MemoryBus, MemoryHub, StartEpoch, StateDigest
 
 DATUM = Datum(47.397742, 8.545594, 488.0)
 
@@ -58,6 +59,76 @@ async def test_bus_tap_records_everything_with_receive_times(tmp_path):
         schemas = {s.name for s in reader.get_summary().schemas.values()}
         assert "foxglove.LocationFix" in schemas
         assert sum(1 for _ in reader.iter_messages()) == len(msgs)
+
+
+async def test_the_bus_hands_the_recorder_its_decoded_state(tmp_path):
+    """A received state reaches the tap decoded once, by the bus (the recorder does not decode it
+    again); an invalid payload and a sent one come without a message."""
+    hub = MemoryHub()
+    taps = []
+    observer = MemoryBus(hub, "demo", None, DATUM)
+    observer.add_tap(lambda key, data, sent, msg: taps.append((key, data, sent, msg)))
+    st = AgentState(agent_id=3, seq=7, t_s=time.time(), pos_enu_m=(1.1, 2.2, 10.3),
+                    lifecycle=Lifecycle.FLOCKING, ref_enu_m=(1.0, 2.0, 10.0))
+    async with observer, MemoryBus(hub, "demo", 3, DATUM) as agent:
+        agent.publish_state(st)
+        hub.put("flock/demo/state/3", b"garbage")
+        observer.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time()))
+        for _ in range(100):
+            if len(taps) == 3:
+                break
+            await asyncio.sleep(0.01)
+    codec = Codec("demo", DATUM.tag, 3)
+    received = [(key, data, msg) for key, data, sent, msg in taps if not sent]
+    sent = [(key, msg) for key, _, sent, msg in taps if sent]
+    assert len(received) == 2 and sent == [("flock/demo/epoch", None)]
+    (k0, d0, m0), (k1, _, m1) = received
+    assert k0 == "flock/demo/state/3" and m0 == codec.decode(d0)
+    assert m0.seq == 7 and m0.pos_enu_m != st.pos_enu_m  # what the wire holds: float32
+    assert (k1, m1) == ("flock/demo/state/3", None)
+
+
+def test_a_decoded_tap_records_the_same_bytes_as_a_raw_one(tmp_path):
+    """The recorder fed the bus's decoded messages writes the file it writes when it decodes the
+    payloads itself, byte for byte (fixes, publish times, invalid payloads, digests); and an
+    agent's fix is the JSON of the foxglove.LocationFix dict."""
+    codec = Codec("demo", DATUM.tag, 3)
+    rng = np.random.default_rng(5)
+    t0 = 1_800_000_000.0
+    items = [("flock/demo/epoch", codec.encode(StartEpoch(epoch_id=1, t0_unix_s=t0)))]
+    for k in range(50):
+        sts = [AgentState(agent_id=i, seq=k, t_s=t0 + 0.05 * k, lifecycle=Lifecycle.FLOCKING,
+                          pos_enu_m=tuple(rng.normal(0.0, 80.0, 3).tolist()),
+                          ref_enu_m=None if i % 2 else tuple(rng.normal(0.0, 80.0, 3).tolist()))
+               for i in range(4)]
+        items += [(f"flock/demo/state/{s.agent_id}", codec.encode(s)) for s in sts]
+        items.append(("flock/demo/digest", codec.encode(StateDigest(seq=k, states=tuple(sts)))))
+    items += [("flock/demo/state/1", b"garbage"), ("flock/demo/state/2", items[1][1])]  # wrong key
+    files = []
+    for how in ("raw", "decoded"):
+        path = tmp_path / f"{how}.mcap"
+        rec = Recorder(path, "demo", DATUM)
+        for n, (key, data) in enumerate(items):
+            t_ns = int((t0 + 0.001 * n) * 1e9)
+            if how == "raw":
+                rec._queue.append(("raw", key, data, t_ns))
+            else:
+                try:
+                    msg = codec.decode(data)
+                except PayloadError:
+                    msg = None
+                if key == "flock/demo/state/2" and msg.agent_id != 2:
+                    msg = None  # what the bus makes of a state on another agent's key
+                rec._queue.append(("decoded", key, (data, msg), t_ns))
+        rec.close()
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    _, msgs = read_recording(tmp_path / "decoded.mcap")
+    fixes = [m for m in msgs if m.topic == "/agents/0/fix"]
+    assert len(fixes) == 50
+    body = json.loads(fixes[0].data)
+    assert fixes[0].data == json.dumps(body).encode()  # json.dumps of the same dict, key order too
+    assert body["frame_id"] == "agent_0" and body["position_covariance"] == [0.0] * 9
 
 
 def test_a_crash_loses_at_most_the_last_flush(tmp_path):
