@@ -101,8 +101,8 @@ class MonitorParams:
 class _Agent:
     id: int
     lifecycle: Lifecycle = Lifecycle.IDLE
-    pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    ref: np.ndarray | None = None
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)  # ENU, m (floats: one state costs no numpy)
+    ref: tuple[float, ...] | None = None
     t_s: float = math.nan
     seq: int = 0
     rx_s: float = math.nan
@@ -110,7 +110,7 @@ class _Agent:
     member_seen: bool = False  # a liveliness token was seen once (so its loss means something)
     left_s: float | None = None  # time it was judged gone
     hist: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
-    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)  # estimated, ENU, m/s
     since_s: float = math.nan  # when it entered its lifecycle state
     states: int = 0
 
@@ -253,8 +253,8 @@ class Monitor:
 
     def _on_state(self, st: AgentState, now_s: float) -> None:
         a = self._agent(st.agent_id)
-        pos = np.zeros(3)
-        pos[: len(st.pos_enu_m)] = st.pos_enu_m
+        p = st.pos_enu_m
+        pos = (float(p[0]), float(p[1]), float(p[2]) if len(p) > 2 else 0.0)
         if st.lifecycle is not a.lifecycle or a.states == 0:
             a.since_s = now_s
             if st.lifecycle is Lifecycle.FAULT:
@@ -264,7 +264,7 @@ class Monitor:
                             "without an operator command", now_s)
         a.lifecycle = st.lifecycle
         a.pos = pos
-        a.ref = None if st.ref_enu_m is None else np.asarray(st.ref_enu_m, dtype=float)
+        a.ref = None if st.ref_enu_m is None else tuple(float(x) for x in st.ref_enu_m)
         a.seq = st.seq
         a.states += 1
         t_pub = st.t_s if math.isfinite(st.t_s) else now_s
@@ -277,7 +277,9 @@ class Monitor:
         while len(a.hist) > 2 and t_pub - a.hist[1][0] >= VEL_WINDOW_S:
             a.hist.popleft()
         t0, p0 = a.hist[0]
-        a.vel = (pos - p0) / (t_pub - t0) if t_pub - t0 >= 0.05 else np.zeros(3)
+        dt = t_pub - t0
+        a.vel = ((pos[0] - p0[0]) / dt, (pos[1] - p0[1]) / dt, (pos[2] - p0[2]) / dt) if dt >= 0.05 \
+            else (0.0, 0.0, 0.0)
         if a.left:
             a.left_s = None  # it came back
             self._clear("left", a.id)
@@ -379,7 +381,7 @@ class Monitor:
                 self._raise("stale", a.id, f"agent {a.id} stale: its liveliness token vanished", now_s)
             else:
                 self._clear("stale", a.id)
-            r = float(np.hypot(a.pos[0], a.pos[1]))
+            r = math.hypot(a.pos[0], a.pos[1])
             if r > self.p.geofence_radius_m:
                 self._raise("geofence", a.id, f"agent {a.id} outside the geofence "
                             f"({r:.0f} m > {self.p.geofence_radius_m:.0f} m)", now_s)
@@ -401,10 +403,12 @@ class Monitor:
             m.update(gamma=fm.gamma, min_separation_m=fm.min_separation,
                      velocity_dispersion_m_s=fm.velocity_dispersion,
                      neighbors_mean=fm.neighbors_mean, neighbors_min=float(fm.neighbors_min))
-            d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-            np.fill_diagonal(d, np.inf)
-            i, j = np.unravel_index(int(np.argmin(d)), d.shape)
-            if d[i, j] < self.p.guard_distance_m:
+            # which pair is closest only when it is too close (the metrics' minimum separation is
+            # its distance: no O(n^2) distance matrix at every tick)
+            if fm.min_separation < self.p.guard_distance_m:
+                d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+                np.fill_diagonal(d, np.inf)
+                i, j = np.unravel_index(int(np.argmin(d)), d.shape)
                 pair = tuple(sorted((fresh[i].id, fresh[j].id)))
                 self._raise("separation", None, f"agents {pair[0]} and {pair[1]} {d[i, j]:.2f} m "
                             f"apart (guard {self.p.guard_distance_m:g} m)", now_s)
