@@ -441,9 +441,19 @@ class Codec:
             entry = _DIGEST_ENTRY[d]
             parts = [self._header(MessageKind.DIGEST, False, 0), _DIGEST.pack(seq, len(states))]
             seen: set[int] = set()
+            head, vals = _HEADER.size, _HEADER.size + _STATE.size
+            no_ref = bytes(4 * d)
             for k, st in enumerate(states):
                 if not isinstance(st, AgentState):
                     raise PayloadError(f"digest entry {k} is not an AgentState")
+                wire = self._encode_state_fast(st) if type(st) is AgentState else None
+                if wire is not None:  # valid: the entry is the state's own wire fields, as packed
+                    if st.agent_id in seen:
+                        raise PayloadError(f"digest has two states of agent {st.agent_id}")
+                    seen.add(st.agent_id)  # id, seq, t | lifecycle | ref flag | pos | ref or zeros
+                    parts.append(wire[head:vals] + wire[3:4] + (b"\x01" + wire[vals:] if st.ref_enu_m is not None
+                                                               else b"\x00" + wire[vals:] + no_ref))
+                    continue
                 one = self.decode(self.encode(st))  # validates, and rounds like the wire
                 assert isinstance(one, AgentState)
                 if one.agent_id in seen:

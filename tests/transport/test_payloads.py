@@ -323,6 +323,20 @@ def test_digest_round_trip_and_mutations(d, flips):
     assert C3.encode(again) == bytes(bad)
 
 
+@settings(max_examples=200, deadline=None)
+@given(d3=digests(3), d2=digests(2))
+def test_digest_of_plain_states_packs_their_wire_fields_as_the_checking_path_does(d3, d2):
+    """A digest entry of a plain-typed state is sliced from the state's own wire bytes; the same
+    states with numpy coordinates go through encode, decode and pack: the same bytes."""
+    for codec, d in ((C3, d3), (C2, d2)):
+        slow = StateDigest(seq=d.seq, states=tuple(
+            AgentState(agent_id=s.agent_id, seq=s.seq, t_s=s.t_s, lifecycle=s.lifecycle,
+                       pos_enu_m=tuple(np.float64(x) for x in s.pos_enu_m),
+                       ref_enu_m=None if s.ref_enu_m is None else tuple(np.float64(x) for x in s.ref_enu_m))
+            for s in d.states))
+        assert codec.encode(d) == codec.encode(slow)
+
+
 def test_digest_limits():
     one = AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3))
     with pytest.raises(PayloadError, match="two states"):
