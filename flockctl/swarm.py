@@ -53,6 +53,10 @@ log = logging.getLogger(__name__)
 ON_GROUND = 1
 RELAY_AUTO_N = 10  # bench_swarm: N = 15 misses 20 Hz without it (10.3 % CPU per agent), holds with it (7.8 %)
 RELAY_PERIOD_S = 0.05
+#: The runner's bus hands received states to its loop at most once per this window (one wake-up
+#: per window instead of one per burst: N agents' states arrive spread over each period); it adds
+#: at most this much to a state's way into the relay's digest (period RELAY_PERIOD_S).
+HANDOFF_WINDOW_S = 0.005
 
 
 @dataclass(frozen=True)
@@ -391,7 +395,7 @@ class Swarm:
             guards = bus_options(self.cfg, ground_station=True)
             self.note(f"security on: keys in {self.keys_dir}")
         self.bus = await self._stack.enter_async_context(
-            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3,
+            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3, handoff_window_s=HANDOFF_WINDOW_S,
                      relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards))
         if self.opts.record or self.opts.monitor or self.opts.status:
             from flockctl.gcs.swarm_hook import SwarmGroundStation
