@@ -53,10 +53,11 @@ log = logging.getLogger(__name__)
 ON_GROUND = 1
 RELAY_AUTO_N = 10  # bench_swarm: N = 15 misses 20 Hz without it (10.3 % CPU per agent), holds with it (7.8 %)
 RELAY_PERIOD_S = 0.05
-#: The runner's bus hands received states to its loop at most once per this window (one wake-up
-#: per window instead of one per burst: N agents' states arrive spread over each period); it adds
-#: at most this much to a state's way into the relay's digest (period RELAY_PERIOD_S).
-HANDOFF_WINDOW_S = 0.005
+#: The runner's bus receives by polling (ZenohBus ``receive_poll_s``): Zenoh queues the N agents'
+#: states and the loop takes them in batches this often, and before each relay digest and each
+#: ground-station tick, instead of a Python callback on a Zenoh thread and a loop wake-up per
+#: sample. The recording's receive time of a payload is when the loop took it (<= this late).
+RECEIVE_POLL_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -395,7 +396,7 @@ class Swarm:
             guards = bus_options(self.cfg, ground_station=True)
             self.note(f"security on: keys in {self.keys_dir}")
         self.bus = await self._stack.enter_async_context(
-            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3, handoff_window_s=HANDOFF_WINDOW_S,
+            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3, receive_poll_s=RECEIVE_POLL_S,
                      relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards))
         if self.opts.record or self.opts.monitor or self.opts.status:
             from flockctl.gcs.swarm_hook import SwarmGroundStation
@@ -576,6 +577,7 @@ class Swarm:
     # ---------------------------------------------------------------- ground station
     def _drain(self) -> None:
         assert self.bus is not None
+        self.bus.drain()  # what Zenoh holds received (polled receive), then the bus's events
         for ev in self.bus.poll_events():
             if isinstance(ev, AgentState):
                 if ev.t_s < self._started_at.get(ev.agent_id, -math.inf):

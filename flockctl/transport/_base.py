@@ -391,6 +391,7 @@ class BusBase:
 
         while True:
             await asyncio.sleep(period_s)
+            self.drain()  # a polled receive: every state received so far goes in this digest
             if not self._relay_pending:
                 continue
             states = list(self._relay_pending.values())

@@ -212,6 +212,36 @@ async def test_polled_receive_holds_samples_until_drained_and_delivers_them_in_o
         assert rx.drain() == 0  # nothing left
 
 
+async def test_a_polled_relay_relays():
+    """The swarm runner's bus: a relay with polled receive (it drains before each digest). Its
+    digests carry the states on to a digest reader, in order, within a fraction of its poll."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    relay = ZenohBus("alpha", None, DATUM, receive_poll_s=0.1, relay_period_s=0.02,
+                     config=ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False))
+    client = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
+    rx = ZenohBus("alpha", 1, DATUM, config=client, state_source="digest")
+    tx = ZenohBus("alpha", 2, DATUM, config=client)
+    async with opened(relay, rx, tx):
+        await wait_for(lambda: {1, 2} <= relay.members() and 2 in rx.members())
+        await asyncio.sleep(0.3)  # the subscriptions are known to the router
+        delays: list[float] = []
+        seqs: list[int] = []
+        async with asyncio.timeout(20):
+            seq = 0
+            while len(delays) < 40:
+                seq += 1
+                tx.publish_state(AgentState(agent_id=2, seq=seq, t_s=time.time(), pos_enu_m=(2.0, 0.0, 5.0)))
+                await asyncio.sleep(0.013)
+                rx.drain()
+                now = time.time()
+                got = [e for e in rx.poll_events() if isinstance(e, AgentState)]
+                seqs += [e.seq for e in got]
+                delays += [now - e.t_s for e in got]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        delays.sort()
+        assert delays[len(delays) // 2] < 0.1 and delays[-1] < 1.0, [round(d, 3) for d in delays]
+
+
 async def test_defer_poll_holds_the_bus_poll_until_the_consumer_falls_silent():
     """After ``defer_poll(s)`` (what the agent's tick does) the bus's own poll does not run for
     ``s`` even though its period is shorter: samples wait for the consumer's next drain; if that
