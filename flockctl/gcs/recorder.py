@@ -4,8 +4,9 @@ One file per session (``flockctl swarm`` run, ``gcs serve``). MCAP (https://mcap
 unchunked: every record is appended as it comes and the file is flushed every
 ``FLUSH_PERIOD_S``, so a crash loses at most that last fraction of a second (and a partial last
 record, which :func:`read_recording` skips); a clean close adds MCAP's summary and footer.
-Channels (``log_time`` = receive time, UNIX ns; ``publish_time`` = the sender's time stamp
-where the payload has one, else the receive time):
+Channels (``log_time`` = receive time, UNIX ns: when the bus handed the payload over, which for
+a polling bus, the swarm runner's, is when its loop took it; ``publish_time`` = the sender's time
+stamp where the payload has one, else the receive time):
 
     flock/<swarm>/state/<id>, .../init/<id>, .../epoch, .../cmd, .../digest, and any other key
         the raw payload, byte for byte (encoding ``flockctl-v1``, no schema; the layout is in

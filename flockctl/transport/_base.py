@@ -268,11 +268,11 @@ class BusBase:
 
     def add_tap(self, tap: Callable[[str, bytes, bool, Message | None], None]) -> None:
         """Also hand every raw payload to ``tap(key, data, sent, msg)``: each one received (valid
-        or not; on the transport's thread, so it must only queue) and each one this bus sends
-        (``sent`` True). ``msg``: for a received payload, the message this bus decoded from
-        ``data`` (None: invalid for it), so a tap need not decode it again; None for a sent one
-        (the message it was encoded from is not what the wire holds: float32 positions). The
-        ground station's recorder uses it."""
+        or not; on the transport's thread or, polled, the loop's: it must only queue) and each
+        one this bus sends (``sent`` True). ``msg``: for a received payload, the message this
+        bus decoded from ``data`` (None: invalid for it), so a tap need not decode it again;
+        None for a sent one (the message it was encoded from is not what the wire holds: float32
+        positions). The ground station's recorder uses it."""
         self._taps = (*self._taps, tap)
 
     def _tap(self, key: str, data: bytes, sent: bool, msg: Message | None) -> None:
