@@ -71,6 +71,30 @@ MAV_SYS_STATUS_PREARM = 0x10000000  # SYS_STATUS sensor bit MAV_SYS_STATUS_PREAR
 FORCE_DISARM_MAGIC = 21196
 TYPE_MASK_VELOCITY = 0x0DC7  # 3527: velocity only, yaw and yaw rate ignored
 TYPE_MASK_VELOCITY_YAW = 0x09C7  # 2503: velocity + absolute yaw (as MAVSDK)
+_SP_MSG = mavlink2.MAVLink_set_position_target_local_ned_message
+_SP_PAYLOAD = struct.Struct("<IfffffffffffHBBB")  # its wire order (the dialect's own format)
+_V2_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2 header, pymavlink's MAVLink_header.pack
+_SP_CRC_EXTRA = bytes((_SP_MSG.crc_extra,))
+
+
+def pack_setpoint_frame(mav, time_boot_ms: int, target_system: int, target_component: int,
+                        type_mask: int, vn_m_s: float, ve_m_s: float, vd_m_s: float,
+                        yaw_rad: float) -> bytes:
+    """One unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED frame (velocity and yaw fields, the
+    rest zero) at ``mav``'s seq and ids: the bytes pymavlink's encode + pack make, without its
+    message object (~4x faster; tests/autopilot/test_pymavlink_unit.py pins the bytes).
+    Raises struct.error where pymavlink's pack would."""
+    payload = _SP_PAYLOAD.pack(time_boot_ms, 0.0, 0.0, 0.0, vn_m_s, ve_m_s, vd_m_s, 0.0, 0.0, 0.0,
+                               yaw_rad, 0.0, type_mask, target_system, target_component,
+                               MAV_FRAME_LOCAL_NED)
+    payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 trailing-zero truncation
+    frame = _V2_HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                            _SP_MSG.id & 0xFFFF, _SP_MSG.id >> 16) + payload
+    crc = mavlink2.x25crc(frame[1:])
+    crc.accumulate(_SP_CRC_EXTRA)
+    return frame + struct.pack("<H", crc.crc)
+
+
 _RESULT_NAMES = {
     0: "ACCEPTED",
     1: "TEMPORARILY_REJECTED",
@@ -377,6 +401,10 @@ class PymavlinkLink(LinkCore):
         except Exception as e:  # noqa: BLE001 - an unencodable field is a bug, never a crash
             log.error("%s: cannot encode %s: %s", self.kind, msg.get_type(), e)
             return False
+        return self._send_frame(buf)
+
+    def _send_frame(self, buf: bytes) -> bool:
+        """A packed frame at the current seq on the wire; the seq moves on either way."""
         self._mav.seq = (self._mav.seq + 1) % 256
         ok = self._transport.send(buf)
         if ok:
@@ -426,6 +454,18 @@ class PymavlinkLink(LinkCore):
             return
         mask = TYPE_MASK_VELOCITY if sp.yaw_rad is None else TYPE_MASK_VELOCITY_YAW
         yaw = 0.0 if sp.yaw_rad is None else sp.yaw_rad
+        if not self._mav.signing.sign_outgoing:  # the frame packed directly (same bytes)
+            try:
+                buf = pack_setpoint_frame(self._mav, self._time_boot_ms(), self._target_system,
+                                          self.options.target_component, mask, sp.vn_m_s,
+                                          sp.ve_m_s, sp.vd_m_s, yaw)
+            except Exception as e:  # noqa: BLE001 - as _send: an unencodable field, never a crash
+                log.error("%s: cannot encode SET_POSITION_TARGET_LOCAL_NED: %s", self.kind, e)
+                buf = None
+            if buf is not None and self._send_frame(buf):
+                self.setpoints_sent += 1
+            self._last_sp_loop_s = asyncio.get_running_loop().time()
+            return
         msg = self._mav.set_position_target_local_ned_encode(
             self._time_boot_ms(),
             self._target_system,

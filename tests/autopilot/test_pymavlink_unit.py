@@ -25,7 +25,14 @@ from flockctl.autopilot import (
     parse_url,
     px4_main_sub_mode,
 )
-from flockctl.autopilot.pymavlink_link import PymavlinkLink, decode_param_value, encode_param_value
+from flockctl.autopilot.pymavlink_link import (
+    TYPE_MASK_VELOCITY,
+    TYPE_MASK_VELOCITY_YAW,
+    PymavlinkLink,
+    decode_param_value,
+    encode_param_value,
+    pack_setpoint_frame,
+)
 from flockctl.errors import CommandRejected, ConfigError, LinkError
 
 FAST = dict(
@@ -48,6 +55,57 @@ def test_parse_udp_urls(url, scheme, host, port, mavsdk):
     u = parse_url(url)
     assert (u.scheme, u.host, u.port) == (scheme, host, port)
     assert u.mavsdk() == mavsdk
+
+
+def _pymavlink_setpoint(mav, t_ms, sysid, compid, mask, vn, ve, vd, yaw):
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+        t_ms, sysid, compid, 1, mask, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, yaw, 0.0
+    )
+    return msg.pack(mav)
+
+
+_EDGE = [0.0, -0.0, 1e-45, -1e-45, 1e-38, 3.4e38, -3.4e38, 12.0, -12.0, 0.1, math.pi, 1.0 / 3.0]
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(
+    vel=st.tuples(*[st.one_of(st.sampled_from(_EDGE), st.floats(-50, 50)) for _ in range(3)]),
+    yaw=st.one_of(st.none(), st.sampled_from(_EDGE), st.floats(-4, 4)),
+    t_ms=st.one_of(st.sampled_from([0, 1, 255, 256, 2**32 - 1]), st.integers(0, 2**32 - 1)),
+    seq=st.integers(0, 255),
+    ids=st.tuples(st.integers(0, 255), st.integers(0, 255), st.integers(0, 255), st.integers(0, 255)),
+)
+def test_setpoint_frame_is_pymavlinks_bytes(vel, yaw, t_ms, seq, ids):
+    """The directly packed SET_POSITION_TARGET_LOCAL_NED is byte for byte pymavlink's encode +
+    pack (payload truncation, header, CRC extra), and it decodes back to the same fields."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=ids[0], srcComponent=ids[1])
+    mav.seq = seq
+    mask = TYPE_MASK_VELOCITY if yaw is None else TYPE_MASK_VELOCITY_YAW
+    y = 0.0 if yaw is None else yaw
+    ours = pack_setpoint_frame(mav, t_ms, ids[2], ids[3], mask, *vel, y)
+    assert ours == _pymavlink_setpoint(mav, t_ms, ids[2], ids[3], mask, *vel, y)
+    back = mavlink2.MAVLink(None).parse_char(ours)
+    assert back is not None and back.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert (back.vx, back.vy, back.vz) == struct.unpack("<fff", struct.pack("<fff", *vel))
+
+
+def test_setpoint_frame_zero_fields_and_overflow():
+    """Zero ids, time and mask (the coordinate frame is the last wire byte, never truncated); a
+    float beyond float32 raises as pymavlink's pack does (the link logs it, sends nothing)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=0, srcComponent=0)
+    ours = pack_setpoint_frame(mav, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0)
+    assert ours == _pymavlink_setpoint(mav, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0)
+    assert ours[1] == 53  # full payload length
+    with pytest.raises((struct.error, OverflowError)):
+        pack_setpoint_frame(mav, 0, 1, 1, TYPE_MASK_VELOCITY, 1e39, 0.0, 0.0, 0.0)
+    with pytest.raises((struct.error, OverflowError)):
+        _pymavlink_setpoint(mav, 0, 1, 1, TYPE_MASK_VELOCITY, 1e39, 0.0, 0.0, 0.0)
 
 
 def test_parse_serial_urls():
