@@ -51,16 +51,6 @@ def _zero() -> np.ndarray:
     return np.zeros(3)
 
 
-def _bound(v: np.ndarray, params: SafetyParams) -> np.ndarray:
-    """Horizontal speed and vertical speed bounds (direction kept)."""
-    out = v.copy()
-    h = math.hypot(out[0], out[1])
-    if h > params.max_speed_m_s:
-        out[:2] *= params.max_speed_m_s / h
-    out[2] = min(max(out[2], -params.max_vertical_speed_m_s), params.max_vertical_speed_m_s)
-    return out
-
-
 def check(
     cmd_enu_m_s: np.ndarray,
     own_pos_enu_m: np.ndarray,
@@ -78,116 +68,131 @@ def check(
 ) -> Verdict:
     """Bound and guard one velocity command (3,) given own position (3,), neighbours (K, 2|3)
     and obstacles (O, 2|3) with their keep-out radii (O,) m."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        return _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
-                      fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
-                      obstacle_pos_enu_m, obstacle_radius_m)
+    return _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
+                  fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
+                  obstacle_pos_enu_m, obstacle_radius_m)
 
 
-def _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params: SafetyParams):
-    """Positions (R, 2) to keep away from, their guard and breach distances (R,), and whether
-    each row is an obstacle (R,) bool."""
-    rows, guard, breach, obst = [], [], [], []
-    nbr = np.asarray(nbr_pos_enu_m, dtype=np.float64)
-    if nbr.size:
-        nbr = nbr.reshape(nbr.shape[0], -1)[:, :2]
-        rows.append(nbr)
-        guard.append(np.full(len(nbr), params.guard_distance_m))
-        breach.append(np.full(len(nbr), params.breach_distance_m))
-        obst.append(np.zeros(len(nbr), dtype=bool))
+def _bound(x: float, y: float, z: float, params: SafetyParams) -> tuple[float, float, float]:
+    """Horizontal speed and vertical speed bounds (direction kept)."""
+    h = math.hypot(x, y)
+    if h > params.max_speed_m_s:
+        f = params.max_speed_m_s / h
+        x, y = x * f, y * f
+    return x, y, min(max(z, -params.max_vertical_speed_m_s), params.max_vertical_speed_m_s)
+
+
+def _xy_rows(pos) -> list:
+    """Rows (R, 2|3) as a list of [x, y, ...] floats; [] for none."""
+    a = np.asarray(pos, dtype=np.float64)
+    return a.reshape(a.shape[0], -1).tolist() if a.size else []
+
+
+def _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m,
+                params: SafetyParams) -> list[tuple[float, float, float, float, bool]]:
+    """Finite positions to keep away from: (x, y, guard distance, breach distance, is an
+    obstacle) per row, neighbours first."""
+    g, b = params.guard_distance_m, params.breach_distance_m
+    out = [(p[0], p[1], g, b, False) for p in _xy_rows(nbr_pos_enu_m)]
     if obstacle_pos_enu_m is not None and np.size(obstacle_pos_enu_m):
-        ob = np.asarray(obstacle_pos_enu_m, dtype=np.float64)
-        ob = ob.reshape(ob.shape[0], -1)[:, :2]
-        r = np.asarray(obstacle_radius_m, dtype=np.float64).reshape(len(ob))
-        r = np.where(np.isfinite(r), np.maximum(r, params.guard_distance_m), params.guard_distance_m)
-        rows.append(ob)
-        guard.append(r)
-        breach.append(r - (params.guard_distance_m - params.breach_distance_m))
-        obst.append(np.ones(len(ob), dtype=bool))
-    if not rows:
-        z = np.empty(0)
-        return np.empty((0, 2)), z, z, np.empty(0, dtype=bool)
-    return np.concatenate(rows), np.concatenate(guard), np.concatenate(breach), np.concatenate(obst)
+        obs = _xy_rows(obstacle_pos_enu_m)
+        radii = np.asarray(obstacle_radius_m, dtype=np.float64).reshape(len(obs)).tolist()
+        for p, r in zip(obs, radii):
+            r = max(r, g) if math.isfinite(r) else g
+            out.append((p[0], p[1], r, r - (g - b), True))
+    return [row for row in out if math.isfinite(row[0]) and math.isfinite(row[1])]
+
+
+def _vec3(v) -> list[float]:
+    return np.asarray(v, dtype=np.float64).reshape(3).tolist()
+
+
+def _finite3(v: list[float]) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
 def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
            fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
            obstacle_pos_enu_m=None, obstacle_radius_m=None) -> Verdict:
-    cmd = np.asarray(cmd_enu_m_s, dtype=np.float64).reshape(3)
-    own = np.asarray(own_pos_enu_m, dtype=np.float64).reshape(3)
-    prev = np.asarray(prev_cmd_enu_m_s, dtype=np.float64).reshape(3)
-    if not np.isfinite(prev).all():
-        prev = _zero()
-    if not np.isfinite(own).all():
+    # Plain floats: numpy on 3-vectors costs more than the arithmetic. The operations (and their
+    # order) are those of the numpy version before (tests/agent/safety_reference.py), bit for bit.
+    cmd, own, prev = _vec3(cmd_enu_m_s), _vec3(own_pos_enu_m), _vec3(prev_cmd_enu_m_s)
+    if not _finite3(prev):
+        prev = [0.0, 0.0, 0.0]
+    if not _finite3(own):
         return Verdict(Action.HOLD, _zero(), ("own position not finite",))
     if not math.isfinite(fix_age_s) or fix_age_s > fix_lost_hold_s:
         return Verdict(Action.HOLD, _zero(), (f"own fix lost ({fix_age_s:.1f} s)",))
     if fix_age_s > fix_timeout_s:
         return Verdict(Action.BRAKE, _zero(), (f"own fix stale ({fix_age_s:.1f} s)",))
-    if not np.isfinite(cmd).all() or np.abs(cmd).max() > 1e3:
+    if not _finite3(cmd) or max(abs(cmd[0]), abs(cmd[1]), abs(cmd[2])) > 1e3:
         return Verdict(Action.HOLD, _zero(), ("law command not finite or absurd",))
-    if np.abs(own).max() > 1e7:
+    if max(abs(own[0]), abs(own[1]), abs(own[2])) > 1e7:
         return Verdict(Action.HOLD, _zero(), ("own position absurd",))
 
     # 3. hard geofence
-    r = math.hypot(own[0], own[1])
+    ox, oy, oz = own
+    r = math.hypot(ox, oy)
     if r > params.geofence_radius_m:
         return Verdict(Action(params.geofence_action), _zero(),
                        (f"outside geofence ({r:.0f} m > {params.geofence_radius_m:.0f} m)",))
-    if check_altitude and own[2] > params.max_altitude_m:
-        return Verdict(Action.HOLD, _zero(), (f"above max altitude ({own[2]:.1f} m)",))
+    if check_altitude and oz > params.max_altitude_m:
+        return Verdict(Action.HOLD, _zero(), (f"above max altitude ({oz:.1f} m)",))
 
     reasons: list[str] = []
-    v = cmd.copy()
+    vx, vy, vz = cmd
     # 4. separation guard (horizontal distances; vehicles fly at one altitude), obstacles too
-    pts, g_dist, b_dist, is_obst = _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params)
     guard = breach = False
     nearest = math.inf
-    if len(pts):
-        ok = np.isfinite(pts).all(axis=1)
-        d = own[None, :2] - pts[ok]  # from neighbour to me
-        g_dist, b_dist, is_obst = g_dist[ok], b_dist[ok], is_obst[ok]
-        dist = np.linalg.norm(d, axis=1)
-        if dist.size and (~is_obst).any():
-            nearest = float(dist[~is_obst].min())
-        close = dist < g_dist
-        if close.any():
-            guard = True
-            away = d[close] / np.maximum(dist[close], 1e-6)[:, None]
-            inside = dist[close] < b_dist[close]
-            if bool(inside.any()):
-                breach = True
-                v[:2] = 0.0
-                if (inside & ~is_obst[close]).any():
-                    reasons.append(f"separation breached ({nearest:.2f} m)")
-                if (inside & is_obst[close]).any():
-                    reasons.append("orphan keep-out breached")
-            else:
-                for u in away:  # remove the component toward each close neighbour / obstacle
-                    toward = -float(v[:2] @ u)
-                    if toward > 0:
-                        v[:2] += toward * u
-            if is_obst[close].any():
-                reasons.append("orphan")
-            push = (g_dist[close] - dist[close])[:, None] * away
-            v[:2] += params.guard_gain_s * push.sum(axis=0)
+    close = []  # (away x, away y, guard distance - distance, inside breach, is an obstacle)
+    for px, py, g_d, b_d, obst in _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m,
+                                               obstacle_radius_m, params):
+        dx, dy = ox - px, oy - py  # from neighbour to me
+        dist = math.sqrt(dx * dx + dy * dy)  # np.linalg.norm's own computation
+        if not obst and dist < nearest:
+            nearest = dist
+        if dist < g_d:
+            m = max(dist, 1e-6)
+            close.append((dx / m, dy / m, g_d - dist, dist < b_d, obst))
+    if close:
+        guard = True
+        if any(c[3] for c in close):
+            breach = True
+            vx = vy = 0.0
+            if any(c[3] and not c[4] for c in close):
+                reasons.append(f"separation breached ({nearest:.2f} m)")
+            if any(c[3] and c[4] for c in close):
+                reasons.append("orphan keep-out breached")
+        else:
+            for ux, uy, _, _, _ in close:  # remove the component toward each close row
+                toward = -(vx * ux + vy * uy)
+                if toward > 0:
+                    vx, vy = vx + toward * ux, vy + toward * uy
+        if any(c[4] for c in close):
+            reasons.append("orphan")
+        # numpy's sum over the rows (its summation order, for the same bits)
+        sx, sy = np.array([(c[2] * c[0], c[2] * c[1]) for c in close]).sum(axis=0).tolist()
+        vx, vy = vx + params.guard_gain_s * sx, vy + params.guard_gain_s * sy
     # 5. soft geofence
     inner = params.geofence_radius_m - params.geofence_margin_m
     if r > inner and r > 0:
-        out = own[:2] / r
-        radial = float(v[:2] @ out)
+        outx, outy = ox / r, oy / r
+        radial = vx * outx + vy * outy
         if radial > 0:
             scale = max(0.0, (params.geofence_radius_m - r) / max(params.geofence_margin_m, 1e-9))
-            v[:2] -= (1.0 - scale) * radial * out
+            k = (1.0 - scale) * radial
+            vx, vy = vx - k * outx, vy - k * outy
             reasons.append("geofence braking")
-    if check_altitude and own[2] < params.min_altitude_m and v[2] < 0:
-        v[2] = 0.0
+    if check_altitude and oz < params.min_altitude_m and vz < 0:
+        vz = 0.0
         reasons.append("at min altitude")
     # 6. bounds; the acceleration bound moves from the previous (bounded) setpoint
-    v = _bound(v, params)
-    dv = v - _bound(prev, params)
+    vx, vy, vz = _bound(vx, vy, vz, params)
+    bx, by, bz = _bound(prev[0], prev[1], prev[2], params)
+    dx, dy, dz = vx - bx, vy - by, vz - bz
     step = params.max_accel_m_s2 * dt_s
-    n = float(np.linalg.norm(dv))
-    if n > step:
-        v = _bound(_bound(prev, params) + dv * (step / n), params)
-    return Verdict(Action.CONTINUE, v, tuple(reasons), guard, breach, nearest)
+    n = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if n > step and n > 0.0:
+        f = step / n
+        vx, vy, vz = _bound(bx + dx * f, by + dy * f, bz + dz * f, params)
+    return Verdict(Action.CONTINUE, np.array((vx, vy, vz)), tuple(reasons), guard, breach, nearest)

@@ -171,3 +171,70 @@ def test_agent_config_defaults_and_errors(tmp_path):
     f.write_text("[telemetry]\n")
     with pytest.raises(ConfigError, match="telemetry"):
         load_agent_config(f)
+
+
+def _same_verdict(a: safety.Verdict, b: safety.Verdict) -> None:
+    assert (a.action, a.reasons, a.guard_active, a.breach) == (b.action, b.reasons, b.guard_active, b.breach)
+    assert a.nearest_m == b.nearest_m
+    assert a.vel_enu_m_s.shape == b.vel_enu_m_s.shape == (3,)
+    assert a.vel_enu_m_s.tobytes() == b.vel_enu_m_s.tobytes()  # bit for bit
+
+
+def _both(cmd, own, prev, nbrs, dt, params, **kw):
+    from safety_reference import reference_check
+
+    kw.setdefault("fix_age_s", 0.0)
+    kw.setdefault("fix_timeout_s", 1.0)
+    kw.setdefault("fix_lost_hold_s", 3.0)
+    kw.setdefault("check_altitude", True)
+    new = safety.check(cmd, own, prev, nbrs, dt, params, **kw)
+    with np.errstate(over="ignore", invalid="ignore"):
+        old = reference_check(cmd, own, prev, nbrs, dt, params, kw["fix_age_s"], kw["fix_timeout_s"],
+                              kw["fix_lost_hold_s"], kw["check_altitude"],
+                              kw.get("obstacle_pos_enu_m"), kw.get("obstacle_radius_m"))
+    _same_verdict(new, old)
+    return new
+
+
+def test_scalar_check_equals_the_numpy_reference_seeded():
+    """The scalar safety layer gives the verdicts of its numpy version before (same action,
+    reasons, flags, nearest distance and setpoint bits) on flock-like inputs: neighbours around
+    the guard and breach distances, orphans with radii (some NaN), near and past the geofence,
+    low and high altitude, stale fixes, NaN rows, accelerations past the bound."""
+    rng = np.random.default_rng(20261222)
+    params = [P, SafetyParams(geofence_action="land", guard_distance_m=2.0, breach_distance_m=1.0,
+                              max_speed_m_s=5.0, geofence_radius_m=50.0, geofence_margin_m=10.0)]
+    seen = set()
+    for i in range(4000):
+        p = params[i % 2]
+        own = np.array([*rng.normal(0, [5, 5, 1][:2]) * rng.choice([1, 10, 60]), rng.uniform(1, 70)])
+        k = int(rng.integers(0, 12))
+        nbrs = own + rng.normal(0, rng.choice([0.5, 1.5, 5.0]), (k, 3))
+        if k and rng.random() < 0.1:
+            nbrs[rng.integers(k), rng.integers(3)] = rng.choice([np.nan, np.inf])
+        cmd = rng.normal(0, rng.choice([0.5, 3.0, 20.0]), 3)
+        prev = rng.normal(0, 2.0, 3)
+        if rng.random() < 0.05:
+            prev[0] = np.nan
+        kw = {"fix_age_s": float(rng.choice([0.0, 0.2, 1.5, 5.0, np.inf], p=[.6, .3, .04, .03, .03])),
+              "check_altitude": bool(rng.random() < 0.8)}
+        if rng.random() < 0.3:
+            o = int(rng.integers(1, 4))
+            kw["obstacle_pos_enu_m"] = own[:2] + rng.normal(0, 2.0, (o, 2))
+            kw["obstacle_radius_m"] = rng.choice([np.nan, 0.5, 1.5, 3.0], o)
+        v = _both(cmd, own, prev, nbrs, float(rng.choice([0.05, 0.1])), p, **kw)
+        seen.add((v.action, v.guard_active, v.breach, "geofence braking" in v.reasons,
+                  "orphan" in v.reasons))
+    # the cases the inputs were made for all occurred
+    assert {(safety.Action.CONTINUE, True, True), (safety.Action.CONTINUE, True, False),
+            (safety.Action.CONTINUE, False, False), (safety.Action.HOLD, False, False),
+            (safety.Action.BRAKE, False, False)} <= {s[:3] for s in seen}
+    assert any(s[3] for s in seen) and any(s[4] for s in seen)
+
+
+@given(arrays(np.float64, 3, elements=anyfloat), arrays(np.float64, 3, elements=anyfloat),
+       arrays(np.float64, 3, elements=anyfloat), arrays(np.float64, (4, 3), elements=anyfloat),
+       arrays(np.float64, (2, 2), elements=anyfloat), arrays(np.float64, 2, elements=anyfloat))
+def test_scalar_check_equals_the_numpy_reference_any_float(cmd, own, prev, nbrs, obst, radii):
+    _both(cmd, own, prev, nbrs, 0.05, P)
+    _both(cmd, own, prev, nbrs, 0.05, P, obstacle_pos_enu_m=obst, obstacle_radius_m=radii)
