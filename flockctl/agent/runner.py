@@ -44,7 +44,7 @@ from flockctl.agent.record import FlightRecorder
 from flockctl.autopilot.port import LandedState
 from flockctl.agent.table import NeighbourTable
 from flockctl.errors import CommandRejected, FlockctlError, LinkError
-from flockctl.frames import enu_to_ned, fix_to_enu
+from flockctl.frames import fix_to_enu
 from flockctl.model.pairref import join_transit
 from flockctl.transport import (
     AgentState,
@@ -266,10 +266,11 @@ class Agent:
         # a stale position (our autopilot link lost) from a fresh one (orphans.py).
         t_stamp = self.clock.time() - min(max(self._fix_age_s(), 0.0), 3600.0)
         flocking = self.state is S.FLOCKING and self.s.epoch is not None
+        pos_t = np.asarray(pos, dtype=np.float64).tolist()  # Python floats, as float(x) each
         if flocking and self.s.ref_pos_m is not None and self.law.publishes_reference:
-            r = np.array(pos, dtype=float)
-            r[: self.s.ref_pos_m.size] = self.s.ref_pos_m
-            ref = tuple(float(x) for x in r)
+            r = list(pos_t)
+            r[: self.s.ref_pos_m.size] = np.asarray(self.s.ref_pos_m, dtype=np.float64).ravel().tolist()
+            ref = tuple(r)
             t_law = getattr(self.law, "clock", None)
             if t_law is not None and t_law.t_s is not None:
                 t_stamp = self.s.epoch.t0_unix_s + t_law.t_s
@@ -277,7 +278,7 @@ class Agent:
         self._last_pub = self.clock.monotonic()
         self.bus.publish_state(AgentState(
             agent_id=self.id, seq=self._seq, t_s=t_stamp,
-            pos_enu_m=tuple(float(x) for x in pos), lifecycle=self.s.lifecycle, ref_enu_m=ref,
+            pos_enu_m=tuple(pos_t), lifecycle=self.s.lifecycle, ref_enu_m=ref,
         ))
         if self.s.lifecycle is Lifecycle.FLOCKING and (rep := self.steering.repeat(self._last_pub)):
             with contextlib.suppress(FlockctlError):  # late joiners learn the current command
@@ -327,8 +328,8 @@ class Agent:
         return self.clock.time() - self.s.epoch.t0_unix_s
 
     async def _send(self, v_enu: np.ndarray) -> None:
-        ned = enu_to_ned(v_enu)
-        verdict = await self.link.set_velocity_ned(float(ned[0]), float(ned[1]), float(ned[2]))
+        e, n, u = np.asarray(v_enu, dtype=np.float64).reshape(3).tolist()  # enu_to_ned, in floats
+        verdict = await self.link.set_velocity_ned(n, e, -u)
         if getattr(verdict, "name", "") == "CLAMPED":
             self.counters["clamped"] += 1
 
