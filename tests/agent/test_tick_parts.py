@@ -1,0 +1,90 @@
+"""The agent tick's small conversions, pinned to the numpy forms they replaced: the setpoint's
+ENU -> NED (frames.enu_to_ned) and the published state's tuples (the bytes on the bus)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import msgspec
+import numpy as np
+
+from flockctl.agent.config import load_agent_config
+from flockctl.agent.lifecycle import State
+from flockctl.agent.runner import Agent
+from flockctl.frames import enu_to_ned
+from flockctl.transport import Lifecycle, MemoryBus, MemoryHub, StartEpoch
+
+
+class _Link:
+    """The two calls the parts under test make of a link: a fresh fix, and the setpoint."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[float, float, float]] = []
+
+    def telemetry(self):
+        class T:
+            has_position = True
+            position_monotonic_s = 0.0
+        return T()
+
+    async def set_velocity_ned(self, vn, ve, vd, yaw_rad=None):
+        self.sent.append((vn, ve, vd))
+
+
+class _Clock:
+    def time(self) -> float:
+        return 1_766_400_000.25
+
+    def monotonic(self) -> float:
+        return 0.05
+
+
+def _cases(rng):
+    edge = [0.0, -0.0, 1e-300, -3.0, 2.5, 1.0 / 3.0, math.pi]
+    for _ in range(200):
+        yield np.where(rng.random(3) < 0.2, rng.choice(edge, 3), rng.normal(0, 3, 3))
+
+
+def test_send_is_enu_to_ned_in_floats():
+    link = _Link()
+    agent = Agent(1, load_agent_config(None), link, bus=None, clock=_Clock())
+    rng = np.random.default_rng(7)
+    for v in _cases(rng):
+        asyncio.run(agent._send(v))
+        ned = enu_to_ned(v)
+        want = (float(ned[0]), float(ned[1]), float(ned[2]))
+        got = link.sent[-1]
+        assert all(type(x) is float for x in got)
+        assert np.array(got).tobytes() == np.array(want).tobytes()  # -0.0 included
+
+
+def test_published_state_is_the_tuples_of_before():
+    """The state an agent publishes (with and without a reference): the same fields, and the
+    same bytes on the bus, as ``tuple(float(x) for x in ...)`` of the numpy arrays gave."""
+    async def main():
+        cfg = load_agent_config(None)
+        async with MemoryBus(MemoryHub(), cfg.swarm.name, 1, cfg.swarm.datum) as bus:
+            agent = Agent(1, cfg, _Link(), bus, clock=_Clock())
+            agent.s.epoch = StartEpoch(epoch_id=1, t0_unix_s=1_766_400_000.0)
+            states, publish = [], bus.publish_state
+            bus.publish_state = lambda st: states.append(st) or publish(st)
+            rng = np.random.default_rng(11)
+            for i, pos in enumerate(_cases(rng)):
+                flocking = i % 2 == 0
+                agent.s.own_pos_m = pos
+                agent.state = State.FLOCKING if flocking else State.READY
+                agent.s.lifecycle = Lifecycle.FLOCKING if flocking else Lifecycle.READY
+                agent.s.ref_pos_m = rng.normal(0, 5, agent.dim) if flocking else None
+                agent._publish()
+                r = np.array(pos, dtype=float)
+                if flocking:
+                    r[: agent.s.ref_pos_m.size] = agent.s.ref_pos_m
+                st = states[-1]
+                want = msgspec.structs.replace(st, pos_enu_m=tuple(float(x) for x in pos),
+                                           ref_enu_m=tuple(float(x) for x in r) if flocking else None)
+                assert st == want and (st.ref_enu_m is not None) == flocking
+                assert all(type(x) is float for x in (*st.pos_enu_m, *(st.ref_enu_m or ())))
+                assert bus._codec.encode(st) == bus._codec.encode(want)
+            assert len(states) == 200
+    asyncio.run(main())
