@@ -831,7 +831,8 @@ class Agent:
             ref_e=(ref[0] if ref is not None else math.nan), ref_n=(ref[1] if ref is not None else math.nan),
             n_neighbors=r.get("n_in", 0), n_known=len(nbrs.ids),
             nbr_age_max_s=float(nbrs.age_s.max()) if len(nbrs.ids) else math.nan,
-            nbr_delay_s=float(np.mean(now_wall - nbrs.ref_t_s)) if len(nbrs.ids) else math.nan,
+            nbr_delay_s=(float(np.add.reduce(now_wall - nbrs.ref_t_s) / len(nbrs.ids))  # np.mean's own sum / n
+                         if len(nbrs.ids) else math.nan),
             acc_e=acc[0], acc_n=acc[1], cmd_e=self.prev_cmd[0], cmd_n=self.prev_cmd[1],
             cmd_u=self.prev_cmd[2], action=r.get("action", ""), flags="|".join(r.get("flags", ())),
             n_orphans=r.get("n_orphans", 0),

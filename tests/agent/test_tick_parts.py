@@ -88,3 +88,27 @@ def test_published_state_is_the_tuples_of_before():
                 assert bus._codec.encode(st) == bus._codec.encode(want)
             assert len(states) == 200
     asyncio.run(main())
+
+
+def test_record_row_neighbour_delay_is_np_mean(tmp_path):
+    """The flight record's nbr_delay_s (a sum over the neighbours / K) is np.mean's text."""
+    from flockctl.agent.record import read_record
+    from flockctl.transport import AgentState
+
+    cfg = load_agent_config(None, record_dir=str(tmp_path))
+    agent = Agent(1, cfg, _Link(), bus=None, clock=_Clock())
+    rng = np.random.default_rng(5)
+    want = []
+    for k in range(1, 40):
+        agent.table.entries.clear()
+        for i in range(2, k + 2):
+            agent.table.update_state(AgentState(
+                agent_id=i, seq=1, t_s=_Clock().time() - float(rng.uniform(0, 0.3)),
+                pos_enu_m=(float(i), 0.0, 10.0), lifecycle=Lifecycle.FLOCKING), 0.0)
+        nbrs = agent.table.arrays(0.05)
+        agent._row = {"wall": _Clock().time(), "nbrs": nbrs}
+        agent._write_record()
+        want.append(f"{float(np.mean(_Clock().time() - nbrs.ref_t_s)):.6g}")
+    agent.recorder.close()
+    got = read_record(tmp_path / "agent_1.csv")["nbr_delay_s"]
+    assert [f"{x:.6g}" for x in got] == want
