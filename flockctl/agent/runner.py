@@ -269,7 +269,8 @@ class Agent:
         pos_t = np.asarray(pos, dtype=np.float64).tolist()  # Python floats, as float(x) each
         if flocking and self.s.ref_pos_m is not None and self.law.publishes_reference:
             r = list(pos_t)
-            r[: self.s.ref_pos_m.size] = np.asarray(self.s.ref_pos_m, dtype=np.float64).ravel().tolist()
+            ref_m = np.asarray(self.s.ref_pos_m, dtype=np.float64).ravel()
+            r[: ref_m.size] = ref_m.tolist()
             ref = tuple(r)
             t_law = getattr(self.law, "clock", None)
             if t_law is not None and t_law.t_s is not None:
@@ -831,7 +832,7 @@ class Agent:
             ref_e=(ref[0] if ref is not None else math.nan), ref_n=(ref[1] if ref is not None else math.nan),
             n_neighbors=r.get("n_in", 0), n_known=len(nbrs.ids),
             nbr_age_max_s=float(nbrs.age_s.max()) if len(nbrs.ids) else math.nan,
-            nbr_delay_s=(float(np.add.reduce(now_wall - nbrs.ref_t_s) / len(nbrs.ids))  # np.mean's own sum / n
+            nbr_delay_s=(float(np.add.reduce(now_wall - nbrs.ref_t_s) / len(nbrs.ids))  # = np.mean
                          if len(nbrs.ids) else math.nan),
             acc_e=acc[0], acc_n=acc[1], cmd_e=self.prev_cmd[0], cmd_n=self.prev_cmd[1],
             cmd_u=self.prev_cmd[2], action=r.get("action", ""), flags="|".join(r.get("flags", ())),

@@ -112,7 +112,7 @@ class NeighbourTable:
             elif gap <= 1.0:
                 rate = (ref - old.ref_m) / gap
                 speed = math.sqrt(rate.dot(rate))  # np.linalg.norm's own computation, less its overhead
-                if not math.isfinite(speed) or speed > self.max_ref_speed_m_s:  # a float: no numpy call
+                if not math.isfinite(speed) or speed > self.max_ref_speed_m_s:  # a float
                     rate = None
         self.entries[st.agent_id] = Entry(
             st.agent_id, st.seq, st.t_s, self._vec(st.pos_enu_m, 3), ref, st.lifecycle, now_s, rate,

@@ -207,7 +207,7 @@ def test_scalar_check_equals_the_numpy_reference_seeded():
     seen = set()
     for i in range(4000):
         p = params[i % 2]
-        own = np.array([*rng.normal(0, [5, 5, 1][:2]) * rng.choice([1, 10, 60]), rng.uniform(1, 70)])
+        own = np.array([*rng.normal(0, 5, 2) * rng.choice([1, 10, 60]), rng.uniform(1, 70)])
         k = int(rng.integers(0, 12))
         nbrs = own + rng.normal(0, rng.choice([0.5, 1.5, 5.0]), (k, 3))
         if k and rng.random() < 0.1:
