@@ -82,7 +82,7 @@ def pack_setpoint_frame(mav, time_boot_ms: int, target_system: int, target_compo
                         yaw_rad: float) -> bytes:
     """One unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED frame (velocity and yaw fields, the
     rest zero) at ``mav``'s seq and ids: the bytes pymavlink's encode + pack make, without its
-    message object (~4x faster; tests/autopilot/test_pymavlink_unit.py pins the bytes).
+    message object (~3x faster; tests/autopilot/test_pymavlink_unit.py pins the bytes).
     Raises struct.error where pymavlink's pack would."""
     payload = _SP_PAYLOAD.pack(time_boot_ms, 0.0, 0.0, 0.0, vn_m_s, ve_m_s, vd_m_s, 0.0, 0.0, 0.0,
                                yaw_rad, 0.0, type_mask, target_system, target_component,
