@@ -338,21 +338,23 @@ static idx run_steps(double *p, double *v, const double *p0, idx N, idx m, long 
     return s;
 }
 
-/* Get a float64, C-contiguous buffer of ``ndim`` dimensions; writable if asked. 0 or -1. */
-static int get_buffer(PyObject *obj, Py_buffer *view, const char *name, int ndim, int writable)
+/* Get a C-contiguous buffer of ``ndim`` dimensions whose items are ``fmt`` ("d": float64, "?":
+ * bool) of ``itemsize`` bytes; writable if asked. 0 or -1. */
+static int get_typed_buffer(PyObject *obj, Py_buffer *view, const char *name, int ndim,
+                            int writable, const char *fmt, Py_ssize_t itemsize, const char *what)
 {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(obj, view, flags) < 0) {
         PyErr_Clear();
-        PyErr_Format(PyExc_ValueError, "%s must be a %sC-contiguous float64 array", name,
-                     writable ? "writable " : "");
+        PyErr_Format(PyExc_ValueError, "%s must be a %sC-contiguous %s array", name,
+                     writable ? "writable " : "", what);
         return -1;
     }
     const char *f = view->format ? view->format : "B";
     if (f[0] == '=' || f[0] == '<' || f[0] == '@')
         f++;
-    if (view->itemsize != 8 || strcmp(f, "d") != 0) {
-        PyErr_Format(PyExc_ValueError, "%s must be float64, got format %s", name,
+    if (view->itemsize != itemsize || strcmp(f, fmt) != 0) {
+        PyErr_Format(PyExc_ValueError, "%s must be %s, got format %s", name, what,
                      view->format ? view->format : "B");
         PyBuffer_Release(view);
         return -1;
@@ -363,6 +365,12 @@ static int get_buffer(PyObject *obj, Py_buffer *view, const char *name, int ndim
         return -1;
     }
     return 0;
+}
+
+/* Get a float64, C-contiguous buffer of ``ndim`` dimensions; writable if asked. 0 or -1. */
+static int get_buffer(PyObject *obj, Py_buffer *view, const char *name, int ndim, int writable)
+{
+    return get_typed_buffer(obj, view, name, ndim, writable, "d", 8, "float64");
 }
 
 PyDoc_STRVAR(run_doc,
@@ -465,14 +473,377 @@ done:
     return result;
 }
 
+/* ---- the field law's model steps (flockctl.agent.law.FieldLaw._step_fused) ----
+ *
+ * The loop over the model steps of one control tick, the same operations in the same order on
+ * every number as the Python fused loop (so the same results, tests/agent/test_law_fused.py):
+ * Python's builtin min / max (the first argument unless the second compares less / greater: a
+ * NaN first argument is kept), numpy's NaN-propagating maximum and clip, the neighbour sums of
+ * ``.sum(axis=0)`` row after row from the first row. No number becomes an index. */
+
+static inline double py_min(double a, double b) { return b < a ? b : a; }
+static inline double py_max(double a, double b) { return b > a ? b : a; }
+static inline double np_maximum(double a, double b) { return isnan(a) ? a : (isnan(b) ? b : (a >= b ? a : b)); }
+static inline double finite_or_0(double a) { return isfinite(a) ? a : 0.0; }
+
+typedef struct { /* the law's constants for one tick (the params tuple of field_steps) */
+    double dt, r2, k_thr;
+    int position;
+    double gap_s, tether, kp, kx, kv, vmax, amax, nmax, cmax, nav_accel, cruise;
+} FieldConsts;
+
+typedef struct { /* the neighbour rows, (K, 2) / (K,) */
+    idx k;
+    const double *ref, *ref_t, *ref_vel;
+    double *d0;                 /* pair: the pair offsets (in-out); global: p0_j - p0_own (in) */
+    double *pt0, *plast;        /* pair only (in-out), else NULL */
+    char *known, *seen, *changed;
+    double *diff, *d2;          /* scratch (K, 2), (K,) */
+    char *inr;                  /* scratch (K,) */
+} FieldRows;
+
+/* diff = nbr_ref - p, d2 = |diff|^2, inr = d2 <= r2 (false for NaN); the count in range. */
+static idx field_rows(FieldRows *w, const double *nref, double px, double py, double r2)
+{
+    idx count = 0;
+    for (idx i = 0; i < w->k; i++) {
+        double dx = nref[2 * i] - px, dy = nref[2 * i + 1] - py;
+        double d2 = dx * dx + dy * dy;
+        w->diff[2 * i] = dx;
+        w->diff[2 * i + 1] = dy;
+        w->d2[i] = d2;
+        w->inr[i] = d2 <= r2;
+        count += w->inr[i];
+    }
+    return count;
+}
+
+/* The steps at ``times``; state (8,) = ref pos, ref vel, frame disp, frame vel (in-out). */
+static void field_run(double *state, const double *times, idx nsteps, FieldRows *w,
+                      double *nref, const double own[2], const double own0[2],
+                      const double ash[2], const double td[2], const double guard[2], int kind,
+                      const double cmd[2], const double c0[2], int has_t0, double t0_swarm,
+                      double max_h, const FieldConsts *fc, double out[4], idx *count_out,
+                      int *tether_out)
+{
+    const double dt = fc->dt, r2 = fc->r2, lim_f = fc->nav_accel * dt;
+    const double mx = own[0], my = own[1];
+    const int pair = w->pt0 != NULL;
+    const idx k = w->k;
+    double px = state[0], py = state[1], vx = state[2], vy = state[3];
+    double fx = state[4], fy = state[5], fvx = state[6], fvy = state[7];
+    double cx = 0.0, cy = 0.0, ax = 0.0, ay = 0.0;
+    idx count = 0;
+    int tether_any = 0;
+    for (idx s = 0; s < nsteps; s++) {
+        const double tk = times[s];
+        const double *nbr_ref = w->ref;
+        if (has_t0) { /* NeighbourArrays.ref_at(t0 + tk): ref + vel * clip(t - ref_t, 0, max_h) */
+            const double ts = t0_swarm + tk;
+            for (idx i = 0; i < k; i++) {
+                double h = ts - w->ref_t[i];
+                if (!isnan(h))
+                    h = h < 0.0 ? 0.0 : (h > max_h ? max_h : h);
+                nref[2 * i] = w->ref[2 * i] + w->ref_vel[2 * i] * h;
+                nref[2 * i + 1] = w->ref[2 * i + 1] + w->ref_vel[2 * i + 1] * h;
+            }
+            nbr_ref = nref;
+        }
+        /* the frame (Steering.step -> frame_step): X at the step's start, V over it */
+        const double x0x = fx - ash[0], x0y = fy - ash[1];
+        double vdx = 0.0, vdy = 0.0;
+        if (kind == 1) {
+            vdx = cmd[0];
+            vdy = cmd[1];
+        } else if (kind == 2) {
+            double ex = cmd[0] - (c0[0] + fx), ey = cmd[1] - (c0[1] + fy);
+            ex = finite_or_0(ex);
+            ey = finite_or_0(ey);
+            const double dd = sqrt(ex * ex + ey * ey);
+            const double h = 0.5 * fc->nav_accel * dt;
+            const double brake = sqrt(h * h + 2.0 * fc->nav_accel * dd) - h;
+            const double speed = py_min(py_min(fc->cruise, brake), dd / dt);
+            const double sc = dd > 1e-9 ? speed / dd : 0.0;
+            vdx = ex * sc;
+            vdy = ey * sc;
+        }
+        {
+            const double dvx = vdx - fvx, dvy = vdy - fvy;
+            const double n = sqrt(dvx * dvx + dvy * dvy);
+            const double sc = py_min(1.0, n > lim_f ? lim_f / n : 1.0);
+            fvx = fvx + dvx * sc;
+            fvy = fvy + dvy * sc;
+            fx = fx + fvx * dt;
+            fy = fy + fvy * dt;
+        }
+        const double dispx = x0x + td[0], dispy = x0y + td[1];
+        /* the paper's acceleration at the reference (accel_agent), pair references first */
+        const double t_eff = isnan(tk) ? INFINITY : tk;
+        if (k)
+            count = field_rows(w, nbr_ref, px, py, r2);
+        if (k && pair) { /* PairReference.update, row by row */
+            for (idx i = 0; i < k; i++) {
+                if (!w->inr[i])
+                    continue;
+                if (!w->known[i] || tk - w->plast[i] > fc->gap_s + 1e-9) {
+                    w->d0[2 * i] = w->diff[2 * i];
+                    w->d0[2 * i + 1] = w->diff[2 * i + 1];
+                    w->pt0[i] = tk;
+                    w->known[i] = 1;
+                    w->changed[i] = 1;
+                }
+                w->plast[i] = tk;
+                w->seen[i] = 1;
+            }
+        }
+        if (!(isfinite(px) && isfinite(py) && isfinite(vx) && isfinite(vy))) {
+            /* as field_agent_step: a non-finite reference re-seeded at the measurement */
+            px = mx;
+            py = my;
+            vx = vy = 0.0;
+            if (k)
+                count = field_rows(w, nbr_ref, px, py, r2);
+        }
+        if (!k)
+            count = 0;
+        if (count) {
+            const double cnt = (double)count;
+            double sdx = 0.0, sdy = 0.0, sux = 0.0, suy = 0.0, swx = 0.0, swy = 0.0;
+            double wg = 0.0;
+            if (!pair) {
+                const double tt = py_max(t_eff, dt);
+                wg = fc->position ? py_max(cnt / tt, fc->k_thr * cnt) : cnt / tt;
+            }
+            int first = 1;
+            for (idx i = 0; i < k; i++) {
+                if (!w->inr[i])
+                    continue;
+                const double dx = w->diff[2 * i], dy = w->diff[2 * i + 1];
+                const double dist = np_maximum(sqrt(w->d2[i]), COINCIDENT_M);
+                const double ux = dx / dist, uy = dy / dist;
+                double ex = dx - w->d0[2 * i], ey = dy - w->d0[2 * i + 1];
+                if (!(isfinite(ex) && isfinite(ey)))
+                    ex = ey = 0.0;
+                double wi = wg;
+                if (pair) {
+                    const double tt = np_maximum(tk - w->pt0[i], dt);
+                    wi = fc->position ? np_maximum(cnt / tt, fc->k_thr * cnt) : cnt / tt;
+                }
+                const double wex = wi * ex, wey = wi * ey;
+                if (first) {
+                    sdx = dx, sdy = dy, sux = ux, suy = uy, swx = wex, swy = wey;
+                    first = 0;
+                } else {
+                    sdx += dx, sdy += dy, sux += ux, suy += uy, swx += wex, swy += wey;
+                }
+            }
+            ax = (sdx - cnt * sux) + swx;
+            ay = (sdy - cnt * suy) + swy;
+            ax = finite_or_0(ax);
+            ay = finite_or_0(ay);
+            const double nrm = sqrt(ax * ax + ay * ay);
+            const double sc = py_min(1.0, fc->amax / py_max(nrm, 1e-300));
+            ax = ax * sc;
+            ay = ay * sc;
+        } else {
+            ax = ay = 0.0;
+        }
+        /* navigation term (_nav_accel) */
+        double ex = px - (own0[0] + finite_or_0(dispx)), ey = py - (own0[1] + finite_or_0(dispy));
+        ex = py_min(py_max(finite_or_0(ex), -1e6), 1e6);
+        ey = py_min(py_max(finite_or_0(ey), -1e6), 1e6);
+        double nx = -fc->kx * ex - fc->kv * py_min(py_max(vx, -1e6), 1e6);
+        double ny = -fc->kx * ey - fc->kv * py_min(py_max(vy, -1e6), 1e6);
+        nx = finite_or_0(nx);
+        ny = finite_or_0(ny);
+        {
+            const double nrm = sqrt(nx * nx + ny * ny);
+            const double sc = py_min(1.0, fc->nmax / py_max(nrm, 1e-300));
+            nx = nx * sc;
+            ny = ny * sc;
+        }
+        /* the paper's speed constraint, the reference's position in the moving frame */
+        double wx = vx + (ax + nx) * dt, wy = vy + (ay + ny) * dt;
+        wx = finite_or_0(wx);
+        wy = finite_or_0(wy);
+        {
+            const double speed = py_max(sqrt(wx * wx + wy * wy), 1e-12);
+            const double sc = fc->vmax * tanh(speed / fc->vmax) / speed;
+            vx = wx * sc;
+            vy = wy * sc;
+        }
+        const double migx = finite_or_0(fvx), migy = finite_or_0(fvy);
+        px = px + (vx + migx) * dt;
+        py = py + (vy + migy) * dt;
+        /* tether and command (_tether_and_command) */
+        ex = px - mx;
+        ey = py - my;
+        const double dist_t = sqrt(ex * ex + ey * ey);
+        if (dist_t > fc->tether) {
+            tether_any = 1;
+            const double dm = py_max(dist_t, 1e-300);
+            const double ux = ex / dm, uy = ey / dm;
+            px = mx + ux * fc->tether;
+            py = my + uy * fc->tether;
+            const double outward = py_max(vx * ux + vy * uy, 0.0);
+            vx = vx - outward * ux;
+            vy = vy - outward * uy;
+            ex = px - mx;
+            ey = py - my;
+        }
+        cx = vx + migx + fc->kp * ex + guard[0];
+        cy = vy + migy + fc->kp * ey + guard[1];
+        cx = finite_or_0(cx);
+        cy = finite_or_0(cy);
+        {
+            const double nrm = sqrt(cx * cx + cy * cy);
+            const double sc = py_min(1.0, fc->cmax / py_max(nrm, 1e-300));
+            cx = cx * sc;
+            cy = cy * sc;
+        }
+    }
+    state[0] = px, state[1] = py, state[2] = vx, state[3] = vy;
+    state[4] = fx, state[5] = fy, state[6] = fvx, state[7] = fvy;
+    out[0] = cx, out[1] = cy, out[2] = ax, out[3] = ay;
+    *count_out = count;
+    *tether_out = tether_any;
+}
+
+/* A buffer of shape (k,) or (k, 2) (cols 0: one dimension). 0 or -1. */
+static int rows_buffer(PyObject *obj, Py_buffer *view, const char *name, idx k, int cols,
+                       int writable, int boolean)
+{
+    int rc = boolean ? get_typed_buffer(obj, view, name, 1, writable, "?", 1, "bool")
+                     : get_buffer(obj, view, name, cols ? 2 : 1, writable);
+    if (rc < 0)
+        return -1;
+    if (view->shape[0] != k || (cols && view->shape[1] != cols)) {
+        PyErr_Format(PyExc_ValueError, "%s must have %zd rows%s", name, k, cols ? " of 2" : "");
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(field_steps_doc,
+"field_steps(state, times, ref, ref_t, ref_vel, d0, pt0, plast, known, seen, changed, own, own0,\n"
+"            anchor_shift, transit, guard, command, has_t0, t0_swarm, max_horizon, params)\n"
+"--\n\n"
+"The model steps at ``times`` (n,) of the field law's fused tick (FieldLaw._step_fused).\n"
+"state (8,) float64, in-out: reference position, reference velocity, frame displacement, frame\n"
+"velocity (2D each). Neighbour rows (K): ref, ref_vel (K, 2), ref_t (K,); d0 (K, 2): the pair\n"
+"offsets (in-out) with pt0, plast (K,) float64 and known, seen, changed (K,) bool (in-out), or,\n"
+"pt0 None (the global reference), p0_j - p0_own and the other five None. own, own0,\n"
+"anchor_shift, transit, guard: (x, y); command: (kind, x, y, c0x, c0y), kind 0 station,\n"
+"1 migrate (x, y), 2 goto (x, y) with the centroid c0. params: (dt, r2 (the radius squared), k_thr, position, gap_s,\n"
+"tether, kp, kx, kv, vmax, amax, nmax, cmax, nav_accel, cruise). Returns the last step's\n"
+"(cmd_x, cmd_y, acc_x, acc_y, n_in_range, tether_acted_in_any_step).\n"
+"Use flockctl.agent.law.FieldLaw, which builds the arguments.");
+
+static PyObject *ck_field_steps(PyObject *self, PyObject *args)
+{
+    PyObject *ostate, *otimes, *oref, *oref_t, *oref_vel, *od0, *opt0, *oplast, *oknown, *oseen,
+        *ochanged;
+    double own[2], own0[2], ash[2], td[2], guard[2], cmd[2], c0[2], t0_swarm, max_h;
+    int kind, has_t0;
+    FieldConsts fc;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOO(dd)(dd)(dd)(dd)(dd)(idddd)pdd(dddpddddddddddd):field_steps",
+                          &ostate, &otimes, &oref, &oref_t, &oref_vel, &od0, &opt0, &oplast,
+                          &oknown, &oseen, &ochanged, &own[0], &own[1], &own0[0], &own0[1],
+                          &ash[0], &ash[1], &td[0], &td[1], &guard[0], &guard[1], &kind, &cmd[0],
+                          &cmd[1], &c0[0], &c0[1], &has_t0, &t0_swarm, &max_h, &fc.dt, &fc.r2,
+                          &fc.k_thr, &fc.position, &fc.gap_s, &fc.tether, &fc.kp, &fc.kx, &fc.kv,
+                          &fc.vmax, &fc.amax, &fc.nmax, &fc.cmax, &fc.nav_accel, &fc.cruise))
+        return NULL;
+    Py_buffer bstate = {0}, btimes = {0}, bref = {0}, bref_t = {0}, bref_vel = {0}, bd0 = {0},
+              bpt0 = {0}, bplast = {0}, bknown = {0}, bseen = {0}, bchanged = {0};
+    PyObject *result = NULL;
+    double *scratch = NULL;
+    const int pair = opt0 != Py_None;
+    if (get_buffer(ostate, &bstate, "state", 1, 1) < 0)
+        goto done;
+    if (bstate.shape[0] != 8) {
+        PyErr_SetString(PyExc_ValueError, "state must be (8,)");
+        goto done;
+    }
+    if (get_buffer(otimes, &btimes, "times", 1, 0) < 0)
+        goto done;
+    if (get_buffer(oref, &bref, "ref", 2, 0) < 0)
+        goto done;
+    const idx k = bref.shape[0];
+    if (bref.shape[1] != 2) {
+        PyErr_SetString(PyExc_ValueError, "ref must be (K, 2)");
+        goto done;
+    }
+    if (rows_buffer(oref_t, &bref_t, "ref_t", k, 0, 0, 0) < 0 ||
+        rows_buffer(oref_vel, &bref_vel, "ref_vel", k, 2, 0, 0) < 0 ||
+        rows_buffer(od0, &bd0, "d0", k, 2, pair, 0) < 0)
+        goto done;
+    if (pair) {
+        if (rows_buffer(opt0, &bpt0, "pt0", k, 0, 1, 0) < 0 ||
+            rows_buffer(oplast, &bplast, "plast", k, 0, 1, 0) < 0 ||
+            rows_buffer(oknown, &bknown, "known", k, 0, 1, 1) < 0 ||
+            rows_buffer(oseen, &bseen, "seen", k, 0, 1, 1) < 0 ||
+            rows_buffer(ochanged, &bchanged, "changed", k, 0, 1, 1) < 0)
+            goto done;
+    } else if (oplast != Py_None || oknown != Py_None || oseen != Py_None || ochanged != Py_None) {
+        PyErr_SetString(PyExc_TypeError, "without pt0 (the global reference) plast, known, seen "
+                        "and changed must be None");
+        goto done;
+    }
+    if (kind < 0 || kind > 2) {
+        PyErr_Format(PyExc_ValueError, "unknown command kind %d", kind);
+        goto done;
+    }
+    if (!(fc.dt > 0 && isfinite(fc.dt) && fc.vmax > 0 && isfinite(fc.vmax))) {
+        PyErr_SetString(PyExc_ValueError, "dt and vmax must be finite and > 0");
+        goto done;
+    }
+    /* scratch: diff (K, 2), d2 (K,), the extrapolated references (K, 2), inr (K,) */
+    scratch = alloc(6 * k + (k + 7) / 8 + 1, sizeof(double));
+    if (scratch == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    FieldRows w = {k, (const double *)bref.buf, (const double *)bref_t.buf,
+                   (const double *)bref_vel.buf, (double *)bd0.buf,
+                   pair ? (double *)bpt0.buf : NULL, pair ? (double *)bplast.buf : NULL,
+                   pair ? (char *)bknown.buf : NULL, pair ? (char *)bseen.buf : NULL,
+                   pair ? (char *)bchanged.buf : NULL, scratch, scratch + 2 * k,
+                   (char *)(scratch + 6 * k)};
+    double out[4];
+    idx count;
+    int tether;
+    field_run((double *)bstate.buf, (const double *)btimes.buf, btimes.shape[0], &w, scratch + 3 * k,
+              own, own0, ash, td, guard, kind, cmd, c0, has_t0, t0_swarm, max_h, &fc, out, &count,
+              &tether);
+    result = Py_BuildValue("ddddnO", out[0], out[1], out[2], out[3], count,
+                           tether ? Py_True : Py_False);
+done:
+    free(scratch);
+    if (bstate.obj) PyBuffer_Release(&bstate);
+    if (btimes.obj) PyBuffer_Release(&btimes);
+    if (bref.obj) PyBuffer_Release(&bref);
+    if (bref_t.obj) PyBuffer_Release(&bref_t);
+    if (bref_vel.obj) PyBuffer_Release(&bref_vel);
+    if (bd0.obj) PyBuffer_Release(&bd0);
+    if (bpt0.obj) PyBuffer_Release(&bpt0);
+    if (bplast.obj) PyBuffer_Release(&bplast);
+    if (bknown.obj) PyBuffer_Release(&bknown);
+    if (bseen.obj) PyBuffer_Release(&bseen);
+    if (bchanged.obj) PyBuffer_Release(&bchanged);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"run", ck_run, METH_VARARGS, run_doc},
+    {"field_steps", ck_field_steps, METH_VARARGS, field_steps_doc},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "flockctl._ckernel",
-    "The ideal-path integrator of flockctl.fast compiled ahead of time (see flockctl.ckernel).",
+    "The ideal-path integrator of flockctl.fast and the field law's model steps, compiled ahead of time (see flockctl.ckernel).",
     -1, methods,
 };
 

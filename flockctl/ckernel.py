@@ -36,6 +36,16 @@ def available() -> bool:
     return _ckernel is not None
 
 
+def field_steps(*args):
+    """The model steps of the field law's fused tick (``FieldLaw._step_fused``, which builds the
+    arguments; ``flockctl._ckernel.field_steps`` documents them): updates the state and pair
+    arrays in place, returns the last step's command, acceleration, count and the tether flag.
+    Raises (ValueError / TypeError) on a malformed argument, never reads outside a buffer."""
+    if _ckernel is None:
+        raise RuntimeError(CKERNEL_ERROR)
+    return _ckernel.field_steps(*args)
+
+
 def run_flock(pos0_m: np.ndarray, vel0_m_s: np.ndarray, params, steps: int, every: int,
               n_group: int | None = None, progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Integrate ``steps`` model steps from (pos0, vel0) (N, m); sample every ``every`` steps.
