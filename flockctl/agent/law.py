@@ -13,13 +13,15 @@ return a horizontal (or 3D) velocity command in the shared ENU frame.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from flockctl import ckernel
 from flockctl.agent.navigation import Steering
-from flockctl.agent.table import NeighbourArrays
+from flockctl.agent.table import MAX_REF_HORIZON_S, NeighbourArrays
 from flockctl.model import ModelParams, accel_agent, integrate
 from flockctl.model.field import FieldParams, ReferenceState, field_agent_step, guard_push
 from flockctl.model.flocking import COINCIDENT_M
@@ -27,6 +29,12 @@ from flockctl.model.navigation import FrameState
 from flockctl.model.pairref import PairReference
 from flockctl.model.navigation import NavParams, SteerCommand
 
+log = logging.getLogger(__name__)
+
+#: the fused tick's model steps: "c" (``flockctl._ckernel.field_steps``) where the optional
+#: extension is built, else "python" (the loop in ``FieldLaw._step_fused``); the same numbers
+KERNELS = ("c", "python")
+DEFAULT_KERNEL = "c" if ckernel.available() else "python"
 
 @dataclass(frozen=True)
 class LawOutput:
@@ -135,6 +143,20 @@ class FieldLaw:
         self._nav = nav or NavParams()
         #: False: always ``step_reference`` (the equivalence test runs both)
         self.fused = True
+        self.kernel = DEFAULT_KERNEL
+
+    @property
+    def kernel(self) -> str:
+        """Who runs the fused tick's model steps: "c" or "python" (``KERNELS``)."""
+        return self._kernel
+
+    @kernel.setter
+    def kernel(self, name: str) -> None:
+        if name not in KERNELS:
+            raise ValueError(f"unknown law kernel {name!r}; one of {KERNELS}")
+        if name == "c" and not ckernel.available():
+            raise ValueError(ckernel.CKERNEL_ERROR)
+        self._kernel = name
 
     def reset(self, own_pos_m: np.ndarray, vel_m_s: np.ndarray | None = None,
               t_s: float | None = None) -> None:
@@ -228,7 +250,11 @@ class FieldLaw:
         the neighbour rows as a few numpy operations per model step, the separation guard once
         per tick (its inputs, measured positions, do not change within the tick), the pair
         references per tick as arrays. The same operations in the same order on every number,
-        so the same results (to the last bit, or within rounding where numpy sums differently)."""
+        so the same results (to the last bit, or within rounding where numpy sums differently).
+
+        With ``kernel == "c"`` the model steps run in ``flockctl._ckernel.field_steps``, the loop
+        below in C; everything around it (the guard, the pair dictionaries, the outputs) is
+        this method's either way."""
         p, fp, nav = self.params, self.fparams, steering.nav
         dt = p.dt_s
         r2 = p.radius_m ** 2
@@ -285,11 +311,34 @@ class FieldLaw:
         L, kp, kx, kv = fp.tether_m, fp.kp_s, fp.nav_kx_s2, fp.nav_kv_s
         vmax, amax, nmax, cmax = p.max_speed_m_s, p.accel_limit_m_s2, fp.nav_accel_max_m_s2, fp.max_cmd_speed_m_s
         tether_any = guard_any = False
-        steps = 0
         cx = cy = ax = ay = 0.0
         count = 0
-        for tk in self.clock.steps_to(t_s):
-            steps += 1
+        times = self.clock.steps_to(t_s)
+        steps = len(times)
+        if steps and self._kernel == "c":
+            if steer_cmd.kind == "migrate":
+                command = (1, mvx, mvy, 0.0, 0.0)
+            elif steer_cmd.kind == "goto" and center0_m is not None:
+                command = (2, gvx, gvy, c0x, c0y)
+            else:
+                command = (0, 0.0, 0.0, 0.0, 0.0)
+            state = np.array((px, py, vx, vy, fx, fy, fvx, fvy))
+            f64 = np.float64
+            cx, cy, ax, ay, count, tether_any = ckernel.field_steps(
+                state, np.array(times, dtype=f64), np.ascontiguousarray(nbrs.ref_m, dtype=f64),
+                np.ascontiguousarray(nbrs.ref_t_s, dtype=f64),
+                np.ascontiguousarray(nbrs.ref_vel_m_s, dtype=f64),
+                pd0 if pair else pos0_rel, pt0 if pair else None, plast if pair else None,
+                known if pair else None, seen if pair else None, changed if pair else None,
+                (mx, my), (o0x, o0y), (ashx, ashy), (tdx, tdy), (gx, gy), command,
+                t0_swarm_s is not None, 0.0 if t0_swarm_s is None else float(t0_swarm_s),
+                MAX_REF_HORIZON_S,
+                (dt, r2, k_thr, position, ps.gap_s if pair else 0.0, L, kp, kx, kv, vmax, amax,
+                 nmax, cmax, nav.accel_m_s2, nav.cruise_speed_m_s))
+            px, py, vx, vy, fx, fy, fvx, fvy = state.tolist()
+            guard_any = guard
+            times = ()  # done: not the loop below
+        for tk in times:
             nbr_ref = nbrs.ref_m if t0_swarm_s is None else nbrs.ref_at(t0_swarm_s + tk)
             # --- the frame (Steering.step -> frame_step): X at the step's start, V over it
             x0x, x0y = fx - ashx, fy - ashy
@@ -451,6 +500,8 @@ def make_law(name: str, params: ModelParams, fparams: FieldParams, nav: NavParam
              pair_reference: bool = False):
     """The agent's law; ``pair_reference`` (field law only): per-pair alignment references."""
     if name == "field":
-        return FieldLaw(params.with_(model="position"), fparams, nav,
-                        pair_reference=pair_reference or params.reference == "pair")
+        law = FieldLaw(params.with_(model="position"), fparams, nav,
+                       pair_reference=pair_reference or params.reference == "pair")
+        log.info("field law: the fused tick's model steps run in the %s kernel", law.kernel)
+        return law
     return PaperLaw(params.with_(model=name))

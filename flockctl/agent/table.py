@@ -16,6 +16,7 @@ import numpy as np
 from flockctl.transport import AgentState, InitialPosition, Lifecycle
 
 FLYING = (Lifecycle.FLOCKING, Lifecycle.READY, Lifecycle.HOLD, Lifecycle.TAKEOFF, Lifecycle.RTL)
+MAX_REF_HORIZON_S = 0.5  # how far ``NeighbourArrays.ref_at`` extrapolates a reference, at most
 
 
 @dataclass
@@ -43,7 +44,7 @@ class NeighbourArrays:
     ref_t_s: np.ndarray  # (K,) swarm-clock time of each reference sample
     ref_vel_m_s: np.ndarray  # (K, m) rate of each reference (0 where unknown)
 
-    def ref_at(self, t_swarm_s: float, max_horizon_s: float = 0.5) -> np.ndarray:
+    def ref_at(self, t_swarm_s: float, max_horizon_s: float = MAX_REF_HORIZON_S) -> np.ndarray:
         """References extrapolated to swarm time ``t_swarm_s`` (delay compensation).
 
         The bus delivers a reference some tens of ms after its time stamp and the agent uses it
