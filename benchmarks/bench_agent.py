@@ -1,10 +1,11 @@
 """Onboard-agent benchmarks: control-tick latency (neighbour table -> setpoint) at 10/50/200
 neighbours, p50/p99, for the field law (the agent's configuration: pair references) and the
-paper's law, against two baselines in the same run: the field law's reference path
-(``FieldLaw.step_reference``, the composition of the model kernels the agent ran before the fused
-tick) and the bare kernel call.
+paper's law, against baselines in the same run: the field law's fused tick with its model steps
+in Python (``FieldLaw.kernel = "python"``, the agent's tick where the C extension is not built),
+the field law's reference path (``FieldLaw.step_reference``, the composition of the model kernels
+the agent ran before the fused tick) and the bare kernel call.
 
-    python benchmarks/bench_agent.py [--ticks 400]
+    python benchmarks/bench_agent.py [--ticks 400] [--neighbours 10 50 200]
 
 The tick measured here is what the agent does per control period besides I/O: neighbour table
 to arrays, the law's sub-steps (5 model steps at 20 Hz), the safety layer. The agent process's
@@ -21,7 +22,7 @@ import numpy as np
 
 from flockctl.agent import safety
 from flockctl.agent.config import AgentConfig
-from flockctl.agent.law import make_law
+from flockctl.agent.law import DEFAULT_KERNEL, make_law
 from flockctl.agent.table import NeighbourTable
 from flockctl.model import accel_agent
 from flockctl.transport import AgentState, InitialPosition, Lifecycle
@@ -49,6 +50,7 @@ def percentiles(xs: list[float]) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ticks", type=int, default=400)
+    ap.add_argument("--neighbours", type=int, nargs="+", default=[10, 50, 200])
     args = ap.parse_args()
     cfg = AgentConfig()
     rng = np.random.default_rng(0)
@@ -56,13 +58,16 @@ def main() -> None:
     print(f"  {'neighbours':>10} {'law':>17} {'p50':>8} {'p99':>8} {'CPU p50':>8} {'CPU p99':>8}"
           f" {'kernel call p50 (baseline)':>28}")
     summary = {}
-    for k in (10, 50, 200):
+    laws = ("field", "field-python", "field-reference", "position")
+    for k in args.neighbours:
         table = build_table(k, rng)
-        for law_name in ("field", "field-reference", "position"):
+        for law_name in laws:
             law = make_law(law_name.split("-")[0], cfg.model_params, cfg.field_,
                            pair_reference=cfg.agent.pair_reference)
             if law_name == "field-reference":
                 law.fused = False
+            elif law_name == "field-python":
+                law.kernel = "python"
             own = np.zeros(2)
             law.reset(own, t_s=20.0)
             t_model = 20.0
@@ -90,11 +95,15 @@ def main() -> None:
                   f" {statistics.median(base):28.0f}")
     print("  (a tick's budget at 20 Hz is 50,000 us; p50 / p99: wall time (perf_counter), CPU: the")
     print("   thread's CPU time (thread_time: without the time other processes take the core);")
+    print(f"   field: the agent's law, its fused tick's model steps in the {DEFAULT_KERNEL} kernel;")
+    print("   field-python: the fused tick's model steps in Python;")
     print("   field-reference: the same law through FieldLaw.step_reference, the tick before the fused path)")
-    for k in (10, 50, 200):
-        a, b = summary[(k, "field")], summary[(k, "field-reference")]
-        print(f"  {k:>3} neighbours: field / field-reference p50 {a[0] / b[0]:.2f}, p99 {a[1] / b[1]:.2f}, "
-              f"CPU p50 {a[2] / b[2]:.2f}, CPU p99 {a[3] / b[3]:.2f}")
+    for k in args.neighbours:
+        a = summary[(k, "field")]
+        for base in ("field-python", "field-reference"):
+            b = summary[(k, base)]
+            print(f"  {k:>3} neighbours: field / {base} p50 {a[0] / b[0]:.2f}, p99 {a[1] / b[1]:.2f}, "
+                  f"CPU p50 {a[2] / b[2]:.2f}, CPU p99 {a[3] / b[3]:.2f}")
 
 
 if __name__ == "__main__":
