@@ -1,4 +1,4 @@
-"""The optional C kernel (``flockctl sim --kernel c``); everything else is in pyproject.toml.
+"""The optional C kernel (``flockctl sim --kernel c``, the field law's tick); the rest: pyproject.toml.
 
 ``optional=True``: where the extension does not build (no C compiler, no Python headers) the
 install still succeeds and ``flockctl._ckernel`` is just absent (numpy, the default and the

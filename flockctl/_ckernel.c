@@ -9,6 +9,10 @@
  * numpy ``Flock``. Only the growth of the work arrays differs: here ``run`` grows them itself
  * (malloc) and redoes the step, where fast.py returns to Python to do it.
  *
+ * ``field_steps`` (the end of the file) is another thing: the model-step loop of the onboard field
+ * law's fused tick (flockctl/agent/law.py, FieldLaw._step_fused), pinned to the Python loop and to
+ * FieldLaw.step_reference by tests/agent/test_law_fused.py.
+ *
  * Plain CPython C API and the buffer protocol (no numpy headers). Every buffer is checked
  * (float64, C-contiguous, shape, writable where written) before the loop; the loop runs without
  * the GIL and never indexes outside the arrays, whatever the numbers in them (a NaN position
@@ -483,7 +487,10 @@ done:
 
 static inline double py_min(double a, double b) { return b < a ? b : a; }
 static inline double py_max(double a, double b) { return b > a ? b : a; }
-static inline double np_maximum(double a, double b) { return isnan(a) ? a : (isnan(b) ? b : (a >= b ? a : b)); }
+static inline double np_maximum(double a, double b)
+{
+    return isnan(a) ? a : (isnan(b) ? b : (a >= b ? a : b));
+}
 static inline double finite_or_0(double a) { return isfinite(a) ? a : 0.0; }
 
 typedef struct { /* the law's constants for one tick (the params tuple of field_steps) */
@@ -733,10 +740,12 @@ PyDoc_STRVAR(field_steps_doc,
 "state (8,) float64, in-out: reference position, reference velocity, frame displacement, frame\n"
 "velocity (2D each). Neighbour rows (K): ref, ref_vel (K, 2), ref_t (K,); d0 (K, 2): the pair\n"
 "offsets (in-out) with pt0, plast (K,) float64 and known, seen, changed (K,) bool (in-out), or,\n"
-"pt0 None (the global reference), p0_j - p0_own and the other five None. own, own0,\n"
+"pt0 None (the global reference), p0_j - p0_own and the other four None. own, own0,\n"
 "anchor_shift, transit, guard: (x, y); command: (kind, x, y, c0x, c0y), kind 0 station,\n"
-"1 migrate (x, y), 2 goto (x, y) with the centroid c0. params: (dt, r2 (the radius squared), k_thr, position, gap_s,\n"
-"tether, kp, kx, kv, vmax, amax, nmax, cmax, nav_accel, cruise). Returns the last step's\n"
+"1 migrate (x, y), 2 goto (x, y) with the centroid c0. has_t0: extrapolate the references to\n"
+"t0_swarm + t (at most max_horizon s), as NeighbourArrays.ref_at. params: (dt, r2 (the radius\n"
+"squared), k_thr, position, gap_s, tether, kp, kx, kv, vmax, amax, nmax, cmax, nav_accel,\n"
+"cruise). Returns the last step's\n"
 "(cmd_x, cmd_y, acc_x, acc_y, n_in_range, tether_acted_in_any_step).\n"
 "Use flockctl.agent.law.FieldLaw, which builds the arguments.");
 
@@ -843,7 +852,8 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "flockctl._ckernel",
-    "The ideal-path integrator of flockctl.fast and the field law's model steps, compiled ahead of time (see flockctl.ckernel).",
+    "The ideal-path integrator of flockctl.fast and the field law's model steps, compiled ahead\n"
+    "of time (see flockctl.ckernel).",
     -1, methods,
 };
 

@@ -6,8 +6,13 @@ optional: without it this module imports, ``available()`` is False and ``run_flo
 how to build it. numpy stays the default and the reference: the C functions are ``fast.py``'s
 ``_neighbours``, ``_step`` and ``_run`` line for line (the same quantities per model step as
 ``flockctl.model.flocking.accel_batch`` + ``integrate``, pairs summed in the same order), so
-trajectories agree with ``Flock`` to rounding (``tests/model/test_ckernel.py``). The onboard agent
-never uses it (STYLE rule 2: its kernel is ``accel_agent``).
+trajectories agree with ``Flock`` to rounding (``tests/model/test_ckernel.py``).
+
+The onboard agent uses one function of it, ``field_steps``: the model-step loop of the field law's
+fused tick (``flockctl.agent.law.FieldLaw._step_fused``, the law's CPU per tick), where the
+extension is built (``FieldLaw.kernel``; "python" runs the same loop in Python). Its kernel stays
+``field_agent_step`` / ``accel_agent`` (STYLE rule 2): ``tests/agent/test_law_fused.py`` pins both
+fused kernels to ``FieldLaw.step_reference`` (1e-12) and the C loop to the Python one (1e-14).
 
 Why: one ``flockctl sim`` of 50 agents is ~0.07 s of compiled steps, but ``import numba`` and
 loading its cache take 0.7-1.3 s; this module costs an ``import`` of a small shared library.

@@ -3,10 +3,10 @@
 ``Steering.step``): the same setpoints, references, accelerations, neighbour counts and flags on
 the same inputs, tick after tick, in every regime the fused path takes (global and pair
 references, station / migrate / goto, the guard and the tether acting, neighbours entering and
-leaving the radius, unknown p(0)s, stalls of several model steps, ticks without a model step), for both fused kernels (the model
-steps in Python or in ``flockctl._ckernel.field_steps``); and the two kernels against each other
-on rows the reference path never sees (non-finite references and p(0)s, coincident neighbours),
-and the C kernel's refusal of malformed buffers."""
+leaving the radius, unknown p(0)s, stalls of several model steps, ticks without a model step), for
+both fused kernels (the model steps in Python or in ``flockctl._ckernel.field_steps``); and the two
+kernels against each other on rows the reference path never sees (non-finite references and
+p(0)s, coincident neighbours), and the C kernel's refusal of malformed buffers."""
 
 from __future__ import annotations
 
@@ -112,15 +112,17 @@ class Tick:
 def snapshot(out, law: FieldLaw, st: Steering, own, nb, t, center0, t0) -> Tick:
     pairs = None
     if law.pairs is not None:
-        pairs = (dict(law.pairs.t0), dict(law.pairs.last_in), {j: d.copy() for j, d in law.pairs.d0.items()})
+        ps = law.pairs
+        pairs = (dict(ps.t0), dict(ps.last_in), {j: d.copy() for j, d in ps.d0.items()})
     return Tick(own, nb, t, center0, t0, out, law.ref.vel_m_s.copy(), st.frame.disp_m.copy(),
                 st.frame.vel_m_s.copy(), law.clock.t_s, pairs)
 
 
 def assert_snapshots(a: Tick, b: Tick, where: str, tol: float = TOL) -> None:
     oa, ob = a.out, b.out
-    for x, y in ((oa.vel_cmd_m_s, ob.vel_cmd_m_s), (oa.ref_pos_m, ob.ref_pos_m), (oa.accel_m_s2, ob.accel_m_s2),
-                 (a.ref_vel, b.ref_vel), (a.frame_disp, b.frame_disp), (a.frame_vel, b.frame_vel)):
+    for x, y in ((oa.vel_cmd_m_s, ob.vel_cmd_m_s), (oa.ref_pos_m, ob.ref_pos_m),
+                 (oa.accel_m_s2, ob.accel_m_s2), (a.ref_vel, b.ref_vel),
+                 (a.frame_disp, b.frame_disp), (a.frame_vel, b.frame_vel)):
         np.testing.assert_allclose(x, y, rtol=0, atol=tol, err_msg=where)
     assert oa.n_neighbors == ob.n_neighbors and oa.flags == ob.flags, where
     assert a.clock_t == b.clock_t, where
@@ -242,7 +244,8 @@ def test_outside_the_steady_state_the_reference_runs():
     assert not _fused_applies(law, np.array([np.nan, 0.0]), own, Steering(nav, 2), None)
 
 
-def hostile_arrays(rng: np.random.Generator, k: int, centre: np.ndarray, t_swarm: float) -> NeighbourArrays:
+def hostile_arrays(rng: np.random.Generator, k: int, centre: np.ndarray,
+                   t_swarm: float) -> NeighbourArrays:
     """Rows the reference path's own test never builds: NaN / inf references, p(0)s, stamps and
     rates, neighbours coincident with each other and with the own reference."""
     nb = arrays(rng, k, centre, 4.0, t_swarm, pos0_nan=0.2)
