@@ -492,6 +492,15 @@ static inline double np_maximum(double a, double b)
     return isnan(a) ? a : (isnan(b) ? b : (a >= b ? a : b));
 }
 static inline double finite_or_0(double a) { return isfinite(a) ? a : 0.0; }
+/* The Python loop's "non-finite -> 0, then scale the 2-vector to at most lim" (acceleration,
+ * navigation term, command): sc = min(1, lim / max(|v|, 1e-300)). */
+static inline void finite_clamped(double *x, double *y, double lim)
+{
+    const double a = finite_or_0(*x), b = finite_or_0(*y);
+    const double sc = py_min(1.0, lim / py_max(sqrt(a * a + b * b), 1e-300));
+    *x = a * sc;
+    *y = b * sc;
+}
 
 typedef struct { /* the law's constants for one tick (the params tuple of field_steps) */
     double dt, r2, k_thr;
@@ -646,12 +655,7 @@ static void field_run(double *state, const double *times, idx nsteps, FieldRows 
             }
             ax = (sdx - cnt * sux) + swx;
             ay = (sdy - cnt * suy) + swy;
-            ax = finite_or_0(ax);
-            ay = finite_or_0(ay);
-            const double nrm = sqrt(ax * ax + ay * ay);
-            const double sc = py_min(1.0, fc->amax / py_max(nrm, 1e-300));
-            ax = ax * sc;
-            ay = ay * sc;
+            finite_clamped(&ax, &ay, fc->amax);
         } else {
             ax = ay = 0.0;
         }
@@ -661,14 +665,7 @@ static void field_run(double *state, const double *times, idx nsteps, FieldRows 
         ey = py_min(py_max(finite_or_0(ey), -1e6), 1e6);
         double nx = -fc->kx * ex - fc->kv * py_min(py_max(vx, -1e6), 1e6);
         double ny = -fc->kx * ey - fc->kv * py_min(py_max(vy, -1e6), 1e6);
-        nx = finite_or_0(nx);
-        ny = finite_or_0(ny);
-        {
-            const double nrm = sqrt(nx * nx + ny * ny);
-            const double sc = py_min(1.0, fc->nmax / py_max(nrm, 1e-300));
-            nx = nx * sc;
-            ny = ny * sc;
-        }
+        finite_clamped(&nx, &ny, fc->nmax);
         /* the paper's speed constraint, the reference's position in the moving frame */
         double wx = vx + (ax + nx) * dt, wy = vy + (ay + ny) * dt;
         wx = finite_or_0(wx);
@@ -700,14 +697,7 @@ static void field_run(double *state, const double *times, idx nsteps, FieldRows 
         }
         cx = vx + migx + fc->kp * ex + guard[0];
         cy = vy + migy + fc->kp * ey + guard[1];
-        cx = finite_or_0(cx);
-        cy = finite_or_0(cy);
-        {
-            const double nrm = sqrt(cx * cx + cy * cy);
-            const double sc = py_min(1.0, fc->cmax / py_max(nrm, 1e-300));
-            cx = cx * sc;
-            cy = cy * sc;
-        }
+        finite_clamped(&cx, &cy, fc->cmax);
     }
     state[0] = px, state[1] = py, state[2] = vx, state[3] = vy;
     state[4] = fx, state[5] = fy, state[6] = fvx, state[7] = fvy;

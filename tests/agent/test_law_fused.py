@@ -138,18 +138,24 @@ def assert_snapshots(a: Tick, b: Tick, where: str, tol: float = TOL) -> None:
 OWN0 = np.array([1.0, -2.0])
 
 
+def started_law(model: str, pair: bool, command) -> tuple[FieldLaw, Steering]:
+    """A case's law and its steering, reset at OWN0 at t = 0 and started on the ground."""
+    nav = NavParams()
+    law = FieldLaw(ModelParams(model=model), FieldParams(), nav, pair_reference=pair)
+    st = Steering(nav, 2, command)
+    law.reset(OWN0, t_s=0.0)
+    st.start(False)
+    return law, st
+
+
 @functools.cache
 def reference_run(model, pair, command, with_t0, spread) -> tuple[Tick, ...]:
     """The case's 300 ticks through ``step_reference`` (once per case, for both kernels): mostly
     50 ms ticks, sometimes a stall (several steps) or no model step at all; the guard and the
     tether made to act."""
     rng = np.random.default_rng(zlib.crc32(repr((model, pair, command, with_t0, spread)).encode()))
-    nav = NavParams()
-    law = FieldLaw(ModelParams(model=model), FieldParams(), nav, pair_reference=pair)
+    law, st = started_law(model, pair, command)
     law.fused = False
-    st = Steering(nav, 2, command)
-    law.reset(OWN0, t_s=0.0)
-    st.start(False)
     t0_swarm = 1.7e9
     own = OWN0.copy()
     t = 0.0
@@ -178,12 +184,8 @@ def reference_run(model, pair, command, with_t0, spread) -> tuple[Tick, ...]:
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("model,pair,command,with_t0,spread", CASES)
 def test_fused_tick_equals_the_reference(model, pair, command, with_t0, spread, kernel):
-    nav = NavParams()
-    law = FieldLaw(ModelParams(model=model), FieldParams(), nav, pair_reference=pair)
+    law, st = started_law(model, pair, command)
     law.kernel = kernel
-    st = Steering(nav, 2, command)
-    law.reset(OWN0, t_s=0.0)
-    st.start(False)
     fused_ticks = guard_ticks = tether_ticks = 0
     counts = set()
     for tick, ref in enumerate(reference_run(model, pair, command, with_t0, spread)):
