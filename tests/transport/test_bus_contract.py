@@ -378,6 +378,11 @@ async def test_states_through_a_relay_digest(net):
         # The direct bus sees each state once (from state/<id>), not again from digests.
         seqs_from_2 = [s.seq for s in boxes[4].of(AgentState) if s.agent_id == 2]
         assert len(seqs_from_2) == len(set(seqs_from_2))
+        # the digest that completed the others' inboxes may still be on its way to this bus
+        async with asyncio.timeout(2):
+            while direct.counters().received[MessageKind.DIGEST] < 1:
+                boxes[4].pull()
+                await asyncio.sleep(0.01)
         assert direct.counters().received[MessageKind.DIGEST] >= 1
         # A relay re-sends nothing: once b goes quiet, its states stop arriving.
         await asyncio.sleep(0.1)
