@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator, Callable
@@ -98,6 +99,61 @@ def _source_of(key: str, result: object) -> int | None:
 
 
 _CLOSED = object()  # sentinel put in the event queue when the bus closes
+
+
+class _EventQueue:
+    """The bus's pending events, first in first out: ``asyncio.Queue``'s methods the bus uses
+    (``put_nowait``, ``get_nowait``, ``get``, ``qsize``, ``empty``), without its task
+    accounting (``join``/``task_done``: unused) and its getter bookkeeping on every put. A
+    state passes through it once per neighbour and sample (1000/s at 50 neighbours):
+    ``asyncio.Queue`` cost ~2.5 us of it, this ~0.5 us. Loop thread only; unbounded (the bus
+    bounds what it puts)."""
+
+    __slots__ = ("_items", "_waiters")
+
+    def __init__(self) -> None:
+        self._items: collections.deque[Any] = collections.deque()
+        self._waiters: collections.deque[asyncio.Future[None]] = collections.deque()
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    def empty(self) -> bool:
+        return not self._items
+
+    def put_nowait(self, item: Any) -> None:
+        self._items.append(item)
+        if self._waiters:
+            self._wake_one()
+
+    def _wake_one(self) -> None:
+        while self._waiters:
+            waiter = self._waiters.popleft()
+            if not waiter.done():
+                waiter.set_result(None)
+                return
+
+    def get_nowait(self) -> Any:
+        """The oldest item; ``asyncio.QueueEmpty`` if there is none."""
+        if not self._items:
+            raise asyncio.QueueEmpty
+        return self._items.popleft()
+
+    async def get(self) -> Any:
+        """The oldest item, waiting for one."""
+        while not self._items:
+            waiter = asyncio.get_running_loop().create_future()
+            self._waiters.append(waiter)
+            try:
+                await waiter
+            except BaseException:
+                waiter.cancel()
+                with contextlib.suppress(ValueError):
+                    self._waiters.remove(waiter)
+                if self._items:  # this waiter may have been the one woken: pass it on
+                    self._wake_one()
+                raise
+        return self._items.popleft()
 
 
 class _RateLimitedLog:
@@ -188,7 +244,7 @@ class BusBase:
         self._clock = clock
         self._rlog = _RateLimitedLog(logger, clock, LOG_INTERVAL_S)
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._events: asyncio.Queue[BusEvent] | None = None
+        self._events: _EventQueue | None = None
         self._open = False
         self._members: set[int] = set()
         self._initials: dict[int, InitialPosition] = {}
@@ -287,7 +343,7 @@ class BusBase:
         if self._open:
             raise BusError("bus is already open")
         self._loop = asyncio.get_running_loop()
-        self._events = asyncio.Queue()
+        self._events = _EventQueue()
         await self._open_transport()
         self._open = True
         if self._relay_period_s is not None:

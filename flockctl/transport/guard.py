@@ -106,8 +106,11 @@ def _fast(vec: tuple[float, ...] | None, limit: float) -> bool:
 def check_bounds(msg: object, limits: BusLimits, now_unix_s: float | None) -> str | None:
     """Why ``msg`` is implausible (a short reason), or None. ``now_unix_s``: the local swarm
     clock (None: time stamps are not checked)."""
-    if isinstance(msg, AgentState):
-        if _far(msg.pos_enu_m, limits.max_distance_m) or _far(msg.ref_enu_m, limits.max_distance_m):
+    if isinstance(msg, AgentState):  # per received state: _far inlined, the same tests
+        lim, pos, ref = limits.max_distance_m, msg.pos_enu_m, msg.ref_enu_m
+        if (math.hypot(*pos[:2]) > lim or (len(pos) > 2 and abs(pos[2]) > lim)
+                or (ref is not None and (math.hypot(*ref[:2]) > lim
+                                         or (len(ref) > 2 and abs(ref[2]) > lim)))):
             return f"position beyond {limits.max_distance_m:g} m of the datum"
         if (limits.state_window_s is not None and now_unix_s is not None
                 and abs(msg.t_s - now_unix_s) > limits.state_window_s):

@@ -507,7 +507,8 @@ class Codec:
             flags != want_flags or life is None or s_tag != self._swarm_tag
             or d_tag != self.datum_tag or aid > MAX_AGENT_ID
             or not -MAX_ABS_TIME_S <= t <= MAX_ABS_TIME_S  # also false for NaN
-            or not all(-lim <= x <= lim for x in xs)
+            # every value finite and within +-lim (a NaN: the sum is NaN; min/max may skip it)
+            or not (-lim <= min(xs) and max(xs) <= lim and sum(xs) == sum(xs))
         ):
             return None
         d = self.dims
@@ -546,9 +547,11 @@ class Codec:
                 raise PayloadError(f"digest entry {k}: reference flag {has_ref}")
             if not -MAX_ABS_TIME_S <= t <= MAX_ABS_TIME_S:
                 raise PayloadError(f"digest entry {k}: t_s = {t} is not finite or out of range")
-            if not all(-lim <= x <= lim for x in xs):
+            # every value finite and within +-lim: a NaN makes the sum NaN (min and max may
+            # skip it), an infinity fails the range
+            if not (-lim <= min(xs) and max(xs) <= lim and sum(xs) == sum(xs)):
                 raise PayloadError(f"digest entry {k}: a position is not finite or out of range")
-            if not has_ref and any(x != 0.0 for x in xs[d:]):
+            if not has_ref and (min(xs[d:]) != 0.0 or max(xs[d:]) != 0.0):
                 raise PayloadError(f"digest entry {k}: reference values without the reference flag")
             states.append(AgentState(
                 agent_id=aid, seq=sseq, t_s=t, pos_enu_m=tuple(xs[:d]), lifecycle=lifecycle,

@@ -364,3 +364,53 @@ def test_goto_carries_a_far_goal_and_needs_it_on_decode():
     hold[3] = int(CommandKind.GOTO)  # the aux byte: a GOTO without its vector
     with pytest.raises(PayloadError):
         C3.decode(bytes(hold))
+
+
+# Values a position slot can hold on the wire (float32): any float, the range's edges, NaN, inf.
+def _wire_float(lim: float):
+    edge = float(np.float32(lim))
+    return st.one_of(
+        st.floats(width=32, allow_nan=True, allow_infinity=True),
+        st.sampled_from([edge, -edge, float(np.nextafter(np.float32(edge), np.float32(np.inf))),
+                         math.nan, math.inf, -math.inf, 0.0, -0.0]),
+    )
+
+
+def _in_range(xs, lim):
+    """The per-value rule the decoders implement (the generator they used before min/max/sum)."""
+    return all(-lim <= x <= lim for x in xs)
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.data())
+def test_position_range_rule_of_both_decoders_is_the_per_value_rule(data):
+    """The state's fast path and the digest's entries check all values with min / max / sum (a
+    NaN anywhere makes the sum NaN); accepted exactly when every value is finite and within
+    MAX_ABS_POS_M, wherever the NaN, the infinity or the edge value sits."""
+    from flockctl.transport.payloads import MAX_ABS_POS_M as lim
+
+    xs = data.draw(st.lists(_wire_float(lim), min_size=6, max_size=6))
+    good = AgentState(agent_id=3, seq=9, t_s=1.0, pos_enu_m=(1.0, 2.0, 3.0), ref_enu_m=(4.0, 5.0, 6.0))
+    wire = bytearray(C3.encode(good))
+    struct.pack_into("<6f", wire, 12 + 14, *xs)  # header, then agent id, seq, t_s
+    back = [float(x) for x in struct.unpack_from("<6f", wire, 12 + 14)]
+    try:
+        st_ok = C3.decode(bytes(wire)).pos_enu_m == tuple(back[:3])
+    except PayloadError:
+        st_ok = False
+    assert st_ok == _in_range(back, lim)
+
+    digest = bytearray(C3.encode(StateDigest(seq=1, states=(good,))))
+    struct.pack_into("<6f", digest, 18 + 16, *xs)  # header + digest head; entry's id .. flags
+    try:
+        dg_ok = C3.decode(bytes(digest)).states[0].ref_enu_m == tuple(back[3:])
+    except PayloadError:
+        dg_ok = False
+    assert dg_ok == _in_range(back, lim)
+    digest[18 + 15] = 0  # no reference flag: the reference slots must then be zeros
+    try:
+        C3.decode(bytes(digest))
+        no_ref_ok = True
+    except PayloadError:
+        no_ref_ok = False
+    assert no_ref_ok == (_in_range(back, lim) and all(x == 0.0 for x in back[3:]))
