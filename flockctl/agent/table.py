@@ -19,16 +19,16 @@ FLYING = (Lifecycle.FLOCKING, Lifecycle.READY, Lifecycle.HOLD, Lifecycle.TAKEOFF
 MAX_REF_HORIZON_S = 0.5  # how far ``NeighbourArrays.ref_at`` extrapolates a reference, at most
 
 
-@dataclass
+@dataclass(slots=True)
 class Entry:
     agent_id: int
     seq: int
     t_s: float  # sender's swarm-clock stamp
-    pos_m: np.ndarray  # measured, shared ENU frame, (3,) (z = 0 if the sender is 2D)
-    ref_m: np.ndarray | None  # the law's reference position, if the sender has one
+    pos_m: tuple[float, ...]  # measured, shared ENU frame, (3,) (z = 0 if the sender is 2D)
+    ref_m: tuple[float, ...] | None  # the law's reference position (dim,), if the sender has one
     lifecycle: Lifecycle
     received_s: float  # our monotonic clock
-    ref_vel_m_s: np.ndarray | None = None  # rate of the reference, from its last two samples
+    ref_vel_m_s: tuple[float, ...] | None = None  # rate of the reference, from its last two samples
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,7 @@ class NeighbourTable:
         self.out_of_order = 0
 
     def _vec(self, v, dim: int | None = None) -> np.ndarray:
+        """``v`` as a float64 vector of ``dim`` (the first ``dim`` values; zeros appended)."""
         dim = self.dim if dim is None else dim
         if type(v) is tuple and len(v) >= dim:  # a decoded payload's tuple: one conversion
             return np.array(v[:dim], dtype=np.float64)
@@ -88,6 +89,13 @@ class NeighbourTable:
         out = np.zeros(dim)
         out[: a.shape[0]] = a
         return out
+
+    def _row(self, v, dim: int) -> tuple[float, ...]:
+        """``v`` as a tuple of ``dim`` Python floats: the values of ``_vec(v, dim)`` (per received
+        state: no numpy object, which costs more than the arithmetic on it)."""
+        if type(v) is tuple and len(v) >= dim:  # a decoded payload's tuple: its own floats
+            return v if len(v) == dim else v[:dim]
+        return tuple(self._vec(v, dim).tolist())
 
     def update_state(self, st: AgentState, now_s: float) -> bool:
         if st.agent_id == self.own_id:
@@ -104,19 +112,21 @@ class NeighbourTable:
                 self.out_of_order += 1
                 return False
             old = None
-        ref = None if st.ref_enu_m is None else self._vec(st.ref_enu_m)
+        ref = None if st.ref_enu_m is None else self._row(st.ref_enu_m, self.dim)
         rate = None
         if ref is not None and old is not None and old.ref_m is not None:
             gap = st.t_s - old.t_s
             if gap < 0.005:  # a re-send of the same reference sample: keep the estimate
                 rate = old.ref_vel_m_s
             elif gap <= 1.0:
-                rate = (ref - old.ref_m) / gap
-                speed = math.sqrt(rate.dot(rate))  # np.linalg.norm's own computation, less its overhead
-                if not math.isfinite(speed) or speed > self.max_ref_speed_m_s:  # a float
+                # in floats, elementwise as numpy's (ref - old) / gap; the speed as the norm's
+                # sum of squares (numpy's dot may fuse it: at most the last bit at the gate)
+                rate = tuple([(a - b) / gap for a, b in zip(ref, old.ref_m)])
+                speed = math.sqrt(sum([r * r for r in rate]))
+                if not math.isfinite(speed) or speed > self.max_ref_speed_m_s:
                     rate = None
         self.entries[st.agent_id] = Entry(
-            st.agent_id, st.seq, st.t_s, self._vec(st.pos_enu_m, 3), ref, st.lifecycle, now_s, rate,
+            st.agent_id, st.seq, st.t_s, self._row(st.pos_enu_m, 3), ref, st.lifecycle, now_s, rate,
         )
         return True
 
@@ -163,7 +173,7 @@ class NeighbourTable:
                                    np.empty((0, m)), z, z.copy(), np.zeros((0, m)))
         # one array per column from the rows (a row assignment per entry and column cost
         # ~K x 6 numpy calls per tick); the same values
-        nan_m, zero_m = np.full(m, np.nan), np.zeros(m)
+        nan_m, zero_m = np.full(m, np.nan), (0.0,) * m
         get0 = self.pos0.get
         pos3 = np.array([e.pos_m for e in es], dtype=np.float64)
         ref = np.array([e.ref_m if e.ref_m is not None else e.pos_m[:m] for e in es], dtype=np.float64)

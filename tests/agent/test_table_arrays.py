@@ -76,3 +76,62 @@ def test_reference_rate_and_speed_gate():
     np.testing.assert_allclose(t.entries[1].ref_vel_m_s, [3.0, 4.0], atol=1e-12)
     t.update_state(AgentState(agent_id=1, seq=3, t_s=0.2, pos_enu_m=(0.0, 0.0, 5.0), ref_enu_m=(1.4, 0.4, 5.0)), 0.2)
     assert t.entries[1].ref_vel_m_s is None  # 11 m/s: above the gate
+
+
+def _numpy_update(t: NeighbourTable, st: AgentState, now_s: float, entries: dict) -> None:
+    """``update_state``'s numpy form before the rows became tuples of floats (the reference):
+    the rate as numpy's elementwise (ref - old) / gap, the gate on its norm."""
+    old = entries.get(st.agent_id)
+    if old is not None and not (0 < ((st.seq - old["seq"]) & 0xFFFFFFFF) < 0x80000000):
+        if now_s - old["received_s"] < t.timeout_s:
+            return
+        old = None
+    ref = None if st.ref_enu_m is None else np.array(st.ref_enu_m[: t.dim], dtype=np.float64)
+    rate = None
+    if ref is not None and old is not None and old["ref"] is not None:
+        gap = st.t_s - old["t_s"]
+        if gap < 0.005:
+            rate = old["rate"]
+        elif gap <= 1.0:
+            rate = (ref - old["ref"]) / gap
+            speed = float(np.linalg.norm(rate))
+            if not np.isfinite(speed) or speed > t.max_ref_speed_m_s:
+                rate = None
+    entries[st.agent_id] = {"seq": st.seq, "t_s": st.t_s, "received_s": now_s, "ref": ref, "rate": rate,
+                            "pos": np.array(st.pos_enu_m[:3], dtype=np.float64)}
+
+
+def test_rows_of_floats_hold_the_numpy_forms_values():
+    """Entries keep tuples of floats (no numpy object per received state): the same positions,
+    references and reference rates as the numpy form, on random streams with gaps, re-sends,
+    out-of-order and too-fast samples, 2D and 3D."""
+    rng = np.random.default_rng(23)
+    for dim in (2, 3):
+        t = NeighbourTable(0, dim, 0.5, max_ref_speed_m_s=10.0)
+        want: dict = {}
+        now = 0.0
+        seqs = dict.fromkeys(range(1, 9), 0)
+        here = {a: rng.uniform(-50, 50, 3) for a in seqs}
+        rates = 0
+        for _ in range(3000):
+            aid = int(rng.integers(1, 9))
+            seqs[aid] += int(rng.choice([1, 1, 1, 0, -1, 2]))
+            now += float(rng.choice([0.0, 0.01, 0.05, 0.3]))
+            here[aid] = here[aid] + rng.normal(0, 0.2 if rng.random() < 0.9 else 3.0, 3)  # now and then a jump
+            p = tuple(float(x) for x in np.float32(here[aid]))
+            ref = None if rng.random() < 0.1 else tuple(
+                float(x) for x in np.float32(np.array(p[:dim]) + rng.normal(0, 0.01, dim)))
+            st = AgentState(agent_id=aid, seq=seqs[aid] & 0xFFFFFFFF, t_s=now - float(rng.choice([0.0, 0.002, 0.05])),
+                            pos_enu_m=p, lifecycle=Lifecycle.FLOCKING, ref_enu_m=ref)
+            t.update_state(st, now)
+            _numpy_update(t, st, now, want)
+            e, w = t.entries[aid], want[aid]
+            assert type(e.pos_m) is tuple and (e.ref_m is None or type(e.ref_m) is tuple)
+            np.testing.assert_array_equal(e.pos_m, w["pos"])
+            assert (e.ref_m is None) == (w["ref"] is None) and (e.ref_vel_m_s is None) == (w["rate"] is None)
+            if e.ref_m is not None:
+                np.testing.assert_array_equal(e.ref_m, w["ref"])
+            if e.ref_vel_m_s is not None:
+                np.testing.assert_array_equal(e.ref_vel_m_s, w["rate"])
+                rates += 1
+        assert rates > 300  # the rate path ran, not only its refusals
