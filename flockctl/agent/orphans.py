@@ -53,6 +53,7 @@ from flockctl.transport import AgentState, Lifecycle
 
 #: lifecycles that, at ground height, mean "on the ground"
 GROUNDED = (Lifecycle.IDLE, Lifecycle.ARMING, Lifecycle.LANDED, Lifecycle.FAULT, Lifecycle.LANDING)
+_FLYING = frozenset(FLYING)  # disjoint from GROUNDED: a member in it is never ``on_ground``
 
 
 @dataclass(frozen=True)
@@ -152,13 +153,15 @@ class OrphanTracker:
         """Every member not live in the flock and not known on the ground, at its last known
         position, with the keep-out radius for that position's age."""
         p = self.params
+        stale_s = p.stale_s
         ids, pos, rad, ages = [], [], [], []
-        for i, last in self.last.items():
-            if self.on_ground(last):
+        for i, last in self.last.items():  # once a tick over every member: the cheap test first
+            if last.lifecycle in _FLYING:  # never on the ground (FLYING and GROUNDED are disjoint)
+                if now_s - last.seen_s <= stale_s:
+                    continue  # a live neighbour: the guard sees it at its true position
+            elif self.on_ground(last):
                 continue
             age = max(now_s - last.seen_s, 0.0)
-            if last.lifecycle in FLYING and age <= p.stale_s:
-                continue  # a live neighbour: the guard sees it at its true position
             ids.append(i)
             pos.append(last.pos_m)
             ages.append(age)
@@ -180,7 +183,7 @@ class OrphanTracker:
             return None
         live, silent, recent = 0, set(), set()
         for i, last in self.last.items():
-            if last.lifecycle not in FLYING or self.on_ground(last):
+            if last.lifecycle not in _FLYING:  # (a flying lifecycle is never on the ground)
                 continue
             age = now_s - last.seen_s
             if age <= p.stale_s:

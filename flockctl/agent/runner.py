@@ -212,6 +212,22 @@ class Agent:
             self.table.remove(ev.agent_id)
         self._event.set()
 
+    def _on_events(self, events: list[Any]) -> None:
+        """``_on_event`` of each, in order; the states (all but a few) handled here with the
+        clocks read once for the batch instead of once per state (~1 us a state less; 1000
+        states/s at 50 neighbours)."""
+        if self.muted or not events:
+            return
+        now, wall = self.clock.monotonic(), self.clock.time()
+        update, observe = self.table.update_state, self.orphans.observe_state
+        for ev in events:
+            if type(ev) is AgentState:
+                update(ev, now)
+                observe(ev, now, wall)
+            else:
+                self._on_event(ev)
+        self._event.set()
+
     def _set_epoch(self, ev: StartEpoch) -> None:
         self.s.epoch = ev
         self.table.set_epoch(ev.epoch_id)
@@ -248,8 +264,7 @@ class Agent:
         until drained, ZenohBus), handled here, so the tick sees every state received before it."""
         drain = getattr(self.bus, "drain", None)
         if drain is not None and drain():
-            for ev in self.bus.poll_events():
-                self._on_event(ev)
+            self._on_events(self.bus.poll_events())
         defer = getattr(self.bus, "defer_poll", None)
         if defer is not None:  # the next tick drains: the bus's own poll only if it does not come
             defer(1.5 / self.cfg.agent.control_rate_hz)

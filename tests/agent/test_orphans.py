@@ -206,3 +206,48 @@ def test_flock_loss_in_any_two_way_split_one_side_brakes(n, a):
         if len(side) == 1 and n - 1 >= 2:
             assert brakes[-1]
     assert any(brakes), (n, a)
+
+
+def _obstacles_reference(tr: OrphanTracker, now_s: float, guard_m: float):
+    """``obstacles`` as it was written before its loop tested the flying lifecycles first."""
+    from flockctl.agent.table import FLYING
+
+    p = tr.params
+    out = []
+    for i, last in tr.last.items():
+        if tr.on_ground(last):
+            continue
+        age = max(now_s - last.seen_s, 0.0)
+        if last.lifecycle in FLYING and age <= p.stale_s:
+            continue
+        out.append((i, last.pos_m, keep_out_radius_m(age, guard_m, p), age))
+    return out
+
+
+def test_obstacles_and_flock_loss_equal_their_plain_forms_on_random_members():
+    """The per-tick loops over every member skip a live flying one first (FLYING and GROUNDED
+    are disjoint, so it is never on the ground): the same obstacles as the plain form, in the
+    same order, for every lifecycle, height, age (NaN included) and time."""
+    from flockctl.agent.orphans import GROUNDED
+    from flockctl.agent.table import FLYING
+
+    assert not set(FLYING) & set(GROUNDED)
+    rng = np.random.default_rng(41)
+    lcs = list(Lifecycle)
+    for _ in range(200):
+        tr = OrphanTracker(0, OrphanParams(loss_fraction=0.5))
+        for i in range(1, int(rng.integers(2, 30))):
+            z = float(rng.choice([0.0, 0.2, 5.0]))
+            t_s = float(rng.choice([100.0, 99.0, 90.0, math.nan]))
+            tr.observe_state(state(i, (float(rng.uniform(-9, 9)), 1.0, z), lcs[int(rng.integers(len(lcs)))], t_s),
+                             now_s=float(rng.uniform(0, 5)), now_wall_s=100.0)
+        now = float(rng.uniform(0, 12))
+        obs = tr.obstacles(now, 1.5)
+        want = _obstacles_reference(tr, now, 1.5)
+        assert obs.ids.tolist() == [w[0] for w in want]
+        np.testing.assert_array_equal(obs.pos_m, np.asarray([w[1] for w in want]).reshape(-1, 3))
+        np.testing.assert_array_equal(obs.radius_m, [w[2] for w in want])
+        live = sum(1 for la in tr.last.values() if la.lifecycle in FLYING and not tr.on_ground(la)
+                   and now - la.seen_s <= tr.params.stale_s)
+        loss = tr.flock_loss(now)
+        assert loss is None or loss.n_live == live
