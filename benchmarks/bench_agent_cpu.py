@@ -293,6 +293,14 @@ def archive_tree(ref: str, dest: Path) -> str:
     with tarfile.open(tar) as tf:
         tf.extractall(dest / "tree", filter="data")
     tar.unlink()
+    # The optional C kernel is built at install, not archived: give the baseline this tree's
+    # build when its C source is the same (else it runs the Python forms, and says so).
+    src, built = dest / "tree" / "flockctl" / "_ckernel.c", sorted((REPO / "flockctl").glob("_ckernel.*.so"))
+    if src.exists():
+        if built and src.read_bytes() == (REPO / "flockctl" / "_ckernel.c").read_bytes():
+            shutil.copy2(built[0], src.parent / built[0].name)
+        else:
+            print(f"  (baseline {commit[:10]}: its C kernel differs from this build: it runs without it)")
     return commit
 
 
