@@ -41,6 +41,10 @@ KINDS = ("start", "hold", "resume", "land", "rtl", "kill", "migrate")
 RESENDS = 3
 RESEND_PERIOD_S = 0.2
 TICK_PERIOD_S = 0.1
+#: With a pulled bus (``pull``: the swarm runner's polled bus), it is drained this often, and the
+#: monitor ticks every PULLS_PER_TICK pulls (TICK_PERIOD_S, as without one).
+PULL_PERIOD_S = 0.05
+PULLS_PER_TICK = 2
 
 
 class CommandError(ValueError):
@@ -117,9 +121,16 @@ class GroundStation:
 
     async def _ticker(self) -> None:
         last_alerts = 0
+        pulls = 0
         while True:
             if self.pull is not None:
+                # a pulled bus is drained every PULL_PERIOD_S; the monitor judges at its own
+                # period, every TICK_PERIOD_S (~22 % of a swarm runner's Python at 20 Hz)
                 self.pull()
+                pulls += 1
+                if (pulls - 1) % PULLS_PER_TICK:  # the first pull ticks, then every second
+                    await asyncio.sleep(PULL_PERIOD_S)
+                    continue
             c = self.bus.counters()
             self.monitor.on_bad_payload({k.name: v for k, v in c.invalid.items()})
             self.monitor.on_refused(dict(c.rejected))
@@ -128,7 +139,7 @@ class GroundStation:
                 for al in self.monitor.alerts[last_alerts:]:
                     self.recorder.log_event(f"ALERT {al.kind}: {al.text}", level="warning", name="alert")
                 last_alerts = len(self.monitor.alerts)
-            await asyncio.sleep(TICK_PERIOD_S if self.pull is None else 0.05)
+            await asyncio.sleep(TICK_PERIOD_S if self.pull is None else PULL_PERIOD_S)
 
     async def __aenter__(self) -> "GroundStation":
         if self.own_pump:

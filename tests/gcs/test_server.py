@@ -324,3 +324,24 @@ def test_gcs_serve_process_starts_and_stops(tmp_path):
 
     meta, msgs = read_recording(rec)
     assert meta["swarm"] == "demo"
+
+
+async def test_a_pulled_station_drains_at_20_hz_and_judges_at_10_hz():
+    """With ``pull`` (the swarm runner's polled bus) the station pulls every PULL_PERIOD_S and
+    ticks the monitor every second pull (its own TICK_PERIOD_S), the first pull ticking."""
+    from flockctl.gcs import station as st
+
+    hub = MemoryHub()
+    async with MemoryBus(hub, SWARM, None, DATUM) as bus:
+        monitor = Monitor(MonitorParams(swarm=SWARM, datum=(47.397742, 8.545594, 488.0)))
+        ticks: list[int] = []
+        pulls: list[int] = []
+        real_tick = monitor.tick
+        monitor.tick = lambda now_s: (ticks.append(len(pulls)), real_tick(now_s))  # type: ignore[method-assign]
+        station = GroundStation(bus, monitor, own_pump=False, pull=lambda: pulls.append(1))
+        async with station:
+            await asyncio.sleep(0.6)
+        assert len(pulls) >= 6  # ~12 at 20 Hz; bounded below for a slow machine
+        assert ticks[0] == 1  # the first pull ticks
+        assert ticks == list(range(1, len(pulls) + 1, st.PULLS_PER_TICK))[: len(ticks)]
+        assert len(ticks) in (len(pulls) // 2, (len(pulls) + 1) // 2)
