@@ -9,7 +9,7 @@ handling of each event (the neighbour table and the orphan tracker, by the agent
 call where the tree has one). Two sources:
 
 - ``digest``: one relay digest of K states per 50 ms period (a relayed swarm: ``flockctl swarm``
-  above 20 vehicles), what each hosted agent of the SITL swarm decodes;
+  above 10 vehicles, its default), what each hosted agent of the SITL swarm decodes;
 - ``direct``: K separate state payloads per period (a small flock, or a vehicle's agent).
 
 Each tree runs in its own interpreter (``PYTHONPATH`` = the tree; the baseline is ``git archive``

@@ -68,6 +68,7 @@ _MAX_REPLIES = 8192
 #: Observers (ground station, router, relay) keep Zenoh's defaults.
 AGENT_RUNTIME = "(rx: (handover: app), tx: (handover: app))"
 _sessions_opened = False  # whether this process opened a Zenoh session (its runtime is fixed)
+_PUT = zenoh.SampleKind.PUT  # looked up once, not twice per received sample
 
 
 def use_runtime(spec: str) -> bool:
@@ -324,6 +325,7 @@ class ZenohBus(BusBase):
         bus's own poll is then due ``receive_poll_s`` later (at once if a batch was full)."""
         n = 0
         full = False
+        decode, handle = self._decode_sample, self._handle_decoded
         for sub in self._polled:  # a budget per key: a flood of states never starves commands
             k = 0
             while k < _DRAIN_BATCH:
@@ -334,7 +336,8 @@ class ZenohBus(BusBase):
                 if sample is None:
                     break
                 k += 1
-                self._take_sample(sample)
+                if (got := decode(sample)) is not None:  # _take_sample, per sample without its call
+                    handle(*got)
             n += k
             full = full or k >= _DRAIN_BATCH
         if self._polled and self._session is not None:
@@ -375,7 +378,7 @@ class ZenohBus(BusBase):
         """Any thread: a PUT sample decoded for its key, ``(key, kind, message or error)``, and
         its raw bytes (and that message) handed to the taps (the recorder); None for anything else. Never raises
         (into Zenoh's thread or the loop)."""
-        if sample.kind != zenoh.SampleKind.PUT:
+        if sample.kind != _PUT:
             return None
         try:
             key = str(sample.key_expr)
