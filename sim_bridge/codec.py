@@ -5,6 +5,12 @@ hundreds of telemetry messages per vehicle per second. :class:`LinkCodec.pack_fa
 same bytes from the dialect's own struct layout and ``crc_extra``, with the CRC done in C
 (``binascii.crc_hqx`` on bit-reversed bytes == CRC-16/MCRF4XX). A test pins both paths to
 identical bytes. When signing is on, every message goes through pymavlink (which signs).
+
+Receiving, :meth:`LinkCodec.decode` takes a datagram of whole, unsigned MAVLink 2 frames of
+array- and string-free messages (an agent's setpoints, heartbeats, commands) without pymavlink's
+byte-by-byte parser: the same message objects, built from the same bytes, with pymavlink's
+parser state and counters updated as it would. Anything else (a partial or bad frame, a signed
+link, MAVLink 1, junk) goes through pymavlink as before; a test pins both paths together.
 """
 
 from __future__ import annotations
@@ -37,6 +43,26 @@ _CRC_REV = [bytes((_REV8[b],)) for b in range(256)]
 
 # PX4 accepts these unsigned even when signing is required (mavlink_sign_control.cpp).
 UNSIGNED_EXEMPT_MSGIDS = frozenset({109, 246, 247})
+
+_V2_MAGIC = 0xFD
+_V2_FRAME_MIN = 12  # header 10 + CRC 2: pymavlink's expected_length between v2 frames
+_RX_LAYOUTS: dict[int, tuple[Any, struct.Struct, int, tuple[int, ...], int] | None] = {}
+
+
+def _rx_layout(msgid: int) -> tuple[Any, struct.Struct, int, tuple[int, ...], int] | None:
+    """(class, unpacker, payload size, field order, crc_extra) of a message the fast receive
+    path decodes (numeric fields only, no arrays or strings), None if pymavlink must."""
+    if msgid in _RX_LAYOUTS:
+        return _RX_LAYOUTS[msgid]
+    cls = mavlink2.mavlink_map.get(msgid)
+    spec = None
+    if cls is not None:
+        fmt = cls.unpacker.format
+        fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+        if sum(cls.lengths) == len(cls.lengths) and not re.search(r"[csp\d]", fmt.lstrip("<")):
+            spec = (cls, cls.unpacker, cls.unpacker.size, tuple(cls.orders), cls.crc_extra)
+    _RX_LAYOUTS[msgid] = spec
+    return spec
 
 
 def crc_mcrf4xx(data: bytes, crc: int = 0xFFFF) -> int:
@@ -133,6 +159,9 @@ class LinkCodec:
 
     def decode(self, data: bytes) -> list[Any]:
         """Parse one datagram into messages; bad CRC, bad signature, junk are dropped."""
+        fast = self._decode_fast(data)
+        if fast is not None:
+            return fast
         try:
             msgs = self.mav.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input even when robust
@@ -148,6 +177,59 @@ class LinkCodec:
                 continue
             good.append(m)
         return good
+
+    def _decode_fast(self, data: bytes) -> list[Any] | None:
+        """The messages pymavlink's ``parse_buffer`` would return for ``data``, or None.
+
+        Only when the parser holds no partial frame, the link does not verify signatures, no
+        callback is set, and ``data`` is a sequence of complete unsigned MAVLink 2 frames with
+        valid CRCs of messages :func:`_rx_layout` knows (else None: nothing was changed, and the
+        caller runs pymavlink). The parser's state and counters end as pymavlink leaves them.
+        """
+        mav = self.mav
+        if mav.buf_index or mav.buf or mav.signing.secret_key is not None or mav.callback:
+            return None
+        n = len(data)
+        k = 0
+        frames = []
+        while k < n:
+            if n - k < _V2_FRAME_MIN or data[k] != _V2_MAGIC or data[k + 2]:
+                return None  # MAVLink 1, junk, a partial or signed frame, unknown flags
+            end = k + _V2_FRAME_MIN + data[k + 1]
+            if end > n:
+                return None
+            msgid = data[k + 7] | data[k + 8] << 8 | data[k + 9] << 16
+            spec = _RX_LAYOUTS[msgid] if msgid in _RX_LAYOUTS else _rx_layout(msgid)
+            if spec is None:
+                return None
+            crc = data[end - 2] | data[end - 1] << 8
+            if crc_mcrf4xx(data[k + 1 : end - 2] + bytes((spec[4],))) != crc:
+                return None  # pymavlink decides (BAD_DATA, or accepted under MAV_IGNORE_CRC)
+            frames.append((k, end, msgid, crc, spec))
+            k = end
+        if not frames:
+            return None
+        out = []
+        for k, end, msgid, crc, (cls, unpacker, size, orders, _extra) in frames:
+            msgbuf = bytearray(data[k:end])
+            payload = data[k + 10 : end - 2]
+            if len(payload) < size:
+                payload += bytes(size - len(payload))  # MAVLink 2 trailing-zero truncation
+            t = unpacker.unpack(payload[:size])
+            m = cls(*[t[o] for o in orders])
+            m._signed = False
+            m._msgbuf = msgbuf
+            m._payload = msgbuf[6:-2]  # sic: pymavlink's offset
+            m._crc = crc
+            m._header = mavlink2.MAVLink_header(
+                msgid, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6]
+            )
+            out.append(m)
+        mav.total_bytes_received += n
+        mav.total_packets_received += len(out)
+        mav.have_prefix_error = False
+        mav.expected_length = _V2_FRAME_MIN
+        return out
 
 
 _NP_CODES = {
