@@ -678,20 +678,21 @@ class Commander:
             )
             return False
 
-        def pick(vals: tuple, bit0: int) -> np.ndarray:
-            return np.array(
-                [np.nan if mask & (1 << (bit0 + k)) else float(vals[k]) for k in range(3)]
-            )
-
-        pos = pick(xyz, 0)
-        vel = pick(vxyz, 3)
-        acc = pick(axyz, 6)
-        if mask & (1 << 9) and np.any(np.isfinite(acc)):
+        # plain floats (3-element numpy arrays cost ~10x more; the same values, pinned by
+        # tests/sim_bridge/test_hot_paths.py): a masked or non-finite field is NaN ("not set")
+        nan, isfinite = math.nan, math.isfinite
+        pos = [nan if mask & (1 << k) else float(xyz[k]) for k in range(3)]
+        vel = [nan if mask & (8 << k) else float(vxyz[k]) for k in range(3)]
+        acc = [nan if mask & (64 << k) else float(axyz[k]) for k in range(3)]
+        acc_set = isfinite(acc[0]) or isfinite(acc[1]) or isfinite(acc[2])
+        if mask & (1 << 9) and acc_set:
             return False  # FORCE setpoints are rejected
-        pos[~np.isfinite(pos)] = np.nan
-        vel[~np.isfinite(vel)] = np.nan
-        acc[~np.isfinite(acc)] = np.nan
-        if not (np.any(np.isfinite(pos)) or np.any(np.isfinite(vel)) or np.any(np.isfinite(acc))):
+        pos = [v if isfinite(v) else nan for v in pos]
+        vel = [v if isfinite(v) else nan for v in vel]
+        if not (
+            isfinite(pos[0]) or isfinite(pos[1]) or isfinite(pos[2])
+            or isfinite(vel[0]) or isfinite(vel[1]) or isfinite(vel[2]) or acc_set
+        ):
             log.debug("vehicle %d: SET_POSITION_TARGET_LOCAL_NED invalid", self.sysid)
             return False
         yaw_v = math.nan if mask & (1 << 10) else float(yaw)
@@ -699,11 +700,11 @@ class Commander:
         if frame == 8:  # BODY_NED: rotate by yaw only; position ignored
             psi = float(self.dyn.state.yaw_rad[self.i])
             c, s = math.cos(psi), math.sin(psi)
-            vel = np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
-            pos = np.full(3, np.nan)
+            vel = [c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]]
+            pos = [nan, nan, nan]
         self.last_pol_s = now_s
-        self.ob_pos_ned_m = pos + self.geo.spawn_ned_m  # local frame origin = spawn
-        self.ob_vel_ned_m_s = vel
+        self.ob_pos_ned_m = np.array(pos) + self.geo.spawn_ned_m  # local frame origin = spawn
+        self.ob_vel_ned_m_s = np.array(vel)
         self.ob_yaw_rad = yaw_v if math.isfinite(yaw_v) else math.nan
         self.ob_yaw_rate_rad_s = rate_v if math.isfinite(rate_v) else math.nan
         return True
