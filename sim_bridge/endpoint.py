@@ -14,7 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -112,99 +112,188 @@ _EKF_OK = 0x1 | 0x2 | 0x4 | 0x8 | 0x10 | 0x20 | 0x100 | 0x200
 _EKF_NO_GPS = 0x1 | 0x4 | 0x20 | 0x80  # attitude and height only; CONST_POS_MODE
 
 
-@dataclass
 class Snapshot:
-    """Telemetry view of all vehicles at one instant, as Python lists (cheap to index)."""
+    """Telemetry view of all vehicles at one instant, in wire units.
 
-    t_s: float
-    time_boot_ms: int
-    time_usec: int
-    unix_usec: int
-    lat_e7: list[int]
-    lon_e7: list[int]
-    alt_mm: list[int]
-    rel_alt_mm: list[int]
-    local: list[list[float]]  # x, y, z, vx, vy, vz (vehicle's own origin)
-    vel_cm: list[list[int]]
-    hdg_cdeg: list[int]
-    att: list[list[float]]  # roll, pitch, yaw, yawrate
-    quat: list[list[float]]
-    groundspeed: list[float]
-    cog_cdeg: list[int]
-    alt_amsl_m: list[float]
-    battery_frac: list[float]
-    sp_local: list[list[float]]
-    arrays: dict[str, np.ndarray]  # the same quantities as numpy arrays, for batch packing
+    Each group of quantities is converted for every vehicle at once (numpy) the first time a
+    stream asks for it, then kept: a tick that sends only GLOBAL_POSITION_INT converts no
+    attitude. The values are those an eager conversion of the same state gives (a test pins
+    them to it). Valid until the bridge's state changes: build it, use it, drop it within one
+    tick. Python lists (``lat_e7``, ``local``, ...) for per-message builders; ``arrays`` holds the
+    numpy forms for batch packing.
+    """
+
+    def __init__(self, bridge: Any) -> None:
+        st = bridge.dyn.state
+        self._st = st
+        self._home = bridge.cfg.home
+        self._home_z_m = bridge.home_z_m
+        self._spawn_ned_m = bridge.spawn_ned_m
+        self._pos_sp_ned_m = bridge.dyn.setpoints.pos_sp_ned_m
+        # the estimate PX4 reports
+        self._pos = st.pos_ned_m + bridge.gps_noise_m + bridge.est_pos_err_m
+        self._vel = st.vel_ned_m_s + bridge.est_vel_err_m_s
+        t = bridge.sim_t_s
+        self.t_s = t
+        self.time_boot_ms = int(t * 1000.0) & 0xFFFFFFFF
+        self.time_usec = int(t * 1e6)
+        self.unix_usec = int(time.time() * 1e6)
+        self.arrays = _SnapshotArrays(self)
+
+    # ---------------------------------------------------------------- numpy, all vehicles
+    @cached_property
+    def _geo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(lat_e7, lon_e7, alt_mm, rel_alt_mm, alt AMSL m), each (N,)."""
+        lat0, lon0, alt0 = self._home
+        pos = self._pos
+        lat, lon = ned_to_geodetic(pos[:, 0], pos[:, 1], lat0, lon0)
+        alt = alt0 - pos[:, 2]
+        rel = -(pos[:, 2] - self._home_z_m)
+        return (
+            np.round(lat * 1e7).astype(np.int64),
+            np.round(lon * 1e7).astype(np.int64),
+            np.round(alt * 1000.0).astype(np.int64),
+            np.round(rel * 1000.0).astype(np.int64),
+            alt,
+        )
+
+    @cached_property
+    def _local(self) -> np.ndarray:
+        """x, y, z, vx, vy, vz (N, 6), the vehicle's own origin (its spawn)."""
+        return np.concatenate([self._pos - self._spawn_ned_m, self._vel], axis=1)
+
+    @cached_property
+    def _vel_cm(self) -> np.ndarray:
+        return np.clip(np.round(self._vel * 100.0), -32767, 32767).astype(np.int64)
+
+    @cached_property
+    def _hdg_cdeg(self) -> np.ndarray:
+        hdg = np.rad2deg(self._st.yaw_rad) % 360.0
+        return np.round(hdg * 100.0).astype(np.int64) % 36000
+
+    @cached_property
+    def _roll_pitch(self) -> tuple[np.ndarray, np.ndarray]:
+        return attitude_from_accel(self._st.acc_ned_m_s2, self._st.yaw_rad)
+
+    @cached_property
+    def _att(self) -> np.ndarray:
+        """roll, pitch, yaw, yaw rate (N, 4)."""
+        roll, pitch = self._roll_pitch
+        return np.stack([roll, pitch, self._st.yaw_rad, self._st.yaw_rate_rad_s], axis=1)
+
+    @cached_property
+    def _quat(self) -> np.ndarray:
+        roll, pitch = self._roll_pitch
+        yaw = self._st.yaw_rad
+        cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+        cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+        cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+        return np.stack(
+            [
+                cr * cp * cy + sr * sp * sy,
+                sr * cp * cy - cr * sp * sy,
+                cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy,
+            ],
+            axis=1,
+        )
+
+    @cached_property
+    def _ground(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ground speed m/s, course over ground cdeg), each (N,)."""
+        vel = self._vel
+        gs = np.hypot(vel[:, 0], vel[:, 1])
+        cog = np.where(gs > 0.1, np.rad2deg(np.arctan2(vel[:, 1], vel[:, 0])) % 360.0, 0.0)
+        return gs, np.round(cog * 100.0).astype(np.int64) % 36000
+
+    # ---------------------------------------------------------------- lists, per message
+    @cached_property
+    def lat_e7(self) -> list[int]:
+        return self._geo[0].tolist()
+
+    @cached_property
+    def lon_e7(self) -> list[int]:
+        return self._geo[1].tolist()
+
+    @cached_property
+    def alt_mm(self) -> list[int]:
+        return self._geo[2].tolist()
+
+    @cached_property
+    def rel_alt_mm(self) -> list[int]:
+        return self._geo[3].tolist()
+
+    @cached_property
+    def alt_amsl_m(self) -> list[float]:
+        return self._geo[4].tolist()
+
+    @cached_property
+    def local(self) -> list[list[float]]:
+        """x, y, z, vx, vy, vz (vehicle's own origin)."""
+        return self._local.tolist()
+
+    @cached_property
+    def vel_cm(self) -> list[list[int]]:
+        return self._vel_cm.tolist()
+
+    @cached_property
+    def hdg_cdeg(self) -> list[int]:
+        return self._hdg_cdeg.tolist()
+
+    @cached_property
+    def att(self) -> list[list[float]]:
+        """roll, pitch, yaw, yawrate."""
+        return self._att.tolist()
+
+    @cached_property
+    def quat(self) -> list[list[float]]:
+        return self._quat.tolist()
+
+    @cached_property
+    def groundspeed(self) -> list[float]:
+        return self._ground[0].tolist()
+
+    @cached_property
+    def cog_cdeg(self) -> list[int]:
+        return self._ground[1].tolist()
+
+    @cached_property
+    def battery_frac(self) -> list[float]:
+        return self._st.battery_frac.tolist()
+
+    @cached_property
+    def sp_local(self) -> list[list[float]]:
+        return (self._pos_sp_ned_m - self._spawn_ned_m).tolist()
+
+
+class _SnapshotArrays:
+    """``Snapshot.arrays``: the numpy forms by name, converted on first use."""
+
+    _GET: dict[str, Callable[[Snapshot], np.ndarray]] = {
+        "lat_e7": lambda s: s._geo[0],
+        "lon_e7": lambda s: s._geo[1],
+        "alt_mm": lambda s: s._geo[2],
+        "rel_alt_mm": lambda s: s._geo[3],
+        "vel_cm": lambda s: s._vel_cm,
+        "hdg_cdeg": lambda s: s._hdg_cdeg,
+        "local": lambda s: s._local,
+        "att": lambda s: s._att,
+        "quat": lambda s: s._quat,
+    }
+
+    def __init__(self, snap: Snapshot) -> None:
+        self._snap = snap
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._GET[name](self._snap)
+
+    def keys(self) -> list[str]:
+        return list(self._GET)
 
 
 def make_snapshot(bridge: Any) -> Snapshot:
-    """Vectorised conversion of the reported (noisy) state of every vehicle to wire units."""
-    st = bridge.dyn.state
-    lat0, lon0, alt0 = bridge.cfg.home
-    pos = st.pos_ned_m + bridge.gps_noise_m + bridge.est_pos_err_m  # the estimate PX4 reports
-    vel = st.vel_ned_m_s + bridge.est_vel_err_m_s
-    lat, lon = ned_to_geodetic(pos[:, 0], pos[:, 1], lat0, lon0)
-    alt = alt0 - pos[:, 2]
-    rel = -(pos[:, 2] - bridge.home_z_m)
-    local = np.concatenate([pos - bridge.spawn_ned_m, vel], axis=1)
-    roll, pitch = attitude_from_accel(st.acc_ned_m_s2, st.yaw_rad)
-    yaw = st.yaw_rad
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    quat = np.stack(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ],
-        axis=1,
-    )
-    gs = np.hypot(vel[:, 0], vel[:, 1])
-    cog = np.where(gs > 0.1, np.rad2deg(np.arctan2(vel[:, 1], vel[:, 0])) % 360.0, 0.0)
-    hdg = np.rad2deg(yaw) % 360.0
-    sp_local = bridge.dyn.setpoints.pos_sp_ned_m - bridge.spawn_ned_m
-    t = bridge.sim_t_s
-    lat_e7 = np.round(lat * 1e7).astype(np.int64)
-    lon_e7 = np.round(lon * 1e7).astype(np.int64)
-    alt_mm = np.round(alt * 1000.0).astype(np.int64)
-    rel_mm = np.round(rel * 1000.0).astype(np.int64)
-    vel_cm = np.clip(np.round(vel * 100.0), -32767, 32767).astype(np.int64)
-    hdg_cdeg = np.round(hdg * 100.0).astype(np.int64) % 36000
-    att = np.stack([roll, pitch, yaw, st.yaw_rate_rad_s], axis=1)
-    arrays = {
-        "lat_e7": lat_e7,
-        "lon_e7": lon_e7,
-        "alt_mm": alt_mm,
-        "rel_alt_mm": rel_mm,
-        "vel_cm": vel_cm,
-        "hdg_cdeg": hdg_cdeg,
-        "local": local,
-        "att": att,
-        "quat": quat,
-    }
-    return Snapshot(
-        t_s=t,
-        time_boot_ms=int(t * 1000.0) & 0xFFFFFFFF,
-        time_usec=int(t * 1e6),
-        unix_usec=int(time.time() * 1e6),
-        lat_e7=lat_e7.tolist(),
-        lon_e7=lon_e7.tolist(),
-        alt_mm=alt_mm.tolist(),
-        rel_alt_mm=rel_mm.tolist(),
-        local=local.tolist(),
-        vel_cm=vel_cm.tolist(),
-        hdg_cdeg=hdg_cdeg.tolist(),
-        att=att.tolist(),
-        quat=quat.tolist(),
-        groundspeed=gs.tolist(),
-        cog_cdeg=(np.round(cog * 100.0).astype(np.int64) % 36000).tolist(),
-        alt_amsl_m=alt.tolist(),
-        battery_frac=st.battery_frac.tolist(),
-        sp_local=sp_local.tolist(),
-        arrays=arrays,
-    )
+    """The reported (noisy) state of every vehicle, converted to wire units as streams need it."""
+    return Snapshot(bridge)
 
 
 BATCH_MSGIDS = frozenset({30, 31, 32, 33})  # the high-rate streams, packed for all vehicles at once
