@@ -201,6 +201,9 @@ class SimBridge:
         # telemetry schedule: per stream id, arrays over all links (interval s, -1 = off; next due)
         self._iv: dict[int, np.ndarray] = {}
         self._due: dict[int, np.ndarray] = {}
+        # per stream id, a lower bound of its next due time over the links that send it (the
+        # earliest due, or earlier): a tick before it has nothing of that stream to send
+        self._next_due: dict[int, float] = {}
         self._link_vehicle = np.zeros(0, dtype=np.int64)
         self._silent = np.zeros(n, dtype=bool)
         self._gps_ok = np.ones(n, dtype=bool)
@@ -313,6 +316,7 @@ class SimBridge:
                 self._due[msgid] = now + phase_rng.uniform(0.0, 1.0, len(self.links)) * np.clip(
                     iv, 0.0, 1.0
                 )
+                self._next_due[msgid] = _earliest_due(iv, self._due[msgid])
             self.truth_server = TruthServer(self)
             await self.truth_server.start(loop)
             self._tg = asyncio.TaskGroup()
@@ -480,15 +484,20 @@ class SimBridge:
         if msgid in self._iv:
             self._iv[msgid][link.index] = link.interval_s[msgid]
             self._due[msgid][link.index] = self.sim_t_s
+            self._next_due[msgid] = min(self._next_due.get(msgid, math.inf), self.sim_t_s)
 
     def _emit_telemetry(self, now: float) -> None:
         """Send every due stream message; the schedule and the hot streams are vectorised."""
         snap = None
         links = self.links
+        next_due = self._next_due
         for msgid, iv in self._iv.items():
+            if now < next_due[msgid]:
+                continue  # no link due: what the test below finds, without its numpy calls
             due = self._due[msgid]
             hit = np.flatnonzero((iv > 0.0) & (due <= now))
-            if hit.size == 0:
+            if hit.size == 0:  # the bound was stale (an interval changed): make it exact
+                next_due[msgid] = _earliest_due(iv, due)
                 continue
             step = iv[hit]
             nxt = due[hit] + step
@@ -498,6 +507,7 @@ class SimBridge:
             if late.any():
                 nxt[late] = now
             due[hit] = nxt
+            next_due[msgid] = _earliest_due(iv, due)
             veh = self._link_vehicle[hit]
             keep = ~self._silent[veh]
             if msgid in (32, 33):
@@ -891,6 +901,12 @@ class SimBridge:
             "gcs_remote": self.cfg.gcs_port if self.cfg.gcs_link and self.cfg.gcs_port else None,
             "truth": self.truth_server.ports() if self.truth_server else None,
         }
+
+
+def _earliest_due(iv: np.ndarray, due: np.ndarray) -> float:
+    """The earliest due time of a stream over the links that send it (``iv > 0``), inf if none."""
+    on = iv > 0.0
+    return float(due[on].min()) if on.any() else math.inf
 
 
 def _param_name(raw: Any) -> str:
