@@ -34,6 +34,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:  # the ufunc np.clip calls for float arrays, without its Python wrappers (hot loop)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip
+
 GRAVITY_M_S2 = 9.80665
 
 __all__ = [
@@ -180,6 +185,7 @@ class _Cols:
     pos_p: np.ndarray  # (N,3) position P gains
     drag: np.ndarray
     tau: np.ndarray
+    tau_floor: np.ndarray  # max(tau, 1e-6), the lag's divisor
     vmax_xy: np.ndarray
     vmax_up: np.ndarray
     vmax_dn: np.ndarray
@@ -189,6 +195,7 @@ class _Cols:
     yaw_p: np.ndarray
     max_yaw_rate: np.ndarray
     ideal: np.ndarray
+    any_ideal: bool
     drain_armed: np.ndarray
     drain_idle: np.ndarray
 
@@ -200,12 +207,15 @@ def prepare(params: DynamicsParams, n: int) -> _Cols:
         return np.array(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
 
     kp, ki = col(params.vel_p_acc), col(params.vel_i_acc)
+    tau = col(params.accel_tau_s)
+    ideal = np.array(np.broadcast_to(np.asarray(params.ideal, dtype=bool), (n,)))
     return _Cols(
         kpv=np.stack([kp, kp, col(params.z_vel_p_acc)], 1),
         kiv=np.stack([ki, ki, col(params.z_vel_i_acc)], 1),
         pos_p=np.stack([col(params.xy_pos_p), col(params.xy_pos_p), col(params.z_pos_p)], 1),
         drag=col(params.drag_1_s),
-        tau=col(params.accel_tau_s),
+        tau=tau,
+        tau_floor=np.maximum(tau, 1e-6),
         vmax_xy=col(params.max_speed_xy_m_s),
         vmax_up=col(params.max_speed_up_m_s),
         vmax_dn=col(params.max_speed_down_m_s),
@@ -214,7 +224,8 @@ def prepare(params: DynamicsParams, n: int) -> _Cols:
         tilt=col(params.tilt_coupling),
         yaw_p=col(params.yaw_p),
         max_yaw_rate=col(params.max_yaw_rate_rad_s),
-        ideal=np.array(np.broadcast_to(np.asarray(params.ideal, dtype=bool), (n,))),
+        ideal=ideal,
+        any_ideal=bool(ideal.any()),
         drain_armed=col(params.battery_drain_armed_1_s),
         drain_idle=col(params.battery_drain_idle_1_s),
     )
@@ -238,6 +249,9 @@ def step(
     c = params if isinstance(params, _Cols) else prepare(params, n)
     pos, vel = state.pos_ned_m, state.vel_ned_m_s
     thrust = sp.thrust_on
+    # The operations are numpy's element-wise ones on every vehicle; where a branch of an
+    # np.where cannot be taken by any vehicle it is not computed, np.clip is its ufunc and a
+    # masked assignment is np.copyto (the same values; tests/sim_bridge/test_hot_paths.py).
 
     # --- position loop -> velocity setpoint (clamped to the speed limits)
     ff = _finite_or(sp.vel_sp_ned_m_s)
@@ -245,9 +259,12 @@ def step(
     if sense_pos_m is not None:  # the loop sees the estimate: truth + error
         pos_err -= sense_pos_m
     fin = np.isfinite(pos_err)
-    vel_sp = np.where(fin, c.pos_p * np.where(fin, pos_err, 0.0) + ff, ff)
+    if fin.any():
+        vel_sp = np.where(fin, c.pos_p * np.where(fin, pos_err, 0.0) + ff, ff)
+    else:  # no axis of any vehicle position-controlled (velocity setpoints)
+        vel_sp = ff
     _clamp_norm_xy(vel_sp, np.minimum(c.vmax_xy, sp.max_speed_xy_m_s))
-    np.clip(vel_sp[:, 2], -c.vmax_up, c.vmax_dn, out=vel_sp[:, 2])
+    _clip(vel_sp[:, 2], -c.vmax_up, c.vmax_dn, out=vel_sp[:, 2])
 
     # --- velocity PI loop -> acceleration command (clamped), anti-windup on the integrator
     err = vel_sp - vel
@@ -255,15 +272,15 @@ def step(
         err -= sense_vel_m_s
     vel_int = state.vel_int_m_s2 + c.kiv * err * dt_s
     _clamp_norm_xy(vel_int, c.a_lim_xy)
-    np.clip(vel_int[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=vel_int[:, 2])
+    _clip(vel_int[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=vel_int[:, 2])
     a_cmd = c.kpv * err + vel_int
     _clamp_norm_xy(a_cmd, c.a_lim_xy)
-    np.clip(a_cmd[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=a_cmd[:, 2])
+    _clip(a_cmd[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=a_cmd[:, 2])
 
     # --- thrust/attitude lag; motors off -> no thrust acceleration
-    k = np.minimum(dt_s / np.maximum(c.tau, 1e-6), 1.0)[:, None]
+    k = np.minimum(dt_s / c.tau_floor, 1.0)[:, None]
     acc = state.acc_ned_m_s2 + (a_cmd - state.acc_ned_m_s2) * k
-    acc[~thrust] = 0.0
+    np.copyto(acc, 0.0, where=~thrust[:, None])
 
     # --- forces: drag, tilt coupling (horizontal acceleration costs lift), gravity when off
     total = acc.copy()
@@ -273,30 +290,36 @@ def step(
         thrust, c.tilt * np.hypot(acc[:, 0], acc[:, 1]), GRAVITY_M_S2 - 0.3 * vel[:, 2]
     )
     new_vel = vel + total * dt_s
-    ideal = c.ideal & thrust
-    if ideal.any():
-        new_vel[ideal] = vel_sp[ideal]
+    if c.any_ideal:
+        ideal = c.ideal & thrust
+        if ideal.any():
+            new_vel[ideal] = vel_sp[ideal]
     new_pos = pos + 0.5 * (vel + new_vel) * dt_s
 
     # --- ground contact and friction
     below = new_pos[:, 2] >= 0.0
     np.minimum(new_pos[:, 2], 0.0, out=new_pos[:, 2])
     landed = below & (new_vel[:, 2] >= 0.0)
-    new_vel[landed, 2] = 0.0
+    np.copyto(new_vel[:, 2], 0.0, where=landed)
     grounded = landed & ~(thrust & (vel_sp[:, 2] < -0.05))
-    new_vel[grounded, :2] = 0.0
-    vel_int[grounded | ~thrust] = 0.0
-    acc[grounded] = 0.0
+    np.copyto(new_vel[:, :2], 0.0, where=grounded[:, None])
+    np.copyto(vel_int, 0.0, where=(grounded | ~thrust)[:, None])
+    np.copyto(acc, 0.0, where=grounded[:, None])
 
     # --- yaw
     yaw_sp = sp.yaw_sp_rad
     has_yaw = np.isfinite(yaw_sp)
-    rate_cmd = np.where(
-        has_yaw,
-        c.yaw_p * wrap_pi(np.where(has_yaw, yaw_sp, 0.0) - state.yaw_rad),
-        _finite_or(sp.yaw_rate_sp_rad_s),
+    if has_yaw.any():
+        rate_cmd = np.where(
+            has_yaw,
+            c.yaw_p * wrap_pi(np.where(has_yaw, yaw_sp, 0.0) - state.yaw_rad),
+            _finite_or(sp.yaw_rate_sp_rad_s),
+        )
+    else:  # no vehicle holds a yaw setpoint
+        rate_cmd = _finite_or(sp.yaw_rate_sp_rad_s)
+    yaw_rate = np.where(
+        thrust & ~grounded, _clip(rate_cmd, -c.max_yaw_rate, c.max_yaw_rate), 0.0
     )
-    yaw_rate = np.where(thrust & ~grounded, np.clip(rate_cmd, -c.max_yaw_rate, c.max_yaw_rate), 0.0)
     yaw = wrap_pi(state.yaw_rad + yaw_rate * dt_s)
 
     drain = np.where(sp.armed, c.drain_armed, c.drain_idle)

@@ -15,7 +15,18 @@ from typing import Any
 import numpy as np
 
 from sim_bridge.geo import ned_to_geodetic
-from sim_bridge.vehicle import attitude_from_accel
+from sim_bridge.vehicle import (
+    GRAVITY_M_S2,
+    DynamicsParams,
+    Setpoints,
+    VehicleState,
+    _clamp_norm_xy,
+    _Cols,
+    _finite_or,
+    attitude_from_accel,
+    prepare,
+    wrap_pi,
+)
 
 
 def decode(codec: Any, data: bytes) -> list[Any]:
@@ -217,12 +228,108 @@ def emit_telemetry(self: Any, now: float) -> None:
                     links[li].send_fast(built[0], built[1])
 
 
+def step(
+    state: VehicleState,
+    sp: Setpoints,
+    params: DynamicsParams | _Cols,
+    dt_s: float,
+    sense_pos_m: np.ndarray | None = None,
+    sense_vel_m_s: np.ndarray | None = None,
+) -> VehicleState:
+    """``vehicle.step`` before (np.clip, boolean-mask assignment, every branch computed).
+
+    ``params`` may be a :class:`DynamicsParams` or its :func:`prepare`-d form (faster).
+    Non-finite setpoints never reach the dynamics (treated as "not set"). ``sense_pos_m`` /
+    ``sense_vel_m_s`` (N,3): the estimator's errors (estimate - truth) the loops see; None = 0.
+    """
+    n = state.pos_ned_m.shape[0]
+    c = params if isinstance(params, _Cols) else prepare(params, n)
+    pos, vel = state.pos_ned_m, state.vel_ned_m_s
+    thrust = sp.thrust_on
+
+    # --- position loop -> velocity setpoint (clamped to the speed limits)
+    ff = _finite_or(sp.vel_sp_ned_m_s)
+    pos_err = sp.pos_sp_ned_m - pos
+    if sense_pos_m is not None:  # the loop sees the estimate: truth + error
+        pos_err -= sense_pos_m
+    fin = np.isfinite(pos_err)
+    vel_sp = np.where(fin, c.pos_p * np.where(fin, pos_err, 0.0) + ff, ff)
+    _clamp_norm_xy(vel_sp, np.minimum(c.vmax_xy, sp.max_speed_xy_m_s))
+    np.clip(vel_sp[:, 2], -c.vmax_up, c.vmax_dn, out=vel_sp[:, 2])
+
+    # --- velocity PI loop -> acceleration command (clamped), anti-windup on the integrator
+    err = vel_sp - vel
+    if sense_vel_m_s is not None:
+        err -= sense_vel_m_s
+    vel_int = state.vel_int_m_s2 + c.kiv * err * dt_s
+    _clamp_norm_xy(vel_int, c.a_lim_xy)
+    np.clip(vel_int[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=vel_int[:, 2])
+    a_cmd = c.kpv * err + vel_int
+    _clamp_norm_xy(a_cmd, c.a_lim_xy)
+    np.clip(a_cmd[:, 2], -c.a_lim_z, GRAVITY_M_S2, out=a_cmd[:, 2])
+
+    # --- thrust/attitude lag; motors off -> no thrust acceleration
+    k = np.minimum(dt_s / np.maximum(c.tau, 1e-6), 1.0)[:, None]
+    acc = state.acc_ned_m_s2 + (a_cmd - state.acc_ned_m_s2) * k
+    acc[~thrust] = 0.0
+
+    # --- forces: drag, tilt coupling (horizontal acceleration costs lift), gravity when off
+    total = acc.copy()
+    total[:, 0] -= c.drag * vel[:, 0]
+    total[:, 1] -= c.drag * vel[:, 1]
+    total[:, 2] += np.where(
+        thrust, c.tilt * np.hypot(acc[:, 0], acc[:, 1]), GRAVITY_M_S2 - 0.3 * vel[:, 2]
+    )
+    new_vel = vel + total * dt_s
+    ideal = c.ideal & thrust
+    if ideal.any():
+        new_vel[ideal] = vel_sp[ideal]
+    new_pos = pos + 0.5 * (vel + new_vel) * dt_s
+
+    # --- ground contact and friction
+    below = new_pos[:, 2] >= 0.0
+    np.minimum(new_pos[:, 2], 0.0, out=new_pos[:, 2])
+    landed = below & (new_vel[:, 2] >= 0.0)
+    new_vel[landed, 2] = 0.0
+    grounded = landed & ~(thrust & (vel_sp[:, 2] < -0.05))
+    new_vel[grounded, :2] = 0.0
+    vel_int[grounded | ~thrust] = 0.0
+    acc[grounded] = 0.0
+
+    # --- yaw
+    yaw_sp = sp.yaw_sp_rad
+    has_yaw = np.isfinite(yaw_sp)
+    rate_cmd = np.where(
+        has_yaw,
+        c.yaw_p * wrap_pi(np.where(has_yaw, yaw_sp, 0.0) - state.yaw_rad),
+        _finite_or(sp.yaw_rate_sp_rad_s),
+    )
+    yaw_rate = np.where(thrust & ~grounded, np.clip(rate_cmd, -c.max_yaw_rate, c.max_yaw_rate), 0.0)
+    yaw = wrap_pi(state.yaw_rad + yaw_rate * dt_s)
+
+    drain = np.where(sp.armed, c.drain_armed, c.drain_idle)
+    battery = np.maximum(state.battery_frac - drain * dt_s, 0.0)
+
+    return VehicleState(
+        pos_ned_m=new_pos,
+        vel_ned_m_s=new_vel,
+        acc_ned_m_s2=acc,
+        vel_int_m_s2=vel_int,
+        yaw_rad=yaw,
+        yaw_rate_rad_s=yaw_rate,
+        battery_frac=battery,
+        on_ground=grounded,
+    )
+
+
+
 def install(monkeypatch: Any) -> None:
     """Patch every reference above into the package (pytest's ``monkeypatch``)."""
-    from sim_bridge import bridge, codec, endpoint, px4
+    from sim_bridge import bridge, codec, endpoint, px4, vehicle
 
     monkeypatch.setattr(codec.LinkCodec, "decode", decode)
     monkeypatch.setattr(endpoint, "make_snapshot", make_snapshot)
     monkeypatch.setattr(bridge, "make_snapshot", make_snapshot)
     monkeypatch.setattr(bridge.SimBridge, "_emit_telemetry", emit_telemetry)
+    monkeypatch.setattr(vehicle, "step", step)
     monkeypatch.setattr(px4.Commander, "handle_local_setpoint", handle_local_setpoint)

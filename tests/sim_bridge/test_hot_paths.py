@@ -128,3 +128,47 @@ def test_every_stream_message_equals_the_eager_snapshots(seed: int) -> None:
         if msgid in BATCH_MSGIDS:
             veh = np.arange(bridge.n)
             assert batch_payloads(msgid, lazy, veh) == batch_payloads(msgid, eager, veh)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dynamics_step_equals_reference_step(seed: int) -> None:
+    """Random states and setpoints (NaN axes, no position or yaw control anywhere, on the
+    ground, motors off, ideal vehicles, estimator offsets): the same arrays, bit for bit."""
+    from sim_bridge.vehicle import DynamicsParams, empty_setpoints, initial_state, prepare, step
+
+    rng = np.random.default_rng(seed)
+    n = 9
+    params = DynamicsParams(ideal=rng.random(n) < 0.2) if seed % 2 else DynamicsParams()
+    cols = prepare(params, n)
+    state = initial_state(rng.normal(0, 10, (n, 3)))
+    for k in range(400):
+        sp = empty_setpoints(n)
+        mode = k % 4  # 0: velocity only, 1: positions, 2: mixed axes, 3: anything
+        if mode != 1:
+            sp.vel_sp_ned_m_s[:] = rng.normal(0, 3, (n, 3))
+        if mode in (1, 2, 3):
+            sp.pos_sp_ned_m[:] = rng.normal(0, 20, (n, 3))
+            sp.pos_sp_ned_m[rng.random((n, 3)) < (0.3 if mode > 1 else 0.0)] = np.nan
+        if mode == 3:
+            sp.vel_sp_ned_m_s[rng.random((n, 3)) < 0.3] = np.nan
+            sp.yaw_sp_rad[:] = np.where(rng.random(n) < 0.5, rng.uniform(-4, 4, n), np.nan)
+            sp.yaw_rate_sp_rad_s[:] = np.where(rng.random(n) < 0.5, rng.normal(0, 1, n), np.nan)
+        elif k % 8 == 1:
+            sp.yaw_rate_sp_rad_s[:] = rng.normal(0, 1, n)
+        sp.thrust_on[:] = rng.random(n) < 0.8
+        sp.armed[:] = sp.thrust_on | (rng.random(n) < 0.1)
+        sp.max_speed_xy_m_s[:] = np.where(rng.random(n) < 0.5, 5.0, np.inf)
+        sense = (rng.normal(0, 0.1, (n, 3)), rng.normal(0, 0.1, (n, 3))) if k % 3 else (None, None)
+        if k % 50 == 0:  # some back on the ground, falling or at rest
+            state = state.replace(pos_ned_m=state.pos_ned_m * [1, 1, 0] + [0, 0, 0.01])
+        dt = 0.004 if k % 7 else 0.002
+        for p in (params, cols):
+            got = step(state, sp, p, dt, *sense)
+            want = ref.step(state, sp, p, dt, *sense)
+            for name in ("pos_ned_m", "vel_ned_m_s", "acc_ned_m_s2", "vel_int_m_s2", "yaw_rad",
+                         "yaw_rate_rad_s", "battery_frac", "on_ground"):
+                a, b = getattr(got, name), getattr(want, name)
+                assert a.dtype == b.dtype and a.shape == b.shape, name
+                assert a.tobytes() == b.tobytes(), (name, k)
+        state = got
+    assert not np.all(state.on_ground) and np.any(state.on_ground)
