@@ -42,12 +42,19 @@ class SetpointStats:
             yaw_rate: float, offboard: bool, bound: tuple[float, float] | None) -> None:
         """One SET_POSITION_TARGET_* as received (its raw fields and type mask)."""
         self.received += 1
-        used = [v for bit, v in zip(range(9), (*xyz, *vxyz, *axyz)) if not mask & (1 << bit)]
-        if not mask & (1 << 10):
-            used.append(yaw)
-        if not mask & (1 << 11):
-            used.append(yaw_rate)
-        if not all(math.isfinite(float(v)) for v in used):
+        # every field the mask uses, in wire order, up to the first non-finite one
+        vals = (*xyz, *vxyz, *axyz)
+        finite = True
+        for bit in range(9):
+            if not mask & (1 << bit) and not math.isfinite(float(vals[bit])):
+                finite = False
+                break
+        else:
+            if (not mask & (1 << 10) and not math.isfinite(float(yaw))) or (
+                not mask & (1 << 11) and not math.isfinite(float(yaw_rate))
+            ):
+                finite = False
+        if not finite:
             self.nonfinite += 1
         elif not mask & (0b111 << 3):  # a velocity setpoint: its speeds
             h, v = math.hypot(float(vxyz[0]), float(vxyz[1])), abs(float(vxyz[2]))

@@ -323,13 +323,43 @@ def step(
 
 
 
+def setpoint_stats_add(self: Any, now_s: float, mask: int, xyz: tuple, vxyz: tuple, axyz: tuple,
+                       yaw: float, yaw_rate: float, offboard: bool,
+                       bound: tuple[float, float] | None) -> None:
+    """``SetpointStats.add`` before."""
+    self.received += 1
+    used = [v for bit, v in zip(range(9), (*xyz, *vxyz, *axyz)) if not mask & (1 << bit)]
+    if not mask & (1 << 10):
+        used.append(yaw)
+    if not mask & (1 << 11):
+        used.append(yaw_rate)
+    if not all(math.isfinite(float(v)) for v in used):
+        self.nonfinite += 1
+    elif not mask & (0b111 << 3):  # a velocity setpoint: its speeds
+        h, v = math.hypot(float(vxyz[0]), float(vxyz[1])), abs(float(vxyz[2]))
+        self.max_h_m_s = max(self.max_h_m_s, h)
+        self.max_v_m_s = max(self.max_v_m_s, v)
+        if bound is not None and (h > bound[0] * (1 + 1e-5) or v > bound[1] * (1 + 1e-5)):
+            self.over_bound += 1
+    if self.last_s is not None:
+        gap = now_s - self.last_s
+        if gap > self.max_gap_s:
+            self.max_gap_s, self.max_gap_at_s = gap, self.last_s
+        if self.last_offboard:
+            self.max_gap_offboard_s = max(self.max_gap_offboard_s, gap)
+        if gap > 0.5:
+            self.gaps_over_0_5_s += 1
+    self.last_s, self.last_offboard = now_s, offboard
+
+
 def install(monkeypatch: Any) -> None:
     """Patch every reference above into the package (pytest's ``monkeypatch``)."""
-    from sim_bridge import bridge, codec, endpoint, px4, vehicle
+    from sim_bridge import bridge, codec, endpoint, px4, spstats, vehicle
 
     monkeypatch.setattr(codec.LinkCodec, "decode", decode)
     monkeypatch.setattr(endpoint, "make_snapshot", make_snapshot)
     monkeypatch.setattr(bridge, "make_snapshot", make_snapshot)
     monkeypatch.setattr(bridge.SimBridge, "_emit_telemetry", emit_telemetry)
     monkeypatch.setattr(vehicle, "step", step)
+    monkeypatch.setattr(spstats.SetpointStats, "add", setpoint_stats_add)
     monkeypatch.setattr(px4.Commander, "handle_local_setpoint", handle_local_setpoint)

@@ -172,3 +172,23 @@ def test_dynamics_step_equals_reference_step(seed: int) -> None:
                 assert a.tobytes() == b.tobytes(), (name, k)
         state = got
     assert not np.all(state.on_ground) and np.any(state.on_ground)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_setpoint_stats_equal_reference(seed: int) -> None:
+    from sim_bridge.spstats import SetpointStats
+
+    rng = random.Random(seed)
+    new, old = SetpointStats(), SetpointStats()
+    t = 0.0
+    for _ in range(4000):
+        t += rng.choice([0.05, 0.05, 0.04, 0.7, 0.0])
+        mask = rng.choice([0x0DC7, 0x09C7, 0x0DF8, 0x0000, 0x05FF, 0x0BFF]) \
+            if rng.random() < 0.8 else rng.randrange(1 << 16)
+        args = (t, mask, tuple(_field(rng) for _ in range(3)), tuple(_field(rng) for _ in range(3)),
+                tuple(_field(rng) for _ in range(3)), _field(rng), _field(rng), rng.random() < 0.7,
+                None if rng.random() < 0.3 else (rng.uniform(0.5, 40), rng.uniform(0.5, 40)))
+        new.add(*args)
+        ref.setpoint_stats_add(old, *args)
+        assert vars(new) == vars(old)
+    assert new.nonfinite > 0 and new.over_bound > 0 and new.gaps_over_0_5_s > 0
