@@ -403,7 +403,8 @@ async def swarm_load_run(tree: Path, n: int, warmup_s: float, window_s: float,
         async with asyncio.timeout(60):
             line = (await proc.stdout.readline()).decode()
         if not line.startswith("sim-bridge ready "):
-            raise RuntimeError(f"bridge failed: {line} {(await proc.stderr.read()).decode()[-500:]}")
+            err = (await proc.stderr.read()).decode()[-500:]
+            raise RuntimeError(f"bridge failed: {line} {err}")
         ready = json.loads(line[len("sim-bridge ready "):])
         for c, port in zip(clients, ready["api_local"]):
             c.peer = ("127.0.0.1", port)
@@ -429,7 +430,9 @@ async def swarm_load_run(tree: Path, n: int, warmup_s: float, window_s: float,
             "cpu_pct": 100.0 * (c1 - c0) / TICKS / wall,
             "threads_pct": {k: 100.0 * (v - th0.get(k, 0)) / TICKS / wall for k, v in th1.items()},
             "rt_factor": (truth["t_s"] - s0) / wall,
-            "offboard_armed": sum(1 for v in truth["truth"] if v["armed"] and v["mode"] == "OFFBOARD"),
+            "offboard_armed": sum(
+                1 for v in truth["truth"] if v["armed"] and v["mode"] == "OFFBOARD"
+            ),
             "rx_datagrams_s": sum(c.rx_datagrams for c in clients) / wall,
             "rx_msgs_s": sum(by_id.values()) / wall,
             "rx_by_msgid_s": {mid: k / wall for mid, k in sorted(by_id.items())},
@@ -482,8 +485,9 @@ async def swarm_load(a: argparse.Namespace) -> None:
         if a.baseline:
             trees.insert(0, ("base " + a.baseline, _archive(a.baseline, Path(tmp))))
         cpu: dict[str, list[float]] = {name: [] for name, _ in trees}
-        print(f"{'tree':>16} {'round':>5} {'bridge CPU %':>12} {'main thr %':>10} {'other thr %':>11} "
-              f"{'RTF':>6} {'offboard':>8} {'rx dgram/s':>10} {'rx msg/s':>9} {'truth/s':>7} {'load':>5}")
+        print(f"{'tree':>16} {'round':>5} {'bridge CPU %':>12} {'main thr %':>10} "
+              f"{'other thr %':>11} {'RTF':>6} {'offboard':>8} {'rx dgram/s':>10} "
+              f"{'rx msg/s':>9} {'truth/s':>7} {'load':>5}")
         for rnd in range(1, a.rounds + 1):
             for name, tree in trees:
                 r = await swarm_load_run(tree, a.vehicles, a.warmup, a.window)
@@ -492,13 +496,16 @@ async def swarm_load(a: argparse.Namespace) -> None:
                 print(f"{name:>16} {rnd:>5} {r['cpu_pct']:>12.1f} {main:>10.1f} "
                       f"{r['cpu_pct'] - main:>11.1f} {r['rt_factor']:>6.3f} "
                       f"{r['offboard_armed']:>5}/{a.vehicles:<2} {r['rx_datagrams_s']:>10.0f} "
-                      f"{r['rx_msgs_s']:>9.0f} {r['truth_datagrams_s']:>7.1f} {r['load_avg']:>5.1f}",
+                      f"{r['rx_msgs_s']:>9.0f} {r['truth_datagrams_s']:>7.1f} "
+                      f"{r['load_avg']:>5.1f}",
                       flush=True)
                 if a.verbose:
-                    print("    msg/s by id:", {k: round(v, 1) for k, v in r["rx_by_msgid_s"].items()})
+                    by_id = {k: round(v, 1) for k, v in r["rx_by_msgid_s"].items()}
+                    print("    msg/s by id:", by_id)
         if a.baseline:
             b, c = statistics.median(cpu[trees[0][0]]), statistics.median(cpu["current"])
-            print(f"\nmedians: base {b:.1f} %, current {c:.1f} %: ratio current / base = {c / b:.2f}")
+            print(f"\nmedians: base {b:.1f} %, current {c:.1f} %: "
+                  f"ratio current / base = {c / b:.2f}")
             ratios = [x / y for x, y in zip(cpu["current"], cpu[trees[0][0]])]
             print("per round (current / base, same round):", ", ".join(f"{x:.2f}" for x in ratios))
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
@@ -511,9 +518,10 @@ async def main() -> None:
     ap.add_argument("--compare-realism", action="store_true",
                     help="only: lockstep cost with the PX4 realism models on vs off (ratio)")
     ap.add_argument("--swarm-load", action="store_true",
-                    help="only: the bridge's CPU under N agents' MAVLink traffic (module docstring)")
+                    help="only: the bridge's CPU under N agents' MAVLink traffic (docstring)")
     ap.add_argument("--vehicles", type=int, default=50, help="--swarm-load: vehicles and clients")
-    ap.add_argument("--baseline", help="--swarm-load: also run the bridge of this commit, alternately")
+    ap.add_argument("--baseline",
+                    help="--swarm-load: also run the bridge of this commit, alternately")
     ap.add_argument("--rounds", type=int, default=2, help="--swarm-load: runs of each tree")
     ap.add_argument("--window", type=float, default=20.0, help="--swarm-load: measured seconds")
     ap.add_argument("--warmup", type=float, default=8.0, help="--swarm-load: seconds before it")

@@ -118,7 +118,7 @@ class Snapshot:
 
 
 def make_snapshot(bridge: Any) -> Snapshot:
-    """``endpoint.make_snapshot`` before: vectorised conversion of the reported (noisy) state of every vehicle to wire units."""
+    """``endpoint.make_snapshot`` before: every vehicle's reported state to wire units."""
     st = bridge.dyn.state
     lat0, lon0, alt0 = bridge.cfg.home
     pos = st.pos_ned_m + bridge.gps_noise_m + bridge.est_pos_err_m  # the estimate PX4 reports

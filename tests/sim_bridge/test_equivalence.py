@@ -60,14 +60,16 @@ def _client_traffic(rng: random.Random, mavs: list[Any], k: int) -> list[tuple[i
         if k == 1 and i < 2:  # two vehicles at the agents' rates, two at PX4's defaults
             for name, hz in AGENT_RATES_HZ.items():
                 msgid = getattr(M, f"MAVLINK_MSG_ID_{name}")
-                send(i, M.MAVLink_command_long_message(sysid, 1, 511, 0, msgid,
-                                                       -1.0 if hz == 0 else 1e6 / hz, 0, 0, 0, 0, 0))
+                interval_us = -1.0 if hz == 0 else 1e6 / hz
+                send(i, M.MAVLink_command_long_message(sysid, 1, 511, 0, msgid, interval_us,
+                                                       0, 0, 0, 0, 0))
         if k % 5 == (i % 5):  # 20 Hz, phases spread
             vz = -1.0 if k < 300 else 0.0
             t = k * 0.01
             if i == 3 and k % 50 == 3:  # a global-frame position setpoint
                 send(i, M.MAVLink_set_position_target_global_int_message(
-                    0, sysid, 1, 6, 0x0DF8, 473977420 + 300 * k, 85455940, 4.0, 0, 0, 0, 0, 0, 0, 0, 0))
+                    0, sysid, 1, 6, 0x0DF8, 473977420 + 300 * k, 85455940, 4.0,
+                    0, 0, 0, 0, 0, 0, 0, 0))
             elif i == 2 and k % 40 == 2:  # body frame, yaw
                 send(i, M.MAVLink_set_position_target_local_ned_message(
                     0, sysid, 1, 8, 0x09C7, 0, 0, 0, 0.5, 0.2, vz, 0, 0, 0, 0.3, 0))
@@ -176,7 +178,9 @@ async def _run(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
     return {"got": per_sender, "states": states, "stats": stats, "modes": modes}
 
 
-async def test_the_new_hot_paths_change_no_byte_and_no_state(monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_the_new_hot_paths_change_no_byte_and_no_state(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     with monkeypatch.context() as m:
         ref.install(m)
         old = await _run(m)

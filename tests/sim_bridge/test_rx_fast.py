@@ -55,7 +55,8 @@ def _message(rng: random.Random) -> Any:
     kind = rng.randrange(9)
     if kind <= 2:
         return M.MAVLink_set_position_target_local_ned_message(
-            rng.randrange(2**32), rng.choice([1, 0, 7]), rng.choice([1, 0, 2]), rng.choice([1, 8, 9]),
+            rng.randrange(2**32), rng.choice([1, 0, 7]), rng.choice([1, 0, 2]),
+            rng.choice([1, 8, 9]),
             rng.choice([0x0DC7, 0x09C7, 0x0DF8, 0, 0xFFFF, rng.randrange(2**16)]),
             f(), f(), f(), f(), f(), f(), f(), f(), f(), f(), f())
     if kind == 3:
@@ -97,11 +98,10 @@ def _datagram(rng: random.Random, sender: LinkCodec, signer: LinkCodec, v1: Any)
         data = bytearray(data[:7]) + bytes([0x60, 0xEA, 0]) + data[10:]
     elif r < 0.15:
         data[2] = 0x02  # unknown incompat flag
-    elif r < 0.17:
-        data[3] = 0x01  # a compat flag (kept in the header)
-        crc = crc_mcrf4xx(bytes(data[1:-2]) + bytes((M.mavlink_map[data[7] | data[8] << 8 | data[9] << 16].crc_extra,)))
-        if len(frames) == 1 and not data[2]:
-            data[-2:] = struct.pack("<H", crc)
+    elif r < 0.17 and len(frames) == 1 and data[0] == 0xFD and not data[2]:
+        data[3] = 0x01  # a compat flag (kept in the header), the CRC made valid again
+        extra = M.mavlink_map[data[7] | data[8] << 8 | data[9] << 16].crc_extra
+        data[-2:] = struct.pack("<H", crc_mcrf4xx(bytes(data[1:-2]) + bytes((extra,))))
     return bytes(data)
 
 
