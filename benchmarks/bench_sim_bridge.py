@@ -9,7 +9,7 @@ vehicles (API links only, ground truth at 10 Hz, as ``flockctl swarm`` runs it) 
 clients in this process that do what an agent's pymavlink link does: a GCS HEARTBEAT at 1 Hz,
 SET_MESSAGE_INTERVAL for ``DEFAULT_MESSAGE_RATES_HZ``, OFFBOARD and ARM, then velocity
 SET_POSITION_TARGET_LOCAL_NED at 20 Hz each (the clients' phases spread over the period).
-It prints the bridge's CPU % of one core over the window (process and threads, /proc), its
+It prints the bridge's CPU % of one core over the window (user and system, /proc), its
 real-time factor and what the clients received per message id. With ``--baseline REV`` the
 bridge of that commit (``git archive`` into a temporary directory) runs alternately with this
 tree's, ``--rounds`` times each, and the ratio of the medians is printed: only ratios within
@@ -346,19 +346,10 @@ async def _drive_clients(clients: list[_LoadClient], stop: asyncio.Event) -> Non
                     c.command(400, 1)
 
 
-def _cpu_ticks(pid: int) -> tuple[int, dict[str, int]]:
-    """utime + stime (ticks) of the process and of each thread by name."""
-    total = proc_cpu_s(pid) * TICKS
-    threads: dict[str, int] = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            stat = (task / "stat").read_text()
-        except OSError:
-            continue
-        name = stat[stat.index("(") + 1 : stat.rindex(")")]
-        f = stat.rsplit(")", 1)[1].split()
-        threads[name] = threads.get(name, 0) + int(f[11]) + int(f[12])
-    return round(total), threads
+def _cpu_ticks(pid: int) -> tuple[int, int]:
+    """(utime, stime) of the process, clock ticks (all its threads)."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(f[11]), int(f[12])
 
 
 async def _truth_request(port: int, req: dict) -> dict:
@@ -414,10 +405,10 @@ async def swarm_load_run(tree: Path, n: int, warmup_s: float, window_s: float,
         for c in clients:
             c.count = True
         tr0 = truth_rx[0]
-        (c0, th0), w0 = _cpu_ticks(proc.pid), time.perf_counter()
+        (u0, k0), w0 = _cpu_ticks(proc.pid), time.perf_counter()
         s0 = (await _truth_request(control, {"cmd": "truth"}))["t_s"]
         await asyncio.sleep(window_s)
-        (c1, th1), w1 = _cpu_ticks(proc.pid), time.perf_counter()
+        (u1, k1), w1 = _cpu_ticks(proc.pid), time.perf_counter()
         truth = await _truth_request(control, {"cmd": "truth"})
         for c in clients:
             c.count = False
@@ -427,8 +418,9 @@ async def swarm_load_run(tree: Path, n: int, warmup_s: float, window_s: float,
             for mid, k in c.rx_by_msgid.items():
                 by_id[mid] = by_id.get(mid, 0) + k
         return {
-            "cpu_pct": 100.0 * (c1 - c0) / TICKS / wall,
-            "threads_pct": {k: 100.0 * (v - th0.get(k, 0)) / TICKS / wall for k, v in th1.items()},
+            "cpu_pct": 100.0 * (u1 - u0 + k1 - k0) / TICKS / wall,
+            "user_pct": 100.0 * (u1 - u0) / TICKS / wall,
+            "sys_pct": 100.0 * (k1 - k0) / TICKS / wall,
             "rt_factor": (truth["t_s"] - s0) / wall,
             "offboard_armed": sum(
                 1 for v in truth["truth"] if v["armed"] and v["mode"] == "OFFBOARD"
@@ -485,16 +477,17 @@ async def swarm_load(a: argparse.Namespace) -> None:
         if a.baseline:
             trees.insert(0, ("base " + a.baseline, _archive(a.baseline, Path(tmp))))
         cpu: dict[str, list[float]] = {name: [] for name, _ in trees}
-        print(f"{'tree':>16} {'round':>5} {'bridge CPU %':>12} {'main thr %':>10} "
-              f"{'other thr %':>11} {'RTF':>6} {'offboard':>8} {'rx dgram/s':>10} "
+        print(f"{'tree':>16} {'round':>5} {'bridge CPU %':>12} {'user %':>7} {'sys %':>6} "
+              f"{'RTF':>6} {'offboard':>8} {'rx dgram/s':>10} "
               f"{'rx msg/s':>9} {'truth/s':>7} {'load':>5}")
         for rnd in range(1, a.rounds + 1):
-            for name, tree in trees:
+            # ABBA: every other round starts with the other tree, so that a drift of the
+            # machine's speed during the run does not favour the tree that runs second
+            for name, tree in trees if rnd % 2 else trees[::-1]:
                 r = await swarm_load_run(tree, a.vehicles, a.warmup, a.window)
                 cpu[name].append(r["cpu_pct"])
-                main = r["threads_pct"].get("python", 0.0)
-                print(f"{name:>16} {rnd:>5} {r['cpu_pct']:>12.1f} {main:>10.1f} "
-                      f"{r['cpu_pct'] - main:>11.1f} {r['rt_factor']:>6.3f} "
+                print(f"{name:>16} {rnd:>5} {r['cpu_pct']:>12.1f} {r['user_pct']:>7.1f} "
+                      f"{r['sys_pct']:>6.1f} {r['rt_factor']:>6.3f} "
                       f"{r['offboard_armed']:>5}/{a.vehicles:<2} {r['rx_datagrams_s']:>10.0f} "
                       f"{r['rx_msgs_s']:>9.0f} {r['truth_datagrams_s']:>7.1f} "
                       f"{r['load_avg']:>5.1f}",
