@@ -210,21 +210,24 @@ class LinkCodec:
         if not frames:
             return None
         out = []
-        for k, end, msgid, crc, (cls, unpacker, size, orders, _extra) in frames:
-            msgbuf = bytearray(data[k:end])
-            payload = data[k + 10 : end - 2]
-            if len(payload) < size:
-                payload += bytes(size - len(payload))  # MAVLink 2 trailing-zero truncation
-            t = unpacker.unpack(payload[:size])
-            m = cls(*[t[o] for o in orders])
-            m._signed = False
-            m._msgbuf = msgbuf
-            m._payload = msgbuf[6:-2]  # sic: pymavlink's offset
-            m._crc = crc
-            m._header = mavlink2.MAVLink_header(
-                msgid, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6]
-            )
-            out.append(m)
+        try:
+            for k, end, msgid, crc, (cls, unpacker, size, orders, _extra) in frames:
+                msgbuf = bytearray(data[k:end])
+                payload = data[k + 10 : end - 2]
+                if len(payload) < size:
+                    payload += bytes(size - len(payload))  # MAVLink 2 trailing-zero truncation
+                t = unpacker.unpack(payload[:size])
+                m = cls(*[t[o] for o in orders])
+                m._signed = False
+                m._msgbuf = msgbuf
+                m._payload = msgbuf[6:-2]  # sic: pymavlink's offset
+                m._crc = crc
+                m._header = mavlink2.MAVLink_header(
+                    msgid, 0, data[k + 3], data[k + 1], data[k + 4], data[k + 5], data[k + 6]
+                )
+                out.append(m)
+        except Exception:  # noqa: BLE001 - never expected; pymavlink then decides, as before
+            return None
         mav.total_bytes_received += n
         mav.total_packets_received += len(out)
         mav.have_prefix_error = False
