@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import copy
 import math
 import random
 import time
@@ -39,6 +38,10 @@ def _field(rng: random.Random) -> float:
     return rng.uniform(-50.0, 50.0)
 
 
+_SETPOINT_STATE = ("ob_pos_ned_m", "ob_vel_ned_m_s", "ob_yaw_rad", "ob_yaw_rate_rad_s",
+                   "last_pol_s")
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_local_setpoint_equals_numpy_form(seed: int) -> None:
     rng = random.Random(seed)
@@ -52,14 +55,16 @@ def test_local_setpoint_equals_numpy_form(seed: int) -> None:
         args = (frame, mask, tuple(_field(rng) for _ in range(3)),
                 tuple(_field(rng) for _ in range(3)), tuple(_field(rng) for _ in range(3)),
                 _field(rng), _field(rng), k * 0.05)
-        new, old = copy.deepcopy(c), copy.deepcopy(c)
-        got, want = new.handle_local_setpoint(*args), ref.handle_local_setpoint(old, *args)
+        before = {name: getattr(c, name) for name in _SETPOINT_STATE}
+        got = c.handle_local_setpoint(*args)
+        new = {name: getattr(c, name) for name in _SETPOINT_STATE}
+        for name, value in before.items():  # the same start for the reference
+            setattr(c, name, value)
+        want = ref.handle_local_setpoint(c, *args)  # and the vehicle's state moves on from it
         assert got == want, args
-        for name in ("ob_pos_ned_m", "ob_vel_ned_m_s", "ob_yaw_rad", "ob_yaw_rate_rad_s",
-                     "last_pol_s"):
-            a, b = getattr(new, name), getattr(old, name)
+        for name in _SETPOINT_STATE:
+            a, b = new[name], getattr(c, name)
             assert type(a) is type(b) and _bits(a) == _bits(b), (name, args)
-        ref.handle_local_setpoint(c, *args)  # the vehicle's state moves on
 
 
 def _random_bridge(seed: int, n: int = 7) -> SimBridge:
