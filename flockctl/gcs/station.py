@@ -125,20 +125,19 @@ class GroundStation:
         while True:
             if self.pull is not None:
                 # a pulled bus is drained every PULL_PERIOD_S; the monitor judges at its own
-                # period, every TICK_PERIOD_S (~22 % of a swarm runner's Python at 20 Hz)
+                # period, every TICK_PERIOD_S (~22 % of a swarm runner's Python at 20 Hz):
+                # the first pull, then every PULLS_PER_TICK-th
                 self.pull()
                 pulls += 1
-                if (pulls - 1) % PULLS_PER_TICK:  # the first pull ticks, then every second
-                    await asyncio.sleep(PULL_PERIOD_S)
-                    continue
-            c = self.bus.counters()
-            self.monitor.on_bad_payload({k.name: v for k, v in c.invalid.items()})
-            self.monitor.on_refused(dict(c.rejected))
-            self.monitor.tick(self.clock())
-            if self.recorder is not None and len(self.monitor.alerts) > last_alerts:
-                for al in self.monitor.alerts[last_alerts:]:
-                    self.recorder.log_event(f"ALERT {al.kind}: {al.text}", level="warning", name="alert")
-                last_alerts = len(self.monitor.alerts)
+            if self.pull is None or (pulls - 1) % PULLS_PER_TICK == 0:
+                c = self.bus.counters()
+                self.monitor.on_bad_payload({k.name: v for k, v in c.invalid.items()})
+                self.monitor.on_refused(dict(c.rejected))
+                self.monitor.tick(self.clock())
+                if self.recorder is not None and len(self.monitor.alerts) > last_alerts:
+                    for al in self.monitor.alerts[last_alerts:]:
+                        self.recorder.log_event(f"ALERT {al.kind}: {al.text}", level="warning", name="alert")
+                    last_alerts = len(self.monitor.alerts)
             await asyncio.sleep(TICK_PERIOD_S if self.pull is None else PULL_PERIOD_S)
 
     async def __aenter__(self) -> "GroundStation":

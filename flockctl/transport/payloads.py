@@ -320,6 +320,14 @@ def _check_vec(name: str, value: object, dims: int, limit: float) -> tuple[float
     return tuple(_check_real(f"{name}[{k}]", v, limit) for k, v in enumerate(items))
 
 
+def _all_within(xs: tuple[float, ...], lim: float) -> bool:
+    """Every value finite and within +-lim: ``all(-lim <= x <= lim for x in xs)`` in three C
+    calls (a decoded value per state and digest entry). A NaN makes the sum NaN (min and max
+    may skip it); an infinity fails the range."""
+    total = sum(xs)
+    return -lim <= min(xs) and max(xs) <= lim and total == total
+
+
 @dataclass(frozen=True, slots=True)
 class Codec:
     """Encoder/decoder bound to one swarm, one datum and one dimension.
@@ -507,8 +515,7 @@ class Codec:
             flags != want_flags or life is None or s_tag != self._swarm_tag
             or d_tag != self.datum_tag or aid > MAX_AGENT_ID
             or not -MAX_ABS_TIME_S <= t <= MAX_ABS_TIME_S  # also false for NaN
-            # every value finite and within +-lim (a NaN: the sum is NaN; min/max may skip it)
-            or not (-lim <= min(xs) and max(xs) <= lim and sum(xs) == sum(xs))
+            or not _all_within(xs, lim)
         ):
             return None
         d = self.dims
@@ -547,9 +554,7 @@ class Codec:
                 raise PayloadError(f"digest entry {k}: reference flag {has_ref}")
             if not -MAX_ABS_TIME_S <= t <= MAX_ABS_TIME_S:
                 raise PayloadError(f"digest entry {k}: t_s = {t} is not finite or out of range")
-            # every value finite and within +-lim: a NaN makes the sum NaN (min and max may
-            # skip it), an infinity fails the range
-            if not (-lim <= min(xs) and max(xs) <= lim and sum(xs) == sum(xs)):
+            if not _all_within(xs, lim):
                 raise PayloadError(f"digest entry {k}: a position is not finite or out of range")
             if not has_ref and (min(xs[d:]) != 0.0 or max(xs[d:]) != 0.0):
                 raise PayloadError(f"digest entry {k}: reference values without the reference flag")

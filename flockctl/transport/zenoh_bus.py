@@ -336,7 +336,7 @@ class ZenohBus(BusBase):
                 if sample is None:
                     break
                 k += 1
-                if (got := decode(sample)) is not None:  # _take_sample, per sample without its call
+                if (got := decode(sample)) is not None:
                     handle(*got)
             n += k
             full = full or k >= _DRAIN_BATCH
@@ -369,10 +369,6 @@ class ZenohBus(BusBase):
         except Exception:  # noqa: BLE001 - the poller never dies of one bad sample
             logger.exception("bus poll failed")
             self._arm_poll(self._receive_poll_s or 0.0)
-
-    def _take_sample(self, sample: zenoh.Sample) -> None:
-        if (got := self._decode_sample(sample)) is not None:
-            self._handle_decoded(*got)
 
     def _decode_sample(self, sample: zenoh.Sample) -> tuple[str, Any, Any] | None:
         """Any thread: a PUT sample decoded for its key, ``(key, kind, message or error)``, and
