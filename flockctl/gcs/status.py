@@ -22,9 +22,9 @@ PLAIN_PERIOD_S = 10.0
 TTY_PERIOD_S = 0.5
 
 
-def _phase(sw: Any) -> str:
+def _phase(sw: Any, now_unix_s: float | None = None) -> str:
     if sw.phase == "flocking" and sw.epoch is not None:
-        t = time.time() - sw.epoch.t0_unix_s
+        t = (time.time() if now_unix_s is None else now_unix_s) - sw.epoch.t0_unix_s
         return f"flocking {max(t, 0.0):5.1f} / {sw.opts.duration_s:g} s"
     return sw.phase
 
@@ -33,13 +33,13 @@ def _fmt(x: Any, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
 
-def status_line(sw: Any, snap: dict) -> str:
-    """One plain line: phase, states by count, metrics."""
+def status_line(sw: Any, snap: dict, now_unix_s: float | None = None) -> str:
+    """One plain line: phase, states by count, metrics (the flight time at ``now_unix_s``, default now)."""
     counts = collections.Counter(a["lifecycle"] for a in snap["agents"] if not a["left"])
     left = sum(1 for a in snap["agents"] if a["left"])
     m = snap["metrics"]
     states = " ".join(f"{k} {v}" for k, v in sorted(counts.items()))
-    return (f"swarm: {_phase(sw)} | agents {states or '-'}" + (f" | left {left}" if left else "")
+    return (f"swarm: {_phase(sw, now_unix_s)} | agents {states or '-'}" + (f" | left {left}" if left else "")
             + f" | gamma {_fmt(m.get('gamma'), '.3f')} | min sep {_fmt(m.get('min_separation_m'), '.2f')} m"
             f" | dispersion {_fmt(m.get('velocity_dispersion_m_s'), '.3f')} m/s")
 

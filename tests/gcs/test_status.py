@@ -34,8 +34,10 @@ def fed_monitor(now):
 
 def test_plain_line_names_phase_states_and_metrics():
     sw, now = fake_swarm()
-    line = status_line(sw, fed_monitor(now).snapshot())
+    line = status_line(sw, fed_monitor(now).snapshot(), now_unix_s=now)
     assert "flocking  12.0 / 100 s" in line or "flocking 12.0 / 100 s" in line
+    # the flight time is read at now_unix_s: three seconds on, 15 s
+    assert "flocking  15.0 / 100 s" in status_line(sw, fed_monitor(now).snapshot(), now_unix_s=now + 3.0)
     assert "FLOCKING 2" in line and "HOLD 1" in line
     assert "gamma 1.000" in line and "min sep 3.00 m" in line and "dispersion 0.000" in line
 
