@@ -146,6 +146,7 @@ class Agent:
         self._why = ""  # the reason of the event being returned (logged with the transition)
         self._hold_point = np.zeros(3)  # READY hovers here (ENU m), taken on entering OFFBOARD
         self._law_epoch: int | None = None  # the epoch the law was started for
+        self._pos0_query: asyncio.Task | None = None  # the p(0)s missed, asked for (_fetch_pos0_soon)
         self._hover_epoch: int | None = None  # a new epoch we hover for until its t0
         self._last_tick_m = self._next_tick_m = 0.0
         self._interrupted_at = -math.inf  # when our own setpoint stream last had a gap
@@ -363,6 +364,8 @@ class Agent:
                 finally:
                     pump.cancel()
                     pub.cancel()
+                    if self._pos0_query is not None:
+                        self._pos0_query.cancel()
         except* asyncio.CancelledError:  # stopped (a signal): hold, then stop as asked
             cancelled = True
             await self._safe_stop("cancelled")
@@ -636,8 +639,8 @@ class Agent:
                 cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
             nbrs = self.table.arrays(self.clock.monotonic())
             return await self._guard_and_send(cmd_v, pos, fix_age, nbrs, flocking=True)
-        if self._law_epoch != ep.epoch_id:  # first tick of this epoch: p(0)s, the law from rest
-            await self._fetch_pos0()
+        if self._law_epoch != ep.epoch_id:  # first tick of this epoch: the law from rest
+            self._fetch_pos0_soon()
             if pos is not None:
                 self._start_flocking(pos)
                 self._law_epoch = ep.epoch_id
@@ -943,11 +946,29 @@ class Agent:
         self.law.reset(start, t_s=self._t_model())
         self.steering.start(self._p0_late, fresh_pos0=getattr(self, "_p0_fresh", False))
 
+    def _fetch_pos0_soon(self) -> None:
+        """Ask the flock for the p(0)s this agent missed (announced before it listened), in the
+        background. The query waits for every member's answer, up to 1 s, and the control loop
+        must not: a second without setpoints is an offboard loss (measured: a SITL swarm of 50,
+        every agent's first tick awaiting it, every vehicle went to Hold at t0). Until the
+        answers arrive the law goes without the p(0)s it lacks, as with an announcement lost."""
+        if self._pos0_query is None or self._pos0_query.done():
+            self._pos0_query = asyncio.get_running_loop().create_task(
+                self._fetch_pos0(), name=f"agent{self.id}-pos0")
+
     async def _fetch_pos0(self) -> None:
         if self.s.epoch is None:
             return
-        with contextlib.suppress(FlockctlError, TimeoutError):
-            got = await self.bus.query_initial(timeout_s=1.0, epoch_id=self.s.epoch.epoch_id)
-            for init in got.values():
-                self.table.update_initial(init)
+        epoch_id = self.s.epoch.epoch_id
+        try:
+            got = await self.bus.query_initial(timeout_s=1.0, epoch_id=epoch_id)
+        except (FlockctlError, TimeoutError):
+            return
+        except Exception as exc:  # noqa: BLE001 - a background task: logged, never unobserved
+            log.error("agent %d: p(0) query failed: %r", self.id, exc)
+            return
+        if self.s.epoch is None or self.s.epoch.epoch_id != epoch_id:
+            return  # a new epoch came meanwhile: these p(0)s are of the old one
+        for init in got.values():
+            self.table.update_initial(init)
 

@@ -98,3 +98,56 @@ async def test_a_new_epoch_never_freezes_the_law(tmp_path, secure):
         gcs.publish_command(Command(kind=CommandKind.LAND, command_id=next(_ids)))
         async with asyncio.timeout(40.0):
             await run
+
+
+async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tmp_path):
+    """At t0 the agent asks the flock for the p(0)s it missed; the query waits for every
+    member's answer, up to 1 s. A member that never answers (overloaded, or hostile) held the
+    first flocking tick - and every setpoint - that long: the vehicle's guard commanded Hold at
+    t0 (measured: a SITL swarm of 50, every vehicle). Real Zenoh, real UDP."""
+    import zenoh
+
+    from flockctl.transport import ZenohBus, ZenohConfig
+    from tests.transport._nets import free_tcp_port
+
+    base = free_udp_ports(1)
+    cfg = BridgeConfig(vehicles=1, base_port=base, api_bind_base=0, gcs_port=0, seed=5, params=FAST_PX4)
+    acfg = load_agent_config(None, altitude_m=2.5, state_dir=str(tmp_path), connect_timeout_s=10.0)
+    name, datum = acfg.swarm.name, acfg.swarm.datum
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False)
+    client = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
+    zc = zenoh.Config()
+    zc.insert_json5("mode", '"client"')
+    zc.insert_json5("connect/endpoints", f'["{ep}"]')
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    held: list = []  # the queries the silent member keeps and never answers
+    async with SimBridge(cfg):
+        link = open_link(f"udpin:127.0.0.1:{base}", "pymavlink", options=acfg.link)
+        async with (ZenohBus(name, None, datum, config=router) as gcs, link,
+                    ZenohBus(name, 1, datum, config=client, dims=3) as bus):
+            silent = await asyncio.to_thread(zenoh.open, zc)
+            try:
+                silent.declare_queryable(f"flock/{name}/init/*", held.append)
+                agent = Agent(1, acfg, link, bus)
+                async with asyncio.TaskGroup() as tg:
+                    run = tg.create_task(agent.run())
+                    async with asyncio.timeout(30.0):
+                        while agent.s.lifecycle is Lifecycle.IDLE and not run.done():
+                            gcs.publish_command(Command(kind=CommandKind.START, command_id=next(_ids)))
+                            await asyncio.sleep(0.5)
+                    await until(lambda: agent.s.lifecycle is Lifecycle.READY, 40.0)
+                    gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + 0.5))
+                    await until(lambda: agent.s.lifecycle is Lifecycle.FLOCKING, 5.0)
+                    ticks0, t_a = agent.counters["ticks"], time.monotonic()
+                    await asyncio.sleep(1.5)
+                    rate = (agent.counters["ticks"] - ticks0) / (time.monotonic() - t_a)
+                    assert held, "the agent did not ask for the p(0)s at t0"
+                    assert rate > 0.8 * acfg.agent.control_rate_hz, rate  # (before the fix: 1.3/s)
+                    assert agent.state.name == "FLOCKING"
+                    assert all(e.name != "STREAM_GAP" for _, e, _ in agent.transitions)
+                    assert agent.link.stale_events == 0  # the link's guard never saw a gap
+                    run.cancel()
+            finally:
+                held.clear()
+                await asyncio.to_thread(silent.close)
