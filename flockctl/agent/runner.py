@@ -232,6 +232,13 @@ class Agent:
     def _set_epoch(self, ev: StartEpoch) -> None:
         self.s.epoch = ev
         self.table.set_epoch(ev.epoch_id)
+        # The p(0)s of this epoch heard before the epoch itself (the bus hands over what each
+        # key received in turn: p(0)s can come before the epoch they belong to, and the event
+        # handler drops a p(0) of an epoch not yet known): measured, a host of 25 knew 6-45
+        # of its 49 neighbours' p(0)s at t0 where its bus had all of them.
+        for init in self.bus.initials(ev.epoch_id).values():
+            if init.agent_id != self.id:
+                self.table.update_initial(init)
         if ev.migration_vel_enu_m_s is not None:
             v = np.zeros(3)
             mv = np.asarray(ev.migration_vel_enu_m_s, dtype=float)
@@ -951,7 +958,12 @@ class Agent:
         background. The query waits for every member's answer, up to 1 s, and the control loop
         must not: a second without setpoints is an offboard loss (measured: a SITL swarm of 50,
         every agent's first tick awaiting it, every vehicle went to Hold at t0). Until the
-        answers arrive the law goes without the p(0)s it lacks, as with an announcement lost."""
+        answers arrive the law goes without the p(0)s it lacks, as with an announcement lost.
+        Nothing is asked when every live member's p(0) is known (the start of a flock: each
+        announced its own before t0), so a swarm of N does not make N x N answers at t0."""
+        members = self.bus.members()
+        if members and members <= self.table.pos0.keys():
+            return
         if self._pos0_query is None or self._pos0_query.done():
             self._pos0_query = asyncio.get_running_loop().create_task(
                 self._fetch_pos0(), name=f"agent{self.id}-pos0")

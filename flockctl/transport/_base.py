@@ -770,6 +770,9 @@ class BusBase:
         for key, data in await self._query(self._keys.init_all, timeout_s):
             kind, result = self._decode_for_key(key, data)
             self._handle_decoded(key, kind, result)
+        return self.initials(epoch_id)
+
+    def initials(self, epoch_id: int | None = None) -> dict[int, InitialPosition]:
         if epoch_id is None:
             return dict(self._initials)
         return {aid: p for aid, p in self._initials.items() if p.epoch_id == epoch_id}

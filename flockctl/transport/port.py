@@ -164,6 +164,11 @@ class NeighborBus(Protocol):
         """Agent ids whose liveliness token is currently seen (never this bus's own id)."""
         ...
 
+    def initials(self, epoch_id: int | None = None) -> dict[int, InitialPosition]:
+        """The p(0)s this bus has heard or been answered so far (no query), by id: the latest of
+        each agent; ``epoch_id``: only that epoch's."""
+        ...
+
     async def query_initial(
         self, timeout_s: float = 1.0, epoch_id: int | None = None
     ) -> dict[int, InitialPosition]:

@@ -112,3 +112,34 @@ def test_record_row_neighbour_delay_is_np_mean(tmp_path):
     agent.recorder.close()
     got = read_record(tmp_path / "agent_1.csv")["nbr_delay_s"]
     assert [f"{x:.6g}" for x in got] == want
+
+
+def test_a_p0_heard_before_its_epoch_is_in_the_table_at_t0():
+    """A neighbour's p(0) can reach the agent before the epoch it belongs to (the bus hands over
+    what each key received in turn, p(0)s first). The event handler drops a p(0) of an epoch it
+    does not know; on the epoch the agent takes the bus's own p(0)s of it. Before, a host of 25
+    on a SITL rig knew 6-45 of its 49 neighbours' p(0)s at t0 where its bus held all 49."""
+    from flockctl.transport import InitialPosition
+
+    async def main():
+        cfg = load_agent_config(None)
+        name, datum = cfg.swarm.name, cfg.swarm.datum
+        hub = MemoryHub()
+        async with (MemoryBus(hub, name, 1, datum) as bus, MemoryBus(hub, name, 2, datum) as nb,
+                    MemoryBus(hub, name, 3, datum) as nb3, MemoryBus(hub, name, None, datum) as gcs):
+            agent = Agent(1, cfg, _Link(), bus, clock=_Clock())
+            nb.publish_initial(InitialPosition(agent_id=2, epoch_id=1, pos0_enu_m=(3.0, 4.0, 5.0)))
+            nb3.publish_initial(InitialPosition(agent_id=3, epoch_id=7, pos0_enu_m=(9.0, 9.0, 5.0)))
+            async with asyncio.timeout(2.0):
+                while len(bus.initials()) < 2:
+                    await asyncio.sleep(0.01)
+            agent._on_events(bus.poll_events())  # no epoch yet: the handler keeps no p(0)
+            assert 2 not in agent.table.pos0
+            gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=1_766_400_001.0))
+            async with asyncio.timeout(2.0):
+                while agent.s.epoch is None:
+                    agent._on_events(bus.poll_events())
+                    await asyncio.sleep(0.01)
+            assert agent.table.pos0[2].tolist() == [3.0, 4.0, 5.0][: agent.dim]
+            assert set(bus.initials(1)) == {2} and 3 not in agent.table.pos0  # another epoch's: not
+    asyncio.run(main())

@@ -21,7 +21,8 @@ from flockctl.agent.config import load_agent_config
 from flockctl.agent.runner import Agent
 from flockctl.autopilot import open_link
 from flockctl.security import Authenticator
-from flockctl.transport import Codec, Command, CommandKind, Lifecycle, MemoryBus, MemoryHub, StartEpoch
+from flockctl.transport import (Codec, Command, CommandKind, InitialPosition, Lifecycle, MemoryBus, MemoryHub,
+                                StartEpoch)
 from sim_bridge.bridge import SimBridge
 from sim_bridge.config import BridgeConfig
 
@@ -100,11 +101,13 @@ async def test_a_new_epoch_never_freezes_the_law(tmp_path, secure):
             await run
 
 
-async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tmp_path):
+@pytest.mark.parametrize("neighbour", [False, True], ids=["p0-missed", "every-p0-known"])
+async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tmp_path, neighbour):
     """At t0 the agent asks the flock for the p(0)s it missed; the query waits for every
     member's answer, up to 1 s. A member that never answers (overloaded, or hostile) held the
     first flocking tick - and every setpoint - that long: the vehicle's guard commanded Hold at
-    t0 (measured: a SITL swarm of 50, every vehicle). Real Zenoh, real UDP."""
+    t0 (measured: a SITL swarm of 50, every vehicle). Where every live member's p(0) is known
+    (a neighbour announced its own before t0), nothing is asked. Real Zenoh, real UDP."""
     import zenoh
 
     from flockctl.transport import ZenohBus, ZenohConfig
@@ -125,7 +128,10 @@ async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tm
     async with SimBridge(cfg):
         link = open_link(f"udpin:127.0.0.1:{base}", "pymavlink", options=acfg.link)
         async with (ZenohBus(name, None, datum, config=router) as gcs, link,
-                    ZenohBus(name, 1, datum, config=client, dims=3) as bus):
+                    ZenohBus(name, 1, datum, config=client, dims=3) as bus,
+                    contextlib.AsyncExitStack() as stack):
+            other = await stack.enter_async_context(  # a neighbour, announcing its p(0)
+                ZenohBus(name, 2, datum, config=client, dims=3)) if neighbour else None
             silent = await asyncio.to_thread(zenoh.open, zc)
             try:
                 silent.declare_queryable(f"flock/{name}/init/*", held.append)
@@ -137,12 +143,19 @@ async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tm
                             gcs.publish_command(Command(kind=CommandKind.START, command_id=next(_ids)))
                             await asyncio.sleep(0.5)
                     await until(lambda: agent.s.lifecycle is Lifecycle.READY, 40.0)
-                    gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + 0.5))
+                    await until(lambda: bus.members() == ({2} if neighbour else set()), 10.0)
+                    gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + 1.0))
+                    if neighbour:
+                        other.publish_initial(InitialPosition(agent_id=2, epoch_id=1,
+                                                              pos0_enu_m=(30.0, 30.0, 2.5)))
                     await until(lambda: agent.s.lifecycle is Lifecycle.FLOCKING, 5.0)
                     ticks0, t_a = agent.counters["ticks"], time.monotonic()
                     await asyncio.sleep(1.5)
                     rate = (agent.counters["ticks"] - ticks0) / (time.monotonic() - t_a)
-                    assert held, "the agent did not ask for the p(0)s at t0"
+                    if neighbour:
+                        assert 2 in agent.table.pos0 and not held  # nothing missed: nothing asked
+                    else:
+                        assert held, "the agent did not ask for the p(0)s at t0"
                     assert rate > 0.8 * acfg.agent.control_rate_hz, rate  # (before the fix: 1.3/s)
                     assert agent.state.name == "FLOCKING"
                     assert all(e.name != "STREAM_GAP" for _, e, _ in agent.transitions)
