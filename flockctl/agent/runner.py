@@ -971,16 +971,13 @@ class Agent:
     async def _fetch_pos0(self) -> None:
         if self.s.epoch is None:
             return
-        epoch_id = self.s.epoch.epoch_id
         try:
-            got = await self.bus.query_initial(timeout_s=1.0, epoch_id=epoch_id)
+            got = await self.bus.query_initial(timeout_s=1.0, epoch_id=self.s.epoch.epoch_id)
         except (FlockctlError, TimeoutError):
             return
         except Exception as exc:  # noqa: BLE001 - a background task: logged, never unobserved
             log.error("agent %d: p(0) query failed: %r", self.id, exc)
             return
-        if self.s.epoch is None or self.s.epoch.epoch_id != epoch_id:
-            return  # a new epoch came meanwhile: these p(0)s are of the old one
-        for init in got.values():
+        for init in got.values():  # a new epoch meanwhile: the table refuses the old one's
             self.table.update_initial(init)
 

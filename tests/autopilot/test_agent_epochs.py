@@ -62,12 +62,16 @@ async def until(pred, timeout_s: float) -> None:
             await asyncio.sleep(0.05)
 
 
-async def fly_epoch_1(agent, gcs, run) -> None:
+async def start_to_ready(agent, gcs, run) -> None:
     async with asyncio.timeout(30.0):
         while agent.s.lifecycle is Lifecycle.IDLE and not run.done():
             gcs.publish_command(Command(kind=CommandKind.START, command_id=next(_ids)))
             await asyncio.sleep(0.5)
     await until(lambda: agent.s.lifecycle is Lifecycle.READY, 40.0)
+
+
+async def fly_epoch_1(agent, gcs, run) -> None:
+    await start_to_ready(agent, gcs, run)
     gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + 0.5))
     await until(lambda: agent.s.lifecycle is Lifecycle.FLOCKING, 5.0)
     await until(lambda: (agent.law.clock.t_s or 0.0) > 3.0, 10.0)
@@ -111,6 +115,7 @@ async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tm
     import zenoh
 
     from flockctl.transport import ZenohBus, ZenohConfig
+    from flockctl.transport.zenoh_bus import zenoh_config
     from tests.transport._nets import free_tcp_port
 
     base = free_udp_ports(1)
@@ -120,10 +125,6 @@ async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tm
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False)
     client = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
-    zc = zenoh.Config()
-    zc.insert_json5("mode", '"client"')
-    zc.insert_json5("connect/endpoints", f'["{ep}"]')
-    zc.insert_json5("scouting/multicast/enabled", "false")
     held: list = []  # the queries the silent member keeps and never answers
     async with SimBridge(cfg):
         link = open_link(f"udpin:127.0.0.1:{base}", "pymavlink", options=acfg.link)
@@ -132,17 +133,13 @@ async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tm
                     contextlib.AsyncExitStack() as stack):
             other = await stack.enter_async_context(  # a neighbour, announcing its p(0)
                 ZenohBus(name, 2, datum, config=client, dims=3)) if neighbour else None
-            silent = await asyncio.to_thread(zenoh.open, zc)
+            silent = await asyncio.to_thread(zenoh.open, zenoh_config(client))
             try:
                 silent.declare_queryable(f"flock/{name}/init/*", held.append)
                 agent = Agent(1, acfg, link, bus)
                 async with asyncio.TaskGroup() as tg:
                     run = tg.create_task(agent.run())
-                    async with asyncio.timeout(30.0):
-                        while agent.s.lifecycle is Lifecycle.IDLE and not run.done():
-                            gcs.publish_command(Command(kind=CommandKind.START, command_id=next(_ids)))
-                            await asyncio.sleep(0.5)
-                    await until(lambda: agent.s.lifecycle is Lifecycle.READY, 40.0)
+                    await start_to_ready(agent, gcs, run)
                     await until(lambda: bus.members() == ({2} if neighbour else set()), 10.0)
                     gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + 1.0))
                     if neighbour:
