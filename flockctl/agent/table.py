@@ -120,9 +120,18 @@ class NeighbourTable:
                 rate = old.ref_vel_m_s
             elif gap <= 1.0:
                 # in floats, elementwise as numpy's (ref - old) / gap; the speed as the norm's
-                # sum of squares (numpy's dot may fuse it: at most the last bit at the gate)
-                rate = tuple([(a - b) / gap for a, b in zip(ref, old.ref_m)])
-                speed = math.sqrt(sum([r * r for r in rate]))
+                # sum of squares, left to right (numpy's dot may fuse it: at most the last bit at
+                # the gate). Spelled out for 2 and 3 dims: per state, ~1 us less than the loop.
+                o = old.ref_m
+                if len(ref) == 2 and len(o) == 2:
+                    rx, ry = (ref[0] - o[0]) / gap, (ref[1] - o[1]) / gap
+                    rate, speed = (rx, ry), math.sqrt(rx * rx + ry * ry)
+                elif len(ref) == 3 and len(o) == 3:
+                    rx, ry, rz = (ref[0] - o[0]) / gap, (ref[1] - o[1]) / gap, (ref[2] - o[2]) / gap
+                    rate, speed = (rx, ry, rz), math.sqrt(rx * rx + ry * ry + rz * rz)
+                else:
+                    rate = tuple([(a - b) / gap for a, b in zip(ref, o)])
+                    speed = math.sqrt(sum([r * r for r in rate]))
                 if not math.isfinite(speed) or speed > self.max_ref_speed_m_s:
                     rate = None
         self.entries[st.agent_id] = Entry(

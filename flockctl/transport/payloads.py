@@ -228,6 +228,10 @@ class StateDigest(msgspec.Struct, frozen=True, kw_only=True):
 Message: TypeAlias = AgentState | InitialPosition | StartEpoch | Command | StateDigest
 
 _LIFECYCLE_BY_VALUE: dict[int, Lifecycle] = {int(v): v for v in Lifecycle}
+#: Digests decoded lately, by their bytes (valid ones only): the decode's work is done once per
+#: process however many of its buses receive the same digest. A few periods' worth.
+_DIGEST_MEMO: dict[bytes, StateDigest] = {}
+_DIGEST_MEMO_SIZE: Final = 8
 _NUMBER_TYPES = (int, float)
 
 _KIND_OF: dict[type, MessageKind] = {
@@ -627,7 +631,16 @@ class Codec:
         if aux != 0 and kind is not MessageKind.COMMAND:
             raise PayloadError(f"non-zero aux byte {aux} in a {kind.name.lower()} payload")
         if kind is MessageKind.DIGEST:
-            return self._decode_digest(body, d, has_vec)
+            # The same digest bytes reach every bus of a process that hosts several agents
+            # (flockctl swarm --agents-per-process): decoded once. The header checks above are
+            # this codec's, so what follows depends on the bytes alone; a digest is immutable.
+            got = _DIGEST_MEMO.get(buf)
+            if got is None:
+                got = self._decode_digest(body, d, has_vec)
+                if len(_DIGEST_MEMO) >= _DIGEST_MEMO_SIZE:
+                    _DIGEST_MEMO.clear()  # bounded whatever arrives; atomic across threads
+                _DIGEST_MEMO[buf] = got
+            return got
         if kind is MessageKind.INITIAL:
             if has_vec:
                 raise PayloadError("initial payload with the vector flag set")

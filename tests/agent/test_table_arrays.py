@@ -3,7 +3,11 @@ and ``update_state``'s rate estimate: the same arrays on a table mixing every ki
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flockctl.agent.table import FLYING, NeighbourArrays, NeighbourTable
 from flockctl.transport import AgentState, InitialPosition, Lifecycle
@@ -135,3 +139,21 @@ def test_rows_of_floats_hold_the_numpy_forms_values():
                 np.testing.assert_array_equal(e.ref_vel_m_s, w["rate"])
                 rates += 1
         assert rates > 300  # the rate path ran, not only its refusals
+
+
+@settings(max_examples=300, deadline=None)
+@given(dim=st.sampled_from([2, 3]), a=st.lists(st.floats(-1e5, 1e5), min_size=3, max_size=3),
+       b=st.lists(st.floats(-1e5, 1e5), min_size=3, max_size=3), gap=st.floats(0.005, 1.0),
+       limit=st.floats(0.0, 1e6))
+def test_the_rate_spelled_out_is_the_loops_to_the_bit(dim, a, b, gap, limit):
+    """The reference rate and its gate, written out for 2 and 3 dims: what the loop over the
+    axes gave (``(ref - old) / gap`` axis by axis, the speed as the left-to-right sum of squares)."""
+    t = NeighbourTable(0, dim, 5.0, max_ref_speed_m_s=limit)
+    old, new = tuple(a[:dim]), tuple(b[:dim])
+    t.update_state(AgentState(agent_id=1, seq=1, t_s=10.0, pos_enu_m=(0.0, 0.0, 0.0), ref_enu_m=old), 0.0)
+    t.update_state(AgentState(agent_id=1, seq=2, t_s=10.0 + gap, pos_enu_m=(0.0, 0.0, 0.0), ref_enu_m=new), 0.1)
+    gap_seen = (10.0 + gap) - 10.0
+    rate = tuple([(x - y) / gap_seen for x, y in zip(new, old)])
+    speed = math.sqrt(sum([r * r for r in rate]))
+    want = rate if math.isfinite(speed) and speed <= limit and gap_seen >= 0.005 else None
+    assert t.entries[1].ref_vel_m_s == want

@@ -337,6 +337,45 @@ def test_digest_of_plain_states_packs_their_wire_fields_as_the_checking_path_doe
         assert codec.encode(d) == codec.encode(slow)
 
 
+@settings(max_examples=100, deadline=None)
+@given(d=digests(3), flips=st.lists(st.tuples(st.integers(0, 2000), st.integers(0, 255)), min_size=1, max_size=3))
+def test_a_digest_decoded_again_from_other_bytes_objects_is_the_same_digest(d, flips):
+    """The digest memo (several hosted buses receive the same digest): each bus's own copy of the
+    bytes decodes to what a fresh decode gives, another swarm's or datum's codec still refuses the
+    bytes, a mutated copy is decoded (or refused) on its own, and the memo stays bounded."""
+    data = C3.encode(d)
+    first = C3.decode(bytes(bytearray(data)))
+    fresh = C3._decode_digest(memoryview(data)[12:], 3, False)
+    for copy in (bytes(bytearray(data)), memoryview(data), bytearray(data)):
+        again = C3.decode(copy)
+        assert again == first == fresh
+    with pytest.raises(SwarmMismatch):
+        Codec("beta", TAG, 3).decode(bytes(bytearray(data)))
+    with pytest.raises(DatumMismatch):
+        Codec("alpha", TAG ^ 1, 3).decode(bytes(bytearray(data)))
+    bad = bytearray(data)
+    for pos, value in flips:
+        bad[pos % len(bad)] = value
+    try:
+        other = C3.decode(bytes(bad))
+    except PayloadError:
+        with pytest.raises(PayloadError):
+            C3.decode(bytes(bad))  # a refused digest is refused again, never remembered
+        return
+    assert C3.encode(other) == bytes(bad)
+    assert (other == first) == (bytes(bad) == data)
+
+
+def test_the_digest_memo_is_bounded():
+    from flockctl.transport import payloads
+
+    one = AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1.0, 2.0, 3.0))
+    for seq in range(200):
+        C3.decode(C3.encode(StateDigest(seq=seq, states=(one,))))
+        assert len(payloads._DIGEST_MEMO) <= payloads._DIGEST_MEMO_SIZE
+    assert C3.decode(C3.encode(StateDigest(seq=5, states=(one,)))).seq == 5
+
+
 def test_digest_limits():
     one = AgentState(agent_id=1, seq=1, t_s=1.0, pos_enu_m=(1, 2, 3))
     with pytest.raises(PayloadError, match="two states"):
