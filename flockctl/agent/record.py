@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,11 @@ COLUMNS = (
     "n_orphans",
 )
 _TEXT = {"state", "action", "flags"}
+_KINDS = tuple((c, c in _TEXT) for c in COLUMNS)
+_TEXT_AT = tuple(i for i, c in enumerate(COLUMNS) if c in _TEXT)
+#: A row as the csv writer writes it when no text needs quoting (its default dialect: "\r\n").
+_ROW_FORMAT = ",".join("%.3f" if c == "wall_s" else "%s" if c in _TEXT else "%.6g" for c in COLUMNS) + "\r\n"
+_NEEDS_QUOTING = re.compile(r'[,"\r\n]')
 
 
 class FlightRecorder:
@@ -56,21 +62,26 @@ class FlightRecorder:
             self._w.writerow(COLUMNS)
 
     def write(self, **row: Any) -> None:
-        if self._w is None:
+        """One row: ``wall_s`` as ``%.3f``, the other numbers as ``%.6g`` (None: nan), the text
+        columns as given; a missing column is NaN (numbers) or empty (text). The row is formatted
+        at once; a text that CSV must quote (or a non-text there) goes through the csv writer.
+        Per tick and agent: ~3x cheaper than formatting column by column."""
+        fh = self._fh
+        if fh is None:
             return
-        out = []
-        for c in COLUMNS:
-            v = row.get(c, "" if c in _TEXT else math.nan)
-            if c == "wall_s":
-                v = f"{float(v):.3f}"
-            elif c not in _TEXT:
-                v = f"{float(v):.6g}" if v is not None else "nan"
-            out.append(v)
-        self._w.writerow(out)
+        get, nan = row.get, math.nan
+        vals = [get(c, "") if text else (nan if (v := get(c, nan)) is None else float(v))
+                for c, text in _KINDS]
+        texts = [vals[i] for i in _TEXT_AT]
+        if all(type(t) is str for t in texts) and not _NEEDS_QUOTING.search("".join(texts)):
+            fh.write(_ROW_FORMAT % tuple(vals))
+        else:
+            self._w.writerow([v if text else f"{v:.3f}" if c == "wall_s" else f"{v:.6g}"
+                              for (c, text), v in zip(_KINDS, vals)])
         self.rows += 1
         self._pending += 1
         if self._pending >= self._flush_every:
-            self._fh.flush()
+            fh.flush()
             self._pending = 0
 
     def close(self) -> None:
