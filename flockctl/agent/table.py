@@ -9,12 +9,14 @@ Pure Python + numpy; no I/O.
 from __future__ import annotations
 
 import math
+from itertools import chain
 from dataclasses import dataclass
 
 import numpy as np
 
 from flockctl.transport import AgentState, InitialPosition, Lifecycle
 
+_chain = chain.from_iterable
 FLYING = (Lifecycle.FLOCKING, Lifecycle.READY, Lifecycle.HOLD, Lifecycle.TAKEOFF, Lifecycle.RTL)
 MAX_REF_HORIZON_S = 0.5  # how far ``NeighbourArrays.ref_at`` extrapolates a reference, at most
 
@@ -74,6 +76,7 @@ class NeighbourTable:
         self.entries: dict[int, Entry] = {}
         self.pos0: dict[int, np.ndarray] = {}
         self.pos0_version = 0  # changes whenever ``pos0`` does (set it through the methods)
+        self._pos0_cache: tuple[tuple[int, bytes], np.ndarray] | None = None
         self.epoch_id: int | None = None
         self.stale_dropped = 0
         self.out_of_order = 0
@@ -181,17 +184,28 @@ class NeighbourTable:
             return NeighbourArrays(ids, np.empty((0, m)), np.empty((0, 3)), np.empty((0, m)),
                                    np.empty((0, m)), z, z.copy(), np.zeros((0, m)))
         # one array per column from the rows (a row assignment per entry and column cost
-        # ~K x 6 numpy calls per tick); the same values
-        nan_m, zero_m = np.full(m, np.nan), (0.0,) * m
-        get0 = self.pos0.get
-        pos3 = np.array([e.pos_m for e in es], dtype=np.float64)
-        ref = np.array([e.ref_m if e.ref_m is not None else e.pos_m[:m] for e in es], dtype=np.float64)
-        pos0 = np.array([get0(e.agent_id, nan_m) for e in es], dtype=np.float64)
+        # ~K x 6 numpy calls per tick), each from the rows' floats in one run (np.array of a
+        # list of tuples costs ~1.7x as much); the same values. The rows' lengths are fixed by
+        # update_state (3; m for a reference and its rate).
+        zero_m = (0.0,) * m
+        pos3 = np.fromiter(_chain([e.pos_m for e in es]), np.float64, 3 * k).reshape(k, 3)
+        ref = np.fromiter(_chain([e.ref_m if e.ref_m is not None else e.pos_m[:m] for e in es]),
+                          np.float64, m * k).reshape(k, m)
         age = now_s - np.fromiter((e.received_s for e in es), dtype=np.float64, count=k)
         ref_t = np.fromiter((e.t_s for e in es), dtype=np.float64, count=k)
-        ref_v = np.array([e.ref_vel_m_s if e.ref_vel_m_s is not None and e.ref_m is not None else zero_m
-                          for e in es], dtype=np.float64)
-        return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, pos0, age, ref_t, ref_v)
+        ref_v = np.fromiter(_chain([e.ref_vel_m_s if e.ref_vel_m_s is not None and e.ref_m is not None
+                                    else zero_m for e in es]), np.float64, m * k).reshape(k, m)
+        return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, self._pos0_of(ids), age, ref_t, ref_v)
+
+    def _pos0_of(self, ids: np.ndarray) -> np.ndarray:
+        """(K, m) p(0)s of ``ids``, NaN where unknown: built again only when the p(0)s or the
+        ids change (a tick's neighbours are mostly the last tick's); a fresh copy each call."""
+        key = (self.pos0_version, ids.tobytes())
+        if self._pos0_cache is None or self._pos0_cache[0] != key:
+            nan_m, get0 = np.full(self.dim, np.nan), self.pos0.get
+            self._pos0_cache = (key, np.array([get0(int(i), nan_m) for i in ids], dtype=np.float64)
+                                .reshape(len(ids), self.dim))
+        return self._pos0_cache[1].copy()
 
     def __len__(self) -> int:
         return len(self.entries)

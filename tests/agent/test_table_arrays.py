@@ -64,6 +64,41 @@ def test_arrays_equal_the_row_by_row_form():
             assert np.isnan(got.pos0_m).any() and (got.ref_vel_m_s != 0).any()
 
 
+def test_the_p0_columns_follow_every_change_of_the_p0s_and_of_the_neighbours():
+    """The p(0) column is kept between ticks: a p(0) learnt or changed, a new epoch, a neighbour
+    gone or new, a neighbour landed (flying only), or the caller writing into the array it got:
+    each tick still the row-by-row form's values."""
+    rng = np.random.default_rng(29)
+    t = filled(2, rng)
+    now = [1.5]
+
+    def same() -> None:
+        got, want = t.arrays(now[0]), rowwise(t, now[0])
+        np.testing.assert_array_equal(got.ids, want.ids)
+        np.testing.assert_array_equal(got.pos0_m, want.pos0_m)
+        got.pos0_m[:] = 1e9  # the caller's copy: the next tick does not see it
+
+    same()
+    same()
+    known = [i for i in t.entries if i in t.pos0]
+    t.update_initial(InitialPosition(agent_id=3, epoch_id=4, pos0_enu_m=(7.0, 8.0)))  # learnt
+    same()
+    t.update_initial(InitialPosition(agent_id=known[0], epoch_id=4, pos0_enu_m=(-7.0, 1.0)))  # changed
+    same()
+    t.remove(known[1])  # gone
+    same()
+    e = t.entries[known[2]]
+    t.update_state(AgentState(agent_id=known[2], seq=e.seq + 1, t_s=e.t_s + 0.05, pos_enu_m=e.pos_m,
+                              lifecycle=Lifecycle.LANDED), 1.0)  # no longer flying
+    same()
+    t.update_state(AgentState(agent_id=77, seq=1, t_s=51.0, pos_enu_m=(1.0, 2.0, 3.0),
+                              lifecycle=Lifecycle.FLOCKING), 1.0)  # new, no p(0) yet
+    same()
+    t.set_epoch(5)  # every p(0) forgotten
+    assert np.isnan(t.arrays(now[0]).pos0_m).all()
+    same()
+
+
 def test_empty_and_expired_tables_give_empty_arrays_of_the_right_shapes():
     t = filled(2, np.random.default_rng(3))
     for nb in (NeighbourTable(0, 2, 1.0).arrays(0.0), t.arrays(100.0)):  # nobody / all expired
