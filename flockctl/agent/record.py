@@ -62,7 +62,7 @@ class FlightRecorder:
             self._w.writerow(COLUMNS)
 
     def write(self, **row: Any) -> None:
-        """One row: ``wall_s`` as ``%.3f``, the other numbers as ``%.6g`` (None: nan), the text
+        """One row: ``wall_s`` as ``%.3f``, the other numbers as ``%.6g`` (any None: nan), the text
         columns as given; a missing column is NaN (numbers) or empty (text). The row is formatted
         at once; a text that CSV must quote (or a non-text there) goes through the csv writer.
         Per tick and agent: ~3x cheaper than formatting column by column."""

@@ -123,15 +123,16 @@ class NeighbourTable:
                 rate = old.ref_vel_m_s
             elif gap <= 1.0:
                 # in floats, elementwise as numpy's (ref - old) / gap; the speed as the norm's
-                # sum of squares, left to right (numpy's dot may fuse it: at most the last bit at
-                # the gate). Spelled out for 2 and 3 dims: per state, ~1 us less than the loop.
+                # sum of squares by the builtin sum (numpy's dot may fuse it: at most the last bit
+                # at the gate; from Python 3.12 sum compensates, which two terms never need).
+                # Spelled out for 2 and 3 dims: per state, ~1 us less than the loops.
                 o = old.ref_m
                 if len(ref) == 2 and len(o) == 2:
                     rx, ry = (ref[0] - o[0]) / gap, (ref[1] - o[1]) / gap
                     rate, speed = (rx, ry), math.sqrt(rx * rx + ry * ry)
                 elif len(ref) == 3 and len(o) == 3:
                     rx, ry, rz = (ref[0] - o[0]) / gap, (ref[1] - o[1]) / gap, (ref[2] - o[2]) / gap
-                    rate, speed = (rx, ry, rz), math.sqrt(rx * rx + ry * ry + rz * rz)
+                    rate, speed = (rx, ry, rz), math.sqrt(sum((rx * rx, ry * ry, rz * rz)))
                 else:
                     rate = tuple([(a - b) / gap for a, b in zip(ref, o)])
                     speed = math.sqrt(sum([r * r for r in rate]))
