@@ -33,6 +33,14 @@ coord = st.floats(-99_000, 99_000, allow_nan=False)
 vel = st.floats(-49, 49, allow_nan=False)
 
 
+def flipped(data: bytes, flips) -> bytearray:
+    """A copy of ``data`` with each (position, value) of ``flips`` written in (positions wrap)."""
+    out = bytearray(data)
+    for pos, value in flips:
+        out[pos % len(out)] = value
+    return out
+
+
 def vec(dims, elem=coord):
     return st.tuples(*([elem] * dims))
 
@@ -245,9 +253,7 @@ def test_fuzz_any_bytes_decode_or_payload_error(data):
 @settings(max_examples=1500, deadline=None)
 @given(msg=messages(3), flips=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 255)), min_size=1, max_size=4))
 def test_fuzz_mutated_valid_payloads(msg, flips):
-    data = bytearray(C3.encode(msg))
-    for pos, value in flips:
-        data[pos % len(data)] = value
+    data = flipped(C3.encode(msg), flips)
     try:
         got = C3.decode(bytes(data))
     except PayloadError:
@@ -282,9 +288,7 @@ def test_state_fast_path_agrees_with_checking_path(msg, flips):
         lifecycle=msg.lifecycle, ref_enu_m=None if msg.ref_enu_m is None else list(msg.ref_enu_m),
     ))
     assert fast == slow
-    data = bytearray(fast)
-    for pos, value in flips:
-        data[pos % len(data)] = value
+    data = flipped(fast, flips)
     try:
         via_slow = C3.decode(bytearray(data))
     except PayloadError:
@@ -313,9 +317,7 @@ def test_digest_round_trip_and_mutations(d, flips):
     for sent, back in zip(d.states, got.states):
         assert_same(sent, back)
     assert C3.encode(got) == data
-    bad = bytearray(data)
-    for pos, value in flips:
-        bad[pos % len(bad)] = value
+    bad = flipped(data, flips)
     try:
         again = C3.decode(bytes(bad))
     except PayloadError:
@@ -353,9 +355,7 @@ def test_a_digest_decoded_again_from_other_bytes_objects_is_the_same_digest(d, f
         Codec("beta", TAG, 3).decode(bytes(bytearray(data)))
     with pytest.raises(DatumMismatch):
         Codec("alpha", TAG ^ 1, 3).decode(bytes(bytearray(data)))
-    bad = bytearray(data)
-    for pos, value in flips:
-        bad[pos % len(bad)] = value
+    bad = flipped(data, flips)
     try:
         other = C3.decode(bytes(bad))
     except PayloadError:
