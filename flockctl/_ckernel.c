@@ -51,7 +51,14 @@ enum { NB_OK = 0, NB_ROW_FULL = 1, NB_CELLS_FULL = 2 };
  * |N_i| into cnt (the same test as accel_batch's mask: the same pairs). Returns NB_ROW_FULL if a
  * row is full, NB_CELLS_FULL if the cell table is too small (the caller grows it and retries).
  * Cell list (side r, counting sort), or every pair of the group when ``dense``. */
-static int neighbours(const double *p, idx m, idx lo, idx hi, double r, int dense, Work *w)
+#if defined(__GNUC__)
+#define ALWAYS_INLINE inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE inline
+#endif
+
+static ALWAYS_INLINE int neighbours_m(const double *p, const idx m, idx lo, idx hi, double r,
+                                      int dense, Work *w)
 {
     const double r2 = r * r;
     const idx width = w->width;
@@ -167,8 +174,9 @@ static int neighbours(const double *p, idx m, idx lo, idx hi, double r, int dens
 
 /* One model step of every agent from the pairs in nbr (accel_batch's terms, pair by pair:
  * agent i gets +(w_i e + d - c_i u), agent j -(w_j e + d - c_j u)). */
-static void step(double *p, double *v, const double *p0, idx N, idx m, double t, double vmax,
-                 double s_lim, double k_thr, double dt, int model, Work *w)
+static ALWAYS_INLINE void step_m(double *p, double *v, const double *p0, idx N, const idx m,
+                                  double t, double vmax, double s_lim, double k_thr, double dt,
+                                  int model, Work *w)
 {
     const double tt = t > dt ? t : dt;
     const idx width = w->width;
@@ -240,6 +248,22 @@ static void step(double *p, double *v, const double *p0, idx N, idx m, double t,
     for (idx i = 0; i < N; i++)
         for (idx c = 0; c < m; c++)
             p[i * m + c] = p[i * m + c] + v[i * m + c] * dt;
+}
+
+/* The two functions above with the dimension a constant (2 or 3): the compiler unrolls the
+ * loops over the components. The same operations in the same order on every number. */
+static int neighbours(const double *p, idx m, idx lo, idx hi, double r, int dense, Work *w)
+{
+    return m == 2 ? neighbours_m(p, 2, lo, hi, r, dense, w) : neighbours_m(p, 3, lo, hi, r, dense, w);
+}
+
+static void step(double *p, double *v, const double *p0, idx N, idx m, double t, double vmax,
+                 double s_lim, double k_thr, double dt, int model, Work *w)
+{
+    if (m == 2)
+        step_m(p, v, p0, N, 2, t, vmax, s_lim, k_thr, dt, model, w);
+    else
+        step_m(p, v, p0, N, 3, t, vmax, s_lim, k_thr, dt, model, w);
 }
 
 static void work_free(Work *w)
@@ -834,9 +858,198 @@ done:
     return result;
 }
 
+/* ---- every sample's metrics (flockctl.model.metrics.flock_metrics_series) ----
+ *
+ * The dense form of ``flock_metrics_series`` (every pair of a sample), one sample at a time: the
+ * same pairs (each d2 summed over the components in order, as the numpy form's ``D[:, 0] *
+ * D[:, 0] + ...``, compared with the same r^2 and collision^2, computed by the caller), so the
+ * counts, the union, the collisions and the minimum separation are the numpy form's exactly; the
+ * sums (gamma, the means) are taken in another order and agree to rounding
+ * (tests/model/test_ckernel.py). Finite input only (the caller sends non-finite samples to numpy). */
+
+enum { MC_GAMMA, MC_MINSEP, MC_NMEAN, MC_NMIN, MC_NMAX, MC_VDISP, MC_UNION, MC_COLL, MC_COH,
+       MC_SPEED, MC_COLS }; /* the order of flockctl.model.metrics.METRIC_COLUMNS */
+
+static idx uf_root(idx *parent, idx x)
+{
+    while (parent[x] != x) {
+        parent[x] = parent[parent[x]]; /* path halving */
+        x = parent[x];
+    }
+    return x;
+}
+
+typedef struct { /* the per-agent work arrays of one sample */
+    double *unit, *speed, *per;
+    idx *cnt, *parent, *size;
+} MetricsWork;
+
+static ALWAYS_INLINE void metrics_sample_m(const double *p, const double *v, idx n, const idx m,
+                                            double r2, double c2, MetricsWork *w, double *out)
+{
+    double *unit = w->unit, *speed = w->speed, *per = w->per;
+    idx *cnt = w->cnt, *parent = w->parent, *size = w->size;
+    double vmean[MAXDIM] = {0}, cen[MAXDIM] = {0};
+    for (idx i = 0; i < n; i++) {
+        double s2 = 0.0;
+        for (idx c = 0; c < m; c++) {
+            s2 += v[i * m + c] * v[i * m + c];
+            vmean[c] += v[i * m + c];
+            cen[c] += p[i * m + c];
+        }
+        const double sp = sqrt(s2);
+        const double den = sp > 1e-12 ? sp : INFINITY; /* a zero velocity: cosine 0 */
+        speed[i] = sp;
+        for (idx c = 0; c < m; c++)
+            unit[i * m + c] = v[i * m + c] / den;
+        per[i] = 0.0, cnt[i] = 0, parent[i] = i, size[i] = 0;
+    }
+    double best = INFINITY;
+    long long coll = 0;
+    for (idx i = 0; i < n; i++) {
+        const double *pi = p + i * m, *ui = unit + i * m;
+        for (idx j = i + 1; j < n; j++) {
+            const double *pj = p + j * m;
+            double d2 = 0.0;
+            for (idx c = 0; c < m; c++) {
+                const double d = pj[c] - pi[c];
+                d2 += d * d;
+            }
+            if (d2 < best)
+                best = d2;
+            if (d2 < c2)
+                coll++;
+            if (d2 <= r2) {
+                const double *uj = unit + j * m;
+                double cs = 0.0;
+                for (idx c = 0; c < m; c++)
+                    cs += ui[c] * uj[c];
+                per[i] += cs, per[j] += cs;
+                cnt[i]++, cnt[j]++;
+                const idx a = uf_root(parent, i), b = uf_root(parent, j);
+                if (a != b) {
+                    if (a < b) parent[b] = a;
+                    else parent[a] = b;
+                }
+            }
+        }
+    }
+    double g = 0.0, nsum = 0.0, vdisp = 0.0, coh = 0.0, ssum = 0.0;
+    idx has = 0, nmin = cnt[0], nmax = cnt[0], big = 0;
+    for (idx c = 0; c < m; c++)
+        vmean[c] /= (double)n, cen[c] /= (double)n;
+    for (idx i = 0; i < n; i++) {
+        if (cnt[i] > 0) {
+            g += per[i] / (double)cnt[i];
+            has++;
+        }
+        nsum += (double)cnt[i];
+        if (cnt[i] < nmin) nmin = cnt[i];
+        if (cnt[i] > nmax) nmax = cnt[i];
+        double dv = 0.0, dp = 0.0;
+        for (idx c = 0; c < m; c++) {
+            const double a = v[i * m + c] - vmean[c], b = p[i * m + c] - cen[c];
+            dv += a * a, dp += b * b;
+        }
+        vdisp += sqrt(dv);
+        dp = sqrt(dp);
+        if (dp > coh) coh = dp;
+        ssum += speed[i];
+        const idx root = uf_root(parent, i);
+        if (++size[root] > big) big = size[root];
+    }
+    out[MC_GAMMA] = has ? g / (double)has : NAN;
+    out[MC_MINSEP] = sqrt(best);
+    out[MC_NMEAN] = nsum / (double)n;
+    out[MC_NMIN] = (double)nmin;
+    out[MC_NMAX] = (double)nmax;
+    out[MC_VDISP] = vdisp / (double)n;
+    out[MC_UNION] = (double)big / (double)n;
+    out[MC_COLL] = (double)coll;
+    out[MC_COH] = coh;
+    out[MC_SPEED] = ssum / (double)n;
+}
+
+static void metrics_sample(const double *p, const double *v, idx n, idx m, double r2, double c2,
+                           MetricsWork *w, double *out)
+{
+    if (m == 2)
+        metrics_sample_m(p, v, n, 2, r2, c2, w, out);
+    else
+        metrics_sample_m(p, v, n, 3, r2, c2, w, out);
+}
+
+PyDoc_STRVAR(metrics_series_doc,
+"metrics_series(pos, vel, out, r2, c2)\n"
+"--\n\n"
+"Every sample's metrics of a run: pos, vel (T, N, m) float64 (N >= 2, m = 2 or 3, finite),\n"
+"out (T, 10) float64 written in METRIC_COLUMNS order; r2 the neighbour radius squared, c2 the\n"
+"collision distance squared. Every pair of each sample.\n"
+"Use flockctl.ckernel.flock_metrics_series, which checks the input and allocates out.");
+
+static PyObject *ck_metrics_series(PyObject *self, PyObject *args)
+{
+    PyObject *opos, *ovel, *oout;
+    double r2, c2;
+    if (!PyArg_ParseTuple(args, "OOOdd:metrics_series", &opos, &ovel, &oout, &r2, &c2))
+        return NULL;
+    Py_buffer bpos = {0}, bvel = {0}, bout = {0};
+    PyObject *result = NULL;
+    MetricsWork w = {0};
+    if (get_buffer(opos, &bpos, "pos", 3, 0) < 0)
+        goto done;
+    if (get_buffer(ovel, &bvel, "vel", 3, 0) < 0)
+        goto done;
+    if (get_buffer(oout, &bout, "out", 2, 1) < 0)
+        goto done;
+    const idx T = bpos.shape[0], n = bpos.shape[1], m = bpos.shape[2];
+    if ((m != 2 && m != 3) || n < 2) {
+        PyErr_Format(PyExc_ValueError, "pos must be (T, N, 2) or (T, N, 3) with N >= 2, got "
+                     "(%zd, %zd, %zd)", T, n, m);
+        goto done;
+    }
+    if (bvel.shape[0] != T || bvel.shape[1] != n || bvel.shape[2] != m) {
+        PyErr_SetString(PyExc_ValueError, "pos and vel must have the same shape (T, N, m)");
+        goto done;
+    }
+    if (bout.shape[0] != T || bout.shape[1] != MC_COLS) {
+        PyErr_Format(PyExc_ValueError, "out must be (T, %d)", (int)MC_COLS);
+        goto done;
+    }
+    if (!(r2 >= 0 && c2 >= 0)) {
+        PyErr_SetString(PyExc_ValueError, "r2 and c2 must be >= 0");
+        goto done;
+    }
+    w.unit = alloc(n * m, sizeof(double));
+    w.speed = alloc(n, sizeof(double));
+    w.per = alloc(n, sizeof(double));
+    w.cnt = alloc(n, sizeof(idx));
+    w.parent = alloc(n, sizeof(idx));
+    w.size = alloc(n, sizeof(idx));
+    if (!(w.unit && w.speed && w.per && w.cnt && w.parent && w.size)) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const double *pos = (const double *)bpos.buf, *vel = (const double *)bvel.buf;
+    double *out = (double *)bout.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (idx t = 0; t < T; t++)
+        metrics_sample(pos + t * n * m, vel + t * n * m, n, m, r2, c2, &w, out + t * MC_COLS);
+    Py_END_ALLOW_THREADS
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    free(w.unit), free(w.speed), free(w.per), free(w.cnt), free(w.parent), free(w.size);
+    if (bpos.obj) PyBuffer_Release(&bpos);
+    if (bvel.obj) PyBuffer_Release(&bvel);
+    if (bout.obj) PyBuffer_Release(&bout);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"run", ck_run, METH_VARARGS, run_doc},
     {"field_steps", ck_field_steps, METH_VARARGS, field_steps_doc},
+    {"metrics_series", ck_metrics_series, METH_VARARGS, metrics_series_doc},
     {NULL, NULL, 0, NULL},
 };
 

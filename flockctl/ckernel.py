@@ -51,6 +51,29 @@ def field_steps(*args):
     return _ckernel.field_steps(*args)
 
 
+def flock_metrics_series(pos_T: np.ndarray, vel_T: np.ndarray, radius_m: float, *,
+                         collision_m: float = 0.5) -> dict[str, np.ndarray]:
+    """``flockctl.model.metrics.flock_metrics_series`` compiled: column -> (T,), the same columns.
+
+    Every pair of each sample in C (``_ckernel.metrics_series``) up to ``SERIES_DENSE_MAX_N``
+    agents, where the numpy form also takes every pair: the same pairs (the same d2 against the
+    same r^2), so the counts, the union, the collisions and the minimum separation are equal; the
+    sums (gamma, the means) agree to rounding (tests/model/test_ckernel.py). Fewer than 2 or more
+    than ``SERIES_DENSE_MAX_N`` agents, or a non-finite number anywhere: the numpy form."""
+    from flockctl.model.metrics import METRIC_COLUMNS, SERIES_DENSE_MAX_N
+    from flockctl.model.metrics import flock_metrics_series as numpy_form
+
+    pos = np.ascontiguousarray(pos_T, dtype=np.float64)
+    vel = np.ascontiguousarray(vel_T, dtype=np.float64)
+    if (_ckernel is None or pos.ndim != 3 or pos.shape != vel.shape or pos.shape[2] not in (2, 3)
+            or not 2 <= pos.shape[1] <= SERIES_DENSE_MAX_N
+            or not (np.isfinite(pos).all() and np.isfinite(vel).all())):
+        return numpy_form(pos, vel, radius_m, collision_m=collision_m)
+    out = np.empty((pos.shape[0], len(METRIC_COLUMNS)))
+    _ckernel.metrics_series(pos, vel, out, float(radius_m) ** 2, float(collision_m) ** 2)
+    return {name: out[:, k].copy() for k, name in enumerate(METRIC_COLUMNS)}
+
+
 def run_flock(pos0_m: np.ndarray, vel0_m_s: np.ndarray, params, steps: int, every: int,
               n_group: int | None = None, progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Integrate ``steps`` model steps from (pos0, vel0) (N, m); sample every ``every`` steps.

@@ -76,7 +76,8 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
 def run_compiled(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
                  progress: ProgressFn | None, kernel: str) -> list[SimResult]:
     """The ``Flock`` path compiled (``numba``: flockctl.fast; ``c``: flockctl.ckernel, the same
-    kernel built at install), then every sample's metrics."""
+    kernel built at install), then every sample's metrics (``c``: compiled as well,
+    ``ckernel.flock_metrics_series``; ``numba``: the numpy form)."""
     if kernel == "numba":
         from flockctl import fast as compiled
 
@@ -87,6 +88,7 @@ def run_compiled(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
         error = compiled.CKERNEL_ERROR
     if not compiled.available():
         raise ParameterError("kernel", error or f"the {kernel} kernel is not available")
+    series = compiled.flock_metrics_series if kernel == "c" else flock_metrics_series
     base = cfgs[0]
     n = base.agents
     steps, every = base.steps, base.sample_every
@@ -96,7 +98,7 @@ def run_compiled(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
     for g, c in enumerate(cfgs):
         pos = np.ascontiguousarray(P[:, g * n:(g + 1) * n])
         vel = np.ascontiguousarray(V[:, g * n:(g + 1) * n])
-        mt = flock_metrics_series(pos, vel, base.model.radius_m, collision_m=c.collision_m)
+        mt = series(pos, vel, base.model.radius_m, collision_m=c.collision_m)
         out.append(SimResult(c, t.copy(), pos, vel, mt))
     return out
 

@@ -193,5 +193,130 @@ def test_flockctl_sim_kernel_c_writes_numpys_outputs(tmp_path):
     a, b = np.load(tmp_path / "c" / "trajectory.npz"), np.load(tmp_path / "numpy" / "trajectory.npz")
     assert a["pos"].shape == b["pos"].shape == (31, 20, 2)
     np.testing.assert_allclose(a["pos"], b["pos"], rtol=0, atol=1e-11)
+    mc = np.genfromtxt(tmp_path / "c" / "metrics.csv", delimiter=",", names=True)
+    mn = np.genfromtxt(tmp_path / "numpy" / "metrics.csv", delimiter=",", names=True)
+    assert mc.dtype.names == mn.dtype.names and mc.shape == mn.shape == (31,)
+    for name in mc.dtype.names:  # the metrics compiled too: the numpy form's, to rounding
+        np.testing.assert_allclose(mc[name], mn[name], rtol=0, atol=1e-9, err_msg=name)
     refused = sim("field", "--kernel", "c", "--model", "field")
     assert refused.returncode != 0 and "the c kernel runs the ideal path" in refused.stderr
+
+
+# ---- every sample's metrics compiled (ckernel.flock_metrics_series, the --kernel c path) ----
+
+EXACT = ("min_separation", "neighbors_mean", "neighbors_min", "neighbors_max", "union", "collisions")
+
+
+def assert_same_metrics(got, want):
+    """The same pairs, so the counts, the union, the collisions and the minimum separation are
+    equal; the sums (gamma, the means) are taken in another order: equal to rounding."""
+    from flockctl.model.metrics import METRIC_COLUMNS
+
+    assert tuple(got) == METRIC_COLUMNS == tuple(want)
+    for name in METRIC_COLUMNS:
+        assert got[name].shape == want[name].shape, name
+        if name in EXACT:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+        else:
+            np.testing.assert_allclose(got[name], want[name], rtol=0, atol=1e-12, err_msg=name)
+
+
+@needs_c
+@pytest.mark.parametrize("model", ["position", "posvel"])
+@pytest.mark.parametrize("n,m", [(2, 2), (50, 2), (30, 3), (128, 2)])
+def test_the_compiled_metrics_are_the_numpy_forms(model, n, m):
+    """On the kernel's own trajectories (a flock forming from its random start), sample by
+    sample, against ``flock_metrics_series`` (the numpy form the default path writes)."""
+    from flockctl.model.metrics import flock_metrics_series
+
+    p = ModelParams(model=model)
+    pos, vel = initial_conditions(SimConfig(agents=n, dim=m), np.random.default_rng(100 + n + m))
+    P, V = ckernel.run_flock(pos, vel, p, 2000, 20)
+    got = ckernel.flock_metrics_series(P, V, p.radius_m, collision_m=0.5)
+    want = flock_metrics_series(P, V, p.radius_m, collision_m=0.5)
+    assert_same_metrics(got, want)
+    if n > 2:  # the samples exercise what they should: neighbours, and a flock that changes
+        assert want["neighbors_max"].max() > 1 and np.ptp(want["gamma"][np.isfinite(want["gamma"])]) > 0.01
+
+
+@needs_c
+@pytest.mark.parametrize("m", [2, 3])
+def test_the_compiled_metrics_at_the_edges(m):
+    """Zero velocities (cosine 0), an agent alone, every agent alone (gamma NaN), coincident
+    agents (a collision, separation 0), a pair exactly at the radius (a neighbour: <=), a
+    pair exactly at the collision distance (not a collision: <), two components."""
+    from flockctl.model.metrics import flock_metrics_series
+
+    r = 2.5
+    rng = np.random.default_rng(11 + m)
+    samples = []
+    base = np.zeros((8, m))
+    base[:, 0] = [0.0, 2.5, 5.0, 5.0, 20.0, 20.5, 40.0, 80.0]  # 0-1, 1-2 at r; 2-3 coincident; 4-5 at 0.5
+    vel = rng.normal(0, 1, (8, m))
+    vel[1] = 0.0  # a zero velocity among neighbours
+    samples.append((base, vel))
+    lone = np.zeros((8, m))
+    lone[:, 0] = np.arange(8) * 10.0  # nobody within r
+    samples.append((lone, rng.normal(0, 1, (8, m))))
+    still = rng.uniform(0, 4, (8, m))
+    samples.append((still, np.zeros((8, m))))  # every velocity zero
+    P = np.stack([s[0] for s in samples])
+    V = np.stack([s[1] for s in samples])
+    got = ckernel.flock_metrics_series(P, V, r, collision_m=0.5)
+    want = flock_metrics_series(P, V, r, collision_m=0.5)
+    assert_same_metrics(got, want)
+    assert got["neighbors_max"][0] == 3 and got["collisions"][0] == 1 and got["min_separation"][0] == 0
+    assert got["union"][0] == 4 / 8  # {0, 1, 2, 3} of 8
+    assert np.isnan(got["gamma"][1]) and got["union"][1] == 1 / 8
+    assert got["gamma"][2] == 0.0 and got["speed_mean"][2] == 0.0
+
+
+@needs_c
+def test_the_compiled_metrics_hand_what_they_do_not_cover_to_numpy():
+    """One agent, more agents than every-pair pays for, a NaN anywhere: the numpy form's
+    numbers exactly (it is the numpy form that computes them)."""
+    from flockctl.model.metrics import SERIES_DENSE_MAX_N, flock_metrics_series
+
+    rng = np.random.default_rng(5)
+    for n in (1, SERIES_DENSE_MAX_N + 1):
+        P, V = rng.uniform(0, 3 * np.sqrt(n), (4, n, 2)), rng.normal(0, 1, (4, n, 2))
+        got, want = ckernel.flock_metrics_series(P, V, 2.5), flock_metrics_series(P, V, 2.5)
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    P, V = rng.uniform(0, 10, (4, 20, 3)), rng.normal(0, 1, (4, 20, 3))
+    P[2, 7, 1] = np.nan
+    got, want = ckernel.flock_metrics_series(P, V, 2.5), flock_metrics_series(P, V, 2.5)
+    for name in want:
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+@needs_c
+def test_the_compiled_metrics_refuse_wrong_buffers():
+    from flockctl import _ckernel
+
+    T, n = 3, 6
+
+    def call(**kw):
+        a = dict(pos=np.zeros((T, n, 2)), vel=np.zeros((T, n, 2)), out=np.zeros((T, 10)),
+                 r2=6.25, c2=0.25)
+        a.update(kw)
+        return _ckernel.metrics_series(*a.values())
+
+    out = np.full((T, 10), -1.0)
+    assert call(out=out) is None and np.isfinite(out[:, 1]).all()  # the good call writes
+    ro = np.zeros((T, 10))
+    ro.flags.writeable = False
+    cases = {
+        "pos must be float64": dict(pos=np.zeros((T, n, 2), dtype=np.float32)),
+        "C-contiguous": dict(vel=np.zeros((T, 2, n)).transpose(0, 2, 1)),
+        "writable": dict(out=ro),
+        "dimensions": dict(pos=np.zeros((T, n * 2))),
+        "N >= 2": dict(pos=np.zeros((T, 1, 2)), vel=np.zeros((T, 1, 2))),
+        "(T, N, 2) or (T, N, 3)": dict(pos=np.zeros((T, n, 4)), vel=np.zeros((T, n, 4))),
+        "same shape": dict(vel=np.zeros((T + 1, n, 2))),
+        "out must be (T, 10)": dict(out=np.zeros((T, 9))),
+        "r2 and c2": dict(r2=float("nan")),
+    }
+    for msg, kw in cases.items():
+        with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+            call(**kw)
