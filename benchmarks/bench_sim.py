@@ -183,23 +183,32 @@ def paper(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
         variants.append(("flockctl sim --kernel numba", sim_cmd(tmp / "p_numba", "--kernel", "numba"), None))
     if have_c():
         variants.append(("flockctl sim --kernel c", sim_cmd(tmp / "p_c", "--kernel", "c"), None))
+        if baseline_src is not None and any((baseline_src / "flockctl").glob("_ckernel*.so")):
+            variants.append(("--kernel c, --baseline-src", sim_cmd(tmp / "p_c_before", "--kernel", "c"),
+                             baseline_src))
     else:
         print("  (the C kernel is not built: python setup.py build_ext --inplace; its row skipped)")
     for name, cmd, src in variants:  # once untimed: the bytecode cache, the page cache
         child(cmd, env_for(src))
     times: dict[str, list[float]] = {name: [] for name, _, _ in variants}
+    ratios: dict[str, list[float]] = {name: [] for name, _, _ in variants}  # within each round
     for _ in range(repeat):
+        walls = {}
         for name, cmd, src in variants:
             wall, _, rc = child(cmd, env_for(src))
             if rc == 0:
                 times[name].append(wall)
+                walls[name] = wall
+        if variants[0][0] in walls:
+            for name, wall in walls.items():
+                ratios[name].append(wall / walls[variants[0][0]])
     base = statistics.median(times[variants[0][0]])
     for name, _, _ in variants:
         w = statistics.median(times[name])
         print(f"  {name:<30} {w:6.2f} s  (runs {', '.join(f'{x:.2f}' for x in times[name])})"
-              f"   {w / base:.2f}x the baseline")
+              f"   {w / base:.3f}x the baseline; per round {statistics.median(ratios[name]):.3f}x")
     final = np.load(tmp / "base_final.npy")
-    for tag in ("p_numpy", "p_before", "p_numba", "p_c"):
+    for tag in ("p_numpy", "p_before", "p_numba", "p_c", "p_c_before"):
         f = tmp / tag / "trajectory.npz"
         if f.exists():
             print(f"  {tag[2:]}: final positions vs the baseline's: max |diff| "

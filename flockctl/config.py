@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 import typing
 from pathlib import Path
@@ -47,6 +46,8 @@ def _replace(cfg, key: str, **changes):
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file; a missing file or a syntax error is a ConfigError naming the file."""
+    import tomllib  # here: ~5 ms of start-up that a run without a file does not pay
+
     p = Path(path)
     try:
         with open(p, "rb") as fh:
