@@ -9,6 +9,10 @@
  * numpy ``Flock``. Only the growth of the work arrays differs: here ``run`` grows them itself
  * (malloc) and redoes the step, where fast.py returns to Python to do it.
  *
+ * ``metrics_series`` is every sample's metrics of a run (flockctl.model.metrics.flock_metrics_series,
+ * its every-pair form), used by ``--kernel c`` after the run, pinned to the numpy form by
+ * tests/model/test_ckernel.py.
+ *
  * ``field_steps`` (the end of the file) is another thing: the model-step loop of the onboard field
  * law's fused tick (flockctl/agent/law.py, FieldLaw._step_fused), pinned to the Python loop and to
  * FieldLaw.step_reference by tests/agent/test_law_fused.py.
@@ -1055,8 +1059,8 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "flockctl._ckernel",
-    "The ideal-path integrator of flockctl.fast and the field law's model steps, compiled ahead\n"
-    "of time (see flockctl.ckernel).",
+    "The ideal-path integrator of flockctl.fast, its metrics series and the field law's model\n"
+    "steps, compiled ahead of time (see flockctl.ckernel).",
     -1, methods,
 };
 

@@ -6,7 +6,8 @@ optional: without it this module imports, ``available()`` is False and ``run_flo
 how to build it. numpy stays the default and the reference: the C functions are ``fast.py``'s
 ``_neighbours``, ``_step`` and ``_run`` line for line (the same quantities per model step as
 ``flockctl.model.flocking.accel_batch`` + ``integrate``, pairs summed in the same order), so
-trajectories agree with ``Flock`` to rounding (``tests/model/test_ckernel.py``).
+trajectories agree with ``Flock`` to rounding (``tests/model/test_ckernel.py``). After the run,
+``flock_metrics_series`` computes every sample's metrics in C as well (the numpy form's pairs).
 
 The onboard agent uses one function of it, ``field_steps``: the model-step loop of the field law's
 fused tick (``flockctl.agent.law.FieldLaw._step_fused``, the law's CPU per tick), where the
