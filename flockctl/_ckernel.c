@@ -869,7 +869,9 @@ done:
  * D[:, 0] + ...``, compared with the same r^2 and collision^2, computed by the caller), so the
  * counts, the union, the collisions and the minimum separation are the numpy form's exactly; the
  * sums (gamma, the means) are taken in another order and agree to rounding
- * (tests/model/test_ckernel.py). Finite input only (the caller sends non-finite samples to numpy). */
+ * (tests/model/test_ckernel.py); so does a 3-D speed (numpy's einsum adds the squares in its own
+ * order), which can put a speed within rounding of the 1e-12 cut-off on the other side of it.
+ * Finite input only (the caller sends non-finite samples to numpy). */
 
 enum { MC_GAMMA, MC_MINSEP, MC_NMEAN, MC_NMIN, MC_NMAX, MC_VDISP, MC_UNION, MC_COLL, MC_COH,
        MC_SPEED, MC_COLS }; /* the order of flockctl.model.metrics.METRIC_COLUMNS */
@@ -1022,6 +1024,11 @@ static PyObject *ck_metrics_series(PyObject *self, PyObject *args)
     }
     if (!(r2 >= 0 && c2 >= 0)) {
         PyErr_SetString(PyExc_ValueError, "r2 and c2 must be >= 0");
+        goto done;
+    }
+    if (T == 0) { /* nothing to write (and no work arrays for a shape no buffer backs) */
+        result = Py_None;
+        Py_INCREF(result);
         goto done;
     }
     w.unit = alloc(n * m, sizeof(double));

@@ -21,6 +21,8 @@ loading its cache take 0.7-1.3 s; this module costs an ``import`` of a small sha
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 try:  # built by setup.py at install; optional
@@ -59,19 +61,26 @@ def flock_metrics_series(pos_T: np.ndarray, vel_T: np.ndarray, radius_m: float, 
     Every pair of each sample in C (``_ckernel.metrics_series``) up to ``SERIES_DENSE_MAX_N``
     agents, where the numpy form also takes every pair: the same pairs (the same d2 against the
     same r^2), so the counts, the union, the collisions and the minimum separation are equal; the
-    sums (gamma, the means) agree to rounding (tests/model/test_ckernel.py). Fewer than 2 or more
-    than ``SERIES_DENSE_MAX_N`` agents, or a non-finite number anywhere: the numpy form."""
+    sums (gamma, the means) agree to rounding (tests/model/test_ckernel.py; a 3-D speed within
+    rounding of the 1e-12 cut-off of a zero velocity can fall on the other side of it). Fewer
+    than 2 or more than ``SERIES_DENSE_MAX_N`` agents, a non-finite number anywhere, or a radius
+    or collision distance whose square is not finite: the numpy form."""
     from flockctl.model.metrics import METRIC_COLUMNS, SERIES_DENSE_MAX_N
     from flockctl.model.metrics import flock_metrics_series as numpy_form
 
     pos = np.ascontiguousarray(pos_T, dtype=np.float64)
     vel = np.ascontiguousarray(vel_T, dtype=np.float64)
+    try:  # squared as the numpy form squares them (a float32 radius squares in float32)
+        r2, c2 = float(radius_m ** 2), float(collision_m ** 2)
+    except (OverflowError, TypeError, ValueError):
+        r2 = c2 = math.nan  # the numpy form's own error, or its numbers
     if (_ckernel is None or pos.ndim != 3 or pos.shape != vel.shape or pos.shape[2] not in (2, 3)
             or not 2 <= pos.shape[1] <= SERIES_DENSE_MAX_N
+            or not (math.isfinite(r2) and math.isfinite(c2) and r2 >= 0 and c2 >= 0)
             or not (np.isfinite(pos).all() and np.isfinite(vel).all())):
         return numpy_form(pos, vel, radius_m, collision_m=collision_m)
     out = np.empty((pos.shape[0], len(METRIC_COLUMNS)))
-    _ckernel.metrics_series(pos, vel, out, float(radius_m) ** 2, float(collision_m) ** 2)
+    _ckernel.metrics_series(pos, vel, out, r2, c2)
     return {name: out[:, k].copy() for k, name in enumerate(METRIC_COLUMNS)}
 
 

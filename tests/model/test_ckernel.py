@@ -207,6 +207,22 @@ def test_flockctl_sim_kernel_c_writes_numpys_outputs(tmp_path):
 EXACT = ("min_separation", "neighbors_mean", "neighbors_min", "neighbors_max", "union", "collisions")
 
 
+def compiled_metrics(P, V, r, collision_m=0.5):
+    """The C function called directly (so a wrapper that fell back to numpy cannot pass for it),
+    and the wrapper checked to return its numbers."""
+    from flockctl import _ckernel
+    from flockctl.model.metrics import METRIC_COLUMNS
+
+    out = np.full((P.shape[0], len(METRIC_COLUMNS)), -7.0)
+    _ckernel.metrics_series(np.ascontiguousarray(P, dtype=float), np.ascontiguousarray(V, dtype=float),
+                            out, r ** 2, collision_m ** 2)
+    direct = {name: out[:, k] for k, name in enumerate(METRIC_COLUMNS)}
+    wrapped = ckernel.flock_metrics_series(P, V, r, collision_m=collision_m)
+    for name in METRIC_COLUMNS:
+        np.testing.assert_array_equal(wrapped[name], direct[name], err_msg=name)
+    return direct
+
+
 def assert_same_metrics(got, want):
     """The same pairs, so the counts, the union, the collisions and the minimum separation are
     equal; the sums (gamma, the means) are taken in another order: equal to rounding."""
@@ -232,7 +248,7 @@ def test_the_compiled_metrics_are_the_numpy_forms(model, n, m):
     p = ModelParams(model=model)
     pos, vel = initial_conditions(SimConfig(agents=n, dim=m), np.random.default_rng(100 + n + m))
     P, V = ckernel.run_flock(pos, vel, p, 2000, 20)
-    got = ckernel.flock_metrics_series(P, V, p.radius_m, collision_m=0.5)
+    got = compiled_metrics(P, V, p.radius_m, collision_m=0.5)
     want = flock_metrics_series(P, V, p.radius_m, collision_m=0.5)
     assert_same_metrics(got, want)
     if n > 2:  # the samples exercise what they should: neighbours, and a flock that changes
@@ -262,7 +278,7 @@ def test_the_compiled_metrics_at_the_edges(m):
     samples.append((still, np.zeros((8, m))))  # every velocity zero
     P = np.stack([s[0] for s in samples])
     V = np.stack([s[1] for s in samples])
-    got = ckernel.flock_metrics_series(P, V, r, collision_m=0.5)
+    got = compiled_metrics(P, V, r, collision_m=0.5)
     want = flock_metrics_series(P, V, r, collision_m=0.5)
     assert_same_metrics(got, want)
     assert got["neighbors_max"][0] == 3 and got["collisions"][0] == 1 and got["min_separation"][0] == 0
@@ -272,12 +288,23 @@ def test_the_compiled_metrics_at_the_edges(m):
 
 
 @needs_c
-def test_the_compiled_metrics_hand_what_they_do_not_cover_to_numpy():
-    """One agent, more agents than every-pair pays for, a NaN anywhere: the numpy form's
-    numbers exactly (it is the numpy form that computes them)."""
+def test_the_compiled_metrics_hand_what_they_do_not_cover_to_numpy(monkeypatch):
+    """One agent, more agents than every-pair pays for, a NaN anywhere, a radius or collision
+    distance whose square is not finite: the numpy form's numbers exactly (it is the numpy form
+    that computes them: the C function is not called)."""
     from flockctl.model.metrics import SERIES_DENSE_MAX_N, flock_metrics_series
 
+    def boom(*a):
+        raise AssertionError("the C metrics were called")
+
+    monkeypatch.setattr(ckernel._ckernel, "metrics_series", boom)
     rng = np.random.default_rng(5)
+    P, V = rng.uniform(0, 10, (3, 6, 2)), rng.normal(0, 1, (3, 6, 2))
+    for r, c in ((np.inf, 0.5), (2.5, np.nan), (np.float64(1e200), 0.5)):
+        with np.errstate(over="ignore"):
+            got, want = ckernel.flock_metrics_series(P, V, r, collision_m=c), flock_metrics_series(P, V, r, collision_m=c)
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=f"{name} r={r} c={c}")
     for n in (1, SERIES_DENSE_MAX_N + 1):
         P, V = rng.uniform(0, 3 * np.sqrt(n), (4, n, 2)), rng.normal(0, 1, (4, n, 2))
         got, want = ckernel.flock_metrics_series(P, V, 2.5), flock_metrics_series(P, V, 2.5)
@@ -320,3 +347,31 @@ def test_the_compiled_metrics_refuse_wrong_buffers():
     for msg, kw in cases.items():
         with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):
             call(**kw)
+
+
+@needs_c
+def test_the_compiled_metrics_square_the_radius_as_numpy_does():
+    """A float32 radius squares in float32 in the numpy form: a pair at a distance between the
+    float32 and the float64 square is a neighbour there, and in C too."""
+    from flockctl.model.metrics import flock_metrics_series
+
+    r = np.float32(0.1)
+    P = np.zeros((1, 3, 2))
+    P[0, 1, 0] = np.sqrt(float(r * r))  # at the float32 square
+    P[0, 2, 0] = 50.0
+    V = np.ones((1, 3, 2))
+    got, want = compiled_metrics(P, V, r), flock_metrics_series(P, V, r)
+    assert_same_metrics(got, want)
+    assert got["neighbors_max"][0] == 1 and got["union"][0] == 2 / 3
+
+
+@needs_c
+def test_the_compiled_metrics_of_no_sample():
+    from flockctl import _ckernel
+    from flockctl.model.metrics import METRIC_COLUMNS
+
+    got = ckernel.flock_metrics_series(np.zeros((0, 5, 2)), np.zeros((0, 5, 2)), 2.5)
+    assert tuple(got) == METRIC_COLUMNS and all(col.shape == (0,) for col in got.values())
+    assert _ckernel.metrics_series(np.zeros((0, 5, 3)), np.zeros((0, 5, 3)), np.zeros((0, 10)), 1.0, 0.25) is None
+    with pytest.raises(ValueError, match=r"out must be \(T, 10\)"):
+        _ckernel.metrics_series(np.zeros((2, 5, 3)), np.zeros((2, 5, 3)), np.zeros((3, 10)), 1.0, 0.25)
