@@ -6,6 +6,7 @@ measured in the same run (ratios: the machine may be shared).
     python benchmarks/bench_sim.py --only metrics   # O(n) metrics vs their dense forms
     python benchmarks/bench_sim.py --only paper     # n = 50, 100 s vs a numpy O(n^2) baseline
     python benchmarks/bench_sim.py --only kernel    # --kernel c and numba vs numpy, per model step
+    python benchmarks/bench_sim.py --only sweep     # flockctl sweep --kernel c vs numpy (2 grids)
     python benchmarks/bench_sim.py --baseline-src DIR   # also time the command from another
                                                     # source tree (e.g. `git archive` of main;
                                                     # --only scale and --only paper)
@@ -215,6 +216,51 @@ def paper(tmp: Path, repeat: int, baseline_src: Path | None) -> None:
                   f"{np.abs(np.load(f)['pos'][-1] - final).max():.1e} m")
 
 
+# Two grids: the paper's three laws only (every case on the ideal path, so every case compiled),
+# and the shipped example (position and field: the field cases stay on numpy).
+SWEEP_IDEAL = """[sweep]
+law = ["position", "nothreshold", "posvel"]
+agents = [20, 50]
+duration_s = [30.0]
+seeds = [5101, 5102, 5103, 5104]
+"""
+
+
+def sweep(tmp: Path, repeat: int) -> None:
+    print("flockctl sweep GRID --no-plots, numpy (the reference) against --kernel c, each a fresh "
+          "process, interleaved, medians:")
+    if not have_c():
+        print("  (the C kernel is not built: pip install -e .; skipped)")
+        return
+    ideal = tmp / "sweep_ideal.toml"
+    ideal.write_text(SWEEP_IDEAL)
+    grids = [("3 laws x n 20, 50 x 4 seeds, 30 s (24 runs, all ideal)", ideal),
+             ("configs/sweep_example.toml (32 runs, half field)", REPO / "configs" / "sweep_example.toml")]
+    for label, grid in grids:
+        cmds = {k: [sys.executable, "-m", "flockctl", "sweep", str(grid), "--no-plots", "--no-progress",
+                    "--out", str(tmp / f"sw_{grid.stem}_{k}"), "--kernel", k] for k in ("numpy", "c")}
+        for cmd in cmds.values():
+            child(cmd, env_for(None))
+        times: dict[str, list[float]] = {k: [] for k in cmds}
+        for _ in range(repeat):
+            for k, cmd in cmds.items():
+                wall, _, rc = child(cmd, env_for(None))
+                if rc == 0:
+                    times[k].append(wall)
+        a, b = statistics.median(times["numpy"]), statistics.median(times["c"])
+        print(f"  {label}: numpy {a:.2f} s, --kernel c {b:.2f} s = {b / a:.3f}x "
+              f"(runs {', '.join(f'{x:.2f}' for x in times['numpy'])} / {', '.join(f'{x:.2f}' for x in times['c'])})")
+        import csv
+
+        rows = {k: list(csv.DictReader(open(tmp / f"sw_{grid.stem}_{k}" / "results.csv"))) for k in cmds}
+        worst = 0.0
+        for x, y in zip(rows["numpy"], rows["c"]):
+            fx, fy = float(x["gamma_mean_after_20s"]), float(y["gamma_mean_after_20s"])
+            if np.isfinite(fx) and np.isfinite(fy):
+                worst = max(worst, abs(fx - fy))
+        print(f"    {len(rows['c'])} rows each; gamma after 20 s, largest |c - numpy| over the rows: {worst:.1e}")
+
+
 def kernel() -> None:
     """The compiled kernels (C, numba) against the numpy Flock, per model step, in this process."""
     from flockctl import ckernel, fast
@@ -255,7 +301,7 @@ def kernel() -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--only", choices=["scale", "metrics", "paper", "kernel"])
+    ap.add_argument("--only", choices=["scale", "metrics", "paper", "kernel", "sweep"])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--baseline-src", type=Path, help="another source tree to time the command from")
     args = ap.parse_args()
@@ -274,6 +320,8 @@ def main() -> None:
             paper(tmp, args.repeat, args.baseline_src)
         if args.only in (None, "kernel"):
             kernel()
+        if args.only in (None, "sweep"):
+            sweep(tmp, args.repeat)
     load = os.getloadavg()
     print(f"load average after {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
 

@@ -191,9 +191,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         f"a Dask LocalCluster of {args.workers or 'cpu-count'} workers" if args.dask == "local"
         else f"the Dask scheduler at {args.dask}")
     print(f"flockctl sweep: {len(grid.cases)} cases x {len(grid.seeds)} seeds = {runs} runs on {where}")
+    if args.kernel != "numpy":
+        from flockctl.sweep import case_kernel
+
+        k = sum(case_kernel(c, args.kernel) != "numpy" for c in grid.cases)
+        print(f"  kernel {args.kernel}: {k} of {len(grid.cases)} cases (the others, of the vehicle-model "
+              "path, on numpy)" if k < len(grid.cases) else f"  kernel {args.kernel}: every case")
     cb, ctx = _progress(not args.no_progress, "sweep")
     with ctx:
-        rows, info = run_grid(grid, dask=args.dask, workers=args.workers, progress=cb)
+        rows, info = run_grid(grid, dask=args.dask, workers=args.workers, progress=cb, kernel=args.kernel)
     path = write_sweep(grid, rows, info, Path(args.out), plots=not args.no_plots)
     if "cases_s" in info:
         print(f"  Dask: cluster ready in {info['cluster_start_s']:.1f} s, cases run in {info['cases_s']:.1f} s")
@@ -238,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the cases on Dask: 'local' (a LocalCluster) or a scheduler address "
                         "(tcp://host:8786); needs pip install 'flockctl[sweep]'")
     p.add_argument("--workers", type=int, help="workers of --dask local (default: the CPU count)")
+    p.add_argument("--kernel", choices=["numpy", "numba", "c"], default="numpy",
+                   help="numpy (default, the reference); numba or c: the cases of the paper's ideal "
+                        "path compiled, as flockctl sim --kernel (the others stay on numpy)")
     p.add_argument("--no-plots", action="store_true", help="skip sweep.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)

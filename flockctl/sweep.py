@@ -1,6 +1,6 @@
 """Research sweeps: a crossed grid of batch simulations, run locally or on a Dask cluster.
 
-    flockctl sweep GRID.toml --out DIR [--dask local|SCHEDULER_ADDRESS] [--workers N]
+    flockctl sweep GRID.toml --out DIR [--dask local|SCHEDULER_ADDRESS] [--workers N] [--kernel c]
 
 The grid file has one table, ``[sweep]``; every list is crossed with the others (a scalar is a
 one-value list), and ``seeds`` gives the seeds every case runs::
@@ -14,12 +14,16 @@ one-value list), and ``seeds`` gives the seeds every case runs::
     config = "paper.toml"            # optional base configuration, relative to the grid file
 
 A case is one point of the grid; its seeds run together in one ensemble kernel call per step
-(``flockctl.sim.run_many``: independent flocks, no pair crosses them). One case is one task:
+(``flockctl.sim.run_many``: independent flocks, no pair crosses them); ``--kernel numba|c`` runs
+the cases of the paper's ideal path compiled (``flockctl.sim.kernel_for``; a case of the
+vehicle-model path, e.g. the field law, stays on numpy; ``sweep.json`` names each case's
+kernel). One case is one task:
 locally the cases run one after the other in this process; with ``--dask`` each is a task of
 Dask's ``distributed`` scheduler (``local``: a ``LocalCluster`` of ``--workers`` processes on
 this machine; else the address of a running scheduler, whose workers need flockctl installed).
 A case's numbers do not depend on where it ran, so ``DIR/results.csv`` is byte-identical
-locally and on Dask: one row per case and seed, the case's grid values, then the headline
+locally and on Dask for one kernel (a compiled kernel's figures equal numpy's within rounding,
+which a chaotic run can grow): one row per case and seed, the case's grid values, then the headline
 figures of ``flockctl.sim.summarize`` (floats written round-trip exact). Also written:
 ``DIR/sweep.json`` (grid, cases, backend, timings) and ``DIR/sweep.png`` (each headline metric
 per case, every seed and the mean).
@@ -153,13 +157,20 @@ def case_config(base_path: Path | None, values: Sequence[tuple[str, Any]], file:
     return cfg
 
 
-def run_case(case: Case) -> list[dict[str, Any]]:
+def case_kernel(case: Case, kernel: str) -> str:
+    """The kernel that runs ``case`` when the sweep asks for ``kernel`` (numpy off the ideal path)."""
+    from flockctl.sim import kernel_for
+
+    return kernel_for(case.configs[0], kernel)
+
+
+def run_case(case: Case, kernel: str = "numpy") -> list[dict[str, Any]]:
     """Run one case (its seeds in one ensemble) -> one row per seed: grid values, then figures.
 
     A module-level function of picklable arguments: what a Dask worker runs."""
     from flockctl.sim import run_many, summarize
 
-    results = run_many(list(case.configs))
+    results = run_many(list(case.configs), kernel=case_kernel(case, kernel))
     rows = []
     for cfg, res in zip(case.configs, results):
         row: dict[str, Any] = {"case": case.index, "seed": cfg.seed}
@@ -173,23 +184,34 @@ ProgressFn = Callable[[int, int], None]
 
 
 def run_grid(grid: Grid, *, dask: str | None = None, workers: int | None = None,
-             progress: ProgressFn | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+             progress: ProgressFn | None = None, kernel: str = "numpy",
+             ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run every case; returns (rows sorted by case and seed, run info). ``dask``: None (in this
-    process), ``"local"`` (a LocalCluster of ``workers`` processes) or a scheduler address."""
+    process), ``"local"`` (a LocalCluster of ``workers`` processes) or a scheduler address.
+    ``kernel``: numpy (default), numba or c for the cases of the ideal path (``case_kernel``);
+    checked here before any case runs when the cases run on this machine (a remote cluster's
+    workers report their own)."""
+    from flockctl.errors import ParameterError
+    from flockctl.sim import KERNELS, kernel_error
+
+    compiled = [c for c in grid.cases if case_kernel(c, kernel) != "numpy"]
+    error = kernel_error(kernel)
+    if error is not None and (kernel not in KERNELS or (compiled and dask in (None, "local"))):
+        raise ParameterError("kernel", error)
     t0 = time.perf_counter()
     n = len(grid.cases)
     by_case: dict[int, list[dict[str, Any]]] = {}
     if dask is None:
         for i, case in enumerate(grid.cases):
-            by_case[case.index] = run_case(case)
+            by_case[case.index] = run_case(case, kernel)
             if progress:
                 progress(i + 1, n)
         info = {"backend": "local", "workers": 1}
     else:
         with _dask_client(dask, workers) as (client, desc):
             desc["cluster_start_s"] = time.perf_counter() - t0
-            futures = client.map(run_case, list(grid.cases), key=[f"flockctl-case-{c.index}-{_token(c)}"
-                                                                for c in grid.cases])
+            futures = client.map(run_case, list(grid.cases), kernel=kernel,
+                                 key=[f"flockctl-case-{c.index}-{_token(c, kernel)}" for c in grid.cases])
             from distributed import as_completed
 
             for i, fut in enumerate(as_completed(futures)):
@@ -200,14 +222,16 @@ def run_grid(grid: Grid, *, dask: str | None = None, workers: int | None = None,
             info = {"backend": "dask", **desc}
             info["cases_s"] = time.perf_counter() - t0 - desc["cluster_start_s"]
     rows = [r for c in sorted(by_case) for r in by_case[c]]
+    info["kernel"] = kernel
+    info["compiled_cases"] = len(compiled)
     info["wall_s"] = time.perf_counter() - t0
     return rows, info
 
 
-def _token(case: Case) -> str:
+def _token(case: Case, kernel: str = "numpy") -> str:
     import hashlib
 
-    return hashlib.sha1(repr((case.values, case.configs)).encode()).hexdigest()[:12]
+    return hashlib.sha1(repr((case.values, case.configs, kernel)).encode()).hexdigest()[:12]
 
 
 class _dask_client:
@@ -292,7 +316,8 @@ def write_sweep(grid: Grid, rows: Sequence[dict[str, Any]], info: dict[str, Any]
     path.write_text(results_csv(grid, rows))
     meta = {
         "grid": grid.file, "keys": list(grid.keys), "seeds": list(grid.seeds),
-        "cases": [{"case": c.index, **{k: v for k, v in c.values}} for c in grid.cases],
+        "cases": [{"case": c.index, **{k: v for k, v in c.values},
+                   "kernel": case_kernel(c, info.get("kernel", "numpy"))} for c in grid.cases],
         "rows": len(rows), **info,
     }
     (out / "sweep.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")

@@ -261,7 +261,8 @@ def test_public_names_of_the_package():
     assert sorted(sim.__all__) == sorted([
         "CSV_COLUMNS", "KERNELS", "LAWS", "PAPER_N", "PAPER_SQUARE_M", "PLANT_COLUMNS", "SCENARIOS",
         "ProgressFn", "SimConfig", "SimResult", "config_dict", "formation_rigidity",
-        "initial_conditions", "merge_halves", "merge_report", "merge_transit", "run", "run_many",
+        "initial_conditions", "kernel_error", "kernel_for", "merge_halves", "merge_report", "merge_transit",
+        "run", "run_many",
         "steering_report", "summarize", "write_metrics_csv", "write_outputs",
     ])
     assert all(hasattr(sim, name) for name in sim.__all__)

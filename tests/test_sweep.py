@@ -1,6 +1,7 @@
 """flockctl sweep: the grid, the rows, and the same results.csv locally and on a Dask cluster."""
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -8,9 +9,12 @@ import numpy as np
 import pytest
 
 from flockctl.cli import main
-from flockctl.errors import ConfigError
+from flockctl.errors import ConfigError, ParameterError
 from flockctl.sim import SimConfig, run_many, summarize
 from flockctl.sweep import load_grid, results_csv, run_grid, write_sweep
+
+ckernel = pytest.importorskip("flockctl.ckernel")
+needs_c = pytest.mark.skipif(not ckernel.available(), reason=f"the C kernel is not built: {ckernel.CKERNEL_ERROR}")
 
 GRID = """
 [sweep]
@@ -74,20 +78,82 @@ def test_rows_are_the_runs_summaries(tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_results_identical_locally_and_on_a_dask_cluster(tmp_path):
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("c", marks=needs_c)])
+def test_results_identical_locally_and_on_a_dask_cluster(tmp_path, kernel):
     distributed = pytest.importorskip("distributed", reason="Dask's distributed: pip install 'flockctl[sweep]'")
     g = load_grid(grid_file(tmp_path))
-    rows, _ = run_grid(g)
-    local = write_sweep(g, rows, {"backend": "local"}, tmp_path / "local", plots=False).read_text()
+    rows, info = run_grid(g, kernel=kernel)
+    local = write_sweep(g, rows, info, tmp_path / "local", plots=False).read_text()
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                                   dashboard_address=None) as cluster:
         out = tmp_path / "dask"
         rc = main(["sweep", str(grid_file(tmp_path)), "--out", str(out), "--dask",
-                   cluster.scheduler_address, "--no-progress"])
+                   cluster.scheduler_address, "--no-progress", "--kernel", kernel])
         assert rc == 0
     assert (out / "results.csv").read_text() == local
     assert (out / "sweep.png").stat().st_size > 10_000
-    assert '"backend": "dask"' in (out / "sweep.json").read_text()
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["backend"] == "dask" and meta["kernel"] == kernel
+    assert [c["kernel"] for c in meta["cases"]] == [kernel, kernel, "numpy", "numpy"]  # field: numpy
+
+
+def _counting(monkeypatch, module, name):
+    """Count the calls of ``module.name``, which still runs."""
+    calls = []
+    real = getattr(module, name)
+
+    def counted(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(module, name, counted)
+    return calls
+
+
+@needs_c
+def test_kernel_c_runs_the_ideal_cases_compiled_and_the_field_cases_on_numpy(tmp_path, monkeypatch):
+    g = load_grid(grid_file(tmp_path))
+    numpy_rows, numpy_info = run_grid(g)
+    calls = _counting(monkeypatch, ckernel, "run_flock")
+    rows, info = run_grid(g, kernel="c")
+    assert len(calls) == 2  # the two position cases, each one ensemble call; never the field ones
+    assert info["kernel"] == "c" and info["compiled_cases"] == 2 and numpy_info["compiled_cases"] == 0
+    assert [(r["case"], r["seed"]) for r in rows] == [(r["case"], r["seed"]) for r in numpy_rows]
+    for case in g.cases[:2]:  # each position row is the C kernel's run of that case and seed
+        want = [summarize(r) for r in run_many(list(case.configs), kernel="c")]
+        got = [r for r in rows if r["case"] == case.index]
+        for w, r, n in zip(want, got, [r for r in numpy_rows if r["case"] == case.index]):
+            for k, v in w.items():
+                both_nan = math.isnan(v) and math.isnan(r[k])
+                assert both_nan or r[k] == v, k
+                assert both_nan or r[k] == pytest.approx(n[k], rel=1e-6, abs=1e-9), k  # numpy's, to rounding
+    for a, b in zip(rows[4:], numpy_rows[4:]):  # the field cases: numpy's rows, exactly
+        assert results_csv(g, [a]) == results_csv(g, [b])
+    assert len(calls) == 4
+
+
+def test_a_kernel_that_cannot_run_is_refused_before_any_case(tmp_path, monkeypatch):
+    g = load_grid(grid_file(tmp_path))
+    with pytest.raises(ParameterError, match="must be one of numpy, numba, c"):
+        run_grid(g, kernel="fortran")
+    monkeypatch.setattr(ckernel, "available", lambda: False)
+    monkeypatch.setattr(ckernel, "CKERNEL_ERROR", "the C kernel flockctl._ckernel is not built (test)")
+    from flockctl import sweep
+
+    ran = _counting(monkeypatch, sweep, "run_case")
+    with pytest.raises(ParameterError, match="not built"):
+        run_grid(g, kernel="c")
+    assert ran == []
+    field_only = load_grid(grid_file(tmp_path, "[sweep]\nlaw = 'field'\nagents = 6\nduration_s = 2.0\nseeds = 1\n"))
+    rows, info = run_grid(field_only, kernel="c")  # nothing to compile: runs, on numpy
+    assert len(rows) == 1 and len(ran) == 1 and info["compiled_cases"] == 0
+
+
+@needs_c
+def test_cli_kernel_c_says_which_cases_it_compiles(tmp_path, capsys):
+    assert main(["sweep", str(grid_file(tmp_path)), "--out", str(tmp_path / "o"), "--no-progress",
+                 "--no-plots", "--kernel", "c"]) == 0
+    assert "kernel c: 2 of 4 cases (the others, of the vehicle-model path, on numpy)" in capsys.readouterr().out
 
 
 def test_cli_local_sweep_writes_csv_json_and_figure(tmp_path, capsys):

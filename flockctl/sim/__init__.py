@@ -28,7 +28,7 @@ from flockctl.sim.latejoin import merge_report
 from flockctl.sim.outputs import CSV_COLUMNS, config_dict, write_metrics_csv, write_outputs
 from flockctl.sim.plant import PLANT_COLUMNS
 from flockctl.sim.result import ProgressFn, SimResult
-from flockctl.sim.runner import KERNELS, run, run_many
+from flockctl.sim.runner import KERNELS, kernel_error, kernel_for, run, run_many
 from flockctl.sim.scenario import initial_conditions, merge_halves, merge_transit
 from flockctl.sim.summary import formation_rigidity, steering_report, summarize
 
@@ -46,6 +46,8 @@ __all__ = [
     "config_dict",
     "formation_rigidity",
     "initial_conditions",
+    "kernel_error",
+    "kernel_for",
     "merge_halves",
     "merge_report",
     "merge_transit",

@@ -15,6 +15,9 @@ from flockctl.sim.config import SimConfig
 from flockctl.sim.result import ProgressFn, SimResult
 from flockctl.sim.scenario import initial_conditions
 
+#: the batch simulator's kernels: numpy (the default and the reference), numba, c
+KERNELS: tuple[str, ...] = ("numpy", "numba", "c")
+
 
 def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
               kernel: str = "numpy") -> list[SimResult]:
@@ -73,21 +76,39 @@ def run_ideal(cfgs: Sequence[SimConfig], progress: ProgressFn | None, *,
     ]
 
 
+def _compiled(kernel: str):
+    if kernel == "numba":
+        from flockctl import fast
+
+        return fast
+    from flockctl import ckernel
+
+    return ckernel
+
+
+def kernel_error(kernel: str) -> str | None:
+    """None if ``kernel`` runs in this interpreter; else why not (an unknown name, numba not
+    installed, the C extension not built)."""
+    if kernel not in KERNELS:
+        return f"must be one of {', '.join(KERNELS)}, got {kernel!r}"
+    if kernel == "numpy":
+        return None
+    compiled = _compiled(kernel)
+    if compiled.available():
+        return None
+    error = compiled.NUMBA_ERROR if kernel == "numba" else compiled.CKERNEL_ERROR
+    return error or f"the {kernel} kernel is not available"
+
+
 def run_compiled(cfgs: Sequence[SimConfig], pos0: np.ndarray, vel0: np.ndarray,
                  progress: ProgressFn | None, kernel: str) -> list[SimResult]:
     """The ``Flock`` path compiled (``numba``: flockctl.fast; ``c``: flockctl.ckernel, the same
     kernel built at install), then every sample's metrics (``c``: compiled as well,
     ``ckernel.flock_metrics_series``; ``numba``: the numpy form)."""
-    if kernel == "numba":
-        from flockctl import fast as compiled
-
-        error = compiled.NUMBA_ERROR
-    else:
-        from flockctl import ckernel as compiled
-
-        error = compiled.CKERNEL_ERROR
-    if not compiled.available():
-        raise ParameterError("kernel", error or f"the {kernel} kernel is not available")
+    error = kernel_error(kernel)
+    if error is not None:
+        raise ParameterError("kernel", error)
+    compiled = _compiled(kernel)
     series = compiled.flock_metrics_series if kernel == "c" else flock_metrics_series
     base = cfgs[0]
     n = base.agents

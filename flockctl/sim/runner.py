@@ -7,11 +7,18 @@ from typing import Sequence
 
 from flockctl.errors import ParameterError
 from flockctl.sim.config import SimConfig
-from flockctl.sim.ideal import run_ideal
+from flockctl.sim.ideal import KERNELS, kernel_error, run_ideal
 from flockctl.sim.plant import run_plant
 from flockctl.sim.result import ProgressFn, SimResult
 
-KERNELS: tuple[str, ...] = ("numpy", "numba", "c")
+__all__ = ["KERNELS", "kernel_error", "kernel_for", "run", "run_many"]
+
+
+def kernel_for(cfg: SimConfig, kernel: str, *, plant_path: bool = False) -> str:
+    """The kernel that runs ``cfg`` when ``kernel`` is asked for: a compiled one runs the ideal
+    path of the paper's laws only, so a config of the vehicle-model path (``cfg.uses_plant``, or
+    ``plant_path``) runs on numpy (what a sweep or a comparison of mixed cases does)."""
+    return "numpy" if cfg.uses_plant or plant_path else kernel
 
 
 def run(cfg: SimConfig, progress: ProgressFn | None = None, *, kernel: str = "numpy") -> SimResult:
@@ -42,7 +49,7 @@ def run_many(
     if any(key(c) != key(base) for c in cfgs[1:]):
         raise ValueError("run_many needs configs that differ only in seed / initial placement")
     if kernel not in KERNELS:
-        raise ParameterError("kernel", f"must be one of {', '.join(KERNELS)}, got {kernel!r}")
+        raise ParameterError("kernel", kernel_error(kernel) or kernel)
     if base.uses_plant or plant_path:
         if kernel != "numpy":
             raise ParameterError("kernel", f"the {kernel} kernel runs the ideal path of the paper's "
