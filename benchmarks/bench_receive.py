@@ -4,7 +4,8 @@
 
 What an agent does with every state it receives, in-process and without the network: a bus
 (``MemoryBus``, the same ``BusBase`` as the Zenoh adapter: decode, admission, time and range
-checks, the event queue) fed the raw payloads as the wire carries them, then the agent's
+checks, the event queue) fed the raw payloads as the wire carries them (a period's at once, as
+the agent's drain hands them over, where the tree has ``_receive_batch``), then the agent's
 handling of each event (the neighbour table and the orphan tracker, by the agent's own batch
 call where the tree has one). Two sources:
 
@@ -79,9 +80,14 @@ def worker(source: str, k: int, periods: int, rounds: int, hosted: int = 1) -> d
                 for r in range(lo, hi):
                     clock["mono"], clock["wall"] = r * PERIOD_S, wall0 + r * PERIOD_S
                     for bus, table, orphans in agents:
-                        for key, data in frames[r]:
-                            # each bus its own bytes, as each Zenoh session hands over its own
-                            bus._handle_raw(key, data if hosted == 1 else bytes(bytearray(data)))
+                        # each bus its own bytes, as each Zenoh session hands over its own
+                        got = frames[r] if hosted == 1 else [(key, bytes(bytearray(data))) for key, data in frames[r]]
+                        batch = getattr(bus, "_receive_batch", None)  # what a drain hands over at once
+                        if batch is not None:
+                            batch(got)
+                        else:
+                            for key, data in got:
+                                bus._handle_raw(key, data)
                         events = bus.poll_events()
                         now, wall = clock["mono"], clock["wall"]
                         for ev in events:
@@ -142,12 +148,14 @@ def main(argv: list[str] | None = None) -> int:
               f"working tree; {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
         res: dict[tuple[str, str, int], list[float]] = {}
         sources = ("digest", "direct") + (("hosted",) if args.hosted > 0 else ())
-        for _ in range(args.repeats):
+        for rep in range(args.repeats):
             for source in sources:
                 hosted = args.hosted if source == "hosted" else 1
                 periods = args.periods // 4 if source == "hosted" else args.periods
                 for k in (int(x) for x in args.neighbours.split(",")):
-                    for label, tree in trees.items():
+                    # which tree goes first alternates: a worker's place in the sequence showed a
+                    # bias of its own (the second worker of a run measured 1.6x slow, either tree)
+                    for label, tree in (list(trees.items())[::-1] if rep % 2 else trees.items()):
                         r = run_tree(tree, source, k, periods, args.rounds, hosted)
                         res.setdefault((source, label, k), []).append(r["us_per_state"])
         print(f"  {'source':<8}{'K':>4}{'baseline us':>13}{'current us':>12}{'ratio':>8}   (best of each worker; "

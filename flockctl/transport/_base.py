@@ -13,8 +13,9 @@ import asyncio
 import collections
 import contextlib
 import logging
+import math
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from types import TracebackType
 from typing import Any, Self
 
@@ -534,6 +535,85 @@ class BusBase:
             self._tap(key, data, False, getattr(result, "msg", None))
         self._handle_decoded(key, kind, result)
 
+    def _handle_raw_guarded(self, key: str, data: bytes) -> None:
+        """``_handle_raw``, never raising into a drain: one payload that breaks it (a bug, not a
+        bad payload: those are counted and dropped) is logged, rate-limited, and the rest of
+        the drain goes on."""
+        try:
+            self._handle_raw(key, data)
+        except Exception as exc:  # noqa: BLE001 - one payload never costs the others
+            self._rlog.warning("receive-error", "receive path failed on a payload on %s: %r", key, exc)
+
+    def _receive_batch(self, items: list[tuple[str, bytes]]) -> None:
+        """Loop thread: ``_handle_raw`` of each ``(key, payload)`` in order, what a drain took at
+        once. A plain valid state on its own state key, the bulk of any drain (1000/s at 50
+        neighbours), is decoded here and checked and queued with the states next to it by
+        ``_queue_states`` (the clocks read once for them: the drain's instant): the same checks
+        in the same order, the same counters, rejections and events as ``_handle_raw``
+        (``tests/transport/test_receive_batch.py`` pins the two on mixed streams). Anything else
+        (another kind, a signed or malformed payload, a state with this bus's own id, a tap or a
+        fault wrapper set) goes through ``_handle_raw`` itself, in its place in the order."""
+        slow = self._handle_raw_guarded
+        if self._taps or self._faulty is not None or not self._open or self._events is None:
+            for key, data in items:
+                slow(key, data)
+            return
+        cache, decode_fast, own = self._key_cache, self._codec._decode_state_fast, self._agent_id
+        fast = (self._state_source == "direct" and not (self._auth is not None and self._auth.required))
+        relay = self._relay_pending if self._relay_period_s is not None else None
+        STATE = MessageKind.STATE
+        run: list[AgentState] = []
+        for key, data in items:
+            parsed = cache.get(key)
+            msg = None
+            if (fast and parsed is not None and parsed[0] is STATE and type(data) is bytes
+                    and 3 <= len(data) <= MAX_RAW_BYTES and not data[2] & _AUTH_FLAG):
+                msg = decode_fast(data)
+            if msg is None or (parsed[1] is not None and msg.agent_id != parsed[1]) or msg.agent_id == own:
+                if run:
+                    self._queue_states(run, self._wall(), relay, False)
+                    run = []
+                slow(key, data)  # the checking path: it explains (or delivers) this one
+                continue
+            run.append(msg)
+        if run:
+            self._queue_states(run, self._wall(), relay, False)
+
+    def _queue_states(self, states: Sequence[AgentState], wall: float | None,
+                      relay: dict[int, AgentState] | None, relayed: bool) -> None:
+        """Loop thread: decoded states of others, in order, counted (``relayed``: a digest's,
+        counted as the digest) and each checked as ``_deliver_decoded`` and ``_admit_state`` do
+        (range and time stamp, ``check_bounds``' state branch inlined; the per-id gate at one
+        ``now``), then queued (beyond ``max_queued_states``: dropped, counted); ``relay``: the
+        relay's pending states, updated with each admitted one."""
+        events, gate, lim = self._events, self._gate, self._limits
+        assert events is not None
+        cap, window, far = self._max_queued_states, lim.state_window_s, lim.max_distance_m
+        queued, hypot, now = events._items, math.hypot, self._clock()
+        if not relayed:
+            self._received[MessageKind.STATE] += len(states)
+        for st in states:
+            pos, ref = st.pos_enu_m, st.ref_enu_m
+            if (hypot(*pos[:2]) > far or (len(pos) > 2 and abs(pos[2]) > far)
+                    or (ref is not None and (hypot(*ref[:2]) > far or (len(ref) > 2 and abs(ref[2]) > far)))
+                    or (window is not None and wall is not None and abs(st.t_s - wall) > window)):
+                why = check_bounds(st, lim, wall) or "implausible"
+                self._reject("state", "bounds", f"agent {st.agent_id}: {why}" if relayed else why)
+                continue
+            why = gate.admit(st, now)
+            if why is not None:
+                reason = "full" if why.startswith("neighbour table full") else (
+                    "speed" if why.startswith("moved") else "sequence")
+                self._reject("state", reason, f"agent {st.agent_id}: {why}")
+                continue
+            if relay is not None:
+                relay[st.agent_id] = st
+            if len(queued) >= cap:
+                self._overflow += 1
+                self._rlog.warning("overflow", "event queue full: dropped a state of agent %d", st.agent_id)
+                continue
+            events.put_nowait(st)
+
     def set_faults(self, faults: BusFaults) -> None:
         """Apply receive-path faults (loss, delay, a partition: transport/faults.py) from now on;
         ``BusFaults()`` heals. A chaos-test hook (``flockctl agent --bus-faults``)."""
@@ -594,17 +674,8 @@ class BusBase:
         if isinstance(msg, StateDigest):
             if self._state_source != "digest":
                 return  # a bus fed directly ignores digests (it has the states already)
-            for st in msg.states:
-                if st.agent_id == self._agent_id:
-                    continue  # our own state, relayed back
-                if not self._admit_state(st, wall):
-                    continue
-                if self._events.qsize() >= self._max_queued_states:
-                    self._overflow += 1
-                    self._rlog.warning("overflow", "event queue full: dropped a state of agent %d",
-                                       st.agent_id)
-                    continue
-                self._events.put_nowait(st)
+            own = self._agent_id  # our own state, relayed back: skipped
+            self._queue_states([st for st in msg.states if st.agent_id != own], wall, None, True)
             return
         if isinstance(msg, AgentState):
             if msg.agent_id == self._agent_id:
@@ -613,7 +684,7 @@ class BusBase:
                     "duplicate agent id in the swarm?", msg.agent_id, key,
                 )
                 return
-            if not self._admit_state(msg, None):
+            if not self._admit_state(msg):
                 return
             if self._relay_period_s is not None:
                 self._relay_pending[msg.agent_id] = msg
@@ -651,13 +722,8 @@ class BusBase:
         self._events.put_nowait(ev)
         return True
 
-    def _admit_state(self, st: AgentState, wall: float | None) -> bool:
-        """The per-id gate (guard.StateGate); ``wall``: check the time stamp too (digests)."""
-        if wall is not None:
-            why = check_bounds(st, self._limits, wall)
-            if why is not None:
-                self._reject("state", "bounds", f"agent {st.agent_id}: {why}")
-                return False
+    def _admit_state(self, st: AgentState) -> bool:
+        """The per-id gate (guard.StateGate) for one state (a batch's: ``_queue_states``)."""
         why = self._gate.admit(st, self._clock())
         if why is None:
             return True
@@ -735,6 +801,11 @@ class BusBase:
         out: list[BusEvent] = []
         q = self._events
         if q is None:
+            return out
+        items = q._items
+        if max_events is None and _CLOSED not in items:  # all of them at once (a drain's states)
+            out.extend(items)
+            items.clear()
             return out
         while not q.empty() and (max_events is None or len(out) < max_events):
             ev = q.get_nowait()

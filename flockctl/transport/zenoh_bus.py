@@ -325,9 +325,10 @@ class ZenohBus(BusBase):
         bus's own poll is then due ``receive_poll_s`` later (at once if a batch was full)."""
         n = 0
         full = False
-        decode, handle = self._decode_sample, self._handle_decoded
+        receive = self._receive_batch
         for sub in self._polled:  # a budget per key: a flood of states never starves commands
             k = 0
+            batch: list[tuple[str, bytes]] = []  # in order; handed over at once (_receive_batch)
             while k < _DRAIN_BATCH:
                 try:
                     sample = sub.try_recv()
@@ -336,8 +337,20 @@ class ZenohBus(BusBase):
                 if sample is None:
                     break
                 k += 1
-                if (got := decode(sample)) is not None:
-                    handle(*got)
+                if sample.kind != _PUT:
+                    continue
+                try:
+                    key, payload = str(sample.key_expr), sample.payload
+                    if len(payload) > MAX_RAW_BYTES:  # never copied: refused by its length, in its place
+                        receive(batch)
+                        batch = []
+                        self._handle_decoded(key, self.keys.segment_kind(key), PayloadError(
+                            f"payload of {len(payload)} bytes exceeds {MAX_RAW_BYTES}"))
+                        continue
+                    batch.append((key, payload.to_bytes()))
+                except Exception:  # noqa: BLE001 - a malformed sample never breaks the loop
+                    continue
+            receive(batch)
             n += k
             full = full or k >= _DRAIN_BATCH
         if self._polled and self._session is not None:
