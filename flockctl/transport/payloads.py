@@ -545,6 +545,7 @@ class Codec:
         lim = MAX_ABS_POS_M
         states = []
         seen: set[int] = set()
+        no_ref, size = bytes(4 * d), entry.size
         for k, (aid, sseq, t, life, has_ref, *xs) in enumerate(
             entry.iter_unpack(body[_DIGEST.size:])
         ):
@@ -560,7 +561,8 @@ class Codec:
                 raise PayloadError(f"digest entry {k}: t_s = {t} is not finite or out of range")
             if not _all_within(xs, lim):
                 raise PayloadError(f"digest entry {k}: a position is not finite or out of range")
-            if not has_ref and (min(xs[d:]) != 0.0 or max(xs[d:]) != 0.0):
+            end = _DIGEST.size + (k + 1) * size
+            if not has_ref and body[end - 4 * d:end] != no_ref:  # bytewise: -0.0 is not the encoder's zeros
                 raise PayloadError(f"digest entry {k}: reference values without the reference flag")
             states.append(AgentState(
                 agent_id=aid, seq=sseq, t_s=t, pos_enu_m=tuple(xs[:d]), lifecycle=lifecycle,

@@ -363,7 +363,23 @@ def test_a_digest_decoded_again_from_other_bytes_objects_is_the_same_digest(d, f
             C3.decode(bytes(bad))  # a refused digest is refused again, never remembered
         return
     assert C3.encode(other) == bytes(bad)
-    assert (other == first) == (bytes(bad) == data)
+    assert (repr(other) == repr(first)) == (bytes(bad) == data)  # repr: -0.0 == 0.0, yet its own bytes
+
+
+def test_a_digest_entry_without_a_reference_has_zero_bytes_there():
+    """The unused reference slot of an entry is the encoder's zeros, byte for byte: a -0.0 there
+    (equal to 0.0 as a float) is refused, so every accepted digest re-encodes to its own bytes."""
+    d = StateDigest(seq=1, states=(AgentState(agent_id=2, seq=3, t_s=1.0, pos_enu_m=(0.0, 1.0, 2.0),
+                                              lifecycle=Lifecycle.FLOCKING),))
+    data = C3.encode(d)
+    assert C3.decode(data) == d
+    bad = bytearray(data)
+    bad[-1] = 0x80  # the last reference float: -0.0
+    with pytest.raises(PayloadError, match="reference values without the reference flag"):
+        C3.decode(bytes(bad))
+    bad = bytearray(data)
+    bad[-21] = 0x80  # the first position float's sign: -0.0 is a position like any other
+    assert C3.encode(C3.decode(bytes(bad))) == bytes(bad)
 
 
 def test_the_digest_memo_is_bounded():
@@ -446,10 +462,10 @@ def test_position_range_rule_of_both_decoders_is_the_per_value_rule(data):
     except PayloadError:
         dg_ok = False
     assert dg_ok == _in_range(back, lim)
-    digest[18 + 15] = 0  # no reference flag: the reference slots must then be zeros
+    digest[18 + 15] = 0  # no reference flag: the reference slots must then be zeros (+0.0, bytewise)
     try:
         C3.decode(bytes(digest))
         no_ref_ok = True
     except PayloadError:
         no_ref_ok = False
-    assert no_ref_ok == (_in_range(back, lim) and all(x == 0.0 for x in back[3:]))
+    assert no_ref_ok == (_in_range(back, lim) and all(x == 0.0 and math.copysign(1.0, x) > 0 for x in back[3:]))
