@@ -338,6 +338,16 @@ def report(phases: list[Phase], trees: dict[str, str], load: tuple, wall_s: floa
             if a and b:
                 print(f"  K = {k:>2}: {labels[1]} / {labels[0]} CPU = {np.median(b):.2f} / {np.median(a):.2f} % "
                       f"= {np.median(b) / np.median(a):.2f} (median of {len(a)})")
+        # The machine's speed drifts within a run (other engineers' work): sim_bridge, the same
+        # code and load beside both trees, is its gauge; each phase's CPU over its bridge's.
+        for k in COUNTS:
+            a = [ph.cpu_pct / ph.bridge_pct for ph in phases
+                 if ph.tree == labels[0] and ph.neighbours == k and ph.bridge_pct > 0]
+            b = [ph.cpu_pct / ph.bridge_pct for ph in phases
+                 if ph.tree == labels[1] and ph.neighbours == k and ph.bridge_pct > 0]
+            if a and b:
+                print(f"  K = {k:>2}, each over its sim_bridge's CPU (the machine's speed): {labels[1]} / "
+                      f"{labels[0]} = {np.median(b):.3f} / {np.median(a):.3f} = {np.median(b) / np.median(a):.2f}")
     print("  (CPU: /proc/<pid>/stat utime+stime over the window, % of one core; memory: /proc/<pid>/status")
     print("   at the end of the window; tick Hz, known, in reach: the agent's flight record over the window;")
     print("   bridge: sim_bridge; bench: this process (ground station and the neighbours' publisher))")
