@@ -63,6 +63,7 @@ FIRST_ID = 100
 EPOCH_ID = 1  # flockctl.swarm.Swarm announces epoch 1
 SPACING_M = 2.5
 COUNTS = (10, 50)
+PROFILE_RATE_HZ = 200  # --profile-rate
 
 
 def lattice(k: int, spacing: float = SPACING_M) -> np.ndarray:
@@ -239,7 +240,7 @@ async def run_session(tree: Path, label: str, out: Path, window_s: float, settle
                         profile.mkdir(parents=True, exist_ok=True)
                         dest = profile / f"{label}_{k}.txt"
                         cmd = [shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy"),
-                               "record", "--pid", str(pid), "--duration", str(int(window_s)), "--rate", "200",
+                               "record", "--pid", str(pid), "--duration", str(int(window_s)), "--rate", str(PROFILE_RATE_HZ),
                                "--format", "raw", "--output", str(dest), "--threads", "--nonblocking"]
                         proc = await asyncio.create_subprocess_exec(*cmd, stdout=subprocess.DEVNULL,
                                                                     stderr=subprocess.DEVNULL)
@@ -362,11 +363,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--tree", type=Path, default=REPO, help="the tree measured as 'current' (default: this one)")
     ap.add_argument("--profile", type=Path, help="py-spy raw profiles of the current agent here")
+    ap.add_argument("--profile-rate", type=int, default=200, help="py-spy samples per second (default 200)")
     ap.add_argument("--breakdown", action="store_true",
                     help="thread-CPU counters by part inside the current agent (their overhead included)")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    global PROFILE_RATE_HZ
+    PROFILE_RATE_HZ = args.profile_rate
     load0 = os.getloadavg()
     t0 = time.monotonic()
     with contextlib.ExitStack() as stack:
