@@ -536,13 +536,17 @@ class BusBase:
         self._handle_decoded(key, kind, result)
 
     def _handle_raw_guarded(self, key: str, data: bytes) -> None:
-        """``_handle_raw``, never raising into a drain: one payload that breaks it (a bug, not a
-        bad payload: those are counted and dropped) is logged, rate-limited, and the rest of
-        the drain goes on."""
+        """``_handle_raw`` as a drain ran it: a payload that breaks the decode (a bug, not a bad
+        payload: those are PayloadErrors, counted and dropped by the handling) is dropped and
+        logged, rate-limited, and the drain goes on; the handling itself raises as it always did."""
         try:
-            self._handle_raw(key, data)
+            kind, result = self._decode_for_key(key, data)
         except Exception as exc:  # noqa: BLE001 - one payload never costs the others
-            self._rlog.warning("receive-error", "receive path failed on a payload on %s: %r", key, exc)
+            self._rlog.warning("decode-error", "decode failed on a payload on %s: %r", key, exc)
+            return
+        if self._taps:
+            self._tap(key, data, False, getattr(result, "msg", None))
+        self._handle_decoded(key, kind, result)
 
     def _receive_batch(self, items: list[tuple[str, bytes]]) -> None:
         """Loop thread: ``_handle_raw`` of each ``(key, payload)`` in order, what a drain took at

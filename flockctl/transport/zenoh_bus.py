@@ -341,15 +341,17 @@ class ZenohBus(BusBase):
                     continue
                 try:
                     key, payload = str(sample.key_expr), sample.payload
-                    if len(payload) > MAX_RAW_BYTES:  # never copied: refused by its length, in its place
-                        receive(batch)
-                        batch = []
-                        self._handle_decoded(key, self.keys.segment_kind(key), PayloadError(
-                            f"payload of {len(payload)} bytes exceeds {MAX_RAW_BYTES}"))
-                        continue
-                    batch.append((key, payload.to_bytes()))
+                    size = len(payload)
+                    data = payload.to_bytes() if size <= MAX_RAW_BYTES else None  # never copy a huge one
                 except Exception:  # noqa: BLE001 - a malformed sample never breaks the loop
                     continue
+                if data is None:  # refused by its length, in its place in the order
+                    receive(batch)
+                    batch = []
+                    self._handle_decoded(key, self.keys.segment_kind(key), PayloadError(
+                        f"payload of {size} bytes exceeds {MAX_RAW_BYTES}"))
+                    continue
+                batch.append((key, data))
             receive(batch)
             n += k
             full = full or k >= _DRAIN_BATCH

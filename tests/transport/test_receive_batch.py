@@ -16,6 +16,7 @@ import random
 import struct
 
 import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from flockctl.transport import (
     AgentState,
@@ -28,8 +29,10 @@ from flockctl.transport import (
     MemoryHub,
     StartEpoch,
 )
+from flockctl.security import Authenticator
+from flockctl.transport.faults import BusFaults
 from flockctl.transport.guard import BusLimits, StateGate, check_bounds
-from flockctl.transport.payloads import StateDigest
+from flockctl.transport.payloads import MessageKind, StateDigest
 
 from ._nets import DATUM, opened
 
@@ -40,8 +43,17 @@ LIMITS = dict(max_neighbors=8, max_distance_m=1000.0, state_window_s=5.0, max_ne
               max_queued_events=64)
 
 
-def bus_pair(hub: MemoryHub, agent_id: int | None = 1, **kw) -> tuple[MemoryBus, MemoryBus]:
-    return tuple(MemoryBus(hub, "alpha", agent_id, DATUM, limits=BusLimits(**LIMITS), **kw) for _ in range(2))
+def bus_pair(hub: MemoryHub, agent_id: int | None = 1, auth=None, **kw) -> tuple[MemoryBus, MemoryBus]:
+    """Two buses alike; ``auth``: a factory of each bus's own authenticator (its rate limit is its own)."""
+    return tuple(MemoryBus(hub, "alpha", agent_id, DATUM, limits=BusLimits(**LIMITS),
+                           auth=auth() if auth else None, **kw) for _ in range(2))
+
+
+def _security_on() -> Authenticator:
+    return Authenticator(swarm_key=bytes(range(32)), gcs_public=GCS_KEY.public_key())
+
+
+GCS_KEY = Ed25519PrivateKey.generate()
 
 
 def set_clocks(buses, clock: dict) -> None:
@@ -140,23 +152,46 @@ def snapshot(bus: MemoryBus) -> dict:
             "relay": dict(bus._relay_pending), "initials": dict(bus._initials), "epoch": bus._epoch}
 
 
+def slow_path_calls(bus: MemoryBus) -> list:
+    """Count the payloads ``_receive_batch`` sends down the per-payload path (which still runs)."""
+    calls, real = [], bus._handle_raw_guarded
+
+    def counted(key, data):
+        calls.append(key)
+        real(key, data)
+
+    bus._handle_raw_guarded = counted
+    return calls
+
+
+ROLES = {
+    "agent": {"agent_id": 1, "max_queued_states": 12},
+    "relay": {"agent_id": None, "relay_period_s": 0.05, "max_queued_states": 12},
+    # security on: a plain payload is refused by the checking path, never by the batch
+    "secure": {"agent_id": 1, "max_queued_states": 12, "auth": _security_on},
+    # a bus fed by the relay's digests: a direct state goes the checking path
+    "digest": {"agent_id": 1, "max_queued_states": 12, "state_source": "digest"},
+}
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3, 4, 5, 6])
-@pytest.mark.parametrize("role", ["agent", "relay"])
+@pytest.mark.parametrize("role", list(ROLES))
 async def test_a_drains_batch_is_the_payload_by_payload_path(seed, role):
     hub = MemoryHub()
-    kw = ({"agent_id": 1, "max_queued_states": 12} if role == "agent"
-          else {"agent_id": None, "relay_period_s": 0.05, "max_queued_states": 12})
+    kw = ROLES[role]
     a, b = bus_pair(hub, **kw)
     async with opened(a, b):
         clock = {"mono": 0.0, "wall": WALL0}
         set_clocks((a, b), clock)
+        slow = slow_path_calls(b)
         stream = Stream(seed, a.codec, a.keys, kw["agent_id"])
         rng = random.Random(seed + 100)
-        events = 0
+        events = total = 0
         for r in range(150):
             clock["mono"] += rng.choice((0.05, 0.05, 0.05, 0.3, 2.0))  # a gap: slots go stale
             clock["wall"] = WALL0 + clock["mono"]
             items = stream.period(clock["wall"])
+            total += len(items)
             for key, data in items:
                 a._handle_raw(key, data)
             cut = sorted(rng.sample(range(len(items) + 1), min(2, len(items) + 1)))  # drains of any size
@@ -169,34 +204,48 @@ async def test_a_drains_batch_is_the_payload_by_payload_path(seed, role):
             assert snapshot(a) == snapshot(b), r
         assert a.poll_events() == b.poll_events()
         s = snapshot(a)
-        # the streams reached every branch
-        assert events > 300 and s["overflow"] > 0 and s["invalid"][next(iter(s["invalid"]))] >= 0
-        assert {"bounds", "sequence", "speed", "full"} <= set(s["rejected"]), s["rejected"]
-        assert sum(s["invalid"].values()) > 20 and s["datum"] > 0
+        if role in ("agent", "relay"):  # the batch took the plain states itself; every branch reached
+            assert 0.2 * total < len(slow) < 0.6 * total, (len(slow), total)
+            assert events > 300 and s["overflow"] > 0
+            assert {"bounds", "sequence", "speed", "full"} <= set(s["rejected"]), s["rejected"]
+            assert sum(s["invalid"].values()) > 20 and s["datum"] > 0
+        else:  # security on, or a digest-fed bus: every payload through the checking path
+            assert len(slow) == total
+        if role == "secure":
+            assert s["rejected"].get("auth", 0) > 500 and events == 0
         assert (len(s["relay"]) > 0) == (role == "relay")
 
 
-async def test_taps_and_faults_take_the_payload_path():
+@pytest.mark.parametrize("wrap", ["tap", "faults"])
+async def test_taps_and_faults_take_the_payload_path(wrap):
     """With a tap (the recorder) or a fault wrapper set, every payload goes through _handle_raw:
-    the tap sees each, in order."""
+    the tap sees each, in order; the faults (a seeded loss) drop the same ones."""
     hub = MemoryHub()
     a, b = bus_pair(hub)
     async with opened(a, b):
         clock = {"mono": 1.0, "wall": WALL0 + 1.0}
         set_clocks((a, b), clock)
-        seen = []
-        b.add_tap(lambda key, data, sent, msg: seen.append((key, data)))
-        items = Stream(9, a.codec, a.keys, 1).period(clock["wall"])
-        while len(items) < 10:
-            items += Stream(len(items), a.codec, a.keys, 1).period(clock["wall"])
+        seen, slow = [], slow_path_calls(b)
+        if wrap == "tap":
+            a.add_tap(lambda key, data, sent, msg: None)
+            b.add_tap(lambda key, data, sent, msg: seen.append((key, data)))
+        else:
+            a.set_faults(BusFaults(loss=0.3))
+            b.set_faults(BusFaults(loss=0.3))
+        stream = Stream(9, a.codec, a.keys, 1)
+        items = []
+        while len(items) < 40:
+            items += stream.period(clock["wall"])
         for key, data in items:
             a._handle_raw(key, data)
         b._receive_batch(items)
-        assert seen == items
-        assert a.poll_events() == b.poll_events() and snapshot(a) == snapshot(b)
+        assert len(slow) == len(items)
+        assert seen == (items if wrap == "tap" else [])
+        ea, eb = a.poll_events(), b.poll_events()
+        assert ea == eb and len(ea) > 5 and snapshot(a) == snapshot(b)
 
 
-async def test_one_payload_that_breaks_the_path_costs_only_itself(monkeypatch, caplog):
+async def test_a_payload_that_breaks_the_decode_costs_only_itself(monkeypatch, caplog):
     hub = MemoryHub()
     a, _ = bus_pair(hub)
     async with opened(a):
@@ -215,7 +264,7 @@ async def test_one_payload_that_breaks_the_path_costs_only_itself(monkeypatch, c
         monkeypatch.setattr(a, "_decode_for_key", broken)
         a._receive_batch([good[0], ("flock/alpha/epoch", b"\x01"), good[1]])
         assert [e.agent_id for e in a.poll_events()] == [2, 3]
-        assert "receive path failed on a payload on flock/alpha/epoch" in caplog.text
+        assert "decode failed on a payload on flock/alpha/epoch" in caplog.text
 
 
 def reference_digest(gate: StateGate, lim: BusLimits, states, own, wall, now, cap, queued):
@@ -280,4 +329,5 @@ async def test_a_digests_states_are_checked_as_before(seed):
                 assert bus.poll_events() == want_events, r
                 want_events = []
             assert bus._rejected == want_rejected and bus._overflow == want_overflow, r
+            assert bus._received[MessageKind.DIGEST] == r + 1 and bus._received[MessageKind.STATE] == 0
         assert {"bounds", "sequence", "speed"} <= set(want_rejected) and want_overflow > 0

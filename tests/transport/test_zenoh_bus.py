@@ -212,6 +212,44 @@ async def test_polled_receive_holds_samples_until_drained_and_delivers_them_in_o
         assert rx.drain() == 0  # nothing left
 
 
+async def test_a_drain_delivers_the_states_around_a_huge_garbage_and_a_deleted_sample_in_order():
+    """Over real Zenoh: a drain hands the states it took to the bus at once (_receive_batch);
+    a payload beyond MAX_RAW_BYTES is refused by its length in its place, garbage is counted
+    invalid, a DELETE sample is nothing, and the states around them arrive in the order sent."""
+    import zenoh
+
+    from flockctl.transport._base import MAX_RAW_BYTES
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = ZenohBus("alpha", None, DATUM, config=ZenohConfig(mode="router", listen=(ep,), multicast_scouting=False))
+    client = ZenohConfig(mode="client", connect=(ep,), multicast_scouting=False)
+    rx = ZenohBus("alpha", 1, DATUM, config=client, receive_poll_s=0.1)  # drained (by us or its poll)
+    async with opened(router, rx):
+        raw = await asyncio.to_thread(zenoh.open, zenoh_config(client))
+        try:
+            await asyncio.sleep(0.3)  # the subscriptions are known to the router
+            rx.drain()
+            rx.poll_events()
+            invalid0 = sum(rx.counters().invalid.values())
+            enc = rx.codec.encode
+            raw.put("flock/alpha/state/2", enc(st(2, 1)))
+            raw.put("flock/alpha/state/3", bytes(MAX_RAW_BYTES + 1000))
+            raw.put("flock/alpha/state/4", b"\x01\x01garbage")
+            raw.delete("flock/alpha/state/5")
+            raw.put("flock/alpha/state/2", enc(st(2, 2)))
+            raw.put("flock/alpha/state/6", enc(st(6, 1)))
+            got: list = []
+            async with asyncio.timeout(10):
+                while len(got) < 3:
+                    await asyncio.sleep(0.05)
+                    rx.drain()
+                    got += [e for e in rx.poll_events() if isinstance(e, AgentState)]
+            assert [(e.agent_id, e.seq) for e in got] == [(2, 1), (2, 2), (6, 1)]
+            assert sum(rx.counters().invalid.values()) - invalid0 == 2  # the huge one and the garbage
+        finally:
+            await asyncio.to_thread(raw.close)
+
+
 async def test_a_polled_relay_relays():
     """The swarm runner's bus: a relay with polled receive (it drains before each digest). Its
     digests carry the states on to a digest reader, in order, within a fraction of its poll."""
