@@ -305,7 +305,13 @@ async def test_px4_leaving_offboard_by_itself_is_not_fought(kind):
         assert armed_modes == {FlightMode.LAND}  # landing, never turned into a Hold by the link
         assert link.stale_events == 0  # (the agent reads a stale event as "resume OFFBOARD")
         c = bridge.commanders[0]
-        assert not c.offboard_available(bridge.clock_now())  # no stream left running
+        # no stream left running: pymavlink's stops at once; MAVSDK's own 20 Hz stream stops at
+        # its first HEARTBEAT out of OFFBOARD but never within 3 s of the start (OffboardImpl),
+        # then PX4 counts COM_OF_LOSS_T: seconds after the exit on a loaded machine, bounded here
+        async with asyncio.timeout(6.0):
+            while c.offboard_available(bridge.clock_now()):
+                assert truth_mode(bridge) is FlightMode.LAND or not bridge.truth().armed[0]
+                await asyncio.sleep(0.05)
         assert np.allclose(c.ob_vel_ned_m_s, 0.0)  # and its last setpoint was zero
 
 
