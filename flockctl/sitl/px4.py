@@ -38,7 +38,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -210,7 +210,7 @@ class Px4Fleet:
     def api_url(self, i: int) -> str:
         return api_url(i)
 
-    async def __aenter__(self) -> Px4Fleet:
+    async def __aenter__(self) -> Self:
         try:
             for lock in self._locks:
                 await lock.acquire(self.lock_timeout_s)
@@ -240,7 +240,7 @@ class Px4Fleet:
         setpriv = shutil.which("setpriv")
         if setpriv:  # the instance dies with us, even if we are killed (SIGKILL)
             cmd = [setpriv, "--pdeathsig", "TERM", "--", *cmd]
-        logf = open(self.log_path(i), "wb")
+        logf = self.log_path(i).open("wb")  # noqa: ASYNC230, SIM115 - PX4 writes it; closed in stop()
         self._logs.append(logf)
         proc = await asyncio.create_subprocess_exec(
             *cmd, cwd=wd, env=env, stdin=asyncio.subprocess.DEVNULL, stdout=logf, stderr=logf,
@@ -379,7 +379,7 @@ class Px4Truth:
         self.motor_failed: set[int] = set()
         self._stack = contextlib.AsyncExitStack()
 
-    async def __aenter__(self) -> Px4Truth:
+    async def __aenter__(self) -> Self:
         loop = asyncio.get_running_loop()
         try:
             for link in self.links:
