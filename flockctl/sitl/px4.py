@@ -240,7 +240,7 @@ class Px4Fleet:
         setpriv = shutil.which("setpriv")
         if setpriv:  # the instance dies with us, even if we are killed (SIGKILL)
             cmd = [setpriv, "--pdeathsig", "TERM", "--", *cmd]
-        logf = self.log_path(i).open("wb")  # noqa: ASYNC230, SIM115 - PX4 writes it; closed in stop()
+        logf = self.log_path(i).open("wb")  # closed in stop()
         self._logs.append(logf)
         proc = await asyncio.create_subprocess_exec(
             *cmd, cwd=wd, env=env, stdin=asyncio.subprocess.DEVNULL, stdout=logf, stderr=logf,
