@@ -80,6 +80,7 @@ class AgentParams:
     link_timeout_s: float = 5.0  # no autopilot HEARTBEAT for this long -> link lost: passive
     link_lost_exit_s: float = 30.0  # ... and not back after this long -> the agent exits
     max_auto_resumes: int = 3  # re-enter OFFBOARD after *our own* stream gap, at most this often
+    offboard_retries: int = 3  # a refused OFFBOARD request is retried this often (1 s apart, stream on), then Hold
     stale_neighbors_hold_s: float = 3.0  # flocking with neighbours known, then none for this long -> hold
     # flock loss (a partition, most likely): this share of the flying members silent at once ->
     # brake where we are (0: off), for at most flock_loss_hold_s, then PX4 Hold (orphans.py)
@@ -113,6 +114,9 @@ class AgentParams:
         if isinstance(self.max_auto_resumes, bool) or not isinstance(self.max_auto_resumes, int) \
                 or not 0 <= self.max_auto_resumes <= 100:
             raise ParameterError("max_auto_resumes", f"must be an integer 0..100, got {self.max_auto_resumes!r}")
+        if isinstance(self.offboard_retries, bool) or not isinstance(self.offboard_retries, int) \
+                or not 0 <= self.offboard_retries <= 10:
+            raise ParameterError("offboard_retries", f"must be an integer 0..10, got {self.offboard_retries!r}")
         if self.control_rate_hz < 2 or self.control_rate_hz > 200:
             raise ParameterError("control_rate_hz", "must be within 2..200 Hz")
         for name in ("migrate_east_m_s", "migrate_north_m_s"):

@@ -552,9 +552,14 @@ class Agent:
         self._hold_point = pos.copy() if pos is not None else np.zeros(3)
         self._hold_point[2] = self.cfg.agent.altitude_m
         await self._send(np.zeros(3))
-        try:  # PX4: TEMPORARILY_REJECTED without a live stream or a valid position estimate
+        retries = self.cfg.agent.offboard_retries
+        # PX4: TEMPORARILY_REJECTED (after its receiver's ACCEPTED: the link then says
+        # NOT_CONFIRMED) without a live stream or a valid position estimate. The link keeps the
+        # zero stream running through a refusal and the pause before the next request.
+        try:
             await self._retry("offboard", self.link.start_offboard,
-                              lambda t: t.mode.name == "OFFBOARD", rejected_tries=1)
+                              lambda t: t.mode.name == "OFFBOARD", tries=max(4, retries + 1),
+                              rejected_tries=retries)
         except (CommandRejected, LinkError, TimeoutError) as exc:
             self._why = "OFFBOARD refused"
             log.error("agent %d: PX4 refused OFFBOARD (%s): holding, setpoint stream stopped;"

@@ -127,6 +127,7 @@ class MavsdkLink(LinkCore):
         self._mode_lock = asyncio.Lock()
         self._stream_started_s = NAN
         self._starting = False
+        self.stream_restarts = 0  # how often MAVSDK's stream was restarted before OFFBOARD
 
     # ------------------------------------------------------------------ lifecycle
     async def _open(self) -> None:
@@ -406,7 +407,46 @@ class MavsdkLink(LinkCore):
 
     # ------------------------------------------------------------------ setpoints
     def _stream_active(self) -> bool:
-        return self._streaming
+        """Our stream is on and MAVSDK still sends it (its OffboardImpl stops it by itself)."""
+        return self._streaming and self._mavsdk_streaming()
+
+    def _mavsdk_streaming(self) -> bool:
+        if self._offboard is None:
+            return False
+        try:
+            return bool(self._offboard.is_active())
+        except OffboardError as e:
+            log.debug("%s: offboard.is_active failed: %s", self.kind, e)
+            return False
+
+    def _heartbeat_seen(self) -> None:
+        super()._heartbeat_seen()
+        if self._streaming and not self._offboard_wanted and not self._closed:
+            # MAVSDK's own watchdog runs on this HEARTBEAT on its thread: look just after it
+            asyncio.get_running_loop().call_later(0.05, self._keep_prestream)
+
+    def _keep_prestream(self) -> None:
+        """Keep the stream running until OFFBOARD is confirmed, as PX4 needs it before and
+        through every OFFBOARD request (and the pymavlink adapter's stream runs until stopped).
+
+        MAVSDK's OffboardImpl stops its 20 Hz stream at the first HEARTBEAT that does not show
+        OFFBOARD more than 3 s after ``start()`` or the first setpoint; a refused or unconfirmed
+        request (PX4's receiver ACKs ACCEPTED, its commander then refuses) is exactly that, and a
+        retry on the stopped stream fails with MAVSDK's NO_SETPOINT_SET (issue 29). Once OFFBOARD
+        is confirmed a stop is left alone: the vehicle left OFFBOARD (_check_offboard_exit)."""
+        if self._closed or not self._streaming or self._offboard_wanted:
+            return
+        if self._mavsdk_streaming():
+            return
+        self.stream_restarts += 1
+        log.info("%s: MAVSDK stopped its setpoint stream before OFFBOARD: restarting it", self.kind)
+        self._resend_setpoint()
+
+    def _resend_setpoint(self) -> None:
+        try:  # a non-blocking store + one send; MAVSDK's 20 Hz stream (and its grace) restart
+            self._offboard.set_velocity_ned(self._velocity(self._setpoint))
+        except OffboardError as e:
+            log.warning("%s: restarting the stream failed: %s", self.kind, e)
 
     def _velocity(self, sp: VelocitySetpoint) -> VelocityNedYaw:
         yaw_deg = self._yaw_hold_deg if sp.yaw_rad is None else math.degrees(sp.yaw_rad)
@@ -510,6 +550,10 @@ class MavsdkLink(LinkCore):
                 self._setpoint = ZERO_SETPOINT
                 self._stream_started_s = self._clock()
                 await self._apply_setpoint(ZERO_SETPOINT)
+            elif not self._mavsdk_streaming():  # MAVSDK stopped it (a refused request before)
+                self.stream_restarts += 1
+                self._stream_started_s = self._clock()
+                self._resend_setpoint()
             wait = self.options.offboard_prestream_s - (self._clock() - self._stream_started_s)
             if wait > 0:
                 await asyncio.sleep(wait)
@@ -528,7 +572,7 @@ class MavsdkLink(LinkCore):
         super()._setpoint_stale()
 
     async def set_velocity_ned(self, vn_m_s, ve_m_s, vd_m_s, yaw_rad=None):
-        if not self._streaming:
+        if not self._stream_active():
             self._stream_started_s = self._clock()
         return await super().set_velocity_ned(vn_m_s, ve_m_s, vd_m_s, yaw_rad)
 

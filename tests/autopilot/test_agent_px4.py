@@ -114,6 +114,33 @@ async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, c
 
 
 @pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
+async def test_px4_refuses_the_first_offboard_request_agent_retries_with_its_stream(
+    tmp_path, caplog, kind
+):
+    """Issue 29: PX4's commander refuses the first OFFBOARD request (its proof of life did not
+    reach it in time; its receiver had ACKed ACCEPTED). The agent's zero stream keeps running
+    through the refusal and the pause, so the retry enters OFFBOARD: the agent reaches READY
+    (before the fix MAVSDK's retry failed with NO_SETPOINT_SET and the agent held)."""
+    caplog.set_level(logging.INFO)
+    async with flying_agent(tmp_path, kind=kind, faults={"setpoint_loss": 1.0}) as (
+        bridge, link, agent, gcs, run,
+    ):  # fmt: skip
+        await start(agent, gcs, run)
+        await until(lambda: any("offboard refused" in r.getMessage() for r in caplog.records), 40)
+        bridge.set_fault(0, setpoint_loss=0.0)  # the setpoints get through again
+        settled = (Lifecycle.READY, Lifecycle.HOLD)  # HOLD: it gave up on OFFBOARD
+        await until(lambda: agent.s.lifecycle in settled or run.done(), 40.0)
+        assert agent.s.lifecycle is Lifecycle.READY, agent.transitions
+        assert truth_mode(bridge) is FlightMode.OFFBOARD
+        gcs.publish_command(Command(kind=CommandKind.LAND, command_id=next(_ids)))
+        async with asyncio.timeout(30.0):
+            code = await run
+        assert code is ExitCode.LANDED
+    msgs = [r.getMessage() for r in caplog.records]
+    assert not any("NO_SETPOINT_SET" in m or "PX4 refused OFFBOARD" in m for m in msgs)
+
+
+@pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
 async def test_px4_failsafe_leaves_offboard_agent_does_not_fight(tmp_path, caplog, kind):
     """A PX4 failsafe (critical battery, COM_LOW_BAT_ACT = Land) ends OFFBOARD while the agent
     hovers in it: the agent goes passive, never re-enters OFFBOARD or commands Hold."""

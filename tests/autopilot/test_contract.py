@@ -356,3 +356,31 @@ async def test_offboard_refused_without_setpoints_reaching_px4(kind):
         assert truth_mode(bridge) is FlightMode.HOLD
         await link.hold()
         assert not link.setpoint_streaming and truth_mode(bridge) is FlightMode.HOLD
+
+
+async def test_offboard_refused_then_retried_with_the_stream_still_running(kind):
+    """PX4's commander refuses the first OFFBOARD request (its proof of life, the setpoint
+    stream, did not reach it: here dropped on the way; a loaded machine does the same) after its
+    MAVLink receiver already ACKed ACCEPTED. The stream keeps running through the refusal and
+    the pause before a retry (PX4 needs it within COM_OF_LOSS_T of every request), so once the
+    setpoints get through again the retry succeeds without the caller setting one (issue 29:
+    MAVSDK had stopped its own stream 3 s after the refused start(), the retry then failed with
+    NO_SETPOINT_SET)."""
+    async with vehicle(kind) as (bridge, link):
+        await airborne(link)
+        bridge.set_fault(0, setpoint_loss=1.0)
+        await link.set_velocity_ned(0.0, 0.0, 0.0)
+        with pytest.raises(CommandRejected) as e:
+            await link.start_offboard()
+        assert e.value.result in ("TEMPORARILY_REJECTED", "NOT_CONFIRMED")
+        assert truth_mode(bridge) is FlightMode.HOLD
+        bridge.set_fault(0, setpoint_loss=0.0)
+        await asyncio.sleep(1.5)  # the pause before a retry: nobody calls set_velocity_ned
+        c = bridge.commanders[0]
+        assert link.setpoint_streaming
+        assert c.offboard_available(bridge.clock_now()), "the stream stopped after the refusal"
+        await link.start_offboard()
+        assert truth_mode(bridge) is FlightMode.OFFBOARD
+        await fly(link, 0.0, 0.0, 0.0, 1.0)
+        await link.hold()
+        assert not link.setpoint_streaming and truth_mode(bridge) is FlightMode.HOLD
