@@ -123,7 +123,7 @@ async def test_px4_refuses_the_first_offboard_request_agent_retries_with_its_str
     (before the fix MAVSDK's retry failed with NO_SETPOINT_SET and the agent held)."""
     caplog.set_level(logging.INFO)
     async with flying_agent(tmp_path, kind=kind, faults={"setpoint_loss": 1.0}) as (
-        bridge, link, agent, gcs, run,
+        bridge, _link, agent, gcs, run,
     ):  # fmt: skip
         await start(agent, gcs, run)
         await until(lambda: any("offboard refused" in r.getMessage() for r in caplog.records), 40)
