@@ -304,10 +304,52 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         secure=args.secure,
         monitor=args.monitor, record=not args.no_record, status=not args.no_status,
         bridges=args.bridges, agents_per_process=args.agents_per_process,
+        autopilot=args.autopilot, px4_build=args.px4_build,
     )
-    summary = asyncio.run(run_swarm(opts, announce=lambda line: print(line, flush=True)))
+    summary = asyncio.run(_run_swarm_until_signal(opts))
     print_summary(summary)
+    if summary.get("stopped"):
+        return 128 + _STOP_SIGNALS[summary["stopped"]]  # as a shell reports a signal's end
     return 0 if summary["ok"] else 1
+
+
+#: the signals that stop a swarm: the flock lands, then everything the run started stops
+_STOP_SIGNALS = {"SIGTERM": 15, "SIGHUP": 1, "SIGINT": 2}
+
+
+async def _run_swarm_until_signal(opts) -> dict:
+    """``run_swarm`` with SIGTERM / SIGHUP / SIGINT handled: the first lands the flock and stops
+    everything (agents, sim_bridge, PX4) within the landing bound; a second stops everything at
+    once (the run's exit stack still stops each process by its PID)."""
+    import asyncio
+    import signal
+
+    from flockctl.swarm import run_swarm
+
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    holder: dict = {}
+
+    def on_signal(name: str) -> None:
+        sw = holder.get("swarm")
+        if sw is None or sw.stop_requested is not None:
+            task.cancel()  # before the swarm exists, or a second signal: stop at once
+        else:
+            sw.request_stop(name)
+
+    for name in _STOP_SIGNALS:
+        loop.add_signal_handler(getattr(signal, name), on_signal, name)
+    try:
+        return await run_swarm(opts, announce=lambda line: print(line, flush=True),
+                               on_swarm=lambda sw: holder.__setitem__("swarm", sw))
+    except asyncio.CancelledError:
+        sw = holder.get("swarm")
+        reason = sw.stop_requested if sw is not None and sw.stop_requested else "SIGTERM"
+        return {"ok": False, "stopped": reason, "out_dir": str(opts.out_dir),
+                "note": "stopped at once (a second signal): nothing written"}
+    finally:
+        for name in _STOP_SIGNALS:
+            loop.remove_signal_handler(getattr(signal, name))
 
 
 def add_commands(sub: "argparse._SubParsersAction") -> None:
@@ -382,6 +424,12 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--no-record", action="store_true",
                    help="do not record the swarm traffic to <out>/recording.mcap")
     p.add_argument("--no-status", action="store_true", help="no live status on stderr while it runs")
+    p.add_argument("--autopilot", choices=["sim_bridge", "px4"],
+                   help="the vehicles: sim_bridge (built in) or px4 (real PX4 SITL instances, "
+                        "docs/px4_sitl.md); default: the config's [sitl] autopilot, else sim_bridge")
+    p.add_argument("--px4-build", type=Path, metavar="DIR",
+                   help="a PX4 SITL build folder (bin/px4, etc/: PX4-Autopilot's "
+                        "build/px4_sitl_default); default: [sitl] px4_build, else $FLOCKCTL_PX4_BUILD")
     p.set_defaults(func=cmd_swarm)
 
     p = sub.add_parser("keys", help="the swarm's keys: Ed25519 ground-station key, swarm key, TLS")

@@ -109,6 +109,12 @@ class SwarmOptions:
     #: process per agent, as on vehicles; more lets a 2-core machine fly a larger swarm
     #: (docs/performance.md). Agents a fault script addresses always get a process of their own.
     agents_per_process: int = 1
+    #: the vehicles: "sim_bridge" (built in) or "px4" (real PX4 SITL instances from
+    #: ``px4_build``); None: the config's [sitl] autopilot (default sim_bridge)
+    autopilot: str | None = None
+    #: a PX4 SITL build folder (bin/px4, etc/); None: the config's [sitl] px4_build, else the
+    #: FLOCKCTL_PX4_BUILD environment variable (flockctl/sitl/px4.py)
+    px4_build: Path | None = None
 
     @property
     def use_relay(self) -> bool:
@@ -131,6 +137,31 @@ class SwarmOptions:
             raise ValueError("a fault script addresses one bridge's vehicles: use bridges = 1")
         if not isinstance(self.agents_per_process, int) or self.agents_per_process < 1:
             raise ValueError("agents per process must be an integer >= 1")
+        if self.autopilot not in (None, "sim_bridge", "px4"):
+            raise ValueError(f"autopilot must be sim_bridge or px4, not {self.autopilot!r}")
+
+
+def _refuse_on_px4(opts: SwarmOptions, plan: FaultPlan | None) -> None:
+    """What only sim_bridge can do, refused up front on real PX4 (with what to do instead)."""
+    why = []
+    if opts.bridges != 1:
+        why.append("--bridges splits sim_bridge processes")
+    if opts.packet_loss:
+        why.append("--packet-loss is sim_bridge's link loss (PX4 SITL has none)")
+    if opts.sim_args:
+        why.append(f"sim_bridge arguments {list(opts.sim_args)}")
+    if plan is not None and plan.bridge:
+        why.append("the fault file's sim_bridge [[event]] tables timed by t (use t_flock)")
+    if plan is not None:
+        from flockctl.sitl.px4 import px4_failure
+
+        for ev in plan.vehicle_events:
+            try:
+                px4_failure(ev.changes)
+            except ValueError as exc:
+                why.append(str(exc))
+    if why:
+        raise ValueError("not on real PX4 (--autopilot px4): " + "; ".join(why))
 
 
 def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.ndarray:
@@ -244,9 +275,13 @@ class TruthRecorder(asyncio.DatagramProtocol):
             merged.update(snap)
         if any(i not in merged for i in range(self.n)):
             return
-        vs = [merged[i] for i in range(self.n)]
+        self.add_sample(self._latest_t.get(self._primary, msg.t_s), [merged[i] for i in range(self.n)],
+                        msg.t_s)
+
+    def add_sample(self, sim_t: float, vs: list[dict], t_s: float | None = None) -> None:
+        """One snapshot of every vehicle (sim_bridge's truth fields), stamped now."""
         self.wall.append(time.time())
-        self.sim_t.append(self._latest_t.get(self._primary, msg.t_s))
+        self.sim_t.append(sim_t)
         self.pos.append(np.array([v["pos_enu_m"] for v in vs], dtype=float))
         self.vel.append(np.array([v["vel_enu_m_s"] for v in vs], dtype=float))
         self.armed.append(np.array([bool(v["armed"]) for v in vs]))
@@ -254,7 +289,7 @@ class TruthRecorder(asyncio.DatagramProtocol):
         self.failed.append(np.array([bool(v.get("motor_failed", False)) for v in vs]))
         self.modes.append([str(v["mode"]) for v in vs])
         if self.on_sample is not None:
-            self.on_sample(self.wall[-1], {"t_s": msg.t_s, "vehicles": vs})
+            self.on_sample(self.wall[-1], {"t_s": sim_t if t_s is None else t_s, "vehicles": vs})
 
     def latest(self) -> dict[str, Any] | None:
         if not self.wall:
@@ -286,7 +321,11 @@ class Swarm:
         self._stack = contextlib.AsyncExitStack()
         self.bus: ZenohBus | None = None
         self.truth = TruthRecorder(self.n)
+        self.autopilot = opts.autopilot or self.cfg.sitl.autopilot
         self.bridge = None
+        self.bridges: list[Any] = []  # sim_bridge processes (none on real PX4)
+        self.px4 = None  # flockctl.sitl.px4.Px4Fleet on real PX4
+        self.px4_truth = None
         self._log_files: list[Any] = []
         self.observers: list[Any] = []  # called with every bus event the runner drains
         self.phase = "spawning"
@@ -302,6 +341,9 @@ class Swarm:
         self.setpoint_stats: list[dict] | None = None  # sim_bridge's (spstats.py), at the end
         self.restarts: list[tuple[float, int]] = []  # (flock time, agent) of each fault restart
         self._started_at: dict[int, float] = {}  # agent -> UNIX time its process started
+        #: set by a stop request (SIGTERM / SIGHUP / SIGINT in ``flockctl swarm``): the waits of
+        #: the flight end early, the flock lands, then everything the run started stops
+        self.stop_requested: str | None = None
 
     @property
     def zenoh_endpoint(self) -> str:
@@ -314,8 +356,6 @@ class Swarm:
 
     # ---------------------------------------------------------------- set-up
     async def __aenter__(self) -> "Swarm":
-        from sim_bridge.process import BridgeProcess
-
         self.out.mkdir(parents=True, exist_ok=True)
         for d in ("logs", "records", "state"):
             (self.out / d).mkdir(exist_ok=True)
@@ -332,8 +372,45 @@ class Swarm:
                                  spawn[:, 1].min() + 3.0 * k], axis=1)
                 spawn = np.concatenate([spawn, pads])
         (self.out / "spawn.json").write_text(json.dumps(spawn.round(3).tolist()))
-        self.base_port = free_udp_ports(self.n)
         self.zenoh_port = free_tcp_port()
+        if self.opts.faults:
+            self.plan = load_fault_plan(self.opts.faults, self.n)
+        sw = self.cfg.swarm
+        if self.opts.secure:  # keys first: sim_bridge's vehicles sign MAVLink with the swarm's key
+            from flockctl.security import init_keys
+
+            init_keys(self.keys_dir, swarm=sw.name, agents=self.n, tls=False, force=True)
+        if self.autopilot == "px4":
+            await self._start_px4(spawn)
+        else:
+            await self._start_bridges(spawn)
+        zc = ZenohConfig(mode="router", listen=(self.zenoh_endpoint,),
+                         multicast_scouting=False, gossip_scouting=False)
+        guards: dict[str, Any] = {}
+        if self.opts.secure:
+            from flockctl.security import bus_options
+
+            self.cfg = self.cfg.with_(security=self.cfg.security.with_(
+                enabled=True, keys_dir=str(self.keys_dir.resolve()), base_dir=""))
+            guards = bus_options(self.cfg, ground_station=True)
+            self.note(f"security on: keys in {self.keys_dir}")
+        self.bus = await self._stack.enter_async_context(
+            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3, receive_poll_s=RECEIVE_POLL_S,
+                     relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards))
+        if self.opts.record or self.opts.monitor or self.opts.status:
+            from flockctl.gcs.swarm_hook import SwarmGroundStation
+
+            self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
+        self._stack.push_async_callback(self._stop_agents)
+        for group in self.host_groups():  # one id: start_agent, the hook subclasses override
+            await (self.start_agent(group[0]) if len(group) == 1 else self.start_agents(group))
+        return self
+
+    async def _start_bridges(self, spawn: np.ndarray) -> None:
+        """sim_bridge process(es) with the swarm's vehicles; their ground truth to ``truth``."""
+        from sim_bridge.process import BridgeProcess
+
+        self.base_port = free_udp_ports(self.n)
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(lambda: self.truth, local_addr=("127.0.0.1", 0))
         self._stack.callback(transport.close)
@@ -348,19 +425,13 @@ class Swarm:
             "--truth-port", str(truth_port), "--truth-rate", str(1.0 / self.opts.sample_period_s),
             "--seed", str(self.opts.seed), "--log-level", "WARNING",
         ]
-        if self.opts.faults:
-            self.plan = load_fault_plan(self.opts.faults, self.n)
-            if self.plan.bridge:  # sim_bridge gets its own [[event]] tables (timed by t)
-                bridge_faults = self.out / "faults_bridge.json"
-                bridge_faults.write_text(json.dumps(self.plan.bridge))
-                args += ["--faults", str(bridge_faults)]
-        if self.opts.secure:  # keys first: the vehicles sign MAVLink with the swarm's key
-            from flockctl.security import init_keys
-
-            init_keys(self.keys_dir, swarm=sw.name, agents=self.n, tls=False, force=True)
-            if self.opts.link == "pymavlink":  # MAVSDK cannot sign (docs/security.md)
-                key_hex = (self.keys_dir / "mavlink.key").read_text().strip()
-                args += ["--signing-key", key_hex, "--signing-required"]
+        if self.plan is not None and self.plan.bridge:  # its own [[event]] tables (timed by t)
+            bridge_faults = self.out / "faults_bridge.json"
+            bridge_faults.write_text(json.dumps(self.plan.bridge))
+            args += ["--faults", str(bridge_faults)]
+        if self.opts.secure and self.opts.link == "pymavlink":  # MAVSDK cannot sign (security.md)
+            key_hex = (self.keys_dir / "mavlink.key").read_text().strip()
+            args += ["--signing-key", key_hex, "--signing-required"]
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
         args += list(self.opts.sim_args)
@@ -385,27 +456,37 @@ class Swarm:
             for b in self.bridges:
                 await self.bridge_request({"cmd": "fault", "vehicles": "all",
                                            "set": {"api_loss": self.opts.packet_loss}}, bridge=b)
-        zc = ZenohConfig(mode="router", listen=(self.zenoh_endpoint,),
-                         multicast_scouting=False, gossip_scouting=False)
-        guards: dict[str, Any] = {}
-        if self.opts.secure:
-            from flockctl.security import bus_options
 
-            self.cfg = self.cfg.with_(security=self.cfg.security.with_(
-                enabled=True, keys_dir=str(self.keys_dir.resolve()), base_dir=""))
-            guards = bus_options(self.cfg, ground_station=True)
-            self.note(f"security on: keys in {self.keys_dir}")
-        self.bus = await self._stack.enter_async_context(
-            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3, receive_poll_s=RECEIVE_POLL_S,
-                     relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards))
-        if self.opts.record or self.opts.monitor or self.opts.status:
-            from flockctl.gcs.swarm_hook import SwarmGroundStation
+    async def _start_px4(self, spawn: np.ndarray) -> None:
+        """Real PX4 SITL instances (flockctl/sitl/px4.py) at the spawn points, SIH's ground truth
+        sampled into ``truth`` every sample period."""
+        from flockctl.sitl.px4 import GCS_REMOTE, Px4Build, Px4Fleet, Px4Truth, homes_from_spawn
 
-            self.gcs = await self._stack.enter_async_context(SwarmGroundStation(self))
-        self._stack.push_async_callback(self._stop_agents)
-        for group in self.host_groups():  # one id: start_agent, the hook subclasses override
-            await (self.start_agent(group[0]) if len(group) == 1 else self.start_agents(group))
-        return self
+        sitl = self.cfg.sitl
+        _refuse_on_px4(self.opts, self.plan)
+        build_dir = self.opts.px4_build or sitl.px4_build
+        build = Px4Build.at(build_dir) if build_dir else Px4Build.from_env()
+        params = {**sitl.px4_params, **dict(self.opts.px4_params)}
+        datum = self.cfg.swarm.datum
+        self.px4 = Px4Fleet(build, homes_from_spawn(spawn, datum), self.out / "px4", params=params)
+        self._stack.callback(self.px4.kill_now)  # the last resort if the stop below cannot run
+        await self._stack.enter_async_context(self.px4)
+        self.note(f"PX4 SITL: {self.n} instances from {build.root} (pids {self.px4.pids})")
+        self.base_port = 14540  # instance i sends its API link to 14540 + i
+        if self.opts.monitor:
+            self.gcs_port = GCS_REMOTE  # every instance's GCS link
+        self.px4_truth = await self._stack.enter_async_context(Px4Truth(self.n, datum))
+        t_start = time.monotonic()
+
+        async def sample() -> None:
+            while True:
+                snap = self.px4_truth.snapshot()
+                if snap is not None:
+                    self.truth.add_sample(time.monotonic() - t_start, snap)
+                await asyncio.sleep(self.opts.sample_period_s)
+
+        task = asyncio.create_task(sample(), name="swarm-px4-truth")
+        self._stack.callback(task.cancel)
 
     def host_groups(self) -> list[tuple[int, ...]]:
         """The flock's agents by process: ``agents_per_process`` ids a process, in id order, but
@@ -432,6 +513,8 @@ class Swarm:
 
     async def fetch_setpoint_stats(self) -> list[dict] | None:
         """What every vehicle received as setpoints (sim_bridge's spstats), all bridges."""
+        if not self.bridges:  # real PX4: no setpoint statistics
+            return None
         out: list[dict] = []
         try:
             for b in self.bridges:
@@ -470,7 +553,10 @@ class Swarm:
 
     async def start_agents(self, ids: tuple[int, ...]) -> None:
         """One agent process flying ``ids`` (one id: ``flockctl agent`` as on a vehicle)."""
-        cmd = [sys.executable, "-m", "flockctl", "-v", "--log-format", "json", "agent"]
+        from flockctl.sitl.px4 import dies_with_parent
+
+        cmd = [*dies_with_parent(), sys.executable, "-m", "flockctl", "-v", "--log-format", "json",
+               "agent"]
         for i in ids:
             cmd += ["--id", str(i), "--mavlink", f"udpin:127.0.0.1:{self.base_port + i}"]
         cmd += [
@@ -490,8 +576,8 @@ class Swarm:
             cmd += ["--bus-faults", str(self._bus_faults_path(ids[0]))]
         if self.opts.secure:
             cmd += ["--keys", str(self.keys_dir.resolve())]
-            if self.opts.link == "pymavlink":
-                cmd += ["--mavlink-signing"]
+            if self.opts.link == "pymavlink" and self.autopilot == "sim_bridge":
+                cmd += ["--mavlink-signing"]  # PX4 SITL: unsigned (docs/px4_sitl.md)
         for i in ids:
             self._started_at[i] = time.time()
             self.states.pop(i, None)  # the new process's first state is a lifecycle change
@@ -590,12 +676,21 @@ class Swarm:
             for obs in self.observers:
                 obs(ev)
 
-    async def _wait(self, what: str, pred, timeout_s: float) -> bool:
+    def request_stop(self, reason: str) -> None:
+        """End the flight early: the current wait returns, the flock lands (``land``), the run
+        stops what it started. A second request is the caller's to escalate (cancel the run)."""
+        if self.stop_requested is None:
+            self.stop_requested = reason
+            self.note(f"stop requested ({reason}): landing, then stopping everything")
+
+    async def _wait(self, what: str, pred, timeout_s: float, stoppable: bool = True) -> bool:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             self._drain()
             if pred():
                 return True
+            if stoppable and self.stop_requested is not None:
+                return False
             self._collect_exits()
             await asyncio.sleep(0.1)
         self.note(f"timeout waiting for {what}")
@@ -613,11 +708,15 @@ class Swarm:
     async def start(self) -> bool:
         """All agents up -> START -> all hovering in OFFBOARD -> announce the epoch."""
         ok = await self._wait("agents", lambda: len(self.states) >= self.n_flock, self.opts.join_timeout_s)
+        if self.stop_requested is not None:
+            return False
         self.phase = "take-off"
         self.command(CommandKind.START)
         ready = (Lifecycle.READY, Lifecycle.FLOCKING)
         ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n_flock,
                                self.opts.ready_timeout_s)
+        if self.stop_requested is not None:
+            return False  # land() brings down those that took off
         mig = None
         if self.opts.migrate_m_s is not None:
             mig = (float(self.opts.migrate_m_s[0]), float(self.opts.migrate_m_s[1]), 0.0)
@@ -647,6 +746,9 @@ class Swarm:
             if isinstance(ev, HostileSpec):
                 self._start_hostile(ev)
                 continue
+            if isinstance(ev, VehicleEvent) and self.px4_truth is not None:
+                await self._px4_vehicle_event(ev)
+                continue
             if isinstance(ev, VehicleEvent):
                 which = "all" if ev.vehicles is None else list(ev.vehicles)
                 reply = await self.bridge_request({"cmd": "fault", "vehicles": which, "set": ev.changes})
@@ -672,6 +774,19 @@ class Swarm:
             else:
                 for i in ids:
                     await self.agent_event(i, ev.action)
+
+    async def _px4_vehicle_event(self, ev: VehicleEvent) -> None:
+        """A vehicle fault on real PX4: PX4's own failure injection (MAV_CMD_INJECT_FAILURE)."""
+        from flockctl.sitl.px4 import Px4Error, px4_failure
+
+        for i in range(self.n) if ev.vehicles is None else ev.vehicles:
+            for unit, kind in px4_failure(ev.changes):
+                try:
+                    result = await self.px4_truth.inject_failure(i, unit, kind)
+                    what = "accepted" if result == 0 else f"refused (MAV_RESULT {result})"
+                except Px4Error as exc:
+                    what = str(exc)
+                self.note(f"PX4 failure injection {unit} {kind} -> vehicle {i}: {what}")
 
     def _start_hostile(self, spec: HostileSpec) -> None:
         """A hostile Zenoh client with no keys (flockctl/hostile.py), owned by this runner."""
@@ -731,9 +846,9 @@ class Swarm:
             t = self.truth.latest()
             return t is not None and bool(np.all(~t["armed"] & (t["landed"] == ON_GROUND) | t["failed"]))
 
-        ok = await self._wait("landing", all_down, self.opts.land_timeout_s)
+        ok = await self._wait("landing", all_down, self.opts.land_timeout_s, stoppable=False)
         await self._wait("agents exit", lambda: all(p.returncode is not None for p in self.procs.values()),
-                         15.0)
+                         15.0, stoppable=False)
         return ok
 
     # ---------------------------------------------------------------- results
@@ -843,19 +958,30 @@ def _counters(bus) -> dict:
             "rejected": dict(c.rejected)}
 
 
-async def run_swarm(opts: SwarmOptions, announce=None) -> dict:
+async def run_swarm(opts: SwarmOptions, announce=None, on_swarm=None) -> dict:
     """The default script: take off, start, flock ``duration_s``, land; write the outputs.
 
     ``announce(line)``: called once the router is up with ``zenoh: <endpoint>`` (the CLI
-    prints it, so that a monitor or a test can join the run's bus)."""
+    prints it, so that a monitor or a test can join the run's bus). ``on_swarm(sw)``: called with
+    the running ``Swarm`` (the CLI's signal handlers call its ``request_stop``). A stop request
+    cuts the flight short: the flock lands, the outputs are written from what was flown, and
+    ``summary["stopped"]`` names the reason."""
     t0 = time.monotonic()
     async with Swarm(opts) as sw:
+        if on_swarm is not None:
+            on_swarm(sw)
         if announce is not None:
             announce(f"zenoh: {sw.zenoh_endpoint}")
         started = await sw.start()
         await sw.fly(opts.duration_s)
         landed = await sw.land()
         await sw.fetch_setpoint_stats()
+    if sw.epoch is None or not sw.truth.wall:  # stopped (or failed) before the flock started
+        summary = {"ok": False, "stopped": sw.stop_requested, "wall_s": time.monotonic() - t0,
+                   "out_dir": str(sw.out), "events": [e for _, e in sw.events_log],
+                   "agent_exit_codes": {str(k): v for k, v in sw.exit_codes.items()}}
+        (sw.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
+        return summary
     res, extra = sw.result()
     if sw.plan is not None:  # --faults: the chaos report (docs/reliability.md)
         from flockctl.chaos import write_report
@@ -869,6 +995,9 @@ async def run_swarm(opts: SwarmOptions, announce=None) -> dict:
     summary["ok"] = bool(started and landed and extra["all_landed"] and not crashed)
     if "chaos" in extra:  # a fault run is judged by its must-holds (killed agents, dead motors)
         summary["ok"] = bool(started and extra["chaos"]["ok"])
+    summary["stopped"] = sw.stop_requested
+    if sw.stop_requested is not None:
+        summary["ok"] = False  # not the flight that was asked for
     summary["wall_s"] = time.monotonic() - t0
     summary["out_dir"] = str(sw.out)
     if sw.gcs is not None and sw.gcs.recorder is not None:
@@ -886,6 +1015,10 @@ def _json(o):
 
 
 def print_summary(summary: dict) -> None:
+    if "results" not in summary:  # stopped before the flock flew
+        print(f"flockctl swarm: stopped before the flock started ({summary.get('stopped')}); "
+              f"outputs in {summary.get('out_dir')}/")
+        return
     r, x = summary["results"], summary.get("extra", {})
     print(f"flockctl swarm: {x.get('vehicles')} vehicles, {x.get('law')} law, link {x.get('link')}, "
           f"{summary['config']['duration_s']:g} s flocking ({summary.get('wall_s', 0):.0f} s wall)")
@@ -916,4 +1049,6 @@ def print_summary(summary: dict) -> None:
     if summary.get("recording"):
         print(f"  recording                           {summary['recording']} "
               f"(flockctl replay {summary.get('out_dir')}/{summary['recording']})")
+    if summary.get("stopped"):
+        print(f"  stopped early                       {summary['stopped']} (landed, then stopped)")
     print(f"  result: {'OK' if summary['ok'] else 'NOT OK'}   outputs in {summary.get('out_dir')}/")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import shutil
 import sys
 from typing import Any
 
@@ -24,7 +25,9 @@ class BridgeProcess:
         self.ready: dict[str, Any] = {}
 
     async def __aenter__(self) -> BridgeProcess:
+        setpriv = shutil.which("setpriv")  # the bridge stops even if its parent is killed outright
         self.proc = await asyncio.create_subprocess_exec(
+            *([setpriv, "--pdeathsig", "TERM", "--"] if setpriv else []),
             sys.executable,
             "-m",
             "sim_bridge",

@@ -151,6 +151,39 @@ class SafetyParams:
             raise ParameterError("breach_distance_m", "must be smaller than guard_distance_m")
 
 
+AUTOPILOTS = ("sim_bridge", "px4")
+
+
+@dataclass(frozen=True)
+class SitlParams:
+    """``[sitl]``: what ``flockctl swarm`` flies (agents ignore it; docs/px4_sitl.md).
+
+    ``autopilot``: ``sim_bridge`` (the built-in simulator) or ``px4`` (real PX4 SITL instances
+    from ``px4_build``, a PX4 SITL build folder, relative to the config file; empty: the
+    ``FLOCKCTL_PX4_BUILD`` environment variable). ``px4_params``: PX4 parameters every instance
+    gets at boot (name -> number).
+    """
+
+    autopilot: str = "sim_bridge"
+    px4_build: str = ""
+    px4_params: Any = None  # {NAME: number}
+
+    def __post_init__(self) -> None:
+        if self.autopilot not in AUTOPILOTS:
+            raise ParameterError("autopilot", f"must be one of {', '.join(AUTOPILOTS)}, "
+                                 f"not {self.autopilot!r}")
+        params = {} if self.px4_params is None else self.px4_params
+        if not isinstance(params, dict):
+            raise ParameterError("px4_params", "must be a table of PX4 parameter = number")
+        for name, value in params.items():
+            if not (isinstance(name, str) and name.isupper() and name.replace("_", "").isalnum()):
+                raise ParameterError("px4_params", f"{name!r} is not a PX4 parameter name")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value):
+                raise ParameterError("px4_params", f"{name} must be a finite number, not {value!r}")
+        object.__setattr__(self, "px4_params", dict(params))
+
+
 @dataclass(frozen=True)
 class AgentConfig:
     """Everything an agent needs; ``agent_id`` and the MAVLink URL come from the command line."""
@@ -165,6 +198,7 @@ class AgentConfig:
     preflight: Any = None  # flockctl.preflight.PreflightParams
     nav: Any = None  # NavParams (TOML section [nav]); every agent of a swarm must use the same
     security: Any = None  # flockctl.security.SecurityParams (TOML section [security])
+    sitl: SitlParams = field(default_factory=SitlParams)  # [sitl]: flockctl swarm only
 
     def __post_init__(self) -> None:
         from flockctl.autopilot import LinkOptions
@@ -206,7 +240,7 @@ class AgentConfig:
 LINK_DEFAULTS = {"setpoint_timeout_s": 1.0}
 
 SECTIONS = ("swarm", "agent", "model", "field", "safety", "zenoh", "link", "nav", "preflight",
-            "security")
+            "security", "sitl")
 
 
 def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentConfig:
@@ -257,8 +291,12 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
         raise ConfigError("unknown key (set by the loader)", key="security.base_dir", file=file)
     sec_tab["base_dir"] = str(Path(file).parent) if file else ""
     security = build(SecurityParams, sec_tab, section="security", file=file)
+    sitl_tab = dict(data.get("sitl", {}))
+    if sitl_tab.get("px4_build") and file:  # relative to the config file, as keys_dir is
+        sitl_tab["px4_build"] = str(Path(file).parent / Path(sitl_tab["px4_build"]).expanduser())
+    sitl = build(SitlParams, sitl_tab, section="sitl", file=file)
     cfg = AgentConfig(swarm=swarm, agent=agent, model=model, field_=fld, safety=safety,
-                      zenoh=zen, link=link, nav=nav, preflight=pre, security=security)
+                      zenoh=zen, link=link, nav=nav, preflight=pre, security=security, sitl=sitl)
     check_flight_bounds(cfg, file)
     return cfg
 

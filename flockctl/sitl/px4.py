@@ -110,6 +110,14 @@ class Px4Build:
         return cls.at(value)
 
 
+def dies_with_parent() -> list[str]:
+    """A command prefix that gives the child the parent-death signal SIGTERM (util-linux
+    ``setpriv``), so that it stops even when its parent is killed outright (SIGKILL, OOM);
+    empty where ``setpriv`` is missing (the parent's own stop paths still stop it)."""
+    setpriv = shutil.which("setpriv")
+    return [setpriv, "--pdeathsig", "TERM", "--"] if setpriv else []
+
+
 def api_url(i: int) -> str:
     """The MAVLink URL an agent flies instance ``i`` with."""
     return f"udpin:127.0.0.1:{API_REMOTE_BASE + i}"
@@ -236,10 +244,7 @@ class Px4Fleet:
                    PX4_HOME_LAT=f"{lat:.9f}", PX4_HOME_LON=f"{lon:.9f}", PX4_HOME_ALT=f"{alt:.3f}")
         for name, value in self.params.items():
             env[f"PX4_PARAM_{name}"] = f"{value:g}" if isinstance(value, float) else str(value)
-        cmd = [str(self.build.px4), "-i", str(i), "-d", str(self.build.etc)]
-        setpriv = shutil.which("setpriv")
-        if setpriv:  # the instance dies with us, even if we are killed (SIGKILL)
-            cmd = [setpriv, "--pdeathsig", "TERM", "--", *cmd]
+        cmd = [*dies_with_parent(), str(self.build.px4), "-i", str(i), "-d", str(self.build.etc)]
         logf = self.log_path(i).open("wb")  # closed in stop()
         self._logs.append(logf)
         proc = await asyncio.create_subprocess_exec(
@@ -431,6 +436,21 @@ class Px4Truth:
                            f"in {timeout_s:g} s")
         finally:
             link.acks.pop(cmd, None)
+
+
+def px4_failure(changes: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """A fault file's vehicle event (sim_bridge's fields) as PX4 failure injections
+    ``[(unit, kind)]``; ValueError naming what PX4 cannot inject."""
+    out: list[tuple[str, str]] = []
+    for key, value in changes.items():
+        if key == "gps" and value in ("lost", "ok"):
+            out.append(("gps", "off" if value == "lost" else "ok"))
+        elif key == "motor_failure" and isinstance(value, bool):
+            out.append(("motor", "off" if value else "ok"))
+        else:
+            raise ValueError(f"vehicle fault {key} = {value!r} has no PX4 failure injection "
+                             "(PX4: gps = \"lost\" / \"ok\", motor_failure = true / false)")
+    return out
 
 
 def homes_from_spawn(spawn_enu_m: np.ndarray, datum: Datum) -> list[tuple[float, float, float]]:
