@@ -24,7 +24,7 @@ def test_three_vehicles_take_off_flock_migrate_and_land(px4_build, tmp_path):
     cmd = [sys.executable, "-m", "flockctl", "swarm", "--autopilot", "px4", "--px4-build",
            str(px4_build.root), "--vehicles", "3", "--duration", "35", "--migrate", "1,0",
            "--no-plots", "--no-status", "--out", str(out)]
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     x, r = summary["extra"], summary["results"]
@@ -50,6 +50,7 @@ def test_sigterm_mid_flight_lands_and_stops_every_px4(px4_build, tmp_path):
     assert len(px4) == 2, "the run's PX4 instances were not found among its processes"
     assert code == 128 + signal.SIGTERM
     assert summary["stopped"] == "SIGTERM" and summary["extra"]["all_landed"]
+    assert took < 120.0
     left = [p for p in started if alive(p)]
     for p in left:
         os.kill(p, signal.SIGKILL)
