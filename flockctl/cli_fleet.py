@@ -304,7 +304,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         secure=args.secure,
         monitor=args.monitor, record=not args.no_record, status=not args.no_status,
         bridges=args.bridges, agents_per_process=args.agents_per_process,
-        autopilot=args.autopilot, px4_build=args.px4_build,
+        autopilot=args.autopilot, px4_build=args.px4_build, allow_overload=args.allow_overload,
     )
     summary = asyncio.run(_run_swarm_until_signal(opts))
     print_summary(summary)
@@ -410,9 +410,13 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--bridges", type=int, default=1,
                    help="sim_bridge processes to split the vehicles over (--first-id ranges; "
                         "docs/sim_bridge.md)")
-    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
-                   help="host K agents in each agent process (default 1, as on vehicles): a large "
-                        "SITL swarm on few cores (docs/performance.md)")
+    p.add_argument("--agents-per-process", type=int, metavar="K",
+                   help="host K agents in each agent process; default: chosen for this host (one "
+                        "a process, as on vehicles, while that holds real time; else one process "
+                        "per core; docs/performance.md)")
+    p.add_argument("--allow-overload", action="store_true",
+                   help="fly a requested --agents-per-process even where it is predicted not to "
+                        "hold real time")
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
                    help="Zenoh state relay (one digest per 50 ms instead of N states): auto = on above 10 vehicles")
     p.add_argument("--no-plots", action="store_true")

@@ -33,6 +33,8 @@ import msgspec
 import numpy as np
 
 from flockctl.agent import load_agent_config
+from flockctl.errors import ConfigError
+from flockctl.sitl.hosting import host_health, plan_hosting
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
 from flockctl.sim import SimConfig, SimResult, write_outputs
@@ -107,8 +109,11 @@ class SwarmOptions:
     sim_args: tuple[str, ...] = ()
     #: agents hosted per process (``flockctl agent --id A --mavlink U --id B ...``): 1 = one
     #: process per agent, as on vehicles; more lets a 2-core machine fly a larger swarm
-    #: (docs/performance.md). Agents a fault script addresses always get a process of their own.
-    agents_per_process: int = 1
+    #: (docs/performance.md). None: chosen for the host (flockctl/sitl/hosting.py). Agents a
+    #: fault script addresses always get a process of their own.
+    agents_per_process: int | None = None
+    #: fly a requested hosting even where it is predicted not to hold real time
+    allow_overload: bool = False
     #: the vehicles: "sim_bridge" (built in) or "px4" (real PX4 SITL instances from
     #: ``px4_build``); None: the config's [sitl] autopilot (default sim_bridge)
     autopilot: str | None = None
@@ -135,7 +140,8 @@ class SwarmOptions:
             raise ValueError("bridges must be an integer in 1..vehicles")
         if self.bridges > 1 and self.faults:
             raise ValueError("a fault script addresses one bridge's vehicles: use bridges = 1")
-        if not isinstance(self.agents_per_process, int) or self.agents_per_process < 1:
+        if self.agents_per_process is not None and (
+                not isinstance(self.agents_per_process, int) or self.agents_per_process < 1):
             raise ValueError("agents per process must be an integer >= 1")
         if self.autopilot not in (None, "sim_bridge", "px4"):
             raise ValueError(f"autopilot must be sim_bridge or px4, not {self.autopilot!r}")
@@ -161,7 +167,7 @@ def _refuse_on_px4(opts: SwarmOptions, plan: FaultPlan | None) -> None:
             except ValueError as exc:
                 why.append(str(exc))
     if why:
-        raise ValueError("not on real PX4 (--autopilot px4): " + "; ".join(why))
+        raise ConfigError("not on real PX4 (--autopilot px4): " + "; ".join(why), key="autopilot")
 
 
 def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.ndarray:
@@ -326,6 +332,10 @@ class Swarm:
         self.bridges: list[Any] = []  # sim_bridge processes (none on real PX4)
         self.px4 = None  # flockctl.sitl.px4.Px4Fleet on real PX4
         self.px4_truth = None
+        self.hosting = plan_hosting(self.n_flock, requested=opts.agents_per_process,
+                                    autopilot=self.autopilot, allow_overload=opts.allow_overload)
+        if self.hosting.verdict == "refuse":
+            raise ConfigError(self.hosting.describe(), key="agents_per_process")
         self._log_files: list[Any] = []
         self.observers: list[Any] = []  # called with every bus event the runner drains
         self.phase = "spawning"
@@ -492,7 +502,7 @@ class Swarm:
         """The flock's agents by process: ``agents_per_process`` ids a process, in id order, but
         every agent a fault script addresses (kill, restart, mute, bus faults) alone, since its
         events are signals to its process."""
-        k = self.opts.agents_per_process
+        k = self.opts.agents_per_process or self.hosting.agents_per_process
         alone: set[int] = set()
         if k > 1 and self.plan is not None:
             for ev in self.plan.agent_events:
@@ -944,7 +954,14 @@ class Swarm:
             "events": [[round(t, 2) if math.isfinite(t) else None, e] for t, e in self.events_log],
             "bus_counters": _counters(self.bus),
             "truth_samples": len(self.truth.wall),
+            "hosting": {"agents_per_process": self.opts.agents_per_process
+                        or self.hosting.agents_per_process,
+                        "predicted_share": round(self.hosting.predicted_share, 3),
+                        "cores": self.hosting.cores, "verdict": self.hosting.verdict},
         }
+        health = host_health(self.out / "records", self.cfg.agent.control_rate_hz)
+        if health is not None:
+            extra["host_health"] = health.as_dict()
         res.extra = extra
         return res, extra
 
@@ -967,9 +984,12 @@ async def run_swarm(opts: SwarmOptions, announce=None, on_swarm=None) -> dict:
     cuts the flight short: the flock lands, the outputs are written from what was flown, and
     ``summary["stopped"]`` names the reason."""
     t0 = time.monotonic()
-    async with Swarm(opts) as sw:
-        if on_swarm is not None:
-            on_swarm(sw)
+    sw = Swarm(opts)
+    if announce is not None:
+        announce(sw.hosting.describe())
+    if on_swarm is not None:
+        on_swarm(sw)
+    async with sw:
         if announce is not None:
             announce(f"zenoh: {sw.zenoh_endpoint}")
         started = await sw.start()
@@ -1049,6 +1069,13 @@ def print_summary(summary: dict) -> None:
     if summary.get("recording"):
         print(f"  recording                           {summary['recording']} "
               f"(flockctl replay {summary.get('out_dir')}/{summary['recording']})")
+    health = x.get("host_health")
+    if health and health["degraded"]:
+        print(f"  the host could not keep up          {'; '.join(health['findings'])}")
+        h = x.get("hosting", {})
+        print(f"                                      (hosting {h.get('agents_per_process')} a "
+              f"process, predicted {100 * h.get('predicted_share', 0):.0f} % of "
+              f"{h.get('cores')} cores; docs/performance.md)")
     if summary.get("stopped"):
         print(f"  stopped early                       {summary['stopped']} (landed, then stopped)")
     print(f"  result: {'OK' if summary['ok'] else 'NOT OK'}   outputs in {summary.get('out_dir')}/")
