@@ -153,7 +153,8 @@ def record_figures(records_dir: Path, n: int, t_from_s: float, t_to_s: float, ra
 async def fly_one(n: int, duration_s: float, out: Path, seed: int, relay: bool | None = None,
                   per_process: int = 1) -> dict:
     opts = SwarmOptions(vehicles=n, duration_s=duration_s, out_dir=out, seed=seed, plots=False,
-                        relay=relay, agents_per_process=per_process)
+                        relay=relay, agents_per_process=per_process,
+                        allow_overload=True)
     t_wall = time.monotonic()
     async with Swarm(opts) as sw:
         started = await sw.start()
