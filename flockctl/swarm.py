@@ -723,10 +723,20 @@ class Swarm:
         self.phase = "take-off"
         self.command(CommandKind.START)
         ready = (Lifecycle.READY, Lifecycle.FLOCKING)
-        ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n_flock,
+        # an agent that gave up (PX4 refused OFFBOARD on every try: HOLD; arming: FAULT) is not
+        # waited for until ready_timeout_s: the flock starts without it, RESUME brings it in
+        gave_up = (Lifecycle.HOLD, Lifecycle.FAULT)
+        ok &= await self._wait("ready", lambda: self.lifecycle_count(*ready) >= self.n_flock
+                               or (self.lifecycle_count(*ready) > 0
+                                   and self.lifecycle_count(*ready, *gave_up) >= self.n_flock),
                                self.opts.ready_timeout_s)
         if self.stop_requested is not None:
             return False  # land() brings down those that took off
+        held = sorted(i for i, st in self.states.items() if st.lifecycle in gave_up)
+        if held:
+            ok = False
+            self.note(f"agents {held} gave up (HOLD / FAULT, e.g. PX4 refused OFFBOARD): the flock "
+                      "starts without them; RESUME (flockctl gcs resume --target ID) brings one in")
         mig = None
         if self.opts.migrate_m_s is not None:
             mig = (float(self.opts.migrate_m_s[0]), float(self.opts.migrate_m_s[1]), 0.0)
