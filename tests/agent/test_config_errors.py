@@ -24,6 +24,7 @@ from flockctl.errors import ConfigError
     (b"[security]\nmax_neighbors = 1000000\n", "security.max_neighbors", "integer"),
     (b"[security]\nenabled = 1\n", "security.enabled", "true or false"),
     (b"[security]\nbase_dir = '/'\n", "security.base_dir", "unknown"),
+    (b"[agent]\noffboard_retries = 50\n", "agent.offboard_retries", "integer 0..10"),
 ])
 def test_config_error_names_key_and_file(tmp_path, text, key, words):
     f = tmp_path / "swarm.toml"
