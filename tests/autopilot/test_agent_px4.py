@@ -89,9 +89,11 @@ async def test_px4_refuses_to_arm_agent_stays_on_ground_and_says_why(tmp_path, c
     assert "ekf2 not ready" in refused[0]  # PX4's own reason, from its STATUSTEXT
 
 
-async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, caplog):
+@pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
+async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, caplog, kind):
+    """Refused on every try: offboard_retries (3) retries with the stream running, then Hold."""
     caplog.set_level(logging.INFO)
-    async with flying_agent(tmp_path, faults={"setpoint_loss": 1.0}) as (
+    async with flying_agent(tmp_path, kind=kind, faults={"setpoint_loss": 1.0}) as (
         bridge, link, agent, gcs, run,
     ):  # fmt: skip
         await start(agent, gcs, run)
@@ -104,6 +106,8 @@ async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, c
         await until(lambda: not link.setpoint_streaming, 5.0)
         tr = bridge.truth()
         assert tr.armed[0] and tr.pos_enu_m[0, 2] > 1.0 and truth_mode(bridge) is FlightMode.HOLD
+        retried = [r for r in caplog.records if "offboard refused" in r.getMessage()]
+        assert len(retried) == agent.cfg.agent.offboard_retries == 3  # bounded
         await asyncio.sleep(2.0)  # passive: no retry storm, no OFFBOARD attempt
         assert truth_mode(bridge) is FlightMode.HOLD and not link.setpoint_streaming
         gcs.publish_command(Command(kind=CommandKind.LAND, command_id=next(_ids)))
