@@ -156,14 +156,17 @@ class PreflightParams:
 MAV_AUTOPILOT_PX4 = 12
 _FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS", 5: "RTK float",
               6: "RTK fixed", 7: "static", 8: "PPP"}
-# ESTIMATOR_STATUS_FLAGS
+# ESTIMATOR_STATUS_FLAGS, as PX4 v1.16's EKF2 fills them (docs/field.md, "The EKF check")
 EKF_ATTITUDE, EKF_VEL_HORIZ, EKF_VEL_VERT, EKF_POS_REL, EKF_POS_ABS, EKF_POS_VERT = 1, 2, 4, 8, 16, 32
-EKF_CONST_POS, EKF_GPS_GLITCH, EKF_ACCEL_ERROR = 128, 1024, 2048
+EKF_CONST_POS, EKF_PRED_POS_REL, EKF_PRED_POS_ABS = 128, 256, 512
+EKF_GPS_GLITCH, EKF_ACCEL_ERROR = 1024, 2048
 _EKF_NEEDED = {EKF_ATTITUDE: "attitude", EKF_VEL_HORIZ: "horizontal velocity",
                EKF_VEL_VERT: "vertical velocity", EKF_POS_REL: "relative position",
                EKF_POS_ABS: "absolute position", EKF_POS_VERT: "altitude"}
-_EKF_BAD = {EKF_CONST_POS: "constant-position mode (no aiding)", EKF_GPS_GLITCH: "GPS glitch",
-            EKF_ACCEL_ERROR: "accelerometer error"}
+_EKF_BAD = {EKF_GPS_GLITCH: "GPS glitch", EKF_ACCEL_ERROR: "accelerometer error"}
+# EKF2 sets CONST_POS at rest on the ground (the land detector's zero-motion aiding) whether or
+# not GNSS is fused; PRED_POS_HORIZ_ABS says an absolute horizontal source (GNSS) is fused now.
+_EKF_AIDED = EKF_PRED_POS_ABS
 _SYS_AHRS, _SYS_GPS = 0x200000, 0x20
 PARAMS = ("COM_OBL_RC_ACT", "COM_OF_LOSS_T", "NAV_DLL_ACT", "GF_ACTION", "GF_MAX_HOR_DIST",
           "GF_MAX_VER_DIST", "MIS_TAKEOFF_ALT", "COM_DISARM_LAND")
@@ -333,16 +336,20 @@ def judge_ekf(flags: int | None, accuracy_m: float, sensors_health: int | None, 
         return Check("ekf", Level.WARN, "no ESTIMATOR_STATUS (SYS_STATUS: AHRS and GPS healthy)")
     missing = [n for bit, n in _EKF_NEEDED.items() if not flags & bit]
     bad = [n for bit, n in _EKF_BAD.items() if flags & bit]
+    if not flags & _EKF_AIDED:  # no GNSS fused: constant position (at rest) or dead reckoning
+        bad.insert(0, "constant-position mode, no horizontal aiding (GNSS not fused)"
+                   if flags & EKF_CONST_POS else "no horizontal aiding (GNSS not fused: dead reckoning)")
     if missing or bad:
         what = "; ".join(x for x in (("no " + ", ".join(missing)) if missing else "", ", ".join(bad)) if x)
         return Check("ekf", Level.FAIL, f"estimator: {what} (flags 0x{flags:x})")
+    rest = ", at rest (constant-position bit set with GNSS fused)" if flags & EKF_CONST_POS else ""
     if not math.isfinite(accuracy_m) or accuracy_m > p.max_pos_accuracy_m:
         return Check("ekf", Level.FAIL, f"horizontal position accuracy {accuracy_m:.2f} m "
                      f"(> {p.max_pos_accuracy_m:g} m)")
     if accuracy_m > p.warn_pos_accuracy_m:
         return Check("ekf", Level.WARN, f"healthy, horizontal position accuracy {accuracy_m:.2f} m "
-                     f"(> {p.warn_pos_accuracy_m:g} m)")
-    return Check("ekf", Level.PASS, f"healthy, horizontal position accuracy {accuracy_m:.2f} m")
+                     f"(> {p.warn_pos_accuracy_m:g} m){rest}")
+    return Check("ekf", Level.PASS, f"healthy, horizontal position accuracy {accuracy_m:.2f} m{rest}")
 
 
 def judge_datum(distance_m: float, alt_diff_m: float, cfg: Any, p: PreflightParams) -> Check:

@@ -103,13 +103,18 @@ _RATE_CTL, _ATT_CTL, _YAW_CTL, _Z_CTL, _XY_CTL, _MOTORS = (
     0x8000,
 )
 _AHRS, _BATTERY, _PREARM, _EXT = 0x200000, 0x2000000, 0x10000000, 0x80000000
+_LANDED_ON_GROUND = 1  # EXTENDED_SYS_STATE.landed_state (px4.LANDED_ON_GROUND)
 _SENSORS = _GYRO | _ACCEL | _MAG | _BARO | _GPS | _AHRS | _BATTERY
 _CONTROLS = _RATE_CTL | _ATT_CTL | _YAW_CTL | _Z_CTL | _XY_CTL | _MOTORS
 _NAN = math.nan
-# ESTIMATOR_STATUS flags: attitude, velocity (horizontal, vertical), position (horizontal
-# relative and absolute, vertical absolute), predicted horizontal position (relative, absolute)
-_EKF_OK = 0x1 | 0x2 | 0x4 | 0x8 | 0x10 | 0x20 | 0x100 | 0x200
-_EKF_NO_GPS = 0x1 | 0x4 | 0x20 | 0x80  # attitude and height only; CONST_POS_MODE
+# ESTIMATOR_STATUS flags as PX4 v1.16's EKF2 reports them (measured on PX4 SIH; docs/sim_bridge.md):
+# GNSS fused, flying: attitude, velocity (horizontal, vertical), position (horizontal relative and
+# absolute, vertical absolute, above ground), predicted horizontal position (relative, absolute)
+# = 0x37f; without GNSS only attitude, vertical velocity and the heights remain = 0x65. On the
+# ground at rest EKF2 adds CONST_POS_MODE (its zero-motion aiding), GNSS or not: 0x3ff / 0xe5.
+_EKF_OK = 0x1 | 0x2 | 0x4 | 0x8 | 0x10 | 0x20 | 0x40 | 0x100 | 0x200
+_EKF_NO_GPS = 0x1 | 0x4 | 0x20 | 0x40
+_EKF_AT_REST = 0x80  # CONST_POS_MODE
 
 
 class Snapshot:
@@ -514,6 +519,8 @@ def build_message(
     if msgid == 230:
         acc = bridge.estimator_accuracy_m(i)
         flags = _EKF_OK if gps_ok else _EKF_NO_GPS
+        if cmd.landed_state == _LANDED_ON_GROUND and bridge.dyn.state.on_ground[i]:
+            flags |= _EKF_AT_REST
         return cls, [snap.time_usec, 0.1, 0.2, 0.1, 0.1, 0.0, 0.0, acc, 1.5 * acc, flags]
     if msgid == 85:
         sp = snap.sp_local[i]

@@ -87,10 +87,14 @@ async def test_healthy_vehicle_passes_and_reports_the_parameter_the_agent_will_s
     cfg = agent_cfg()
     async with vehicle() as (_, link):
         report = await preflight(cfg, link)
+        flags = link.telemetry().ekf_flags
     assert report.ok and report.exit_code() == 0, report.lines()
     passed = items(report, Level.PASS)
     assert passed["autopilot"] == "PX4 v1.16.0"
     assert "healthy" in passed["ekf"] and "m from the datum" in passed["datum"]
+    # on the ground at rest, as PX4 v1.16: the constant-position bit with GNSS fused passes
+    assert flags & 0x80 and flags & 0x200, hex(flags)
+    assert "at rest" in passed["ekf"]
     assert passed["zenoh id"].startswith("agent id 1 free")
     # stock PX4 COM_OBL_RC_ACT = 0: reported first, with the value the agent will set and why
     warn = items(report, Level.WARN)
@@ -263,13 +267,35 @@ def test_gnss_needs_rtk_when_required():
 
 def test_ekf_flags_and_accuracy():
     p = PreflightParams()
-    ok = 1 | 2 | 4 | 8 | 16 | 32
+    ok = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512  # PX4 sets PRED_POS_HORIZ_REL/ABS while GNSS is fused
     assert judge_ekf(ok, 0.1, None, True, p).level is Level.PASS
     assert judge_ekf(ok, 0.9, None, True, p).level is Level.WARN
     assert judge_ekf(ok, 3.0, None, True, p).level is Level.FAIL
     glitch = judge_ekf(ok | 1024, 0.1, None, True, p)
     assert glitch.level is Level.FAIL and "GPS glitch" in glitch.detail
     assert "absolute position" in judge_ekf(ok & ~16, 0.1, None, True, p).detail
+
+
+def test_ekf_flags_as_real_px4_v116_reports_them():
+    """Flags measured on PX4 v1.16.0 SIH (docs/field.md): EKF2 sets CONST_POS_MODE (0x80)
+    whenever it is at rest on the ground, GNSS fused or not; what tells the two apart is
+    PRED_POS_HORIZ_ABS (0x200, an absolute horizontal source such as GNSS fused now)."""
+    p = PreflightParams()
+    at_rest = judge_ekf(0x3FF, 0.29, None, True, p)  # on the ground, 3D fix, 10 satellites
+    assert at_rest.level is Level.PASS, at_rest.detail
+    assert "at rest" in at_rest.detail
+    flying = judge_ekf(0x37F, 0.28, None, True, p)  # hovering at 5 m
+    assert flying.level is Level.PASS and "at rest" not in flying.detail
+    # GNSS lost at rest: the fake position makes the accuracy 0.01-0.02 m, the flags still fail
+    lost = judge_ekf(0xE5, 0.02, None, True, p)
+    assert lost.level is Level.FAIL
+    assert "constant-position mode, no horizontal aiding (GNSS not fused)" in lost.detail
+    assert "no horizontal velocity" in lost.detail and "0xe5" in lost.detail
+    for flags in (0x3E5, 0x365, 0x65, 0x25, 0x4E5):  # GNSS lost in flight, landing, GNSS back
+        assert judge_ekf(flags, 0.5, None, True, p).level is Level.FAIL, hex(flags)
+    # no GNSS fused but every other bit set (dead reckoning): no horizontal aiding
+    dead = judge_ekf(0x37F & ~0x300, 0.5, None, True, p)
+    assert dead.level is Level.FAIL and "dead reckoning" in dead.detail
 
 
 def test_datum_and_clock_thresholds():

@@ -70,6 +70,28 @@ async def test_arming_rules_and_takeoff_altitude_semantics(ports, raw_client_fac
         assert not bridge.truth().armed[0]
 
 
+async def test_estimator_status_flags_as_px4_reports_them(ports, raw_client_factory):
+    """ESTIMATOR_STATUS.flags as real PX4 v1.16 (SIH) reports them (docs/sim_bridge.md): 0x3ff on
+    the ground at rest with GNSS fused (EKF2 sets CONST_POS_MODE at rest, GNSS or not), 0x37f in
+    the air, 0x65 in the air without GNSS (no horizontal velocity, position or aiding), 0xe5 at
+    rest without GNSS. (Before: 0x33f with GNSS anywhere, 0xa5 without it.)"""
+    base = ports(1)
+    async with SimBridge(_cfg(base)) as bridge:
+        cl = raw_client_factory(base)
+        await cl.heartbeat_of(1)
+        await cl.wait_type("ESTIMATOR_STATUS", flags=0x3FF)
+        bridge.set_fault(0, gps="lost")
+        await cl.wait_type("ESTIMATOR_STATUS", flags=0xE5)
+        bridge.set_fault(0, gps="ok")
+        await cl.wait_type("ESTIMATOR_STATUS", flags=0x3FF)
+        assert (await cl.command(1, 22, NAN, 0, 0, NAN, NAN, NAN, HOME_ALT + 3.0)).result == 0
+        assert (await cl.command(1, 400, 1)).result == 0
+        await cl.wait_mode(1, HOLD, 20)
+        await cl.wait_type("ESTIMATOR_STATUS", flags=0x37F)
+        bridge.set_fault(0, gps="lost")
+        await cl.wait_type("ESTIMATOR_STATUS", flags=0x65)
+
+
 async def test_arm_in_offboard_needs_stream_and_flight_termination(ports, raw_client_factory):
     base = ports(1)
     async with SimBridge(_cfg(base)) as bridge:
