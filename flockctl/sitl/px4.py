@@ -58,7 +58,7 @@ DEFAULT_PARAMS: dict[str, float] = {"SDLOG_MODE": -1}
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_CMD_INJECT_FAILURE = 420
 #: MAVLink FAILURE_UNIT / FAILURE_TYPE values PX4 v1.16 handles in SITL (see docs/px4_sitl.md)
-FAILURE_UNIT = {"gps": 7, "motor": 101}
+FAILURE_UNIT = {"gps": 4, "motor": 101}  # FAILURE_UNIT_SENSOR_GPS, FAILURE_UNIT_SYSTEM_MOTOR
 FAILURE_TYPE = {"ok": 0, "off": 1}
 #: MAV_LANDED_STATE as sim_bridge's ground truth reports it
 ON_GROUND, IN_AIR = 1, 2
