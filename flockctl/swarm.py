@@ -786,17 +786,17 @@ class Swarm:
                     await self.agent_event(i, ev.action)
 
     async def _px4_vehicle_event(self, ev: VehicleEvent) -> None:
-        """A vehicle fault on real PX4: PX4's own failure injection (MAV_CMD_INJECT_FAILURE)."""
+        """A vehicle fault on real PX4 (Px4Truth.vehicle_fault: PX4's failure injection, or the
+        simulated GNSS receiver's parameter where the build has no injection for it)."""
         from flockctl.sitl.px4 import Px4Error, px4_failure
 
         for i in range(self.n) if ev.vehicles is None else ev.vehicles:
             for unit, kind in px4_failure(ev.changes):
                 try:
-                    result = await self.px4_truth.inject_failure(i, unit, kind)
-                    what = "accepted" if result == 0 else f"refused (MAV_RESULT {result})"
+                    what = await self.px4_truth.vehicle_fault(i, unit, kind)
                 except Px4Error as exc:
                     what = str(exc)
-                self.note(f"PX4 failure injection {unit} {kind} -> vehicle {i}: {what}")
+                self.note(f"PX4 fault {unit} {kind} -> vehicle {i}: {what}")
 
     def _start_hostile(self, spec: HostileSpec) -> None:
         """A hostile Zenoh client with no keys (flockctl/hostile.py), owned by this runner."""

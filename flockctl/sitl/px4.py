@@ -323,6 +323,7 @@ class _DisplayLink(asyncio.DatagramProtocol):
         self.armed = False
         self.custom_mode: int | None = None  # from its HEARTBEAT (1 Hz)
         self.acks: dict[int, asyncio.Future] = {}
+        self.param_waits: dict[str, asyncio.Future] = {}
         self.bad = 0
 
     def connection_made(self, transport) -> None:
@@ -355,6 +356,11 @@ class _DisplayLink(asyncio.DatagramProtocol):
                 fut = self.acks.get(int(m.command))
                 if fut is not None and not fut.done():
                     fut.set_result(int(m.result))
+            elif t == self.common.MAVLINK_MSG_ID_PARAM_VALUE:
+                name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else ""
+                fut = self.param_waits.get(name)
+                if fut is not None and not fut.done():
+                    fut.set_result((float(m.param_value), int(m.param_type)))
 
     def send(self, msg) -> None:
         if self.transport is not None:
@@ -412,30 +418,72 @@ class Px4Truth:
         return out
 
     async def inject_failure(self, i: int, unit: str, kind: str, instance: int = 0,
-                             timeout_s: float = 3.0) -> int:
+                             timeout_s: float = 3.0) -> int | None:
         """PX4's own failure injection (MAV_CMD_INJECT_FAILURE, SYS_FAILURE_EN = 1) on vehicle
         ``i``: ``unit`` in FAILURE_UNIT ("gps", "motor"), ``kind`` in FAILURE_TYPE ("off", "ok"),
-        ``instance`` 0 = all. Returns the COMMAND_ACK result (0 accepted); Px4Error on no ACK."""
+        ``instance`` 0 = all. Returns the COMMAND_ACK result (0 accepted), None without one."""
         link = self.links[i]
-        cmd = _MAV_CMD_INJECT_FAILURE
-        fut = asyncio.get_running_loop().create_future()
-        link.acks[cmd] = fut
         msg = link.common.MAVLink_command_long_message(
-            i + 1, 1, cmd, 0, FAILURE_UNIT[unit], FAILURE_TYPE[kind], instance, 0, 0, 0, 0)
-        try:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                link.send(msg)
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(0.5):
-                        result = await asyncio.shield(fut)
-                        if unit == "motor" and kind == "off" and result == 0:
-                            self.motor_failed.add(i)
-                        return result
-            raise Px4Error(f"vehicle {i}: no COMMAND_ACK to INJECT_FAILURE {unit} {kind} "
-                           f"in {timeout_s:g} s")
-        finally:
-            link.acks.pop(cmd, None)
+            i + 1, 1, _MAV_CMD_INJECT_FAILURE, 0, FAILURE_UNIT[unit], FAILURE_TYPE[kind],
+            instance, 0, 0, 0, 0)
+        result = await _ask(link, link.acks, _MAV_CMD_INJECT_FAILURE, msg, timeout_s)
+        if unit == "motor" and result == 0:
+            (self.motor_failed.add if kind == "off" else self.motor_failed.discard)(i)
+        return result
+
+    async def set_param(self, i: int, name: str, value: float, timeout_s: float = 3.0) -> float:
+        """Set PX4 parameter ``name`` on vehicle ``i`` (its type read first; PX4 encodes
+        integers bytewise in PARAM_SET's float); returns the value PX4 echoes. Px4Error on no
+        answer."""
+        import struct
+
+        link, c = self.links[i], self.links[i].common
+        pid = name.encode()
+        got = await _ask(link, link.param_waits, name,
+                         c.MAVLink_param_request_read_message(i + 1, 1, pid, -1), timeout_s)
+        if got is None:
+            raise Px4Error(f"vehicle {i}: no PARAM_VALUE for {name} in {timeout_s:g} s")
+        ptype = got[1]
+        wire = (struct.unpack("<f", struct.pack("<i", int(value)))[0]
+                if ptype == c.MAV_PARAM_TYPE_INT32 else float(value))
+        got = await _ask(link, link.param_waits, name,
+                         c.MAVLink_param_set_message(i + 1, 1, pid, wire, ptype), timeout_s)
+        if got is None:
+            raise Px4Error(f"vehicle {i}: PX4 did not echo {name} = {value:g} in {timeout_s:g} s")
+        if ptype == c.MAV_PARAM_TYPE_INT32:
+            return float(struct.unpack("<i", struct.pack("<f", got[0]))[0])
+        return got[0]
+
+    async def vehicle_fault(self, i: int, unit: str, kind: str) -> str:
+        """A vehicle fault the way this PX4 build takes it; returns what was done.
+
+        Motors: PX4's failure injection. GNSS: PX4's failure injection where the build answers
+        it; v1.16 SIH answers none, so its simulated receiver is switched off instead
+        (SIM_GPS_USED = 0 satellites; back on with 10, PX4 SITL's default; docs/px4_sitl.md)."""
+        result = await self.inject_failure(i, unit, kind, timeout_s=1.5 if unit == "gps" else 3.0)
+        if result is not None:
+            return f"INJECT_FAILURE {unit} {kind}: " + ("accepted" if result == 0 else
+                                                       f"refused (MAV_RESULT {result})")
+        if unit != "gps":
+            raise Px4Error(f"vehicle {i}: no COMMAND_ACK to INJECT_FAILURE {unit} {kind}")
+        used = await self.set_param(i, "SIM_GPS_USED", 0 if kind == "off" else 10)
+        return f"no INJECT_FAILURE for the GNSS on this build: SIM_GPS_USED = {used:g}"
+
+
+async def _ask(link: _DisplayLink, waits: dict, key, msg, timeout_s: float):
+    """Send ``msg`` every 0.5 s until ``waits[key]`` is answered; None after ``timeout_s``."""
+    fut = asyncio.get_running_loop().create_future()
+    waits[key] = fut
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            link.send(msg)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(min(0.5, max(deadline - time.monotonic(), 0.01))):
+                    return await asyncio.shield(fut)
+        return None
+    finally:
+        waits.pop(key, None)
 
 
 def px4_failure(changes: Mapping[str, Any]) -> list[tuple[str, str]]:

@@ -62,6 +62,12 @@ async def test_two_instances_start_at_their_homes_and_stop_by_pid(px4_build, tmp
                     break
                 await asyncio.sleep(0.1)
             assert snap is not None, "no SIH ground truth within 5 s"
+            # vehicle faults over the runner's own link (the SIH display link), with answers
+            assert "accepted" in await truth.vehicle_fault(1, "motor", "off")
+            assert truth.snapshot()[1]["motor_failed"] and not truth.snapshot()[0]["motor_failed"]
+            gps = await truth.vehicle_fault(0, "gps", "off")
+            assert "SIM_GPS_USED = 0" in gps or "accepted" in gps, gps
+            assert await truth.set_param(0, "MIS_TAKEOFF_ALT", 3.5) == pytest.approx(3.5)
     assert not any(_alive(p) for p in pids)
     pos = np.array([v["pos_enu_m"] for v in snap])
     # SIH's home is a float32 parameter: ~0.15 m from the given one, the same for both
