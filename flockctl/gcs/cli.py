@@ -2,12 +2,18 @@
 
     flockctl gcs serve [--bind [HOST:]PORT] [--router ENDPOINT] [--mavlink-port 14550] [--record FILE]
     flockctl gcs status|start|hold|resume|land|rtl|kill|migrate VX,VY|goto E,N|station|epoch [--target ID] [--via URL]
+    flockctl gcs land|rtl --vehicle SYSID [--via URL] [--mavlink-port 14550]
     flockctl replay FILE [--out DIR] [--serve [HOST:]PORT] [--speed X]
 
 The one-shot commands talk to a running ``gcs serve`` when there is one (``--via``, default:
 the loopback ground station on port 8470 if it answers within 0.3 s): a command then takes
 milliseconds instead of a process start and a new Zenoh session. Otherwise they open their
 own session, as before.
+
+``land`` / ``rtl`` with ``--vehicle SYSID`` go to that vehicle's autopilot itself over MAVLink
+(COMMAND_LONG NAV_LAND / NAV_RETURN_TO_LAUNCH on the ground station's MAVLink port, PX4's
+COMMAND_ACK printed), not to its agent: the way to bring down the vehicle of a dead agent,
+which PX4 otherwise holds in the air until its battery ends (``status`` lists it as LOST).
 """
 
 from __future__ import annotations
@@ -41,6 +47,15 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     cfg = _cfg(args)
     if args.action == "serve":
         return asyncio.run(_serve(cfg, args))
+    if args.vehicle is not None:
+        if args.action not in ("land", "rtl"):
+            raise SystemExit("flockctl: error: --vehicle takes land or rtl (to the vehicle's autopilot)")
+        if args.target is not None:
+            raise SystemExit("flockctl: error: --vehicle (a MAVLink system id) or --target (an agent id), not both")
+        url = _find_server(args, cfg.swarm.name)
+        if url is not None:
+            return _vehicle_via_server(url, args)
+        return asyncio.run(_vehicle_own(cfg, args))
     if args.action in VIA_SERVER:
         url = _find_server(args, cfg.swarm.name)
         if url is not None:
@@ -101,9 +116,11 @@ async def _serve(cfg, args) -> int:
                 transport = None
                 if args.mavlink_port:
                     lst = VehicleListener(cfg.swarm.datum, station.on_vehicle,
-                                          recorder.vehicle_fix if recorder else None)
+                                          recorder.vehicle_fix if recorder else None,
+                                          on_ack=station.on_vehicle_ack, signing_key=_mavlink_key(cfg))
                     try:
                         transport = await open_listener("0.0.0.0", args.mavlink_port, lst)
+                        station.vehicle_link = lst
                     except OSError as exc:
                         print(f"flockctl gcs: vehicle telemetry port {args.mavlink_port} not opened ({exc})",
                               file=sys.stderr)
@@ -125,6 +142,14 @@ async def _serve(cfg, args) -> int:
         print("flockctl gcs: stopped", file=sys.stderr)
         return 0
     return 0
+
+
+def _mavlink_key(cfg) -> bytes | None:
+    """The vehicles' MAVLink signing key (``security.mavlink_signing``): the station signs its
+    commands with it, as the agents do (a vehicle that requires signing drops unsigned ones)."""
+    from flockctl.security.keys import load_mavlink_key
+
+    return load_mavlink_key(cfg.security)
 
 
 # ---------------------------------------------------------------------------------- via a server
@@ -169,17 +194,32 @@ def _http(url: str, path: str, body: dict | None, args, timeout: float = 3.0) ->
         raise SystemExit(f"flockctl: error: ground station refused: {msg}") from None
 
 
+def print_state(st: dict, source: str) -> None:
+    """``gcs status``'s report from a ``GET /api/state`` snapshot: agents, then the vehicles
+    heard on the MAVLink port with their PX4 mode (a dead agent's vehicle: LOST)."""
+    live = [a for a in st["agents"] if not a["left"]]
+    lost = [v for v in st.get("vehicles", []) if v.get("lost")]
+    ep = st.get("epoch")
+    print(f"swarm {st['swarm']}: {len(live)} agents heard ({source}), "
+          f"epoch {ep['id'] if ep else '-'}" + (f", {len(lost)} vehicle(s) LOST" if lost else ""))
+    for a in st["agents"]:
+        p = ", ".join(f"{x:7.1f}" for x in a["pos_enu_m"])
+        flags = (" LOST" if a.get("lost") else "") + (" LEFT" if a["left"] else (" STALE" if a["stale"] else ""))
+        print(f"  agent {a['id']:3d}  {a['lifecycle']:9s}  pos ENU [{p}] m  age {a['age_s']} s{flags}")
+    for v in st.get("vehicles", []):
+        air = {True: "in air", False: "on ground", None: "air ?"}[v.get("in_air")]
+        last = v.get("agent_last_heard_s")
+        print(f"  vehicle {v['sysid']:3d}  agent {v.get('agent')}  {v.get('status', '?').upper():8s}  "
+              f"{v.get('mode', '?'):9s}  {'armed' if v.get('armed') else 'disarmed'}  {air}  "
+              f"agent last heard {'-' if last is None else f'{last:.1f} s'} ago  heard {v['age_s']:.1f} s ago")
+    for v in lost:
+        print(f"LOST: vehicle {v['sysid']} (agent {v['agent']}) flies with no agent, PX4 {v.get('mode')}: "
+              f"flockctl gcs land --vehicle {v['sysid']} (or rtl) brings it down")
+
+
 def _via_server(url: str, args) -> int:
     if args.action == "status":
-        st = _http(url, "api/state", None, args)
-        live = [a for a in st["agents"] if not a["left"]]
-        ep = st.get("epoch")
-        print(f"swarm {st['swarm']}: {len(live)} agents heard (via {url}), "
-              f"epoch {ep['id'] if ep else '-'}")
-        for a in st["agents"]:
-            p = ", ".join(f"{x:7.1f}" for x in a["pos_enu_m"])
-            flags = " LEFT" if a["left"] else (" STALE" if a["stale"] else "")
-            print(f"  agent {a['id']:3d}  {a['lifecycle']:9s}  pos ENU [{p}] m  age {a['age_s']} s{flags}")
+        print_state(_http(url, "api/state", None, args), f"via {url}")
         return 0
     body: dict = {"kind": args.action}
     if args.target is not None:
@@ -194,6 +234,60 @@ def _via_server(url: str, args) -> int:
     return 0
 
 
+def _print_vehicle_record(r: dict, where: str) -> int:
+    lat = f" in {r['latency_s']} s" if r.get("latency_s") is not None else ""
+    print(f"{r['kind'].upper()} to vehicle {r['sysid']} (agent {r['agent']}) {where}: "
+          f"{r['state']}{lat} (command {r['id']}, {r['attempts']} attempt(s))")
+    return 0 if r["state"] == "ACCEPTED" else 1
+
+
+def _vehicle_via_server(url: str, args) -> int:
+    from flockctl.gcs.station import VEHICLE_ATTEMPTS, VEHICLE_RETRY_S
+
+    res = _http(url, "api/vehicle/command", {"kind": args.action, "sysid": args.vehicle}, args)
+    rec = res["command"]
+    end = time.monotonic() + VEHICLE_ATTEMPTS * VEHICLE_RETRY_S + 2.0
+    while rec["state"] in ("pending", "in progress") and time.monotonic() < end:
+        time.sleep(0.05)
+        rec = _http(url, f"api/vehicle/command/{res['id']}", None, args)
+    return _print_vehicle_record(rec, f"via {url}")
+
+
+async def _vehicle_own(cfg, args) -> int:
+    """No station running: our own socket on the MAVLink port; wait to hear the vehicle (its
+    address), send, wait for its COMMAND_ACK (with the station's resends)."""
+    import asyncio
+
+    from flockctl.gcs.monitor import Monitor, MonitorParams
+    from flockctl.gcs.station import VEHICLE_ATTEMPTS, VEHICLE_RETRY_S, GroundStation
+    from flockctl.gcs.telemetry import VehicleListener, open_listener
+
+    monitor = Monitor(MonitorParams.from_config(cfg))
+    station = GroundStation(None, monitor, own_pump=False)
+    lst = VehicleListener(cfg.swarm.datum, station.on_vehicle, on_ack=station.on_vehicle_ack,
+                          signing_key=_mavlink_key(cfg))
+    try:
+        transport = await open_listener("0.0.0.0", args.mavlink_port, lst)
+    except OSError as exc:
+        raise SystemExit(f"flockctl: error: MAVLink port {args.mavlink_port} not opened ({exc}); "
+                         "is a ground station running? (--via URL)") from None
+    try:
+        end = time.monotonic() + args.wait
+        while args.vehicle not in lst.addr and time.monotonic() < end:
+            await asyncio.sleep(0.05)
+        if args.vehicle not in lst.addr:
+            raise SystemExit(f"flockctl: error: vehicle {args.vehicle} not heard on udp {args.mavlink_port} "
+                             f"within {args.wait:g} s")
+        rec = station.vehicle_command(args.action, args.vehicle)
+        end = time.monotonic() + VEHICLE_ATTEMPTS * VEHICLE_RETRY_S + 1.0
+        while rec.state in ("pending", "in progress") and time.monotonic() < end:
+            await asyncio.sleep(0.05)
+        return _print_vehicle_record(rec.as_dict(), f"on udp {args.mavlink_port}")
+    finally:
+        await station.__aexit__(None, None, None)
+        transport.close()
+
+
 # ---------------------------------------------------------------------------------- own session
 
 
@@ -205,19 +299,42 @@ async def _gcs(cfg, args) -> int:
     async with ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
                         **bus_options(cfg, ground_station=True)) as bus:
         if args.action == "status":
+            from flockctl.gcs.monitor import Monitor, MonitorParams
+            from flockctl.gcs.telemetry import VehicleListener, open_listener
+
+            # the vehicles on the MAVLink port too, when it is free (no station holds it):
+            # this listener is new, so a vehicle whose agent it never heard is "no agent"
+            monitor = Monitor(MonitorParams.from_config(cfg))
+            transport = None
+            if args.mavlink_port:
+                lst = VehicleListener(cfg.swarm.datum, lambda s, i: monitor.on_vehicle(s, i, time.time()))
+                try:
+                    transport = await open_listener("0.0.0.0", args.mavlink_port, lst)
+                except OSError:
+                    transport = None
             seen: dict[int, AgentState] = {}
             end = time.monotonic() + args.wait
-            while time.monotonic() < end:
-                for ev in bus.poll_events():
-                    if isinstance(ev, AgentState):
-                        seen[ev.agent_id] = ev
-                await asyncio.sleep(0.1)
+            try:
+                while time.monotonic() < end:
+                    for ev in bus.poll_events():
+                        if isinstance(ev, AgentState):
+                            seen[ev.agent_id] = ev
+                        monitor.on_event(ev, time.time())
+                    await asyncio.sleep(0.1)
+            finally:
+                if transport is not None:
+                    transport.close()
             epoch = await bus.query_epoch(timeout_s=1.0)
+            monitor.tick(time.time())
             print(f"swarm {cfg.swarm.name}: {len(seen)} agents heard, members {sorted(bus.members())}, "
                   f"epoch {epoch.epoch_id if epoch else '-'}")
             for i, st in sorted(seen.items()):
                 p = ", ".join(f"{x:7.1f}" for x in st.pos_enu_m)
                 print(f"  agent {i:3d}  {st.lifecycle.name:9s}  pos ENU [{p}] m")
+            for v in monitor.snapshot()["vehicles"]:
+                air = {True: "in air", False: "on ground", None: "air ?"}[v.get("in_air")]
+                print(f"  vehicle {v['sysid']:3d}  agent {v['agent']}  {v['status'].upper():8s}  "
+                      f"{v.get('mode', '?'):9s}  {'armed' if v.get('armed') else 'disarmed'}  {air}")
             return 0
         if args.action == "epoch":
             ep = StartEpoch(epoch_id=args.epoch_id, t0_unix_s=time.time() + args.delay)
@@ -286,13 +403,17 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--delay", type=float, default=2.0, help="epoch: t0 = now + delay")
     p.add_argument("--via", help="a running 'gcs serve' URL (auto: the loopback one if it answers; off)")
     p.add_argument("--token", help="the ground station's token (else $FLOCKCTL_GCS_TOKEN)")
+    p.add_argument("--vehicle", type=int, metavar="SYSID",
+                   help="land/rtl: that vehicle's autopilot itself, over MAVLink (its system id: agent i "
+                        "flies system i + 1), not its agent: a LOST vehicle's only way down")
     g = p.add_argument_group("serve")
     g.add_argument("--bind", default=DEFAULT_BIND, metavar="[HOST:]PORT",
                    help=f"web monitor address (default {DEFAULT_BIND}; another interface needs the token)")
     g.add_argument("--router", action="append", metavar="ENDPOINT",
                    help="also be the swarm's Zenoh router, listening here, e.g. tcp/0.0.0.0:7447")
     g.add_argument("--mavlink-port", type=int, default=14550,
-                   help="hear the vehicles' own telemetry (PX4 GCS link) on this UDP port (0 = off)")
+                   help="hear the vehicles' own telemetry (PX4 GCS link) on this UDP port and "
+                        "command them there (0 = off)")
     g.add_argument("--record", help="recording file (default out/gcs/gcs-<UTC time>.mcap)")
     g.add_argument("--no-record", action="store_true")
     _add_zenoh_args(p)

@@ -14,7 +14,11 @@ What it derives (nothing here is exchanged between agents):
 - the flock's metrics (gamma, minimum separation, velocity dispersion, neighbourhood size) over
   the fresh airborne agents, with the model's interaction radius, as ``flockctl sim`` does;
 - alerts that stay until acknowledged; command records with each target's acknowledgement, read
-  from its published lifecycle (the agents publish no explicit acknowledgement).
+  from its published lifecycle (the agents publish no explicit acknowledgement);
+- each vehicle's status from its own MAVLink telemetry and its agent (``vehicle_status``): a
+  vehicle whose agent was heard and then left, while its autopilot's heartbeat goes on armed or
+  in the air, is **lost** (PX4 holds it there until its battery ends); the operator's Land / RTL
+  to it (``VehicleCommandRecord``) and PX4's COMMAND_ACK.
 """
 
 from __future__ import annotations
@@ -39,7 +43,8 @@ from flockctl.transport import (
     StartEpoch,
 )
 
-__all__ = ["Monitor", "MonitorParams", "ACK_STATES", "AIRBORNE"]
+__all__ = ["Monitor", "MonitorParams", "ACK_STATES", "AIRBORNE", "VehicleCommandRecord",
+           "vehicle_status", "MAV_RESULT_NAMES", "VEHICLE_COMMANDS"]
 
 #: Velocity is estimated over the positions of about this long (publisher's clock).
 VEL_WINDOW_S = 0.6
@@ -66,6 +71,34 @@ for _k in CommandKind:  # kinds without a lifecycle of their own (goto, ...): "s
     ACK_STATES.setdefault(_k, frozenset())
 _FAILSAFE = frozenset({Lifecycle.HOLD, Lifecycle.LANDING, Lifecycle.RTL, Lifecycle.FAULT})
 
+#: The operator's commands to one vehicle over its own MAVLink link: kind -> MAV_CMD.
+VEHICLE_COMMANDS = {"land": 21, "rtl": 20}  # MAV_CMD_NAV_LAND, MAV_CMD_NAV_RETURN_TO_LAUNCH
+MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+                    4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
+
+
+def vehicle_status(*, agent_heard: bool, agent_left: bool, heartbeat_age_s: float | None,
+                   armed: bool, in_air: bool | None, timeout_s: float) -> str:
+    """One vehicle's status at the ground station (pure). Returns one of:
+
+    - ``"silent"``: no autopilot heartbeat for ``timeout_s`` (or never): nothing to say or command;
+    - ``"no agent"``: its agent was never heard by this station (never started, or this station
+      came later): not a member, whatever the vehicle does;
+    - ``"agent"``: its agent is still in the swarm (not left);
+    - ``"lost"``: its agent was heard, then left (silent for the agents' own neighbour expiry),
+      and the vehicle is armed or in the air: nobody flies it but PX4's failsafe (Hold);
+    - ``"down"``: its agent left and the vehicle is disarmed on the ground (landed and exited).
+
+    ``in_air`` None: no EXTENDED_SYS_STATE heard (armed alone decides).
+    """
+    if heartbeat_age_s is None or heartbeat_age_s > timeout_s:
+        return "silent"
+    if not agent_heard:
+        return "no agent"
+    if not agent_left:
+        return "agent"
+    return "lost" if (armed or bool(in_air)) else "down"
+
 
 @dataclass(frozen=True)
 class MonitorParams:
@@ -81,6 +114,8 @@ class MonitorParams:
     swarm: str = "flock"
     #: MAVLink system id of agent i's vehicle is i + sysid_offset (PX4 multi-vehicle convention)
     sysid_offset: int = 1
+    #: a vehicle whose autopilot heartbeat (1 Hz on PX4's GCS link) is older than this is silent
+    vehicle_timeout_s: float = 3.0
 
     @classmethod
     def from_config(cls, cfg: Any) -> "MonitorParams":
@@ -154,6 +189,31 @@ class CommandRecord:
                 "acks": {str(k): v for k, v in sorted(self.acks.items())}}
 
 
+@dataclass
+class VehicleCommandRecord:
+    """One operator command to one vehicle over MAVLink (COMMAND_LONG) and PX4's answer.
+
+    ``state``: "pending" (sent, no answer yet), "in progress" (IN_PROGRESS heard), the final
+    MAV_RESULT's name ("ACCEPTED", "DENIED", ...), "no ack" (none after every attempt) or
+    "not sent" (the vehicle was never heard on the MAVLink port)."""
+
+    id: str
+    kind: str  # "land" | "rtl"
+    sysid: int
+    agent: int | None
+    command: int  # MAV_CMD
+    issued_s: float
+    state: str = "pending"
+    result: int | None = None
+    latency_s: float | None = None
+    attempts: int = 1
+
+    def as_dict(self) -> dict:
+        return {"id": self.id, "kind": self.kind, "sysid": self.sysid, "agent": self.agent,
+                "command": self.command, "issued_unix_s": self.issued_s, "state": self.state,
+                "result": self.result, "latency_s": self.latency_s, "attempts": self.attempts}
+
+
 class Monitor:
     """The ground station's state. Single-threaded: call it from one event loop."""
 
@@ -170,6 +230,7 @@ class Monitor:
         self._alert_ids = itertools.count(1)
         self.commands: dict[str, CommandRecord] = {}
         self._command_order: collections.deque[str] = collections.deque()
+        self.vehicle_commands: collections.deque[VehicleCommandRecord] = collections.deque(maxlen=50)
         self.bad_payloads = 0
         self.bad_by_kind: dict[str, int] = {}
         #: well-formed payloads the bus refused (auth, replay, bounds, sequence, speed, ...)
@@ -241,9 +302,46 @@ class Monitor:
     def on_vehicle(self, sysid: int, info: dict, now_s: float) -> None:
         """Telemetry heard from a vehicle's own autopilot (MAVLink GCS link)."""
         v = self.vehicles.setdefault(sysid, {"sysid": sysid})
-        v.update(info)
+        v.update((k, x) for k, x in info.items() if k != "heartbeat")
         v["rx_s"] = now_s
+        if info.get("heartbeat"):  # the autopilot's own HEARTBEAT: the vehicle is alive
+            v["hb_s"] = now_s
         self.version += 1
+
+    # ---------------------------------------------------------------- vehicles
+    def agent_of(self, sysid: int) -> int | None:
+        i = sysid - self.p.sysid_offset
+        return i if i >= 0 else None
+
+    def vehicle_view(self, sysid: int, now_s: float | None = None) -> dict:
+        """A vehicle's status and what the station knows of its agent (see ``vehicle_status``)."""
+        now = self.now_s if now_s is None else now_s
+        veh = self.vehicles.get(sysid, {"sysid": sysid})
+        i = self.agent_of(sysid)
+        a = self.agents.get(i) if i is not None else None
+        heard = a is not None and (a.states > 0 or a.member_seen)
+        hb = veh.get("hb_s")
+        status = vehicle_status(agent_heard=heard, agent_left=heard and a.left,
+                                heartbeat_age_s=None if hb is None else now - hb,
+                                armed=bool(veh.get("armed")), in_air=veh.get("in_air"),
+                                timeout_s=self.p.vehicle_timeout_s)
+        last = a.rx_s if a is not None and math.isfinite(a.rx_s) else None
+        return {"status": status, "lost": status == "lost", "agent": i,
+                "agent_last_heard_s": None if last is None else round(now - last, 2)}
+
+    def add_vehicle_command(self, rec: VehicleCommandRecord) -> None:
+        self.vehicle_commands.append(rec)
+        self.version += 1
+
+    def on_vehicle_ack(self, sysid: int, command: int, result: int, now_s: float) -> None:
+        """A COMMAND_ACK from ``sysid``: answers its newest open record of that command."""
+        for rec in reversed(self.vehicle_commands):
+            if rec.sysid == sysid and rec.command == command and rec.state in ("pending", "in progress"):
+                rec.result = int(result)
+                rec.state = "in progress" if result == 5 else MAV_RESULT_NAMES.get(result, str(result))
+                rec.latency_s = round(now_s - rec.issued_s, 4)
+                self.version += 1
+                return
 
     def _agent(self, agent_id: int) -> _Agent:
         a = self.agents.get(agent_id)
@@ -387,6 +485,15 @@ class Monitor:
                             f"({r:.0f} m > {self.p.geofence_radius_m:.0f} m)", now_s)
             else:
                 self._clear("geofence", a.id)
+        for sysid, veh in self.vehicles.items():
+            vv = self.vehicle_view(sysid, now_s)
+            if vv["lost"]:
+                self._raise("lost", vv["agent"], f"vehicle {sysid} (agent {vv['agent']}) lost: its agent "
+                            f"silent for {vv['agent_last_heard_s']:.0f} s, PX4 {veh.get('mode', '?')}, "
+                            f"{'armed' if veh.get('armed') else 'disarmed'}"
+                            + (", in air" if veh.get("in_air") else ""), now_s)
+            else:
+                self._clear("lost", vv["agent"])
         for rec in self.commands.values():
             if now_s - rec.issued_s > ACK_TIMEOUT_S:
                 for i, ack in rec.acks.items():
@@ -463,7 +570,14 @@ class Monitor:
             "left_ago_s": None if a.left_s is None else round(now - a.left_s, 2),
             "in_state_s": round(now - a.since_s, 2) if math.isfinite(a.since_s) else None,
             "vehicle": None if veh is None else veh.get("sysid"),
+            **self._agent_vehicle(a.id + self.p.sysid_offset, veh),
         }
+
+    def _agent_vehicle(self, sysid: int, veh: dict | None) -> dict:
+        if veh is None:
+            return {"lost": False, "vehicle_mode": None, "vehicle_armed": None, "vehicle_in_air": None}
+        return {"lost": self.vehicle_view(sysid)["lost"], "vehicle_mode": veh.get("mode"),
+                "vehicle_armed": veh.get("armed"), "vehicle_in_air": veh.get("in_air")}
 
     def snapshot(self, history: bool = False) -> dict:
         """The JSON of ``GET /api/state``."""
@@ -474,9 +588,11 @@ class Monitor:
             "swarm": self.p.swarm,
             "agents": [self.agent_dict(a, nb) for _, a in sorted(self.agents.items())],
             "vehicles": [
-                {**{k: v for k, v in veh.items() if k != "rx_s"},
-                 "age_s": round(now - veh["rx_s"], 3)} for _, veh in sorted(self.vehicles.items())
+                {**{k: v for k, v in veh.items() if k not in ("rx_s", "hb_s")},
+                 "age_s": round(now - veh["rx_s"], 3), **self.vehicle_view(sysid)}
+                for sysid, veh in sorted(self.vehicles.items())
             ],
+            "vehicle_commands": [r.as_dict() for r in list(self.vehicle_commands)[-10:]][::-1],
             "metrics": self.metrics,
             "alerts": [al.as_dict() for al in self.alerts if not al.acked],
             "alerts_acknowledged": sum(1 for al in self.alerts if al.acked),

@@ -7,6 +7,9 @@
     POST /api/command         {"kind": ..., "targets": [ids] (omit = all), "velocity": [vx, vy],
                               "id": "optional-client-id"} -> {"id": ..., "command": {...}}
     GET  /api/command/<id>    a command's record: each target's acknowledgement
+    POST /api/vehicle/command {"kind": "land"|"rtl", "sysid": n} (or "agent": i): COMMAND_LONG
+                              to that vehicle over its own MAVLink link -> {"id": ..., "command": {...}}
+    GET  /api/vehicle/command/<id>  its record: PX4's COMMAND_ACK result
     POST /api/alerts/ack      {"ids": [alert ids]} or {} for all -> {"acknowledged": n}
     GET|POST /api/replay      replay only: {"seek_s": s, "speed": x, "paused": bool} -> position
 
@@ -28,7 +31,7 @@ from typing import Any
 
 from aiohttp import WSMsgType, web
 
-from flockctl.gcs.station import CommandError, GroundStation, parse_command
+from flockctl.gcs.station import CommandError, GroundStation, parse_command, parse_vehicle_command
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +123,29 @@ def make_app(station: GroundStation, *, token: str | None = None) -> web.Applica
             raise web.HTTPNotFound()
         return web.json_response(rec.as_dict())
 
+    async def vehicle_command(request: web.Request) -> web.Response:
+        try:
+            body = await request.json()
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return web.json_response({"error": "body must be JSON"}, status=400)
+        try:
+            kind, sysid = parse_vehicle_command(body)
+            if station.replay is not None:
+                raise CommandError("this ground station replays a recording: commands are off")
+            rec = station.vehicle_command(kind, sysid)
+        except CommandError as exc:
+            return web.json_response({"error": str(exc)}, status=400)
+        except OSError as exc:
+            log.warning("vehicle command not sent: %s", exc)
+            return web.json_response({"error": f"not sent: {exc}"}, status=503)
+        return web.json_response({"id": rec.id, "command": rec.as_dict()})
+
+    async def vehicle_command_status(request: web.Request) -> web.Response:
+        for rec in station.monitor.vehicle_commands:
+            if rec.id == request.match_info["id"]:
+                return web.json_response(rec.as_dict())
+        raise web.HTTPNotFound()
+
     async def ack(request: web.Request) -> web.Response:
         try:
             body = await request.json() if request.can_read_body else {}
@@ -183,6 +209,8 @@ def make_app(station: GroundStation, *, token: str | None = None) -> web.Applica
     app.router.add_post("/api/command", command)
     app.router.add_get("/api/command/{id}", command_status)
     app.router.add_post("/api/alerts/ack", ack)
+    app.router.add_post("/api/vehicle/command", vehicle_command)
+    app.router.add_get("/api/vehicle/command/{id}", vehicle_command_status)
     return app
 
 

@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from flockctl.gcs.monitor import CommandRecord, Monitor
+from flockctl.gcs.monitor import VEHICLE_COMMANDS, CommandRecord, Monitor, VehicleCommandRecord
 from flockctl.transport import (
     MAX_AGENT_ID,
     Command,
@@ -33,7 +33,7 @@ from flockctl.transport.payloads import MAX_ABS_VEL_M_S
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GroundStation", "CommandError", "parse_command", "KINDS"]
+__all__ = ["GroundStation", "CommandError", "parse_command", "parse_vehicle_command", "KINDS"]
 
 KINDS = ("start", "hold", "resume", "land", "rtl", "kill", "migrate")
 #: Each command is put this many times, RESEND_PERIOD_S apart (reliable puts; the agents
@@ -45,6 +45,10 @@ TICK_PERIOD_S = 0.1
 #: monitor ticks every PULLS_PER_TICK pulls (TICK_PERIOD_S, as without one).
 PULL_PERIOD_S = 0.05
 PULLS_PER_TICK = 2
+#: A vehicle command (COMMAND_LONG) unanswered is sent again this often, this many times in all
+#: (MAVLink's command protocol: the same command, ``confirmation`` counting up); then "no ack".
+VEHICLE_RETRY_S = 1.0
+VEHICLE_ATTEMPTS = 3
 
 
 class CommandError(ValueError):
@@ -79,6 +83,25 @@ def parse_command(body: Any) -> tuple[CommandKind, list[int] | None, tuple[float
     return CommandKind[kind.upper()], targets, vel, cid
 
 
+def parse_vehicle_command(body: Any) -> tuple[str, int]:
+    """Validate ``POST /api/vehicle/command``'s JSON ``{"kind": "land"|"rtl", "sysid": n}``
+    (or ``"agent": i`` for agent i's vehicle). Returns (kind, sysid or -1 - agent id)."""
+    if not isinstance(body, dict):
+        raise CommandError("expected a JSON object")
+    kind = body.get("kind")
+    if kind not in VEHICLE_COMMANDS:
+        raise CommandError(f"kind must be one of {', '.join(VEHICLE_COMMANDS)}")
+    sysid, agent = body.get("sysid"), body.get("agent")
+    ok = lambda x, hi: isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= hi
+    if (sysid is None) == (agent is None):
+        raise CommandError("give the vehicle's MAVLink system id (sysid) or its agent id (agent)")
+    if sysid is not None and not ok(sysid, 255) or sysid == 0:
+        raise CommandError("sysid must be a MAVLink system id 1..255")
+    if agent is not None and not ok(agent, MAX_AGENT_ID):
+        raise CommandError(f"agent must be an agent id 0..{MAX_AGENT_ID}")
+    return kind, (sysid if sysid is not None else -1 - agent)
+
+
 class GroundStation:
     """See the module docstring.
 
@@ -105,6 +128,9 @@ class GroundStation:
         self._by_client_id: dict[str, str] = {}
         self._cache: tuple[int, bytes] | None = None
         self.replay: Any = None  # a replay Player (flockctl replay --serve): no bus, no commands
+        #: the VehicleListener on the MAVLink port (``send_command``): vehicle commands go there
+        self.vehicle_link: Any = None
+        self._vids = itertools.count(1)
 
     # ---------------------------------------------------------------- inputs
     def feed(self, ev: Any) -> None:
@@ -114,6 +140,9 @@ class GroundStation:
 
     def on_vehicle(self, sysid: int, info: dict) -> None:
         self.monitor.on_vehicle(sysid, info, self.clock())
+
+    def on_vehicle_ack(self, sysid: int, command: int, result: int) -> None:
+        self.monitor.on_vehicle_ack(sysid, command, result, self.clock())
 
     async def _pump(self) -> None:
         async for ev in self.bus.events():
@@ -203,6 +232,53 @@ class GroundStation:
                 except Exception as exc:  # noqa: BLE001 - the bus closed under us
                     log.warning("command resend failed: %s", exc)
                     return
+
+    def vehicle_command(self, kind: str, sysid: int) -> VehicleCommandRecord:
+        """Land (MAV_CMD_NAV_LAND) or send home (MAV_CMD_NAV_RETURN_TO_LAUNCH) one vehicle over
+        its own MAVLink link, whatever its agent does (a lost vehicle has none); sent again every
+        VEHICLE_RETRY_S until PX4 answers (COMMAND_ACK), VEHICLE_ATTEMPTS times in all.
+        ``sysid`` < 0 names agent ``-1 - sysid``'s vehicle. Returns its record."""
+        if kind not in VEHICLE_COMMANDS:
+            raise CommandError(f"kind must be one of {', '.join(VEHICLE_COMMANDS)}")
+        if sysid < 0:
+            sysid = -1 - sysid + self.monitor.p.sysid_offset
+        link = self.vehicle_link
+        if link is None:
+            raise CommandError("this ground station hears no vehicle telemetry (MAVLink port off)")
+        rec = VehicleCommandRecord(f"{self._prefix}-v{next(self._vids)}", kind, sysid,
+                                   self.monitor.agent_of(sysid), VEHICLE_COMMANDS[kind], self.clock())
+        if not link.send_command(sysid, rec.command):
+            rec.state = "not sent"
+            self.monitor.add_vehicle_command(rec)
+            raise CommandError(f"vehicle {sysid} was never heard on the MAVLink port")
+        self.monitor.add_vehicle_command(rec)
+        task = asyncio.create_task(self._vehicle_retry(rec), name="gcs-vehicle-cmd")
+        self._tasks.append(task)
+        task.add_done_callback(lambda t: self._tasks.remove(t) if t in self._tasks else None)
+        msg = f"vehicle command {rec.id} {kind.upper()} -> vehicle {sysid} (agent {rec.agent})"
+        if self.recorder is not None:
+            self.recorder.log_event(msg, name="command")
+        log.info("%s", msg)
+        return rec
+
+    async def _vehicle_retry(self, rec: VehicleCommandRecord) -> None:
+        for attempt in range(1, VEHICLE_ATTEMPTS + 1):
+            await asyncio.sleep(VEHICLE_RETRY_S)
+            if rec.state != "pending":
+                break
+            if attempt == VEHICLE_ATTEMPTS:
+                rec.state = "no ack"
+                self.monitor.version += 1
+                break
+            rec.attempts += 1
+            try:
+                self.vehicle_link.send_command(rec.sysid, rec.command, confirmation=attempt)
+            except Exception as exc:  # noqa: BLE001 - the socket closed under us
+                log.warning("vehicle command resend failed: %s", exc)
+                return
+        if self.recorder is not None:
+            self.recorder.log_event(f"vehicle command {rec.id} {rec.kind.upper()} -> vehicle {rec.sysid}: "
+                                    f"{rec.state}", name="command")
 
     # ---------------------------------------------------------------- output
     def state_json(self, history: bool = False) -> bytes:

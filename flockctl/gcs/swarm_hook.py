@@ -2,7 +2,8 @@
 
 Every run records all its swarm traffic (and sim_bridge's ground truth) to
 ``<out>/recording.mcap``; ``--monitor [HOST:]PORT`` also serves the live page for the run, and
-the vehicles' own MAVLink telemetry is heard on a GCS port of the run's sim_bridge. The swarm
+the vehicles' own MAVLink telemetry is heard on a GCS port of the run's sim_bridge (and a
+vehicle is landed or sent home over it: ``station.vehicle_command``). The swarm
 runner owns the bus; it hands each event to ``station.feed`` from its drain, which the station
 calls every 50 ms (``pull``), so the page stays live between the runner's own waits.
 """
@@ -68,10 +69,14 @@ class SwarmGroundStation:
             self.url = self.web.url
             if getattr(sw, "gcs_port", 0):
                 from flockctl.gcs.telemetry import VehicleListener, open_listener
+                from flockctl.security.keys import load_mavlink_key
 
                 lst = VehicleListener(sw.cfg.swarm.datum, self.station.on_vehicle,
-                                      self.recorder.vehicle_fix if self.recorder else None)
+                                      self.recorder.vehicle_fix if self.recorder else None,
+                                      on_ack=self.station.on_vehicle_ack,
+                                      signing_key=load_mavlink_key(sw.cfg.security))
                 self._listener = await open_listener("127.0.0.1", sw.gcs_port, lst)
+                self.station.vehicle_link = lst
             log.info("swarm monitor at %s", self.url)
         if getattr(sw.opts, "status", False):
             from flockctl.gcs.status import SwarmStatus

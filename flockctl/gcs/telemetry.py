@@ -3,9 +3,13 @@
 PX4 (and sim_bridge) send every vehicle's telemetry to a ground station on UDP 14550; a
 telemetry radio does the same in the field. ``VehicleListener`` listens there (its own socket;
 pymavlink's generated dialect as a codec only) and hands each vehicle's autopilot-reported
-position (GLOBAL_POSITION_INT, converted into the swarm's ENU frame), flight mode and armed
-state to a callback, so a vehicle whose agent went silent is still on the map. Optional: the
-flight never depends on it.
+position (GLOBAL_POSITION_INT, converted into the swarm's ENU frame), flight mode, armed state
+and landed state (EXTENDED_SYS_STATE) to a callback, so a vehicle whose agent went silent is
+still on the map. It also answers back on the same socket, to the address each vehicle's
+telemetry came from (PX4's GCS link takes commands from its partner): ``send_command`` puts a
+COMMAND_LONG to one system id (as a ground station: system 255, component 190), and each
+COMMAND_ACK heard goes to ``on_ack``. That is how the operator lands a vehicle whose agent
+died (PX4 holds it in the air until its battery ends). Optional: the flight never depends on it.
 """
 
 from __future__ import annotations
@@ -20,7 +24,14 @@ from flockctl.frames import Datum
 
 log = logging.getLogger(__name__)
 
-__all__ = ["VehicleListener", "enu_from_wgs84"]
+__all__ = ["GCS_COMPID", "GCS_SYSID", "VehicleListener", "enu_from_wgs84"]
+
+#: The ground station's own MAVLink identity (QGroundControl's: system 255, MAV_COMP_ID_MISSIONPLANNER).
+GCS_SYSID = 255
+GCS_COMPID = 190
+#: MAV_LANDED_STATE values in which the vehicle is off the ground (IN_AIR, TAKEOFF, LANDING).
+IN_AIR_STATES = frozenset({2, 3, 4})
+_LANDED_NAMES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 
 
 def enu_from_wgs84(datum: Datum) -> Callable[[float, float, float], tuple[float, float, float]]:
@@ -41,7 +52,9 @@ class VehicleListener(asyncio.DatagramProtocol):
     """MAVLink from any number of vehicles on one UDP port. ``on_vehicle(sysid, info)``."""
 
     def __init__(self, datum: Datum, on_vehicle: Callable[[int, dict], None],
-                 on_fix: Callable[[int, float, float, float], None] | None = None):
+                 on_fix: Callable[[int, float, float, float], None] | None = None,
+                 on_ack: Callable[[int, int, int], None] | None = None,
+                 signing_key: bytes | None = None):
         from pymavlink.dialects.v20 import common as mavlink
 
         from flockctl.autopilot import decode_px4_custom_mode
@@ -53,6 +66,16 @@ class VehicleListener(asyncio.DatagramProtocol):
         self._on_vehicle = on_vehicle
         self._on_fix = on_fix
         self._last_fix: dict[int, float] = {}
+        self._on_ack = on_ack
+        #: where each vehicle's telemetry comes from (its GCS link): commands go back there
+        self.addr: dict[int, tuple] = {}
+        self._out = mavlink.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
+        if signing_key is not None:  # vehicles that require MAVLink 2 signing (security.mavlink_signing)
+            self._out.signing.secret_key = signing_key
+            self._out.signing.link_id = 1
+            self._out.signing.sign_outgoing = True
+            # 10 us units since 2015-01-01 (MAVLink signing), moving forward
+            self._out.signing.timestamp = int((time.time() - 1420070400) * 1e5)
         self.transport: asyncio.DatagramTransport | None = None
         self.bad = 0
 
@@ -72,7 +95,23 @@ class VehicleListener(asyncio.DatagramProtocol):
             self.bad += 1
             return
         for m in msgs:
+            if m.get_type() != "BAD_DATA" and m.get_srcComponent() == 1 and m.get_srcSystem() != GCS_SYSID:
+                self.addr[m.get_srcSystem()] = addr  # the autopilot's GCS link
             self._handle(m)
+
+    def send_command(self, sysid: int, command: int, params: tuple[float, ...] = (),
+                     confirmation: int = 0) -> bool:
+        """COMMAND_LONG ``command`` to system ``sysid`` (component 1, the autopilot), to the
+        address its telemetry comes from. False if that vehicle was never heard here."""
+        addr = self.addr.get(sysid)
+        if addr is None or self.transport is None:
+            return False
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        if not all(math.isfinite(x) for x in p):
+            raise ValueError("COMMAND_LONG params must be finite")
+        msg = self._mav.MAVLink_command_long_message(sysid, 1, int(command), int(confirmation) & 0xFF, *p)
+        self.transport.sendto(msg.pack(self._out), addr)
+        return True
 
     def _handle(self, m) -> None:
         t = m.get_type()
@@ -82,7 +121,15 @@ class VehicleListener(asyncio.DatagramProtocol):
                 return
             mode = self._decode_mode(int(m.custom_mode))
             armed = bool(m.base_mode & self._mav.MAV_MODE_FLAG_SAFETY_ARMED)
-            self._on_vehicle(sysid, {"mode": getattr(mode, "name", str(mode)), "armed": armed})
+            self._on_vehicle(sysid, {"mode": getattr(mode, "name", str(mode)), "armed": armed,
+                                     "heartbeat": True})
+        elif t == "EXTENDED_SYS_STATE":
+            ls = int(m.landed_state)
+            self._on_vehicle(sysid, {"landed_state": _LANDED_NAMES.get(ls, str(ls)),
+                                     "in_air": ls in IN_AIR_STATES})
+        elif t == "COMMAND_ACK":
+            if self._on_ack is not None and m.target_system in (0, GCS_SYSID):
+                self._on_ack(sysid, int(m.command), int(m.result))
         elif t == "GLOBAL_POSITION_INT":
             lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
             e, n, u = self._to_enu(lat, lon, alt)
