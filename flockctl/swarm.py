@@ -343,6 +343,8 @@ class Swarm:
         sw = self.cfg.swarm
         args = [
             "--vehicles", str(self.n), "--base-port", str(self.base_port), "--api-bind-base", "0",
+            # ephemeral GCS-link ports (PX4 binds 18570 + i: a PX4 SITL on this machine has them)
+            "--gcs-bind-base", "0",
             "--gcs-port", str(self.gcs_port), "--spawn", str(self.out / "spawn.json"),
             "--home", f"{sw.datum_lat_deg},{sw.datum_lon_deg},{sw.datum_alt_m}",
             "--truth-port", str(truth_port), "--truth-rate", str(1.0 / self.opts.sample_period_s),

@@ -327,7 +327,7 @@ class Monitor:
                                 timeout_s=self.p.vehicle_timeout_s)
         last = a.rx_s if a is not None and math.isfinite(a.rx_s) else None
         return {"status": status, "lost": status == "lost", "agent": i,
-                "agent_last_heard_s": None if last is None else round(now - last, 2)}
+                "agent_last_heard_s": None if last is None else round(max(now - last, 0.0), 2)}
 
     def add_vehicle_command(self, rec: VehicleCommandRecord) -> None:
         self.vehicle_commands.append(rec)
@@ -589,7 +589,7 @@ class Monitor:
             "agents": [self.agent_dict(a, nb) for _, a in sorted(self.agents.items())],
             "vehicles": [
                 {**{k: v for k, v in veh.items() if k not in ("rx_s", "hb_s")},
-                 "age_s": round(now - veh["rx_s"], 3), **self.vehicle_view(sysid)}
+                 "age_s": round(max(now - veh["rx_s"], 0.0), 3), **self.vehicle_view(sysid)}
                 for sysid, veh in sorted(self.vehicles.items())
             ],
             "vehicle_commands": [r.as_dict() for r in list(self.vehicle_commands)[-10:]][::-1],
