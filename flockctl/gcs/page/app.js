@@ -1,7 +1,8 @@
 // flockctl ground station page: plain JavaScript and canvas, no library, nothing fetched
 // from anywhere but the ground station itself. State arrives on /api/ws (polling /api/state
-// if WebSockets fail); commands go to POST /api/command. Every text from the swarm is put in
-// the page with textContent, never as HTML.
+// if WebSockets fail); commands go to POST /api/command, a vehicle's Land / RTL (over its own
+// MAVLink link, after a confirmation) to POST /api/vehicle/command. Every text from the swarm
+// is put in the page with textContent, never as HTML.
 "use strict";
 
 const TOKEN = new URLSearchParams(location.search).get("token");
@@ -46,7 +47,7 @@ function apply(s) {
     ser.disp.push(m.velocity_dispersion_m_s ?? null); ser.nb.push(m.neighbors_mean ?? null);
     while (ser.t.length && s.t_unix_s - ser.t[0] > SERIES_S) for (const k in ser) ser[k].shift();
   }
-  renderHeader(s); renderTable(s); renderAlerts(s); renderCommands(s); renderReplay(s);
+  renderHeader(s); renderTable(s); renderVehicles(s); renderAlerts(s); renderCommands(s); renderReplay(s);
   scheduleDraw();
 }
 
@@ -151,6 +152,7 @@ function renderTable(s) {
     c[8].className = v && !v.armed ? "disarmed" : "";
     c[9].textContent = "";
     const flag = (cls, text) => { const f = document.createElement("span"); f.className = "flag " + cls; f.textContent = text; c[9].appendChild(f); };
+    if (a.lost) flag("lost", "LOST " + (v ? v.mode || "?" : "?"));
     if (a.left) flag("left", "left " + fmt(a.left_ago_s, 0) + " s ago");
     else if (a.stale) flag("stale", "STALE");
     if (a.fault) flag("fault", "FAULT");
@@ -158,6 +160,71 @@ function renderTable(s) {
     tr.children[0].firstChild.checked = flock.selected.has(a.id);
   }
   for (const tr of rows.values()) tr.remove();
+}
+
+// each heard vehicle: its status (agent / lost / down / no agent / silent), PX4 mode, and
+// Land / RTL to its autopilot (behind #vconfirm)
+function renderVehicles(s) {
+  const tbody = document.querySelector("#vehicles tbody");
+  const rows = new Map([...tbody.children].map((tr) => [Number(tr.dataset.sysid), tr]));
+  for (const v of s.vehicles) {
+    let tr = rows.get(v.sysid);
+    if (!tr) {
+      tr = document.createElement("tr");
+      tr.dataset.sysid = v.sysid;
+      for (let k = 0; k < 9; k++) tr.appendChild(document.createElement("td"));
+      for (const [kind, label] of [["land", "Land"], ["rtl", "RTL"]]) {
+        const b = document.createElement("button");
+        b.className = "small vcmd"; b.dataset.vkind = kind; b.textContent = label;
+        b.addEventListener("click", () => askVehicle(kind, v.sysid));
+        tr.children[8].appendChild(b);
+      }
+      tbody.appendChild(tr);
+    }
+    rows.delete(v.sysid);
+    const c = tr.children;
+    c[0].textContent = v.sysid;
+    c[1].textContent = v.agent === null || v.agent === undefined ? "-" : v.agent;
+    c[2].textContent = v.status === "lost" ? "LOST" : v.status;
+    c[3].textContent = v.mode || "?";
+    c[4].textContent = v.armed ? "armed" : "disarmed";
+    c[5].textContent = v.in_air === true ? "yes" : v.in_air === false ? "no" : "?";
+    c[6].textContent = fmt(v.agent_last_heard_s, 1);
+    c[7].textContent = fmt(v.age_s, 1);
+    tr.className = "veh-" + v.status.replace(" ", "");
+  }
+  for (const tr of rows.values()) tr.remove();
+  $("vehiclebox").className = "panel" + (s.vehicles.some((v) => v.lost) ? " warn" : "") + (s.vehicles.length ? "" : " hidden");
+  const ul = $("vcmdlog");
+  ul.textContent = "";
+  for (const r of s.vehicle_commands || []) {
+    const li = document.createElement("li");
+    li.dataset.id = r.id;
+    li.className = "vack-" + r.state.replace(/ /g, "").replace(/_/g, "").toLowerCase();
+    li.textContent = new Date(r.issued_unix_s * 1000).toLocaleTimeString() + " " + r.kind.toUpperCase() +
+      " #" + r.id + " -> vehicle " + r.sysid + (r.agent !== null ? " (agent " + r.agent + ")" : "") + ":  " + r.state +
+      (r.latency_s !== null ? " in " + r.latency_s + " s" : "") + (r.attempts > 1 ? ", " + r.attempts + " attempts" : "");
+    ul.appendChild(li);
+  }
+}
+
+let vpending = null;
+function askVehicle(kind, sysid) {
+  const v = flock.state && flock.state.vehicles.find((x) => x.sysid === sysid);
+  const what = kind === "land" ? "LAND (descend where it is)" : "RTL (fly home and land)";
+  $("vconfirm-text").textContent = what + " vehicle " + sysid + (v && v.agent !== null ? " (agent " + v.agent + ")" : "") +
+    ", by its autopilot, now in " + (v ? v.mode || "?" : "?") +
+    (v && v.status === "agent" ? "? Its agent still flies it: this takes the vehicle from it." : "?");
+  vpending = { kind, sysid };
+  $("vconfirm").classList.remove("hidden");
+}
+
+function sendVehicleCommand(kind, sysid) {
+  $("vcmd-error").textContent = "";
+  return fetch("api/vehicle/command", { method: "POST", headers: { ...HEADERS, "Content-Type": "application/json" },
+    body: JSON.stringify({ kind, sysid }) })
+    .then((r) => r.json().then((j) => { if (!r.ok) throw new Error(j.error || r.statusText); return j; }))
+    .catch((e) => { $("vcmd-error").textContent = "vehicle command not sent: " + e.message; });
 }
 
 function toggleSelect(id, on) {
@@ -268,6 +335,12 @@ function setupControls() {
   }
   $("confirm-yes").addEventListener("click", () => { $("confirm").classList.add("hidden"); sendCommand("kill"); });
   $("confirm-no").addEventListener("click", () => $("confirm").classList.add("hidden"));
+  $("vconfirm-yes").addEventListener("click", () => {
+    $("vconfirm").classList.add("hidden");
+    if (vpending) sendVehicleCommand(vpending.kind, vpending.sysid);
+    vpending = null;
+  });
+  $("vconfirm-no").addEventListener("click", () => { $("vconfirm").classList.add("hidden"); vpending = null; });
   $("ack-all").addEventListener("click", () => ackAlerts(null));
   $("sel-none").addEventListener("click", () => { flock.selected.clear(); if (flock.state) toggleSelect(-1, false); });
   const cv = $("map");
@@ -381,9 +454,10 @@ function draw() {
   for (const v of s.vehicles) {
     if (!v.pos_enu_m) continue;
     const [x, y] = toPx(v.pos_enu_m[0], v.pos_enu_m[1]);
-    g.strokeStyle = v.age_s > 2 ? "#555" : "#6fb7ff"; g.lineWidth = 1;
+    const vc = v.lost ? "#ff4d4d" : "#6fb7ff";
+    g.strokeStyle = v.age_s > 2 ? "#555" : vc; g.lineWidth = v.lost ? 2 : 1;
     g.strokeRect(x - 6, y - 6, 12, 12);
-    g.fillStyle = "#6fb7ff"; g.fillText("v" + v.sysid + " " + (v.mode || ""), x + 8, y + 14);
+    g.fillStyle = vc; g.fillText("v" + v.sysid + " " + (v.mode || "") + (v.lost ? " LOST" : ""), x + 8, y + 14);
   }
   // agents
   for (const a of s.agents) {
