@@ -108,8 +108,11 @@ def test_killed_agents_vehicle_is_lost_and_landed_from_the_station(tmp_path):
             assert all(last["armed"][i] and last["landed"][i] != int(LandedState.ON_GROUND)
                        for i in (0, 2))
             # once down and disarmed, no longer lost
-            assert await sw._wait("not lost", lambda: mon.vehicle_view(sysid)["status"] == "down", 5.0)
-            assert not [al for al in mon.snapshot()["alerts"] if al["kind"] == "lost" and al["active"]]
+            def not_lost() -> bool:  # the alert is cleared at the monitor's next tick (0.1 s)
+                return mon.vehicle_view(sysid)["status"] == "down" and not [
+                    al for al in mon.snapshot()["alerts"] if al["kind"] == "lost" and al["active"]]
+
+            assert await sw._wait("not lost", not_lost, 5.0)
             assert await sw.land()
             pos = np.stack(sw.truth.pos)
             assert np.isfinite(pos).all()
