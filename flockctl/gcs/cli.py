@@ -259,7 +259,7 @@ async def _vehicle_own(cfg, args) -> int:
     import asyncio
 
     from flockctl.gcs.monitor import Monitor, MonitorParams
-    from flockctl.gcs.station import VEHICLE_ATTEMPTS, VEHICLE_RETRY_S, GroundStation
+    from flockctl.gcs.station import VEHICLE_ATTEMPTS, VEHICLE_RETRY_S, CommandError, GroundStation
     from flockctl.gcs.telemetry import VehicleListener, open_listener
 
     monitor = Monitor(MonitorParams.from_config(cfg))
@@ -271,6 +271,7 @@ async def _vehicle_own(cfg, args) -> int:
     except OSError as exc:
         raise SystemExit(f"flockctl: error: MAVLink port {args.mavlink_port} not opened ({exc}); "
                          "is a ground station running? (--via URL)") from None
+    station.vehicle_link = lst
     try:
         end = time.monotonic() + args.wait
         while args.vehicle not in lst.addr and time.monotonic() < end:
@@ -278,7 +279,10 @@ async def _vehicle_own(cfg, args) -> int:
         if args.vehicle not in lst.addr:
             raise SystemExit(f"flockctl: error: vehicle {args.vehicle} not heard on udp {args.mavlink_port} "
                              f"within {args.wait:g} s")
-        rec = station.vehicle_command(args.action, args.vehicle)
+        try:
+            rec = station.vehicle_command(args.action, args.vehicle)
+        except CommandError as exc:
+            raise SystemExit(f"flockctl: error: {exc}") from None
         end = time.monotonic() + VEHICLE_ATTEMPTS * VEHICLE_RETRY_S + 1.0
         while rec.state in ("pending", "in progress") and time.monotonic() < end:
             await asyncio.sleep(0.05)

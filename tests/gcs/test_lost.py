@@ -335,3 +335,34 @@ def test_page_shows_lost_vehicle_and_lands_it_after_confirmation(tmp_path):
         asyncio.run(main())
     finally:
         close(drv)
+
+
+async def test_cli_land_vehicle_without_a_station_on_its_own_mavlink_port():
+    """``gcs land --vehicle 2 --via off``: the CLI opens the MAVLink port itself, hears the
+    vehicle, sends NAV_LAND to it, prints PX4's answer; exit 0 only for ACCEPTED."""
+    import socket
+    import sys
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    fakes = [await autopilot(2, port), await autopilot(3, port, result=2)]  # 3 DENIES
+    try:
+        outs = []
+        for sysid in (2, 3):
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "flockctl", "gcs", "land", "--vehicle", str(sysid), "--via", "off",
+                "--mavlink-port", str(port), "--wait", "5", stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.STDOUT)
+            async with asyncio.timeout(60):
+                out, _ = await proc.communicate()
+            outs.append((proc.returncode, out.decode()))
+        (rc2, out2), (rc3, out3) = outs
+        assert rc2 == 0 and "LAND to vehicle 2 (agent 1)" in out2 and "ACCEPTED" in out2, out2
+        assert rc3 == 1 and "DENIED" in out3, out3
+        assert [(m.command, m.target_system) for m in fakes[0][0].got] == [(21, 2)]
+        assert [(m.command, m.target_system) for m in fakes[1][0].got] == [(21, 3)]
+    finally:
+        for f, t in fakes:
+            t.cancel()
+            f.transport.close()
