@@ -1,7 +1,8 @@
 """The live terminal status of ``flockctl swarm``: one screen (rich) on a TTY, plain lines else.
 
 It reads the run's Monitor (the same picture the web page shows): the phase (spawning,
-take-off, flocking t / T, landing), each agent's lifecycle state, live gamma, minimum
+take-off, flocking t / T, landing), each agent's lifecycle state (a dead agent's vehicle still in
+the air: LOST with its PX4 mode), live gamma, minimum
 separation and dispersion, the monitor's URL and the recording. On a TTY it redraws twice a
 second on stderr (the summary still goes to stdout); otherwise it prints one line every
 ``PLAIN_PERIOD_S`` and at each phase change.
@@ -37,9 +38,11 @@ def status_line(sw: Any, snap: dict, now_unix_s: float | None = None) -> str:
     """One plain line: phase, states by count, metrics (the flight time at ``now_unix_s``, default now)."""
     counts = collections.Counter(a["lifecycle"] for a in snap["agents"] if not a["left"])
     left = sum(1 for a in snap["agents"] if a["left"])
+    lost = [f"{v['sysid']} {v.get('mode', '?')}" for v in snap.get("vehicles", []) if v.get("lost")]
     m = snap["metrics"]
     states = " ".join(f"{k} {v}" for k, v in sorted(counts.items()))
     return (f"swarm: {_phase(sw, now_unix_s)} | agents {states or '-'}" + (f" | left {left}" if left else "")
+            + (f" | LOST vehicle {', '.join(lost)}" if lost else "")
             + f" | gamma {_fmt(m.get('gamma'), '.3f')} | min sep {_fmt(m.get('min_separation_m'), '.2f')} m"
             f" | dispersion {_fmt(m.get('velocity_dispersion_m_s'), '.3f')} m/s")
 
@@ -80,9 +83,11 @@ class SwarmStatus:
         style = {"FLOCKING": "green", "HOLD": "yellow", "FAULT": "bold red", "LANDING": "magenta",
                  "LANDED": "dim", "RTL": "magenta", "READY": "cyan"}
         for a in agents:
-            flag = " left" if a["left"] else (" STALE" if a["stale"] else "")
+            flag = (f" LOST {a['vehicle_mode']}" if a.get("lost") else "") + (
+                " left" if a["left"] else (" STALE" if a["stale"] else ""))
             cells.append(Text(f"{a['id']:3d} {a['lifecycle']:<9s} {a['alt_m']:5.1f} m{flag}",
-                              style="dim" if a["left"] else style.get(a["lifecycle"], "")))
+                              style="bold red" if a.get("lost") else "dim" if a["left"]
+                              else style.get(a["lifecycle"], "")))
         for k in range(0, len(cells), cols):
             tab.add_row(*cells[k:k + cols])
         parts = [head, metrics, tab]

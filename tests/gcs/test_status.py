@@ -64,3 +64,22 @@ async def test_not_a_tty_prints_plain_lines_at_phase_changes():
     lines = out.getvalue().splitlines()
     assert lines[0] == "swarm: monitor at http://h:1/"
     assert "take-off" in lines[1] and "flocking" in lines[2] and st.lines == 2
+
+
+def test_a_lost_vehicle_is_named_in_the_line_and_on_the_screen():
+    sw, now = fake_swarm()
+    m = fed_monitor(now)
+    hold = {"mode": "HOLD", "armed": True, "heartbeat": True}
+    for k in range(40):  # agent 1 silent for 4 s while its vehicle (system 2) holds in the air
+        t = now + 0.1 * k
+        for i in (0, 2):
+            m.on_event(AgentState(agent_id=i, seq=20 + k, t_s=t, pos_enu_m=(3.0 * i, 0.0, 10.0),
+                                  lifecycle=Lifecycle.FLOCKING), t)
+        m.on_vehicle(2, {**hold, "in_air": True}, t)
+        m.tick(t)
+    line = status_line(sw, m.snapshot(), now_unix_s=now + 4.0)
+    assert "LOST vehicle 2 HOLD" in line, line
+    buf = io.StringIO()
+    Console(file=buf, width=110, color_system=None).print(
+        SwarmStatus(sw, m, stream=io.StringIO(), tty=True).render())
+    assert "LOST HOLD left" in buf.getvalue()
