@@ -11,8 +11,10 @@ per agent:
   id (``new_command_id``: milliseconds of UNIX time, compared modulo 2^32): an older one never
   replaces a newer one, the same one is applied once.
 - the **frame state** ``(X, V)``, stepped with the law's model steps.
-- **late join / restart**: a command is learnt from the others, which re-publish the current one
-  (same id) every ``REPEAT_S`` while flocking; the frame's displacement is estimated from the
+- **late join / restart**: a command is learnt from the others: the restarted agent's bus asks
+  them for it when it connects (``query_command``: each bus serves the running command as the
+  ground station signed it), and every agent re-publishes those same signed bytes every
+  ``REPEAT_S`` while flocking (``repeat_command``: no agent seals a command); the frame's displacement is estimated from the
   others' references and ``p(0)`` (``estimate_disp``), its velocity set to what the command asks
   there.
 
@@ -36,19 +38,15 @@ from flockctl.model.navigation import (
     frame_step,
 )
 from flockctl.transport import Command, CommandKind
+from flockctl.transport.guard import command_newer as newer
 
 log = logging.getLogger(__name__)
 
 #: While flocking, an agent re-publishes the current steering command this often (s), so that a
-#: late joiner or a restarted agent learns it.
+#: late joiner or a restarted agent learns it (the ground station's signed bytes, as received).
 REPEAT_S = 2.0
 
 STEER_KINDS = (CommandKind.MIGRATE, CommandKind.GOTO)
-
-
-def newer(a: int, b: int | None) -> bool:
-    """True if command id ``a`` is newer than ``b`` (u32 ids that wrap; None: nothing yet)."""
-    return b is None or (a != b and ((a - b) & 0xFFFFFFFF) < 0x80000000)
 
 
 def steer_of(cmd: Command, dim: int) -> SteerCommand:

@@ -252,12 +252,12 @@ class Agent:
         if cmd.kind is CommandKind.START:
             self.s.start_requested = True
         elif cmd.kind is CommandKind.MIGRATE:
-            v = np.zeros(3)
-            if cmd.vel_enu_m_s is not None:
-                mv = np.asarray(cmd.vel_enu_m_s, dtype=float)
-                v[: mv.size] = mv
-            self.s.migrate_m_s = v
-            self.steering.on_command(cmd)
+            if self.steering.on_command(cmd):  # an older one never replaces the current command
+                v = np.zeros(3)
+                if cmd.vel_enu_m_s is not None:
+                    mv = np.asarray(cmd.vel_enu_m_s, dtype=float)
+                    v[: mv.size] = mv
+                self.s.migrate_m_s = v
         elif cmd.kind is CommandKind.GOTO:
             self.steering.on_command(cmd)
         else:
@@ -305,8 +305,9 @@ class Agent:
             pos_enu_m=tuple(pos_t), lifecycle=self.s.lifecycle, ref_enu_m=ref,
         ))
         if self.s.lifecycle is Lifecycle.FLOCKING and (rep := self.steering.repeat(self._last_pub)):
-            with contextlib.suppress(FlockctlError):  # late joiners learn the current command
-                self.bus.publish_command(rep)
+            # late joiners learn the current command: the ground station's own signed payload,
+            # as this bus received it (an agent never seals a command)
+            self.bus.repeat_command(rep.command_id)
 
     async def _publisher(self) -> None:
         """Publishes when the control loop does not (before take-off, in hold, landing)."""
@@ -497,6 +498,11 @@ class Agent:
         epoch = await self.bus.query_epoch(timeout_s=1.0)  # a running flock (late join / restart)?
         if epoch is not None and epoch != self.s.epoch:  # the bus's guard orders epochs
             self._set_epoch(epoch)
+        if epoch is not None:  # and its running command (delivered as events: _on_command)
+            cmd = await self.bus.query_command(timeout_s=1.0)
+            if cmd is not None:
+                log.info("agent %d: the flock's running command is %s (id %d)", self.id,
+                         cmd.kind.name, cmd.command_id)
         # In the air or on the ground decides the way in (JOIN / JOIN_IN_AIR here, START /
         # START_IN_AIR in IDLE): wait (bounded) until the autopilot has said which (MAVSDK's
         # landed state arrives after the first position).

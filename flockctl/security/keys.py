@@ -290,13 +290,13 @@ def zenoh_fragments(swarm: str, agents: int, router_endpoint: str,
          "messages": ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable",
                       "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
          "key_exprs": [f"{root}/**"]},
-        # everyone may subscribe, query, and serve the p(0)/epoch caches (signed payloads)
+        # everyone may subscribe, query, and serve the p(0)/epoch/command caches (signed payloads)
         {"id": "listen", "permission": "allow", "flows": ["ingress"],
          "messages": ["declare_subscriber", "declare_queryable", "query", "liveliness_query",
                       "declare_liveliness_subscriber"],
          "key_exprs": [f"{root}/**"]},
         {"id": "serve-caches", "permission": "allow", "flows": ["ingress"], "messages": ["reply"],
-         "key_exprs": [f"{root}/init/**", f"{root}/epoch"]},
+         "key_exprs": [f"{root}/init/**", f"{root}/epoch", f"{root}/cmd"]},
         {"id": "gcs-commands", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
          "key_exprs": [f"{root}/cmd", f"{root}/epoch", f"{root}/digest"]},
     ]

@@ -22,7 +22,15 @@ from typing import Any, Self
 from flockctl.errors import BusError, PayloadError
 from flockctl.frames import Datum
 from flockctl.transport.faults import BusFaults, FaultyInbox
-from flockctl.transport.guard import BusLimits, StateGate, check_bounds, epoch_verdict
+from flockctl.transport.guard import (
+    STEER_KINDS,
+    BusLimits,
+    StateGate,
+    check_bounds,
+    command_newer,
+    command_time_verdict,
+    epoch_verdict,
+)
 from flockctl.transport.keys import KeySpace
 from flockctl.transport.payloads import (
     MAX_AGENT_ID,
@@ -57,7 +65,7 @@ MAX_RAW_BYTES = MAX_DIGEST_BYTES + 96
 #: The event iterator yields to the loop after this many events in a row (a flood never
 #: starves the control tick or the MAVLink reader sharing the loop).
 EVENTS_PER_YIELD = 32
-#: Command ids remembered for de-duplication (oldest forgotten first).
+#: Command ids remembered for de-duplication (the least recently seen forgotten first).
 MAX_COMMAND_IDS = 1024
 
 
@@ -256,6 +264,11 @@ class BusBase:
         self._epoch_snapshot: tuple[str, bytes] | None = None
         self._initial_raw: dict[int, bytes] = {}
         self._cmd_seen: collections.OrderedDict[int, float] = collections.OrderedDict()
+        # The running steering command (MIGRATE / GOTO) this bus holds: (command, trailer time,
+        # the payload as the ground station sealed it), served to queries and re-published
+        # as is (repeat_command); replaced, never mutated, on the loop thread.
+        self._steer_held: tuple[Command, float | None, bytes] | None = None
+        self._cmd_snapshot: tuple[str, bytes] | None = None
         self._key_cache: dict[str, tuple[MessageKind, int | None]] = {}
         self._received = {k: 0 for k in MessageKind}
         self._invalid = {k: 0 for k in MessageKind}
@@ -461,7 +474,59 @@ class BusBase:
     def publish_command(self, command: Command) -> None:
         if not isinstance(command, Command):
             raise PayloadError(f"publish_command needs a Command, got {type(command).__name__}")
-        self._publish(command, self._keys.cmd)
+        data = self._publish(command, self._keys.cmd)
+        # What this bus sent is never delivered back to it, whoever re-publishes it.
+        self._remember_command_id(command.command_id, self._clock())
+        if command.kind in STEER_KINDS and command_newer(command.command_id, self._held_steer_id()):
+            self._store_command(command, None, data)
+
+    def repeat_command(self, command_id: int) -> bool:
+        """Re-publish the running steering command ``command_id`` exactly as this bus received
+        (or sent) it: the ground station's payload and signature, not re-encoded, not sealed
+        here. False (nothing sent) if this bus holds no such command or is closed."""
+        held = self._steer_held
+        if held is None or held[0].command_id != command_id or not self._open:
+            return False
+        try:
+            self._put(self._keys.cmd, held[2], reliable=True)
+        except BusError as exc:
+            self._rlog.warning("cmd-repeat", "command repeat not sent: %s", exc)
+            return False
+        self._published[MessageKind.COMMAND] += 1
+        if self._taps:
+            self._tap(self._keys.cmd, held[2], True, None)
+        return True
+
+    def held_command(self) -> Command | None:
+        """The running steering command this bus holds (the newest MIGRATE / GOTO it accepted)."""
+        held = self._steer_held
+        return held[0] if held is not None else None
+
+    def _held_steer_id(self) -> int | None:
+        held = self._steer_held
+        return held[0].command_id if held is not None else None
+
+    def _store_command(self, command: Command, sent_unix_s: float | None, raw: bytes) -> None:
+        self._steer_held = (command, sent_unix_s, raw)
+        self._cmd_snapshot = (self._keys.cmd, raw)
+
+    def _remember_command_id(self, command_id: int, now: float) -> bool:
+        """De-duplication of command ids: True if ``command_id`` is new. A known id is seen
+        again (its window restarts), so a command still resent is never forgotten; bounded:
+        ids unseen for COMMAND_DEDUP_WINDOW_S, and beyond MAX_COMMAND_IDS the least recently
+        seen, are forgotten."""
+        seen = self._cmd_seen
+        last = seen.get(command_id)
+        if last is not None and now - last <= COMMAND_DEDUP_WINDOW_S:
+            seen[command_id] = now
+            seen.move_to_end(command_id)
+            return False
+        seen.pop(command_id, None)
+        while seen and (now - next(iter(seen.values())) > COMMAND_DEDUP_WINDOW_S
+                        or len(seen) >= MAX_COMMAND_IDS):
+            seen.popitem(last=False)  # least recently seen first; bounded whatever strangers send
+        seen[command_id] = now
+        return True
 
     # ------------------------------------------------------------------ caches
     def _store_initial(self, initial: InitialPosition, raw: bytes) -> bool:
@@ -515,6 +580,11 @@ class BusBase:
             if len(data) > MAX_RAW_BYTES:
                 raise PayloadError(f"payload of {len(data)} bytes exceeds {MAX_RAW_BYTES}")
             auth = self._auth
+            held = self._steer_held
+            if kind is MessageKind.COMMAND and held is not None and data == held[2]:
+                # the running command re-published by a peer, byte for byte what this bus
+                # checked (or signed) already: not verified again (an Ed25519 check each)
+                return kind, _Rx(held[0], held[1], auth is not None and bool(data[2] & _AUTH_FLAG), held[2])
             if len(data) >= 3 and not data[2] & _AUTH_FLAG and not (auth is not None and auth.required):
                 # no trailer and none required: what open_payload returns, without its object
                 msg, sent_unix_s, verified = self._codec.decode(data), None, False
@@ -666,11 +736,16 @@ class BusBase:
         msg = result.msg
         lim = self._limits
         wall = self._wall()
-        if (result.sent_unix_s is not None and kind in (MessageKind.STATE, MessageKind.DIGEST, MessageKind.COMMAND)
-                and abs(result.sent_unix_s - wall) > (lim.command_window_s if kind is MessageKind.COMMAND
-                                                      else (lim.state_window_s or lim.command_window_s))):
-            self._reject(kind.name.lower(), "replay", f"sent {result.sent_unix_s - wall:+.1f} s off the local clock")
-            return
+        if result.sent_unix_s is not None:
+            if kind is MessageKind.COMMAND:
+                why = command_time_verdict(msg, result.sent_unix_s, self._epoch, lim, wall)  # type: ignore[arg-type]
+                if why is not None:
+                    self._reject("command", "replay", why)
+                    return
+            elif (kind in (MessageKind.STATE, MessageKind.DIGEST)
+                  and abs(result.sent_unix_s - wall) > (lim.state_window_s or lim.command_window_s)):
+                self._reject(kind.name.lower(), "replay", f"sent {result.sent_unix_s - wall:+.1f} s off the local clock")
+                return
         why = check_bounds(msg, lim, wall)
         if why is not None:
             self._reject(kind.name.lower(), "bounds", why)
@@ -704,15 +779,25 @@ class BusBase:
         elif isinstance(msg, Command):
             if not msg.applies_to(self._agent_id):
                 return
-            now = self._clock()
-            seen = self._cmd_seen
-            while seen and (now - next(iter(seen.values())) > COMMAND_DEDUP_WINDOW_S
-                            or len(seen) >= MAX_COMMAND_IDS):
-                seen.popitem(last=False)  # oldest first; bounded whatever strangers send
-            if msg.command_id in seen:
+            if msg.kind in STEER_KINDS:
+                # Steering commands stay in force until replaced and are re-published for late
+                # joiners: ordered by id, each delivered once however long it is repeated, and
+                # an older one (a replay) never replaces the one held.
+                held = self._held_steer_id()
+                if not command_newer(msg.command_id, held):
+                    if msg.command_id == held:
+                        self._duplicates += 1
+                    else:
+                        self._reject("command", "stale", f"{msg.kind.name} id {msg.command_id} is older "
+                                     f"than the running command (id {held})")
+                    return
+                if not self._remember_command_id(msg.command_id, self._clock()):
+                    self._duplicates += 1
+                    return
+                self._store_command(msg, result.sent_unix_s, result.raw)
+            elif not self._remember_command_id(msg.command_id, self._clock()):
                 self._duplicates += 1
                 return
-            seen[msg.command_id] = now
             logger.info("command %s (id %d, target %s) received", msg.kind.name, msg.command_id, msg.target)
             self._put_event(msg)
 
@@ -858,6 +943,13 @@ class BusBase:
             kind, result = self._decode_for_key(key, data)
             self._handle_decoded(key, kind, result)
         return self._epoch
+
+    async def query_command(self, timeout_s: float = 1.0) -> Command | None:
+        self._require_open()
+        for key, data in await self._query(self._keys.cmd, timeout_s):
+            kind, result = self._decode_for_key(key, data)
+            self._handle_decoded(key, kind, result)
+        return self.held_command()
 
     # ------------------------------------------------------------------ counters
     def counters(self) -> BusCounters:

@@ -13,6 +13,12 @@ Decoding (``payloads``) checks that a payload is well formed; this module checks
 - :func:`epoch_verdict`: an epoch is newer only if its ``t0`` is later than the held one's (the id
   is a name, not an order: 0xFFFFFFFF cannot block later epochs), and only with ``t0`` in
   ``[now - epoch_max_age_s, now + epoch_max_lead_s]``.
+- :func:`command_time_verdict`: a signed command sent more than ``command_window_s`` from the
+  local clock is a replay, except the *running* steering command (MIGRATE / GOTO) that the
+  agents re-publish with the ground station's signature for late joiners: it may be older, but
+  not sent before the held epoch's ``t0 - command_window_s`` (a command of an earlier flight),
+  and the bus orders steering commands by id (:func:`command_newer`), so an older one replayed
+  never replaces a newer one.
 
 Pure: time arrives as arguments.
 """
@@ -24,9 +30,14 @@ from dataclasses import dataclass
 from typing import Final
 
 from flockctl.errors import ConfigError
-from flockctl.transport.payloads import AgentState, InitialPosition, StartEpoch, Command
+from flockctl.transport.payloads import AgentState, Command, CommandKind, InitialPosition, StartEpoch
 
-__all__ = ["BusLimits", "StateGate", "epoch_verdict", "check_bounds"]
+__all__ = ["BusLimits", "StateGate", "epoch_verdict", "check_bounds", "command_time_verdict",
+           "command_newer", "STEER_KINDS"]
+
+#: The commands that stay in force until replaced (the flock's steering): the agents re-publish
+#: the running one, and a bus orders them by id.
+STEER_KINDS: Final = frozenset({CommandKind.MIGRATE, CommandKind.GOTO})
 
 _U32: Final = 0xFFFFFFFF
 
@@ -148,6 +159,30 @@ def epoch_verdict(known: StartEpoch | None, new: StartEpoch, limits: BusLimits,
     if new.t0_unix_s <= known.t0_unix_s:
         return "not later than the held epoch"
     return None
+
+
+def command_newer(a: int, b: int | None) -> bool:
+    """True if command id ``a`` is newer than ``b``: ids are milliseconds of UNIX time mod 2^32
+    (``new_command_id``), compared modulo 2^32 (newer within half the range); None: nothing held."""
+    return b is None or (a != b and ((a - b) & _U32) < 0x80000000)
+
+
+def command_time_verdict(cmd: Command, sent_unix_s: float, epoch: StartEpoch | None,
+                         limits: BusLimits, now_unix_s: float) -> str | None:
+    """None if a signed command's trailer time ``sent_unix_s`` is acceptable, else why not.
+
+    Within ``command_window_s`` of the local clock: yes. Older: only a steering command
+    (MIGRATE / GOTO, the one in force, re-published by the agents with the ground station's
+    signature) sent after the held ``epoch``'s ``t0 - command_window_s``, i.e. during this
+    flight; the bus then orders it by id against the one it holds."""
+    off = sent_unix_s - now_unix_s
+    window = limits.command_window_s
+    if abs(off) <= window:
+        return None
+    if (off < 0 and cmd.kind in STEER_KINDS and epoch is not None
+            and sent_unix_s >= epoch.t0_unix_s - window):
+        return None
+    return f"sent {off:+.1f} s off the local clock"
 
 
 @dataclass(slots=True)

@@ -136,6 +136,8 @@ class MemoryBus(BusBase):
     def _serve(self, root: str) -> list[tuple[str, bytes]]:
         if root == self.keys.epoch:
             return [self._epoch_snapshot] if self._epoch_snapshot is not None else []
+        if root == self.keys.cmd:
+            return [self._cmd_snapshot] if self._cmd_snapshot is not None else []
         if root == self.keys.root + "/init":
             return list(self._init_snapshot)
         return []

@@ -13,7 +13,12 @@ Semantics every adapter keeps:
 - Events (messages and membership changes) arrive in one FIFO, consumed on the bus's event loop
   with :meth:`next_event`, ``async for ev in bus.events()`` or :meth:`poll_events`.
 - Commands are delivered only if ``cmd.applies_to(bus.agent_id)``, and each ``command_id`` once
-  within :data:`COMMAND_DEDUP_WINDOW_S`. A StartEpoch is delivered once per epoch id.
+  while it keeps being resent (an id is forgotten :data:`COMMAND_DEDUP_WINDOW_S` after it was
+  last seen). Steering commands (MIGRATE / GOTO) are ordered by id: each delivered once, an
+  older one never after a newer one. A StartEpoch is delivered once per epoch id.
+- Every bus keeps the running steering command as it received it (the ground station's
+  signature included), serves it to late joiners (:meth:`query_command`) and re-publishes it
+  unchanged on request (:meth:`repeat_command`): a bus never seals a command it did not issue.
 - Every bus keeps the latest p(0) of every agent it has heard (its own included) and the latest
   epoch, and serves them to late joiners: :meth:`query_initial` / :meth:`query_epoch`.
 - Membership: a bus with an ``agent_id`` announces itself with a liveliness token; every bus
@@ -146,6 +151,15 @@ class NeighborBus(Protocol):
         """Send a ground-station command (reliable). PayloadError / BusError."""
         ...
 
+    def repeat_command(self, command_id: int) -> bool:
+        """Re-publish the running steering command ``command_id`` as this bus received it (its
+        payload and trailer unchanged). False if it holds no such command (nothing sent)."""
+        ...
+
+    def held_command(self) -> Command | None:
+        """The running steering command (the newest MIGRATE / GOTO this bus accepted), or None."""
+        ...
+
     async def next_event(self) -> BusEvent:
         """Wait for the next event (wrap in asyncio.timeout to bound it).
 
@@ -181,6 +195,12 @@ class NeighborBus(Protocol):
 
     async def query_epoch(self, timeout_s: float = 1.0) -> StartEpoch | None:
         """The latest start epoch known on the bus (highest epoch id), or None."""
+        ...
+
+    async def query_command(self, timeout_s: float = 1.0) -> Command | None:
+        """Ask the others for the running steering command (after :meth:`query_epoch`: a signed
+        one sent before the window is believed only within the held epoch). Each answer is
+        delivered as a received command would be; returns :meth:`held_command`."""
         ...
 
     def counters(self) -> BusCounters:

@@ -2,7 +2,8 @@
 
 One Zenoh session per bus, declaring:
     subscriber   flock/<swarm>/**          (remote origin only: a bus never hears itself)
-    queryables   flock/<swarm>/init/*, flock/<swarm>/epoch   served from immutable snapshots
+    queryables   flock/<swarm>/init/*, flock/<swarm>/epoch, flock/<swarm>/cmd   served from
+                 immutable snapshots (the p(0)s, the epoch, the running steering command)
     liveliness   token flock/<swarm>/alive/<id>; subscriber flock/<swarm>/alive/* with history
     publisher    flock/<swarm>/state/<id>  best effort, congestion DROP, batched (not express:
                  express = one write per sample; measured to drop 60 % at N = 30 via a router)
@@ -204,6 +205,9 @@ class ZenohBus(BusBase):
         )
         self._declared.append(
             s.declare_queryable(keys.epoch, zenoh.handlers.Callback(self._on_query_epoch), allowed_origin=remote)
+        )
+        self._declared.append(
+            s.declare_queryable(keys.cmd, zenoh.handlers.Callback(self._on_query_cmd), allowed_origin=remote)
         )
         liveliness = s.liveliness()
         self._declared.append(
@@ -453,6 +457,10 @@ class ZenohBus(BusBase):
 
     def _on_query_epoch(self, query: zenoh.Query) -> None:
         snap = self._epoch_snapshot
+        self._reply_from(query, (snap,) if snap is not None else ())
+
+    def _on_query_cmd(self, query: zenoh.Query) -> None:
+        snap = self._cmd_snapshot
         self._reply_from(query, (snap,) if snap is not None else ())
 
 

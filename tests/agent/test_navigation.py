@@ -15,7 +15,7 @@ from flockctl.errors import ParameterError
 from flockctl.model import ModelParams
 from flockctl.model.field import FieldParams
 from flockctl.model.navigation import FrameState, NavParams, SteerCommand, frame_step
-from flockctl.transport import Command, CommandKind, MemoryBus, MemoryHub
+from flockctl.transport import Command, CommandKind, MemoryBus, MemoryHub, MessageKind
 
 NAV = NavParams()
 DT = 0.01
@@ -138,8 +138,9 @@ def test_join_estimates_the_frame_from_the_others():
 
 
 def test_late_joiner_learns_the_current_command_over_the_bus():
-    """A flocking agent re-publishes its current command (same id); a joiner's bus delivers it
-    once and its Steering takes it; the older command it may also hear does not replace it."""
+    """A flocking agent re-publishes its current command (same id, the payload it received); a
+    joiner's bus delivers it once and its Steering takes it; an older command it may also hear
+    (a lagging or hostile sender) is refused by the bus and would not replace it either."""
 
     async def main():
         hub = MemoryHub()
@@ -150,18 +151,22 @@ def test_late_joiner_learns_the_current_command_over_the_bus():
             rep = flying.repeat(0.0)
             old.publish_command(rep)
             old.publish_command(migrate(40))  # an older one, re-published by a lagging agent
-            old.publish_command(rep)  # a resend: de-duplicated by the bus
+            assert old.repeat_command(rep.command_id)  # a resend: de-duplicated by the bus
+            assert not old.repeat_command(40)  # not the command it holds: nothing sent
             got = []
             async with asyncio.timeout(2.0):
-                while len(got) < 2:
+                while new.counters().received[MessageKind.COMMAND] < 3:
                     got += [e for e in new.poll_events() if isinstance(e, Command)]
                     await asyncio.sleep(0.01)
             await asyncio.sleep(0.05)
             got += [e for e in new.poll_events() if isinstance(e, Command)]
-            assert [c.command_id for c in got] == [50, 40]
+            assert [c.command_id for c in got] == [50]
+            assert new.counters().rejected["stale"] == 1 and new.counters().duplicates == 1
+            joiner.on_command(migrate(40))
             for c in got:
                 joiner.on_command(c)
             assert joiner.command == SteerCommand("goto", (10.0, 5.0))
+            assert not joiner.on_command(migrate(40))
 
     asyncio.run(main())
 
