@@ -30,10 +30,23 @@ from dataclasses import dataclass
 from typing import Final
 
 from flockctl.errors import ConfigError
-from flockctl.transport.payloads import AgentState, Command, CommandKind, InitialPosition, StartEpoch
+from flockctl.transport.payloads import (
+    AgentState,
+    Command,
+    CommandKind,
+    InitialPosition,
+    StartEpoch,
+)
 
-__all__ = ["BusLimits", "StateGate", "epoch_verdict", "check_bounds", "command_time_verdict",
-           "command_newer", "STEER_KINDS"]
+__all__ = [
+    "STEER_KINDS",
+    "BusLimits",
+    "StateGate",
+    "check_bounds",
+    "command_newer",
+    "command_time_verdict",
+    "epoch_verdict",
+]
 
 #: The commands that stay in force until replaced (the flock's steering): the agents re-publish
 #: the running one, and a bus orders them by id.

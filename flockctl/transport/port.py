@@ -93,7 +93,8 @@ class BusCounters:
             trailer, security on), "replay" (trailer time off the window), "bounds" (a position,
             time stamp or velocity beyond ``BusLimits``), "sequence" (older / far-ahead sequence
             number: a second sender with that id), "speed" (a neighbour moving faster than a
-            vehicle flies), "full" (table bounds), "epoch" (not a later, plausible epoch).
+            vehicle flies), "full" (table bounds), "epoch" (not a later, plausible epoch), "stale" (a MIGRATE / GOTO
+            older than the running one).
     """
 
     received: Mapping[MessageKind, int] = field(default_factory=_zeros)

@@ -20,7 +20,6 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from flockctl.security import Authenticator
 from flockctl.transport import Codec, Command, CommandKind, MessageKind, StartEpoch
 from flockctl.transport.port import COMMAND_DEDUP_WINDOW_S
-
 from tests.transport._nets import DATUM, ZenohNet, opened, wait_for
 
 pytestmark = pytest.mark.timeout(90)
