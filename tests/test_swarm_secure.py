@@ -155,8 +155,8 @@ def test_secure_agent_restarted_mid_migration_learns_the_command_and_keeps_its_s
     restarted = [r for r in lines if r["t"] >= t0 + t_restart - 0.5]
     t_up = restarted[0]["t"] - t0  # the restarted process's first line: its interpreter is up
     bus_open = next(r["t"] for r in restarted if f"bus open: swarm=demo agent_id={k} " in r["msg"])
-    has_cmd = next(r["t"] for r in restarted if "steering: migrate" in r["msg"])
-    joined = next(r for r in restarted if "joined the frame" in r["msg"])
+    has_cmd = next((r["t"] for r in restarted if "steering: migrate" in r["msg"]), math.inf)
+    joined = next((r for r in restarted if "joined the frame" in r["msg"]), {"t": math.nan, "msg": "never joined"})
     t, err = _slot_error(sw, k, (t_kill - 4.0, t_kill))
     back = (t >= t_up + 10.0) & (t <= t_restart + 30.0)
     within = t[(t >= t_up) & (err <= 2.0)]
