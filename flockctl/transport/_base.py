@@ -787,9 +787,10 @@ class BusBase:
                 if not command_newer(msg.command_id, held):
                     if msg.command_id == held:
                         self._duplicates += 1
-                    else:
-                        self._reject("command", "stale", f"{msg.kind.name} id {msg.command_id} is older "
-                                     f"than the running command (id {held})")
+                    else:  # counted, not a warning: a peer's repeat crossing a newer command is normal
+                        self._rejected["stale"] = self._rejected.get("stale", 0) + 1
+                        logger.debug("refused command %s id %d: older than the running command (id %s)",
+                                     msg.kind.name, msg.command_id, held)
                     return
                 if not self._remember_command_id(msg.command_id, self._clock()):
                     self._duplicates += 1
