@@ -24,7 +24,7 @@ from flockctl.transport import (
     StartEpoch,
 )
 from flockctl.transport._base import MAX_COMMAND_IDS, MAX_RAW_BYTES
-from flockctl.transport.guard import BusLimits, StateGate, epoch_verdict
+from flockctl.transport.guard import BusLimits, StateGate, command_time_verdict, epoch_verdict
 
 from ._nets import DATUM, ZenohNet, opened, wait_for
 
@@ -286,3 +286,45 @@ async def test_huge_payload_is_refused_by_its_length_without_a_copy():
             assert small.copied  # within the bound it is read (and then refused as garbage)
     finally:
         await net.aclose()
+
+
+def test_command_time_verdict_lets_only_the_running_steering_command_age():
+    """Trailer time of a signed command: within the 30 s window, any kind; older, only a MIGRATE
+    / GOTO sent during the held epoch (the agents' re-publication of the running command); a
+    KILL, a command of an earlier flight, one from the future, one with no epoch held: replays."""
+    lim, now = BusLimits(), 1.8e9
+    ep = StartEpoch(epoch_id=1, t0_unix_s=now - 600.0)
+    mig = Command(kind=CommandKind.MIGRATE, command_id=1, vel_enu_m_s=(1.0, 0.0, 0.0))
+    kill = Command(kind=CommandKind.KILL, command_id=2)
+    assert command_time_verdict(kill, now - 29.0, None, lim, now) is None
+    assert command_time_verdict(mig, now - 500.0, ep, lim, now) is None
+    assert command_time_verdict(mig, now - 600.0 - 29.0, ep, lim, now) is None  # just before t0
+    assert "off the local clock" in command_time_verdict(mig, now - 600.0 - 31.0, ep, lim, now)
+    assert command_time_verdict(mig, now - 500.0, None, lim, now) is not None
+    assert command_time_verdict(kill, now - 500.0, ep, lim, now) is not None
+    assert command_time_verdict(mig, now + 31.0, ep, lim, now) is not None
+
+
+async def test_command_dedup_keeps_an_id_while_it_is_resent_and_stays_bounded():
+    """An id resent every 50 s is never forgotten (each sighting restarts its 60 s); one unseen
+    for longer is; a flood of ids evicts the least recently seen first, within MAX_COMMAND_IDS."""
+    hub = MemoryHub()
+    now = [1000.0]
+    hold = Command(kind=CommandKind.HOLD, command_id=7)
+    async with opened(MemoryBus(hub, "alpha", 1, DATUM, clock=lambda: now[0])) as (a,):
+        for _ in range(4):  # 150 s of resends
+            inject(hub, "flock/alpha/cmd", hold)
+            await settle()
+            now[0] += 50.0
+        assert [e for e in a.poll_events() if isinstance(e, Command)] == [hold]
+        now[0] += 11.0  # 61 s since the last sighting: forgotten (a new command with that id)
+        inject(hub, "flock/alpha/cmd", hold)
+        await settle()
+        assert [e for e in a.poll_events() if isinstance(e, Command)] == [hold]
+        for i in range(100, 100 + 2 * MAX_COMMAND_IDS):
+            if i % 64 == 0:
+                inject(hub, "flock/alpha/cmd", hold)  # seen again: the most recently seen
+            inject(hub, "flock/alpha/cmd", Command(kind=CommandKind.HOLD, command_id=i))
+        await settle()
+        assert len(a._cmd_seen) <= MAX_COMMAND_IDS and 7 in a._cmd_seen
+        assert hold not in a.poll_events()
