@@ -223,6 +223,35 @@ async def test_command_delivery_targets_and_dedup(net):
             gcs.publish_command(Command(kind=CommandKind.MIGRATE, command_id=103))
 
 
+async def test_running_command_is_held_served_and_repeated_as_received(net):
+    """Every bus keeps the newest MIGRATE / GOTO as it arrived, answers ``query_command`` with
+    it and re-publishes it unchanged (``repeat_command``); each is delivered once, an older one
+    never after a newer one, and a bus that holds nothing else repeats nothing."""
+    gcs, a, b = net.make(None), net.make(1), net.make(2)
+    migrate = Command(kind=CommandKind.MIGRATE, command_id=200, vel_enu_m_s=(1.0, 0.0, 0.0))
+    goto = Command(kind=CommandKind.GOTO, command_id=201, goal_enu_m=(30.0, 0.0, 0.0))
+    async with opened(gcs, a, b):
+        await wait_members(gcs, {1, 2})
+        await wait_members(a, {2})
+        ia, ib = Inbox(a), Inbox(b)
+        gcs.publish_command(Command(kind=CommandKind.HOLD, command_id=199))  # not a steering one
+        gcs.publish_command(migrate)
+        await wait_for(lambda: ia.of(Command)[-1:] == [migrate] and ib.of(Command)[-1:] == [migrate])
+        assert a.held_command() == migrate and gcs.held_command() == migrate
+        assert not a.repeat_command(199) and not a.repeat_command(201)
+        gcs.publish_command(goto)
+        await wait_for(lambda: a.held_command() == goto and b.held_command() == goto)
+        assert b.repeat_command(goto.command_id)
+        await wait_for(lambda: a.counters().duplicates >= 1)
+        assert [c.command_id for c in ia.of(Command)] == [199, 200, 201]
+        late = net.make(3)
+        async with late:
+            await wait_members(late, {1, 2})
+            assert await late.query_command(timeout_s=0.5) == goto
+            assert Inbox(late).of(Command) == [goto]  # three answers, delivered once
+            assert late.counters().received[MessageKind.COMMAND] == 3
+
+
 @pytest.mark.parametrize(
     "key, data",
     [
