@@ -14,6 +14,9 @@ import sys
 import numpy as np
 import pytest
 from proctree import alive, stop_mid_flight
+from secure_restart import restart_mid_migration_and_check
+
+from flockctl.swarm import SwarmOptions
 
 pytestmark = [pytest.mark.px4, pytest.mark.slow]
 
@@ -55,6 +58,17 @@ def test_sigterm_mid_flight_lands_and_stops_every_px4(px4_build, tmp_path):
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left
+
+
+@pytest.mark.timeout(400)
+def test_secure_agent_restarted_mid_migration_keeps_its_slot_on_real_px4(px4_build, tmp_path):
+    """Issue 24 on real PX4 (where it was found): with security on, an agent SIGKILLed during a
+    `migrate 1,0` sent in flight (its vehicle goes to PX4 Hold) and restarted 3 s later flies the
+    running command within 1 s of its bus opening and is back within 2 m of its place in the
+    flock within 10 s (SIH truth); no agent refuses a command (tests/secure_restart.py)."""
+    opts = SwarmOptions(vehicles=3, duration_s=75.0, out_dir=tmp_path, plots=False, secure=True,
+                        autopilot="px4", px4_build=px4_build.root)
+    restart_mid_migration_and_check(opts, k=1)
 
 
 def _all_pids() -> list[int]:
