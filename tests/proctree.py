@@ -38,6 +38,14 @@ def descendants(root: int) -> set[int]:
     return out
 
 
+def cmdline(pid: int) -> bytes:
+    """The process's command line, NUL-separated (empty once it has ended)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
 def alive(pid: int) -> bool:
     ps = _ppid_state(pid)
     return ps is not None and ps[1] != "Z"
@@ -59,7 +67,7 @@ def _flocking(out: Path, n: int) -> bool:
 
 def stop_mid_flight(out: Path, sig: int, extra: list[str], n: int, timeout_s: float):
     """Start ``flockctl swarm``, wait until every agent flocks, send ``sig``; returns (exit code,
-    the run's processes before the signal, summary, seconds from the signal to the exit)."""
+    the run's processes before the signal (pid -> command line), summary, seconds from the signal to the exit)."""
     cmd = [sys.executable, "-m", "flockctl", "swarm", "--vehicles", str(n), "--duration", "300",
            "--no-plots", "--no-status", "--out", str(out), *extra]
     with open(out.parent / f"{out.name}.log", "wb") as log:
@@ -67,7 +75,7 @@ def stop_mid_flight(out: Path, sig: int, extra: list[str], n: int, timeout_s: fl
     try:
         _wait_for(lambda: _flocking(out, n) or proc.poll() is not None, timeout_s, "flocking")
         assert proc.poll() is None, (out.parent / f"{out.name}.log").read_text()[-3000:]
-        started = descendants(proc.pid)
+        started = {p: cmdline(p) for p in descendants(proc.pid)}
         t_sig = time.monotonic()
         proc.send_signal(sig)
         code = proc.wait(timeout=120)

@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 import pytest
-from proctree import alive, stop_mid_flight
+from proctree import alive, cmdline, stop_mid_flight
 from secure_restart import restart_mid_migration_and_check
 
 from flockctl.swarm import SwarmOptions
@@ -41,7 +41,7 @@ def test_three_vehicles_take_off_flock_migrate_and_land(px4_build, tmp_path):
     v_centroid = vel[late].mean(axis=1).mean(axis=0)
     assert 0.75 < v_centroid[0] < 1.15 and abs(v_centroid[1]) < 0.2, v_centroid
     assert (out / "px4" / "0" / "out.log").read_bytes().count(b"Ready for takeoff!") == 1
-    left = [p for p in _all_pids() if b"bin/px4" in _cmdline(p) and _cwd(p).startswith(str(out))]
+    left = [p for p in _all_pids() if b"bin/px4" in cmdline(p) and _cwd(p).startswith(str(out))]
     assert not left, f"PX4 instances of the run were left: {left}"
 
 
@@ -49,7 +49,7 @@ def test_sigterm_mid_flight_lands_and_stops_every_px4(px4_build, tmp_path):
     out = tmp_path / "run"
     code, started, summary, took = stop_mid_flight(
         out, signal.SIGTERM, ["--autopilot", "px4", "--px4-build", str(px4_build.root)], 2, 150.0)
-    px4 = [p for p in started if b"bin/px4" in _cmdline(p)]
+    px4 = [p for p, cmd in started.items() if b"bin/px4" in cmd]
     assert len(px4) == 2, "the run's PX4 instances were not found among its processes"
     assert code == 128 + signal.SIGTERM
     assert summary["stopped"] == "SIGTERM" and summary["extra"]["all_landed"]
@@ -80,11 +80,3 @@ def _cwd(pid: int) -> str:
         return os.readlink(f"/proc/{pid}/cwd")
     except OSError:
         return ""
-
-
-def _cmdline(pid: int) -> bytes:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read()
-    except OSError:
-        return b""
