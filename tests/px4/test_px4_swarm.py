@@ -13,7 +13,10 @@ import sys
 
 import numpy as np
 import pytest
-from proctree import alive, stop_mid_flight
+from proctree import alive, cmdline, stop_mid_flight
+from secure_restart import restart_mid_migration_and_check
+
+from flockctl.swarm import SwarmOptions
 
 pytestmark = [pytest.mark.px4, pytest.mark.slow]
 
@@ -38,7 +41,7 @@ def test_three_vehicles_take_off_flock_migrate_and_land(px4_build, tmp_path):
     v_centroid = vel[late].mean(axis=1).mean(axis=0)
     assert 0.75 < v_centroid[0] < 1.15 and abs(v_centroid[1]) < 0.2, v_centroid
     assert (out / "px4" / "0" / "out.log").read_bytes().count(b"Ready for takeoff!") == 1
-    left = [p for p in _all_pids() if b"bin/px4" in _cmdline(p) and _cwd(p).startswith(str(out))]
+    left = [p for p in _all_pids() if b"bin/px4" in cmdline(p) and _cwd(p).startswith(str(out))]
     assert not left, f"PX4 instances of the run were left: {left}"
 
 
@@ -46,7 +49,7 @@ def test_sigterm_mid_flight_lands_and_stops_every_px4(px4_build, tmp_path):
     out = tmp_path / "run"
     code, started, summary, took = stop_mid_flight(
         out, signal.SIGTERM, ["--autopilot", "px4", "--px4-build", str(px4_build.root)], 2, 150.0)
-    px4 = [p for p in started if b"bin/px4" in _cmdline(p)]
+    px4 = [p for p, cmd in started.items() if b"bin/px4" in cmd]
     assert len(px4) == 2, "the run's PX4 instances were not found among its processes"
     assert code == 128 + signal.SIGTERM
     assert summary["stopped"] == "SIGTERM" and summary["extra"]["all_landed"]
@@ -55,6 +58,17 @@ def test_sigterm_mid_flight_lands_and_stops_every_px4(px4_build, tmp_path):
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left
+
+
+@pytest.mark.timeout(400)
+def test_secure_agent_restarted_mid_migration_keeps_its_slot_on_real_px4(px4_build, tmp_path):
+    """Issue 24 on real PX4 (where it was found): with security on, an agent SIGKILLed during a
+    `migrate 1,0` sent in flight (its vehicle goes to PX4 Hold) and restarted 3 s later flies the
+    running command within 1 s of its bus opening and is back within 2 m of its place in the
+    flock within 10 s (SIH truth); no agent refuses a command (tests/secure_restart.py)."""
+    opts = SwarmOptions(vehicles=3, duration_s=75.0, out_dir=tmp_path, plots=False, secure=True,
+                        autopilot="px4", px4_build=px4_build.root)
+    restart_mid_migration_and_check(opts, k=1)
 
 
 def _all_pids() -> list[int]:
@@ -66,11 +80,3 @@ def _cwd(pid: int) -> str:
         return os.readlink(f"/proc/{pid}/cwd")
     except OSError:
         return ""
-
-
-def _cmdline(pid: int) -> bytes:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read()
-    except OSError:
-        return b""
