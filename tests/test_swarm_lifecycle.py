@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from flockctl.swarm import Swarm, SwarmOptions
-from flockctl.transport import Lifecycle
+from flockctl.transport import CommandKind, Lifecycle
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
@@ -265,3 +265,37 @@ action = "heal"
     assert min_sep >= 1.0, summary
     assert extra["all_landed"], extra
     assert all(c == [0] for c in extra["agent_exit_codes"].values()), extra["agent_exit_codes"]
+
+
+def test_flock_starts_without_an_agent_px4_refused_offboard_then_resumes_it(tmp_path):
+    """Issue 29: vehicle 2's setpoints never reach its PX4 (sim_bridge drops them from t = 0), so
+    PX4 refuses OFFBOARD on every try: agent 2 retries (bounded), then holds, published HOLD. The
+    runner does not wait ready_timeout_s for it: the flock starts without it (a note names it);
+    once its setpoints get through, RESUME brings it into the running flock."""
+    faults = fault_file(tmp_path, """
+[[event]]
+t = 0.0
+vehicles = [2]
+setpoint_loss = 1.0
+""")
+    opts = SwarmOptions(vehicles=3, duration_s=10.0, out_dir=tmp_path, plots=False,
+                        faults=str(faults), ready_timeout_s=120.0)
+
+    async def scenario():
+        async with Swarm(opts) as sw:
+            t0 = time.monotonic()
+            assert not await sw.start()  # not every agent is flying
+            started_s = time.monotonic() - t0
+            held = {i: sw.states[i].lifecycle for i in range(3)}
+            await sw.bridge_request({"cmd": "fault", "vehicles": [2], "set": {"setpoint_loss": 0.0}})
+            sw.command(CommandKind.RESUME, target=2)
+            seen = await fly_and_watch(sw, 20.0, 2)
+            assert await sw.land()
+            return sw, started_s, held, seen
+
+    sw, started_s, held, seen = asyncio.run(scenario())
+    assert started_s < 60.0, started_s  # not the 120 s ready timeout
+    assert held[2] is Lifecycle.HOLD and held[0] is not Lifecycle.HOLD, held
+    assert any("agents [2] gave up" in text for _, text in sw.events_log), sw.events_log
+    assert np.isfinite(first(seen, Lifecycle.FLOCKING)), seen  # resumed into the running flock
+    assert sw.result()[1]["all_landed"]
