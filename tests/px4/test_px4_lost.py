@@ -50,13 +50,9 @@ def test_on_px4_killed_agents_vehicle_is_lost_and_landed_from_the_station(px4_bu
             s.bind(("127.0.0.1", GCS_REMOTE))
         except OSError as exc:
             pytest.skip(f"UDP {GCS_REMOTE} (PX4's GCS port) is held by another program: {exc}")
-    # preflight at start-up off: PX4 v1.16's EKF2 flags at rest are judged elsewhere (issue 24,
-    # finding 1); this test is about the vehicle after its agent died
-    cfg = tmp_path / "px4.toml"
-    cfg.write_text("[preflight]\nat_startup = false\n")
     opts = SwarmOptions(vehicles=3, duration_s=40.0, out_dir=tmp_path / "swarm", plots=False,
                         monitor=f"127.0.0.1:{free_port()}", seed=11, autopilot="px4",
-                        px4_build=px4_build.root, config=cfg)
+                        px4_build=px4_build.root)
     seen: dict = {}
 
     async def main():
@@ -64,7 +60,7 @@ def test_on_px4_killed_agents_vehicle_is_lost_and_landed_from_the_station(px4_bu
             assert sw.gcs is not None and sw.gcs.url and sw.gcs.station.vehicle_link is not None
             mon = sw.gcs.monitor
             sysid = VICTIM + mon.p.sysid_offset
-            via = ["--via", sw.gcs.url, "--config", str(cfg)]
+            via = ["--via", sw.gcs.url]
             assert await sw.start()
             await sw.fly(3.0)
             # every vehicle is flown by its agent: nothing lost
