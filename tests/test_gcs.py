@@ -1,29 +1,14 @@
 """`flockctl gcs`: the ground-station commands reach agents over real Zenoh."""
 
 import asyncio
-import socket
 import sys
 import time
 
 import pytest
+from lost_vehicle import free_port, gcs
 
 from flockctl.agent import load_agent_config
 from flockctl.transport import AgentState, Command, CommandKind, Lifecycle, ZenohBus, ZenohConfig
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-async def gcs(*args: str) -> tuple[int, str]:
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "flockctl", "gcs", *args, stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.STDOUT)
-    async with asyncio.timeout(60):
-        out, _ = await proc.communicate()
-    return proc.returncode, out.decode()
 
 
 @pytest.mark.timeout(180)

@@ -10,113 +10,14 @@ two fly on. Real time: about a minute.
 
 from __future__ import annotations
 
-import asyncio
-import socket
-import sys
-import time
-
-import numpy as np
 import pytest
+from lost_vehicle import free_port, lose_and_land
 
-from flockctl.autopilot import LandedState
-from flockctl.swarm import Swarm, SwarmOptions
+from flockctl.swarm import SwarmOptions
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
-VICTIM = 1  # agent 1 flies MAVLink system 2
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-async def flockctl(*args: str) -> tuple[int, str]:
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "flockctl", "gcs", *args, stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.STDOUT)
-    async with asyncio.timeout(60):
-        out, _ = await proc.communicate()
-    return proc.returncode, out.decode()
-
 
 def test_killed_agents_vehicle_is_lost_and_landed_from_the_station(tmp_path):
-    opts = SwarmOptions(vehicles=3, duration_s=40.0, out_dir=tmp_path / "swarm", plots=False,
-                        monitor=f"127.0.0.1:{free_port()}", seed=11)
-    seen: dict = {}
-
-    async def main():
-        async with Swarm(opts) as sw:
-            assert sw.gcs is not None and sw.gcs.url and sw.gcs.station.vehicle_link is not None
-            mon = sw.gcs.monitor
-            sysid = VICTIM + mon.p.sysid_offset
-            cfg = tmp_path / "swarm.toml"
-            cfg.write_text(f'[swarm]\nname = "{sw.cfg.swarm.name}"\n')
-            via = ["--via", sw.gcs.url, "--config", str(cfg)]
-            assert await sw.start()
-            await sw.fly(3.0)
-            # every vehicle is flown by its agent: nothing lost
-            views = {s: mon.vehicle_view(s) for s in mon.vehicles}
-            assert sorted(views) == [1, 2, 3], views
-            assert all(v["status"] == "agent" for v in views.values()), views
-            t_kill = time.monotonic()
-            sw.kill_agent(VICTIM)
-            ok = await sw._wait("lost", lambda: mon.vehicle_view(sysid)["lost"]
-                                and mon.vehicles[sysid].get("mode") == "HOLD", 15.0)
-            assert ok, (mon.vehicle_view(sysid), mon.vehicles.get(sysid))
-            seen["lost_s"] = time.monotonic() - t_kill
-            snap = mon.snapshot()
-            veh = next(v for v in snap["vehicles"] if v["sysid"] == sysid)
-            assert veh["status"] == "lost" and veh["agent"] == VICTIM
-            assert veh["mode"] == "HOLD" and veh["armed"] and veh["in_air"]
-            assert veh["agent_last_heard_s"] > mon.p.expiry_s
-            agent = next(a for a in snap["agents"] if a["id"] == VICTIM)
-            assert agent["left"] and agent["lost"] and agent["vehicle_mode"] == "HOLD"
-            assert [al for al in snap["alerts"] if al["kind"] == "lost" and al["agent"] == VICTIM]
-            others = [v for v in snap["vehicles"] if v["sysid"] != sysid]
-            assert all(v["status"] == "agent" and not v["lost"] for v in others), others
-            # the operator's view from a terminal
-            rc, out = await flockctl("status", *via)
-            assert rc == 0, out
-            seen["status"] = out
-            assert "1 vehicle(s) LOST" in out, out
-            line = next(x for x in out.splitlines()
-                        if x.split()[:2] == ["vehicle", str(sysid)])
-            assert "LOST" in line and "HOLD" in line and "armed" in line and "in air" in line, line
-            # it holds: still in the air some seconds later (PX4 does not land it)
-            await sw.fly(3.0)
-            last = sw.truth.latest()
-            assert last["armed"][VICTIM] and last["landed"][VICTIM] != int(LandedState.ON_GROUND)
-            # Land from the station, over that vehicle's own MAVLink link
-            t_land = time.monotonic()
-            rc, out = await flockctl("land", "--vehicle", str(sysid), *via)
-            assert rc == 0, out
-            assert "ACCEPTED" in out and f"vehicle {sysid}" in out, out
-            seen["land"] = out
-            rec = mon.vehicle_commands[-1]
-            assert (rec.sysid, rec.command, rec.state) == (sysid, 21, "ACCEPTED")
-
-            def victim_down() -> bool:
-                t = sw.truth.latest()
-                return bool(not t["armed"][VICTIM] and t["landed"][VICTIM] == int(LandedState.ON_GROUND))
-
-            assert await sw._wait("the lost vehicle landed", victim_down, 60.0)
-            seen["landed_s"] = time.monotonic() - t_land
-            last = sw.truth.latest()
-            # the others flew on, untouched by it
-            assert all(last["armed"][i] and last["landed"][i] != int(LandedState.ON_GROUND)
-                       for i in (0, 2))
-            # once down and disarmed, no longer lost
-            def not_lost() -> bool:  # the alert is cleared at the monitor's next tick (0.1 s)
-                return mon.vehicle_view(sysid)["status"] == "down" and not [
-                    al for al in mon.snapshot()["alerts"] if al["kind"] == "lost" and al["active"]]
-
-            assert await sw._wait("not lost", not_lost, 5.0)
-            assert await sw.land()
-            pos = np.stack(sw.truth.pos)
-            assert np.isfinite(pos).all()
-
-    asyncio.run(main())
-    print(f"lost at the station {seen['lost_s']:.2f} s after the kill; landed and disarmed "
-          f"{seen['landed_s']:.1f} s after 'gcs land --vehicle'\n{seen['status']}{seen['land']}")
+    lose_and_land(SwarmOptions(vehicles=3, duration_s=40.0, out_dir=tmp_path / "swarm", plots=False,
+                               monitor=f"127.0.0.1:{free_port()}", seed=11))
