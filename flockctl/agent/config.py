@@ -136,10 +136,23 @@ class SafetyParams:
     guard_distance_m: float = 1.2  # last-resort separation guard: repel inside this distance
     guard_gain_s: float = 2.0  # repulsion speed per metre of intrusion (1/s)
     breach_distance_m: float = 0.6  # closer than this: drop the law's command, only repel
+    # aged positions (docs/agent.md, "Separation on aged positions"): a neighbour's position
+    # measured ``a`` s ago is at most max_speed_m_s x a from where it was, and at most
+    # (nbr_speed_error_m_s x a + nbr_accel_m_s2 x a^2 / 2) from where its own recent velocity
+    # takes it; the guard acts on the larger of the two lower bounds of the true distance.
+    nbr_accel_m_s2: float = 2.5  # bound on a neighbour's acceleration (every agent's setpoint rate limit)
+    nbr_speed_error_m_s: float = 0.3  # error of a velocity estimated from a neighbour's positions
+    max_position_age_s: float = 2.0  # older ages (and NaN) count as this: the keep-out stops growing
+    # stopping room: moving towards a neighbour at u m/s, the approach is removed from
+    # u x (stop_lag_s + tick) + u^2 / (2 max_accel_m_s2) further out (the vehicle's velocity lags
+    # its setpoint by about stop_lag_s: sim_bridge's PX4-like response ~0.4 s)
+    stop_lag_s: float = 0.4
 
     def __post_init__(self) -> None:
         _positive(self, "max_speed_m_s", "max_vertical_speed_m_s", "max_accel_m_s2",
-                  "geofence_radius_m", "guard_distance_m", "guard_gain_s", "breach_distance_m")
+                  "geofence_radius_m", "guard_distance_m", "guard_gain_s", "breach_distance_m",
+                  "max_position_age_s")
+        _positive(self, "nbr_accel_m_s2", "nbr_speed_error_m_s", "stop_lag_s", allow_zero=True)
         _positive(self, "min_altitude_m", "geofence_margin_m", allow_zero=True)
         if self.max_altitude_m <= self.min_altitude_m:
             raise ParameterError("max_altitude_m", "must be above min_altitude_m")
@@ -231,7 +244,7 @@ class AgentConfig:
         law = "position" if self.agent.law == "field" else self.agent.law
         return self.model.with_(model=law)
 
-    def with_(self, **changes: Any) -> "AgentConfig":
+    def with_(self, **changes: Any) -> AgentConfig:
         return replace(self, **changes)
 
 
@@ -248,9 +261,8 @@ def load_agent_config(path: str | Path | None, **agent_overrides: Any) -> AgentC
     from flockctl.autopilot import LinkOptions
     from flockctl.config import build, load_toml
     from flockctl.model.field import FieldParams
-    from flockctl.transport import ZenohConfig
-
     from flockctl.security import SecurityParams
+    from flockctl.transport import ZenohConfig
 
     data: dict[str, Any] = {}
     file = None
@@ -322,6 +334,10 @@ FLIGHT_BOUNDS: dict[str, tuple[float, float]] = {
     "safety.guard_distance_m": (0.05, 100.0),
     "safety.guard_gain_s": (0.01, 100.0),
     "safety.breach_distance_m": (0.01, 100.0),
+    "safety.nbr_accel_m_s2": (0.0, 30.0),
+    "safety.nbr_speed_error_m_s": (0.0, 30.0),
+    "safety.max_position_age_s": (0.05, 60.0),
+    "safety.stop_lag_s": (0.0, 10.0),
     "agent.altitude_m": (0.5, 10_000.0),
     "agent.altitude_gain_s": (0.01, 20.0),
     "agent.publish_rate_hz": (0.5, 200.0),

@@ -7,9 +7,12 @@ failsafe - but the flocking law no longer sees it. Every agent keeps such a memb
 **obstacle for its safety layer** (never for the flocking law, which would be pulled towards a
 ghost): at its last known position, with a keep-out radius
 
-    r(age) = guard_distance + margin + drift * age         (capped at max_radius_m)
+    r(age) = guard_distance + margin + max(drift, speed) * age         (capped at max_radius_m)
 
-where ``age`` is the age of that position (the sender stamps a position with the time it was
+where ``speed`` is its horizontal speed when last seen (from its own last positions; 0 when
+not known), since it may still be flying - its agent silenced by a slow network, or its
+vehicle flying on its last setpoint until PX4's offboard-loss failsafe holds it -, ``age`` is
+the age of that position (the sender stamps a position with the time it was
 measured, so a vehicle whose agent lost its autopilot link ages although its FAULT states keep
 arriving) and ``drift`` a bound on how fast a multicopter holding
 position (PX4 Hold on GNSS) wanders. It stays an obstacle until the member is *seen on the ground*
@@ -76,11 +79,20 @@ class OrphanParams:
     loss_window_s: float = 3.0
 
 
+#: the speed of a member is estimated from its positions at least this far apart (s), at most
+#: ``_SPEED_MAX_GAP_S`` apart (else: not known)
+_SPEED_BASELINE_S = 0.2
+_SPEED_MAX_GAP_S = 1.0
+
+
 @dataclass(slots=True)
 class _Last:
     pos_m: tuple[float, float, float]  # ENU, last known
     seen_s: float  # monotonic time that position was measured (receipt minus its age)
     lifecycle: Lifecycle
+    speed_m_s: float = 0.0  # horizontal, from its own positions (0: not known)
+    base_pos_m: tuple[float, float, float] | None = None  # the sample the speed is taken from
+    base_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -107,12 +119,19 @@ class FlockLoss:
     n_live: int
 
 
-def keep_out_radius_m(age_s: float, guard_distance_m: float, p: OrphanParams) -> float:
-    """``r(age)``: guard distance + margin + drift x age, capped at ``max_radius_m``."""
+def keep_out_radius_m(age_s: float, guard_distance_m: float, p: OrphanParams,
+                      speed_m_s: float = 0.0) -> float:
+    """``r(age)``: guard distance + margin + max(drift, speed) x age, capped at
+    ``max_radius_m`` (a NaN or negative speed counts as 0, a NaN age as the cap). Non-decreasing
+    in the age and in the speed."""
     base = guard_distance_m + p.margin_m
-    if not age_s > 0:  # NaN, negative
+    cap = max(p.max_radius_m, base)
+    if math.isnan(age_s):
+        return cap
+    if not age_s > 0:  # negative
         return base
-    return min(base + p.drift_m_s * age_s, max(p.max_radius_m, base))
+    rate = max(p.drift_m_s, speed_m_s) if not math.isnan(speed_m_s) else p.drift_m_s
+    return min(base + rate * age_s, cap)
 
 
 class OrphanTracker:
@@ -143,7 +162,15 @@ class OrphanTracker:
         old = self.last.get(st.agent_id)
         if old is not None and seen < old.seen_s and st.lifecycle is old.lifecycle:
             return  # not newer than the position held
-        self.last[st.agent_id] = _Last(pos, seen, st.lifecycle)
+        speed, base, base_s = 0.0, pos, seen
+        if old is not None and old.base_pos_m is not None:
+            gap = seen - old.base_s
+            if 0.0 <= gap < _SPEED_BASELINE_S:
+                speed, base, base_s = old.speed_m_s, old.base_pos_m, old.base_s
+            elif _SPEED_BASELINE_S <= gap <= _SPEED_MAX_GAP_S:
+                b = old.base_pos_m
+                speed = math.hypot(pos[0] - b[0], pos[1] - b[1]) / gap
+        self.last[st.agent_id] = _Last(pos, seen, st.lifecycle, speed, base, base_s)
 
     def on_ground(self, last: _Last) -> bool:
         return last.lifecycle is Lifecycle.LANDED or (
@@ -165,7 +192,7 @@ class OrphanTracker:
             ids.append(i)
             pos.append(last.pos_m)
             ages.append(age)
-            rad.append(keep_out_radius_m(age, guard_distance_m, p))
+            rad.append(keep_out_radius_m(age, guard_distance_m, p, last.speed_m_s))
         k = len(ids)
         return Obstacles(np.asarray(ids, dtype=np.int64), np.asarray(pos, dtype=np.float64).reshape(k, 3),
                          np.asarray(rad, dtype=np.float64), np.asarray(ages, dtype=np.float64))

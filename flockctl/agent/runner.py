@@ -37,14 +37,14 @@ from flockctl.agent import safety
 from flockctl.agent.config import AgentConfig
 from flockctl.agent.law import make_law
 from flockctl.agent.lifecycle import TERMINAL, TICKED, Event, State, next_state, published
-from flockctl.agent.orphans import OrphanParams, OrphanTracker
 from flockctl.agent.navigation import Steering
-from flockctl.model.navigation import SteerCommand
+from flockctl.agent.orphans import OrphanParams, OrphanTracker
 from flockctl.agent.record import FlightRecorder
-from flockctl.autopilot.port import LandedState
 from flockctl.agent.table import NeighbourTable
+from flockctl.autopilot.port import LandedState
 from flockctl.errors import CommandRejected, FlockctlError, LinkError
 from flockctl.frames import fix_to_enu
+from flockctl.model.navigation import SteerCommand
 from flockctl.model.pairref import join_transit
 from flockctl.transport import (
     AgentState,
@@ -621,7 +621,7 @@ class Agent:
         if pos is not None:
             cmd_v = a.hover_gain_s * (self._hold_point - pos)
             cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
-        nbrs = self.table.arrays(self.clock.monotonic())
+        nbrs = self._nbr_arrays()
         return await self._guard_and_send(cmd_v, pos, fix_age, nbrs, flocking=False)
 
     async def _on_flocking(self) -> Event | None:
@@ -644,19 +644,21 @@ class Agent:
             if pos is not None and self._hover_epoch == ep.epoch_id:
                 cmd_v = a.hover_gain_s * (self._hold_point - pos)
                 cmd_v[2] = a.altitude_gain_s * (a.altitude_m - pos[2])
-            nbrs = self.table.arrays(self.clock.monotonic())
+            nbrs = self._nbr_arrays()
             return await self._guard_and_send(cmd_v, pos, fix_age, nbrs, flocking=True)
         if self._law_epoch != ep.epoch_id:  # first tick of this epoch: the law from rest
             self._fetch_pos0_soon()
             if pos is not None:
                 self._start_flocking(pos)
                 self._law_epoch = ep.epoch_id
-        nbrs = self.table.arrays(self.clock.monotonic())
+        nbrs = self._nbr_arrays()
         if pos is None or self._law_epoch != ep.epoch_id:
             return await self._guard_and_send(np.zeros(3), pos, fix_age, nbrs, flocking=True)
         t_model = self.clock.time() - ep.t0_unix_s
         transit = self._join_transit(pos, nbrs)
-        out = self.law.step(pos[: self.dim], self.pos0, nbrs, t_model, 1.0 / a.control_rate_hz,
+        # The law flocks with the neighbours whose positions it can use (docs/agent.md,
+        # "Separation on aged positions"); the guard below keeps away from all of them.
+        out = self.law.step(pos[: self.dim], self.pos0, nbrs.usable(), t_model, 1.0 / a.control_rate_hz,
                             self.s.migrate_m_s[: self.dim], t0_swarm_s=ep.t0_unix_s,
                             steering=self.steering, center0_m=self._center0(),
                             transit_m_s=transit if transit.any() else None)
@@ -700,6 +702,10 @@ class Agent:
             self._publish()  # right after the tick, stamped with the reference's model time
         return ev
 
+    def _nbr_arrays(self):
+        """The neighbour table's arrays now, with each position's age on the swarm clock."""
+        return self.table.arrays(self.clock.monotonic(), now_wall_s=self.clock.time())
+
     def _center0(self) -> np.ndarray | None:
         """``Steering.center0`` of the table's p(0)s, computed again only when they change."""
         if self.table.pos0_version != self._center0_version:
@@ -728,7 +734,8 @@ class Agent:
         verdict = safety.check(cmd_v, own, self.prev_cmd, nbrs.pos3_m, 1.0 / a.control_rate_hz,
                                self.cfg.safety, fix_age_s=fix_age, fix_timeout_s=a.fix_timeout_s,
                                fix_lost_hold_s=a.fix_lost_hold_s, check_altitude=flocking,
-                               obstacle_pos_enu_m=obst.pos_m, obstacle_radius_m=obst.radius_m)
+                               obstacle_pos_enu_m=obst.pos_m, obstacle_radius_m=obst.radius_m,
+                               nbr_age_s=nbrs.pos_age_s, nbr_vel_enu_m_s=nbrs.vel_m_s)
         self._row.setdefault("flags", []).extend(verdict.reasons)
         self._row.update(action=verdict.action.value, nbrs=nbrs, n_orphans=len(obst))
         if verdict.guard_active:
@@ -846,7 +853,7 @@ class Agent:
         r = self._row
         nbrs = r.get("nbrs")
         if nbrs is None:
-            nbrs = self.table.arrays(self.clock.monotonic())
+            nbrs = self._nbr_arrays()
         pos = self.s.own_pos_m if self.s.own_pos_m is not None else np.full(3, np.nan)
         now_wall = r.get("wall", self.clock.time())
         acc = r.get("acc", np.zeros(2))

@@ -8,6 +8,12 @@ Order of the checks (each sees the output of the previous):
 4. Separation guard on measured positions: inside ``guard_distance_m`` of a neighbour the
    command's approaching component is removed and a repulsion added; inside
    ``breach_distance_m`` the law's command is dropped and only the repulsion remains.
+   Given the positions' ages (``nbr_age_s``), the distance these act on is a lower bound of
+   the *true* distance now (``aged_distance_m``): the measured distance less how far the
+   neighbour can have moved since (at most ``max_speed_m_s`` x age), or the distance to the
+   position its own recent velocity takes it to less how far it can have deviated from that
+   (``nbr_speed_error_m_s`` x age + ``nbr_accel_m_s2`` x age^2 / 2), whichever bound is larger;
+   less our own motion since our own fix. docs/agent.md gives the argument.
    Obstacles (orphans: vehicles out of the flock at their last known position, ``orphans.py``)
    get the same treatment with their own keep-out radius ``r`` in place of the guard distance
    (breach at ``r - (guard_distance_m - breach_distance_m)``).
@@ -65,12 +71,62 @@ def check(
     check_altitude: bool = True,
     obstacle_pos_enu_m: np.ndarray | None = None,
     obstacle_radius_m: np.ndarray | None = None,
+    nbr_age_s: np.ndarray | None = None,
+    nbr_vel_enu_m_s: np.ndarray | None = None,
 ) -> Verdict:
     """Bound and guard one velocity command (3,) given own position (3,), neighbours (K, 2|3)
-    and obstacles (O, 2|3) with their keep-out radii (O,) m."""
+    and obstacles (O, 2|3) with their keep-out radii (O,) m.
+
+    ``nbr_age_s`` (K,) s: how old each neighbour's position is (now - min(its stamp, its
+    receipt)); NaN counts as ``params.max_position_age_s``. ``nbr_vel_enu_m_s`` (K, 2|3) m/s:
+    each neighbour's velocity estimated from its own positions, NaN where unknown. Without
+    ages the positions are taken as current (the guard as before)."""
     return _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
                   fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
-                  obstacle_pos_enu_m, obstacle_radius_m)
+                  obstacle_pos_enu_m, obstacle_radius_m, nbr_age_s, nbr_vel_enu_m_s)
+
+
+def clip_age_s(age_s: float, params: SafetyParams) -> float:
+    """An age in [0, ``max_position_age_s``]; NaN counts as the oldest (monotone, never NaN)."""
+    if not age_s > 0.0:
+        return params.max_position_age_s if math.isnan(age_s) else 0.0
+    return min(age_s, params.max_position_age_s)
+
+
+def keep_out_growth_m(age_s: float, params: SafetyParams, *, propagated: bool = False) -> float:
+    """How far a neighbour can be, now, from where a position ``age_s`` old puts it (m):
+    ``max_speed_m_s x a`` from the position itself, or (``propagated``) ``nbr_speed_error_m_s
+    x a + nbr_accel_m_s2 x a^2 / 2`` from the position moved on along its own recent velocity
+    (never more than the first). Non-decreasing in the age; finite for any input."""
+    a = clip_age_s(age_s, params)
+    bound = params.max_speed_m_s * a
+    if not propagated:
+        return bound
+    return min(params.nbr_speed_error_m_s * a + 0.5 * params.nbr_accel_m_s2 * a * a, bound)
+
+
+def aged_distance_m(dx: float, dy: float, age_s: float, vx: float, vy: float,
+                    params: SafetyParams) -> tuple[float, float, float, float]:
+    """A neighbour whose position, ``age_s`` old, is ``(dx, dy)`` from us (ENU m, neighbour to
+    us), ``(vx, vy)`` its velocity estimated from its positions (m/s; NaN: unknown; clipped to
+    ``max_speed_m_s``): ``(low, est, ux, uy)`` - a lower bound of the true horizontal distance
+    now (``low``, m), the best estimate of it (``est``: to the position moved on along its
+    velocity, or to the position itself where that is unknown), and the unit vector from that
+    estimate to us (the direction to push along). Pure; finite for finite ``dx, dy``."""
+    a = clip_age_s(age_s, params)
+    d = math.sqrt(dx * dx + dy * dy)
+    low, est, bx, by = d - keep_out_growth_m(a, params), d, dx, dy
+    if a > 0.0 and math.isfinite(vx) and math.isfinite(vy):
+        s = math.hypot(vx, vy)
+        if s > params.max_speed_m_s:  # (s may overflow to inf: then a zero velocity)
+            f = params.max_speed_m_s / s
+            vx, vy = vx * f, vy * f
+        px, py = dx - vx * a, dy - vy * a  # from where its velocity took it, to us
+        est = math.sqrt(px * px + py * py)
+        low = max(low, est - keep_out_growth_m(a, params, propagated=True))
+        bx, by = px, py
+    m = max(est, 1e-6)
+    return low, est, bx / m, by / m
 
 
 def _bound(x: float, y: float, z: float, params: SafetyParams) -> tuple[float, float, float]:
@@ -88,18 +144,28 @@ def _xy_rows(pos) -> list:
     return a.reshape(a.shape[0], -1).tolist() if a.size else []
 
 
-def _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m,
-                params: SafetyParams) -> list[tuple[float, float, float, float, bool]]:
+_FRESH = (0.0, math.nan, math.nan)  # (age, vx, vy) of a position taken as current
+
+
+def _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params: SafetyParams,
+                nbr_age_s=None, nbr_vel_enu_m_s=None) -> list[tuple]:
     """Finite positions to keep away from: (x, y, guard distance, breach distance, is an
-    obstacle) per row, neighbours first."""
+    obstacle, (age, vx, vy)) per row, neighbours first. Obstacles' ages are in their radii."""
     g, b = params.guard_distance_m, params.breach_distance_m
-    out = [(p[0], p[1], g, b, False) for p in _xy_rows(nbr_pos_enu_m)]
+    rows = _xy_rows(nbr_pos_enu_m)
+    if nbr_age_s is None or not rows:
+        out = [(p[0], p[1], g, b, False, _FRESH) for p in rows]
+    else:
+        ages = np.asarray(nbr_age_s, dtype=np.float64).reshape(len(rows)).tolist()
+        vel = (_xy_rows(nbr_vel_enu_m_s) if nbr_vel_enu_m_s is not None
+               else [(math.nan, math.nan)] * len(rows))
+        out = [(p[0], p[1], g, b, False, (a, v[0], v[1])) for p, a, v in zip(rows, ages, vel)]
     if obstacle_pos_enu_m is not None and np.size(obstacle_pos_enu_m):
         obs = _xy_rows(obstacle_pos_enu_m)
         radii = np.asarray(obstacle_radius_m, dtype=np.float64).reshape(len(obs)).tolist()
         for p, r in zip(obs, radii):
             r = max(r, g) if math.isfinite(r) else g
-            out.append((p[0], p[1], r, r - (g - b), True))
+            out.append((p[0], p[1], r, r - (g - b), True, _FRESH))
     return [row for row in out if math.isfinite(row[0]) and math.isfinite(row[1])]
 
 
@@ -113,7 +179,8 @@ def _finite3(v: list[float]) -> bool:
 
 def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
            fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
-           obstacle_pos_enu_m=None, obstacle_radius_m=None) -> Verdict:
+           obstacle_pos_enu_m=None, obstacle_radius_m=None, nbr_age_s=None,
+           nbr_vel_enu_m_s=None) -> Verdict:
     # Plain floats: numpy on 3-vectors costs more than the arithmetic. The operations (and their
     # order) are those of the numpy version before (tests/agent/safety_reference.py), bit for bit.
     cmd, own, prev = _vec3(cmd_enu_m_s), _vec3(own_pos_enu_m), _vec3(prev_cmd_enu_m_s)
@@ -144,27 +211,49 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
     # 4. separation guard (horizontal distances; vehicles fly at one altitude), obstacles too
     guard = breach = False
     nearest = math.inf
-    close = []  # (away x, away y, guard distance - distance, inside breach, is an obstacle)
-    for px, py, g_d, b_d, obst in _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m,
-                                               obstacle_radius_m, params):
+    # rows to act on: (away x, away y, intrusion to push against, drop the law's command,
+    # is an obstacle, breached on the best estimate)
+    close = []
+    # our own motion since our own fix (only with aged positions: the guard as before without)
+    own_m = 0.0
+    if nbr_age_s is not None and fix_age_s > 0.0:
+        own_m = min(math.hypot(prev[0], prev[1]), params.max_speed_m_s) * fix_age_s
+    unsure = False
+    for px, py, g_d, b_d, obst, (age, nvx, nvy) in _guard_rows(
+            nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params, nbr_age_s, nbr_vel_enu_m_s):
         dx, dy = ox - px, oy - py  # from neighbour to me
         dist = math.sqrt(dx * dx + dy * dy)  # np.linalg.norm's own computation
         if not obst and dist < nearest:
             nearest = dist
-        if dist < g_d:
+        if nbr_age_s is not None and not obst:
+            # Aged: no approach, and no law command, on the worst case (the lower bound); the
+            # push on the best estimate (a push on the worst case would move the flock on old
+            # data, and so age every neighbour's picture of it: docs/agent.md).
+            low, est, ux, uy = aged_distance_m(dx, dy, age, nvx, nvy, params)
+            # room to stop our own approach (the setpoint's component towards it)
+            u = min(-(prev[0] * ux + prev[1] * uy), params.max_speed_m_s)
+            low -= own_m + (u * (params.stop_lag_s + dt_s) + 0.5 * u * u / params.max_accel_m_s2
+                            if u > 0.0 else 0.0)
+            if low < g_d:
+                close.append((ux, uy, max(g_d - est, 0.0), low < b_d, obst, est < b_d))
+                unsure = unsure or (low < b_d and not est < b_d)
+        elif dist - own_m < g_d:
             m = max(dist, 1e-6)
-            close.append((dx / m, dy / m, g_d - dist, dist < b_d, obst))
+            inside = dist - own_m < b_d
+            close.append((dx / m, dy / m, g_d - dist + own_m, inside, obst, inside))
     if close:
         guard = True
         if any(c[3] for c in close):
-            breach = True
+            breach = any(c[5] for c in close)
             vx = vy = 0.0
-            if any(c[3] and not c[4] for c in close):
+            if any(c[5] and not c[4] for c in close):
                 reasons.append(f"separation breached ({nearest:.2f} m)")
-            if any(c[3] and c[4] for c in close):
+            if any(c[5] and c[4] for c in close):
                 reasons.append("orphan keep-out breached")
+            if unsure:
+                reasons.append("separation unsure (aged positions)")
         else:
-            for ux, uy, _, _, _ in close:  # remove the component toward each close row
+            for ux, uy, _, _, _, _ in close:  # remove the component toward each close row
                 toward = -(vx * ux + vy * uy)
                 if toward > 0:
                     vx, vy = vx + toward * ux, vy + toward * uy

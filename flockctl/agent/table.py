@@ -9,8 +9,8 @@ Pure Python + numpy; no I/O.
 from __future__ import annotations
 
 import math
-from itertools import chain
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 
@@ -19,6 +19,11 @@ from flockctl.transport import AgentState, InitialPosition, Lifecycle
 _chain = chain.from_iterable
 FLYING = (Lifecycle.FLOCKING, Lifecycle.READY, Lifecycle.HOLD, Lifecycle.TAKEOFF, Lifecycle.RTL)
 MAX_REF_HORIZON_S = 0.5  # how far ``NeighbourArrays.ref_at`` extrapolates a reference, at most
+#: a neighbour's position older than this is not used by the flocking law (its reference cannot
+#: be extrapolated that far); the separation guard still keeps away from it (docs/agent.md)
+LAW_MAX_AGE_S = MAX_REF_HORIZON_S
+VEL_BASELINE_S = 0.2  # a velocity is estimated from positions at least this far apart (s)
+VEL_MAX_GAP_S = 1.0  # ... and at most this far apart (else unknown)
 
 
 @dataclass(slots=True)
@@ -31,6 +36,9 @@ class Entry:
     lifecycle: Lifecycle
     received_s: float  # our monotonic clock
     ref_vel_m_s: tuple[float, ...] | None = None  # rate of the reference, from its last two samples
+    vel_m_s: tuple[float, float, float] | None = None  # of the measured position, from its samples
+    base_pos_m: tuple[float, ...] | None = None  # the sample the velocity is estimated from...
+    base_t_s: float = math.nan  # ... and its stamp
 
 
 @dataclass(frozen=True)
@@ -45,6 +53,11 @@ class NeighbourArrays:
     age_s: np.ndarray  # (K,)
     ref_t_s: np.ndarray  # (K,) swarm-clock time of each reference sample
     ref_vel_m_s: np.ndarray  # (K, m) rate of each reference (0 where unknown)
+    #: (K,) s, how old each measured position is: now - min(its stamp, its receipt) (the larger
+    #: of the two ages: a sender's clock ahead of ours cannot make a position look fresh)
+    pos_age_s: np.ndarray | None = None
+    #: (K, 3) m/s, each measured position's velocity from its own samples; NaN where unknown
+    vel_m_s: np.ndarray | None = None
 
     def ref_at(self, t_swarm_s: float, max_horizon_s: float = MAX_REF_HORIZON_S) -> np.ndarray:
         """References extrapolated to swarm time ``t_swarm_s`` (delay compensation).
@@ -57,6 +70,19 @@ class NeighbourArrays:
         """
         dt = np.clip(t_swarm_s - self.ref_t_s, 0.0, max_horizon_s)
         return self.ref_m + self.ref_vel_m_s * dt[:, None]
+
+    def usable(self, max_age_s: float = LAW_MAX_AGE_S) -> NeighbourArrays:
+        """The neighbours whose positions are at most ``max_age_s`` old (all of them, ``self``,
+        when none is older or the ages are unknown): the flocking law's neighbours."""
+        if self.pos_age_s is None or not len(self.ids):
+            return self
+        keep = self.pos_age_s <= max_age_s
+        if keep.all():
+            return self
+        vel = None if self.vel_m_s is None else self.vel_m_s[keep]
+        return NeighbourArrays(self.ids[keep], self.pos_m[keep], self.pos3_m[keep], self.ref_m[keep],
+                               self.pos0_m[keep], self.age_s[keep], self.ref_t_s[keep],
+                               self.ref_vel_m_s[keep], self.pos_age_s[keep], vel)
 
 
 def _seq_newer(new: int, old: int) -> bool:
@@ -138,8 +164,20 @@ class NeighbourTable:
                     speed = math.sqrt(sum([r * r for r in rate]))
                 if not math.isfinite(speed) or speed > self.max_ref_speed_m_s:
                     rate = None
+        pos = self._row(st.pos_enu_m, 3)
+        vel, base, base_t = None, pos, st.t_s
+        if old is not None and old.base_pos_m is not None:
+            gap = st.t_s - old.base_t_s
+            if 0.0 <= gap < VEL_BASELINE_S:  # too close to the base: keep the estimate and the base
+                vel, base, base_t = old.vel_m_s, old.base_pos_m, old.base_t_s
+            elif VEL_BASELINE_S <= gap <= VEL_MAX_GAP_S:
+                b = old.base_pos_m
+                vel = ((pos[0] - b[0]) / gap, (pos[1] - b[1]) / gap, (pos[2] - b[2]) / gap)
+                if not math.isfinite(vel[0] + vel[1] + vel[2]) or \
+                        vel[0] * vel[0] + vel[1] * vel[1] > self.max_ref_speed_m_s ** 2:
+                    vel = None
         self.entries[st.agent_id] = Entry(
-            st.agent_id, st.seq, st.t_s, self._row(st.pos_enu_m, 3), ref, st.lifecycle, now_s, rate,
+            st.agent_id, st.seq, st.t_s, pos, ref, st.lifecycle, now_s, rate, vel, base, base_t,
         )
         return True
 
@@ -173,9 +211,10 @@ class NeighbourTable:
         self.stale_dropped += len(gone)
         return gone
 
-    def arrays(self, now_s: float, flying_only: bool = True) -> NeighbourArrays:
+    def arrays(self, now_s: float, flying_only: bool = True, now_wall_s: float | None = None) -> NeighbourArrays:
         """Live neighbours (expired ones dropped first). ``flying_only``: only agents in the air
-        (a landed or faulted agent is not part of the flock)."""
+        (a landed or faulted agent is not part of the flock). ``now_wall_s``: the swarm clock now
+        (the stamps' clock), for the positions' ages (without it: their receipt ages)."""
         self.expire(now_s)
         es = [e for e in self.entries.values() if not flying_only or e.lifecycle in FLYING]
         k, m = len(es), self.dim
@@ -183,7 +222,8 @@ class NeighbourTable:
         if k == 0:
             z = np.empty(0)
             return NeighbourArrays(ids, np.empty((0, m)), np.empty((0, 3)), np.empty((0, m)),
-                                   np.empty((0, m)), z, z.copy(), np.zeros((0, m)))
+                                   np.empty((0, m)), z, z.copy(), np.zeros((0, m)), z.copy(),
+                                   np.empty((0, 3)))
         # one array per column from the rows (a row assignment per entry and column cost
         # ~K x 6 numpy calls per tick), each from the rows' floats in one run (np.array of a
         # list of tuples costs ~1.7x as much); the same values. The rows' lengths are fixed by
@@ -196,7 +236,12 @@ class NeighbourTable:
         ref_t = np.fromiter((e.t_s for e in es), dtype=np.float64, count=k)
         ref_v = np.fromiter(_chain([e.ref_vel_m_s if e.ref_vel_m_s is not None and e.ref_m is not None
                                     else zero_m for e in es]), np.float64, m * k).reshape(k, m)
-        return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, self._pos0_of(ids), age, ref_t, ref_v)
+        pos_age = age if now_wall_s is None else np.maximum(age, now_wall_s - ref_t)
+        nan3 = (math.nan,) * 3
+        vel = np.fromiter(_chain([e.vel_m_s if e.vel_m_s is not None else nan3 for e in es]),
+                          np.float64, 3 * k).reshape(k, 3)
+        return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, self._pos0_of(ids), age, ref_t, ref_v,
+                               pos_age, vel)
 
     def _pos0_of(self, ids: np.ndarray) -> np.ndarray:
         """(K, m) p(0)s of ``ids``, NaN where unknown: built again only when the p(0)s or the

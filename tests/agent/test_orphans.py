@@ -27,7 +27,8 @@ def test_keep_out_radius_grows_with_age_at_the_drift_bound_and_is_capped():
     assert keep_out_radius_m(0.0, 1.2, p) == pytest.approx(2.2)
     assert keep_out_radius_m(10.0, 1.2, p) == pytest.approx(3.2)
     assert keep_out_radius_m(1e6, 1.2, p) == 5.0
-    assert keep_out_radius_m(math.nan, 1.2, p) == pytest.approx(2.2)
+    assert keep_out_radius_m(math.nan, 1.2, p) == 5.0  # an unknown age: the oldest
+    assert keep_out_radius_m(-1.0, 1.2, p) == pytest.approx(2.2)
 
 
 def test_member_that_vanishes_or_faults_is_an_obstacle_until_seen_landed_or_back():

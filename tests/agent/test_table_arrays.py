@@ -21,6 +21,7 @@ def rowwise(t: NeighbourTable, now_s: float, flying_only: bool = True) -> Neighb
     ids = np.fromiter((e.agent_id for e in es), dtype=np.int64, count=k)
     pos3, ref, pos0 = np.empty((k, 3)), np.empty((k, m)), np.full((k, m), np.nan)
     age, ref_t, ref_v = np.empty(k), np.empty(k), np.zeros((k, m))
+    vel = np.empty((k, 3))
     for r, e in enumerate(es):
         pos3[r] = e.pos_m
         ref[r] = e.ref_m if e.ref_m is not None else e.pos_m[:m]
@@ -31,7 +32,8 @@ def rowwise(t: NeighbourTable, now_s: float, flying_only: bool = True) -> Neighb
         ref_t[r] = e.t_s
         if e.ref_vel_m_s is not None and e.ref_m is not None:
             ref_v[r] = e.ref_vel_m_s
-    return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, pos0, age, ref_t, ref_v)
+        vel[r] = e.vel_m_s if e.vel_m_s is not None else np.nan
+    return NeighbourArrays(ids, pos3[:, :m].copy(), pos3, ref, pos0, age, ref_t, ref_v, age.copy(), vel)
 
 
 def filled(dim: int, rng: np.random.Generator) -> NeighbourTable:
