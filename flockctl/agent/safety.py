@@ -262,6 +262,17 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
         # numpy's sum over the rows (its summation order, for the same bits)
         sx, sy = np.array([(c[2] * c[0], c[2] * c[1]) for c in close]).sum(axis=0).tolist()
         vx, vy = vx + params.guard_gain_s * sx, vy + params.guard_gain_s * sy
+        if nbr_age_s is not None:
+            # never towards any close row, the pushes away from the others included (a vehicle
+            # between two neighbours is pushed into neither); passes until none approaches
+            for _ in range(4):
+                moved = False
+                for ux, uy, _, _, _, _ in close:
+                    toward = -(vx * ux + vy * uy)
+                    if toward > 1e-12:
+                        vx, vy, moved = vx + toward * ux, vy + toward * uy, True
+                if not moved:
+                    break
     # 5. soft geofence
     inner = params.geofence_radius_m - params.geofence_margin_m
     if r > inner and r > 0:

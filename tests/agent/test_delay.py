@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import pytest
+from delay_harness import DelayModel, run
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -208,3 +209,21 @@ def test_the_law_drops_neighbours_too_old_to_use_and_the_guard_keeps_them():
     fresh2.update_state(_state(1, 1, T_WALL, (1, 0, 10)), 10.0)
     all_fresh = fresh2.arrays(10.1, now_wall_s=T_WALL + 0.1)
     assert all_fresh.usable() is all_fresh and len(fresh.usable().ids) == 1
+
+
+# -- the closed loop: real agents, simulated clock, late states (tests/agent/delay_harness.py)
+
+@pytest.mark.parametrize(("delay", "migrate"), [
+    (dict(delay_s=0.3, jitter_s=0.1), (0.0, 0.0)),
+    (dict(delay_s=0.6, jitter_s=0.1), (0.0, 0.0)),
+    (dict(delay_s=0.1, jitter_s=0.2, burst_every_s=4.0), (0.0, 0.0)),
+    (dict(delay_s=0.6, jitter_s=0.1), (1.0, 0.0)),
+    (dict(delay_s=0.1, jitter_s=0.2, burst_every_s=4.0), (1.0, 0.0)),
+])
+def test_closed_loop_a_disturbed_flock_on_late_states_keeps_0_5_m(delay, migrate):
+    """10 agents, each starting on another's place (their paths cross at up to 1 m/s, the law's
+    bound here), every state late: no pair under 0.5 m. (The guard that trusted old positions
+    let pairs come to 0.13 m at 0.3 s and 0.02 m at 0.6 s, still, in this scenario.)"""
+    r = run(10, 12.0, DelayModel(**delay), migrate_m_s=migrate, seed=3, swap=True, law_speed_m_s=1.0)
+    assert r.pairs_under_0_5 == 0 and r.min_sep_m >= 0.5, r
+    assert math.isfinite(r.dispersion_m_s)
