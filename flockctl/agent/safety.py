@@ -273,6 +273,9 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
                         vx, vy, moved = vx + toward * ux, vy + toward * uy, True
                 if not moved:
                     break
+            else:  # squeezed (rows on opposite sides): stop, which approaches none
+                if any(vx * ux + vy * uy < -1e-12 for ux, uy, _, _, _, _ in close):
+                    vx = vy = 0.0
     # 5. soft geofence
     inner = params.geofence_radius_m - params.geofence_margin_m
     if r > inner and r > 0:

@@ -104,17 +104,25 @@ def test_a_burst_withheld_1_5_s_then_delivered_at_once_keeps_0_5_m():
 
 
 def test_fresh_positions_leave_the_guard_unchanged():
-    """Ages of 0 and a vehicle not moving towards anyone: the verdict of the guard before, bit
-    for bit (moving, the stopping room comes first: the next test)."""
+    """Ages of 0 and a vehicle not moving towards anyone: the guard's decisions as before, its
+    verdict bit for bit when no neighbour is close; a close one: the setpoint never towards it."""
     rng = np.random.default_rng(5)
+    n_close = 0
     for _ in range(300):
         cmd, own, prev = rng.normal(0, 1.5, 3), np.r_[rng.normal(0, 2, 2), 10.0], np.r_[0.0, 0.0, rng.normal()]
         nbrs = np.column_stack([rng.normal(0, 2, (4, 2)), np.full(4, 10.0)])
         a = safety.check(cmd, own, prev, nbrs, 0.05, P)
         b = safety.check(cmd, own, prev, nbrs, 0.05, P, nbr_age_s=np.zeros(4),
                          nbr_vel_enu_m_s=rng.normal(0, 1, (4, 3)))
-        assert a.vel_enu_m_s.tobytes() == b.vel_enu_m_s.tobytes()
-        assert (a.guard_active, a.breach, a.reasons) == (b.guard_active, b.breach, b.reasons)
+        assert (a.guard_active, a.breach, a.reasons, a.action) == (b.guard_active, b.breach, b.reasons, b.action)
+        if not a.guard_active:
+            assert a.vel_enu_m_s.tobytes() == b.vel_enu_m_s.tobytes()
+            continue
+        n_close += 1
+        away = own[:2] - nbrs[:, :2]
+        close = np.linalg.norm(away, axis=1) < P.guard_distance_m
+        assert (away[close] @ b.vel_enu_m_s[:2] >= -1e-9).all()
+    assert n_close > 20
 
 
 anyfloat = st.floats(allow_nan=True, allow_infinity=True)
@@ -214,11 +222,11 @@ def test_the_law_drops_neighbours_too_old_to_use_and_the_guard_keeps_them():
 # -- the closed loop: real agents, simulated clock, late states (tests/agent/delay_harness.py)
 
 @pytest.mark.parametrize(("delay", "migrate"), [
-    (dict(delay_s=0.3, jitter_s=0.1), (0.0, 0.0)),
-    (dict(delay_s=0.6, jitter_s=0.1), (0.0, 0.0)),
-    (dict(delay_s=0.1, jitter_s=0.2, burst_every_s=4.0), (0.0, 0.0)),
-    (dict(delay_s=0.6, jitter_s=0.1), (1.0, 0.0)),
-    (dict(delay_s=0.1, jitter_s=0.2, burst_every_s=4.0), (1.0, 0.0)),
+    ({"delay_s": 0.3, "jitter_s": 0.1}, (0.0, 0.0)),
+    ({"delay_s": 0.6, "jitter_s": 0.1}, (0.0, 0.0)),
+    ({"delay_s": 0.1, "jitter_s": 0.2, "burst_every_s": 4.0}, (0.0, 0.0)),
+    ({"delay_s": 0.6, "jitter_s": 0.1}, (1.0, 0.0)),
+    ({"delay_s": 0.1, "jitter_s": 0.2, "burst_every_s": 4.0}, (1.0, 0.0)),
 ])
 def test_closed_loop_a_disturbed_flock_on_late_states_keeps_0_5_m(delay, migrate):
     """10 agents, each starting on another's place (their paths cross at up to 1 m/s, the law's
