@@ -58,6 +58,7 @@ class Result:
     breach_ticks: int
     events: list[tuple[float, int, str]] = field(default_factory=list)  # (t, agent, event)
     worst_pair: tuple[int, int] = (-1, -1)
+    travel_m: float = 0.0  # how far the flock's centroid moved from t0 to the end
 
 
 class _Bus:
@@ -176,7 +177,8 @@ async def _run(n, duration_s, delay, migrate_m_s, seed, lag_s, skew_s, plant_dt_
     events: list[tuple[float, int, str]] = []
     disp: list[float] = []
     iu, ju = np.triu_indices(n, 1)
-    steps = round(duration_s / plant_dt_s)
+    steps = round((warmup_s + duration_s) / plant_dt_s)
+    c0 = pos[:, :2].mean(axis=0)
     for step in range(steps):
         t = step * plant_dt_s
         for c in clocks:
@@ -241,4 +243,5 @@ async def _run(n, duration_s, delay, migrate_m_s, seed, lag_s, skew_s, plant_dt_
             disp.append(float(np.linalg.norm(v - v.mean(axis=0), axis=1).mean()))
     guard = sum(a.counters["guard"] for a in agents)
     breach = sum(a.counters["breach"] for a in agents)
-    return Result(min_sep, len(under), float(np.mean(disp)) if disp else math.nan, guard, breach, events, worst)
+    return Result(min_sep, len(under), float(np.mean(disp)) if disp else math.nan, guard, breach, events, worst,
+                  float(np.linalg.norm(pos[:, :2].mean(axis=0) - c0)))
