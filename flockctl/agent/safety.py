@@ -219,6 +219,10 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
     if nbr_age_s is not None and fix_age_s > 0.0:
         own_m = min(math.hypot(prev[0], prev[1]), params.max_speed_m_s) * fix_age_s
     unsure = False
+    # a row is farther than this from any guard action (the lower bound is never below the
+    # measured distance less the speed bound's growth, our own motion and the stopping room)
+    w = min(math.hypot(prev[0], prev[1]), params.max_speed_m_s)
+    reach = own_m + w * (params.stop_lag_s + dt_s) + 0.5 * w * w / params.max_accel_m_s2
     for px, py, g_d, b_d, obst, (age, nvx, nvy) in _guard_rows(
             nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params, nbr_age_s, nbr_vel_enu_m_s):
         dx, dy = ox - px, oy - py  # from neighbour to me
@@ -226,6 +230,8 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
         if not obst and dist < nearest:
             nearest = dist
         if nbr_age_s is not None and not obst:
+            if dist - keep_out_growth_m(age, params) - reach >= g_d:
+                continue  # far whatever the age: no action (the cheap test first)
             # Aged: no approach, and no law command, on the worst case (the lower bound); the
             # push on the best estimate (a push on the worst case would move the flock on old
             # data, and so age every neighbour's picture of it: docs/agent.md).
