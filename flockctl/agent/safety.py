@@ -223,6 +223,7 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
     # measured distance less the speed bound's growth, our own motion and the stopping room)
     w = min(math.hypot(prev[0], prev[1]), params.max_speed_m_s)
     reach = own_m + w * (params.stop_lag_s + dt_s) + 0.5 * w * w / params.max_accel_m_s2
+    cap, vmax = params.max_position_age_s, params.max_speed_m_s
     for px, py, g_d, b_d, obst, (age, nvx, nvy) in _guard_rows(
             nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params, nbr_age_s, nbr_vel_enu_m_s):
         dx, dy = ox - px, oy - py  # from neighbour to me
@@ -230,7 +231,9 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
         if not obst and dist < nearest:
             nearest = dist
         if nbr_age_s is not None and not obst:
-            if dist - keep_out_growth_m(age, params) - reach >= g_d:
+            # keep_out_growth_m(age) inline (per row and tick; NaN: the cap)
+            a_c = age if 0.0 < age < cap else (0.0 if age <= 0.0 else cap)
+            if dist - vmax * a_c - reach >= g_d:
                 continue  # far whatever the age: no action (the cheap test first)
             # Aged: no approach, and no law command, on the worst case (the lower bound); the
             # push on the best estimate (a push on the worst case would move the flock on old
