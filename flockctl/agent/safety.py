@@ -156,9 +156,13 @@ def _guard_rows(nbr_pos_enu_m, obstacle_pos_enu_m, obstacle_radius_m, params: Sa
     if nbr_age_s is None or not rows:
         out = [(p[0], p[1], g, b, False, _FRESH) for p in rows]
     else:
-        ages = np.asarray(nbr_age_s, dtype=np.float64).reshape(len(rows)).tolist()
-        vel = (_xy_rows(nbr_vel_enu_m_s) if nbr_vel_enu_m_s is not None
-               else [(math.nan, math.nan)] * len(rows))
+        # (never raises: ages or velocities that do not match the rows count as the oldest,
+        # as unknown)
+        ages = np.asarray(nbr_age_s, dtype=np.float64).ravel()
+        ages = ages.tolist() if ages.size == len(rows) else [math.nan] * len(rows)
+        vel = _xy_rows(nbr_vel_enu_m_s) if nbr_vel_enu_m_s is not None else []
+        if len(vel) != len(rows) or (vel and len(vel[0]) < 2):
+            vel = [(math.nan, math.nan)] * len(rows)
         out = [(p[0], p[1], g, b, False, (a, v[0], v[1])) for p, a, v in zip(rows, ages, vel)]
     if obstacle_pos_enu_m is not None and np.size(obstacle_pos_enu_m):
         obs = _xy_rows(obstacle_pos_enu_m)

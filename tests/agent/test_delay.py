@@ -140,6 +140,15 @@ def test_aged_verdict_always_finite_and_bounded(cmd, nbrs, ages, vel, prev, fix_
     assert abs(v.vel_enu_m_s[2]) <= P.max_vertical_speed_m_s + 1e-9
 
 
+def test_ages_or_velocities_that_do_not_match_the_rows_count_as_the_oldest():
+    own, nb = np.array([0.0, 0.0, 10.0]), np.array([[2.0, 0.0, 10.0], [-9.0, 0.0, 10.0]])
+    cmd = np.array([1.0, 0.0, 0.0])
+    oldest = safety.check(cmd, own, cmd, nb, 0.05, P, nbr_age_s=np.full(2, np.nan))
+    for ages, vel in ((np.zeros(3), None), (np.zeros(1), np.zeros((5, 3))), (np.full(2, np.nan), np.zeros(7))):
+        v = safety.check(cmd, own, cmd, nb, 0.05, P, nbr_age_s=ages, nbr_vel_enu_m_s=vel)
+        assert v.vel_enu_m_s.tobytes() == oldest.vel_enu_m_s.tobytes() and v.guard_active
+
+
 @given(st.floats(-10, 10), st.floats(-10, 10), st.floats(0, 5), st.floats(0, 5),
        st.one_of(st.just(math.nan), st.floats(-5, 5)), st.floats(-5, 5))
 def test_an_older_position_never_gives_a_smaller_keep_out(dx, dy, a1, a2, vx, vy):
