@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 import pytest
+from secure_restart import restart_mid_migration_and_check
 
 from flockctl.swarm import Swarm, SwarmOptions
 from flockctl.transport import AgentState, Codec, Command, CommandKind, Lifecycle, StartEpoch
@@ -101,3 +102,17 @@ def test_hostile_node_on_a_secure_swarm_changes_nothing(tmp_path):
         log = (tmp_path / "logs" / f"agent_{i}.jsonl").read_text()
         assert "REJECTED" in log and "not authenticated" in log
         assert "KILL by operator" not in log and "epoch 3" not in log
+
+
+def test_secure_agent_restarted_mid_migration_learns_the_command_and_keeps_its_slot(tmp_path):
+    """Issue 24: with security on, an agent SIGKILLed during a `migrate 1,0` sent as a command in
+    flight (not the epoch's migration) and restarted 3 s later learns the running command from
+    the others (the ground station's signed payload, which the agents serve and re-publish)
+    within 1 s of its bus opening, joins the frame migrating, and its vehicle is back within 2 m
+    of its place in the flock within 10 s of its process being up (sim_bridge truth; the
+    interpreter's start before that, 1-8 s on this shared machine, is not the agent's); no agent
+    refuses a command. Before, every agent's repeat was its own unsigned copy, refused by all
+    ("payload is not authenticated"), and the restarted vehicle stayed behind (24.7 m at LAND
+    on PX4). The same on real PX4: tests/px4/test_px4_swarm.py."""
+    opts = SwarmOptions(vehicles=5, duration_s=75.0, out_dir=tmp_path, plots=False, secure=True)
+    restart_mid_migration_and_check(opts, k=1)
