@@ -32,6 +32,7 @@ import asyncio
 import json
 import math
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -115,7 +116,7 @@ def figures(t: np.ndarray, pos: np.ndarray, vel: np.ndarray, station_s: float, m
 async def fly(autopilot: str, a: argparse.Namespace, out: Path) -> dict[str, float]:
     opts = SwarmOptions(vehicles=a.vehicles, duration_s=a.station + a.migrate, out_dir=out,
                         seed=a.seed, plots=False, record=False, spawn_enu_m=grid_spawn(a.vehicles),
-                        relay=False, autopilot=autopilot,
+                        relay=False, autopilot=autopilot, join_timeout_s=180.0,
                         px4_build=Path(a.px4_build) if a.px4_build else None,
                         sim_args=tuple(a.sim_arg) if autopilot == "sim_bridge" else ())
     ready = (Lifecycle.READY, Lifecycle.FLOCKING)
@@ -160,6 +161,9 @@ async def fly(autopilot: str, a: argparse.Namespace, out: Path) -> dict[str, flo
     rs = [np.stack([np.stack([np.interp(grid, tf, x[:, i, k]) for k in range(3)], 1)
                     for i in range(sw.n)], 1) for x in (pos, vel)]
     r = figures(grid, rs[0], rs[1], a.station, a.migrate, a.settle, a.dt)
+    if a.out:  # the resampled truth, for a closer look (flock time, ENU)
+        Path(a.out).mkdir(parents=True, exist_ok=True)
+        np.savez(Path(a.out) / f"{autopilot}_truth.npz", t=grid, pos=rs[0], vel=rs[1])
     r.update(takeoff_s=t_ready - t_start, land_s=t_landed - t_land)
     r["load_start"], r["load_flight"] = load_start, load_flight  # type: ignore[assignment]
     return r
@@ -202,6 +206,9 @@ def main() -> int:
     ap.add_argument("--sim-arg", action="append", default=[],
                     help="an extra sim_bridge argument (repeat), e.g. --sim-arg=--no-px4-timing")
     ap.add_argument("--json", help="also write the figures to this file")
+    ap.add_argument("--out", default="out/fidelity_px4",
+                    help="folder for each flight (<autopilot>/: logs, PX4 working folders) and its "
+                         "resampled truth (<autopilot>_truth.npz); '' = a temporary folder")
     a = ap.parse_args()
     if a.settle >= min(a.station, a.migrate):
         ap.error("--settle must be shorter than --station and --migrate")
@@ -209,9 +216,14 @@ def main() -> int:
     for autopilot in ("sim_bridge", "px4"):
         if a.only and a.only != autopilot:
             continue
-        with tempfile.TemporaryDirectory() as tmp:
-            print(f"flying {a.vehicles} vehicles on {autopilot} (load {load()})", flush=True)
-            results[autopilot] = asyncio.run(fly(autopilot, a, Path(tmp)))
+        print(f"flying {a.vehicles} vehicles on {autopilot} (load {load()})", flush=True)
+        if a.out:  # the run's logs and PX4 working folders kept beside the truth
+            run = Path(a.out) / autopilot
+            shutil.rmtree(run, ignore_errors=True)
+            results[autopilot] = asyncio.run(fly(autopilot, a, run))
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                results[autopilot] = asyncio.run(fly(autopilot, a, Path(tmp)))
         print(autopilot, json.dumps({k: round(v, 4) if isinstance(v, float) else v
                                      for k, v in results[autopilot].items()}), flush=True)
     print(f"\n{a.vehicles} vehicles, {a.station:g} s station + {a.migrate:g} s migrate 1,0, "

@@ -54,6 +54,7 @@ from .vehicle import (
     estimator_step,
     gps_noise_step,
     initial_state,
+    velocity_bias_step,
 )
 
 log = logging.getLogger(__name__)
@@ -167,13 +168,18 @@ class SimBridge:
         self._gps_noise_on = cfg.gps_noise_m > 0
         self.est_params = self._estimator_params(cfg)
         self._est_on = self.est_params.vel_sigma_m_s > 0 or self.est_params.alt_sigma_m > 0 \
-            or self.est_params.alt_bias_m != 0
+            or self.est_params.alt_bias_m != 0 or self.est_params.vel_bias_sigma_m_s > 0
         self.est_pos_err_m = np.zeros((n, 3))  # estimate - truth, NED
-        self.est_vel_err_m_s = np.zeros((n, 3))
+        self.est_vel_err_m_s = np.zeros((n, 3))  # the whole velocity error: fast + slow bias
+        self._est_vel_fast_m_s = np.zeros((n, 3))  # its fast part (consistent with the position)
+        self.est_vel_bias_m_s = np.zeros((n, 3))  # its slow bias
         self._est_rng = np.random.default_rng([cfg.seed, 2])
-        if self._est_on:  # start the slow altitude error in its stationary distribution
+        self._bias_rng = np.random.default_rng([cfg.seed, 3])  # own stream: the others unchanged
+        if self._est_on:  # start the slow errors in their stationary distribution
             e = self.est_params
             self.est_pos_err_m[:, 2] = e.alt_bias_m + e.alt_sigma_m * self._est_rng.standard_normal(n)
+            self.est_vel_bias_m_s[:, :2] = e.vel_bias_sigma_m_s * self._bias_rng.standard_normal((n, 2))
+            self.est_vel_err_m_s = self.est_vel_bias_m_s.copy()
         self.faults = [VehicleFaults() for _ in range(n)]
         lat0, lon0, alt0 = cfg.home
         self.spawn_lat, self.spawn_lon = ned_to_geodetic(
@@ -228,9 +234,10 @@ class SimBridge:
         # (0 = a perfect position source, estimate = truth; the calibration is at 0.05 m).
         scale = cfg.gps_noise_m / 0.05
         p = replace(p, vel_sigma_m_s=p.vel_sigma_m_s * scale, alt_sigma_m=p.alt_sigma_m * scale,
-                    alt_bias_m=p.alt_bias_m * scale)
+                    alt_bias_m=p.alt_bias_m * scale,
+                    vel_bias_sigma_m_s=p.vel_bias_sigma_m_s * scale)
         if not cfg.estimator_error:
-            p = replace(p, vel_sigma_m_s=0.0)
+            p = replace(p, vel_sigma_m_s=0.0, vel_bias_sigma_m_s=0.0)
         if not cfg.vertical_dynamics:
             p = replace(p, alt_sigma_m=0.0, alt_bias_m=0.0)
         return p
@@ -442,9 +449,15 @@ class SimBridge:
                 self._gps_rng,
             )
         if steps and self._est_on:
-            self.est_pos_err_m, self.est_vel_err_m_s = estimator_step(
-                self.est_pos_err_m, self.est_vel_err_m_s, self.est_params, steps * dt, self._est_rng
-            )
+            self.est_pos_err_m, self._est_vel_fast_m_s = estimator_step(
+                self.est_pos_err_m, self._est_vel_fast_m_s, self.est_params, steps * dt,
+                self._est_rng)
+            if self.est_params.vel_bias_sigma_m_s > 0:
+                self.est_vel_bias_m_s = velocity_bias_step(
+                    self.est_vel_bias_m_s, self.est_params, steps * dt, self._bias_rng)
+                self.est_vel_err_m_s = self._est_vel_fast_m_s + self.est_vel_bias_m_s
+            else:
+                self.est_vel_err_m_s = self._est_vel_fast_m_s
             sense = self.est_pos_err_m.copy()
             # on the ground the vehicle rests on it: an altitude error must not lift it (PX4's
             # land detector and its height reset at arming); in the air the loops hold the estimate

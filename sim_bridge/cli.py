@@ -134,6 +134,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     g = p.add_argument_group("PX4 realism (docs/sim_bridge.md; each is on by default)")
     g.add_argument("--no-estimator-error", action="store_true",
                    help="the estimate is the truth (no EKF velocity/position error)")
+    g.add_argument("--estimator", action="append", type=_param, default=[], metavar="NAME=VALUE",
+                   help="an estimator error parameter (sim_bridge.vehicle.EstimatorParams), "
+                        "e.g. vel_bias_sigma_m_s=0.1")
     g.add_argument("--no-vertical-dynamics", action="store_true",
                    help="altitude held perfectly (no altitude estimate error)")
     g.add_argument("--no-px4-timing", action="store_true",
@@ -182,6 +185,7 @@ def config_from_args(a: argparse.Namespace) -> BridgeConfig:
         "gps_noise_m": a.gps_noise,
         "gps_fix_type": a.gps_fix_type,
         "estimator_error": not a.no_estimator_error,
+        "estimator": dict(a.estimator),
         "vertical_dynamics": not a.no_vertical_dynamics,
         "px4_timing": not a.no_px4_timing,
         "signing_key": a.signing_key,

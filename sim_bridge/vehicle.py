@@ -53,6 +53,7 @@ __all__ = [
     "initial_state",
     "prepare",
     "step",
+    "velocity_bias_step",
     "wrap_pi",
 ]
 
@@ -360,11 +361,19 @@ class EstimatorParams:
     Vertical: a slow Gauss-Markov altitude error (baro/GNSS, ``alt_sigma_m``, ``alt_corr_s``)
     about ``alt_bias_m`` (estimate - truth, NED down: positive = the estimate reads low, so the
     vehicle flies higher than it believes).
+    Slow horizontal velocity bias (:func:`velocity_bias_step`): a second Gauss-Markov velocity
+    error (``vel_bias_sigma_m_s``, ``vel_bias_corr_s``) that GNSS position fusion keeps out of
+    the position estimate (PX4 v1.16 SIH: the velocity estimate off truth by up to 0.3 m/s with
+    a 16-20 s wander while the position estimate stays within 0.10-0.17 m): the velocity loop
+    tracks it, the vehicle drifts, and whoever holds its position (the agent, the position loop)
+    pulls it back: the slow wander of each PX4 vehicle.
     """
 
     vel_sigma_m_s: float = 0.08
     vel_corr_s: float = 1.5
     pos_pull_s: float = 2.0
+    vel_bias_sigma_m_s: float = 0.0
+    vel_bias_corr_s: float = 18.0
     alt_sigma_m: float = 0.25
     alt_corr_s: float = 15.0
     alt_bias_m: float = 0.4
@@ -389,6 +398,17 @@ def estimator_step(
     dz = pos[:, 2] - p.alt_bias_m
     pos[:, 2] = p.alt_bias_m + az * dz + math.sqrt(1.0 - az * az) * p.alt_sigma_m * xi[:, 2]
     return pos, vel
+
+
+def velocity_bias_step(
+    bias_m_s: np.ndarray, p: EstimatorParams, dt_s: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Advance the slow horizontal velocity bias (N,3) NED by ``dt_s`` (z stays 0)."""
+    a = math.exp(-dt_s / p.vel_bias_corr_s)
+    out = bias_m_s.copy()
+    xi = rng.standard_normal((bias_m_s.shape[0], 2))
+    out[:, :2] = a * out[:, :2] + math.sqrt(1.0 - a * a) * p.vel_bias_sigma_m_s * xi
+    return out
 
 
 def attitude_from_accel(

@@ -18,6 +18,7 @@ from sim_bridge.vehicle import (
     EstimatorParams,
     estimator_step,
     initial_state,
+    velocity_bias_step,
 )
 
 
@@ -35,6 +36,44 @@ def test_estimator_error_statistics():
     assert pos[:, 2].mean() == pytest.approx(p.alt_bias_m, abs=0.03)
     assert pos[:, 2].std() == pytest.approx(p.alt_sigma_m, rel=0.12)
     assert np.all(vel[:, 2] == 0.0)
+
+
+def test_velocity_bias_statistics():
+    """The slow velocity bias: stationary std vel_bias_sigma_m_s, correlation e^-1 after
+    vel_bias_corr_s (PX4's 16-20 s wander), horizontal only."""
+    p = EstimatorParams(vel_bias_sigma_m_s=0.1, vel_bias_corr_s=18.0)
+    rng = np.random.default_rng(3)
+    b = np.zeros((4000, 3))
+    for _ in range(900):  # 90 s at 0.1 s: five correlation times
+        b = velocity_bias_step(b, p, 0.1, rng)
+    b0 = b.copy()
+    for _ in range(180):  # one correlation time later
+        b = velocity_bias_step(b, p, 0.1, rng)
+    assert b[:, :2].std() == pytest.approx(0.1, rel=0.06)
+    corr = float((b0[:, :2] * b[:, :2]).mean() / (b0[:, :2].std() * b[:, :2].std()))
+    assert corr == pytest.approx(math.exp(-1.0), abs=0.05)
+    assert np.all(b[:, 2] == 0.0)
+
+
+def test_velocity_bias_reaches_the_loops_not_the_position_estimate():
+    """The bias is a velocity error only (GNSS keeps it out of the position estimate), drawn from
+    its own seeded stream: the position error is the same with it as without it, and a seed
+    gives the same bias again."""
+    from sim_bridge.bridge import SimBridge
+
+    def run(**est: float) -> SimBridge:
+        b = SimBridge(BridgeConfig(vehicles=3, seed=5, estimator=est))
+        for k in range(1, 2001):  # 8 s of ticks at 250 Hz, vehicles on the ground
+            b._tick(k * 0.004, 0.004)
+        return b
+
+    plain, biased, again = run(), run(vel_bias_sigma_m_s=0.1), run(vel_bias_sigma_m_s=0.1)
+    assert np.array_equal(plain.est_pos_err_m, biased.est_pos_err_m)
+    assert np.abs(biased.est_vel_bias_m_s[:, :2]).max() > 0.01
+    assert np.array_equal(biased.est_vel_err_m_s,
+                          plain.est_vel_err_m_s + biased.est_vel_bias_m_s)
+    assert np.array_equal(biased.dyn.sense_vel_m_s, biased.est_vel_err_m_s)
+    assert np.array_equal(again.est_vel_err_m_s, biased.est_vel_err_m_s)
 
 
 def test_controllers_hold_the_estimate_not_the_truth():
@@ -114,7 +153,12 @@ def test_realism_switches_and_config():
     assert all(c.px4_timing for c in on.commanders)
     off = SimBridge(BridgeConfig(estimator_error=False, vertical_dynamics=False, px4_timing=False))
     assert not off._est_on and not any(c.px4_timing for c in off.commanders)
+    assert off.est_params.vel_bias_sigma_m_s == 0.0
     tuned = SimBridge(BridgeConfig(estimator={"vel_sigma_m_s": 0.2}))
     assert tuned.est_params.vel_sigma_m_s == 0.2
+    from sim_bridge.cli import config_from_args, parse_args
+
+    cli = config_from_args(parse_args(["--estimator", "vel_bias_sigma_m_s=0.2"]))
+    assert cli.estimator == {"vel_bias_sigma_m_s": 0.2}
     with pytest.raises(ValueError, match="estimator.nope"):
         SimBridge(BridgeConfig(estimator={"nope": 1.0}))
