@@ -372,7 +372,7 @@ class EstimatorParams:
     vel_sigma_m_s: float = 0.08
     vel_corr_s: float = 1.5
     pos_pull_s: float = 2.0
-    vel_bias_sigma_m_s: float = 0.0
+    vel_bias_sigma_m_s: float = 0.25
     vel_bias_corr_s: float = 18.0
     alt_sigma_m: float = 0.25
     alt_corr_s: float = 15.0
