@@ -46,6 +46,8 @@ from flockctl.swarm import ON_GROUND, Swarm, SwarmOptions
 from flockctl.transport import CommandKind, Lifecycle, StartEpoch
 
 WANDER_HZ = 0.1
+#: figures about zero (the cross-track centroid velocity): the difference, within 20 % of PX4's speed
+CROSS = ("centroid_north_m_s",)
 ROWS = (  # key, label, unit
     ("takeoff_s", "take-off: START -> all READY", "s"),
     ("dispersion_station_m_s", "velocity dispersion, station", "m/s"),
@@ -180,9 +182,15 @@ def table(results: dict[str, dict], tol: float = 0.2) -> str:
         row = f"| {label}{f' ({unit})' if unit else ''} | " + " | ".join(cells)
         if both:
             s, p = results["sim_bridge"][key], results["px4"][key]
-            ratio = s / p if p else math.nan
-            ok = abs(ratio - 1.0) <= tol if math.isfinite(ratio) else False
-            row += f" | {ratio:.2f} | {'yes' if ok else 'NO'} |"
+            if key in CROSS:  # about zero: judged against PX4's speed, not by a ratio
+                speed = math.hypot(results["px4"]["centroid_east_m_s"],
+                                   results["px4"]["centroid_north_m_s"])
+                ok = abs(s - p) <= tol * speed
+                row += f" | {s - p:+.3f} m/s | {'yes' if ok else 'NO'} |"
+            else:
+                ratio = s / p if p else math.nan
+                ok = abs(ratio - 1.0) <= tol if math.isfinite(ratio) else False
+                row += f" | {ratio:.2f} | {'yes' if ok else 'NO'} |"
         else:
             row += " |"
         lines.append(row)
