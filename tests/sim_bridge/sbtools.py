@@ -19,11 +19,14 @@ def bridge_config(base: int, n: int, *, time_scale: float, seed: int, params: di
     """A BridgeConfig for tests: vehicle i's API link on ``base + i``, no GCS link, each API link
     bound to an ephemeral port, and an elastic clock (host stalls must not fire failsafes).
     These tests pin PX4's rules and altitudes on ground truth, so the altitude estimate error
-    (calibrated on flock statistics, tests/sim_bridge/test_realism.py) is off unless asked for;
-    the horizontal estimator error and PX4's take-off/landing timing stay on (the defaults)."""
+    and the slow velocity bias (both calibrated on flock statistics over a minute of flight,
+    tests/sim_bridge/test_realism.py, benchmarks/fidelity_px4.py; the bias would move a vehicle
+    ~0.25 m/s off its setpoint for a whole short test) are off unless asked for; the fast
+    horizontal estimator error and PX4's take-off/landing timing stay on (the defaults)."""
     from sim_bridge import BridgeConfig
 
     kw.setdefault("vertical_dynamics", False)
+    kw.setdefault("estimator", {"vel_bias_sigma_m_s": 0.0})
     return BridgeConfig(max_lag_s=0.25, vehicles=n, base_port=base, gcs_port=0, api_bind_base=0,
                         time_scale=time_scale, seed=seed, params=params, **kw)
 

@@ -67,7 +67,8 @@ def test_velocity_bias_reaches_the_loops_not_the_position_estimate():
             b._tick(k * 0.004, 0.004)
         return b
 
-    plain, biased, again = run(), run(vel_bias_sigma_m_s=0.1), run(vel_bias_sigma_m_s=0.1)
+    plain = run(vel_bias_sigma_m_s=0.0)
+    biased, again = run(vel_bias_sigma_m_s=0.1), run(vel_bias_sigma_m_s=0.1)
     assert np.array_equal(plain.est_pos_err_m, biased.est_pos_err_m)
     assert np.abs(biased.est_vel_bias_m_s[:, :2]).max() > 0.01
     assert np.array_equal(biased.est_vel_err_m_s,
@@ -150,6 +151,7 @@ def test_realism_switches_and_config():
 
     on = SimBridge(BridgeConfig())
     assert on.est_params.vel_sigma_m_s > 0 and on.est_params.alt_sigma_m > 0
+    assert on.est_params.vel_bias_sigma_m_s == 0.25 and on.est_params.vel_bias_corr_s == 18.0
     assert all(c.px4_timing for c in on.commanders)
     off = SimBridge(BridgeConfig(estimator_error=False, vertical_dynamics=False, px4_timing=False))
     assert not off._est_on and not any(c.px4_timing for c in off.commanders)
