@@ -60,6 +60,9 @@ RELAY_PERIOD_S = 0.05
 #: ground-station tick, instead of a Python callback on a Zenoh thread and a loop wake-up per
 #: sample. The recording's receive time of a payload is when the loop took it (<= this late).
 RECEIVE_POLL_S = 0.01
+#: sim_bridge's slow velocity bias in a swarm run, fitted to real PX4 v1.16 SIH
+#: (benchmarks/fidelity_px4.py, docs/sim_bridge.md "Fidelity"); sim_bridge's own default is off
+SIM_BRIDGE_VEL_BIAS_M_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -446,7 +449,8 @@ class Swarm:
             args += ["--signing-key", key_hex, "--signing-required"]
         for name, value in self.opts.px4_params:
             args += ["--param", f"{name}={value}"]
-        args += list(self.opts.sim_args)
+        args += ["--estimator", f"vel_bias_sigma_m_s={SIM_BRIDGE_VEL_BIAS_M_S}"]  # fitted to PX4
+        args += list(self.opts.sim_args)  # after it: a study's --estimator wins
         self.bridges = []
         for k, ids in enumerate(np.array_split(np.arange(self.n), self.opts.bridges)):
             a = list(args)

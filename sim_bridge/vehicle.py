@@ -366,13 +366,15 @@ class EstimatorParams:
     the position estimate (PX4 v1.16 SIH: the velocity estimate off truth by up to 0.3 m/s with
     a 16-20 s wander while the position estimate stays within 0.10-0.17 m): the velocity loop
     tracks it, the vehicle drifts, and whoever holds its position (the agent, the position loop)
-    pulls it back: the slow wander of each PX4 vehicle.
+    pulls it back: the slow wander of each PX4 vehicle. Off by default (tests of PX4's rules on
+    ground truth over a few seconds must not carry one draw of it); ``flockctl swarm`` turns it
+    on at the fitted 0.25 m/s (``--estimator vel_bias_sigma_m_s=0.25``).
     """
 
     vel_sigma_m_s: float = 0.08
     vel_corr_s: float = 1.5
     pos_pull_s: float = 2.0
-    vel_bias_sigma_m_s: float = 0.25
+    vel_bias_sigma_m_s: float = 0.0  # 0.25 fits PX4 (flockctl swarm sets it; docs/sim_bridge.md)
     vel_bias_corr_s: float = 18.0
     alt_sigma_m: float = 0.25
     alt_corr_s: float = 15.0

@@ -151,7 +151,7 @@ def test_realism_switches_and_config():
 
     on = SimBridge(BridgeConfig())
     assert on.est_params.vel_sigma_m_s > 0 and on.est_params.alt_sigma_m > 0
-    assert on.est_params.vel_bias_sigma_m_s == 0.25 and on.est_params.vel_bias_corr_s == 18.0
+    assert on.est_params.vel_bias_sigma_m_s == 0.0 and on.est_params.vel_bias_corr_s == 18.0
     assert all(c.px4_timing for c in on.commanders)
     off = SimBridge(BridgeConfig(estimator_error=False, vertical_dynamics=False, px4_timing=False))
     assert not off._est_on and not any(c.px4_timing for c in off.commanders)
