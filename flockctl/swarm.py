@@ -994,7 +994,8 @@ def _counters(bus) -> dict:
 async def run_swarm(opts: SwarmOptions, announce=None, on_swarm=None) -> dict:
     """The default script: take off, start, flock ``duration_s``, land; write the outputs.
 
-    ``announce(line)``: called once the router is up with ``zenoh: <endpoint>`` (the CLI
+    ``announce(line)``: called first with the hosting chosen (``hosting: ...``), then once the
+    router is up with ``zenoh: <endpoint>`` (the CLI
     prints it, so that a monitor or a test can join the run's bus). ``on_swarm(sw)``: called with
     the running ``Swarm`` (the CLI's signal handlers call its ``request_stop``). A stop request
     cuts the flight short: the flock lands, the outputs are written from what was flown, and

@@ -30,7 +30,9 @@ def test_swarm_secure_cli_prints_its_router_and_flies(tmp_path):
         [sys.executable, "-m", "flockctl", "swarm", "--secure", "--vehicles", "2", "--duration", "5",
          "--no-plots", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     lines = proc.stdout.splitlines()
-    assert re.fullmatch(r"zenoh: tcp/127\.0\.0\.1:\d+", lines[0]), proc.stdout
+    # first what it chose for this host, then the router a monitor or a test can join
+    assert lines[0].startswith("hosting: 2 agents, 1 a process"), proc.stdout
+    assert re.fullmatch(r"zenoh: tcp/127\.0\.0\.1:\d+", lines[1]), proc.stdout
     assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
     assert "result: OK" in proc.stdout
     logs = (tmp_path / "logs" / "agent_0.jsonl").read_text()
