@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import socket
 import statistics
 import threading
 import time
@@ -21,6 +20,7 @@ from collections.abc import Callable
 import msgspec
 
 from flockctl.frames import Datum
+from flockctl.ports import free_tcp_port as free_port
 from flockctl.transport import (
     AgentState,
     Codec,
@@ -36,12 +36,6 @@ from flockctl.transport import (
 )
 
 DATUM = Datum(47.397742, 8.545594, 488.0)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def samples(dims: int) -> dict[str, object]:

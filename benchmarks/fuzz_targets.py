@@ -408,7 +408,7 @@ class BridgeHarness:
 
         self.loop = asyncio.new_event_loop()
         asyncio.set_event_loop(self.loop)
-        from flockctl.swarm import free_udp_ports
+        from flockctl.ports import free_udp_ports
 
         cfg = BridgeConfig(vehicles=1, base_port=free_udp_ports(1), api_bind_base=0, gcs_port=0, seed=1)
         self.bridge = SimBridge(cfg)

@@ -20,9 +20,7 @@ import json
 import logging
 import math
 import os
-import random
 import signal
-import socket
 import sys
 import time
 from dataclasses import dataclass
@@ -34,10 +32,11 @@ import numpy as np
 
 from flockctl.agent import load_agent_config
 from flockctl.errors import ConfigError
-from flockctl.sitl.hosting import host_health, plan_hosting
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
+from flockctl.ports import free_tcp_port, free_udp_ports
 from flockctl.sim import SimConfig, SimResult, write_outputs
+from flockctl.sitl.hosting import host_health, plan_hosting
 from flockctl.swarm_events import FaultPlan, HostileSpec, VehicleEvent, load_fault_plan
 from flockctl.transport import (
     AgentState,
@@ -189,37 +188,6 @@ def spawn_square(n: int, rng: np.random.Generator, min_spacing_m: float) -> np.n
             tries = 0
     out = np.array(pts)
     return out - out.mean(axis=0)
-
-
-def free_udp_ports(count: int) -> int:
-    """A base port such that base..base+count-1 are free UDP ports on loopback."""
-    rnd = random.Random()
-    # Below the kernel's ephemeral range, which other sockets (sim_bridge's own) draw from.
-    lo_eph = 32768
-    with contextlib.suppress(OSError, ValueError):
-        lo_eph = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    hi = max(lo_eph - count, 11000)
-    for _ in range(200):
-        base = rnd.randrange(10000, hi)
-        socks = []
-        try:
-            for k in range(count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no block of free UDP ports")
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _TruthDecoder(msgspec.Struct):

@@ -5,7 +5,6 @@ and its checks, for sim_bridge (tests/gcs/test_lost_vehicle.py) and real PX4
 from __future__ import annotations
 
 import asyncio
-import socket
 import sys
 import time
 
@@ -15,12 +14,6 @@ from flockctl.autopilot import LandedState
 from flockctl.swarm import Swarm, SwarmOptions
 
 VICTIM = 1  # agent 1 flies MAVLink system 2
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def gcs(*args: str) -> tuple[int, str]:

@@ -35,7 +35,7 @@ def test_json_lines_carry_message_extra_fields_and_traceback():
 def test_agent_cli_json_logs_and_clean_stop_on_signal(tmp_path):
     """`flockctl --log-format json agent` waiting for its vehicle: SIGTERM stops it with exit
     130 and a log line, no traceback; every stderr line is a JSON object."""
-    from flockctl.swarm import free_tcp_port, free_udp_ports
+    from flockctl.ports import free_tcp_port, free_udp_ports
 
     udp, tcp = free_udp_ports(1), free_tcp_port()
     p = subprocess.Popen([sys.executable, "-m", "flockctl", "-v", "--log-format", "json", "agent",

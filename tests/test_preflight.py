@@ -6,12 +6,12 @@ embedded defaults; the agent refusing to take off on a FAIL; the exit codes."""
 from __future__ import annotations
 
 import asyncio
-import time
 import contextlib
 import math
 import socket
 import subprocess
 import sys
+import time
 from dataclasses import replace
 
 import pytest
@@ -19,6 +19,7 @@ import pytest
 from flockctl.agent import load_agent_config
 from flockctl.autopilot import open_link
 from flockctl.exitcodes import EXIT, NO_RESTART
+from flockctl.ports import free_tcp_port, free_udp_ports
 from flockctl.preflight import (
     Level,
     PreflightParams,
@@ -38,9 +39,7 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_udp_ports(1) if kind == socket.SOCK_DGRAM else free_tcp_port()
 
 
 def zenoh_peer(listen: int | None = None, connect: int | None = None) -> ZenohConfig:

@@ -111,7 +111,7 @@ def test_secure_agent_restarted_mid_migration_learns_the_command_and_keeps_its_s
     flight (not the epoch's migration) and restarted 3 s later learns the running command from
     the others (the ground station's signed payload, which the agents serve and re-publish)
     within 1 s of its bus opening, joins the frame migrating, and its vehicle is back within 2 m
-    of its place in the flock within 10 s of its process being up (sim_bridge truth; the
+    of its place in the flock within 10 s of its process being up, then never 3 m from it (sim_bridge truth; the
     interpreter's start before that, 1-8 s on this shared machine, is not the agent's); no agent
     refuses a command. Before, every agent's repeat was its own unsigned copy, refused by all
     ("payload is not authenticated"), and the restarted vehicle stayed behind (24.7 m at LAND

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 import time
 
 import numpy as np
@@ -24,6 +23,7 @@ from flockctl.autopilot import (
     open_link,
 )
 from flockctl.errors import CommandRejected, LinkError
+from flockctl.ports import free_udp_ports
 from sim_bridge.bridge import SimBridge
 from sim_bridge.config import BridgeConfig
 
@@ -37,27 +37,6 @@ FAST_PX4 = {
     "COM_DISARM_LAND": 0.5,
 }
 LINK_OPTS = dict(heartbeat_timeout_s=3.0, setpoint_timeout_s=0.5, max_horizontal_speed_m_s=3.0)
-
-
-def free_udp_ports(n: int) -> int:
-    """A base port p such that p..p+n-1 are free on 127.0.0.1 (checked by binding them)."""
-    for _ in range(50):
-        s0 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s0.bind(("127.0.0.1", 0))
-        base = s0.getsockname()[1]
-        socks = [s0]
-        try:
-            for k in range(1, n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port range")
 
 
 def truth_mode(bridge, i: int = 0) -> FlightMode:

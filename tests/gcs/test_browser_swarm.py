@@ -12,12 +12,12 @@ replayed and gives the run's own metrics.
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 
 import numpy as np
 import pytest
 
+from flockctl.ports import free_tcp_port as free_port
 from flockctl.swarm import Swarm, SwarmOptions
 from flockctl.transport import Lifecycle
 
@@ -26,12 +26,6 @@ from .browser import browser_or_skip, close, wait_for
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
 ROWS = "[...document.querySelectorAll('#agents tbody tr')]"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def states_js() -> str:

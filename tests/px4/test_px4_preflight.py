@@ -14,7 +14,6 @@ Zenoh runs for real on loopback, without multicast."""
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 from dataclasses import replace
 
@@ -23,17 +22,12 @@ import pytest
 
 from flockctl.agent import load_agent_config
 from flockctl.autopilot import open_link
+from flockctl.ports import free_tcp_port as _free_tcp_port
 from flockctl.preflight import EKF_CONST_POS, EKF_PRED_POS_ABS, Level, run_preflight
 from flockctl.sitl.px4 import Px4Error, Px4Fleet, Px4Truth, homes_from_spawn
 from flockctl.transport import ZenohBus, ZenohConfig
 
 pytestmark = [pytest.mark.px4, pytest.mark.timeout(180)]
-
-
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cfg():

@@ -65,7 +65,9 @@ def test_secure_agent_restarted_mid_migration_keeps_its_slot_on_real_px4(px4_bui
     """Issue 24 on real PX4 (where it was found): with security on, an agent SIGKILLed during a
     `migrate 1,0` sent in flight (its vehicle goes to PX4 Hold) and restarted 3 s later flies the
     running command within 1 s of its bus opening and is back within 2 m of its place in the
-    flock within 10 s (SIH truth); no agent refuses a command (tests/secure_restart.py)."""
+    flock within 10 s, and no farther than 3 m from it for the rest of the flight (SIH truth: the
+    3-vehicle formation itself breathes by ~1 m, a split is 25 m); no agent refuses a command
+    (tests/secure_restart.py)."""
     opts = SwarmOptions(vehicles=3, duration_s=75.0, out_dir=tmp_path, plots=False, secure=True,
                         autopilot="px4", px4_build=px4_build.root)
     restart_mid_migration_and_check(opts, k=1)

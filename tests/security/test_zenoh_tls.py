@@ -9,21 +9,15 @@ a client without a certificate of the swarm's CA cannot connect at all.
 from __future__ import annotations
 
 import json
-import socket
 import time
 
 import pytest
 import zenoh
 
+from flockctl.ports import free_tcp_port as free_port
 from flockctl.security.keys import init_keys
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def config(keys, ident: str) -> zenoh.Config:

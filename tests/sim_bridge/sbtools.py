@@ -31,30 +31,6 @@ def bridge_config(base: int, n: int, *, time_scale: float, seed: int, params: di
                         time_scale=time_scale, seed=seed, params=params, **kw)
 
 
-def free_udp_ports(count: int) -> int:
-    """Base of ``count`` consecutive free UDP ports on loopback (checked by binding them)."""
-    for _ in range(200):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        base = s.getsockname()[1]
-        s.close()
-        if base + count >= 65000:
-            continue
-        socks = []
-        try:
-            for k in range(count):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free UDP port range")
-
-
 class RawClient:
     """A GCS/offboard client speaking raw MAVLink 2 over its own UDP socket (sysid 255/190)."""
 

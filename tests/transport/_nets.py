@@ -10,22 +10,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
-
 from flockctl.frames import Datum
+from flockctl.ports import free_tcp_port
 from flockctl.transport import MemoryBus, MemoryHub, ZenohConfig
 from flockctl.transport._base import BusBase
 
 DATUM = Datum(47.397742, 8.545594, 488.0)
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0, poll_s: float = 0.01) -> None:
