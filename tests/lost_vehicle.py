@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from flockctl.autopilot import LandedState
+from flockctl.ports import free_tcp_port as free_port  # noqa: F401 - the tests import it from here
 from flockctl.swarm import Swarm, SwarmOptions
 
 VICTIM = 1  # agent 1 flies MAVLink system 2

@@ -12,6 +12,8 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2
 
+from flockctl.ports import free_udp_ports  # noqa: F401 - the tests import it from here
+
 M = mavlink2
 
 
