@@ -74,19 +74,27 @@ def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_agent(args: argparse.Namespace) -> int:
     import asyncio
-    from flockctl.agent import load_agent_config
     from flockctl.transport.zenoh_bus import AGENT_RUNTIME, use_runtime
 
-    targets = _agent_targets(args)
+    targets, cfg, kind, source, bus_faults = agent_setup(args)
     if len(targets) == 1:
         # one agent in this process: one Zenoh worker thread (docs/zenoh.md); a process hosting
         # many agents keeps Zenoh's defaults (measure before changing that)
         use_runtime(AGENT_RUNTIME)
+    return asyncio.run(_host_agents(targets, cfg, kind, source, bus_faults))
+
+
+def agent_setup(args: argparse.Namespace) -> tuple[list[tuple[int, str]], Any, str, str, Path | None]:
+    """``flockctl agent``'s command line -> (targets, config, link kind, state source, bus
+    faults file): what ``_host_agents`` flies (a lockstep run parses the same command line)."""
+    from flockctl.agent import load_agent_config
+
+    targets = _agent_targets(args)
     cfg = load_agent_config(args.config, law=args.law, record_dir=args.record_dir,
                             state_dir=args.state_dir)
     cfg = _security_overrides(_zenoh_overrides(cfg, args), args)
     source = "digest" if args.zenoh_digest else "direct"
-    return asyncio.run(_host_agents(targets, cfg, args.link, source, args.bus_faults))
+    return targets, cfg, args.link, source, args.bus_faults
 
 
 def _agent_targets(args: argparse.Namespace) -> list[tuple[int, str]]:
@@ -148,14 +156,60 @@ class _Host:
 
     def __init__(self) -> None:
         self.agents: dict[int, Any] = {}
+        self.buses: dict[int, Any] = {}  # agent id -> its open bus
+        self.links: dict[int, Any] = {}  # agent id -> its open autopilot link
 
     def set_muted(self, muted: bool) -> None:
         for agent in self.agents.values():
             agent.set_muted(muted)
 
 
+class ProcessEnv:
+    """What an agent process takes from its computer: the wall clock, Zenoh, the OS's signals,
+    chrony. A lockstep run (flockctl/sitl/lockstep.py) hands ``_host_agents`` its own: a virtual
+    clock, an in-memory bus and signals sent by the runner, the agent code unchanged."""
+
+    clock = None  # the agent's default: SystemClock
+
+    def install_signals(self, host: _Host, stop) -> None:
+        import asyncio
+        import signal
+
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop)
+        # SIGUSR1 / SIGUSR2: mute / unmute the agents' bus traffic (a lost network, for tests)
+        loop.add_signal_handler(signal.SIGUSR1, host.set_muted, True)
+        loop.add_signal_handler(signal.SIGUSR2, host.set_muted, False)
+
+    def watch_bus_faults(self, bus, path: Path) -> None:
+        import asyncio
+        import signal
+
+        asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, _apply_bus_faults, bus, path)
+
+    def link_options(self, cfg):
+        return cfg.link
+
+    def make_bus(self, cfg, agent_id: int | None, state_source: str):
+        from flockctl.security import bus_options
+        from flockctl.transport import ZenohBus
+
+        return ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3,
+                        state_source=state_source, **bus_options(cfg))
+
+    def chrony(self):
+        from flockctl.preflight import chrony_tracking
+
+        return chrony_tracking
+
+
+PROCESS_ENV = ProcessEnv()
+
+
 async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_source: str = "direct",
-                       bus_faults: Path | None = None) -> int:
+                       bus_faults: Path | None = None, env: ProcessEnv = PROCESS_ENV,
+                       host: _Host | None = None) -> int:
     """Run the agents of ``targets`` in this process until each ends; the exit code is the
     agent's (one agent), else 0 if every agent's is 0, else the largest.
 
@@ -166,26 +220,20 @@ async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_sou
     all, SIGUSR1 / SIGUSR2 mute / unmute them all (--bus-faults: one agent only). One agent's
     failure does not stop the others."""
     import asyncio
-    import signal
 
     task = asyncio.current_task()
-    loop = asyncio.get_running_loop()
-    host = _Host()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, task.cancel)
-    # SIGUSR1 / SIGUSR2: mute / unmute the agents' bus traffic (a lost network, for tests)
-    loop.add_signal_handler(signal.SIGUSR1, host.set_muted, True)
-    loop.add_signal_handler(signal.SIGUSR2, host.set_muted, False)
+    host = host if host is not None else _Host()
+    env.install_signals(host, task.cancel)
     if len(targets) == 1:
         (agent_id, url), = targets
-        return await _run_agent(agent_id, cfg, url, kind, state_source, bus_faults, host)
+        return await _run_agent(agent_id, cfg, url, kind, state_source, bus_faults, host, env)
     log.info("hosting %d agents: %s", len(targets), ", ".join(str(i) for i, _ in targets))
     # Zenoh hands query replies, queryables and liveliness to Python on its own threads, each
     # call waiting for the GIL; with many agents busy on the loop thread every hand-over waited
     # the default 5 ms switch interval (at t0 every agent queries every p(0): ticks stalled
     # 1.2-1.7 s in a host of 15). 1 ms: the loop thread yields the GIL to them sooner.
     sys.setswitchinterval(HOST_SWITCH_INTERVAL_S)
-    runs = [asyncio.create_task(_run_agent(i, cfg, url, kind, state_source, None, host),
+    runs = [asyncio.create_task(_run_agent(i, cfg, url, kind, state_source, None, host, env),
                                 name=f"agent-{i}") for i, url in targets]
     try:
         codes = await asyncio.gather(*runs, return_exceptions=True)
@@ -207,13 +255,11 @@ async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_sou
 
 
 async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str = "direct",
-                     bus_faults: Path | None = None, host: _Host | None = None) -> int:
+                     bus_faults: Path | None = None, host: _Host | None = None,
+                     env: ProcessEnv = PROCESS_ENV) -> int:
     import asyncio
-    import signal
     from flockctl.agent import Agent
     from flockctl.autopilot import open_link
-    from flockctl.security import bus_options
-    from flockctl.transport import ZenohBus
 
     host = host if host is not None else _Host()
     from flockctl.security.keys import load_mavlink_key
@@ -224,10 +270,11 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
 
         raise ConfigError("MAVLink signing needs the pymavlink link (MAVSDK cannot sign, "
                           "docs/security.md)", key="security.mavlink_signing")
-    link = (open_link(url, kind, options=cfg.link) if signing_key is None else
-            open_link(url, kind, options=cfg.link, signing_key=signing_key, accept_unsigned=False))
-    bus = ZenohBus(cfg.swarm.name, agent_id, cfg.swarm.datum, config=cfg.zenoh, dims=3,
-                   state_source=state_source, **bus_options(cfg))
+    options = env.link_options(cfg)
+    link = (open_link(url, kind, options=options) if signing_key is None else
+            open_link(url, kind, options=options, signing_key=signing_key, accept_unsigned=False))
+    bus = env.make_bus(cfg, agent_id, state_source)
+    host.links[agent_id], host.buses[agent_id] = link, bus
     if bus.secure:
         log.info("agent %d: security on (keys %s)", agent_id, cfg.security.keys_path)
     try:
@@ -235,20 +282,19 @@ async def _run_agent(agent_id: int, cfg, url: str, kind: str, state_source: str 
             if cfg.preflight.at_startup:  # the checklist before the id is claimed on the bus
                 from flockctl.preflight import log_report, run_preflight
 
-                report = await run_preflight(cfg, link, agent_id, bus_factory=lambda: ZenohBus(
-                    cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
-                    state_source=state_source, **bus_options(cfg)),  # a large swarm's relay:
-                    early_listen=True)  # one digest, not N states; the keys: it must read MACs
+                report = await run_preflight(  # the bus: a large swarm's relay (one digest,
+                    cfg, link, agent_id,  # not N states); the keys: it must read MACs
+                    bus_factory=lambda: env.make_bus(cfg, None, state_source),
+                    chrony=env.chrony(), early_listen=True)
                 log_report(report, log, prefix=f"agent {agent_id}: ")
                 if not report.ok:
                     log.error("agent %d: preflight failed: not taking off", agent_id)
                     return report.exit_code()
             async with bus:
-                agent = host.agents[agent_id] = Agent(agent_id, cfg, link, bus)
+                agent = host.agents[agent_id] = Agent(agent_id, cfg, link, bus, clock=env.clock)
                 if bus_faults is not None:  # chaos tests: receive-path faults, re-read on SIGHUP
                     _apply_bus_faults(bus, bus_faults)
-                    asyncio.get_running_loop().add_signal_handler(
-                        signal.SIGHUP, _apply_bus_faults, bus, bus_faults)
+                    env.watch_bus_faults(bus, bus_faults)
                 try:
                     code = await agent.run()
                 finally:
@@ -305,8 +351,14 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         monitor=args.monitor, record=not args.no_record, status=not args.no_status,
         bridges=args.bridges, agents_per_process=args.agents_per_process,
         autopilot=args.autopilot, px4_build=args.px4_build, allow_overload=args.allow_overload,
+        lockstep=args.lockstep,
     )
-    summary = asyncio.run(_run_swarm_until_signal(opts))
+    if opts.lockstep:
+        from flockctl.sitl import lockstep
+
+        summary = lockstep.run(_run_swarm_until_signal(opts))
+    else:
+        summary = asyncio.run(_run_swarm_until_signal(opts))
     print_summary(summary)
     if summary.get("stopped"):
         return 128 + _STOP_SIGNALS[summary["stopped"]]  # as a shell reports a signal's end
@@ -417,6 +469,10 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--allow-overload", action="store_true",
                    help="fly a requested --agents-per-process even where it is predicted not to "
                         "hold real time")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the whole run in this process on a virtual clock: as fast as the CPU "
+                        "allows, the same twice for a seed (sim_bridge and pymavlink only; "
+                        "docs/lockstep.md)")
     p.add_argument("--relay", choices=["auto", "on", "off"], default="auto",
                    help="Zenoh state relay (one digest per 50 ms instead of N states): auto = on above 10 vehicles")
     p.add_argument("--no-plots", action="store_true")

@@ -515,7 +515,6 @@ MIN_LISTEN_S = 0.5
 
 
 async def _bus_listen(bus: Any, agent_id: int | None, listen_s: float,
-                      clock: Callable[[], float] = time.time,
                       early: bool = False) -> tuple[dict[int, float], int]:
     """Listen ``listen_s``: per neighbour the smallest (our clock - its stamp), and how many
     states carried our own id. ``early``: end as soon as every live member (liveliness) was
@@ -527,9 +526,10 @@ async def _bus_listen(bus: Any, agent_id: int | None, listen_s: float,
     offsets: dict[int, float] = {}
     heard: dict[int, int] = {}
     own = 0
-    start = time.monotonic()
+    monotonic, clock = getattr(bus, "clocks", (time.monotonic, time.time))  # the bus's own
+    start = monotonic()
     end = start + listen_s
-    while time.monotonic() < end:
+    while monotonic() < end:
         for ev in bus.poll_events():
             if isinstance(ev, AgentState):
                 if ev.agent_id == agent_id:
@@ -538,7 +538,7 @@ async def _bus_listen(bus: Any, agent_id: int | None, listen_s: float,
                 off = clock() - ev.t_s
                 offsets[ev.agent_id] = min(off, offsets.get(ev.agent_id, math.inf))
                 heard[ev.agent_id] = heard.get(ev.agent_id, 0) + 1
-        if early and time.monotonic() - start >= MIN_LISTEN_S:
+        if early and monotonic() - start >= MIN_LISTEN_S:
             members = set(bus.members())
             if agent_id in members:  # taken: the check fails whatever else is heard
                 break
@@ -561,7 +561,7 @@ def _zenoh_counts(bus: Any) -> tuple[int, int]:
 
 async def run_preflight(cfg: Any, link: Any, agent_id: int | None, *,
                         bus_factory: Callable[[], Any] | None = None,
-                        chrony: Callable[[], dict | None] = chrony_tracking,
+                        chrony: Callable[[], dict | None] | None = chrony_tracking,
                         early_listen: bool = False) -> Report:
     """The whole checklist. ``link``: an open AutopilotLink (connected here if it is not);
     ``bus_factory()``: an unopened observer NeighborBus (default: a ZenohBus with ``cfg.zenoh``);
@@ -595,7 +595,8 @@ async def run_preflight(cfg: Any, link: Any, agent_id: int | None, *,
             checks += judge_zenoh(None, mode, peers, routers, agent_id, bus.members(), own)
     except FlockctlError as exc:
         checks += judge_zenoh(str(exc), mode, 0, 0, agent_id, (), 0)
-    chrony_state = await asyncio.to_thread(chrony)
+    # no chrony to ask (None): a lockstep run's virtual clock, synchronised by construction
+    chrony_state = await asyncio.to_thread(chrony) if chrony is not None else None
     checks.append(judge_clock(offsets, chrony_state, extra["vehicle_offset_s"], p))
     return Report(tuple(checks))
 

@@ -31,6 +31,7 @@ import msgspec
 import numpy as np
 
 from flockctl.agent import load_agent_config
+from flockctl.agent.runner import Clock, SystemClock
 from flockctl.errors import ConfigError
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
@@ -122,6 +123,9 @@ class SwarmOptions:
     #: a PX4 SITL build folder (bin/px4, etc/); None: the config's [sitl] px4_build, else the
     #: FLOCKCTL_PX4_BUILD environment variable (flockctl/sitl/px4.py)
     px4_build: Path | None = None
+    #: the whole run in one process on a virtual clock, as fast as the CPU allows and the same
+    #: twice for a seed (flockctl/sitl/lockstep.py; run it with ``lockstep.run``)
+    lockstep: bool = False
 
     @property
     def use_relay(self) -> bool:
@@ -200,10 +204,11 @@ class _TruthDecoder(msgspec.Struct):
 
 
 class TruthRecorder(asyncio.DatagramProtocol):
-    """Collects sim_bridge ground-truth datagrams into arrays (wall time of receipt)."""
+    """Collects sim_bridge ground-truth datagrams into arrays (swarm-clock time of receipt)."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, clock: Clock | None = None):
         self.n = n
+        self.clock = clock or SystemClock()
         self.wall: list[float] = []
         self.sim_t: list[float] = []  # sim_bridge's own clock, for its real-time factor
         self.pos: list[np.ndarray] = []
@@ -257,7 +262,7 @@ class TruthRecorder(asyncio.DatagramProtocol):
 
     def add_sample(self, sim_t: float, vs: list[dict], t_s: float | None = None) -> None:
         """One snapshot of every vehicle (sim_bridge's truth fields), stamped now."""
-        self.wall.append(time.time())
+        self.wall.append(self.clock.time())
         self.sim_t.append(sim_t)
         self.pos.append(np.array([v["pos_enu_m"] for v in vs], dtype=float))
         self.vel.append(np.array([v["vel_enu_m_s"] for v in vs], dtype=float))
@@ -278,8 +283,11 @@ class TruthRecorder(asyncio.DatagramProtocol):
 class Swarm:
     """A running SITL swarm. ``async with Swarm(opts) as sw: await sw.start(); await sw.fly(30)``."""
 
-    def __init__(self, opts: SwarmOptions):
+    def __init__(self, opts: SwarmOptions, clock: Clock | None = None):
         self.opts = opts
+        #: the swarm clock of the run (UNIX seconds, monotonic): the wall's, or a lockstep run's
+        #: virtual one (flockctl/sitl/lockstep.py), the same the agents read
+        self.clock = clock or SystemClock()
         self.out = Path(opts.out_dir)
         overrides = {"law": opts.law}
         if opts.migrate_m_s is not None:
@@ -297,7 +305,7 @@ class Swarm:
         self.events_log: list[tuple[float, str]] = []
         self._stack = contextlib.AsyncExitStack()
         self.bus: ZenohBus | None = None
-        self.truth = TruthRecorder(self.n)
+        self.truth = TruthRecorder(self.n, self.clock)
         self.autopilot = opts.autopilot or self.cfg.sitl.autopilot
         self.bridge = None
         self.bridges: list[Any] = []  # sim_bridge processes (none on real PX4)
@@ -375,9 +383,7 @@ class Swarm:
                 enabled=True, keys_dir=str(self.keys_dir.resolve()), base_dir=""))
             guards = bus_options(self.cfg, ground_station=True)
             self.note(f"security on: keys in {self.keys_dir}")
-        self.bus = await self._stack.enter_async_context(
-            ZenohBus(sw.name, None, sw.datum, config=zc, dims=3, receive_poll_s=RECEIVE_POLL_S,
-                     relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards))
+        self.bus = await self._stack.enter_async_context(self._runner_bus(zc, guards))
         if self.opts.record or self.opts.monitor or self.opts.status:
             from flockctl.gcs.swarm_hook import SwarmGroundStation
 
@@ -387,10 +393,20 @@ class Swarm:
             await (self.start_agent(group[0]) if len(group) == 1 else self.start_agents(group))
         return self
 
-    async def _start_bridges(self, spawn: np.ndarray) -> None:
-        """sim_bridge process(es) with the swarm's vehicles; their ground truth to ``truth``."""
+    def _runner_bus(self, zc: ZenohConfig, guards: dict[str, Any]):
+        """The runner's own bus (the ground station's): the swarm's Zenoh router."""
+        sw = self.cfg.swarm
+        return ZenohBus(sw.name, None, sw.datum, config=zc, dims=3, receive_poll_s=RECEIVE_POLL_S,
+                        relay_period_s=RELAY_PERIOD_S if self.opts.use_relay else None, **guards)
+
+    def _bridge_process(self, args: list[str]):
+        """One sim_bridge with the command line ``args``: a ``sim-bridge`` child process."""
         from sim_bridge.process import BridgeProcess
 
+        return BridgeProcess(args, startup_timeout_s=60.0)
+
+    async def _start_bridges(self, spawn: np.ndarray) -> None:
+        """sim_bridge process(es) with the swarm's vehicles; their ground truth to ``truth``."""
         self.base_port = free_udp_ports(self.n)
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(lambda: self.truth, local_addr=("127.0.0.1", 0))
@@ -428,8 +444,7 @@ class Swarm:
                 a[a.index("--vehicles") + 1] = str(len(ids))
                 a[a.index("--spawn") + 1] = str(part)
                 a += ["--first-id", str(int(ids[0])), "--swarm-vehicles", str(self.n)]
-            self.bridges.append(await self._stack.enter_async_context(
-                BridgeProcess(a, startup_timeout_s=60.0)))
+            self.bridges.append(await self._stack.enter_async_context(self._bridge_process(a)))
         self.bridge = self.bridges[0]
         self.truth_control = ("127.0.0.1", self.bridge.ready["truth"]["control"])
         sp_bound = [self.cfg.safety.max_speed_m_s, self.cfg.safety.max_vertical_speed_m_s]
@@ -537,10 +552,7 @@ class Swarm:
 
     async def start_agents(self, ids: tuple[int, ...]) -> None:
         """One agent process flying ``ids`` (one id: ``flockctl agent`` as on a vehicle)."""
-        from flockctl.sitl.px4 import dies_with_parent
-
-        cmd = [*dies_with_parent(), sys.executable, "-m", "flockctl", "-v", "--log-format", "json",
-               "agent"]
+        cmd = ["agent"]
         for i in ids:
             cmd += ["--id", str(i), "--mavlink", f"udpin:127.0.0.1:{self.base_port + i}"]
         cmd += [
@@ -563,18 +575,26 @@ class Swarm:
             if self.opts.link == "pymavlink" and self.autopilot == "sim_bridge":
                 cmd += ["--mavlink-signing"]  # PX4 SITL: unsigned (docs/px4_sitl.md)
         for i in ids:
-            self._started_at[i] = time.time()
+            self._started_at[i] = self.clock.time()
             self.states.pop(i, None)  # the new process's first state is a lifecycle change
         name = f"agent_{ids[0]}" if len(ids) == 1 else f"agents_{ids[0]}-{ids[-1]}"
         logf = open(self.out / "logs" / f"{name}.jsonl", "ab")
         self._log_files.append(logf)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = await asyncio.create_subprocess_exec(
-            *cmd, stdout=logf, stderr=logf, stdin=asyncio.subprocess.DEVNULL, env=env)
+        proc = await self._launch_agents(ids, cmd, logf)
         for i in ids:
             self.procs[i] = proc
         self.note(f"agent{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))} started "
                   f"(pid {proc.pid})")
+
+    async def _launch_agents(self, ids: tuple[int, ...], argv: list[str], logf) -> Any:
+        """``flockctl -v --log-format json <argv>`` as a child process, its output to ``logf``."""
+        from flockctl.sitl.px4 import dies_with_parent
+
+        cmd = [*dies_with_parent(), sys.executable, "-m", "flockctl", "-v", "--log-format", "json",
+               *argv]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        return await asyncio.create_subprocess_exec(
+            *cmd, stdout=logf, stderr=logf, stdin=asyncio.subprocess.DEVNULL, env=env)
 
     def _bus_faults_path(self, i: int) -> Path:
         return self.out / "state" / f"bus_faults_{i}.json"
@@ -640,7 +660,7 @@ class Swarm:
                 self.note(f"agent {i} exited with {p.returncode}")
 
     def note(self, text: str) -> None:
-        t = time.time() - self.epoch.t0_unix_s if self.epoch else math.nan
+        t = self.clock.time() - self.epoch.t0_unix_s if self.epoch else math.nan
         self.events_log.append((t, text))
         log.info("swarm [t=%.1f]: %s", t, text)
 
@@ -654,7 +674,7 @@ class Swarm:
                     continue  # a state of the process before a restart, drained late
                 old = self.states.get(ev.agent_id)
                 if old is None or old.lifecycle is not ev.lifecycle:
-                    t = time.time() - self.epoch.t0_unix_s if self.epoch else math.nan
+                    t = self.clock.time() - self.epoch.t0_unix_s if self.epoch else math.nan
                     self.lifecycle_log.append((t, ev.agent_id, ev.lifecycle.name))
                 self.states[ev.agent_id] = ev
             for obs in self.observers:
@@ -668,8 +688,8 @@ class Swarm:
             self.note(f"stop requested ({reason}): landing, then stopping everything")
 
     async def _wait(self, what: str, pred, timeout_s: float, stoppable: bool = True) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
+        end = self.clock.monotonic() + timeout_s
+        while self.clock.monotonic() < end:
             self._drain()
             if pred():
                 return True
@@ -714,7 +734,7 @@ class Swarm:
         mig = None
         if self.opts.migrate_m_s is not None:
             mig = (float(self.opts.migrate_m_s[0]), float(self.opts.migrate_m_s[1]), 0.0)
-        self.epoch = StartEpoch(epoch_id=1, t0_unix_s=time.time() + self.opts.epoch_delay_s,
+        self.epoch = StartEpoch(epoch_id=1, t0_unix_s=self.clock.time() + self.opts.epoch_delay_s,
                                 migration_vel_enu_m_s=mig)
         assert self.bus is not None
         self.bus.publish_start(self.epoch)
@@ -736,7 +756,7 @@ class Swarm:
                           + [(e.t_flock_s, 1, e) for e in plan.agent_events]
                           + [(e.t_flock_s, 2, e) for e in plan.hostile], key=lambda x: x[:2])
         for t, _, ev in timeline:
-            await asyncio.sleep(max(self.epoch.t0_unix_s + t - time.time(), 0.0))
+            await asyncio.sleep(max(self.epoch.t0_unix_s + t - self.clock.time(), 0.0))
             if isinstance(ev, HostileSpec):
                 self._start_hostile(ev)
                 continue
@@ -813,7 +833,7 @@ class Swarm:
             if running:
                 self.kill_agent(i, signal.SIGKILL)
             await self.start_agent_after_exit(i)
-            self.restarts.append((time.time() - self.epoch.t0_unix_s if self.epoch else math.nan, i))
+            self.restarts.append((self.clock.time() - self.epoch.t0_unix_s if self.epoch else math.nan, i))
         elif action in ("mute", "unmute"):
             if running:  # the agent's SIGUSR1 / SIGUSR2 handlers (cli_fleet): its bus goes quiet / back
                 p.send_signal(signal.SIGUSR1 if action == "mute" else signal.SIGUSR2)
@@ -827,8 +847,8 @@ class Swarm:
                 self.note(f"agent {i} joins")
 
     async def fly(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        await self._wait("flight", lambda: time.monotonic() >= end, seconds + 1.0)
+        end = self.clock.monotonic() + seconds
+        await self._wait("flight", lambda: self.clock.monotonic() >= end, seconds + 1.0)
 
     async def land(self) -> bool:
         self.phase = "landing"
@@ -969,13 +989,18 @@ async def run_swarm(opts: SwarmOptions, announce=None, on_swarm=None) -> dict:
     cuts the flight short: the flock lands, the outputs are written from what was flown, and
     ``summary["stopped"]`` names the reason."""
     t0 = time.monotonic()
-    sw = Swarm(opts)
+    if opts.lockstep:
+        from flockctl.sitl.lockstep import LockstepSwarm
+
+        sw: Swarm = LockstepSwarm(opts)
+    else:
+        sw = Swarm(opts)
     if announce is not None:
-        announce(sw.hosting.describe())
+        announce("hosting: lockstep, one virtual clock" if opts.lockstep else sw.hosting.describe())
     if on_swarm is not None:
         on_swarm(sw)
     async with sw:
-        if announce is not None:
+        if announce is not None and not opts.lockstep:
             announce(f"zenoh: {sw.zenoh_endpoint}")
         started = await sw.start()
         await sw.fly(opts.duration_s)

@@ -920,6 +920,11 @@ class BusBase:
                 n = 0
                 await asyncio.sleep(0)
 
+    @property
+    def clocks(self) -> tuple[Callable[[], float], Callable[[], float]]:
+        """The bus's (monotonic, swarm) clocks: what its windows and stamps are measured on."""
+        return self._clock, self._wall
+
     def members(self) -> frozenset[int]:
         return frozenset(self._members)
 
