@@ -979,6 +979,26 @@ def _counters(bus) -> dict:
             "rejected": dict(c.rejected)}
 
 
+def make_swarm(opts: SwarmOptions) -> Swarm:
+    """The run ``opts`` asks for: a real-time ``Swarm``, or with ``opts.lockstep`` a
+    ``LockstepSwarm`` (which must be made and flown in ``flockctl.sitl.lockstep.run``)."""
+    if opts.lockstep:
+        from flockctl.sitl.lockstep import LockstepSwarm
+
+        return LockstepSwarm(opts)
+    return Swarm(opts)
+
+
+def run_flight(opts: SwarmOptions, main):
+    """Run the coroutine ``main`` on the loop ``opts`` needs: asyncio's, or a lockstep run's
+    (flockctl/sitl/lockstep.py)."""
+    if opts.lockstep:
+        from flockctl.sitl.lockstep import run
+
+        return run(main)
+    return asyncio.run(main)
+
+
 async def run_swarm(opts: SwarmOptions, announce=None, on_swarm=None) -> dict:
     """The default script: take off, start, flock ``duration_s``, land; write the outputs.
 
@@ -989,12 +1009,7 @@ async def run_swarm(opts: SwarmOptions, announce=None, on_swarm=None) -> dict:
     cuts the flight short: the flock lands, the outputs are written from what was flown, and
     ``summary["stopped"]`` names the reason."""
     t0 = time.monotonic()
-    if opts.lockstep:
-        from flockctl.sitl.lockstep import LockstepSwarm
-
-        sw: Swarm = LockstepSwarm(opts)
-    else:
-        sw = Swarm(opts)
+    sw = make_swarm(opts)
     if announce is not None:
         announce("hosting: lockstep, one virtual clock" if opts.lockstep else sw.hosting.describe())
     if on_swarm is not None:

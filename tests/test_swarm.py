@@ -1,8 +1,9 @@
-"""End to end: real agent processes over real Zenoh and real MAVLink/UDP, flying sim_bridge.
+"""End to end: the real agents flying sim_bridge, judged on its ground truth.
 
-These are the product's acceptance runs (issue 4). Each starts a sim_bridge process, a Zenoh
-router in the test, and N `flockctl agent` processes; metrics come from sim_bridge's ground truth.
-They take real time (about 1-3 minutes each).
+These are the product's acceptance runs (issue 4). Most fly in lockstep (flockctl/sitl/lockstep.py:
+the same agents, sim_bridge and runner on one virtual clock, a few seconds each, the same every
+run); the default ``flockctl swarm`` and the MAVSDK backend fly in real time - sim_bridge and
+agent processes over real Zenoh and MAVLink/UDP - in the ``realtime`` lane.
 """
 
 from __future__ import annotations
@@ -10,12 +11,11 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
-import time
 
 import numpy as np
 import pytest
 
-from flockctl.swarm import Swarm, SwarmOptions, run_swarm
+from flockctl.swarm import SwarmOptions, make_swarm, run_flight, run_swarm
 from flockctl.transport import Lifecycle
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -26,6 +26,7 @@ def metrics_after(res, t_from: float, t_to: float = np.inf) -> dict[str, np.ndar
     return {k: v[sel] for k, v in res.metrics.items()}
 
 
+@pytest.mark.realtime
 def test_field_law_n10_100s(tmp_path):
     """The main job on its defaults: N = 10, 100 s, field law (issue 4's figures)."""
     summary = asyncio.run(run_swarm(SwarmOptions(vehicles=10, duration_s=100.0, out_dir=tmp_path,
@@ -55,8 +56,9 @@ def test_field_law_n10_100s(tmp_path):
 
 
 def test_migration_aligns(tmp_path):
-    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=10, duration_s=60.0, out_dir=tmp_path,
-                                                 migrate_m_s=(1.0, 0.0), plots=False)))
+    opts = SwarmOptions(vehicles=10, duration_s=60.0, out_dir=tmp_path, migrate_m_s=(1.0, 0.0),
+                        plots=False, lockstep=True)
+    summary = run_flight(opts, run_swarm(opts))
     r = summary["results"]
     assert summary["ok"]
     assert r["gamma_mean_after_30s"] >= 0.9
@@ -73,46 +75,38 @@ def test_migration_aligns(tmp_path):
 
 def test_paper_law_oscillates_on_px4_like_vehicles(tmp_path):
     """Fidelity check of sim_bridge: the paper's law shows the oscillation measured on real PX4."""
-    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=10, duration_s=60.0, out_dir=tmp_path,
-                                                 law="position", plots=False)))
+    opts = SwarmOptions(vehicles=10, duration_s=60.0, out_dir=tmp_path, law="position",
+                        plots=False, lockstep=True)
+    summary = run_flight(opts, run_swarm(opts))
     r = summary["results"]
     # real PX4 (6 vehicles): speed relative to the group 0.61-0.65 m/s; the field law: <= 0.15
     assert r["velocity_dispersion_after_30s_m_s"] >= 0.3, r
 
 
-async def _garbage(port: int, swarm: str, stop: asyncio.Event) -> int:
-    """A garbage publisher on the swarm's key space (a plain Zenoh client of the router)."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+async def _garbage(hub, swarm: str, stop: asyncio.Event) -> int:
+    """A garbage publisher on the swarm's key space (raw bytes on the lockstep run's bus; over
+    real Zenoh: tests/transport/test_bus_contract.py)."""
     rng = np.random.default_rng(7)
     sent = 0
-    session = await asyncio.to_thread(zenoh.open, conf)
-    try:
-        keys = [f"flock/{swarm}/state/3", f"flock/{swarm}/state/x", f"flock/{swarm}/init/1",
-                f"flock/{swarm}/cmd", f"flock/{swarm}/epoch"]
-        while not stop.is_set():
-            for k in keys:
-                session.put(k, bytes(rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8)))
-                sent += 1
-            await asyncio.sleep(0.05)
-    finally:
-        await asyncio.to_thread(session.close)
+    keys = [f"flock/{swarm}/state/3", f"flock/{swarm}/state/x", f"flock/{swarm}/init/1",
+            f"flock/{swarm}/cmd", f"flock/{swarm}/epoch"]
+    while not stop.is_set():
+        for k in keys:
+            hub.put(k, bytes(rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8)))
+            sent += 1
+        await asyncio.sleep(0.05)
     return sent
 
 
 def test_faults_restart_dead_vehicle_garbage(tmp_path):
     """An agent killed (SIGKILL) and restarted mid-flight rejoins; a vehicle whose motors fail
     drops out and the rest flock on; a garbage publisher on the key space changes nothing."""
-    opts = SwarmOptions(vehicles=8, duration_s=75.0, out_dir=tmp_path, plots=False)
+    opts = SwarmOptions(vehicles=8, duration_s=75.0, out_dir=tmp_path, plots=False, lockstep=True)
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             stop = asyncio.Event()
-            garbage = asyncio.create_task(_garbage(sw.zenoh_port, sw.cfg.swarm.name, stop))
+            garbage = asyncio.create_task(_garbage(sw.hub, sw.cfg.swarm.name, stop))
             assert await sw.start()
             await sw.fly(12.0)
             sw.kill_agent(1, signal.SIGKILL)
@@ -129,13 +123,13 @@ def test_faults_restart_dead_vehicle_garbage(tmp_path):
                                              "set": {"motor_failure": True}})
             assert reply["ok"], reply
             sw.note("vehicle 2 motor failure")
-            await sw.fly(max(opts.duration_s - (time.time() - sw.epoch.t0_unix_s), 5.0))
+            await sw.fly(max(opts.duration_s - (sw.clock.time() - sw.epoch.t0_unix_s), 5.0))
             stop.set()
             sent = await garbage
             await sw.land()
             return sw, sent
 
-    sw, sent = asyncio.run(scenario())
+    sw, sent = run_flight(opts, scenario())
     res, extra = sw.result()
     assert sent > 100
     assert extra["bus_counters"]["invalid"]["STATE"] > 0  # garbage seen, dropped, counted
@@ -154,14 +148,16 @@ def test_faults_restart_dead_vehicle_garbage(tmp_path):
 
 
 def test_packet_loss_20_percent(tmp_path):
-    summary = asyncio.run(run_swarm(SwarmOptions(vehicles=6, duration_s=60.0, out_dir=tmp_path,
-                                                 packet_loss=0.2, plots=False)))
+    opts = SwarmOptions(vehicles=6, duration_s=60.0, out_dir=tmp_path, packet_loss=0.2,
+                        plots=False, lockstep=True)
+    summary = run_flight(opts, run_swarm(opts))
     r, x = summary["results"], summary["extra"]
     assert summary["ok"], x
     assert r["velocity_dispersion_after_30s_m_s"] <= 0.15
     assert r["min_separation_m"] >= 0.5
 
 
+@pytest.mark.realtime
 def test_mavsdk_backend_flies(tmp_path):
     summary = asyncio.run(run_swarm(SwarmOptions(vehicles=3, duration_s=25.0, out_dir=tmp_path,
                                                  link="mavsdk", plots=False)))
@@ -174,10 +170,11 @@ def test_operator_commands_from_the_ground_station(tmp_path):
     from flockctl.transport import CommandKind
 
     opts = SwarmOptions(vehicles=3, duration_s=40.0, out_dir=tmp_path, plots=False,
-                        px4_params=(("RTL_RETURN_ALT", 12.0), ("MPC_LAND_SPEED", 1.5)))
+                        px4_params=(("RTL_RETURN_ALT", 12.0), ("MPC_LAND_SPEED", 1.5)),
+                        lockstep=True)
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             assert await sw.start()
             await sw.fly(6.0)
             sw.command(CommandKind.HOLD)
@@ -199,7 +196,7 @@ def test_operator_commands_from_the_ground_station(tmp_path):
             await sw._wait("exit", lambda: all(p.returncode is not None for p in sw.procs.values()), 15.0)
             return sw, ok, n1 - n0
 
-    sw, ok, north = asyncio.run(scenario())
+    sw, ok, north = run_flight(opts, scenario())
     assert ok, "RTL did not end disarmed on the ground"
     assert north > 2.0, north  # ~5 s at 1 m/s north on top of the flock's own drift
     codes = sw.exit_codes
@@ -217,10 +214,10 @@ def test_steering_station_migrate_restart_goto(tmp_path):
     and flies with them, then a GOTO brings the centroid to the goal and the flock stops there."""
     from flockctl.transport import CommandKind
 
-    opts = SwarmOptions(vehicles=6, duration_s=110.0, out_dir=tmp_path, plots=False)
+    opts = SwarmOptions(vehicles=6, duration_s=110.0, out_dir=tmp_path, plots=False, lockstep=True)
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             assert await sw.start()
             await sw.fly(20.0)
             c0 = sw.truth.latest()["pos"][:, :2].mean(axis=0)
@@ -238,11 +235,11 @@ def test_steering_station_migrate_restart_goto(tmp_path):
             goal = (float(c0[0]) + 5.0, float(c0[1]) + 10.0)
             sw.command(CommandKind.GOTO, goal=(goal[0], goal[1], 0.0))
             sw.note("goto")
-            await sw.fly(max(opts.duration_s - (time.time() - sw.epoch.t0_unix_s), 5.0))
+            await sw.fly(max(opts.duration_s - (sw.clock.time() - sw.epoch.t0_unix_s), 5.0))
             await sw.land()
             return sw, c0, goal
 
-    sw, c0, goal = asyncio.run(scenario())
+    sw, c0, goal = run_flight(opts, scenario())
     res, extra = sw.result()
     events = dict((e, t) for t, e in extra["events"] if t is not None)
     c = res.pos.mean(axis=1)
