@@ -1,18 +1,17 @@
-"""Vehicles that leave and join mid-flight, end to end (issue 10): real agent processes over
-real Zenoh and real MAVLink/UDP flying sim_bridge, driven by a `--faults` file's agent events;
-every figure from sim_bridge's ground truth. Real time: about 1.5-2 minutes each.
+"""Vehicles that leave and join mid-flight, end to end (issue 10): the real agents flying
+sim_bridge in lockstep (flockctl/sitl/lockstep.py: one virtual clock, the same every run), driven
+by a `--faults` file's agent events; every figure from sim_bridge's ground truth.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import time
 
 import numpy as np
 import pytest
 
-from flockctl.swarm import Swarm, SwarmOptions
+from flockctl.swarm import Swarm, SwarmOptions, make_swarm, run_flight
 from flockctl.transport import CommandKind, Lifecycle
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
@@ -52,13 +51,13 @@ def connected(points: np.ndarray, r: float) -> bool:
 async def fly_and_watch(sw: Swarm, seconds: float, agent: int) -> list[tuple[float, Lifecycle]]:
     """Fly ``seconds``; every change of ``agent``'s published lifecycle, as (flock time, new)."""
     changes: list[tuple[float, Lifecycle]] = []
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    end = sw.clock.monotonic() + seconds
+    while sw.clock.monotonic() < end:
         sw._drain()
         sw._collect_exits()
         st = sw.states.get(agent)
         if st is not None and (not changes or changes[-1][1] is not st.lifecycle):
-            changes.append((time.time() - sw.epoch.t0_unix_s, st.lifecycle))
+            changes.append((sw.clock.time() - sw.epoch.t0_unix_s, st.lifecycle))
         await asyncio.sleep(0.1)
     return changes
 
@@ -69,18 +68,18 @@ def first(changes, lc: Lifecycle, after_s: float = -np.inf) -> float:
 
 
 def orphan_run(tmp_path, faults: str, orphan: int = 4, n: int = 6, duration_s: float = 75.0):
-    opts = SwarmOptions(vehicles=n, duration_s=duration_s, out_dir=tmp_path, plots=False,
+    opts = SwarmOptions(lockstep=True, vehicles=n, duration_s=duration_s, out_dir=tmp_path, plots=False,
                         faults=str(fault_file(tmp_path, faults)))
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             assert await sw.start()
             before = await fly_and_watch(sw, 30.0, orphan)  # before the fault
             changes = await fly_and_watch(sw, duration_s - 30.0, orphan)
             assert await sw.land()
             return sw, before, changes
 
-    return asyncio.run(scenario())
+    return run_flight(opts, scenario())
 
 
 def check_orphan(sw: Swarm, orphan: int, t_fault: float, t_back: float):
@@ -167,17 +166,17 @@ t_flock = 25.0
 agents = [6]
 action = "join"
 """)
-    opts = SwarmOptions(vehicles=n, reserve=1, duration_s=90.0, out_dir=tmp_path, plots=False,
+    opts = SwarmOptions(lockstep=True, vehicles=n, reserve=1, duration_s=90.0, out_dir=tmp_path, plots=False,
                         faults=str(faults))
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             assert await sw.start()
             seen = await fly_and_watch(sw, 90.0, joiner)
             assert await sw.land()
             return sw, seen
 
-    sw, seen = asyncio.run(scenario())
+    sw, seen = run_flight(opts, scenario())
     t, pos, air = truth_arrays(sw)
     t_flock = first(seen, Lifecycle.FLOCKING)
     assert np.isfinite(t_flock), seen
@@ -225,17 +224,17 @@ groups = [[0, 1], [2, 3]]
 t_flock = 30.0
 action = "heal"
 """)
-    opts = SwarmOptions(vehicles=n, duration_s=45.0, out_dir=tmp_path, plots=False,
+    opts = SwarmOptions(lockstep=True, vehicles=n, duration_s=45.0, out_dir=tmp_path, plots=False,
                         migrate_m_s=(0.5, 0.0), faults=str(faults))
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             assert await sw.start()
             await fly_and_watch(sw, 45.0, 0)
             assert await sw.land()
             return sw
 
-    sw = asyncio.run(scenario())
+    sw = run_flight(opts, scenario())
     t, pos, air = truth_arrays(sw)
     dt = np.diff(t)
     vel = np.diff(pos[:, :, :2], axis=0) / np.maximum(dt, 1e-3)[:, None, None]
@@ -278,14 +277,14 @@ t = 0.0
 vehicles = [2]
 setpoint_loss = 1.0
 """)
-    opts = SwarmOptions(vehicles=3, duration_s=10.0, out_dir=tmp_path, plots=False,
+    opts = SwarmOptions(lockstep=True, vehicles=3, duration_s=10.0, out_dir=tmp_path, plots=False,
                         faults=str(faults), ready_timeout_s=120.0)
 
     async def scenario():
-        async with Swarm(opts) as sw:
-            t0 = time.monotonic()
+        async with make_swarm(opts) as sw:
+            t0 = sw.clock.monotonic()
             assert not await sw.start()  # not every agent is flying
-            started_s = time.monotonic() - t0
+            started_s = sw.clock.monotonic() - t0
             held = {i: sw.states[i].lifecycle for i in range(3)}
             await sw.bridge_request({"cmd": "fault", "vehicles": [2], "set": {"setpoint_loss": 0.0}})
             sw.command(CommandKind.RESUME, target=2)
@@ -293,7 +292,7 @@ setpoint_loss = 1.0
             assert await sw.land()
             return sw, started_s, held, seen
 
-    sw, started_s, held, seen = asyncio.run(scenario())
+    sw, started_s, held, seen = run_flight(opts, scenario())
     assert started_s < 60.0, started_s  # not the 120 s ready timeout
     assert held[2] is Lifecycle.HOLD and held[0] is not Lifecycle.HOLD, held
     assert any("agents [2] gave up" in text for _, text in sw.events_log), sw.events_log
