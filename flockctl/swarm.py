@@ -381,7 +381,8 @@ class Swarm:
 
             self.cfg = self.cfg.with_(security=self.cfg.security.with_(
                 enabled=True, keys_dir=str(self.keys_dir.resolve()), base_dir=""))
-            guards = bus_options(self.cfg, ground_station=True)
+            guards = bus_options(self.cfg, ground_station=True, clock=self.clock.time,
+                                 monotonic=self.clock.monotonic)
             self.note(f"security on: keys in {self.keys_dir}")
         self.bus = await self._stack.enter_async_context(self._runner_bus(zc, guards))
         if self.opts.record or self.opts.monitor or self.opts.status:

@@ -4,16 +4,14 @@ the scenario and its checks, for ``sim_bridge`` (tests/test_swarm_secure.py) and
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 import re
-import time
 from pathlib import Path
 
 import numpy as np
 
-from flockctl.swarm import Swarm, SwarmOptions
+from flockctl.swarm import SwarmOptions, make_swarm, run_flight
 from flockctl.transport import CommandKind
 
 
@@ -40,22 +38,22 @@ def restart_mid_migration_and_check(opts: SwarmOptions, k: int) -> None:
 
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             assert await sw.start()
             await sw.fly(12.0)
             sw.command(CommandKind.MIGRATE, vel=(1.0, 0.0, 0.0))
             await sw.fly(12.0)  # the ramp (5 s) done: migrating at 1 m/s
-            t_kill = time.time() - sw.epoch.t0_unix_s
+            t_kill = sw.clock.time() - sw.epoch.t0_unix_s
             sw.kill_agent(k)
             await sw.fly(3.0)
             await sw.start_agent_after_exit(k)
-            t_restart = time.time() - sw.epoch.t0_unix_s
+            t_restart = sw.clock.time() - sw.epoch.t0_unix_s
             sw.note(f"agent {k} restarted")
             await sw.fly(30.0)
             landed = await sw.land()
             return sw, t_kill, t_restart, landed
 
-    sw, t_kill, t_restart, landed = asyncio.run(scenario())
+    sw, t_kill, t_restart, landed = run_flight(opts, scenario())
     t0 = sw.epoch.t0_unix_s
     lines = _log_lines(out / "logs" / f"agent_{k}.jsonl")
     restarted = [r for r in lines if r["t"] >= t0 + t_restart - 0.5]

@@ -1,7 +1,9 @@
 """SITL with security on: `flockctl swarm --secure`, and a hostile node that changes nothing.
 
-Real agent processes, real Zenoh through the runner's router, sim_bridge over MAVLink/UDP with
-signing required. The hostile node is a plain Zenoh client on the swarm's key space sending
+The CLI flight is real processes on the wall clock (real Zenoh through the runner's router,
+MAVLink/UDP with signing required; the realtime lane); the attacks fly in lockstep (one virtual
+clock, the bus in memory, the same agents and keys). The hostile node is a raw publisher on the
+swarm's key space sending
 well-formed, unsigned KILL / HOLD / LAND commands, a later start epoch, and states that
 impersonate agent 0 right next to agent 1 (issue 11's attacks, which used to be obeyed).
 """
@@ -9,22 +11,21 @@ impersonate agent 0 right next to agent 1 (issue 11's attacks, which used to be 
 from __future__ import annotations
 
 import asyncio
-import json
 import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 from secure_restart import restart_mid_migration_and_check
 
-from flockctl.swarm import Swarm, SwarmOptions
+from flockctl.swarm import SwarmOptions, make_swarm, run_flight
 from flockctl.transport import AgentState, Codec, Command, CommandKind, Lifecycle, StartEpoch
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 
+@pytest.mark.realtime
 def test_swarm_secure_cli_prints_its_router_and_flies(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "flockctl", "swarm", "--secure", "--vehicles", "2", "--duration", "5",
@@ -40,39 +41,35 @@ def test_swarm_secure_cli_prints_its_router_and_flies(tmp_path):
     assert (tmp_path / "keys" / "gcs.key").exists()
 
 
-async def _hostile(port: int, swarm: str, datum_tag: int, near: list, stop: asyncio.Event) -> int:
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    codec = Codec(swarm, datum_tag, 3)
-    session = await asyncio.to_thread(zenoh.open, conf)
+async def _hostile(sw, near: list, stop: asyncio.Event) -> int:
+    """Well-formed, unsigned attacks put raw on the run's bus (``sw.hub``: a lockstep run's)."""
+    swarm = sw.cfg.swarm.name
+    codec = Codec(swarm, sw.cfg.swarm.datum.tag, 3)
+    now = sw.clock.time
+    session = sw.hub
     sent, k = 0, 0
-    try:
+    if True:
         while not stop.is_set():
             k += 1
             for kind in (CommandKind.KILL, CommandKind.HOLD, CommandKind.LAND):
                 session.put(f"flock/{swarm}/cmd", codec.encode(Command(kind=kind, command_id=90_000 + 3 * k + kind)))
-            session.put(f"flock/{swarm}/epoch", codec.encode(StartEpoch(epoch_id=2 + k, t0_unix_s=time.time())))
+            session.put(f"flock/{swarm}/epoch", codec.encode(StartEpoch(epoch_id=2 + k, t0_unix_s=now())))
             if near:
                 x, y = near[0]
                 session.put(f"flock/{swarm}/state/0", codec.encode(AgentState(
-                    agent_id=0, seq=0x7FFF0000 + k, t_s=time.time(), pos_enu_m=(x + 0.3, y, 10.0),
+                    agent_id=0, seq=0x7FFF0000 + k, t_s=now(), pos_enu_m=(x + 0.3, y, 10.0),
                     lifecycle=Lifecycle.FLOCKING, ref_enu_m=(x + 0.3, y, 10.0))))
             sent += 5
             await asyncio.sleep(0.1)
-    finally:
-        await asyncio.to_thread(session.close)
     return sent
 
 
 def test_hostile_node_on_a_secure_swarm_changes_nothing(tmp_path):
-    opts = SwarmOptions(vehicles=3, duration_s=20.0, out_dir=tmp_path, plots=False, secure=True)
+    opts = SwarmOptions(vehicles=3, duration_s=20.0, out_dir=tmp_path, plots=False, secure=True,
+                        lockstep=True)
 
     async def scenario():
-        async with Swarm(opts) as sw:
+        async with make_swarm(opts) as sw:
             assert await sw.start()
             await sw.fly(4.0)
             near: list = []
@@ -80,8 +77,7 @@ def test_hostile_node_on_a_secure_swarm_changes_nothing(tmp_path):
             if st1 is not None:
                 near.append(st1.pos_enu_m[:2])
             stop = asyncio.Event()
-            hostile = asyncio.create_task(
-                _hostile(sw.zenoh_port, sw.cfg.swarm.name, sw.cfg.swarm.datum.tag, near, stop))
+            hostile = asyncio.create_task(_hostile(sw, near, stop))
             await sw.fly(12.0)
             during = sw.truth.latest()
             lifecycles = {i: s.lifecycle for i, s in sw.states.items()}
@@ -91,7 +87,7 @@ def test_hostile_node_on_a_secure_swarm_changes_nothing(tmp_path):
             landed = await sw.land()
             return sw, sent, during, lifecycles, landed
 
-    sw, sent, during, lifecycles, landed = asyncio.run(scenario())
+    sw, sent, during, lifecycles, landed = run_flight(opts, scenario())
     res, extra = sw.result()
     assert sent > 300
     assert bool(np.all(during["armed"])) and set(during["modes"]) == {"OFFBOARD"}, during["modes"]
@@ -116,5 +112,6 @@ def test_secure_agent_restarted_mid_migration_learns_the_command_and_keeps_its_s
     refuses a command. Before, every agent's repeat was its own unsigned copy, refused by all
     ("payload is not authenticated"), and the restarted vehicle stayed behind (24.7 m at LAND
     on PX4). The same on real PX4: tests/px4/test_px4_swarm.py."""
-    opts = SwarmOptions(vehicles=5, duration_s=75.0, out_dir=tmp_path, plots=False, secure=True)
+    opts = SwarmOptions(vehicles=5, duration_s=75.0, out_dir=tmp_path, plots=False, secure=True,
+                        lockstep=True)
     restart_mid_migration_and_check(opts, k=1)

@@ -108,6 +108,7 @@ class Authenticator:
             trailers if present and verify what the held keys can, accept plain payloads.
         key_id: key generation number put in every trailer (rotation).
         clock: UNIX seconds (the time put in trailers).
+        monotonic: monotonic seconds (the verify rate limit's).
     """
 
     def __init__(
@@ -119,6 +120,7 @@ class Authenticator:
         required: bool = True,
         key_id: int = 0,
         clock: Callable[[], float] = time.time,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         if swarm_key is not None and (not isinstance(swarm_key, bytes) or len(swarm_key) < 16):
             raise ValueError("swarm_key must be at least 16 bytes")
@@ -134,7 +136,7 @@ class Authenticator:
         self.required = required
         self._key_id = key_id
         self._clock = clock
-        self._verify_budget = _Bucket(MAX_VERIFY_PER_S)
+        self._verify_budget = _Bucket(MAX_VERIFY_PER_S, monotonic)
 
     @property
     def can_sign_commands(self) -> bool:

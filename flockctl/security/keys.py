@@ -168,7 +168,8 @@ def load_gcs_private(path: Path):
     return key
 
 
-def load_authenticator(sec: SecurityParams, *, ground_station: bool = False, clock=None):
+def load_authenticator(sec: SecurityParams, *, ground_station: bool = False, clock=None,
+                       monotonic=None):
     """The Authenticator of an agent (``ground_station`` False) or of the ground station / relay.
 
     Security off: None (plain payloads, trailers of others ignored). On: the swarm key and
@@ -184,6 +185,8 @@ def load_authenticator(sec: SecurityParams, *, ground_station: bool = False, clo
     kw: dict[str, Any] = {}
     if clock is not None:
         kw["clock"] = clock
+    if monotonic is not None:
+        kw["monotonic"] = monotonic
     if ground_station:
         priv = load_gcs_private(d / "gcs.key")
         return Authenticator(swarm_key=swarm_key, gcs_private=priv, required=True, **kw)
@@ -350,10 +353,11 @@ def init_keys(out: str | Path, *, swarm: str = "demo", agents: int = 10, tls: bo
     return written
 
 
-def bus_options(cfg, *, ground_station: bool = False, clock=None) -> dict[str, Any]:
+def bus_options(cfg, *, ground_station: bool = False, clock=None, monotonic=None) -> dict[str, Any]:
     """Keyword arguments for a bus of this config (``ZenohBus(..., **bus_options(cfg))``):
     the limits of ``[security]`` and, if enabled, the authenticator (an agent's, or the ground
     station's / relay's with ``ground_station``)."""
     sec = cfg.security
     return {"limits": bus_limits(sec, cfg.agent.neighbor_timeout_s),
-            "auth": load_authenticator(sec, ground_station=ground_station, clock=clock)}
+            "auth": load_authenticator(sec, ground_station=ground_station, clock=clock,
+                                       monotonic=monotonic)}

@@ -91,6 +91,7 @@ class _Endpoint(asyncio.DatagramTransport):
         self._net, self.port, self._protocol, self._remote = net, port, protocol, remote
         self._closing = False
         self._sock: socket.socket | None = None
+        self.context = contextvars.copy_context()  # the opener's: its datagrams are handled there
 
     def sendto(self, data, addr=None) -> None:
         if self._closing:
@@ -173,7 +174,7 @@ class DatagramNet:
         if ep is None:
             self.dropped += 1
             return
-        self.loop.call_soon(ep._received, data, (LOOPBACK, src_port))
+        self.loop.call_soon(ep._received, data, (LOOPBACK, src_port), context=ep.context)
 
 
 class LockstepLoop(looptime.LoopTimeEventLoop, asyncio.SelectorEventLoop):
@@ -273,7 +274,8 @@ class LockstepEnv:
 
         return MemoryBus(self.swarm.hub, cfg.swarm.name, agent_id, cfg.swarm.datum, dims=3,
                          clock=self.clock.monotonic, wall_clock=self.clock.time,
-                         state_source=state_source, **bus_options(cfg))
+                         state_source=state_source,
+                         **bus_options(cfg, clock=self.clock.time, monotonic=self.clock.monotonic))
 
     def chrony(self):
         return None  # one virtual clock: nothing to synchronise

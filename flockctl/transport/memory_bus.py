@@ -14,6 +14,7 @@ per agent that disappears when its bus closes (or when ``hub.drop(bus)`` simulat
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import time
 from collections.abc import Callable
 from typing import Any
@@ -106,6 +107,9 @@ class MemoryBus(BusBase):
         self._hub = hub
 
     async def _open_transport(self) -> None:
+        # deliveries run in the context of the task that opened the bus (its owner's), not the
+        # sender's: what they log is the receiver's (a lockstep run's per-agent logs)
+        self._context = contextvars.copy_context()
         self._hub._attach(self)
         if self.agent_id is not None:
             self._hub._declare_token(self.keys.alive(self.agent_id), self)
@@ -126,12 +130,12 @@ class MemoryBus(BusBase):
     # hub -> bus, always through the loop (never re-entrant)
     def _schedule_raw(self, key: str, data: bytes) -> None:
         if self._loop is not None:
-            self._loop.call_soon(self._handle_raw, key, data)
+            self._loop.call_soon(self._handle_raw, key, data, context=self._context)
 
     def _schedule_alive(self, key: str, alive: bool) -> None:
         agent_id = self.keys.parse_alive(key)
         if agent_id is not None and self._loop is not None:
-            self._loop.call_soon(self._handle_alive, agent_id, alive)
+            self._loop.call_soon(self._handle_alive, agent_id, alive, context=self._context)
 
     def _serve(self, root: str) -> list[tuple[str, bytes]]:
         if root == self.keys.epoch:
