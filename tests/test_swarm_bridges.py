@@ -1,20 +1,21 @@
-"""One swarm served by two sim_bridge processes (--first-id ranges): agents fly vehicles of both
-bridges over real MAVLink/UDP and real Zenoh on loopback, as a swarm split across machines."""
+"""One swarm served by two sim_bridges (--first-id ranges): agents fly vehicles of both bridges,
+as a swarm split across machines (in lockstep: the two bridges built from the command lines their
+processes would get, on the run's virtual clock)."""
 
-import asyncio
 import json
 
 import numpy as np
 import pytest
 
-from flockctl.swarm import Swarm, SwarmOptions, run_swarm
+from flockctl.swarm import Swarm, SwarmOptions, run_flight, run_swarm
 
 pytestmark = pytest.mark.timeout(240)
 
 
 def test_two_bridges_one_swarm(tmp_path):
-    opts = SwarmOptions(vehicles=4, bridges=2, duration_s=20.0, out_dir=tmp_path, plots=False)
-    summary = asyncio.run(run_swarm(opts))
+    opts = SwarmOptions(vehicles=4, bridges=2, duration_s=20.0, out_dir=tmp_path, plots=False,
+                        lockstep=True)
+    summary = run_flight(opts, run_swarm(opts))
     assert summary["ok"], summary["extra"]
     # each bridge served its own range of the swarm's ids, spawned where one bridge would have
     spawn = np.array(json.loads((tmp_path / "spawn.json").read_text()))

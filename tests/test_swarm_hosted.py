@@ -14,6 +14,7 @@ from flockctl.swarm_events import load_fault_plan
 pytestmark = pytest.mark.timeout(240)
 
 
+@pytest.mark.realtime
 def test_hosted_agents_fly_and_land(tmp_path):
     opts = SwarmOptions(vehicles=4, agents_per_process=3, duration_s=15.0, out_dir=tmp_path,
                         plots=False, record=False)
@@ -31,7 +32,7 @@ def test_hosted_agents_fly_and_land(tmp_path):
     for i in range(3):  # each hosted agent ran its own lifecycle to the end
         assert any(m.startswith(f"agent {i}: ") and "READY -> FLOCKING" in m for m in msgs), i
         assert any(m == f"agent {i}: exit LANDED" for m in msgs), i
-    assert not any(f"agent 3: " in m for m in msgs)
+    assert not any("agent 3: " in m for m in msgs)
     assert len(list((tmp_path / "records").glob("agent_*.csv"))) == 4  # a record each
 
 

@@ -32,6 +32,7 @@ def states_js() -> str:
     return f"{ROWS}.map(r => [Number(r.dataset.id), r.querySelector('td.lifecycle').textContent, r.className])"
 
 
+@pytest.mark.realtime
 def test_page_against_sitl_swarm_of_6(tmp_path):
     drv = browser_or_skip()
     out = tmp_path / "swarm"

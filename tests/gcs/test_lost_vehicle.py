@@ -18,6 +18,7 @@ from flockctl.swarm import SwarmOptions
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 
+@pytest.mark.realtime
 def test_killed_agents_vehicle_is_lost_and_landed_from_the_station(tmp_path):
     lose_and_land(SwarmOptions(vehicles=3, duration_s=40.0, out_dir=tmp_path / "swarm", plots=False,
                                monitor=f"127.0.0.1:{free_port()}", seed=11))

@@ -12,6 +12,7 @@ from proctree import alive, stop_mid_flight
 pytestmark = pytest.mark.slow
 
 
+@pytest.mark.realtime
 def test_sigterm_mid_flight_lands_and_stops_everything(tmp_path):
     out = tmp_path / "run"
     code, started, summary, took = stop_mid_flight(out, signal.SIGTERM, [], 3, 120.0)
