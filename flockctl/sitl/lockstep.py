@@ -185,6 +185,11 @@ class LockstepLoop(looptime.LoopTimeEventLoop, asyncio.SelectorEventLoop):
         super().__init__(start=0.0, noop_cycles=NOOP_CYCLES)
         self.datagram_net = DatagramNet(self)
 
+    def call_later(self, delay, callback, *args, context=None):
+        if 0 < delay < _TICK_S:  # (as call_at's; here also below a float's step at this time)
+            delay = _TICK_S
+        return super().call_later(delay, callback, *args, context=context)
+
     def call_at(self, when, callback, *args, context=None):
         # A wait shorter than the clock's tick (1 us) is a tick: a loop "sleep until due" whose
         # due is 1e-16 s away would otherwise wake at the same instant forever (the wall moves
