@@ -45,7 +45,7 @@ from flockctl.swarm import Swarm, SwarmOptions
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DatagramNet", "LockstepLoop", "LockstepSwarm", "VirtualClock", "run", "T0_UNIX_S"]
+__all__ = ["T0_UNIX_S", "DatagramNet", "LockstepLoop", "LockstepSwarm", "VirtualClock", "run"]
 
 #: the virtual swarm clock's UNIX time at loop time 0 (2027-01-15 08:00 UTC): fixed, so that
 #: every run of a seed stamps the same times
@@ -312,7 +312,7 @@ class AgentTask:
             code = await coro
         except asyncio.CancelledError:
             code = -signal.SIGKILL if self._killed else 130
-        except BaseException as exc:  # noqa: BLE001 - as a crashed process: exit 1, logged
+        except BaseException as exc:  # as a crashed process: exit 1, logged
             log.error("agent process %d failed: %r", self.pid, exc, exc_info=exc)
             code = 1
         self.returncode = -signal.SIGKILL if self._killed else int(code)
@@ -338,8 +338,7 @@ class AgentTask:
                         tr.close()
             for bus in host.buses.values():
                 with contextlib.suppress(Exception):
-                    bus._hub.drop(bus)
-                bus.set_muted(True) if hasattr(bus, "set_muted") else None
+                    bus._hub.drop(bus)  # its session gone: its liveliness token with it
         self.task.cancel()
 
     def send_signal(self, sig: int) -> None:
@@ -422,7 +421,7 @@ class LockstepSwarm(Swarm):
             raise
         return self
 
-    async def __aexit__(self, *exc: Any) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         try:
             await super().__aexit__(*exc)
         finally:

@@ -57,7 +57,7 @@ def test_datagrams_arrive_in_order_from_the_senders_port_and_connected_ends_hear
         a, pa = await loop.create_datagram_endpoint(Sink, local_addr=("127.0.0.1", 0))
         port_a = a.get_extra_info("sockname")[1]
         b, pb = await loop.create_datagram_endpoint(Sink, remote_addr=("127.0.0.1", port_a))
-        c, pc = await loop.create_datagram_endpoint(Sink, local_addr=("127.0.0.1", 0))
+        c, _ = await loop.create_datagram_endpoint(Sink, local_addr=("127.0.0.1", 0))
         port_b = b.get_extra_info("sockname")[1]
         for k in range(5):
             b.sendto(b"%d" % k)
@@ -140,7 +140,7 @@ def test_agent_logs_are_theirs_and_stamped_on_the_virtual_clock(tmp_path):
 def test_the_cli_flies_a_lockstep_run(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "flockctl", "swarm", "--lockstep", "--vehicles", "2",
                            "--duration", "5", "--no-plots", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=240)
+                          capture_output=True, text=True, timeout=240, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
     assert proc.stdout.splitlines()[0] == "hosting: lockstep, one virtual clock"
     assert "result: OK" in proc.stdout
