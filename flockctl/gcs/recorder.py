@@ -29,7 +29,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,13 +110,14 @@ class Recorder:
     """
 
     def __init__(self, path: Path | str, swarm: str, datum: Datum, *, dims: int = 3,
-                 info: dict | None = None):
+                 info: dict | None = None, clock_ns: Callable[[], int] = time.time_ns):
         from mcap.writer import Writer
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.swarm = swarm
         self.datum = datum
+        self._now_ns = clock_ns  # receive times (UNIX ns): the wall's, or a lockstep run's clock
         self._codec = Codec(swarm, datum.tag, dims)
         self._to_wgs84 = _local_geodetic(datum)
         self._fh = open(self.path, "wb")
@@ -146,12 +147,12 @@ class Recorder:
         recorder's swarm, datum and dims; without it (or for a sent one) the recorder decodes a
         state's payload itself."""
         if sent or msg is _UNDECODED:
-            self._queue.append(("raw", key, bytes(data), time.time_ns()))
+            self._queue.append(("raw", key, bytes(data), self._now_ns()))
         else:
-            self._queue.append(("decoded", key, (bytes(data), msg), time.time_ns()))
+            self._queue.append(("decoded", key, (bytes(data), msg), self._now_ns()))
 
     def log_event(self, text: str, level: str = "info", name: str = "gcs") -> None:
-        self._queue.append(("log", name, (text, level), time.time_ns()))
+        self._queue.append(("log", name, (text, level), self._now_ns()))
 
     def on_event(self, ev: Any) -> None:
         """A bus event the recorder keeps as a log line (membership)."""
@@ -165,7 +166,7 @@ class Recorder:
         self._queue.append(("truth", "/sim/truth", msg, int(t_unix_s * 1e9)))
 
     def vehicle_fix(self, sysid: int, lat_deg: float, lon_deg: float, alt_m: float) -> None:
-        self._queue.append(("vfix", sysid, (lat_deg, lon_deg, alt_m), time.time_ns()))
+        self._queue.append(("vfix", sysid, (lat_deg, lon_deg, alt_m), self._now_ns()))
 
     # ------------------------------------------------------------------ writing (loop)
     def _channel(self, topic: str, encoding: str, schema: str | None) -> int:

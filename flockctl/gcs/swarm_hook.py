@@ -51,13 +51,14 @@ class SwarmGroundStation:
                                            "sample_period_s": sw.opts.sample_period_s,
                                            "seed": sw.opts.seed,
                                            "radius_m": sw.cfg.model_params.radius_m,
-                                           **_gcs_key(sw.cfg)})
+                                           **_gcs_key(sw.cfg)},
+                                     clock_ns=lambda: int(round(sw.clock.time() * 1e9)))
             sw.bus.add_tap(self.recorder.tap)
             sw.truth.on_sample = self.recorder.truth
             await self.recorder.__aenter__()
             self.monitor.info["recording"] = str(self.recorder.path)
         self.station = GroundStation(sw.bus, self.monitor, recorder=self.recorder, own_pump=False,
-                                     pull=self._pull)
+                                     pull=self._pull, clock=sw.clock.time)
         sw.observers.append(self.station.feed)
         await self.station.__aenter__()
         if self.bind:
