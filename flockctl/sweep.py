@@ -13,6 +13,18 @@ one-value list), and ``seeds`` gives the seeds every case runs::
     seeds = [5101, 5102]             # or an integer N: seeds 0 .. N-1
     config = "paper.toml"            # optional base configuration, relative to the grid file
 
+``level = "agents"`` makes every case a SITL flight of the real agents instead, flown in
+lockstep (``flockctl swarm --lockstep``: sim_bridge and the agents on one virtual clock,
+docs/lockstep.md), one flight per seed; its keys are the flight's (``vehicles``, ``duration_s``,
+``law``, ``migrate_m_s``, ``goto_m``, ``packet_loss``, ``secure``) and the agent config's, dotted
+(``"field.k_ref"``, ``"safety.guard_distance_m"``), ``config`` naming a base agent config::
+
+    [sweep]
+    level = "agents"
+    vehicles = [6, 10]
+    "safety.guard_distance_m" = [1.0, 1.5]
+    seeds = 2
+
 A case is one point of the grid; its seeds run together in one ensemble kernel call per step
 (``flockctl.sim.run_many``: independent flocks, no pair crosses them); ``--kernel numba|c`` runs
 the cases of the paper's ideal path compiled (``flockctl.sim.kernel_for``; a case of the
@@ -77,6 +89,20 @@ class Grid:
     file: str | None = None
 
 
+#: the keys of an agent-level case that are the flight's (SwarmOptions), not the agent config's
+FLIGHT_KEYS = ("vehicles", "duration_s", "law", "migrate_m_s", "goto_m", "packet_loss", "secure")
+
+
+@dataclass(frozen=True)
+class AgentRun:
+    """One agent-level flight of a case (``level = "agents"``): SwarmOptions values and the
+    agent config's TOML text (picklable: what a Dask worker gets)."""
+
+    seed: int
+    flight: tuple[tuple[str, Any], ...]
+    config_toml: str
+
+
 def load_grid(path: str | Path) -> Grid:
     """Read and validate a grid file: every case's config is built (and checked) here."""
     path = Path(path)
@@ -86,6 +112,9 @@ def load_grid(path: str | Path) -> Grid:
     if unknown or "sweep" not in data:
         raise ConfigError("a grid file has one table, [sweep]", key=(unknown or ["sweep"])[0], file=file)
     table = dict(data["sweep"])
+    level = table.pop("level", "model")
+    if level not in ("model", "agents"):
+        raise ConfigError(f"must be model or agents, got {level!r}", key="sweep.level", file=file)
     base_path = table.pop("config", None)
     if base_path is not None:
         if not isinstance(base_path, str):
@@ -112,9 +141,75 @@ def load_grid(path: str | Path) -> Grid:
     cases = []
     for i, combo in enumerate(itertools.product(*lists)):
         values = tuple(zip(keys, combo))
+        if level == "agents":
+            flight, toml = agent_case(base_path, values, file)
+            cases.append(Case(i, values, tuple(AgentRun(sd, flight, toml) for sd in seeds)))
+            continue
         cfg = case_config(base_path, values, file)
         cases.append(Case(i, values, tuple(cfg.with_(seed=s) for s in seeds)))
     return Grid(keys, tuple(seeds), tuple(cases), file)
+
+
+def agent_case(base_path: Path | None, values: Sequence[tuple[str, Any]], file: str | None,
+               ) -> tuple[tuple[tuple[str, Any], ...], str]:
+    """An agent-level case: (the flight's SwarmOptions values, the agent config as TOML text),
+    the config checked here (a bad key or value is a ConfigError naming the grid's key)."""
+    import tempfile
+
+    from flockctl.agent.config import load_agent_config
+
+    data: dict[str, dict[str, Any]] = {}
+    if base_path is not None:
+        data = {k: dict(v) for k, v in load_toml(base_path).items() if isinstance(v, dict)}
+    flight = []
+    for key, v in values:
+        if key in FLIGHT_KEYS:
+            flight.append((key, tuple(v) if isinstance(v, list) else v))
+            continue
+        sec, _, name = key.partition(".")
+        if not name:
+            raise ConfigError(f"an agent-level key is one of {', '.join(FLIGHT_KEYS)} or an agent "
+                              "config key as SECTION.KEY", key=f"sweep.{key}", file=file)
+        data.setdefault(sec, {})[name] = v
+    toml = _toml(data)
+    with tempfile.TemporaryDirectory(prefix="flockctl-sweep-") as tmp:
+        cfg_path = Path(tmp) / "agent.toml"
+        cfg_path.write_text(toml)
+        try:
+            load_agent_config(cfg_path)
+        except ConfigError as exc:  # said of the grid's key, not of the temporary file
+            msg = str(exc)
+            for part in (f"{exc.file}: " if exc.file else "", f"key '{exc.key}': " if exc.key else ""):
+                msg = msg.replace(part, "", 1)
+            raise ConfigError(msg, key=f"sweep.{exc.key}" if exc.key else "sweep", file=file) from None
+    try:
+        from flockctl.swarm import SwarmOptions
+
+        SwarmOptions(**dict(flight))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(str(exc), key="sweep", file=file) from None
+    return tuple(flight), toml
+
+
+def _toml(data: dict[str, dict[str, Any]]) -> str:
+    """Tables of scalars and lists as TOML text (what an agent config holds)."""
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(float(v)) if isinstance(v, float) else str(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        raise ConfigError(f"cannot write {v!r} to a config")
+
+    out = []
+    for sec, table in data.items():
+        out.append(f"[{sec}]")
+        out += [f"{k} = {val(v)}" for k, v in table.items()]
+        out.append("")
+    return "\n".join(out)
 
 
 def case_config(base_path: Path | None, values: Sequence[tuple[str, Any]], file: str | None):
@@ -158,10 +253,36 @@ def case_config(base_path: Path | None, values: Sequence[tuple[str, Any]], file:
 
 
 def case_kernel(case: Case, kernel: str) -> str:
-    """The kernel that runs ``case`` when the sweep asks for ``kernel`` (numpy off the ideal path)."""
+    """The kernel that runs ``case`` when the sweep asks for ``kernel`` (numpy off the ideal path;
+    ``lockstep`` for an agent-level case)."""
     from flockctl.sim import kernel_for
 
+    if isinstance(case.configs[0], AgentRun):
+        return "lockstep"
     return kernel_for(case.configs[0], kernel)
+
+
+def run_agent_case(case: Case) -> list[dict[str, Any]]:
+    """Fly an agent-level case, one lockstep flight per seed -> one row per seed: the grid's
+    values, ok, then the flight's figures (summary.json's results)."""
+    import tempfile
+
+    from flockctl.swarm import SwarmOptions, run_flight, run_swarm
+
+    rows = []
+    for run in case.configs:
+        with tempfile.TemporaryDirectory(prefix="flockctl-sweep-") as tmp:
+            cfg = Path(tmp) / "agent.toml"
+            cfg.write_text(run.config_toml)
+            opts = SwarmOptions(out_dir=Path(tmp) / "run", config=cfg, seed=run.seed, plots=False,
+                                record=False, lockstep=True, **dict(run.flight))
+            summary = run_flight(opts, run_swarm(opts))
+        row: dict[str, Any] = {"case": case.index, "seed": run.seed}
+        row.update(case.values)
+        row["ok"] = bool(summary.get("ok"))
+        row.update(summary.get("results", {}))
+        rows.append(row)
+    return rows
 
 
 def run_case(case: Case, kernel: str = "numpy") -> list[dict[str, Any]]:
@@ -169,6 +290,9 @@ def run_case(case: Case, kernel: str = "numpy") -> list[dict[str, Any]]:
 
     A module-level function of picklable arguments: what a Dask worker runs."""
     from flockctl.sim import run_many, summarize
+
+    if isinstance(case.configs[0], AgentRun):
+        return run_agent_case(case)
 
     results = run_many(list(case.configs), kernel=case_kernel(case, kernel))
     rows = []
@@ -194,7 +318,7 @@ def run_grid(grid: Grid, *, dask: str | None = None, workers: int | None = None,
     from flockctl.errors import ParameterError
     from flockctl.sim import KERNELS, kernel_error
 
-    compiled = [c for c in grid.cases if case_kernel(c, kernel) != "numpy"]
+    compiled = [c for c in grid.cases if case_kernel(c, kernel) not in ("numpy", "lockstep")]
     error = kernel_error(kernel)
     if error is not None and (kernel not in KERNELS or (compiled and dask in (None, "local"))):
         raise ParameterError("kernel", error)

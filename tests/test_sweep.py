@@ -110,6 +110,50 @@ def _counting(monkeypatch, module, name):
     return calls
 
 
+AGENT_GRID = """
+[sweep]
+level = "agents"
+vehicles = [2]
+duration_s = [4.0]
+"safety.max_speed_m_s" = [2.0, 3.0]
+seeds = [7]
+"""
+
+
+def test_agent_level_cases_fly_the_real_agents_in_lockstep_the_same_on_dask(tmp_path):
+    """``level = "agents"``: each case a lockstep flight of the real agents per seed; the rows are
+    the flights' figures, byte-identical locally and on a Dask cluster (separate processes)."""
+    distributed = pytest.importorskip("distributed", reason="Dask's distributed: pip install 'flockctl[sweep]'")
+    g = load_grid(grid_file(tmp_path, AGENT_GRID))
+    assert len(g.cases) == 2 and g.cases[1].values[-1] == ("safety.max_speed_m_s", 3.0)
+    rows, info = run_grid(g)
+    assert [r["ok"] for r in rows] == [True, True]
+    assert all(r["min_separation_m"] > 0.5 and r["vehicles"] == 2 for r in rows)
+    local = write_sweep(g, rows, info, tmp_path / "local", plots=False).read_text()
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        out = tmp_path / "dask"
+        rc = main(["sweep", str(grid_file(tmp_path, AGENT_GRID)), "--out", str(out), "--dask",
+                   cluster.scheduler_address, "--no-progress", "--no-plots"])
+        assert rc == 0
+    assert (out / "results.csv").read_text() == local
+    meta = json.loads((out / "sweep.json").read_text())
+    assert [c["kernel"] for c in meta["cases"]] == ["lockstep", "lockstep"]
+
+
+@pytest.mark.parametrize("body, key", [
+    ('level = "agents"\n"safety.max_speed_m_s" = [-1.0]', "sweep.safety.max_speed_m_s"),
+    ('level = "agents"\nnosuch = [1]', "sweep.nosuch"),
+    ('level = "agents"\n"bogus.key" = [1]', "sweep.bogus"),
+    ('level = "swarm"', "sweep.level"),
+])
+def test_agent_level_grid_errors_name_the_key(tmp_path, body, key):
+    with pytest.raises(ConfigError) as e:
+        load_grid(grid_file(tmp_path, "[sweep]\n" + body + "\n"))
+    assert (e.value.key or "").startswith(key), (e.value.key, str(e.value))
+    assert str(grid_file(tmp_path, "[sweep]\n" + body + "\n")) in str(e.value)
+
+
 @needs_c
 def test_kernel_c_runs_the_ideal_cases_compiled_and_the_field_cases_on_numpy(tmp_path, monkeypatch):
     g = load_grid(grid_file(tmp_path))
