@@ -339,7 +339,7 @@ async def _preflight(cfg, args) -> int:
 
 def cmd_swarm(args: argparse.Namespace) -> int:
     import asyncio
-    from flockctl.swarm import SwarmOptions, print_summary, run_swarm
+    from flockctl.swarm import SwarmOptions, print_summary
 
     opts = SwarmOptions(
         vehicles=args.vehicles, reserve=args.reserve, duration_s=args.duration,

@@ -31,11 +31,11 @@ import re
 import shutil
 import statistics
 import subprocess
-import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from flockctl import clock as _clock
 from flockctl.errors import FlockctlError, ParameterError
 
 log = logging.getLogger(__name__)
@@ -526,7 +526,7 @@ async def _bus_listen(bus: Any, agent_id: int | None, listen_s: float,
     offsets: dict[int, float] = {}
     heard: dict[int, int] = {}
     own = 0
-    monotonic, clock = getattr(bus, "clocks", (time.monotonic, time.time))  # the bus's own
+    monotonic, clock = getattr(bus, "clocks", (_clock.monotonic, _clock.now))  # the bus's own
     start = monotonic()
     end = start + listen_s
     while monotonic() < end:

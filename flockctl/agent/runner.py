@@ -26,13 +26,13 @@ import json
 import logging
 import math
 import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
+from flockctl import clock as _clock
 from flockctl.agent import safety
 from flockctl.agent.config import AgentConfig
 from flockctl.agent.law import make_law
@@ -65,11 +65,13 @@ class Clock(Protocol):
 
 
 class SystemClock:
+    """The swarm clock of the running loop (flockctl/clock.py): the wall's, or a lockstep run's."""
+
     def time(self) -> float:
-        return time.time()
+        return _clock.now()
 
     def monotonic(self) -> float:
-        return time.monotonic()
+        return _clock.monotonic()
 
 
 class ExitCode(enum.IntEnum):

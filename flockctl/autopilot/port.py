@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import enum
 import math
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Protocol, runtime_checkable
 
+from flockctl import clock as _clock
 from flockctl.errors import ConfigError
 
 __all__ = [
@@ -266,7 +266,7 @@ class LinkOptions:
     max_horizontal_speed_m_s: float = 5.0
     max_vertical_speed_m_s: float = 1.5
     message_rates_hz: Mapping[str, float] = field(default_factory=lambda: DEFAULT_MESSAGE_RATES_HZ)
-    clock: Callable[[], float] = time.monotonic
+    clock: Callable[[], float] = _clock.monotonic
 
     def __post_init__(self) -> None:
         for name in ("source_system", "source_component", "target_component"):

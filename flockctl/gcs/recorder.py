@@ -28,14 +28,14 @@ import json
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flockctl.frames import Datum
+from flockctl import clock as _clock
 from flockctl.errors import PayloadError
+from flockctl.frames import Datum
 from flockctl.transport import AgentState, Codec, MemberJoined, MemberLeft
 
 log = logging.getLogger(__name__)
@@ -110,7 +110,7 @@ class Recorder:
     """
 
     def __init__(self, path: Path | str, swarm: str, datum: Datum, *, dims: int = 3,
-                 info: dict | None = None, clock_ns: Callable[[], int] = time.time_ns):
+                 info: dict | None = None, clock_ns: Callable[[], int] = _clock.now_ns):
         from mcap.writer import Writer
 
         self.path = Path(path)

@@ -18,10 +18,10 @@ import json
 import logging
 import math
 import secrets
-import time
 from collections.abc import Callable
 from typing import Any
 
+from flockctl import clock as _clock
 from flockctl.gcs.monitor import VEHICLE_COMMANDS, CommandRecord, Monitor, VehicleCommandRecord
 from flockctl.transport import (
     MAX_AGENT_ID,
@@ -115,7 +115,7 @@ class GroundStation:
     """
 
     def __init__(self, bus: Any, monitor: Monitor, *, recorder: Any = None, own_pump: bool = True,
-                 pull: Callable[[], None] | None = None, clock: Callable[[], float] = time.time):
+                 pull: Callable[[], None] | None = None, clock: Callable[[], float] = _clock.now):
         self.bus = bus
         self.monitor = monitor
         self.recorder = recorder

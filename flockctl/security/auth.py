@@ -30,7 +30,6 @@ from __future__ import annotations
 import hmac
 import struct
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
@@ -38,6 +37,7 @@ from typing import Final
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from flockctl import clock as _clock
 from flockctl.errors import PayloadError
 
 __all__ = [
@@ -79,7 +79,7 @@ class Opened:
 class _Bucket:
     """Token bucket, thread-safe: at most ``rate`` takes per second, bursts of ``rate``."""
 
-    def __init__(self, rate: float, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, rate: float, clock: Callable[[], float] = _clock.monotonic):
         self._rate = rate
         self._tokens = rate
         self._clock = clock
@@ -119,8 +119,8 @@ class Authenticator:
         gcs_private: Ed25519PrivateKey | None = None,
         required: bool = True,
         key_id: int = 0,
-        clock: Callable[[], float] = time.time,
-        monotonic: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = _clock.now,
+        monotonic: Callable[[], float] = _clock.monotonic,
     ) -> None:
         if swarm_key is not None and (not isinstance(swarm_key, bytes) or len(swarm_key) < 16):
             raise ValueError("swarm_key must be at least 16 bytes")

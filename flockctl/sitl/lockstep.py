@@ -181,6 +181,9 @@ class LockstepLoop(looptime.LoopTimeEventLoop, asyncio.SelectorEventLoop):
     """The selector event loop with looptime's virtual clock (it jumps to the next timer once
     nothing is ready) and :class:`DatagramNet` behind ``create_datagram_endpoint``."""
 
+    #: what makes the stack's default clocks (flockctl/clock.py) read this loop's time
+    unix_offset_s = T0_UNIX_S
+
     def __init__(self) -> None:
         super().__init__(start=0.0, noop_cycles=NOOP_CYCLES)
         self.datagram_net = DatagramNet(self)

@@ -14,11 +14,11 @@ import collections
 import contextlib
 import logging
 import math
-import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from types import TracebackType
 from typing import Any, Self
 
+from flockctl import clock as _clock
 from flockctl.errors import BusError, PayloadError
 from flockctl.frames import Datum
 from flockctl.transport.faults import BusFaults, FaultyInbox
@@ -217,12 +217,12 @@ class BusBase:
         *,
         dims: int = 3,
         max_queued_states: int = 4096,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = _clock.monotonic,
         state_source: str = "direct",
         relay_period_s: float | None = None,
         limits: BusLimits | None = None,
         auth: object | None = None,
-        wall_clock: Callable[[], float] = time.time,
+        wall_clock: Callable[[], float] = _clock.now,
     ) -> None:
         self._keys = KeySpace(swarm)
         self._limits = limits if limits is not None else BusLimits()

@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
-import time
 from collections.abc import Callable
 from typing import Any
 
+from flockctl import clock as _clock
 from flockctl.errors import BusError
 from flockctl.frames import Datum
 from flockctl.transport._base import BusBase
@@ -96,7 +96,7 @@ class MemoryBus(BusBase):
         *,
         dims: int = 3,
         max_queued_states: int = 4096,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = _clock.monotonic,
         state_source: str = "direct",
         relay_period_s: float | None = None,
         **guards: Any,

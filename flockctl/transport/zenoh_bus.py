@@ -33,12 +33,12 @@ import collections
 import logging
 import os
 import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
+from flockctl import clock as _clock
 from flockctl.errors import BusError, PayloadError
 from flockctl.frames import Datum
 from flockctl.transport._base import MAX_RAW_BYTES, BusBase
@@ -121,7 +121,7 @@ class ZenohBus(BusBase):
         handoff_window_s: float = 0.0,
         dims: int = 3,
         max_queued_states: int = 4096,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = _clock.monotonic,
         state_source: str = "direct",
         relay_period_s: float | None = None,
         receive_poll_s: float | str | None = "auto",
