@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from flockctl.logs import JsonLinesFormatter
 
@@ -32,6 +33,7 @@ def test_json_lines_carry_message_extra_fields_and_traceback():
     assert "ValueError: boom" in out["exc"] and "\n" not in fmt.format(rec)
 
 
+@pytest.mark.realtime  # a real agent process, its connect timeout and a signal
 def test_agent_cli_json_logs_and_clean_stop_on_signal(tmp_path):
     """`flockctl --log-format json agent` waiting for its vehicle: SIGTERM stops it with exit
     130 and a log line, no traceback; every stderr line is a JSON object."""

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "autopilot"))
-from test_contract import FAST_PX4, free_udp_ports  # noqa: E402
+from test_contract import FAST_PX4, KINDS, free_udp_ports  # noqa: E402
 
 from flockctl.agent.config import load_agent_config  # noqa: E402
 from flockctl.agent.lifecycle import (  # noqa: E402
@@ -473,7 +473,7 @@ SCENARIOS = (operator_path, link_path, hold_link_path, kill_path, hold_exits_pat
 
 @pytest.mark.slow
 @pytest.mark.timeout(420)
-@pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
+@pytest.mark.parametrize("kind", KINDS)
 async def test_walk_every_transition(tmp_path, kind, caplog):
     from sim_bridge.bridge import SimBridge
     from sim_bridge.config import BridgeConfig

@@ -12,7 +12,7 @@ import itertools
 import logging
 
 import pytest
-from test_contract import FAST_PX4, free_udp_ports
+from test_contract import FAST_PX4, KINDS, free_udp_ports
 
 from flockctl.agent.config import load_agent_config
 from flockctl.agent.runner import Agent, ExitCode
@@ -89,7 +89,7 @@ async def test_px4_refuses_to_arm_agent_stays_on_ground_and_says_why(tmp_path, c
     assert "ekf2 not ready" in refused[0]  # PX4's own reason, from its STATUSTEXT
 
 
-@pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
+@pytest.mark.parametrize("kind", KINDS)
 async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, caplog, kind):
     """Refused on every try: offboard_retries (3) retries with the stream running, then Hold."""
     caplog.set_level(logging.INFO)
@@ -117,7 +117,7 @@ async def test_px4_refuses_offboard_agent_holds_passively_then_lands(tmp_path, c
         assert not bridge.truth().armed[0]
 
 
-@pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
+@pytest.mark.parametrize("kind", KINDS)
 async def test_px4_refuses_the_first_offboard_request_agent_retries_with_its_stream(
     tmp_path, caplog, kind
 ):
@@ -144,7 +144,7 @@ async def test_px4_refuses_the_first_offboard_request_agent_retries_with_its_str
     assert not any("NO_SETPOINT_SET" in m or "PX4 refused OFFBOARD" in m for m in msgs)
 
 
-@pytest.mark.parametrize("kind", ["pymavlink", "mavsdk"])
+@pytest.mark.parametrize("kind", KINDS)
 async def test_px4_failsafe_leaves_offboard_agent_does_not_fight(tmp_path, caplog, kind):
     """A PX4 failsafe (critical battery, COM_LOW_BAT_ACT = Land) ends OFFBOARD while the agent
     hovers in it: the agent goes passive, never re-enters OFFBOARD or commands Hold."""

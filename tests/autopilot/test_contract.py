@@ -43,7 +43,12 @@ def truth_mode(bridge, i: int = 0) -> FlightMode:
     return decode_px4_custom_mode(bridge.truth().custom_mode[i])
 
 
-@pytest.fixture(params=sorted(ADAPTERS))
+#: the adapters; MAVSDK's in the realtime lane: its mavsdk_server runs its own threads on the
+#: wall clock, so only real time shows it
+KINDS = [pytest.param(k, marks=pytest.mark.realtime) if k == "mavsdk" else k for k in sorted(ADAPTERS)]
+
+
+@pytest.fixture(params=KINDS)
 def kind(request) -> str:
     return request.param
 

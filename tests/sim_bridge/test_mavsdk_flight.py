@@ -9,7 +9,7 @@ from sbtools import bridge_config
 
 from sim_bridge import SimBridge
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.realtime]  # mavsdk_server: wall-clock threads
 
 mavsdk = pytest.importorskip("mavsdk.asyncio")
 
