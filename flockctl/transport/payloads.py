@@ -278,9 +278,9 @@ def new_command_id() -> int:
     Unique across restarts of the issuer (it wraps after ~49 days, far beyond the
     de-duplication window); resending a command must reuse its id.
     """
-    import time
+    from flockctl import clock
 
-    return int(time.time() * 1000.0) & 0xFFFFFFFF
+    return int(clock.now() * 1000.0) & 0xFFFFFFFF  # the swarm clock: a lockstep run's is virtual
 
 
 def swarm_tag(swarm: str) -> int:
