@@ -52,7 +52,8 @@ __all__ = ["T0_UNIX_S", "DatagramNet", "LockstepLoop", "LockstepSwarm", "Virtual
 T0_UNIX_S = 1_800_000_000.0
 
 #: looptime's idle passes of the loop before its clock jumps (it lets a chain of awaits that
-#: schedules nothing run first); 42 by default, 2 measured enough here and 1.6x faster
+#: schedules nothing run first); its default is 42. 0, 2 and 42 fly the same trajectory, byte for
+#: byte, in the same time within noise (a 4-vehicle flight: 8.3-8.7 s): 2 keeps a little of the guard
 NOOP_CYCLES = 2
 
 LOOPBACK = "127.0.0.1"
