@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180), pytest.mark.realtime]  # real processes, real time
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_latency.py"
 

@@ -11,6 +11,7 @@ from flockctl.agent import load_agent_config
 from flockctl.transport import AgentState, Command, CommandKind, Lifecycle, ZenohBus, ZenohConfig
 
 
+@pytest.mark.realtime  # the gcs CLI's processes over real Zenoh
 @pytest.mark.timeout(180)
 def test_gcs_commands_and_status():
     cfg = load_agent_config(None)
