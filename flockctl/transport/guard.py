@@ -6,8 +6,10 @@ Decoding (``payloads``) checks that a payload is well formed; this module checks
 - every position within ``max_distance_m`` of the datum, every state time stamp within
   ``state_window_s`` of the local clock, every velocity within ``max_command_speed_m_s``;
 - :class:`StateGate`: at most ``max_neighbors`` ids tracked (a flood of fake ids cannot grow any
-  table); per id, a state is newer only within ``max_seq_gap`` of the held one (a far-ahead
-  sequence number cannot hold a slot), an id whose slot keeps being contested loses it, and a
+  table); per id, a state is newer only if measured after the held one (a replayed state is
+  never newer, however often it is sent) and within ``max_seq_gap`` of its sequence number (a
+  far-ahead sequence number cannot hold a slot), an id whose slot keeps being contested by
+  newer-stamped states loses it (an agent restarted with a new sequence), and a
   neighbour never moves faster than ``max_neighbor_speed_m_s`` however many states arrive
   (a time credit, refilled at real time, pays for each move);
 - :func:`epoch_verdict`: an epoch is newer only if its ``t0`` is later than the held one's (the id
@@ -201,6 +203,7 @@ def command_time_verdict(cmd: Command, sent_unix_s: float, epoch: StartEpoch | N
 @dataclass(slots=True)
 class _Slot:
     seq: int
+    t_s: float
     pos: tuple[float, ...]
     recv_s: float
     credit_s: float
@@ -220,6 +223,9 @@ class StateGate:
 
     def __len__(self) -> int:
         return len(self._slots)
+
+    def __contains__(self, agent_id: object) -> bool:
+        return agent_id in self._slots
 
     def ids(self) -> frozenset[int]:
         return frozenset(self._slots)
@@ -246,15 +252,21 @@ class StateGate:
         if slot is None:
             if not self._make_room(now_s):
                 return f"neighbour table full ({lim.max_neighbors} ids)"
-            self._slots[st.agent_id] = _Slot(st.seq, st.pos_enu_m, now_s, credit0)
+            self._slots[st.agent_id] = _Slot(st.seq, st.t_s, st.pos_enu_m, now_s, credit0)
             return None
+        if st.t_s <= slot.t_s:
+            # Not measured after the held state: a replay or a duplicate, whatever its sequence
+            # number says. It never counts towards re-synchronising the slot, so a recorded
+            # stream replayed at any rate cannot take it over (the time stamp is under the MAC
+            # with security on).
+            return "not newer than the held state (a replay?)"
         gap = (st.seq - slot.seq) & _U32
         if gap == 0 or gap > lim.max_seq_gap:
             slot.contested += 1
             if slot.contested >= lim.contest_limit:
                 # Two streams claim this id: release the slot's sequence (keep its position for
                 # the speed gate), so a far-ahead forger cannot hold it against the real agent.
-                slot.seq = st.seq
+                slot.seq, slot.t_s = st.seq, st.t_s
                 slot.contested = 0
                 return "contested id: slot re-synchronised"
             return "older or far-ahead sequence number (a second sender with this id?)"
@@ -266,6 +278,6 @@ class StateGate:
             if need > credit:
                 return f"moved {d:.2f} m faster than {lim.max_neighbor_speed_m_s:g} m/s"
             slot.credit_s = credit - need
-        slot.seq, slot.pos, slot.recv_s = st.seq, st.pos_enu_m, now_s
+        slot.seq, slot.t_s, slot.pos, slot.recv_s = st.seq, st.t_s, st.pos_enu_m, now_s
         slot.contested = 0
         return None

@@ -7,6 +7,7 @@ the buses are real (in-memory for the fast cases, real Zenoh where the adapter m
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 
 import pytest
@@ -34,7 +35,12 @@ CODEC = Codec("alpha", DATUM.tag, 3)
 NOW = 1.8e9
 
 
-def st(agent_id: int, seq: int, pos=(1.0, 2.0, 10.0), t_s: float = 100.0) -> AgentState:
+_STAMPS = itertools.count()
+
+
+def st(agent_id: int, seq: int, pos=(1.0, 2.0, 10.0), t_s: float | None = None) -> AgentState:
+    """A state; by default measured after every state made before it (1 ms apart)."""
+    t_s = 100.0 + 0.001 * next(_STAMPS) if t_s is None else t_s
     return AgentState(agent_id=agent_id, seq=seq, t_s=t_s, pos_enu_m=pos, lifecycle=Lifecycle.FLOCKING)
 
 
