@@ -16,10 +16,19 @@ computer can forge any agent's state (docs/security.md).
 Wire (an optional trailer; header flags bit 2 says it is there, so the payload layout of
 version 1 is unchanged and unauthenticated buses still read the message)::
 
-    message bytes (flags bit 2 set) | tag (16 B MAC or 64 B Ed25519) | u8 key_id
-        | f64 sent_unix_s | u8 scheme (1 = HMAC-SHA256/128, 2 = Ed25519)
+    message bytes (flags bit 2 set) | tag | u8 key_id | f64 sent_unix_s | u8 scheme
+
+    scheme 1  HMAC-SHA256/128 with the swarm key             tag 16 B (states, p(0), digests, acks)
+    scheme 2  Ed25519 by the ground station                   tag 64 B (commands, epochs; read only)
+    scheme 3  Ed25519 by the ground station, then the MAC      tag 64 + 16 B (what a ground station
+              of the same bytes with the swarm key                        holding the swarm key sends)
 
 The tag covers everything but itself (the message with the flag set, key id, time, scheme).
+Scheme 3 is what keeps a flood of signed-looking commands from crowding out the ground
+station's: the MAC (~3 us) is checked first, so a stranger's commands (no swarm key) never
+reach the Ed25519 check (~110 us) nor its rate limit, and a verified payload seen again (a
+replay, a peer's repeat) is known by its MAC and not verified again. With security on a bus
+refuses scheme 2: every ground station holds the swarm key (``flockctl keys init``).
 ``sent_unix_s`` gives replay protection with the receiver's window (commands; states also carry
 their own time stamp); a command id is delivered once within its de-duplication window, which
 is longer than twice the time window.
@@ -27,6 +36,7 @@ is longer than twice the time window.
 
 from __future__ import annotations
 
+import collections
 import hmac
 import struct
 import threading
@@ -44,6 +54,7 @@ __all__ = [
     "AUTH_FLAG",
     "SCHEME_HMAC",
     "SCHEME_ED25519",
+    "SCHEME_ED25519_MAC",
     "Authenticator",
     "AuthError",
     "Opened",
@@ -53,7 +64,11 @@ __all__ = [
 AUTH_FLAG: Final = 0x04  # header byte 2 (flags), bit 2
 SCHEME_HMAC: Final = 1
 SCHEME_ED25519: Final = 2
-_TAG_LEN = {SCHEME_HMAC: 16, SCHEME_ED25519: 64}
+SCHEME_ED25519_MAC: Final = 3
+_TAG_LEN = {SCHEME_HMAC: 16, SCHEME_ED25519: 64, SCHEME_ED25519_MAC: 80}
+_GCS_SCHEMES = frozenset({SCHEME_ED25519, SCHEME_ED25519_MAC})
+#: Ground-station payloads verified lately, by their MAC: not verified again (bounded).
+_VERIFIED_MAX = 512
 _FOOTER = struct.Struct("<BdB")  # key_id, sent_unix_s, scheme
 #: Message kinds (payload kind byte) signed by the ground station: command 4, epoch 3.
 SIGNED_BY_GCS: Final = frozenset({3, 4})
@@ -137,6 +152,8 @@ class Authenticator:
         self._key_id = key_id
         self._clock = clock
         self._verify_budget = _Bucket(MAX_VERIFY_PER_S, monotonic)
+        self._verified: collections.OrderedDict[bytes, None] = collections.OrderedDict()
+        self._verified_lock = threading.Lock()
 
     @property
     def can_sign_commands(self) -> bool:
@@ -149,7 +166,7 @@ class Authenticator:
         if kind in SIGNED_BY_GCS:
             if self._gcs_private is None:
                 return data  # not ours to sign (an agent never sends commands or epochs)
-            scheme = SCHEME_ED25519
+            scheme = SCHEME_ED25519_MAC if self._swarm_key is not None else SCHEME_ED25519
         else:
             if self._swarm_key is None:
                 return data
@@ -161,7 +178,22 @@ class Authenticator:
             tag = hmac.digest(self._swarm_key, signed, "sha256")[:16]  # type: ignore[arg-type]
         else:
             tag = self._gcs_private.sign(signed)  # type: ignore[union-attr]
+            if scheme == SCHEME_ED25519_MAC:
+                tag += hmac.digest(self._swarm_key, signed, "sha256")[:16]  # type: ignore[arg-type]
         return head + tag + footer
+
+    def _seen_verified(self, mac: bytes) -> bool:
+        with self._verified_lock:
+            if mac in self._verified:
+                self._verified.move_to_end(mac)
+                return True
+            return False
+
+    def _mark_verified(self, mac: bytes) -> None:
+        with self._verified_lock:
+            self._verified[mac] = None
+            while len(self._verified) > _VERIFIED_MAX:
+                self._verified.popitem(last=False)
 
     # ------------------------------------------------------------------ open
     def open(self, data: bytes) -> Opened:
@@ -186,8 +218,8 @@ def open_payload(data: bytes, auth: Authenticator | None) -> Opened:
     if end < 12:
         raise PayloadError("authenticated payload too short for its tag")
     kind = data[1]
-    want = SCHEME_ED25519 if kind in SIGNED_BY_GCS else SCHEME_HMAC
-    if scheme != want:
+    gcs_kind = kind in SIGNED_BY_GCS
+    if (scheme in _GCS_SCHEMES) != gcs_kind:
         raise PayloadError(f"scheme {scheme} is not the one of a kind-{kind} payload")
     if not sent == sent or abs(sent) > 1e10:  # NaN or absurd
         raise PayloadError("trailer time is not a valid UNIX time")
@@ -197,8 +229,8 @@ def open_payload(data: bytes, auth: Authenticator | None) -> Opened:
         return Opened(plain, sent, False)
     tag = data[end:n - _FOOTER.size]
     signed = msg + data[n - _FOOTER.size:]
+    key = auth._swarm_key
     if scheme == SCHEME_HMAC:
-        key = auth._swarm_key
         if key is None:
             if auth.required:
                 raise AuthError("no swarm key to check this payload")
@@ -211,10 +243,24 @@ def open_payload(data: bytes, auth: Authenticator | None) -> Opened:
         if auth.required:
             raise AuthError("no ground-station key to check this payload")
         return Opened(plain, sent, False)
+    mac = None
+    if scheme == SCHEME_ED25519_MAC:
+        if key is not None:
+            # the cheap check first: a stranger's volume never reaches the signature check
+            mac = tag[64:]
+            if not hmac.compare_digest(hmac.digest(key, signed, "sha256")[:16], mac):
+                raise AuthError("bad MAC on a ground-station payload (not from a holder of the swarm key)")
+            if auth._seen_verified(mac):
+                return Opened(plain, sent, True)  # these very bytes were verified already
+        tag = tag[:64]
+    elif auth.required and key is not None:
+        raise AuthError("ground-station payload without the swarm key's MAC (security is on)")
     if not auth._verify_budget.take():
         raise AuthError("signature checks over their rate limit (flood of signed payloads?)")
     try:
         pub.verify(tag, signed)
     except InvalidSignature:
         raise AuthError("bad signature (not from the ground station's key)") from None
+    if mac is not None:
+        auth._mark_verified(mac)
     return Opened(plain, sent, True)

@@ -38,6 +38,7 @@ from flockctl.transport.payloads import (
     AgentState,
     Codec,
     Command,
+    CommandAck,
     DatumMismatch,
     InitialPosition,
     Message,
@@ -67,6 +68,11 @@ MAX_RAW_BYTES = MAX_DIGEST_BYTES + 96
 EVENTS_PER_YIELD = 32
 #: Command ids remembered for de-duplication (the least recently seen forgotten first).
 MAX_COMMAND_IDS = 1024
+#: Commands whose acknowledgement this bus remembers (the newest transmission it answered).
+MAX_ACKED = 256
+#: Without a trailer time (security off), a known command is acknowledged again at most this
+#: often (a peer's repeat and a ground station's resend look alike then).
+ACK_REPEAT_S = 0.5
 
 
 #: The trailer flag of a payload's flags byte (security/auth.py's AUTH_FLAG, a wire constant:
@@ -105,6 +111,15 @@ def _source_of(key: str, result: object) -> int | None:
     if isinstance(msg, (AgentState, InitialPosition)):
         return msg.agent_id
     return None
+
+
+def _gate_reason(why: str) -> str:
+    """The counter a refusal of the per-id gate (guard.StateGate.admit) is counted under."""
+    if why.startswith("neighbour table full"):
+        return "full"
+    if why.startswith("moved"):
+        return "speed"
+    return "replay" if why.startswith("not newer") else "sequence"
 
 
 _CLOSED = object()  # sentinel put in the event queue when the bus closes
@@ -256,6 +271,11 @@ class BusBase:
         self._events: _EventQueue | None = None
         self._open = False
         self._members: set[int] = set()
+        #: Ids whose liveliness token is up but from which no state has been admitted yet: a
+        #: token carries no MAC (Zenoh's liveliness has no payload), so it alone never makes a
+        #: member. Bounded by the id space (0..MAX_AGENT_ID), not by max_neighbors, so fake
+        #: tokens can neither fill the members nor keep a real agent's token out.
+        self._tokens: set[int] = set()
         self._initials: dict[int, InitialPosition] = {}
         self._epoch: StartEpoch | None = None
         # Immutable snapshots, replaced (never mutated) on the loop thread, read by queryables
@@ -264,6 +284,10 @@ class BusBase:
         self._epoch_snapshot: tuple[str, bytes] | None = None
         self._initial_raw: dict[int, bytes] = {}
         self._cmd_seen: collections.OrderedDict[int, float] = collections.OrderedDict()
+        #: command id -> (trailer time, bus time) of the transmission last acknowledged
+        self._acked: collections.OrderedDict[int, tuple[float, float]] = collections.OrderedDict()
+        #: an observer's: command id -> the agents that acknowledged it (the newest MAX_ACKED ids)
+        self._acks_of: collections.OrderedDict[int, set[int]] = collections.OrderedDict()
         # The running steering command (MIGRATE / GOTO) this bus holds: (command, trailer time,
         # the payload as the ground station sealed it), served to queries and re-published
         # as is (repeat_command); replaced, never mutated, on the loop thread.
@@ -663,7 +687,7 @@ class BusBase:
         events, gate, lim = self._events, self._gate, self._limits
         assert events is not None
         cap, window, far = self._max_queued_states, lim.state_window_s, lim.max_distance_m
-        queued, hypot, now = events._items, math.hypot, self._clock()
+        queued, hypot, now, tokens = events._items, math.hypot, self._clock(), self._tokens
         if not relayed:
             self._received[MessageKind.STATE] += len(states)
         for st in states:
@@ -676,10 +700,10 @@ class BusBase:
                 continue
             why = gate.admit(st, now)
             if why is not None:
-                reason = "full" if why.startswith("neighbour table full") else (
-                    "speed" if why.startswith("moved") else "sequence")
-                self._reject("state", reason, f"agent {st.agent_id}: {why}")
+                self._reject("state", _gate_reason(why), f"agent {st.agent_id}: {why}")
                 continue
+            if tokens and st.agent_id in tokens:
+                self._join(st.agent_id)
             if relay is not None:
                 relay[st.agent_id] = st
             if len(queued) >= cap:
@@ -779,6 +803,7 @@ class BusBase:
         elif isinstance(msg, Command):
             if not msg.applies_to(self._agent_id):
                 return
+            sent = result.sent_unix_s
             if msg.kind in STEER_KINDS:
                 # Steering commands stay in force until replaced and are re-published for late
                 # joiners: ordered by id, each delivered once however long it is repeated, and
@@ -791,16 +816,60 @@ class BusBase:
                         self._rejected["stale"] = self._rejected.get("stale", 0) + 1
                         logger.debug("refused command %s id %d: older than the running command (id %s)",
                                      msg.kind.name, msg.command_id, held)
+                    self._ack(msg.command_id, sent, new=False)
                     return
                 if not self._remember_command_id(msg.command_id, self._clock()):
                     self._duplicates += 1
+                    self._ack(msg.command_id, sent, new=False)
                     return
-                self._store_command(msg, result.sent_unix_s, result.raw)
+                self._store_command(msg, sent, result.raw)
             elif not self._remember_command_id(msg.command_id, self._clock()):
                 self._duplicates += 1
+                self._ack(msg.command_id, sent, new=False)
                 return
             logger.info("command %s (id %d, target %s) received", msg.kind.name, msg.command_id, msg.target)
-            self._put_event(msg)
+            if self._put_event(msg):
+                self._ack(msg.command_id, sent, new=True)
+        elif isinstance(msg, CommandAck):
+            if self._agent_id is None:  # a ground station's (an observer's) bus: its acks
+                acks = self._acks_of.get(msg.command_id)
+                if acks is None:
+                    acks = self._acks_of[msg.command_id] = set()
+                    while len(self._acks_of) > MAX_ACKED:
+                        self._acks_of.popitem(last=False)
+                if msg.agent_id not in acks:
+                    acks.add(msg.agent_id)
+                    self._put_event(msg)
+
+    def acked_by(self, command_id: int) -> frozenset[int]:
+        """The agents whose bus acknowledged command ``command_id`` (CommandAck), as heard by
+        this observer's bus (empty on an agent's: agents do not collect acks)."""
+        return frozenset(self._acks_of.get(command_id, ()))
+
+    def _ack(self, command_id: int, sent_unix_s: float | None, *, new: bool) -> None:
+        """Tell the ground station this agent has command ``command_id`` (a CommandAck on
+        ``ack/<own id>``): for a new command, and for every transmission of a known one sent
+        later than the one acknowledged last (the ground station resends until each target has
+        acknowledged; a peer's repeat and a replay carry the original, older trailer time and
+        are not answered: no ack storm from the flock's own repeats). Observers never ack."""
+        if self._agent_id is None or not self._open:
+            return
+        now = self._clock()
+        last = self._acked.get(command_id)
+        if not new and last is not None:
+            if sent_unix_s is not None and sent_unix_s <= last[0]:
+                return
+            if sent_unix_s is None and now - last[1] < ACK_REPEAT_S:
+                return
+        self._acked[command_id] = (sent_unix_s if sent_unix_s is not None else -math.inf, now)
+        self._acked.move_to_end(command_id)
+        while len(self._acked) > MAX_ACKED:
+            self._acked.popitem(last=False)
+        try:
+            self._publish(CommandAck(agent_id=self._agent_id, command_id=command_id),
+                          self._keys.ack(self._agent_id))
+        except (PayloadError, BusError) as exc:
+            self._rlog.warning("ack", "acknowledgement of command %d not sent: %s", command_id, exc)
 
     def _put_event(self, ev: BusEvent) -> bool:
         """Queue a non-state event; beyond ``limits.max_queued_events`` it is dropped (counted)."""
@@ -816,10 +885,10 @@ class BusBase:
         """The per-id gate (guard.StateGate) for one state (a batch's: ``_queue_states``)."""
         why = self._gate.admit(st, self._clock())
         if why is None:
+            if self._tokens and st.agent_id in self._tokens:
+                self._join(st.agent_id)
             return True
-        reason = "full" if why.startswith("neighbour table full") else (
-            "speed" if why.startswith("moved") else "sequence")
-        self._reject("state", reason, f"agent {st.agent_id}: {why}")
+        self._reject("state", _gate_reason(why), f"agent {st.agent_id}: {why}")
         return False
 
     def _accept_initial(self, msg: InitialPosition, raw: bytes) -> bool:
@@ -850,21 +919,38 @@ class BusBase:
         return True
 
     def _handle_alive(self, agent_id: int, alive: bool) -> None:
-        """Loop thread: a liveliness token appeared (alive) or vanished."""
+        """Loop thread: a liveliness token appeared (alive) or vanished.
+
+        With security on, a token makes its id a member only together with a state this bus
+        admitted from it (its MAC, the bounds and the per-id gate passed), now or when the first
+        one comes: anyone on the network can declare a token, and Zenoh's liveliness carries no
+        payload to authenticate. An open bus believes the token (it cannot tell a fake state
+        from a real one either: docs/security.md)."""
         if not self._open or self._events is None or agent_id == self._agent_id:
             return
-        if alive and agent_id not in self._members:
-            if len(self._members) >= self._limits.max_neighbors:
-                self._reject("liveliness", "full", f"member {agent_id}: {len(self._members)} members already")
+        if alive:
+            if agent_id in self._members:
                 return
-            self._members.add(agent_id)
-            logger.info("member %d joined swarm %s", agent_id, self.swarm)
-            self._put_event(MemberJoined(agent_id))
-        elif not alive and agent_id in self._members:
-            self._members.discard(agent_id)
-            self._gate.forget(agent_id)
-            logger.info("member %d left swarm %s", agent_id, self.swarm)
-            self._put_event(MemberLeft(agent_id))
+            if not self.secure or agent_id in self._gate:
+                self._join(agent_id)
+            else:
+                self._tokens.add(agent_id)
+        else:
+            self._tokens.discard(agent_id)
+            if agent_id in self._members:
+                self._members.discard(agent_id)
+                self._gate.forget(agent_id)
+                logger.info("member %d left swarm %s", agent_id, self.swarm)
+                self._put_event(MemberLeft(agent_id))
+
+    def _join(self, agent_id: int) -> None:
+        self._tokens.discard(agent_id)
+        if len(self._members) >= self._limits.max_neighbors:
+            self._reject("liveliness", "full", f"member {agent_id}: {len(self._members)} members already")
+            return
+        self._members.add(agent_id)
+        logger.info("member %d joined swarm %s", agent_id, self.swarm)
+        self._put_event(MemberJoined(agent_id))
 
     # ------------------------------------------------------------------ consume
     async def next_event(self) -> BusEvent:

@@ -68,7 +68,7 @@ def test_seal_open_roundtrip_and_tampering():
                 state(2, 1), InitialPosition(agent_id=2, epoch_id=1, pos0_enu_m=(1.0, 2.0, 3.0))):
         plain = CODEC.encode(msg)
         sealed = a.seal(plain)
-        assert len(sealed) - len(plain) in (16 + 10, 64 + 10)
+        assert len(sealed) - len(plain) in (16 + 10, 64 + 16 + 10)  # MAC; signature and MAC
         opened_ = agent_auth().open(sealed)
         assert opened_.verified and opened_.data == plain and opened_.sent_unix_s == NOW[0]
         assert CODEC.decode(opened_.data) == CODEC.decode(plain)
@@ -269,8 +269,11 @@ def test_zenoh_fragments_are_accepted_by_zenoh(tmp_path):
         zenoh.Config.from_json5(json.dumps(frag))  # raises on an unknown key or bad value
     acl = frags["router"]["access_control"]
     own = {r["id"]: r["key_exprs"] for r in acl["rules"]}
-    assert own["own-1"] == ["flock/alpha/state/1", "flock/alpha/init/1", "flock/alpha/alive/1"]
+    assert own["own-1"] == ["flock/alpha/state/1", "flock/alpha/init/1", "flock/alpha/ack/1",
+                            "flock/alpha/alive/1"]
     assert "flock/alpha/cmd" in own["gcs-commands"]
+    # the router drops large messages on the way in (they held ~20 MB of a link's memory)
+    assert frags["router"]["low_pass_filter"][0]["size_limit"] == 65_536
 
 
 def test_a_flood_of_signed_looking_commands_costs_bounded_cpu():
