@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from flockctl.errors import ConfigError, ParameterError
+from flockctl.transport.config import MAX_MESSAGE_BYTES, size_filter
 
 __all__ = ["SecurityParams", "init_keys", "load_authenticator", "bus_limits"]
 
@@ -273,7 +274,7 @@ def zenoh_fragments(swarm: str, agents: int, router_endpoint: str,
 
     The router listens on TLS with client certificates required (mutual authentication) and
     enforces the key-space ACL by certificate common name: only ``gcs`` may put ``cmd`` and
-    ``epoch``; ``agent-<i>`` may put only its own ``state/<i>``, ``init/<i>`` and liveliness.
+    ``epoch``; ``agent-<i>`` may put only its own ``state/<i>``, ``init/<i>``, ``ack/<i>`` and liveliness.
     """
     root = f"flock/{swarm}"
 
@@ -309,10 +310,13 @@ def zenoh_fragments(swarm: str, agents: int, router_endpoint: str,
     for i in range(agents):
         rules.append({"id": f"own-{i}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "liveliness_token"],
-                      "key_exprs": [f"{root}/state/{i}", f"{root}/init/{i}", f"{root}/alive/{i}"]})
+                      "key_exprs": [f"{root}/state/{i}", f"{root}/init/{i}", f"{root}/ack/{i}",
+                                    f"{root}/alive/{i}"]})
         subjects.append({"id": f"agent-{i}", "cert_common_names": [f"agent-{i}"]})
         policies.append({"rules": [*common, f"own-{i}"], "subjects": [f"agent-{i}"]})
     router = {"mode": "router", "listen": {"endpoints": [router_endpoint]}, **tls("router", True),
+              # large messages dropped on the way in, before they reach any agent's link
+              "low_pass_filter": size_filter(MAX_MESSAGE_BYTES),
               "access_control": {"enabled": True, "default_permission": "deny", "rules": rules,
                                  "subjects": subjects, "policies": policies}}
     out = {"router": router}

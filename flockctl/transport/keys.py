@@ -4,6 +4,7 @@
     flock/<swarm>/init/<id>     InitialPosition p(0) of agent <id>  put, reliable; queryable
     flock/<swarm>/epoch         StartEpoch                          put, reliable; queryable
     flock/<swarm>/cmd           Command from a ground station       put, reliable
+    flock/<swarm>/ack/<id>      CommandAck of agent <id>            put, reliable
     flock/<swarm>/digest        StateDigest from a relay            put, best effort
     flock/<swarm>/alive/<id>    liveliness token of agent <id>      (no payload)
 
@@ -29,7 +30,9 @@ _SEGMENT = {
     MessageKind.EPOCH: "epoch",
     MessageKind.COMMAND: "cmd",
     MessageKind.DIGEST: "digest",
+    MessageKind.ACK: "ack",
 }
+_PER_AGENT = (MessageKind.STATE, MessageKind.INITIAL, MessageKind.ACK)
 _KIND_OF_SEGMENT = {v: k for k, v in _SEGMENT.items()}
 
 
@@ -76,6 +79,9 @@ class KeySpace:
     def digest(self) -> str:
         return f"flock/{self.swarm}/digest"
 
+    def ack(self, agent_id: int) -> str:
+        return f"flock/{self.swarm}/ack/{agent_id}"
+
     def alive(self, agent_id: int) -> str:
         return f"flock/{self.swarm}/alive/{agent_id}"
 
@@ -84,7 +90,7 @@ class KeySpace:
         return f"flock/{self.swarm}/alive/*"
 
     def key_for(self, kind: MessageKind, agent_id: int | None = None) -> str:
-        if kind in (MessageKind.STATE, MessageKind.INITIAL):
+        if kind in _PER_AGENT:
             return f"flock/{self.swarm}/{_SEGMENT[kind]}/{agent_id}"
         return f"flock/{self.swarm}/{_SEGMENT[kind]}"
 
@@ -104,7 +110,7 @@ class KeySpace:
         kind = _KIND_OF_SEGMENT.get(parts[0])
         if kind is None:
             raise PayloadError(f"key {key!r} is not a data key of the swarm")
-        if kind in (MessageKind.STATE, MessageKind.INITIAL):
+        if kind in _PER_AGENT:
             if len(parts) != 2 or not _ID.match(parts[1]) or int(parts[1]) > MAX_AGENT_ID:
                 raise PayloadError(f"key {key!r}: expected {self.root}/{parts[0]}/<agent id>")
             return kind, int(parts[1])

@@ -7,7 +7,7 @@ Struct). Layout (version 1)::
 
     header, 12 bytes, every message:
         u8  version      = 1 (PAYLOAD_VERSION)
-        u8  kind         MessageKind: 1 state, 2 initial, 3 epoch, 4 command, 5 digest
+        u8  kind         MessageKind: 1 state, 2 initial, 3 epoch, 4 command, 5 digest, 6 ack
         u8  flags        bit0: 3D (else 2D); bit1: optional vector present; other bits 0
         u8  aux          state: Lifecycle; command: CommandKind; else 0
         u32 swarm_tag    CRC-32 of the swarm name (swarm_tag())
@@ -16,11 +16,12 @@ Struct). Layout (version 1)::
     INITIAL  u16 agent_id, u32 epoch_id, f64 pos0_enu_m[d]
     EPOCH    u32 epoch_id, f64 t0_unix_s, (f32 migration_vel_enu_m_s[d])
     COMMAND  u16 target (0xFFFF = all), u32 command_id, (f32 vel_enu_m_s[d]; GOTO: f32 goal_enu_m[d])
+    ACK      u16 agent_id, u32 command_id
     DIGEST   u32 seq, u16 count, count x (u16 agent_id, u32 seq, f64 t_s, u8 lifecycle,
              u8 has_ref, f32 pos_enu_m[d], f32 ref_enu_m[d] (zeros without a reference))
 
 Sizes (bytes): state 34 (2D) / 38 (3D), with reference 42 / 50; initial 34 / 42;
-epoch 24, with velocity 32 / 36; command 18, with velocity 26 / 30; digest 18 + 32 n / 40 n.
+epoch 24, with velocity 32 / 36; command 18, with velocity 26 / 30; ack 18; digest 18 + 32 n / 40 n.
 Every payload is at most MAX_PAYLOAD_BYTES (128) except a digest (MAX_DIGEST_BYTES).
 
 Positions in a state are float32 (resolution under 8 mm anywhere within the 100 km range
@@ -61,6 +62,7 @@ __all__ = [
     "InitialPosition",
     "StartEpoch",
     "Command",
+    "CommandAck",
     "StateDigest",
     "MAX_DIGEST_STATES",
     "MAX_DIGEST_BYTES",
@@ -105,6 +107,7 @@ _STATE = struct.Struct("<HId")
 _INITIAL = struct.Struct("<HI")
 _EPOCH = struct.Struct("<Id")
 _COMMAND = struct.Struct("<HI")
+_ACK = struct.Struct("<HI")
 _DIGEST = struct.Struct("<IH")
 _DIGEST_ENTRY = {d: struct.Struct(f"<HIdBB{2 * d}f") for d in (2, 3)}
 MAX_DIGEST_BYTES: Final = _HEADER.size + _DIGEST.size + MAX_DIGEST_STATES * _DIGEST_ENTRY[3].size
@@ -118,6 +121,7 @@ class MessageKind(enum.IntEnum):
     EPOCH = 3
     COMMAND = 4
     DIGEST = 5
+    ACK = 6
 
 
 class Lifecycle(enum.IntEnum):
@@ -213,6 +217,16 @@ class Command(msgspec.Struct, frozen=True, kw_only=True):
         return self.target is None or agent_id is None or self.target == agent_id
 
 
+class CommandAck(msgspec.Struct, frozen=True, kw_only=True):
+    """Agent ``agent_id`` received command ``command_id`` (checked, addressed to it): what the
+    ground station re-sends a command until it has from every target. Sent by the agent's bus
+    for a new command and for each fresh transmission of a known one (not for a peer's repeat
+    or a replay: their trailer time is not newer than the one acknowledged)."""
+
+    agent_id: int
+    command_id: int
+
+
 class StateDigest(msgspec.Struct, frozen=True, kw_only=True):
     """The states a relay received during one period, in one payload (large swarms).
 
@@ -225,7 +239,7 @@ class StateDigest(msgspec.Struct, frozen=True, kw_only=True):
     states: tuple[AgentState, ...]
 
 
-Message: TypeAlias = AgentState | InitialPosition | StartEpoch | Command | StateDigest
+Message: TypeAlias = AgentState | InitialPosition | StartEpoch | Command | StateDigest | CommandAck
 
 _LIFECYCLE_BY_VALUE: dict[int, Lifecycle] = {int(v): v for v in Lifecycle}
 #: Digests decoded lately, by their bytes (valid ones only): the decode's work is done once per
@@ -240,6 +254,7 @@ _KIND_OF: dict[type, MessageKind] = {
     StartEpoch: MessageKind.EPOCH,
     Command: MessageKind.COMMAND,
     StateDigest: MessageKind.DIGEST,
+    CommandAck: MessageKind.ACK,
 }
 
 
@@ -442,6 +457,10 @@ class Codec:
                 + _COMMAND.pack(target, cid)
                 + struct.pack(f"<{len(v)}f", *v)
             )
+        if isinstance(msg, CommandAck):
+            aid = _check_int("agent_id", msg.agent_id, 0, MAX_AGENT_ID)
+            cid = _check_int("command_id", msg.command_id, 0, 0xFFFFFFFF)
+            return self._header(MessageKind.ACK, False, 0) + _ACK.pack(aid, cid)
         if isinstance(msg, StateDigest):
             seq = _check_int("seq", msg.seq, 0, 0xFFFFFFFF)
             try:
@@ -654,6 +673,12 @@ class Codec:
                 epoch_id=epoch,
                 pos0_enu_m=_check_vec("pos0_enu_m", pos0, d, MAX_ABS_POS_M),
             )
+        if kind is MessageKind.ACK:
+            if has_vec:
+                raise PayloadError("ack payload with the vector flag set")
+            expect(_ACK.size)
+            aid, cid = _ACK.unpack_from(body, 0)
+            return CommandAck(agent_id=_check_int("agent_id", aid, 0, MAX_AGENT_ID), command_id=cid)
         nv = d if has_vec else 0
         if kind is MessageKind.EPOCH:
             expect(_EPOCH.size + 4 * nv)

@@ -38,6 +38,7 @@ from typing import Protocol, Self, TypeAlias, runtime_checkable
 from flockctl.transport.payloads import (
     AgentState,
     Command,
+    CommandAck,
     InitialPosition,
     MessageKind,
     StartEpoch,
@@ -58,7 +59,8 @@ COMMAND_DEDUP_WINDOW_S = 60.0
 
 @dataclass(frozen=True, slots=True)
 class MemberJoined:
-    """Agent ``agent_id``'s liveliness token appeared (it joined or came back)."""
+    """Agent ``agent_id`` joined or came back: its liveliness token appeared (with security on,
+    together with a state of it that the bus authenticated and admitted)."""
 
     agent_id: int
 
@@ -70,7 +72,9 @@ class MemberLeft:
     agent_id: int
 
 
-BusEvent: TypeAlias = AgentState | InitialPosition | StartEpoch | Command | MemberJoined | MemberLeft
+#: What a bus delivers. CommandAck only to an observer's bus (agent id None: a ground station).
+BusEvent: TypeAlias = (AgentState | InitialPosition | StartEpoch | Command | CommandAck | MemberJoined
+                       | MemberLeft)
 
 
 def _zeros() -> dict[MessageKind, int]:
@@ -159,6 +163,11 @@ class NeighborBus(Protocol):
 
     def held_command(self) -> Command | None:
         """The running steering command (the newest MIGRATE / GOTO this bus accepted), or None."""
+        ...
+
+    def acked_by(self, command_id: int) -> frozenset[int]:
+        """The agents that acknowledged command ``command_id`` (an observer's bus; an agent's
+        bus acknowledges the commands it receives and collects none)."""
         ...
 
     async def next_event(self) -> BusEvent:

@@ -20,7 +20,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from flockctl.security import Authenticator
 from flockctl.transport import Codec, Command, CommandKind, MessageKind, StartEpoch
 from flockctl.transport.port import COMMAND_DEDUP_WINDOW_S
-from tests.transport._nets import DATUM, ZenohNet, opened, wait_for
+from tests.transport._nets import DATUM, ZenohNet, opened, wait_for, wait_heard
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -79,14 +79,14 @@ async def test_a_late_agent_learns_the_running_command_from_a_peer_with_security
         async with opened(net.make(1, auth=agent_auth(clock), wall_clock=clock, clock=clock),
                           net.make(2, auth=agent_auth(clock), wall_clock=clock, clock=clock)) as (a, b):
             async with opened(net.make(None, auth=gcs_auth(clock), wall_clock=clock, clock=clock)) as (g,):
-                await wait_for(lambda: {1, 2} <= g.members())
+                await wait_heard(g, (a, b))
                 g.publish_start(StartEpoch(epoch_id=1, t0_unix_s=t0))
                 g.publish_command(migrate)
                 got_a, got_b = await collect(a, 1), await collect(b, 1)
                 assert got_a == got_b == [migrate]
             clock.t += 45.0  # the ground station is gone; the flock flies on, migrating
             async with opened(net.make(3, auth=agent_auth(clock), wall_clock=clock, clock=clock)) as (late,):
-                await wait_for(lambda: {1, 2} <= late.members())
+                await wait_heard(late, (a, b))
                 assert (await late.query_epoch(timeout_s=1.0)).epoch_id == 1
                 assert late.held_command() is None
                 # what agents did before: re-encode and seal the command themselves (they
@@ -113,7 +113,7 @@ async def test_a_late_agent_learns_the_running_command_from_a_peer_with_security
                 await wait_for(lambda: a.counters().duplicates >= 1)
                 assert commands(a) == []
             async with opened(net.make(4, auth=agent_auth(clock), wall_clock=clock, clock=clock)) as (late2,):
-                await wait_for(lambda: {1, 2} <= late2.members())
+                await wait_heard(late2, (a, b))
                 await late2.query_epoch(timeout_s=1.0)
                 assert await late2.query_command(timeout_s=1.0) == migrate  # asked, answered
                 assert commands(late2) == [migrate]  # delivered once, from two answers

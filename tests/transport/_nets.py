@@ -15,7 +15,7 @@ from typing import Any
 
 from flockctl.frames import Datum
 from flockctl.ports import free_tcp_port
-from flockctl.transport import MemoryBus, MemoryHub, ZenohConfig
+from flockctl.transport import AgentState, Lifecycle, MemoryBus, MemoryHub, ZenohConfig
 from flockctl.transport._base import BusBase
 
 DATUM = Datum(47.397742, 8.545594, 488.0)
@@ -26,6 +26,24 @@ async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0, poll_s
     async with asyncio.timeout(timeout_s):
         while not predicate():
             await asyncio.sleep(poll_s)
+
+
+async def wait_heard(bus: BusBase, peers: tuple[BusBase, ...], timeout_s: float = 5.0) -> None:
+    """Wait until every agent of ``peers`` is a member of ``bus``, each publishing a state (at
+    rest at (id, 0, 10), its own clock's time) every 10 ms meanwhile: with security on, a
+    liveliness token alone never makes a member (an authenticated state must come with it)."""
+    want = {p.agent_id for p in peers}
+    seq = 0
+    async with asyncio.timeout(timeout_s):
+        while not want <= bus.members():
+            seq += 1
+            for p in peers:
+                wall = p.clocks[1]
+                p.publish_state(AgentState(agent_id=p.agent_id, seq=seq, t_s=wall(),
+                                           pos_enu_m=(float(p.agent_id), 0.0, 10.0),
+                                           lifecycle=Lifecycle.FLOCKING))
+            bus.drain()
+            await asyncio.sleep(0.01)
 
 
 class MemoryNet:

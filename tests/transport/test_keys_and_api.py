@@ -62,7 +62,7 @@ async def test_memory_hub_drop_simulates_a_crash():
 
 def test_public_api_is_pinned():
     assert sorted(transport.__all__) == sorted([
-        "AgentState", "BusCounters", "BusEvent", "COMMAND_DEDUP_WINDOW_S", "Codec", "Command",
+        "AgentState", "BusCounters", "BusEvent", "COMMAND_DEDUP_WINDOW_S", "Codec", "Command", "CommandAck",
         "CommandKind", "DatumMismatch", "InitialPosition", "KeySpace", "Lifecycle", "MAX_AGENT_ID",
         "MemberJoined", "MemberLeft", "MemoryBus", "MemoryHub", "Message", "MessageKind",
         "NeighborBus", "PAYLOAD_VERSION", "StartEpoch", "StateDigest", "SwarmMismatch", "ZenohBus", "ZenohConfig",
