@@ -33,6 +33,7 @@ import numpy as np
 from flockctl.agent import load_agent_config
 from flockctl.agent.runner import Clock, SystemClock
 from flockctl.errors import ConfigError
+from flockctl.gcs.delivery import deliver
 from flockctl.model import flock_metrics
 from flockctl.model.metrics import METRIC_COLUMNS
 from flockctl.ports import free_tcp_port, free_udp_ports
@@ -327,6 +328,7 @@ class Swarm:
         self.bus_faults: dict[int, dict[str, Any]] = {}
         self.hostile_sent: list[dict[str, int]] = []
         self._hostile_tasks: list[asyncio.Task] = []
+        self._deliveries: set[asyncio.Task] = set()  # commands re-sent until acknowledged
         self.setpoint_stats: list[dict] | None = None  # sim_bridge's (spstats.py), at the end
         self.restarts: list[tuple[float, int]] = []  # (flock time, agent) of each fault restart
         self._started_at: dict[int, float] = {}  # agent -> UNIX time its process started
@@ -507,6 +509,8 @@ class Swarm:
                 + [tuple(ids[j:j + k]) for j in range(0, len(ids), k)])
 
     async def __aexit__(self, *exc: Any) -> None:
+        for t in list(self._deliveries):
+            t.cancel()
         await self._stack.aclose()
         for f in self._log_files:
             f.close()
@@ -705,10 +709,21 @@ class Swarm:
         return sum(1 for s in self.states.values() if s.lifecycle in states)
 
     def command(self, kind: CommandKind, target: int | None = None, vel=None, goal=None) -> None:
+        """Send a command now; it is re-sent in the background until every target's bus has
+        acknowledged it (gcs/delivery.py): one to all, by every agent heard whose process runs."""
         assert self.bus is not None
-        self.bus.publish_command(Command(kind=kind, command_id=new_command_id(), target=target,
-                                         vel_enu_m_s=vel, goal_enu_m=goal))
+        cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel,
+                      goal_enu_m=goal)
+        self.bus.publish_command(cmd)
         self.note(f"command {kind.name} -> {'all' if target is None else target}")
+
+        def live() -> list[int]:
+            return [i for i in self.states
+                    if (p := self.procs.get(i)) is not None and p.returncode is None]
+
+        task = asyncio.create_task(deliver(self.bus, [cmd], live, sent=True), name="swarm-command")
+        self._deliveries.add(task)
+        task.add_done_callback(self._deliveries.discard)
 
     async def start(self) -> bool:
         """All agents up -> START -> all hovering in OFFBOARD -> announce the epoch."""

@@ -29,6 +29,8 @@ from pathlib import Path
 log = logging.getLogger("flockctl")
 
 DEFAULT_BIND = "127.0.0.1:8470"
+#: ``flockctl gcs <command>`` waits this long for every target's acknowledgement (exit 1 without).
+CLI_ACK_WAIT_S = 5.0
 ACTIONS = ["serve", "status", "start", "hold", "resume", "land", "rtl", "kill", "migrate", "goto",
            "station", "epoch"]
 #: actions a running ``gcs serve`` takes (POST /api/command); the others open their own session
@@ -298,6 +300,7 @@ async def _vehicle_own(cfg, args) -> int:
 async def _gcs(cfg, args) -> int:
     import asyncio
     from flockctl.security import bus_options
+    from flockctl.gcs.delivery import deliver
     from flockctl.transport import AgentState, Command, CommandKind, StartEpoch, ZenohBus, new_command_id
 
     async with ZenohBus(cfg.swarm.name, None, cfg.swarm.datum, config=cfg.zenoh, dims=3,
@@ -360,10 +363,24 @@ async def _gcs(cfg, args) -> int:
             target = args.target if args.target is not None else None
             cmd = Command(kind=kind, command_id=new_command_id(), target=target, vel_enu_m_s=vel,
                           goal_enu_m=goal)
-            for _ in range(3):  # reliable put, resent: agents de-duplicate by command id
-                bus.publish_command(cmd)
-                await asyncio.sleep(0.2)
-            print(f"sent {kind.name} to {'all' if target is None else f'agent {target}'}")
+            heard: set[int] = set()
+
+            def live() -> set[int]:  # the agents this bus has heard so far (a command to all)
+                for ev in bus.poll_events():
+                    if isinstance(ev, AgentState):
+                        heard.add(ev.agent_id)
+                return heard | set(bus.members())
+
+            # re-sent until every target acknowledged (gcs/delivery.py); agents de-duplicate
+            left = (await deliver(bus, [cmd], live, timeout_s=CLI_ACK_WAIT_S))[cmd.command_id]
+            to = "all" if target is None else f"agent {target}"
+            acked = sorted(bus.acked_by(cmd.command_id))
+            if left or not acked:
+                why = f"no acknowledgement from {sorted(left)}" if left else "no agent heard on the bus"
+                print(f"sent {kind.name} to {to}: acknowledged by {acked or 'none'}; {why} "
+                      f"after {CLI_ACK_WAIT_S:.0f} s", file=sys.stderr)
+                return 1
+            print(f"sent {kind.name} to {to}: acknowledged by {len(acked)} agent(s) {acked}")
         await asyncio.sleep(0.5)
     return 0
 

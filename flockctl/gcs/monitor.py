@@ -35,6 +35,7 @@ from flockctl.model import flock_metrics
 from flockctl.transport import (
     AgentState,
     Command,
+    CommandAck,
     CommandKind,
     InitialPosition,
     Lifecycle,
@@ -229,6 +230,7 @@ class Monitor:
         self._active: dict[tuple[str, int | None], _Alert] = {}
         self._alert_ids = itertools.count(1)
         self.commands: dict[str, CommandRecord] = {}
+        self._by_wire: dict[int, str] = {}  # wire command id -> its record's id
         self._command_order: collections.deque[str] = collections.deque()
         self.vehicle_commands: collections.deque[VehicleCommandRecord] = collections.deque(maxlen=50)
         self.bad_payloads = 0
@@ -264,6 +266,8 @@ class Monitor:
             if a is not None and not a.left:
                 a.member = False  # stale at once; left when silent for expiry_s (tick)
                 self._raise("stale", a.id, f"agent {a.id} stale: its liveliness token vanished", now_s)
+        elif isinstance(ev, CommandAck):
+            self._on_command_ack(ev, now_s)
         elif isinstance(ev, StartEpoch):
             self.epoch = ev
         elif isinstance(ev, InitialPosition):
@@ -404,8 +408,13 @@ class Monitor:
         """A command just sent: each target starts "pending" (or "acked" if already there)."""
         self.commands[rec.id] = rec
         self._command_order.append(rec.id)
+        for c in rec.wire:
+            self._by_wire[c.command_id] = rec.id
         while len(self._command_order) > 200:
-            self.commands.pop(self._command_order.popleft(), None)
+            old = self.commands.pop(self._command_order.popleft(), None)
+            for c in old.wire if old is not None else ():
+                if self._by_wire.get(c.command_id) == old.id:
+                    del self._by_wire[c.command_id]
         targets = rec.targets if rec.targets is not None else [
             i for i, a in self.agents.items() if not a.left]
         want = ACK_STATES[rec.kind]
@@ -418,6 +427,21 @@ class Monitor:
             else:
                 rec.acks[i] = {"state": "pending"}
         self.version += 1
+
+    def _on_command_ack(self, ev: CommandAck, now_s: float) -> None:
+        """An agent's bus received one of our wire commands: its ack says "received" (a kind
+        without a lifecycle of its own: MIGRATE, GOTO) and when; a lifecycle kind stays
+        pending until the agent's state shows it done."""
+        rec = self.commands.get(self._by_wire.get(ev.command_id, ""))
+        if rec is None:
+            return
+        lat = round(max(0.0, now_s - rec.issued_s), 4)
+        ack = rec.acks.get(ev.agent_id)
+        if ack is None:  # one to all, and an agent this monitor had not heard when it was sent
+            ack = rec.acks[ev.agent_id] = {"state": "pending" if ACK_STATES[rec.kind] else "sent"}
+        ack.setdefault("received_s", lat)
+        if ack["state"] in ("sent", "no ack") and not ACK_STATES[rec.kind]:
+            ack["state"], ack["latency_s"] = "received", lat
 
     def _check_acks(self, a: _Agent, now_s: float) -> None:
         for cid in reversed(self._command_order):

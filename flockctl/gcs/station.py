@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 from flockctl import clock as _clock
+from flockctl.gcs.delivery import MIN_SENDS, deliver
 from flockctl.gcs.monitor import VEHICLE_COMMANDS, CommandRecord, Monitor, VehicleCommandRecord
 from flockctl.transport import (
     MAX_AGENT_ID,
@@ -36,10 +37,10 @@ log = logging.getLogger(__name__)
 __all__ = ["GroundStation", "CommandError", "parse_command", "parse_vehicle_command", "KINDS"]
 
 KINDS = ("start", "hold", "resume", "land", "rtl", "kill", "migrate")
-#: Each command is put this many times, RESEND_PERIOD_S apart (reliable puts; the agents
-#: de-duplicate by command id, so a resend does no harm).
-RESENDS = 3
-RESEND_PERIOD_S = 0.2
+#: A command is re-sent every RESEND_PERIOD_S until each target has acknowledged it, one to all
+#: at least RESENDS times, for at most ACK_WAIT_S (gcs/delivery.py; the agents de-duplicate by
+#: command id, so a resend does no harm).
+RESENDS = MIN_SENDS
 TICK_PERIOD_S = 0.1
 #: With a pulled bus (``pull``: the swarm runner's polled bus), it is drained this often, and the
 #: monitor ticks every PULLS_PER_TICK pulls (TICK_PERIOD_S, as without one).
@@ -123,6 +124,7 @@ class GroundStation:
         self.pull = pull
         self.clock = clock
         self._tasks: list[asyncio.Task] = []
+        self._delivering: set[str] = set()  # command records whose delivery is running
         self._ids = itertools.count(1)
         self._prefix = secrets.token_hex(2)
         self._by_client_id: dict[str, str] = {}
@@ -195,7 +197,7 @@ class GroundStation:
         if client_id is not None and client_id in self._by_client_id:
             rec = self.monitor.commands.get(self._by_client_id[client_id])
             if rec is not None:
-                self._send(rec.wire)
+                self._send(rec)
                 return rec
         vel3 = (velocity[0], velocity[1], 0.0) if velocity is not None else None
         if targets is None:
@@ -208,7 +210,7 @@ class GroundStation:
         self.monitor.add_command(rec)
         if client_id is not None:
             self._by_client_id[client_id] = cid
-        self._send(wire)
+        self._send(rec)
         if self.recorder is not None:
             self.recorder.log_event(f"command {cid} {kind.name} -> "
                                     f"{'all' if targets is None else targets}"
@@ -216,22 +218,28 @@ class GroundStation:
         log.info("command %s %s -> %s", cid, kind.name, "all" if targets is None else targets)
         return rec
 
-    def _send(self, wire: list[Command]) -> None:
-        for c in wire:
+    def _send(self, rec: CommandRecord) -> None:
+        """Publish ``rec``'s wire commands now, then re-send them until every target has
+        acknowledged (gcs/delivery.py): a targeted one by its target, one to all by every agent
+        not gone (the live ones when each round is checked)."""
+        for c in rec.wire:
             self.bus.publish_command(c)
-        task = asyncio.create_task(self._resend(wire), name="gcs-resend")
+        if rec.id in self._delivering:
+            return  # a repeated client id: the running delivery goes on with the same commands
+        self._delivering.add(rec.id)
+
+        def live() -> list[int]:
+            return [i for i, a in self.monitor.agents.items() if not a.left]
+
+        async def run() -> None:
+            try:
+                await deliver(self.bus, rec.wire, live, sent=True)
+            finally:
+                self._delivering.discard(rec.id)
+
+        task = asyncio.create_task(run(), name="gcs-deliver")
         self._tasks.append(task)
         task.add_done_callback(lambda t: self._tasks.remove(t) if t in self._tasks else None)
-
-    async def _resend(self, wire: list[Command]) -> None:
-        for _ in range(RESENDS - 1):
-            await asyncio.sleep(RESEND_PERIOD_S)
-            for c in wire:
-                try:
-                    self.bus.publish_command(c)
-                except Exception as exc:  # noqa: BLE001 - the bus closed under us
-                    log.warning("command resend failed: %s", exc)
-                    return
 
     def vehicle_command(self, kind: str, sysid: int) -> VehicleCommandRecord:
         """Land (MAV_CMD_NAV_LAND) or send home (MAV_CMD_NAV_RETURN_TO_LAUNCH) one vehicle over

@@ -265,8 +265,9 @@ function renderCommands(s) {
       const sp = document.createElement("span");
       sp.className = "ack-" + ack.state.replace(" ", "");
       sp.dataset.agent = id;
-      sp.textContent = id + (ack.state === "acked" ? "\u2713 " : ack.state === "pending" ? "\u2026 " : ack.state === "sent" ? "\u2192 " : "\u2717 ");
-      sp.title = ack.state + (ack.latency_s !== undefined ? " in " + ack.latency_s + " s" : "");
+      sp.textContent = id + (ack.state === "acked" || ack.state === "received" ? "\u2713 " : ack.state === "pending" ? "\u2026 " : ack.state === "sent" ? "\u2192 " : "\u2717 ");
+      sp.title = ack.state + (ack.latency_s !== undefined ? " in " + ack.latency_s + " s" : "") +
+        (ack.received_s !== undefined ? " (received in " + ack.received_s + " s)" : "");
       li.appendChild(sp);
     }
     ul.appendChild(li);
