@@ -203,6 +203,12 @@ class ProcessEnv:
 
         return chrony_tracking
 
+    def memory_keeper(self):
+        """The process's heap trimmer (flockctl/agent/memory.py): a flood's memory given back."""
+        from flockctl.agent.memory import MemoryKeeper
+
+        return MemoryKeeper()
+
 
 PROCESS_ENV = ProcessEnv()
 
@@ -224,6 +230,18 @@ async def _host_agents(targets: list[tuple[int, str]], cfg, kind: str, state_sou
     task = asyncio.current_task()
     host = host if host is not None else _Host()
     env.install_signals(host, task.cancel)
+    keeper = env.memory_keeper()
+    keeping = asyncio.create_task(keeper.run(), name="memory") if keeper is not None else None
+    try:
+        return await _host_targets(targets, cfg, kind, state_source, bus_faults, env, host)
+    finally:
+        if keeping is not None:
+            keeping.cancel()
+
+
+async def _host_targets(targets, cfg, kind, state_source, bus_faults, env, host) -> int:
+    import asyncio
+
     if len(targets) == 1:
         (agent_id, url), = targets
         return await _run_agent(agent_id, cfg, url, kind, state_source, bus_faults, host, env)

@@ -289,6 +289,9 @@ class LockstepEnv:
     def chrony(self):
         return None  # one virtual clock: nothing to synchronise
 
+    def memory_keeper(self):
+        return None  # one process for the whole run: its memory is not an agent's
+
 
 class AgentTask:
     """An agent process of a lockstep run: ``_host_agents`` as a task. It has what

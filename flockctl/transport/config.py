@@ -20,7 +20,17 @@ from typing import Any, Literal
 
 from flockctl.errors import ConfigError
 
-__all__ = ["ZenohConfig"]
+__all__ = ["MAX_MESSAGE_BYTES", "ZenohConfig", "size_filter"]
+
+#: Received Zenoh messages above this size are dropped by Zenoh (ZenohConfig.max_message_bytes):
+#: over 3x the largest payload of the swarm (a full digest plus its trailer, ~20 kB).
+MAX_MESSAGE_BYTES = 65_536
+
+
+def size_filter(limit: int) -> list[dict[str, Any]]:
+    """Zenoh's ``low_pass_filter`` setting that drops every received message above ``limit``."""
+    return [{"id": "flockctl-size", "flows": ["ingress"], "messages": ["put", "delete", "query", "reply"],
+             "key_exprs": ["**"], "size_limit": int(limit)}]
 
 Mode = Literal["peer", "client", "router"]
 _MODES = ("peer", "client", "router")
@@ -47,6 +57,12 @@ class ZenohConfig:
             ``keys/tls/ca.pem`` and one certificate per identity; docs/security.md).
         tls_certificate / tls_private_key: this identity's certificate and key (PEM), used both
             to connect and to listen on ``tls/...`` endpoints.
+        max_message_bytes: a received put, delete, query or reply larger than this is dropped
+            by Zenoh's own ingress filter (``low_pass_filter``), before any copy reaches Python
+            and, on a router, before it is forwarded to any agent. A payload of the swarm is at
+            most a digest (~20 kB). 0: no filter. Measured (docs/security.md, "Floods"): Zenoh
+            keeps ~20 MB of a link's receive memory after large messages crossed it, whether or
+            not anything subscribed; the router's filter keeps them off the agents' links.
     """
 
     mode: Mode = "peer"
@@ -61,6 +77,7 @@ class ZenohConfig:
     tls_root_ca_certificate: str = ""
     tls_certificate: str = ""
     tls_private_key: str = ""
+    max_message_bytes: int = MAX_MESSAGE_BYTES
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -89,6 +106,11 @@ class ZenohConfig:
             100 <= self.lease_ms <= 600_000
         ):
             raise ConfigError(f"must be an integer in [100, 600000], got {self.lease_ms!r}", key="lease_ms")
+        if isinstance(self.max_message_bytes, bool) or not isinstance(self.max_message_bytes, int) or not (
+            self.max_message_bytes == 0 or 32_768 <= self.max_message_bytes <= 1 << 30
+        ):
+            raise ConfigError(f"must be 0 (no filter) or an integer in [32768, 2^30], got "
+                              f"{self.max_message_bytes!r}", key="max_message_bytes")
         for name in ("open_timeout_s", "close_timeout_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v <= 600.0:
@@ -135,6 +157,8 @@ class ZenohConfig:
             ("transport/link/tx/lease", json.dumps(self.lease_ms)),
             ("connect/endpoints", json.dumps(list(self.connect))),
         ]
+        if self.max_message_bytes:
+            items.append(("low_pass_filter", json.dumps(size_filter(self.max_message_bytes))))
         if self.listen:
             items.append(("listen/endpoints", json.dumps(list(self.listen))))
         if self.tls_root_ca_certificate:
