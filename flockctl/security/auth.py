@@ -195,6 +195,41 @@ class Authenticator:
             while len(self._verified) > _VERIFIED_MAX:
                 self._verified.popitem(last=False)
 
+    def mac_refusal(self, data: bytes) -> str | None:
+        """Why ``data`` fails this bus's swarm-key check, found without raising: no trailer
+        (security on), or a MAC (scheme 1, or scheme 3's second tag) that is not the swarm
+        key's; the text :meth:`open` would raise. None: it passes, or its fate is for
+        :meth:`open` to decide (a malformed trailer, a signature).
+
+        The receive path refuses a flood of forged payloads with it: an exception per refused
+        payload, its traceback and frames, cost ~50 bytes of the process's memory each, for
+        good, at 7,000 payloads/s under Zenoh (docs/security.md, "Floods")."""
+        key = self._swarm_key
+        if not self.required or key is None or len(data) < 3:
+            return None
+        if not data[2] & AUTH_FLAG:
+            return "payload is not authenticated (security is on)"
+        n = len(data)
+        if n < _FOOTER.size + 12:
+            return None
+        _key_id, sent, scheme = _FOOTER.unpack_from(data, n - _FOOTER.size)
+        if scheme == SCHEME_HMAC:
+            tag_len = 16
+        elif scheme == SCHEME_ED25519_MAC:
+            tag_len = 80
+        else:
+            return None
+        end = n - _FOOTER.size - tag_len
+        if end < 12 or (scheme == SCHEME_HMAC) == (data[1] in SIGNED_BY_GCS) \
+                or not sent == sent or abs(sent) > 1e10:
+            return None
+        mac = data[end + tag_len - 16:n - _FOOTER.size]
+        if hmac.compare_digest(hmac.digest(key, data[:end] + data[n - _FOOTER.size:], "sha256")[:16], mac):
+            return None
+        if scheme == SCHEME_HMAC:
+            return "bad MAC (not from a holder of the swarm key)"
+        return "bad MAC on a ground-station payload (not from a holder of the swarm key)"
+
     # ------------------------------------------------------------------ open
     def open(self, data: bytes) -> Opened:
         """Strip and check the trailer. Raises AuthError (a PayloadError) on anything wrong."""

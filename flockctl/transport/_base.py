@@ -620,6 +620,10 @@ class BusBase:
             if key_id is not None and msg.agent_id != key_id:  # type: ignore[union-attr]
                 raise PayloadError(f"payload of agent {msg.agent_id} on the key of agent {key_id}")  # type: ignore[union-attr]
         except PayloadError as exc:
+            # counted and logged, never re-raised: its traceback (the frames, the payload) is
+            # dropped now, not held in a reference cycle until the collector runs (under a flood
+            # of refused payloads that cost the process memory it never got back)
+            exc.__traceback__ = None
             return kind, exc
         return kind, _Rx(msg, sent_unix_s, verified, bytes(data))
 
@@ -650,7 +654,10 @@ class BusBase:
         in the same order, the same counters, rejections and events as ``_handle_raw``
         (``tests/transport/test_receive_batch.py`` pins the two on mixed streams). Anything else
         (another kind, a signed or malformed payload, a state with this bus's own id, a tap or a
-        fault wrapper set) goes through ``_handle_raw`` itself, in its place in the order."""
+        fault wrapper set) goes through ``_handle_raw`` itself, in its place in the order; with
+        security on, a payload without a trailer or with a MAC that is not the swarm key's is
+        refused here first (``Authenticator.mac_refusal``), counted and logged as there, without
+        raising."""
         slow = self._handle_raw_guarded
         if self._taps or self._faulty is not None or not self._open or self._events is None:
             for key, data in items:
@@ -659,11 +666,27 @@ class BusBase:
         cache, decode_fast, own = self._key_cache, self._codec._decode_state_fast, self._agent_id
         fast = (self._state_source == "direct" and not (self._auth is not None and self._auth.required))
         relay = self._relay_pending if self._relay_period_s is not None else None
+        auth = self._auth
+        refuse = auth.mac_refusal if auth is not None and getattr(auth, "required", False) else None
         STATE = MessageKind.STATE
         run: list[AgentState] = []
         for key, data in items:
             parsed = cache.get(key)
             msg = None
+            if refuse is not None and type(data) is bytes and 3 <= len(data) <= MAX_RAW_BYTES:
+                why = refuse(data)
+                if why is not None:  # forged or unauthenticated: refused as _handle_raw would, no exception
+                    if parsed is None:  # a key not cached (a flood of ids fills the cache)
+                        try:
+                            parsed = self._keys.parse(key)
+                        except PayloadError:
+                            slow(key, data)  # a bad key: the checking path says so
+                            continue
+                    kind = parsed[0]
+                    self._invalid[kind] += 1
+                    self._rejected["auth"] = self._rejected.get("auth", 0) + 1
+                    self._rlog.warning(f"auth-{kind.name}", "REJECTED %s on %s: %s", kind.name.lower(), key, why)
+                    continue
             if (fast and parsed is not None and parsed[0] is STATE and type(data) is bytes
                     and 3 <= len(data) <= MAX_RAW_BYTES and not data[2] & _AUTH_FLAG):
                 msg = decode_fast(data)
@@ -720,7 +743,7 @@ class BusBase:
         if self._faulty is None:
             loop = self._loop or asyncio.get_event_loop()
             self._faulty = FaultyInbox(self._deliver_decoded, _source_of, loop.call_later,
-                                       seed=self._agent_id or 0)
+                                       seed=self._agent_id or 0, now=loop.time)
         self._faulty.faults = faults
         logger.warning("bus faults now %s", faults.as_dict())
 

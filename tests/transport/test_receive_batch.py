@@ -209,7 +209,9 @@ async def test_a_drains_batch_is_the_payload_by_payload_path(seed, role):
             assert events > 300 and s["overflow"] > 0
             assert {"bounds", "sequence", "speed", "full"} <= set(s["rejected"]), s["rejected"]
             assert sum(s["invalid"].values()) > 20 and s["datum"] > 0
-        else:  # security on, or a digest-fed bus: every payload through the checking path
+        elif role == "secure":  # the unauthenticated and forged ones refused by the batch itself
+            assert len(slow) < 0.2 * total and total - len(slow) > 500, (len(slow), total)
+        else:  # a digest-fed bus: every payload through the checking path
             assert len(slow) == total
         if role == "secure":
             assert s["rejected"].get("auth", 0) > 500 and events == 0
