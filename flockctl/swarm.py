@@ -786,8 +786,8 @@ class Swarm:
                 continue
             ids = range(self.n) if ev.agents is None else ev.agents
             if ev.action == "zenoh":
-                changes = {k: v for k, v in (("loss", ev.zenoh_loss), ("delay_s", ev.zenoh_delay_s))
-                           if v is not None}
+                changes = {k: v for k, v in (("loss", ev.zenoh_loss), ("delay_s", ev.zenoh_delay_s),
+                                             *ev.zenoh_extra) if v is not None}
                 for i in ids:
                     self.set_bus_faults(i, **changes)
             elif ev.action == "partition":  # each group drops every other group's traffic

@@ -24,6 +24,10 @@ One TOML (or JSON) file holds both sides::
     action = "zenoh"
     zenoh_loss = 0.3       # fraction of received payloads dropped (0 heals)
     zenoh_delay_s = 0.2    # every received payload delayed (0 heals)
+    zenoh_jitter_s = 0.1   # and a further uniform(0, jitter) (0 heals)
+    zenoh_burst_every_s = 4.0   # every 4 s the path stalls (0 heals) ...
+    zenoh_burst_min_s = 0.5     # ... for uniform(min, max) s, then delivers all it held at once
+    zenoh_burst_max_s = 1.5
 
     [[agent_event]]        # a partition: each group drops the other groups' states and p(0)
     t_flock = 30.0
@@ -71,6 +75,7 @@ class AgentEvent:
     action: str
     zenoh_loss: float | None = None  # action "zenoh": None = unchanged
     zenoh_delay_s: float | None = None
+    zenoh_extra: tuple[tuple[str, float], ...] = ()  # action "zenoh": jitter and stalls, as BusFaults keys
     groups: tuple[tuple[int, ...], ...] = ()  # action "partition"
 
 
@@ -107,6 +112,11 @@ class FaultPlan:
     def bus_faults(self) -> bool:
         """Whether the agents need their bus fault file (zenoh / partition events)."""
         return any(e.action in ("zenoh", "partition", "heal") for e in self.agent_events)
+
+
+#: action "zenoh": fault-file key -> (BusFaults key, upper bound)
+_ZENOH_EXTRA = {"zenoh_jitter_s": ("jitter_s", 10.0), "zenoh_burst_every_s": ("burst_every_s", 3600.0),
+                "zenoh_burst_min_s": ("burst_min_s", 60.0), "zenoh_burst_max_s": ("burst_max_s", 60.0)}
 
 
 def _ids(value: Any, n: int, key: str, where: str) -> tuple[int, ...] | None:
@@ -169,7 +179,7 @@ def parse_fault_plan(data: dict[str, Any], n_vehicles: int, where: str = "faults
         if action not in ACTIONS:
             raise FaultFileError(f"{loc}: action must be one of {', '.join(ACTIONS)}, got {action!r}")
         allowed = {"t_flock", "agents", "action"} | (
-            {"zenoh_loss", "zenoh_delay_s"} if action == "zenoh" else
+            {"zenoh_loss", "zenoh_delay_s", *_ZENOH_EXTRA} if action == "zenoh" else
             {"groups"} if action == "partition" else set())
         extra = set(ev) - allowed
         if extra:
@@ -179,8 +189,12 @@ def parse_fault_plan(data: dict[str, Any], n_vehicles: int, where: str = "faults
             raise FaultFileError(f"{loc}: t_flock (s since the flocking epoch) is required")
         extra_fields: dict[str, Any] = {}
         if action == "zenoh":
-            if "zenoh_loss" not in ev and "zenoh_delay_s" not in ev:
-                raise FaultFileError(f"{loc}: action 'zenoh' needs zenoh_loss and/or zenoh_delay_s")
+            if not {"zenoh_loss", "zenoh_delay_s", *_ZENOH_EXTRA} & set(ev):
+                raise FaultFileError(f"{loc}: action 'zenoh' needs zenoh_loss, zenoh_delay_s, zenoh_jitter_s "
+                                     "and/or zenoh_burst_*")
+            extra_fields["zenoh_extra"] = tuple(
+                (key, _bounded(ev[name], name, 0.0, hi, loc)) for name, (key, hi) in _ZENOH_EXTRA.items()
+                if name in ev)
             if "zenoh_loss" in ev:
                 extra_fields["zenoh_loss"] = _bounded(ev["zenoh_loss"], "zenoh_loss", 0.0, 1.0, loc)
             if "zenoh_delay_s" in ev:

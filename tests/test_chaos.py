@@ -115,6 +115,40 @@ def test_faulty_inbox_loss_is_seeded_and_near_its_rate():
     assert got[-1] == ("now", None, None)
 
 
+def test_faulty_inbox_jitter_and_stalls():
+    """Jitter: each payload a further uniform(0, jitter) late. A stall every 4 s for 0.5-1.5 s:
+    what arrives meanwhile waits until the stall ends, then all of it is delivered at once."""
+    now = [0.0]
+    later: list[float] = []
+    box = FaultyInbox(lambda *a: None, lambda k, r: None, lambda d, fn, *a: later.append(now[0] + d),
+                      seed=2, now=lambda: now[0])
+    box.faults = BusFaults(delay_s=0.1, jitter_s=0.2)
+    for _ in range(500):
+        box("k", None, None)
+    assert 0.1 <= min(later) < 0.11 and 0.29 < max(later) <= 0.3
+    later.clear()
+    box.faults = BusFaults(delay_s=0.1, burst_every_s=4.0, burst_min_s=0.5, burst_max_s=1.5)
+    for k in range(1200):  # 12 s at 100 payloads/s
+        now[0] = k * 0.01
+        box("k", None, None)
+    due = np.array(later)
+    sent = np.arange(1200) * 0.01
+    held = due - sent > 0.1 + 1e-9
+    assert 100 < int(held.sum()) <= box.withheld < 500  # 2-3 stalls of 0.5-1.5 s in 12 s
+    for start in (4.0, 8.0):  # each stall: everything held is delivered at the same instant
+        in_stall = held & (sent >= start) & (sent < start + 2.0)
+        assert len(set(np.round(due[in_stall], 9))) == 1 and 0.5 <= due[in_stall][0] - start <= 1.5
+    with pytest.raises(ConfigError):
+        BusFaults(burst_every_s=1.0, burst_max_s=2.0)  # a stall longer than its period
+    assert BusFaults.from_dict(BusFaults(jitter_s=0.2, burst_every_s=4.0, burst_max_s=1.0).as_dict()) \
+        == BusFaults(jitter_s=0.2, burst_every_s=4.0, burst_max_s=1.0)
+    plan = parse_fault_plan({"agent_event": [{"t_flock": 0.0, "action": "zenoh", "zenoh_jitter_s": 0.2,
+                                              "zenoh_burst_every_s": 4.0, "zenoh_burst_max_s": 1.5}]}, 3)
+    assert plan.agent_events[0].zenoh_extra == (("jitter_s", 0.2), ("burst_every_s", 4.0), ("burst_max_s", 1.5))
+    with pytest.raises(FaultFileError):
+        parse_fault_plan({"agent_event": [{"t_flock": 0.0, "action": "zenoh", "zenoh_jitter_s": 11.0}]}, 3)
+
+
 async def test_partition_blocks_the_other_group_on_a_real_bus():
     codec = Codec("alpha", DATUM.tag, 3)
     hub = MemoryHub()
@@ -122,7 +156,7 @@ async def test_partition_blocks_the_other_group_on_a_real_bus():
         a.set_faults(BusFaults(blocked=frozenset({2})))
 
         def state(i, seq):
-            return AgentState(agent_id=i, seq=seq, t_s=100.0, pos_enu_m=(1.0, 2.0, 10.0),
+            return AgentState(agent_id=i, seq=seq, t_s=100.0 + 0.05 * seq, pos_enu_m=(1.0, 2.0, 10.0),
                               lifecycle=Lifecycle.FLOCKING)
 
         for k in range(5):

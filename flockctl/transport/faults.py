@@ -1,9 +1,10 @@
-"""Faults of a bus's receive path: loss, delay and a partition, as one wrapper (chaos tests).
+"""Faults of a bus's receive path: loss, delay, jitter, stalls and a partition, as one wrapper.
 
 :class:`BusFaults` is what is applied; :class:`FaultyInbox` wraps a bus's delivery of received
 payloads (``deliver(key, kind, result)``, the loop thread's ``_handle_decoded``): a payload is
 dropped with probability ``loss``, dropped if it comes from an agent id outside the bus's
-partition group (``blocked``), else delivered after ``delay_s``. There is no second code path:
+partition group (``blocked``), else delivered after ``delay_s`` plus a uniform jitter, or when
+the current stall (a burst) ends. There is no second code path:
 a healthy :class:`BusFaults` delivers at once, and the wrapper is the same object either way.
 
 Only what the bus *receives* is affected (every hop of a swarm's traffic enters one bus, so a
@@ -39,39 +40,61 @@ class BusFaults:
         delay_s: constant delay of every received payload, 0-10 s.
         blocked: agent ids whose payloads (states, p(0)) are dropped: the other side of a
             partition.
+        jitter_s: each payload delayed a further uniform(0, jitter_s), 0-10 s (payloads may
+            then arrive out of order, as on a radio mesh).
+        burst_every_s / burst_min_s / burst_max_s: every ``burst_every_s`` (0: never) the
+            path stalls for uniform(min, max) s: everything received meanwhile is withheld,
+            then delivered at once when the stall ends.
     """
 
     loss: float = 0.0
     delay_s: float = 0.0
     blocked: frozenset[int] = frozenset()
+    jitter_s: float = 0.0
+    burst_every_s: float = 0.0
+    burst_min_s: float = 0.0
+    burst_max_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for name, hi in (("loss", 1.0), ("delay_s", 10.0)):
+        for name, hi in (("loss", 1.0), ("delay_s", 10.0), ("jitter_s", 10.0), ("burst_every_s", 3600.0),
+                         ("burst_min_s", 60.0), ("burst_max_s", 60.0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or not 0.0 <= v <= hi:
                 raise ConfigError(f"must be a number in [0, {hi:g}], got {v!r}", key=name)
+        if self.burst_every_s and not 0.0 < self.burst_max_s < self.burst_every_s:
+            raise ConfigError("a burst lasts (0, burst_every_s) s: give burst_max_s", key="burst_max_s")
+        if self.burst_min_s > self.burst_max_s:
+            raise ConfigError("burst_min_s must not exceed burst_max_s", key="burst_min_s")
 
     @property
     def healthy(self) -> bool:
-        return self.loss == 0.0 and self.delay_s == 0.0 and not self.blocked
+        return (self.loss == 0.0 and self.delay_s == 0.0 and not self.blocked and self.jitter_s == 0.0
+                and self.burst_every_s == 0.0)
+
+    _KEYS = ("loss", "delay_s", "blocked", "jitter_s", "burst_every_s", "burst_min_s", "burst_max_s")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "bus faults") -> "BusFaults":
-        extra = set(d) - {"loss", "delay_s", "blocked"}
+        extra = set(d) - set(cls._KEYS)
         if extra:
-            raise ConfigError(f"{where}: unknown keys {sorted(extra)} (expected loss, delay_s, blocked)")
+            raise ConfigError(f"{where}: unknown keys {sorted(extra)} (expected {', '.join(cls._KEYS)})")
         blocked = d.get("blocked", [])
         if not isinstance(blocked, list) or not all(
                 isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in blocked):
             raise ConfigError(f"{where}: blocked must be a list of agent ids, got {blocked!r}")
         try:
-            return cls(float(d.get("loss", 0.0)), float(d.get("delay_s", 0.0)), frozenset(blocked))
+            nums = {k: float(d.get(k, 0.0)) for k in cls._KEYS if k != "blocked"}
+            return cls(blocked=frozenset(blocked), **nums)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{where}: {exc}") from None
 
     def as_dict(self) -> dict[str, Any]:
-        return {"loss": self.loss, "delay_s": self.delay_s, "blocked": sorted(self.blocked)}
+        out: dict[str, Any] = {"loss": self.loss, "delay_s": self.delay_s, "blocked": sorted(self.blocked)}
+        for k in ("jitter_s", "burst_every_s", "burst_min_s", "burst_max_s"):
+            if getattr(self, k):
+                out[k] = getattr(self, k)
+        return out
 
 
 def load_bus_faults(path: str | Path) -> BusFaults:
@@ -101,17 +124,31 @@ class FaultyInbox:
     """
 
     def __init__(self, deliver: Callable[..., None], source_of: Callable[[str, Any], int | None],
-                 call_later: Callable[..., Any], seed: int = 0):
+                 call_later: Callable[..., Any], seed: int = 0,
+                 now: Callable[[], float] | None = None):
         self.deliver = deliver
         self.source_of = source_of
         self.call_later = call_later
-        self.faults = BusFaults()
+        self.now = now
+        self._faults = BusFaults()
         self.rng = random.Random(seed)
         self.dropped = 0
         self.blocked = 0
+        self.withheld = 0  # payloads held back by a stall (delivered when it ended)
+        self._next_burst: float | None = None
+        self._burst_until = -math.inf
+
+    @property
+    def faults(self) -> BusFaults:
+        return self._faults
+
+    @faults.setter
+    def faults(self, f: BusFaults) -> None:
+        self._faults = f
+        self._next_burst, self._burst_until = None, -math.inf  # stalls counted from now
 
     def __call__(self, key: str, kind: Any, result: Any) -> None:
-        f = self.faults
+        f = self._faults
         if f.healthy:
             self.deliver(key, kind, result)
             return
@@ -123,7 +160,18 @@ class FaultyInbox:
         if f.loss > 0.0 and self.rng.random() < f.loss:
             self.dropped += 1
             return
-        if f.delay_s > 0.0:
-            self.call_later(f.delay_s, self.deliver, key, kind, result)
+        delay = f.delay_s + (self.rng.uniform(0.0, f.jitter_s) if f.jitter_s > 0.0 else 0.0)
+        if f.burst_every_s > 0.0 and self.now is not None:
+            now = self.now()
+            if self._next_burst is None:
+                self._next_burst = now + f.burst_every_s
+            while now >= self._next_burst:
+                self._burst_until = self._next_burst + self.rng.uniform(f.burst_min_s, f.burst_max_s)
+                self._next_burst += f.burst_every_s
+            if now < self._burst_until:
+                self.withheld += 1
+                delay = max(delay, self._burst_until - now)
+        if delay > 0.0:
+            self.call_later(delay, self.deliver, key, kind, result)
         else:
             self.deliver(key, kind, result)
