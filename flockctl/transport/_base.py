@@ -682,10 +682,7 @@ class BusBase:
                         except PayloadError:
                             slow(key, data)  # a bad key: the checking path says so
                             continue
-                    kind = parsed[0]
-                    self._invalid[kind] += 1
-                    self._rejected["auth"] = self._rejected.get("auth", 0) + 1
-                    self._rlog.warning(f"auth-{kind.name}", "REJECTED %s on %s: %s", kind.name.lower(), key, why)
+                    self._refused_auth(parsed[0], key, why)
                     continue
             if (fast and parsed is not None and parsed[0] is STATE and type(data) is bytes
                     and 3 <= len(data) <= MAX_RAW_BYTES and not data[2] & _AUTH_FLAG):
@@ -747,6 +744,12 @@ class BusBase:
         self._faulty.faults = faults
         logger.warning("bus faults now %s", faults.as_dict())
 
+    def _refused_auth(self, kind: MessageKind, key: str, why: object) -> None:
+        """A payload refused by authentication: counted (invalid, and rejected "auth"), logged."""
+        self._invalid[kind] += 1
+        self._rejected["auth"] = self._rejected.get("auth", 0) + 1
+        self._rlog.warning(f"auth-{kind.name}", "REJECTED %s on %s: %s", kind.name.lower(), key, why)
+
     def _handle_decoded(self, key: str, kind: MessageKind | None, result: _Rx | PayloadError) -> None:
         """Loop thread: through the fault wrapper if one is set, then :meth:`_deliver_decoded`."""
         if self._faulty is not None:
@@ -763,11 +766,10 @@ class BusBase:
                 # Not a data key (e.g. flock/<swarm>/foo): nothing of ours, not counted.
                 logger.debug("ignored key %s: %s", key, result)
                 return
-            self._invalid[kind] += 1
             if getattr(result, "auth", False):
-                self._rejected["auth"] = self._rejected.get("auth", 0) + 1
-                self._rlog.warning(f"auth-{kind.name}", "REJECTED %s on %s: %s", kind.name.lower(), key, result)
+                self._refused_auth(kind, key, result)
                 return
+            self._invalid[kind] += 1
             if isinstance(result, DatumMismatch):
                 self._datum_mismatch += 1
                 self._rlog.warning(
