@@ -254,13 +254,14 @@ class StateGate:
                 return f"neighbour table full ({lim.max_neighbors} ids)"
             self._slots[st.agent_id] = _Slot(st.seq, st.t_s, st.pos_enu_m, now_s, credit0)
             return None
-        if st.t_s <= slot.t_s:
-            # Not measured after the held state: a replay or a duplicate, whatever its sequence
-            # number says. It never counts towards re-synchronising the slot, so a recorded
-            # stream replayed at any rate cannot take it over (the time stamp is under the MAC
-            # with security on).
-            return "not newer than the held state (a replay?)"
         gap = (st.seq - slot.seq) & _U32
+        if st.t_s < slot.t_s or (st.t_s == slot.t_s and not 0 < gap <= lim.max_seq_gap):
+            # Measured before the held state (or at the same instant and not a later publish of
+            # it: an agent re-publishes a measurement with its new lifecycle): a replay or a
+            # duplicate, whatever its sequence number says. It never counts towards
+            # re-synchronising the slot, so a recorded stream replayed at any rate cannot take
+            # it over (the time stamp is under the MAC with security on).
+            return "not newer than the held state (a replay?)"
         if gap == 0 or gap > lim.max_seq_gap:
             slot.contested += 1
             if slot.contested >= lim.contest_limit:
