@@ -188,7 +188,7 @@ class GroundStation:
     # ---------------------------------------------------------------- commands
     def command(self, kind: CommandKind, targets: list[int] | None = None,
                 velocity: tuple[float, float] | None = None, client_id: str | None = None) -> CommandRecord:
-        """Send a command now (and resend it twice); returns its record (id, acks).
+        """Send a command now (re-sent until every target acknowledged it); returns its record.
 
         A repeated ``client_id`` resends the same wire commands (same ids: the agents do not act
         twice) and returns the first record."""
