@@ -119,6 +119,8 @@ def _gate_reason(why: str) -> str:
         return "full"
     if why.startswith("moved"):
         return "speed"
+    if why.startswith("measured before"):
+        return "stale"
     return "replay" if why.startswith("not newer") else "sequence"
 
 
@@ -584,8 +586,12 @@ class BusBase:
             )
 
     def _reject(self, kind: str, reason: str, detail: str) -> None:
-        """Count and log (rate-limited) a payload refused after decoding."""
+        """Count and log (rate-limited) a payload refused after decoding; a "stale" one (older
+        than what the bus holds, from a genuine sender's crossing publishes) is counted only."""
         self._rejected[reason] = self._rejected.get(reason, 0) + 1
+        if reason == "stale":
+            logger.debug("refused %s: %s", kind, detail)
+            return
         self._rlog.warning(f"reject-{reason}", "REJECTED %s (%s): %s", kind, reason, detail)
 
     # ------------------------------------------------------------------ receive path

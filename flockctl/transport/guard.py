@@ -261,6 +261,10 @@ class StateGate:
             # duplicate, whatever its sequence number says. It never counts towards
             # re-synchronising the slot, so a recorded stream replayed at any rate cannot take
             # it over (the time stamp is under the MAC with security on).
+            if st.t_s < slot.t_s and 0 < gap <= lim.max_seq_gap:
+                # a later publish of an older measurement (the sender's publishers crossed):
+                # the held state is the newer one; refused, not a replay
+                return "measured before the held state (out of order)"
             return "not newer than the held state (a replay?)"
         if gap == 0 or gap > lim.max_seq_gap:
             slot.contested += 1
