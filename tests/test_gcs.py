@@ -38,9 +38,12 @@ def test_gcs_commands_and_status():
             assert "agent   5" in out and "FLOCKING" in out
             got: list[Command] = []
             for action, extra in (("hold", []), ("migrate", ["1,0.5"]), ("goto", ["60,-5"]), ("station", []),
-                                  ("land", ["--target", "5"]), ("kill", ["--target", "6"])):
+                                  ("land", ["--target", "5"])):
                 rc, out = await gcs(action, *extra, *client)
-                assert rc == 0, out
+                assert rc == 0 and "acknowledged by 1 agent(s) [5]" in out, out  # agent 5's bus acked it
+            # no agent 6: re-sent for 5 s, then exit 1 naming who never acknowledged
+            rc, out = await gcs("kill", "--target", "6", *client)
+            assert rc == 1 and "no acknowledgement from [6]" in out, out
             async with asyncio.timeout(10):
                 while len(got) < 5:
                     ev = await bus.next_event()
@@ -58,7 +61,7 @@ def test_gcs_commands_and_status():
     assert got[1].vel_enu_m_s[:2] == (1.0, 0.5)
     assert got[2].goal_enu_m[:2] == (60.0, -5.0) and got[2].vel_enu_m_s is None
     assert got[3].vel_enu_m_s == (0.0, 0.0, 0.0)  # station: the frame ramps to rest
-    # the KILL for agent 6 never reached agent 5; the 3 resends of each command were de-duplicated
+    # the KILL for agent 6 never reached agent 5; the re-sends of each command were de-duplicated
 
 
 def test_gcs_bad_input_is_a_clear_error():
