@@ -156,6 +156,7 @@ class Agent:
         self._stale_since: float | None = None  # flocking without any neighbour since
         self._had_neighbours = False
         self._brake_point: np.ndarray | None = None  # braking here for a flock loss (orphans.py)
+        self._stop_point: np.ndarray | None = None  # the guard stopped us here (safety.check)
         self._joined = False  # a late joiner has met the flock (join transit off)
         self._lost_from, self._lost_since = State.FLOCKING, 0.0  # LINK_LOST: entered from, at
         self._next_try_m = -math.inf  # LANDING / RTL: when to send the command again
@@ -748,7 +749,13 @@ class Agent:
                                self.cfg.safety, fix_age_s=fix_age, fix_timeout_s=a.fix_timeout_s,
                                fix_lost_hold_s=a.fix_lost_hold_s, check_altitude=flocking,
                                obstacle_pos_enu_m=obst.pos_m, obstacle_radius_m=obst.radius_m,
-                               nbr_age_s=nbrs.pos_age_s, nbr_vel_enu_m_s=nbrs.vel_m_s)
+                               nbr_age_s=nbrs.pos_age_s, nbr_vel_enu_m_s=nbrs.vel_m_s,
+                               hold_enu_m=self._stop_point, hold_gain_s=a.hover_gain_s)
+        # the point a guard's stop holds, from its first tick until the guard lets go
+        if not verdict.stopped:
+            self._stop_point = None
+        elif self._stop_point is None and pos is not None:
+            self._stop_point = pos.copy()
         self._row.setdefault("flags", []).extend(verdict.reasons)
         self._row.update(action=verdict.action.value, nbrs=nbrs, n_orphans=len(obst))
         if verdict.guard_active:

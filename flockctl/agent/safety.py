@@ -51,6 +51,9 @@ class Verdict:
     guard_active: bool = False
     breach: bool = False
     nearest_m: float = math.inf
+    # the guard dropped the law's command (a breach, or squeezed between rows): the vehicle holds
+    # the point it stopped at (``hold_enu_m`` of the next call) on its own fix
+    stopped: bool = False
 
 
 def _zero() -> np.ndarray:
@@ -73,6 +76,8 @@ def check(
     obstacle_radius_m: np.ndarray | None = None,
     nbr_age_s: np.ndarray | None = None,
     nbr_vel_enu_m_s: np.ndarray | None = None,
+    hold_enu_m: np.ndarray | None = None,
+    hold_gain_s: float = 0.0,
 ) -> Verdict:
     """Bound and guard one velocity command (3,) given own position (3,), neighbours (K, 2|3)
     and obstacles (O, 2|3) with their keep-out radii (O,) m.
@@ -80,10 +85,19 @@ def check(
     ``nbr_age_s`` (K,) s: how old each neighbour's position is (now - min(its stamp, its
     receipt)); NaN counts as ``params.max_position_age_s``. ``nbr_vel_enu_m_s`` (K, 2|3) m/s:
     each neighbour's velocity estimated from its own positions, NaN where unknown. Without
-    ages the positions are taken as current (the guard as before)."""
+    ages the positions are taken as current (the guard as before).
+
+    Where the guard drops the law's command (``Verdict.stopped``), the vehicle does not just
+    command zero velocity: an autopilot holds a zero velocity on its *estimate* of velocity,
+    and a biased estimate drifts the vehicle (PX4 does, by tenths of m/s) with nothing to
+    bring it back. It holds ``hold_enu_m`` (the point where it stopped; the caller keeps it
+    while the verdicts say stopped) at ``hold_gain_s x (hold - own)`` on its own fresh fix,
+    never towards a close row: the component towards any is removed, and squeezed between
+    rows it stops. Without ``hold_enu_m`` (or a zero gain) the stop is a zero velocity."""
     return _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
                   fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
-                  obstacle_pos_enu_m, obstacle_radius_m, nbr_age_s, nbr_vel_enu_m_s)
+                  obstacle_pos_enu_m, obstacle_radius_m, nbr_age_s, nbr_vel_enu_m_s,
+                  hold_enu_m, hold_gain_s)
 
 
 def clip_age_s(age_s: float, params: SafetyParams) -> float:
@@ -184,7 +198,7 @@ def _finite3(v: list[float]) -> bool:
 def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, params,
            fix_age_s, fix_timeout_s, fix_lost_hold_s, check_altitude,
            obstacle_pos_enu_m=None, obstacle_radius_m=None, nbr_age_s=None,
-           nbr_vel_enu_m_s=None) -> Verdict:
+           nbr_vel_enu_m_s=None, hold_enu_m=None, hold_gain_s=0.0) -> Verdict:
     # Plain floats: numpy on 3-vectors costs more than the arithmetic. The operations (and their
     # order) are those of the numpy version before (tests/agent/safety_reference.py), bit for bit.
     cmd, own, prev = _vec3(cmd_enu_m_s), _vec3(own_pos_enu_m), _vec3(prev_cmd_enu_m_s)
@@ -213,7 +227,7 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
     reasons: list[str] = []
     vx, vy, vz = cmd
     # 4. separation guard (horizontal distances; vehicles fly at one altitude), obstacles too
-    guard = breach = False
+    guard = breach = stopped = False
     nearest = math.inf
     # rows to act on: (away x, away y, intrusion to push against, drop the law's command,
     # is an obstacle, breached on the best estimate)
@@ -257,8 +271,8 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
     if close:
         guard = True
         if any(c[3] for c in close):
-            breach = any(c[5] for c in close)
-            vx = vy = 0.0
+            breach, stopped = any(c[5] for c in close), True
+            vx, vy = _hold_xy(hold_enu_m, ox, oy, hold_gain_s, params)
             if any(c[5] and not c[4] for c in close):
                 reasons.append(f"separation breached ({nearest:.2f} m)")
             if any(c[5] and c[4] for c in close):
@@ -275,19 +289,14 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
         # numpy's sum over the rows (its summation order, for the same bits)
         sx, sy = np.array([(c[2] * c[0], c[2] * c[1]) for c in close]).sum(axis=0).tolist()
         vx, vy = vx + params.guard_gain_s * sx, vy + params.guard_gain_s * sy
-        if nbr_age_s is not None:
+        if nbr_age_s is not None or (stopped and hold_enu_m is not None):
             # never towards any close row, the pushes away from the others included (a vehicle
-            # between two neighbours is pushed into neither); passes until none approaches
-            for _ in range(4):
-                moved = False
-                for ux, uy, _, _, _, _ in close:
-                    toward = -(vx * ux + vy * uy)
-                    if toward > 1e-12:
-                        vx, vy, moved = vx + toward * ux, vy + toward * uy, True
-                if not moved:
-                    break
-            else:  # squeezed (rows on opposite sides): stop, which approaches none
-                if any(vx * ux + vy * uy < -1e-12 for ux, uy, _, _, _, _ in close):
+            # between two neighbours is pushed into neither), nor the stop's hold
+            vx, vy = _not_towards(vx, vy, close)
+            if vx is None:  # squeezed (rows on opposite sides): hold, or stop: approach none
+                stopped = True
+                vx, vy = _not_towards(*_hold_xy(hold_enu_m, ox, oy, hold_gain_s, params), close)
+                if vx is None:
                     vx = vy = 0.0
     # 5. soft geofence
     inner = params.geofence_radius_m - params.geofence_margin_m
@@ -311,4 +320,37 @@ def _check(cmd_enu_m_s, own_pos_enu_m, prev_cmd_enu_m_s, nbr_pos_enu_m, dt_s, pa
     if n > step and n > 0.0:
         f = step / n
         vx, vy, vz = _bound(bx + dx * f, by + dy * f, bz + dz * f, params)
-    return Verdict(Action.CONTINUE, np.array((vx, vy, vz)), tuple(reasons), guard, breach, nearest)
+    return Verdict(Action.CONTINUE, np.array((vx, vy, vz)), tuple(reasons), guard, breach, nearest,
+                   stopped)
+
+
+def _not_towards(vx: float, vy: float, close: list) -> tuple:
+    """``(vx, vy)`` less its component towards each close row, in passes until none approaches;
+    ``(None, None)`` where no pass settles (squeezed: rows on opposite sides)."""
+    for _ in range(4):
+        moved = False
+        for ux, uy, _, _, _, _ in close:
+            toward = -(vx * ux + vy * uy)
+            if toward > 1e-12:
+                vx, vy, moved = vx + toward * ux, vy + toward * uy, True
+        if not moved:
+            return vx, vy
+    if any(vx * ux + vy * uy < -1e-12 for ux, uy, _, _, _, _ in close):
+        return None, None
+    return vx, vy
+
+
+def _hold_xy(hold, ox: float, oy: float, gain_s: float, params: SafetyParams) -> tuple[float, float]:
+    """The stop's velocity: back to the hold point on our own fix (m/s), bounded by the speed
+    bound; (0, 0) without a finite hold point or gain."""
+    if hold is None or not gain_s > 0.0:
+        return 0.0, 0.0
+    hx, hy = float(hold[0]), float(hold[1])
+    if not (math.isfinite(hx) and math.isfinite(hy) and math.isfinite(gain_s)):
+        return 0.0, 0.0
+    vx, vy = gain_s * (hx - ox), gain_s * (hy - oy)
+    s = math.hypot(vx, vy)
+    if s > params.max_speed_m_s:
+        f = params.max_speed_m_s / s
+        vx, vy = vx * f, vy * f
+    return vx, vy

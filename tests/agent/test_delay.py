@@ -33,11 +33,15 @@ def _state(i: int, seq: int, t_s: float, pos) -> AgentState:
 
 def closing_pair(age_s: float, *, aged: bool = True, gap_m: float = 6.0, speed_m_s: float = 1.0,
                  burst: tuple[float, float] | None = None, lag_s: float = 0.4,
-                 duration_s: float = 8.0) -> float:
+                 duration_s: float = 8.0, bias_m_s: float = 0.0,
+                 hold_gain_s: float | None = None) -> float:
     """Two vehicles on the x axis, ``gap_m`` apart, each commanded ``speed_m_s`` straight at the
     other; each hears the other's states ``age_s`` late (or, in ``burst`` (start, end), not
     before its end); 20 Hz ticks, a first-order lag vehicle. The smallest true distance (m).
-    ``aged=False``: the guard as before (positions taken as current)."""
+    ``aged=False``: the guard as before (positions taken as current). ``bias_m_s``: each
+    vehicle's velocity estimate is biased, so it flies its setpoint plus ``bias_m_s`` towards the
+    other (PX4's drift on a biased estimate); ``hold_gain_s``: the guard's stop holds its stop
+    point as the runner does (``None``: the stop is a zero velocity)."""
     dt, tick = 0.01, 5
     pos = np.array([[-gap_m / 2, 0.0, 10.0], [gap_m / 2, 0.0, 10.0]])
     vel = np.zeros((2, 3))
@@ -48,6 +52,8 @@ def closing_pair(age_s: float, *, aged: bool = True, gap_m: float = 6.0, speed_m
     queue: list[tuple[float, int, AgentState]] = []  # (deliver at, to, state)
     seq = 0
     closest = math.inf
+    stop: list = [None, None]
+    drift = np.array([[bias_m_s, 0.0, 0.0], [-bias_m_s, 0.0, 0.0]])
     for step in range(int(duration_s / dt)):
         t = step * dt
         mono, wall = 50.0 + t, T_WALL + t
@@ -64,12 +70,18 @@ def closing_pair(age_s: float, *, aged: bool = True, gap_m: float = 6.0, speed_m
             for k in (0, 1):
                 nb = tables[k].arrays(mono, now_wall_s=wall)
                 kw = {"nbr_age_s": nb.pos_age_s, "nbr_vel_enu_m_s": nb.vel_m_s} if aged else {}
+                if hold_gain_s is not None:
+                    kw.update(hold_enu_m=stop[k], hold_gain_s=hold_gain_s)
                 v = safety.check(law[k], pos[k], prev[k], nb.pos3_m, tick * dt, P, **kw)
+                if not v.stopped:
+                    stop[k] = None
+                elif stop[k] is None:
+                    stop[k] = pos[k].copy()
                 assert v.action is safety.Action.CONTINUE
                 assert np.isfinite(v.vel_enu_m_s).all()
                 sp[k] = prev[k] = v.vel_enu_m_s
         vel += (np.array(sp) - vel) * (dt / lag_s)
-        pos += vel * dt
+        pos += (vel + drift) * dt
         closest = min(closest, float(np.linalg.norm(pos[0, :2] - pos[1, :2])))
     return closest
 
@@ -101,6 +113,72 @@ def test_a_burst_withheld_1_5_s_then_delivered_at_once_keeps_0_5_m():
         assert closing_pair(0.05, burst=(start, start + 1.5), gap_m=5.0) >= 0.5, start
     assert min(closing_pair(0.05, burst=(s, s + 1.5), gap_m=5.0, aged=False)
                for s in (0.5, 1.0, 1.5, 2.0, 2.5)) < 0.5
+
+
+def _stopped_drift(hold_gain_s: float | None, *, bias=(0.0, 0.25), age_s: float = 1.4,
+                   duration_s: float = 20.0) -> np.ndarray:
+    """One vehicle 1.5 m from a hovering neighbour heard ``age_s`` late (the guard unsure of the
+    separation: it stops), flying its setpoint plus the drift of a biased velocity estimate
+    (``bias`` m/s); the runner's stop point kept as ``AgentRunner`` keeps it. Its positions (T, 3)."""
+    dt, tick, lag = 0.01, 5, 0.4
+    pos, vel, prev = np.array([0.0, 0.0, 10.0]), np.zeros(3), np.zeros(3)
+    nb, stop, path = np.array([[1.5, 0.0, 10.0]]), None, []
+    for step in range(int(duration_s / dt)):
+        if step % tick == 0:
+            kw = {} if hold_gain_s is None else {"hold_enu_m": stop, "hold_gain_s": hold_gain_s}
+            v = safety.check(np.zeros(3), pos, prev, nb, tick * dt, P, nbr_age_s=np.array([age_s]),
+                             nbr_vel_enu_m_s=np.zeros((1, 3)), **kw)
+            assert v.action is safety.Action.CONTINUE and np.isfinite(v.vel_enu_m_s).all()
+            if not v.stopped:
+                stop = None
+            elif stop is None:
+                stop = pos.copy()
+            prev = v.vel_enu_m_s
+        vel += (prev - vel) * (dt / lag)
+        pos = pos + (vel + np.r_[bias, 0.0]) * dt
+        path.append(pos.copy())
+    return np.array(path)
+
+
+def test_a_stopped_vehicle_holds_its_stop_point_against_a_biased_velocity_estimate():
+    """The guard's stop is not a zero velocity: PX4 holds zero on its velocity estimate, and a
+    biased estimate drifts the vehicle sideways into others (the N = 50 / 1.4 s finding of
+    docs/reliability.md). Held on its own fix the drift stays bounded, about bias / gain."""
+    free = _stopped_drift(None)
+    held = _stopped_drift(0.8)
+    assert abs(free[-1, 1]) > 4.0  # 0.25 m/s for 20 s, with nothing to bring it back
+    # held: a fifth of that sideways (the hold never pulls back towards the neighbour it is
+    # unsure of, so part of the way back is refused and it edges away from that neighbour)
+    assert np.abs(held[:, 1]).max() < 0.8
+    assert np.linalg.norm(held[:, :2] - (1.5, 0.0), axis=1).min() > 1.45
+    still = _stopped_drift(0.8, bias=(0.0, 0.0))
+    assert np.abs(still[:, :2]).max() < 1e-9  # no drift: no motion
+
+
+def test_the_stop_never_holds_towards_a_close_neighbour():
+    """A stop point on the neighbour's side (we were pushed away from it since): the hold's
+    component towards the close row is removed; away from it, it applies."""
+    own, nb = np.array([0.0, 0.0, 10.0]), np.array([[1.0, 0.0, 10.0]])
+    kw = dict(nbr_age_s=np.array([1.4]), nbr_vel_enu_m_s=np.zeros((1, 3)), hold_gain_s=0.8)
+    toward = safety.check(np.zeros(3), own, np.zeros(3), nb, 0.05, P, hold_enu_m=np.array([0.5, 0.3, 10.0]), **kw)
+    assert toward.stopped and toward.vel_enu_m_s[0] <= 1e-12 and toward.vel_enu_m_s[1] > 0
+    away = safety.check(np.zeros(3), own, np.zeros(3), nb, 0.05, P, hold_enu_m=np.array([-0.5, 0.0, 10.0]), **kw)
+    assert away.stopped and away.vel_enu_m_s[0] < 0
+    assert math.hypot(*away.vel_enu_m_s[:2]) <= P.max_speed_m_s
+    # without a hold point (the stop's first tick): as without the hold
+    plain = safety.check(np.zeros(3), own, np.zeros(3), nb, 0.05, P, nbr_age_s=np.array([1.4]),
+                         nbr_vel_enu_m_s=np.zeros((1, 3)))
+    assert safety.check(np.zeros(3), own, np.zeros(3), nb, 0.05, P, **kw).vel_enu_m_s.tobytes() == \
+        plain.vel_enu_m_s.tobytes()
+    far = safety.check(np.zeros(3), own, np.zeros(3), nb + 10, 0.05, P, hold_enu_m=np.array([-0.5, 0, 10.0]), **kw)
+    assert not far.stopped and not far.vel_enu_m_s[:2].any()
+
+
+@pytest.mark.parametrize("age_s", [0.0, 0.6, 1.0, 1.4])
+def test_two_drifting_vehicles_closing_keep_0_5_m_with_the_stop_held(age_s):
+    """Both vehicles' estimates biased 0.25 m/s towards the other (their drift closes the gap),
+    for 20 s: the pair keeps 0.5 m at every age."""
+    assert closing_pair(age_s, bias_m_s=0.25, duration_s=20.0, hold_gain_s=0.8) >= 0.5
 
 
 def test_fresh_positions_leave_the_guard_unchanged():
