@@ -40,6 +40,7 @@ from flockctl.ports import free_tcp_port, free_udp_ports
 from flockctl.sim import SimConfig, SimResult, write_outputs
 from flockctl.sitl.hosting import host_health, plan_hosting
 from flockctl.swarm_events import FaultPlan, HostileSpec, VehicleEvent, load_fault_plan
+from flockctl.transport.faults import BusFaults
 from flockctl.transport import (
     AgentState,
     Command,
@@ -607,12 +608,15 @@ class Swarm:
     def _write_bus_faults(self, i: int) -> None:
         f = self.bus_faults.get(i, {})
         tmp = self._bus_faults_path(i).with_suffix(".tmp")
-        tmp.write_text(json.dumps({"loss": f.get("loss", 0.0), "delay_s": f.get("delay_s", 0.0),
-                                   "blocked": sorted(f.get("blocked", ()))}))
+        # every key BusFaults has (jitter and stalls too: a file of loss and delay only flew the
+        # jitter and burst cases without them)
+        row = {k: f.get(k, 0.0) for k in BusFaults._KEYS if k != "blocked"}
+        tmp.write_text(json.dumps({**row, "blocked": sorted(f.get("blocked", ()))}))
         os.replace(tmp, self._bus_faults_path(i))  # the agent never reads half a file
 
     def set_bus_faults(self, i: int, **changes: Any) -> None:
-        """Change agent i's receive-path faults (loss, delay_s, blocked) and tell it (SIGHUP)."""
+        """Change agent i's receive-path faults (``BusFaults`` keys: loss, delay_s, jitter_s, the
+        stalls, blocked) and tell it (SIGHUP)."""
         self.bus_faults.setdefault(i, {}).update(changes)
         self._write_bus_faults(i)
         p = self.procs.get(i)

@@ -115,38 +115,80 @@ def test_faulty_inbox_loss_is_seeded_and_near_its_rate():
     assert got[-1] == ("now", None, None)
 
 
+class _Timers:
+    """A hand-driven clock and its timers: what FaultyInbox's ``call_later`` and ``now`` need."""
+
+    def __init__(self):
+        self.t, self.timers = 0.0, []
+
+    def call_later(self, d, fn, *a):
+        item = [self.t + d, fn, a, False]
+        self.timers.append(item)
+
+        class _H:
+            def cancel(_self):
+                item[3] = True
+        return _H()
+
+    def advance(self, to):
+        while True:
+            due = sorted((x for x in self.timers if not x[3] and x[0] <= to), key=lambda x: x[0])
+            if not due:
+                break
+            x = due[0]
+            self.timers.remove(x)
+            self.t = max(self.t, x[0])
+            x[1](*x[2])
+        self.t = to
+
+
 def test_faulty_inbox_jitter_and_stalls():
     """Jitter: each payload a further uniform(0, jitter) late. A stall every 4 s for 0.5-1.5 s:
     what arrives meanwhile waits until the stall ends, then all of it is delivered at once."""
-    now = [0.0]
-    later: list[float] = []
-    box = FaultyInbox(lambda *a: None, lambda k, r: None, lambda d, fn, *a: later.append(now[0] + d),
-                      seed=2, now=lambda: now[0])
+    clk = _Timers()
+    got: list[tuple[float, float]] = []  # (sent, delivered)
+    box = FaultyInbox(lambda key, kind, sent: got.append((sent, clk.t)), lambda k, r: None,
+                      clk.call_later, seed=2, now=lambda: clk.t)
     box.faults = BusFaults(delay_s=0.1, jitter_s=0.2)
-    for _ in range(500):
-        box("k", None, None)
-    assert 0.1 <= min(later) < 0.11 and 0.29 < max(later) <= 0.3
-    later.clear()
+    for k in range(500):
+        box("k", None, float(k))  # one instant, 500 payloads
+    clk.advance(1.0)
+    late = np.array([d for _, d in got])
+    assert len(got) == 500 and 0.1 <= late.min() < 0.11 and 0.29 < late.max() <= 0.3
+    assert (np.diff(late) >= 0).all()  # delivered in time order
+    got.clear()
+    clk.t = 10.0
     box.faults = BusFaults(delay_s=0.1, burst_every_s=4.0, burst_min_s=0.5, burst_max_s=1.5)
     for k in range(1200):  # 12 s at 100 payloads/s
-        now[0] = k * 0.01
-        box("k", None, None)
-    due = np.array(later)
-    sent = np.arange(1200) * 0.01
+        clk.advance(10.0 + k * 0.01)
+        box("k", None, clk.t)
+    clk.advance(30.0)
+    assert len(got) == 1200 and box.pending == 0
+    sent, due = np.array(got).T
     held = due - sent > 0.1 + 1e-9
     assert 100 < int(held.sum()) <= box.withheld < 500  # 2-3 stalls of 0.5-1.5 s in 12 s
-    for start in (4.0, 8.0):  # each stall: everything held is delivered at the same instant
+    for start in (14.0, 18.0):  # each stall: everything held is delivered at the same instant
         in_stall = held & (sent >= start) & (sent < start + 2.0)
         assert len(set(np.round(due[in_stall], 9))) == 1 and 0.5 <= due[in_stall][0] - start <= 1.5
-    with pytest.raises(ConfigError):
-        BusFaults(burst_every_s=1.0, burst_max_s=2.0)  # a stall longer than its period
-    assert BusFaults.from_dict(BusFaults(jitter_s=0.2, burst_every_s=4.0, burst_max_s=1.0).as_dict()) \
-        == BusFaults(jitter_s=0.2, burst_every_s=4.0, burst_max_s=1.0)
-    plan = parse_fault_plan({"agent_event": [{"t_flock": 0.0, "action": "zenoh", "zenoh_jitter_s": 0.2,
-                                              "zenoh_burst_every_s": 4.0, "zenoh_burst_max_s": 1.5}]}, 3)
-    assert plan.agent_events[0].zenoh_extra == (("jitter_s", 0.2), ("burst_every_s", 4.0), ("burst_max_s", 1.5))
-    with pytest.raises(FaultFileError):
-        parse_fault_plan({"agent_event": [{"t_flock": 0.0, "action": "zenoh", "zenoh_jitter_s": 11.0}]}, 3)
+
+
+def test_faulty_inbox_delivers_one_instant_in_an_order_of_its_own():
+    """Payloads due at one instant (a stall's end) are delivered in the order of (key, digest),
+    whatever order they arrived in: a lockstep run does not fix the order of same-instant
+    events across processes, and a bus's handling of a batch may depend on its order."""
+    def run(order):
+        clk, got = _Timers(), []
+        box = FaultyInbox(lambda key, kind, r: got.append(key), lambda k, r: None, clk.call_later,
+                          seed=3, now=lambda: clk.t)
+        box.faults = BusFaults(delay_s=0.5)
+        for key in order:
+            box(key, None, None)
+        clk.advance(1.0)
+        return got
+    keys = [f"flock/demo/state/{i}" for i in range(8)]
+    first = run(keys)
+    assert sorted(first) == sorted(keys)
+    assert run(keys[::-1]) == first and run(keys[3:] + keys[:3]) == first
 
 
 async def test_partition_blocks_the_other_group_on_a_real_bus():

@@ -18,9 +18,13 @@ and sends SIGHUP at the times of its ``[[agent_event]]`` tables, docs/reliabilit
 
 from __future__ import annotations
 
+import hashlib
+import heapq
+import itertools
 import json
 import math
 import random
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,7 +124,13 @@ class FaultyInbox:
 
     ``source_of(key, result)`` gives the agent id a payload comes from (None: no agent, e.g. a
     command); ``call_later(delay_s, fn, *args)`` schedules a delayed delivery (the loop's).
-    Randomness: a seeded ``random.Random`` (deterministic for a given sequence of payloads).
+
+    Randomness: each payload's draws (lost? how late?) are a keyed hash of the seed, the key,
+    the payload's bytes and how many times the same bytes came before, not the next numbers of
+    one stream. So a payload's fate does not depend on the order payloads arrive in: two
+    senders publishing at one instant may be heard in either order (a lockstep run's order of
+    same-instant events is not fixed across processes), and the run is still the same. The
+    stalls' lengths come from a stream of their own, drawn in time order.
     """
 
     def __init__(self, deliver: Callable[..., None], source_of: Callable[[str, Any], int | None],
@@ -131,7 +141,13 @@ class FaultyInbox:
         self.call_later = call_later
         self.now = now
         self._faults = BusFaults()
-        self.rng = random.Random(seed)
+        self.seed = seed
+        self.rng = random.Random(seed)  # the stalls' lengths (in time order)
+        self._seen: dict[bytes, int] = {}  # digest -> times seen (bounded: the oldest forgotten)
+        self._pending: list[tuple] = []  # (due, key, digest, n, kind, result): a heap
+        self._order = itertools.count()
+        self._timer: Any = None
+        self._timer_due: float | None = None
         self.dropped = 0
         self.blocked = 0
         self.withheld = 0  # payloads held back by a stall (delivered when it ended)
@@ -157,10 +173,12 @@ class FaultyInbox:
             if src is not None and src in f.blocked:
                 self.blocked += 1
                 return
-        if f.loss > 0.0 and self.rng.random() < f.loss:
+        h = self._digest(key, result)
+        u_loss, u_jitter = self._draws(h)
+        if f.loss > 0.0 and u_loss < f.loss:
             self.dropped += 1
             return
-        delay = f.delay_s + (self.rng.uniform(0.0, f.jitter_s) if f.jitter_s > 0.0 else 0.0)
+        delay = f.delay_s + (u_jitter * f.jitter_s if f.jitter_s > 0.0 else 0.0)
         if f.burst_every_s > 0.0 and self.now is not None:
             now = self.now()
             if self._next_burst is None:
@@ -171,7 +189,58 @@ class FaultyInbox:
             if now < self._burst_until:
                 self.withheld += 1
                 delay = max(delay, self._burst_until - now)
-        if delay > 0.0:
+        if delay <= 0.0:
+            self.deliver(key, kind, result)
+        elif self.now is None:
             self.call_later(delay, self.deliver, key, kind, result)
         else:
+            self._hold(self.now() + delay, key, h, kind, result)
+
+    def _hold(self, due: float, key: str, h: bytes, kind: Any, result: Any) -> None:
+        """Deliver at ``due``. Payloads due at one instant (a stall's end, one constant delay) go
+        in the order (due, key, digest), not in the order they came: one timer for the earliest."""
+        heapq.heappush(self._pending, (due, key, h, next(self._order), kind, result))
+        if self._timer_due is None or due < self._timer_due:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer_due = due
+            self._timer = self.call_later(max(due - self.now(), 0.0), self._release)
+
+    def _release(self) -> None:
+        self._timer = self._timer_due = None
+        now = self.now()
+        while self._pending and self._pending[0][0] <= now + 1e-7:
+            _, key, _, _, kind, result = heapq.heappop(self._pending)
             self.deliver(key, kind, result)
+        if self._pending:
+            due = self._pending[0][0]
+            self._timer_due = due
+            self._timer = self.call_later(max(due - now, 0.0), self._release)
+
+    @property
+    def pending(self) -> int:
+        """Payloads held back, not delivered yet."""
+        return len(self._pending)
+
+    _SEEN_CAP = 8192
+
+    def _digest(self, key: str, result: Any) -> bytes:
+        """A payload's identity: a keyed hash of (seed, key, bytes, how many times the same came
+        before); its draws and its place among payloads due at one instant."""
+        raw = getattr(result, "raw", None)
+        body = bytes(raw) if raw is not None else repr(result).encode()
+        h = hashlib.blake2b(key.encode() + b"\0" + body, digest_size=16,
+                            key=struct.pack("<q", self.seed)).digest()
+        n = self._seen.pop(h, 0)
+        self._seen[h] = n + 1
+        if len(self._seen) > self._SEEN_CAP:
+            del self._seen[next(iter(self._seen))]
+        if n:
+            h = hashlib.blake2b(struct.pack("<q", n), digest_size=16, key=h).digest()
+        return h
+
+    @staticmethod
+    def _draws(h: bytes) -> tuple[float, float]:
+        """Two uniforms in [0, 1) from a payload's digest (loss, jitter)."""
+        a, b = struct.unpack("<QQ", h)
+        return a / 2.0**64, b / 2.0**64

@@ -116,6 +116,32 @@ def test_the_same_seed_flies_the_same_run_byte_for_byte(tmp_path):
     assert digests[2][0] != digests[0][0] and digests[2][1] != digests[0][1]
 
 
+def test_late_jittered_and_stalled_states_fly_the_same_run_in_two_processes(tmp_path):
+    """Every state late, jittered and stalled (a burst), in two processes whose string hashing
+    differs (PYTHONHASHSEED: what orders same-instant events differently from one process to
+    the next): byte-identical outputs. The faults reach the agents whole (jitter and stalls
+    too, not only the delay)."""
+    import json
+    import os
+
+    faults = tmp_path / "faults.toml"
+    faults.write_text('[[agent_event]]\nt_flock = 0.0\nagents = "all"\naction = "zenoh"\n'
+                      "zenoh_delay_s = 0.1\nzenoh_jitter_s = 0.2\nzenoh_burst_every_s = 4.0\n"
+                      "zenoh_burst_min_s = 0.5\nzenoh_burst_max_s = 1.5\n")
+    digests = []
+    for hash_seed in ("1", "2"):
+        out = tmp_path / f"run{hash_seed}"
+        proc = subprocess.run([sys.executable, "-m", "flockctl", "swarm", "--lockstep", "--vehicles", "8",
+                               "--duration", "6", "--no-plots", "--no-record", "--faults", str(faults), "--out", str(out)],
+                              capture_output=True, text=True, timeout=240, check=False,
+                              env={**os.environ, "PYTHONHASHSEED": hash_seed})
+        assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
+        applied = json.loads((out / "state" / "bus_faults_0.json").read_text())
+        assert applied["jitter_s"] == 0.2 and applied["burst_every_s"] == 4.0 and applied["delay_s"] == 0.1
+        digests.append((_digest(out / "trajectory.npz"), _digest(out / "metrics.csv")))
+    assert digests[0] == digests[1]
+
+
 def test_agent_logs_are_theirs_and_stamped_on_the_virtual_clock(tmp_path):
     opts = SwarmOptions(vehicles=2, duration_s=5.0, out_dir=tmp_path, plots=False, lockstep=True)
 
