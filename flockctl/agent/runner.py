@@ -83,6 +83,8 @@ class ExitCode(enum.IntEnum):
 
 
 S = State
+#: transitions in a row without the control period passing (then one period: _tick)
+_MAX_UNPACED_EVENTS = 4
 #: the exit code of each terminal state
 EXIT_CODES = {S.LANDED: ExitCode.LANDED, S.KILLED: ExitCode.KILLED, S.LOST: ExitCode.LINK_LOST,
               S.FAULT: ExitCode.FAULT}
@@ -156,6 +158,7 @@ class Agent:
         self._stale_since: float | None = None  # flocking without any neighbour since
         self._had_neighbours = False
         self._brake_point: np.ndarray | None = None  # braking here for a flock loss (orphans.py)
+        self._unpaced = 0  # transitions since the last paced tick
         self._stop_point: np.ndarray | None = None  # the guard stopped us here (safety.check)
         self._joined = False  # a late joiner has met the flock (join transit off)
         self._lost_from, self._lost_since = State.FLOCKING, 0.0  # LINK_LOST: entered from, at
@@ -484,8 +487,13 @@ class Agent:
             self.counters["overruns"] += 1
             self._next_tick_m = self.clock.monotonic()
             delay = 0.0
-        if event is None:
-            await asyncio.sleep(max(delay, 0.0))
+        # A transition runs the next state's tick at once (a prompt reaction), but never more
+        # than a few in a row without the clock moving: two rules that disagree about one
+        # reading would otherwise flap between two states forever at one instant.
+        self._unpaced = self._unpaced + 1 if event is not None else 0
+        if event is None or self._unpaced > _MAX_UNPACED_EVENTS:
+            self._unpaced = 0
+            await asyncio.sleep(max(delay, 0.0) if event is None else period)
         return event
 
     # ------------------------------------------------------------------ one-step states
@@ -811,7 +819,9 @@ class Agent:
         now = self.clock.monotonic()
         # Back: a HEARTBEAT within 2 s (two 1 Hz beats) and a fresh fix (the loss may have been
         # declared on a silent link before link_timeout_s, by the fix).
-        if tel.heartbeat_age_s < 2.0 and self._fix_age_s() <= a.fix_timeout_s:
+        # (younger than link_timeout_s too: a link declared lost at 1.5 s must hear a new beat,
+        # not be "back" at 1.7 s and lost again at the next tick)
+        if tel.heartbeat_age_s < min(2.0, a.link_timeout_s) and self._fix_age_s() <= a.fix_timeout_s:
             log.warning("agent %d: autopilot link back after %.1f s", self.id, now - self._lost_since)
             self._update_own()
             if self._lost_from is S.HOLD:

@@ -28,6 +28,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "autopilot"))
 from test_contract import FAST_PX4, KINDS, free_udp_ports  # noqa: E402
 
+from flockctl import clock as _clock  # noqa: E402
 from flockctl.agent.config import load_agent_config  # noqa: E402
 from flockctl.agent.lifecycle import (  # noqa: E402
     TERMINAL,
@@ -181,7 +182,7 @@ class Flight:
         await self.command(CommandKind.START, S.READY, 60.0)
 
     def epoch(self, delay_s: float = 0.5) -> StartEpoch:
-        ep = StartEpoch(epoch_id=1, t0_unix_s=time.time() + delay_s)
+        ep = StartEpoch(epoch_id=1, t0_unix_s=_clock.now() + delay_s)
         self.gcs.publish_start(ep)
         return ep
 
@@ -471,14 +472,11 @@ SCENARIOS = (operator_path, link_path, hold_link_path, kill_path, hold_exits_pat
              refusal_path, ready_exits_path)
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(420)
-@pytest.mark.parametrize("kind", KINDS)
-async def test_walk_every_transition(tmp_path, kind, caplog):
+async def _walk(tmp_path: Path, kind: str) -> list:
+    """Every scenario at once, one vehicle each, on one SimBridge; the vehicles walked."""
     from sim_bridge.bridge import SimBridge
     from sim_bridge.config import BridgeConfig
 
-    caplog.set_level(logging.INFO)
     n = len(SCENARIOS)
     base = free_udp_ports(n)
     cfg = BridgeConfig(vehicles=n, base_port=base, api_bind_base=0, gcs_port=0, seed=3,
@@ -489,15 +487,40 @@ async def test_walk_every_transition(tmp_path, kind, caplog):
         vehicles = [Vehicle(walk, k) for k in range(n)]
         results = await asyncio.gather(*(_run(sc, v) for sc, v in zip(SCENARIOS, vehicles, strict=True)))
     failed = [r for r in results if r is not None]
+    assert not failed, failed
+    return vehicles
+
+
+def _check_walk(vehicles: list, caplog) -> None:
     walked = {t for v in vehicles for a in v.agents for t in a.transitions}
     missing = sorted(f"{s.name} -{e.name}-> {t.name}" for s, e, t in set(edges()) - walked)
-    assert not failed, failed
     assert not missing, missing
     msgs = [r.getMessage() for r in caplog.records]
     # operator HOLD / RESUME never reads as "the vehicle left OFFBOARD" (only the pilot's modes)
     left = [m for m in msgs if "agent 0: vehicle left OFFBOARD" in m]
     assert len(left) == 2, left
     assert math.isfinite(np.sum([len(v.agents) for v in vehicles]))
+
+
+@pytest.mark.timeout(300)
+def test_walk_every_transition_on_the_lockstep_clock(tmp_path, caplog):
+    """The walk of every transition with the pymavlink adapter, sim_bridge and the agents on one
+    virtual clock (flockctl/sitl/lockstep.py: MAVLink bytes in process, the stalls and time-outs
+    of the scenarios on that clock): the same assertions as in real time, in a few seconds."""
+    from flockctl.sitl import lockstep
+
+    caplog.set_level(logging.INFO)
+    _check_walk(lockstep.run(_walk(tmp_path, "pymavlink")), caplog)
+
+
+@pytest.mark.realtime
+@pytest.mark.timeout(420)
+@pytest.mark.parametrize("kind", ["mavsdk"])
+async def test_walk_every_transition(tmp_path, kind, caplog):
+    """The same walk in real time over real UDP, with the MAVSDK adapter (its own threads: it
+    has no virtual clock)."""
+    caplog.set_level(logging.INFO)
+    _check_walk(await _walk(tmp_path, kind), caplog)
 
 
 def test_docs_state_diagram_is_the_table():
