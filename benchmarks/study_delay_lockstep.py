@@ -13,9 +13,8 @@ transport/faults.py): every state, p(0) and command delivered late to every agen
 
 Still (station) and migrating at 1 m/s east (``migrate 1,0`` at t0). Figures from the ground
 truth while flocking (the vehicles' simulated positions, not what the agents believed): the
-closest 3D pair, pairs under 0.5 m, the mean velocity dispersion over the last quarter, the
-centroid's travel. Not yet the same twice: a lockstep run with receive-path delays differs
-from one process to the next (a run without faults is byte-identical; docs/reliability.md).
+closest pair (2D while flocking; 3D over the whole flight), pairs under 0.5 m, the mean velocity
+dispersion over the last quarter, the centroid's travel. The same run twice, in any process (tests/sitl/test_lockstep.py).
 
     python benchmarks/study_delay_lockstep.py                        # N = 10, 30 s each
     python benchmarks/study_delay_lockstep.py --n 50 --duration 20   # N = 50
