@@ -27,3 +27,35 @@ def px4_build():
         return Px4Build.from_env()
     except ConfigError as exc:
         pytest.skip(f"real PX4 SITL not available: {exc}")
+
+
+# ---------------------------------------------------------------- the lockstep clock for tests
+#
+# ``@pytest.mark.lockstep`` runs an async test on flockctl's virtual clock (LockstepLoop,
+# flockctl/sitl/lockstep.py): sim_bridge, the links' UDP and the agents as in real time, but the
+# clock jumps to the next timer, so a 20 s flight takes the CPU time it needs and a busy host
+# changes nothing. A parameter marked ``realtime`` (the MAVSDK adapter: its own threads, no
+# virtual clock) stays on the wall clock. pytest-asyncio creates the test's loop from the factory
+# below during the test's setup, after ``pytest_runtest_setup`` has named the test.
+
+_RUNNING: dict[str, pytest.Item] = {}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    _RUNNING["item"] = item
+
+
+def _test_loop():
+    import asyncio
+
+    item = _RUNNING.get("item")
+    if item is not None and item.get_closest_marker("lockstep") and not item.get_closest_marker("realtime"):
+        from flockctl.sitl.lockstep import LockstepLoop
+
+        return LockstepLoop()
+    return asyncio.new_event_loop()
+
+
+def pytest_asyncio_loop_factories(config, item):
+    return {"loop": _test_loop}

@@ -18,7 +18,6 @@ import itertools
 import logging
 import math
 import sys
-import time
 import traceback
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "autopilot"))
-from test_contract import FAST_PX4, KINDS, free_udp_ports  # noqa: E402
+from test_contract import FAST_PX4, free_udp_ports  # noqa: E402
 
 from flockctl import clock as _clock  # noqa: E402
 from flockctl.agent.config import load_agent_config  # noqa: E402

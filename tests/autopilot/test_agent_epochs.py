@@ -11,22 +11,30 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
-import time
 
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from test_contract import FAST_PX4, free_udp_ports
 
+from flockctl import clock as _clock
 from flockctl.agent.config import load_agent_config
 from flockctl.agent.runner import Agent
 from flockctl.autopilot import open_link
 from flockctl.security import Authenticator
-from flockctl.transport import (Codec, Command, CommandKind, InitialPosition, Lifecycle, MemoryBus, MemoryHub,
-                                StartEpoch)
+from flockctl.transport import (
+    Codec,
+    Command,
+    CommandKind,
+    InitialPosition,
+    Lifecycle,
+    MemoryBus,
+    MemoryHub,
+    StartEpoch,
+)
 from sim_bridge.bridge import SimBridge
 from sim_bridge.config import BridgeConfig
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.lockstep]
 
 _ids = itertools.count(1)
 SWARM_KEY = bytes(range(32))
@@ -72,7 +80,7 @@ async def start_to_ready(agent, gcs, run) -> None:
 
 async def fly_epoch_1(agent, gcs, run) -> None:
     await start_to_ready(agent, gcs, run)
-    gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + 0.5))
+    gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=_clock.now() + 0.5))
     await until(lambda: agent.s.lifecycle is Lifecycle.FLOCKING, 5.0)
     await until(lambda: (agent.law.clock.t_s or 0.0) > 3.0, 10.0)
 
@@ -88,12 +96,12 @@ async def test_a_new_epoch_never_freezes_the_law(tmp_path, secure):
     async with agent_on_bus(tmp_path, secure=secure) as (hub, codec, agent, gcs, run):
         await fly_epoch_1(agent, gcs, run)
         if secure:  # a forged epoch (no signature): not believed, the flock flies on
-            hub.put("flock/demo/epoch", codec.encode(StartEpoch(epoch_id=2, t0_unix_s=time.time())))
+            hub.put("flock/demo/epoch", codec.encode(StartEpoch(epoch_id=2, t0_unix_s=_clock.now())))
             await asyncio.sleep(0.3)
             assert agent.s.epoch.epoch_id == 1
             assert agent.bus.counters().rejected["auth"] >= 1
         # the ground station's new epoch, t0 = now: the law restarts at the new t0 and runs
-        gcs.publish_start(StartEpoch(epoch_id=3, t0_unix_s=time.time()))
+        gcs.publish_start(StartEpoch(epoch_id=3, t0_unix_s=_clock.now()))
         await until(lambda: agent.s.epoch.epoch_id == 3, 2.0)
         await asyncio.sleep(0.3)
         assert agent.s.lifecycle is Lifecycle.FLOCKING
@@ -141,14 +149,14 @@ async def test_a_member_slow_to_answer_the_p0_query_never_stops_the_setpoints(tm
                     run = tg.create_task(agent.run())
                     await start_to_ready(agent, gcs, run)
                     await until(lambda: bus.members() == ({2} if neighbour else set()), 10.0)
-                    gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=time.time() + 1.0))
+                    gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=_clock.now() + 1.0))
                     if neighbour:
                         other.publish_initial(InitialPosition(agent_id=2, epoch_id=1,
                                                               pos0_enu_m=(30.0, 30.0, 2.5)))
                     await until(lambda: agent.s.lifecycle is Lifecycle.FLOCKING, 5.0)
-                    ticks0, t_a = agent.counters["ticks"], time.monotonic()
+                    ticks0, t_a = agent.counters["ticks"], _clock.monotonic()
                     await asyncio.sleep(1.5)
-                    rate = (agent.counters["ticks"] - ticks0) / (time.monotonic() - t_a)
+                    rate = (agent.counters["ticks"] - ticks0) / (_clock.monotonic() - t_a)
                     if neighbour:
                         assert 2 in agent.table.pos0 and not held  # nothing missed: nothing asked
                     else:

@@ -21,7 +21,7 @@ from flockctl.transport import Command, CommandKind, Lifecycle, MemoryBus, Memor
 from sim_bridge.bridge import SimBridge
 from sim_bridge.config import BridgeConfig
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.timeout(90), pytest.mark.lockstep]
 
 _ids = itertools.count(1)
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 
 import numpy as np
 import pytest
 
+from flockctl import clock as _clock
 from flockctl.autopilot import (
     ADAPTERS,
     FlightMode,
@@ -27,7 +27,7 @@ from flockctl.ports import free_udp_ports
 from sim_bridge.bridge import SimBridge
 from sim_bridge.config import BridgeConfig
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.lockstep]
 
 TIME_SCALE = 1.0  # real time: PX4's 1 Hz HEARTBEAT paces every confirmation (2.0 saved < 2%)
 FAST_PX4 = {
@@ -178,10 +178,10 @@ async def test_setpoint_staleness_guard_commands_hold(kind):
         await link.start_offboard()
         await fly(link, 2.0, 0.0, 0.0, 1.0)
         assert np.hypot(*bridge.truth().vel_enu_m_s[0, :2]) > 0.8
-        t0 = time.monotonic()
+        t0 = _clock.monotonic()
         # the "agent" goes silent
         await link.wait_for(lambda t: t.mode is FlightMode.HOLD, 5.0)
-        assert time.monotonic() - t0 < 3.0
+        assert _clock.monotonic() - t0 < 3.0
         assert link.stale_events == 1
         assert truth_mode(bridge) is FlightMode.HOLD
         await asyncio.sleep(1.5)
@@ -218,9 +218,9 @@ async def test_link_loss_detected_and_recovered(kind):
     async with vehicle(kind, heartbeat_timeout_s=2.0) as (bridge, link):
         assert link.link_alive
         bridge.set_fault(0, api_cut=True)
-        t0 = time.monotonic()
+        t0 = _clock.monotonic()
         t = await link.wait_for(lambda t: not t.link_alive, 5.0)
-        lost_after = time.monotonic() - t0
+        lost_after = _clock.monotonic() - t0
         timeout_s = 2.0 if kind == "pymavlink" else 3.0  # MAVSDK's own is fixed at 3 s
         assert lost_after < timeout_s + 1.0 + 1.0  # timeout + one HEARTBEAT period + slack
         assert t.heartbeat_age_s >= 1.0 and link.heartbeat_age_s >= 1.0
@@ -308,11 +308,11 @@ async def test_arm_waits_for_px4_prearm_checks(kind):
             await asyncio.sleep(1.5)
             bridge.set_fault(0, prearm_fail="")
 
-        t0 = time.monotonic()
+        t0 = _clock.monotonic()
         async with asyncio.TaskGroup() as tg:
             tg.create_task(checks_pass_later())
             await link.arm()
-        assert time.monotonic() - t0 > 1.4  # waited instead of collecting a refusal
+        assert _clock.monotonic() - t0 > 1.4  # waited instead of collecting a refusal
         assert link.telemetry().armed and bridge.truth().armed[0]
         await link.disarm()
 
