@@ -9,11 +9,11 @@ import re
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
+from flockctl import clock as _clock
 from flockctl.agent.config import load_agent_config
 from flockctl.agent.runner import Agent
 from flockctl.autopilot import open_link
@@ -50,6 +50,7 @@ def test_swarm_help_states_the_relay_threshold_of_the_code():
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.lockstep
 async def test_agent_publishes_p0_when_the_epoch_is_announced_before_t0(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -72,13 +73,13 @@ async def test_agent_publishes_p0_when_the_epoch_is_announced_before_t0(tmp_path
                             gcs.publish_command(Command(kind=CommandKind.START, command_id=1))
                         await asyncio.sleep(0.3)
                     gcs.poll_events()
-                    t0 = time.time() + 3.0
-                    announced = time.time()
+                    t0 = _clock.now() + 3.0
+                    announced = _clock.now()
                     gcs.publish_start(StartEpoch(epoch_id=1, t0_unix_s=t0))
                     while True:
                         ev = await gcs.next_event()
                         if isinstance(ev, InitialPosition) and ev.agent_id == 1:
-                            got = time.time()
+                            got = _clock.now()
                             break
                 assert got - announced < 0.5 and got < t0 - 2.0  # at the announcement, not at t0
                 assert agent.s.lifecycle is Lifecycle.READY  # still hovering

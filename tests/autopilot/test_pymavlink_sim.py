@@ -14,7 +14,7 @@ from flockctl.errors import LinkError
 from sim_bridge.bridge import SimBridge
 from sim_bridge.config import BridgeConfig
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.lockstep]
 
 
 def _cfg(base: int, **kw) -> BridgeConfig:
