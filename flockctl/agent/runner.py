@@ -436,6 +436,8 @@ class Agent:
         self.transitions.append((before, event, after))
         self._why = ""
         self.state = after
+        # the guard's stop point is one stay's: a stop in a later state holds where it begins
+        self._stop_point = None
         self._state(published(after, self.s.lifecycle))
         await self._enter(after, before, event)
         # Time spent in a command (hold, OFFBOARD entry) is not a stall of the control loop.
