@@ -59,3 +59,17 @@ def _test_loop():
 
 def pytest_asyncio_loop_factories(config, item):
     return {"loop": _test_loop}
+
+
+# ---------------------------------------------------------------- two workers (pytest-xdist)
+#
+# The lanes may run on pytest-xdist workers (``-n 2 --dist loadgroup``). Real PX4 SITL instances
+# bind fixed, machine-wide ports (14540+i offboard, 18570+i and 14550 for the ground station:
+# flockctl/sitl/px4.py), so every real-PX4 test is in one group and runs on one worker, one at a
+# time; everything else picks free ports and its own Zenoh router.
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("px4"):
+            item.add_marker(pytest.mark.xdist_group("px4"))
