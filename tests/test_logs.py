@@ -46,8 +46,13 @@ def test_agent_cli_json_logs_and_clean_stop_on_signal(tmp_path):
                           "--state-dir", str(tmp_path)],
                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     try:
-        first = p.stderr.readline()  # the bus is open: the agent is waiting for the link
-        assert json.loads(first)["msg"].startswith("bus open"), first
+        # until the bus is open (the agent is then waiting for its link); other lines may come
+        # first (the memory monitor's, on a busy host), each a JSON object. The agent's own
+        # connect timeout bounds the wait: it exits, and readline returns "".
+        before = []
+        while not (line := p.stderr.readline()) or not json.loads(line)["msg"].startswith("bus open"):
+            assert line and len(before) < 50, before
+            before.append(json.loads(line))
         p.send_signal(signal.SIGTERM)
         _, err = p.communicate(timeout=30)
     finally:
