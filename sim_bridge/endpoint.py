@@ -469,16 +469,17 @@ def build_message(
         return cls, [snap.time_usec, amsl, amsl, local_up, rel, _NAN, rel]
     if msgid == 147:
         v_mv, cur_ca, rem = bridge.battery_wire(i)
-        cell = v_mv // 4
         level = cmd.battery_level
+        # PX4 v1.16 SIH (measured on its GCS link): the pack's voltage in voltages[0], every
+        # other cell UINT16_MAX (no cell voltages known)
         return cls, [
             int((1.0 - snap.battery_frac[i]) * 5000),
             -1,
             32767,
-            cell,
-            cell,
-            cell,
-            cell,
+            v_mv,
+            65535,
+            65535,
+            65535,
             65535,
             65535,
             65535,
