@@ -23,6 +23,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -305,6 +306,8 @@ class Swarm:
         self._exited: set[tuple[int, int]] = set()  # (agent, pid) exits recorded
         self.epoch: StartEpoch | None = None
         self.events_log: list[tuple[float, str]] = []
+        #: called with (UNIX time, text) for every note of the run (a fault, a kill, a join)
+        self.note_hooks: list[Callable[[float, str], None]] = []
         self._stack = contextlib.AsyncExitStack()
         self.bus: ZenohBus | None = None
         self.truth = TruthRecorder(self.n, self.clock)
@@ -669,9 +672,12 @@ class Swarm:
                 self.note(f"agent {i} exited with {p.returncode}")
 
     def note(self, text: str) -> None:
-        t = self.clock.time() - self.epoch.t0_unix_s if self.epoch else math.nan
+        now = self.clock.time()
+        t = now - self.epoch.t0_unix_s if self.epoch else math.nan
         self.events_log.append((t, text))
         log.info("swarm [t=%.1f]: %s", t, text)
+        for hook in self.note_hooks:  # the ground station's timeline and recording
+            hook(now, text)
 
     # ---------------------------------------------------------------- ground station
     def _drain(self) -> None:

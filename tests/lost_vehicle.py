@@ -44,6 +44,11 @@ def lose_and_land(opts: SwarmOptions) -> None:
             views = {s: mon.vehicle_view(s) for s in mon.vehicles}
             assert sorted(views) == [1, 2, 3], views
             assert all(v["status"] == "agent" for v in views.values()), views
+            # each vehicle's own battery and GNSS, as its autopilot reports them (sim_bridge's
+            # model; real PX4 SIH: 16.2 V, 100 %, a 3D fix of 10 satellites)
+            for veh in mon.vehicles.values():
+                assert 0 <= veh.get("battery_pct", -1) <= 100 and 12.0 < veh.get("battery_v", 0) < 17.5, veh
+                assert veh.get("gnss_fix") == "3D" and veh.get("satellites", 0) >= 6, veh
             t_kill = time.monotonic()
             sw.kill_agent(VICTIM)
             ok = await sw._wait("lost", lambda: mon.vehicle_view(sysid)["lost"]
@@ -68,6 +73,7 @@ def lose_and_land(opts: SwarmOptions) -> None:
             line = next(x for x in out.splitlines()
                         if x.split()[:2] == ["vehicle", str(sysid)])
             assert "LOST" in line and "HOLD" in line and "armed" in line and "in air" in line, line
+            assert " V  GNSS 3D " in line and " sats" in line, line
             # it holds: still in the air some seconds later (PX4 does not land it)
             await sw.fly(3.0)
             last = sw.truth.latest()

@@ -1,6 +1,7 @@
 """``flockctl gcs`` and ``flockctl replay``: the ground station's command line.
 
-    flockctl gcs serve [--bind [HOST:]PORT] [--router ENDPOINT] [--mavlink-port 14550] [--record FILE]
+    flockctl gcs serve [--bind [HOST:]PORT] [--router ENDPOINT] [--mavlink-port 14550] [--low-battery PCT]
+                       [--record FILE]
     flockctl gcs status|start|hold|resume|land|rtl|kill|migrate VX,VY|goto E,N|station|epoch [--target ID] [--via URL]
     flockctl gcs land|rtl --vehicle SYSID [--via URL] [--mavlink-port 14550]
     flockctl replay FILE [--out DIR] [--serve [HOST:]PORT] [--speed X]
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -34,7 +36,7 @@ CLI_ACK_WAIT_S = 5.0
 ACTIONS = ["serve", "status", "start", "hold", "resume", "land", "rtl", "kill", "migrate", "goto",
            "station", "epoch"]
 #: actions a running ``gcs serve`` takes (POST /api/command); the others open their own session
-VIA_SERVER = ("status", "start", "hold", "resume", "land", "rtl", "kill", "migrate")
+VIA_SERVER = ("status", "start", "hold", "resume", "land", "rtl", "kill", "migrate", "goto", "station")
 
 
 def _cfg(args):
@@ -66,6 +68,17 @@ def cmd_gcs(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------- serve
+
+
+def _percent(text: str) -> float:
+    """argparse type: a percentage, 0..100."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a percentage in 0..100")
+    return v
 
 
 def default_recording(folder: Path) -> Path:
@@ -105,7 +118,7 @@ async def _serve(cfg, args) -> int:
         recorder = Recorder(path, cfg.swarm.name, cfg.swarm.datum,
                             info={"source": "gcs serve", **({"gcs_public_key": pub} if pub else {})})
         bus.add_tap(recorder.tap)
-    monitor = Monitor(MonitorParams.from_config(cfg))
+    monitor = Monitor(replace(MonitorParams.from_config(cfg), low_battery_pct=args.low_battery))
     token = args.token or os.environ.get("FLOCKCTL_GCS_TOKEN") or None
     try:
         async with bus:
@@ -196,6 +209,20 @@ def _http(url: str, path: str, body: dict | None, args, timeout: float = 3.0) ->
         raise SystemExit(f"flockctl: error: ground station refused: {msg}") from None
 
 
+def vehicle_line(v: dict) -> str:
+    """One vehicle of ``GET /api/state`` as ``gcs status`` prints it: status, PX4 mode, armed,
+    in the air, battery and GNSS (what its autopilot reports; "?" where it said nothing)."""
+    air = {True: "in air", False: "on ground", None: "air ?"}[v.get("in_air")]
+    pct, volts = v.get("battery_pct"), v.get("battery_v")
+    battery = (f"{'?' if pct is None else pct} % {'?' if volts is None else f'{volts:.1f}'} V"
+               if pct is not None or volts is not None else "battery ?")
+    sats = v.get("satellites")
+    gnss = f"GNSS {v.get('gnss_fix') or '?'}" + (f" {sats} sats" if sats is not None else "")
+    return (f"  vehicle {v['sysid']:3d}  agent {v.get('agent')}  {v.get('status', '?').upper():8s}  "
+            f"{v.get('mode') or '?':9s}  {'armed' if v.get('armed') else 'disarmed'}  {air}  "
+            f"{battery}  {gnss}")
+
+
 def print_state(st: dict, source: str) -> None:
     """``gcs status``'s report from a ``GET /api/state`` snapshot: agents, then the vehicles
     heard on the MAVLink port with their PX4 mode (a dead agent's vehicle: LOST)."""
@@ -209,11 +236,9 @@ def print_state(st: dict, source: str) -> None:
         flags = (" LOST" if a.get("lost") else "") + (" LEFT" if a["left"] else (" STALE" if a["stale"] else ""))
         print(f"  agent {a['id']:3d}  {a['lifecycle']:9s}  pos ENU [{p}] m  age {a['age_s']} s{flags}")
     for v in st.get("vehicles", []):
-        air = {True: "in air", False: "on ground", None: "air ?"}[v.get("in_air")]
         last = v.get("agent_last_heard_s")
-        print(f"  vehicle {v['sysid']:3d}  agent {v.get('agent')}  {v.get('status', '?').upper():8s}  "
-              f"{v.get('mode', '?'):9s}  {'armed' if v.get('armed') else 'disarmed'}  {air}  "
-              f"agent last heard {'-' if last is None else f'{last:.1f} s'} ago  heard {v['age_s']:.1f} s ago")
+        print(vehicle_line(v) + f"  agent last heard {'-' if last is None else f'{last:.1f} s'} ago"
+              f"  heard {v['age_s']:.1f} s ago")
     for v in lost:
         print(f"LOST: vehicle {v['sysid']} (agent {v['agent']}) flies with no agent, PX4 {v.get('mode')}: "
               f"flockctl gcs land --vehicle {v['sysid']} (or rtl) brings it down")
@@ -230,6 +255,10 @@ def _via_server(url: str, args) -> int:
         if args.velocity is None:
             raise SystemExit("flockctl: error: migrate needs VX,VY (m/s, east and north)")
         body["velocity"] = list(args.velocity)
+    if args.action == "goto":
+        if args.velocity is None:
+            raise SystemExit("flockctl: error: goto needs E,N (m, in the swarm's ENU frame)")
+        body["goal"] = list(args.velocity)
     res = _http(url, "api/command", body, args)
     print(f"sent {args.action.upper()} to {'all' if args.target is None else f'agent {args.target}'} "
           f"via {url} (command {res['id']})")
@@ -339,9 +368,7 @@ async def _gcs(cfg, args) -> int:
                 p = ", ".join(f"{x:7.1f}" for x in st.pos_enu_m)
                 print(f"  agent {i:3d}  {st.lifecycle.name:9s}  pos ENU [{p}] m")
             for v in monitor.snapshot()["vehicles"]:
-                air = {True: "in air", False: "on ground", None: "air ?"}[v.get("in_air")]
-                print(f"  vehicle {v['sysid']:3d}  agent {v['agent']}  {v['status'].upper():8s}  "
-                      f"{v.get('mode', '?'):9s}  {'armed' if v.get('armed') else 'disarmed'}  {air}")
+                print(vehicle_line(v))
             return 0
         if args.action == "epoch":
             ep = StartEpoch(epoch_id=args.epoch_id, t0_unix_s=time.time() + args.delay)
@@ -435,6 +462,9 @@ def add_commands(sub: "argparse._SubParsersAction") -> None:
     g.add_argument("--mavlink-port", type=int, default=14550,
                    help="hear the vehicles' own telemetry (PX4 GCS link) on this UDP port and "
                         "command them there (0 = off)")
+    g.add_argument("--low-battery", type=_percent, default=25.0, metavar="PCT",
+                   help="alert on a vehicle whose autopilot reports this much charge or less "
+                        "(default 25; PX4 itself warns at BAT_LOW_THR, 15)")
     g.add_argument("--record", help="recording file (default out/gcs/gcs-<UTC time>.mcap)")
     g.add_argument("--no-record", action="store_true")
     _add_zenoh_args(p)

@@ -44,8 +44,8 @@ from flockctl.transport import (
     StartEpoch,
 )
 
-__all__ = ["Monitor", "MonitorParams", "ACK_STATES", "AIRBORNE", "VehicleCommandRecord",
-           "vehicle_status", "MAV_RESULT_NAMES", "VEHICLE_COMMANDS"]
+__all__ = ["Monitor", "MonitorParams", "ACK_STATES", "AIRBORNE", "TIMELINE_KINDS", "VehicleCommandRecord",
+           "command_text", "vehicle_status", "MAV_RESULT_NAMES", "VEHICLE_COMMANDS"]
 
 #: Velocity is estimated over the positions of about this long (publisher's clock).
 VEL_WINDOW_S = 0.6
@@ -117,6 +117,9 @@ class MonitorParams:
     sysid_offset: int = 1
     #: a vehicle whose autopilot heartbeat (1 Hz on PX4's GCS link) is older than this is silent
     vehicle_timeout_s: float = 3.0
+    #: a vehicle whose autopilot reports this much charge or less raises a "battery" alert
+    #: (percent; PX4's own low-battery warning, BAT_LOW_THR, is at 15 %)
+    low_battery_pct: float = 25.0
 
     @classmethod
     def from_config(cls, cfg: Any) -> "MonitorParams":
@@ -182,12 +185,32 @@ class CommandRecord:
     issued_s: float
     wire: list[Command]
     acks: dict[int, dict] = field(default_factory=dict)
+    goal: tuple[float, float] | None = None  # a goto's (east, north), m
 
     def as_dict(self) -> dict:
         return {"id": self.id, "kind": self.kind.name.lower(), "targets": self.targets,
                 "velocity": list(self.velocity) if self.velocity else None,
+                "goal": list(self.goal) if self.goal else None,
                 "issued_unix_s": self.issued_s, "wire_ids": [c.command_id for c in self.wire],
                 "acks": {str(k): v for k, v in sorted(self.acks.items())}}
+
+
+#: the timeline's marks kept (the oldest go first) and those in each ``GET /api/state``
+TIMELINE_MAX = 5000
+TIMELINE_IN_STATE = 40
+#: what a mark is: an operator command, an agent's lifecycle change, an alert, an event of the run
+#: (a fault script's fault, a kill, a join: ``flockctl swarm``'s notes)
+TIMELINE_KINDS = ("command", "lifecycle", "alert", "run")
+
+
+def command_text(kind: CommandKind, targets: list[int] | None, velocity: Any, goal: Any) -> str:
+    """A command as the timeline and the recording's log say it: ``GOTO [30.0, 20.0] -> all``."""
+    name = kind.name
+    if kind is CommandKind.MIGRATE and velocity is not None and not any(velocity):
+        name = "STATION"
+    arg = f" {[round(float(x), 2) for x in goal]}" if goal else (
+        f" {[round(float(x), 2) for x in velocity]}" if velocity and name != "STATION" else "")
+    return f"{name}{arg} -> {'all' if targets is None else 'agents ' + ','.join(map(str, targets))}"
 
 
 @dataclass
@@ -239,6 +262,10 @@ class Monitor:
         self.refused = 0
         self.refused_by_reason: dict[str, int] = {}
         self.bus_counters: dict = {}
+        #: the flight's timeline: commands, lifecycle changes, alerts and the run's events
+        #: (faults, kills, joins) as marks on a time axis (``mark``); ``GET /api/timeline``
+        self.timeline: collections.deque[dict] = collections.deque(maxlen=TIMELINE_MAX)
+        self._mark_ids = itertools.count(1)
         self.now_s = 0.0
         self.version = 0  # bumped on every change the page should see
         self.info: dict[str, Any] = {}
@@ -248,6 +275,18 @@ class Monitor:
         info, version = self.info, self.version
         self.__init__(self.p)
         self.info, self.version = info, version + 1
+
+    def mark(self, t_unix_s: float, kind: str, text: str, agent: int | None = None) -> dict:
+        """A mark on the timeline: ``kind`` one of TIMELINE_KINDS, at ``t_unix_s``."""
+        m = {"id": next(self._mark_ids), "t_unix_s": round(float(t_unix_s), 3), "kind": kind,
+             "text": str(text), "agent": agent}
+        self.timeline.append(m)
+        self.version += 1
+        return m
+
+    def timeline_since(self, after_id: int = 0) -> list[dict]:
+        """The timeline's marks with an id above ``after_id`` (oldest first)."""
+        return [m for m in self.timeline if m["id"] > after_id]
 
     # ---------------------------------------------------------------- inputs
     def on_event(self, ev: Any, now_s: float) -> None:
@@ -334,6 +373,8 @@ class Monitor:
                 "agent_last_heard_s": None if last is None else round(max(now - last, 0.0), 2)}
 
     def add_vehicle_command(self, rec: VehicleCommandRecord) -> None:
+        self.mark(rec.issued_s, "command", f"{rec.kind.upper()} -> vehicle {rec.sysid}"
+                  + (f" (agent {rec.agent})" if rec.agent is not None else ""), rec.agent)
         self.vehicle_commands.append(rec)
         self.version += 1
 
@@ -359,6 +400,8 @@ class Monitor:
         pos = (float(p[0]), float(p[1]), float(p[2]) if len(p) > 2 else 0.0)
         if st.lifecycle is not a.lifecycle or a.states == 0:
             a.since_s = now_s
+            if a.states > 0:
+                self.mark(now_s, "lifecycle", f"agent {a.id} {a.lifecycle.name} -> {st.lifecycle.name}", a.id)
             if st.lifecycle is Lifecycle.FAULT:
                 self._raise("failsafe", a.id, f"agent {a.id} in FAULT", now_s)
             elif st.lifecycle in _FAILSAFE and not self._commanded(a.id, st.lifecycle, now_s):
@@ -406,6 +449,7 @@ class Monitor:
     # ---------------------------------------------------------------- commands
     def add_command(self, rec: CommandRecord) -> None:
         """A command just sent: each target starts "pending" (or "acked" if already there)."""
+        self.mark(rec.issued_s, "command", command_text(rec.kind, rec.targets, rec.velocity, rec.goal))
         self.commands[rec.id] = rec
         self._command_order.append(rec.id)
         for c in rec.wire:
@@ -461,6 +505,7 @@ class Monitor:
             al.text = text
             return al
         al = _Alert(next(self._alert_ids), kind, text, now_s, agent)
+        self.mark(now_s, "alert", text, agent)
         self._active[key] = al
         self.alerts.append(al)
         if len(self.alerts) > 500:  # bounded: the oldest acknowledged go first
@@ -518,6 +563,14 @@ class Monitor:
                             + (", in air" if veh.get("in_air") else ""), now_s)
             else:
                 self._clear("lost", vv["agent"])
+            pct = veh.get("battery_pct")
+            if pct is not None and pct <= self.p.low_battery_pct:
+                volts = veh.get("battery_v")
+                self._raise("battery", vv["agent"], f"vehicle {sysid} (agent {vv['agent']}) battery "
+                            f"{pct:.0f} %" + (f" ({volts:.1f} V)" if volts is not None else "")
+                            + f", at or below {self.p.low_battery_pct:g} %", now_s)
+            else:
+                self._clear("battery", vv["agent"])
         for rec in self.commands.values():
             if now_s - rec.issued_s > ACK_TIMEOUT_S:
                 for i, ack in rec.acks.items():
@@ -598,10 +651,35 @@ class Monitor:
         }
 
     def _agent_vehicle(self, sysid: int, veh: dict | None) -> dict:
+        keys = ("mode", "armed", "in_air", "battery_pct", "battery_v", "gnss_fix", "satellites")
         if veh is None:
-            return {"lost": False, "vehicle_mode": None, "vehicle_armed": None, "vehicle_in_air": None}
-        return {"lost": self.vehicle_view(sysid)["lost"], "vehicle_mode": veh.get("mode"),
-                "vehicle_armed": veh.get("armed"), "vehicle_in_air": veh.get("in_air")}
+            return {"lost": False, **{f"vehicle_{k}": None for k in keys}, "vehicle_link_age_s": None}
+        return {"lost": self.vehicle_view(sysid)["lost"], **{f"vehicle_{k}": veh.get(k) for k in keys},
+                "vehicle_link_age_s": round(max(self.now_s - veh["rx_s"], 0.0), 3)}
+
+    def steering(self) -> dict | None:
+        """What the flock was last told to fly (the newest GOTO, STATION or MIGRATE sent to all)
+        and its progress: the centroid of the airborne agents and, for a goto, its distance to
+        the goal. None before any such command."""
+        steer = (CommandKind.GOTO, CommandKind.MIGRATE)  # station: a migration at 0 m/s
+        rec = next((self.commands[c] for c in reversed(self._command_order)
+                    if c in self.commands and self.commands[c].kind in steer
+                    and self.commands[c].targets is None), None)
+        if rec is None:
+            return None
+        air = [a.pos[:2] for a in self.agents.values() if not a.left and a.lifecycle in AIRBORNE]
+        centroid = np.mean(np.array(air), axis=0) if air else None
+        kind = rec.kind.name.lower()
+        if rec.kind is CommandKind.MIGRATE and rec.velocity is not None and not any(rec.velocity):
+            kind = "station"
+        out = {"kind": kind, "command": rec.id, "issued_unix_s": rec.issued_s,
+               "goal_enu_m": list(rec.goal) if rec.goal else None,
+               "velocity": list(rec.velocity) if rec.velocity else None,
+               "centroid_enu_m": None if centroid is None else [round(float(x), 2) for x in centroid],
+               "distance_m": None}
+        if rec.goal is not None and centroid is not None:
+            out["distance_m"] = round(float(np.hypot(*(centroid - np.asarray(rec.goal)))), 2)
+        return out
 
     def snapshot(self, history: bool = False) -> dict:
         """The JSON of ``GET /api/state``."""
@@ -621,6 +699,9 @@ class Monitor:
             "alerts": [al.as_dict() for al in self.alerts if not al.acked],
             "alerts_acknowledged": sum(1 for al in self.alerts if al.acked),
             "commands": [self.commands[c].as_dict() for c in list(self._command_order)[-10:]][::-1],
+            "steering": self.steering(),
+            # the newest marks (the page keeps them by id; GET /api/timeline has them all)
+            "timeline": list(itertools.islice(reversed(self.timeline), TIMELINE_IN_STATE))[::-1],
             "bad_payloads": {"total": self.bad_payloads, "by_kind": self.bad_by_kind},
             "refused": {"total": self.refused, "by_reason": self.refused_by_reason},
             "epoch": None if self.epoch is None else {
@@ -631,7 +712,8 @@ class Monitor:
                                 "alt_m": self.p.datum[2]},
                       "geofence_radius_m": self.p.geofence_radius_m, "radius_m": self.p.radius_m,
                       "guard_distance_m": self.p.guard_distance_m, "stale_s": self.p.stale_s,
-                      "expiry_s": self.p.expiry_s, "trail_s": self.p.trail_s},
+                      "expiry_s": self.p.expiry_s, "trail_s": self.p.trail_s,
+                      "low_battery_pct": self.p.low_battery_pct},
             "info": self.info,
         }
         if history:

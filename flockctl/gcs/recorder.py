@@ -13,6 +13,10 @@ stamp where the payload has one, else the receive time):
         flockctl/transport/payloads.py and docs/zenoh.md); invalid payloads too
     /agents/<id>/fix       foxglove.LocationFix (JSON): each valid agent state as WGS84
     /vehicles/<sysid>/fix  foxglove.LocationFix: a vehicle's own autopilot position (GCS link)
+    /vehicles/<sysid>/status  flockctl.VehicleStatus (JSON): what its autopilot reports - mode,
+        armed, landed state, battery (percent, volts), GNSS fix and satellites - once a second
+        and at every change of mode, armed or landed state, GNSS fix or battery percent (the
+        ground station's MAVLink port)
     /gcs/log               foxglove.Log (JSON): membership, commands sent, alerts
     /sim/truth             flockctl.SimTruth (JSON): sim_bridge's ground truth (swarm runs)
 
@@ -72,6 +76,13 @@ _TRUTH = {
                    "motor_failed, mode (docs/sim_bridge.md)",
     "properties": {"t_s": {"type": "number"}, "vehicles": {"type": "array"}},
 }
+_VEHICLE_STATUS = {
+    "title": "flockctl.VehicleStatus", "type": "object",
+    "description": "a vehicle's own autopilot telemetry as the ground station heard it (MAVLink "
+                   "GCS link): mode, armed, landed_state, in_air, battery_pct, battery_v, "
+                   "gnss_fix, gnss_fix_type, satellites, pos_enu_m (docs/ground_station.md)",
+    "properties": {"sysid": {"type": "integer"}},
+}
 _LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 #: An agent's LocationFix as ``json.dumps`` writes its dict (``_fix``), formatted directly: one
 #: per received state, ~4x cheaper. Finite floats only (``%r`` is json's float repr).
@@ -129,7 +140,8 @@ class Recorder:
         self._schemas = {
             name: self._w.register_schema(name, "jsonschema", json.dumps(s).encode())
             for name, s in (("foxglove.LocationFix", _LOCATION_FIX), ("foxglove.Log", _LOG),
-                            ("flockctl.SimTruth", _TRUTH))
+                            ("flockctl.SimTruth", _TRUTH),
+                            ("flockctl.VehicleStatus", _VEHICLE_STATUS))
         }
         self._channels: dict[str, int] = {}
         self._fix_topics: dict[int, str] = {}
@@ -167,6 +179,10 @@ class Recorder:
 
     def vehicle_fix(self, sysid: int, lat_deg: float, lon_deg: float, alt_m: float) -> None:
         self._queue.append(("vfix", sysid, (lat_deg, lon_deg, alt_m), self._now_ns()))
+
+    def vehicle_status(self, sysid: int, info: dict) -> None:
+        """What vehicle ``sysid``'s autopilot reports (the monitor's picture of it, JSON-able)."""
+        self._queue.append(("vstatus", int(sysid), dict(info), self._now_ns()))
 
     # ------------------------------------------------------------------ writing (loop)
     def _channel(self, topic: str, encoding: str, schema: str | None) -> int:
@@ -214,6 +230,9 @@ class Recorder:
                                     json.dumps(b).encode(), t_ns)
                     elif kind == "vfix":
                         self._fix(f"/vehicles/{a}/fix", t_ns, *b, frame=f"vehicle_{a}")
+                    elif kind == "vstatus":
+                        self._write(f"/vehicles/{a}/status", "json", "flockctl.VehicleStatus",
+                                    json.dumps({"sysid": a, **b}).encode(), t_ns)
                 except Exception:  # noqa: BLE001 - one bad record never stops the recording
                     log.exception("recorder: could not write a %s record", kind)
             self._fh.flush()

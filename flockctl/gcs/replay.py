@@ -14,6 +14,7 @@ What the metrics are computed from:
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
 import math
@@ -36,6 +37,34 @@ __all__ = ["load_recording", "replay_outputs", "serve_replay", "Recording"]
 
 ON_GROUND = 1
 SAMPLE_PERIOD_S = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class VehicleStatus:
+    """A vehicle's autopilot telemetry as recorded (``/vehicles/<sysid>/status``)."""
+
+    sysid: int
+    info: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class TimelineMark:
+    """A recorded log line that goes back on the timeline (a command, an event of the run)."""
+
+    kind: str
+    text: str
+
+
+def _timeline_mark(name: str | None, text: str) -> TimelineMark | None:
+    """``/gcs/log``'s "command <id> <what>" and "vehicle command <id> <what>" lines (the
+    ground station's commands) and a swarm run's notes ("swarm"); alerts and lifecycle changes
+    a replay's monitor raises again itself."""
+    if name == "command":
+        words = text.split(" ", 3 if text.startswith("vehicle command ") else 2)
+        return TimelineMark("command", words[-1]) if len(words) >= 3 else None
+    if name == "swarm" and text:
+        return TimelineMark("run", text)
+    return None
 
 
 class Recording:
@@ -93,9 +122,18 @@ class Recording:
                 body = json.loads(m.data)
                 self.truth_t.append(t)
                 self.truth.append(body["vehicles"])
+            elif m.topic.startswith("/vehicles/") and m.topic.endswith("/status"):
+                try:
+                    body = json.loads(m.data)
+                    self.events.append((t, VehicleStatus(int(body.pop("sysid")), body)))
+                except (ValueError, KeyError, TypeError, AttributeError):
+                    self.bad += 1  # a damaged record: skipped, counted
             elif m.topic == "/gcs/log":
                 body = json.loads(m.data)
                 text = body.get("message", "")
+                mark = _timeline_mark(body.get("name"), text)
+                if mark is not None:
+                    self.events.append((t, mark))
                 if body.get("name") == "membership":
                     parts = text.split()
                     if len(parts) == 3 and parts[1].isdigit():
@@ -265,6 +303,14 @@ class Player:
                 self._bad[e[1]] = self._bad.get(e[1], 0) + 1
                 m.now_s = max(m.now_s, te)
                 m.on_bad_payload(dict(self._bad))
+            elif isinstance(e, TimelineMark):
+                m.mark(te, e.kind, e.text)
+            elif isinstance(e, VehicleStatus):
+                info = dict(e.info)
+                hb_age = info.pop("heartbeat_age_s", None)
+                m.on_vehicle(e.sysid, info, te)
+                if isinstance(hb_age, (int, float)) and math.isfinite(hb_age):
+                    m.vehicles[e.sysid]["hb_s"] = te - hb_age
             else:
                 m.on_event(e, te)
             if te >= next_tick:

@@ -108,14 +108,21 @@ def make_app(station: GroundStation, *, token: str | None = None) -> web.Applica
         except (json.JSONDecodeError, UnicodeDecodeError):
             return web.json_response({"error": "body must be JSON"}, status=400)
         try:
-            kind, targets, vel, cid = parse_command(body)
-            rec = station.command(kind, targets, vel, cid)
+            kind, targets, vel, cid, goal = parse_command(body)
+            rec = station.command(kind, targets, vel, cid, goal=goal)
         except CommandError as exc:
             return web.json_response({"error": str(exc)}, status=400)
         except Exception as exc:  # noqa: BLE001 - the bus refused it
             log.warning("command not sent: %s", exc)
             return web.json_response({"error": f"not sent: {exc}"}, status=503)
         return web.json_response({"id": rec.id, "command": rec.as_dict()})
+
+    async def timeline(request: web.Request) -> web.Response:
+        try:
+            after = int(request.query.get("after", "0"))
+        except ValueError:
+            return web.json_response({"error": "after must be a mark id (an integer)"}, status=400)
+        return web.json_response({"marks": station.monitor.timeline_since(after)})
 
     async def command_status(request: web.Request) -> web.Response:
         rec = station.monitor.commands.get(request.match_info["id"])
@@ -206,6 +213,7 @@ def make_app(station: GroundStation, *, token: str | None = None) -> web.Applica
     app.router.add_get("/favicon.ico", no_content)
     app.router.add_get("/api/state", state)
     app.router.add_get("/api/ws", ws)
+    app.router.add_get("/api/timeline", timeline)
     app.router.add_post("/api/command", command)
     app.router.add_get("/api/command/{id}", command_status)
     app.router.add_post("/api/alerts/ack", ack)

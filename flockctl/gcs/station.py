@@ -23,7 +23,13 @@ from typing import Any
 
 from flockctl import clock as _clock
 from flockctl.gcs.delivery import MIN_SENDS, deliver
-from flockctl.gcs.monitor import VEHICLE_COMMANDS, CommandRecord, Monitor, VehicleCommandRecord
+from flockctl.gcs.monitor import (
+    VEHICLE_COMMANDS,
+    CommandRecord,
+    Monitor,
+    VehicleCommandRecord,
+    command_text,
+)
 from flockctl.transport import (
     MAX_AGENT_ID,
     Command,
@@ -36,7 +42,10 @@ log = logging.getLogger(__name__)
 
 __all__ = ["GroundStation", "CommandError", "parse_command", "parse_vehicle_command", "KINDS"]
 
-KINDS = ("start", "hold", "resume", "land", "rtl", "kill", "migrate")
+KINDS = ("start", "hold", "resume", "land", "rtl", "kill", "migrate", "goto", "station")
+#: a goto's goal (east, north) must lie this close to the datum (m); the agents' geofence, which
+#: a goal beyond it cannot be reached inside, is checked by the agents themselves
+MAX_GOAL_M = 10_000.0
 #: A command is re-sent every RESEND_PERIOD_S until each target has acknowledged it, one to all
 #: at least RESENDS times, for at most ACK_WAIT_S (gcs/delivery.py; the agents de-duplicate by
 #: command id, so a resend does no harm).
@@ -50,14 +59,21 @@ PULLS_PER_TICK = 2
 #: (MAVLink's command protocol: the same command, ``confirmation`` counting up); then "no ack".
 VEHICLE_RETRY_S = 1.0
 VEHICLE_ATTEMPTS = 3
+#: a vehicle's autopilot telemetry goes to the recording this often (``/vehicles/<sysid>/status``),
+#: and at once when one of these changes (a percent of charge at most 100 times a flight)
+VEHICLE_RECORD_PERIOD_S = 1.0
+_STATUS_CHANGES = ("mode", "armed", "landed_state", "gnss_fix", "battery_pct")
 
 
 class CommandError(ValueError):
     """A command request that cannot be sent (the API answers 400 with its text)."""
 
 
-def parse_command(body: Any) -> tuple[CommandKind, list[int] | None, tuple[float, float] | None, str | None]:
-    """Validate ``POST /api/command``'s JSON. Returns (kind, targets or None, velocity, client id)."""
+def parse_command(body: Any) -> tuple[CommandKind, list[int] | None, tuple[float, float] | None,
+                                      str | None, tuple[float, float] | None]:
+    """Validate ``POST /api/command``'s JSON. Returns (kind, targets or None, velocity, client
+    id, goal): ``velocity`` [vx, vy] m/s for migrate (and optionally start), ``goal`` [east,
+    north] m for goto (and only there)."""
     if not isinstance(body, dict):
         raise CommandError("expected a JSON object")
     kind = body.get("kind")
@@ -71,17 +87,34 @@ def parse_command(body: Any) -> tuple[CommandKind, list[int] | None, tuple[float
                                "(omit it for all)")
         targets = sorted(set(targets))
     vel = body.get("velocity")
+    if kind == "station":  # keep station where the flock is: a migration at 0 m/s (docs/agent.md)
+        if vel is not None or body.get("goal") is not None:
+            raise CommandError("station takes no velocity and no goal")
+        return CommandKind.MIGRATE, targets, (0.0, 0.0), _client_id(body), None
     if kind == "migrate" or vel is not None:
         if (not isinstance(vel, list) or len(vel) != 2 or not all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                 and abs(v) <= MAX_ABS_VEL_M_S for v in vel)):
             raise CommandError(f"velocity must be [vx, vy] in m/s (east, north), |v| <= {MAX_ABS_VEL_M_S:g}")
         vel = (float(vel[0]), float(vel[1]))
+    goal = body.get("goal")
+    if kind == "goto" or goal is not None:
+        if kind != "goto":
+            raise CommandError("goal is the argument of goto only")
+        if (not isinstance(goal, list) or len(goal) != 2 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                and abs(v) <= MAX_GOAL_M for v in goal)):
+            raise CommandError(f"goal must be [east, north] in m about the datum, |x| <= {MAX_GOAL_M:g}")
+        goal = (float(goal[0]), float(goal[1]))
+    return CommandKind[kind.upper()], targets, vel, _client_id(body), goal
+
+
+def _client_id(body: dict) -> str | None:
     cid = body.get("id")
     if cid is not None and (not isinstance(cid, str) or not 1 <= len(cid) <= 64
                             or not all(c.isalnum() or c in "-_." for c in cid)):
         raise CommandError("id must be 1-64 characters of [A-Za-z0-9-_.]")
-    return CommandKind[kind.upper()], targets, vel, cid
+    return cid
 
 
 def parse_vehicle_command(body: Any) -> tuple[str, int]:
@@ -120,6 +153,7 @@ class GroundStation:
         self.bus = bus
         self.monitor = monitor
         self.recorder = recorder
+        self._vehicle_recorded: dict[int, tuple[float, tuple]] = {}
         self.own_pump = own_pump
         self.pull = pull
         self.clock = clock
@@ -141,7 +175,18 @@ class GroundStation:
             self.recorder.on_event(ev)
 
     def on_vehicle(self, sysid: int, info: dict) -> None:
-        self.monitor.on_vehicle(sysid, info, self.clock())
+        now = self.clock()
+        self.monitor.on_vehicle(sysid, info, now)
+        if self.recorder is not None:
+            veh = self.monitor.vehicles[sysid]
+            key = tuple(veh.get(k) for k in _STATUS_CHANGES)
+            last_s, last_key = self._vehicle_recorded.get(sysid, (-math.inf, None))
+            if key != last_key or now - last_s >= VEHICLE_RECORD_PERIOD_S:
+                self._vehicle_recorded[sysid] = (now, key)
+                hb = veh.get("hb_s")
+                self.recorder.vehicle_status(sysid, {
+                    **{k: v for k, v in veh.items() if k not in ("sysid", "rx_s", "hb_s")},
+                    "heartbeat_age_s": None if hb is None else round(max(now - hb, 0.0), 3)})
 
     def on_vehicle_ack(self, sysid: int, command: int, result: int) -> None:
         self.monitor.on_vehicle_ack(sysid, command, result, self.clock())
@@ -187,7 +232,8 @@ class GroundStation:
 
     # ---------------------------------------------------------------- commands
     def command(self, kind: CommandKind, targets: list[int] | None = None,
-                velocity: tuple[float, float] | None = None, client_id: str | None = None) -> CommandRecord:
+                velocity: tuple[float, float] | None = None, client_id: str | None = None,
+                goal: tuple[float, float] | None = None) -> CommandRecord:
         """Send a command now (re-sent until every target acknowledged it); returns its record.
 
         A repeated ``client_id`` resends the same wire commands (same ids: the agents do not act
@@ -200,21 +246,19 @@ class GroundStation:
                 self._send(rec)
                 return rec
         vel3 = (velocity[0], velocity[1], 0.0) if velocity is not None else None
-        if targets is None:
-            wire = [Command(kind=kind, command_id=new_command_id(), target=None, vel_enu_m_s=vel3)]
-        else:
-            wire = [Command(kind=kind, command_id=new_command_id(), target=t, vel_enu_m_s=vel3)
-                    for t in targets]
+        goal3 = (goal[0], goal[1], 0.0) if goal is not None else None
+        wire = [Command(kind=kind, command_id=new_command_id(), target=t, vel_enu_m_s=vel3,
+                        goal_enu_m=goal3) for t in (targets if targets is not None else [None])]
         cid = client_id or f"{self._prefix}-{next(self._ids)}"
-        rec = CommandRecord(cid, kind, targets, velocity, self.clock(), wire)
+        rec = CommandRecord(cid, kind, targets, velocity, self.clock(), wire, goal=goal)
         self.monitor.add_command(rec)
         if client_id is not None:
             self._by_client_id[client_id] = cid
         self._send(rec)
         if self.recorder is not None:
-            self.recorder.log_event(f"command {cid} {kind.name} -> "
-                                    f"{'all' if targets is None else targets}"
-                                    + (f" velocity {list(velocity)}" if velocity else ""), name="command")
+            # "command <id> <what>": a replay puts <what> back on the timeline
+            self.recorder.log_event(f"command {cid} {command_text(kind, targets, velocity, goal)}",
+                                    name="command")
         log.info("command %s %s -> %s", cid, kind.name, "all" if targets is None else targets)
         return rec
 

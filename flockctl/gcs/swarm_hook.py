@@ -60,6 +60,7 @@ class SwarmGroundStation:
         self.station = GroundStation(sw.bus, self.monitor, recorder=self.recorder, own_pump=False,
                                      pull=self._pull, clock=sw.clock.time)
         sw.observers.append(self.station.feed)
+        sw.note_hooks.append(self._on_note)
         await self.station.__aenter__()
         if self.bind:
             from flockctl.gcs.server import WebServer, parse_bind
@@ -87,6 +88,13 @@ class SwarmGroundStation:
             await self._status.__aenter__()
         return self
 
+    def _on_note(self, t_unix_s: float, text: str) -> None:
+        """An event of the run (a fault, a kill, a join): on the timeline and in the recording
+        (``/gcs/log``, name "swarm": a replay puts it back on the timeline)."""
+        self.monitor.mark(t_unix_s, "run", text)
+        if self.recorder is not None:
+            self.recorder.log_event(text, name="swarm")
+
     def _pull(self) -> None:
         """Every station tick: the runner's drain (which feeds the station), and the epoch the
         runner announced itself (a bus does not hear its own publications)."""
@@ -95,6 +103,8 @@ class SwarmGroundStation:
             self.monitor.epoch = self.swarm.epoch
 
     async def __aexit__(self, *exc: Any) -> None:
+        if self._on_note in self.swarm.note_hooks:
+            self.swarm.note_hooks.remove(self._on_note)
         if self._status is not None:
             await self._status.__aexit__(None, None, None)
         if self._listener is not None:

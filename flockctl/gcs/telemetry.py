@@ -3,8 +3,9 @@
 PX4 (and sim_bridge) send every vehicle's telemetry to a ground station on UDP 14550; a
 telemetry radio does the same in the field. ``VehicleListener`` listens there (its own socket;
 pymavlink's generated dialect as a codec only) and hands each vehicle's autopilot-reported
-position (GLOBAL_POSITION_INT, converted into the swarm's ENU frame), flight mode, armed state
-and landed state (EXTENDED_SYS_STATE) to a callback, so a vehicle whose agent went silent is
+position (GLOBAL_POSITION_INT, converted into the swarm's ENU frame), flight mode, armed state,
+landed state (EXTENDED_SYS_STATE), battery (SYS_STATUS, BATTERY_STATUS) and GNSS fix and
+satellites (GPS_RAW_INT) to a callback, so a vehicle whose agent went silent is
 still on the map. It also answers back on the same socket, to the address each vehicle's
 telemetry came from (PX4's GCS link takes commands from its partner): ``send_command`` puts a
 COMMAND_LONG to one system id (as a ground station: system 255, component 190), and each
@@ -24,7 +25,8 @@ from flockctl.frames import Datum
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GCS_COMPID", "GCS_SYSID", "VehicleListener", "enu_from_wgs84"]
+__all__ = ["GCS_COMPID", "GCS_SYSID", "GNSS_FIX_NAMES", "VehicleListener", "battery_from_status",
+           "battery_from_sys_status", "enu_from_wgs84", "gnss_from_raw"]
 
 #: The ground station's own MAVLink identity (QGroundControl's: system 255, MAV_COMP_ID_MISSIONPLANNER).
 GCS_SYSID = 255
@@ -32,6 +34,41 @@ GCS_COMPID = 190
 #: MAV_LANDED_STATE values in which the vehicle is off the ground (IN_AIR, TAKEOFF, LANDING).
 IN_AIR_STATES = frozenset({2, 3, 4})
 _LANDED_NAMES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+
+
+#: GPS_FIX_TYPE names, as a ground station shows them
+GNSS_FIX_NAMES = {0: "NO_GPS", 1: "NO_FIX", 2: "2D", 3: "3D", 4: "DGPS", 5: "RTK_FLOAT",
+                  6: "RTK_FIXED", 7: "STATIC", 8: "PPP"}
+_U16_UNKNOWN = 65535
+
+
+def battery_from_sys_status(voltage_mv: int, remaining_pct: int) -> dict:
+    """SYS_STATUS's battery: volts (UINT16_MAX: unknown) and percent (-1: unknown), as
+    ``battery_v`` / ``battery_pct`` (None when the autopilot does not know)."""
+    v = int(voltage_mv)
+    r = int(remaining_pct)
+    return {"battery_v": None if v in (_U16_UNKNOWN, 0) else round(v / 1000.0, 2),
+            "battery_pct": r if 0 <= r <= 100 else None}
+
+
+def battery_from_status(voltages_mv, remaining_pct: int) -> dict:
+    """BATTERY_STATUS's: the pack's volts from ``voltages`` - PX4 v1.16 puts the pack voltage in
+    ``voltages[0]`` and UINT16_MAX in the rest when it knows no cell voltages (SIH does); with
+    cells known, their sum - and percent (-1: unknown)."""
+    cells = [int(x) for x in voltages_mv if int(x) not in (_U16_UNKNOWN, 0)]
+    known = [int(x) for x in voltages_mv[1:] if int(x) != _U16_UNKNOWN]
+    v = None
+    if cells:
+        v = round((sum(cells) if known else cells[0]) / 1000.0, 2)
+    r = int(remaining_pct)
+    return {"battery_v": v, "battery_pct": r if 0 <= r <= 100 else None}
+
+
+def gnss_from_raw(fix_type: int, satellites: int) -> dict:
+    """GPS_RAW_INT's fix type (a GPS_FIX_TYPE name) and satellites (255: unknown -> None)."""
+    f, n = int(fix_type), int(satellites)
+    return {"gnss_fix": GNSS_FIX_NAMES.get(f, str(f)), "gnss_fix_type": f,
+            "satellites": None if n == 255 else n}
 
 
 def enu_from_wgs84(datum: Datum) -> Callable[[float, float, float], tuple[float, float, float]]:
@@ -127,6 +164,15 @@ class VehicleListener(asyncio.DatagramProtocol):
             ls = int(m.landed_state)
             self._on_vehicle(sysid, {"landed_state": _LANDED_NAMES.get(ls, str(ls)),
                                      "in_air": ls in IN_AIR_STATES})
+        elif t == "SYS_STATUS":
+            self._on_vehicle(sysid, battery_from_sys_status(m.voltage_battery, m.battery_remaining))
+        elif t == "BATTERY_STATUS":
+            if int(m.id) == 0:  # the first battery (PX4 reports one per instance)
+                # what SYS_STATUS does not say (it comes at 1 Hz, this at 0.5 Hz on PX4's link)
+                got = battery_from_status(m.voltages, m.battery_remaining)
+                self._on_vehicle(sysid, {k: v for k, v in got.items() if v is not None})
+        elif t == "GPS_RAW_INT":
+            self._on_vehicle(sysid, gnss_from_raw(m.fix_type, m.satellites_visible))
         elif t == "COMMAND_ACK":
             if self._on_ack is not None and m.target_system in (0, GCS_SYSID):
                 self._on_ack(sysid, int(m.command), int(m.result))

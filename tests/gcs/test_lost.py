@@ -15,7 +15,15 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from flockctl.gcs.monitor import Monitor, MonitorParams, vehicle_status
 from flockctl.gcs.station import CommandError, GroundStation, parse_vehicle_command
-from flockctl.gcs.telemetry import GCS_COMPID, GCS_SYSID, VehicleListener, open_listener
+from flockctl.gcs.telemetry import (
+    GCS_COMPID,
+    GCS_SYSID,
+    VehicleListener,
+    battery_from_status,
+    battery_from_sys_status,
+    gnss_from_raw,
+    open_listener,
+)
 from flockctl.transport import AgentState, Lifecycle, MemberJoined, MemberLeft
 
 from .test_server import DATUM, started, wait_until
@@ -153,6 +161,100 @@ def test_parse_vehicle_command(body, ok):
         assert parse_vehicle_command(body) == ok
 
 
+# ------------------------------------------------------------------------------ battery, GNSS
+
+@pytest.mark.parametrize("mv, pct, want", [
+    (16200, 100, {"battery_v": 16.2, "battery_pct": 100}),  # PX4 SIH
+    (65535, -1, {"battery_v": None, "battery_pct": None}),  # the autopilot knows no battery
+    (0, 150, {"battery_v": None, "battery_pct": None}),
+])
+def test_battery_from_sys_status(mv, pct, want):
+    assert battery_from_sys_status(mv, pct) == want
+
+
+@pytest.mark.parametrize("cells, want_v", [
+    ([16200] + [65535] * 9, 16.2),  # PX4 v1.16 SIH: the pack in voltages[0]
+    ([4050] * 4 + [65535] * 6, 16.2),  # cell voltages known: their sum
+    ([65535] * 10, None),
+])
+def test_battery_from_status(cells, want_v):
+    assert battery_from_status(cells, 42) == {"battery_v": want_v, "battery_pct": 42}
+
+
+def test_gnss_from_raw():
+    assert gnss_from_raw(3, 10) == {"gnss_fix": "3D", "gnss_fix_type": 3, "satellites": 10}
+    assert gnss_from_raw(6, 255) == {"gnss_fix": "RTK_FIXED", "gnss_fix_type": 6, "satellites": None}
+    assert gnss_from_raw(1, 0)["gnss_fix"] == "NO_FIX"
+
+
+async def test_battery_gnss_and_link_age_per_vehicle_with_a_low_battery_alert(tmp_path):
+    """Two autopilots on real UDP, one at 18 %: the station shows each one's battery, GNSS and
+    link age in /api/state's vehicles and agents; the low one raises a "battery" alert (25 %),
+    which clears when a fresh battery reports; the recording holds it all and a replay shows it."""
+    from flockctl.gcs.recorder import Recorder
+    from flockctl.gcs.replay import Player, Recording
+
+    m = Monitor(MonitorParams(low_battery_pct=25.0))
+    rec = Recorder(tmp_path / "r.mcap", "flock", DATUM)
+    station = GroundStation(None, m, recorder=rec, own_pump=False)
+    _, transport, port = await listen(station)
+    ok, t1 = await autopilot(1, port)
+    low, t2 = await autopilot(2, port, battery=(18, 14800), gnss=(2, 5))
+    try:
+        for i in (0, 1):
+            m.on_event(AgentState(agent_id=i, seq=0, t_s=time.time(), pos_enu_m=(3.0 * i, 0, 10.0),
+                                  lifecycle=Lifecycle.FLOCKING), time.time())
+
+        def heard():
+            v = m.vehicles
+            return all(v.get(s, {}).get("satellites") is not None and "battery_v" in v.get(s, {})
+                       for s in (1, 2))
+        await wait_until(_true(heard), 3.0, "battery and GNSS of both")
+        m.tick(time.time())
+        snap = m.snapshot()
+        views = {v["sysid"]: v for v in snap["vehicles"]}
+        assert (views[1]["battery_pct"], views[1]["battery_v"], views[1]["gnss_fix"],
+                views[1]["satellites"]) == (81, 15.9, "3D", 10)
+        assert (views[2]["battery_pct"], views[2]["battery_v"], views[2]["gnss_fix"],
+                views[2]["satellites"]) == (18, 14.8, "2D", 5)
+        assert 0.0 <= views[2]["age_s"] < 1.0 and views[2]["mode"] == "HOLD"
+        a1 = next(a for a in snap["agents"] if a["id"] == 1)
+        assert (a1["vehicle_battery_pct"], a1["vehicle_gnss_fix"], a1["vehicle_satellites"]) == (18, "2D", 5)
+        assert 0.0 <= a1["vehicle_link_age_s"] < 1.0
+        assert snap["frame"]["low_battery_pct"] == 25.0
+        (al,) = [al for al in snap["alerts"] if al["kind"] == "battery"]
+        assert al["agent"] == 1 and al["active"]
+        assert "vehicle 2 (agent 1) battery 18 % (14.8 V)" in al["text"]
+        # a fresh battery: the alert clears (and no alert for vehicle 1 at 81 %)
+        low.battery = (96, 16700)
+        await wait_until(_true(lambda: m.vehicles[2]["battery_pct"] == 96), 3.0, "the new battery")
+        m.tick(time.time())
+        assert not [a for a in m.snapshot()["alerts"] if a["kind"] == "battery" and a["active"]]
+    finally:
+        for t in (t1, t2):
+            t.cancel()
+        transport.close()
+        ok.transport.close()
+        low.transport.close()
+        rec.flush()
+        rec.close()
+    recording = Recording(tmp_path / "r.mcap")
+    statuses = [e for _, e in recording.events if type(e).__name__ == "VehicleStatus"]
+    assert {e.sysid for e in statuses} == {1, 2}
+    pcts = [e.info.get("battery_pct") for e in statuses if e.sysid == 2]
+    assert 18 in pcts and pcts[-1] == 96  # the swap is in the recording, in order
+    # a replay into a fresh monitor: the page's vehicles show the same telemetry, the alert too
+    m2 = Monitor(MonitorParams(low_battery_pct=25.0))
+    player = Player(recording, m2)
+    first_96 = next(t for t, e in recording.events if type(e).__name__ == "VehicleStatus"
+                    and e.sysid == 2 and e.info.get("battery_pct") == 96)
+    player.seek(first_96 - player.t_start - 0.01)
+    v2 = {v["sysid"]: v for v in m2.snapshot()["vehicles"]}[2]
+    assert (v2["battery_pct"], v2["battery_v"], v2["gnss_fix"], v2["satellites"]) == (18, 14.8, "2D", 5)
+    assert v2["status"] != "silent"  # its heartbeat's age came with it
+    assert [a for a in m2.snapshot()["alerts"] if a["kind"] == "battery" and a["active"]]
+
+
 # ------------------------------------------------------------------------------ over UDP
 
 class FakeAutopilot(asyncio.DatagramProtocol):
@@ -160,9 +262,11 @@ class FakeAutopilot(asyncio.DatagramProtocol):
     station's port, records every COMMAND_LONG for it, and answers with ``result`` (None: no
     answer). NAV_LAND accepted -> mode LAND (PX4's)."""
 
-    def __init__(self, sysid: int, gcs_port: int, mode: int = HOLD, result: int | None = 0):
+    def __init__(self, sysid: int, gcs_port: int, mode: int = HOLD, result: int | None = 0,
+                 battery: tuple[int, int] = (81, 15900), gnss: tuple[int, int] = (3, 10)):
         self.sysid, self.gcs = sysid, ("127.0.0.1", gcs_port)
         self.mode, self.result = mode, result
+        self.battery, self.gnss = battery, gnss  # (percent, pack mV), (GPS_FIX_TYPE, satellites)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.rx = mavlink.MAVLink(None)
         self.got: list = []
@@ -189,6 +293,15 @@ class FakeAutopilot(asyncio.DatagramProtocol):
         while True:
             self.send(mavlink.MAVLink_heartbeat_message(2, 12, 129, self.mode, 4, 3))
             self.send(mavlink.MAVLink_extended_sys_state_message(0, 2))
+            pct, mv = self.battery
+            # PX4 v1.16's layout (SIH, measured): SYS_STATUS's pack voltage and charge;
+            # BATTERY_STATUS with the pack voltage in voltages[0], UINT16_MAX elsewhere
+            self.send(mavlink.MAVLink_sys_status_message(0, 0, 0, 250, mv, -1, pct, 0, 0, 0, 0, 0, 0))
+            self.send(mavlink.MAVLink_battery_status_message(
+                0, 1, 1, 32767, [mv] + [65535] * 9, -1, -1, -1, pct))
+            fix, sats = self.gnss
+            self.send(mavlink.MAVLink_gps_raw_int_message(0, fix, 473977420, 85455940, 488000,
+                                                          70, 110, 0, 0, sats))
             await asyncio.sleep(0.2)
 
 
@@ -283,7 +396,8 @@ async def test_vehicle_command_api():
 
 def test_page_shows_lost_vehicle_and_lands_it_after_confirmation(tmp_path):
     """Agent 1 silent (killed), its vehicle (system 2) holding in the air: the page lists it
-    LOST with its mode; Land asks first, then sends NAV_LAND to system 2 and shows PX4's ACK."""
+    LOST with its mode; Land asks first, then sends NAV_LAND to system 2 and shows PX4's ACK.
+    Every vehicle's battery and GNSS are on the page; system 3's 18 % is flagged and alerted."""
     from .browser import browser_or_skip, close, wait_for
 
     drv = browser_or_skip()
@@ -292,7 +406,8 @@ def test_page_shows_lost_vehicle_and_lands_it_after_confirmation(tmp_path):
     async def main():
         _hub, agents, station, web, stop = await started(3)
         _, transport, port = await listen(station)
-        fakes = [await autopilot(s, port, mode=OFFBOARD if s != 2 else HOLD) for s in (1, 2, 3)]
+        fakes = [await autopilot(s, port, mode=OFFBOARD if s != 2 else HOLD,
+                                 battery=(18, 14800) if s == 3 else (81, 15900)) for s in (1, 2, 3)]
         try:
             await asyncio.to_thread(drv.get, web.url)
             await asyncio.sleep(1.0)
@@ -308,6 +423,20 @@ def test_page_shows_lost_vehicle_and_lands_it_after_confirmation(tmp_path):
             others = drv.execute_script(f"return {vrows}.filter(r => r.dataset.sysid !== '2')"
                                         ".map(r => r.className)")
             assert others == ["veh-agent", "veh-agent"], others
+            # each vehicle's battery and GNSS from its own telemetry; vehicle 3 (agent 2) low
+            cells = drv.execute_script(f"return {vrows}.map(r => [r.dataset.sysid, "
+                                       "r.querySelector('td.battery').textContent, "
+                                       "r.querySelector('td.battery').classList.contains('low'), "
+                                       "r.querySelector('td.gnss').textContent])")
+            assert sorted(cells) == [["1", "81 % 15.9 V", False, "3D 10 sats"],
+                                     ["2", "81 % 15.9 V", False, "3D 10 sats"],
+                                     ["3", "18 % 14.8 V", True, "3D 10 sats"]], cells
+            flag = drv.execute_script("return [...document.querySelectorAll('#agents tbody tr')]"
+                                      ".find(r => r.dataset.id === '2').querySelector('.flag.battery')"
+                                      "?.textContent")
+            assert flag == "BATTERY 18 %"
+            alerts = drv.find_element("id", "alerts").text
+            assert "vehicle 3 (agent 2) battery 18 % (14.8 V)" in alerts, alerts
             # Land: nothing is sent before the confirmation
             await asyncio.to_thread(lambda: drv.find_element(
                 "css selector", "#vehicles tr[data-sysid='2'] button[data-vkind='land']").click())

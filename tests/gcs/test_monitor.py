@@ -170,3 +170,35 @@ def test_reset_keeps_parameters_and_info():
     m.reset()
     assert m.agents == {} and m.p.radius_m == 5.0 and m.info == {"x": 1}
     assert np.isfinite(m.version)
+
+
+def test_timeline_marks_commands_lifecycle_changes_and_alerts_in_time_order():
+    m = Monitor()
+    t = fly(m, 3, T0, T0 + 1.0)
+    assert m.timeline_since(0) == []  # first states are no change
+    goto = CommandRecord("c2", CommandKind.GOTO, None, None, t,
+                         [Command(kind=CommandKind.GOTO, command_id=12, goal_enu_m=(30.0, 20.0, 0.0))],
+                         goal=(30.0, 20.0))
+    m.add_command(goto)
+    m.add_command(CommandRecord("c3", CommandKind.MIGRATE, [1], (0.0, 0.0), t + 0.1,
+                                [Command(kind=CommandKind.MIGRATE, command_id=13, target=1,
+                                         vel_enu_m_s=(0.0, 0.0, 0.0))]))
+    m.on_event(state(1, t + 0.2, (3.0, 0.0, 10.0), Lifecycle.HOLD), t + 0.2)  # not commanded
+    m.mark(t + 0.3, "run", "agent 2 killed with signal 9")
+    marks = m.timeline_since(0)
+    assert [(mk["kind"], mk["text"]) for mk in marks] == [
+        ("command", "GOTO [30.0, 20.0] -> all"),
+        ("command", "STATION -> agents 1"),
+        ("lifecycle", "agent 1 FLOCKING -> HOLD"),
+        ("alert", "agent 1 entered HOLD without an operator command"),
+        ("run", "agent 2 killed with signal 9")]
+    assert [mk["t_unix_s"] for mk in marks] == sorted(mk["t_unix_s"] for mk in marks)
+    assert marks[2]["agent"] == 1 and marks[0]["agent"] is None
+    assert [mk["id"] for mk in m.timeline_since(marks[2]["id"])] == [marks[3]["id"], marks[4]["id"]]
+    # the state carries the newest 40; the rest is GET /api/timeline's
+    for k in range(60):
+        m.mark(t + 1 + k, "run", f"event {k}")
+    snap = m.snapshot()["timeline"]
+    assert len(snap) == 40 and snap[-1]["text"] == "event 59" and snap[0]["text"] == "event 20"
+    assert len(m.timeline_since(0)) == 65
+    json.dumps(m.snapshot())  # JSON-able

@@ -288,3 +288,49 @@ def test_replay_believes_only_epochs_the_ground_station_signed(tmp_path):
             assert sum(1 for _, e in r.events if e == ("bad", "EPOCH")) >= 3
         else:
             assert r.epoch.epoch_id == 0xFFFFFFFF and r.forged_epochs == 0
+
+
+async def test_the_timeline_of_a_recording_is_the_live_one(tmp_path):
+    """A ground station's commands, an agent's lifecycle change and the alert it raises, and a
+    run's note: the live monitor's timeline, then a replay's, mark the same things."""
+    from flockctl.gcs.monitor import Monitor, MonitorParams
+    from flockctl.gcs.replay import Player
+    from flockctl.gcs.station import GroundStation
+    from flockctl.transport import CommandKind
+
+    hub = MemoryHub()
+    path = tmp_path / "r.mcap"
+    rec = Recorder(path, "demo", DATUM)
+    observer = MemoryBus(hub, "demo", None, DATUM)
+    observer.add_tap(rec.tap)
+    live = Monitor(MonitorParams(swarm="demo"))
+    async with rec, observer, MemoryBus(hub, "demo", 1, DATUM) as agent:
+        station = GroundStation(observer, live, recorder=rec)
+        async with station:
+            t0 = time.time()
+            for k in range(30):
+                life = Lifecycle.FLOCKING if k < 20 else Lifecycle.HOLD  # HOLD uncommanded at 20
+                agent.publish_state(AgentState(agent_id=1, seq=k, t_s=t0 + 0.05 * k,
+                                               pos_enu_m=(0.05 * k, 0.0, 10.0), lifecycle=life))
+                if k == 5:
+                    station.command(CommandKind.GOTO, goal=(30.0, 20.0))
+                if k == 10:
+                    station.command(CommandKind.MIGRATE, targets=[1], velocity=(0.0, 0.0))
+                if k == 25:
+                    live.mark(time.time(), "run", "agent 2 killed with signal 9")
+                    rec.log_event("agent 2 killed with signal 9", name="swarm")
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.3)
+    said = [(m["kind"], m["text"]) for m in live.timeline_since(0)]
+    assert said == [("command", "GOTO [30.0, 20.0] -> all"), ("command", "STATION -> agents 1"),
+                    ("lifecycle", "agent 1 FLOCKING -> HOLD"),
+                    ("alert", "agent 1 entered HOLD without an operator command"),
+                    ("run", "agent 2 killed with signal 9")], said
+    replayed = Monitor(MonitorParams(swarm="demo"))
+    player = Player(Recording(path), replayed)
+    player.seek(player.t_end - player.t_start)
+    again = [(m["kind"], m["text"]) for m in replayed.timeline_since(0)]
+    assert again == said
+    t_live = [m["t_unix_s"] for m in live.timeline_since(0)]
+    t_again = [m["t_unix_s"] for m in replayed.timeline_since(0)]
+    assert all(abs(a - b) < 0.1 for a, b in zip(t_live, t_again)), (t_live, t_again)

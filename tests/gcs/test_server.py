@@ -145,11 +145,31 @@ async def test_state_and_commands_over_http():
             await asyncio.sleep(0.3)
             mig = agents.got[0][-1]
             assert mig.kind is CommandKind.MIGRATE and mig.vel_enu_m_s[:2] == (1.0, -0.5)
+            # goto carries its goal; station is a migration at 0 m/s; both in the state's steering
+            async with http.post(base + "/api/command", json={"kind": "goto", "goal": [30, -12.5]}) as r:
+                assert r.status == 200
+                assert (await r.json())["command"]["goal"] == [30.0, -12.5]
+            await asyncio.sleep(0.3)
+            go = agents.got[0][-1]
+            assert go.kind is CommandKind.GOTO and go.goal_enu_m[:2] == (30.0, -12.5)
+            steer = (await state())["steering"]
+            assert steer["kind"] == "goto" and steer["goal_enu_m"] == [30.0, -12.5]
+            c = steer["centroid_enu_m"]
+            assert steer["distance_m"] == pytest.approx(((c[0] - 30) ** 2 + (c[1] + 12.5) ** 2) ** 0.5, abs=0.02)
+            async with http.post(base + "/api/command", json={"kind": "station"}) as r:
+                assert r.status == 200
+            await asyncio.sleep(0.3)
+            st_cmd = agents.got[0][-1]
+            assert st_cmd.kind is CommandKind.MIGRATE and st_cmd.vel_enu_m_s == (0.0, 0.0, 0.0)
+            assert (await state())["steering"]["kind"] == "station"
             # bad requests: 400 with a reason, nothing sent
             sent = sum(len(v) for v in agents.got.values())
             for bad in ({"kind": "explode"}, {"kind": "migrate"}, {"kind": "hold", "targets": []},
                         {"kind": "hold", "targets": [70000]}, {"kind": "migrate", "velocity": [1e9, 0]},
-                        [1, 2], {"kind": "hold", "id": "<script>"}):
+                        [1, 2], {"kind": "hold", "id": "<script>"}, {"kind": "goto"},
+                        {"kind": "goto", "goal": [1e6, 0]}, {"kind": "goto", "goal": [float("nan"), 0]},
+                        {"kind": "goto", "goal": [1, 2, 3]}, {"kind": "hold", "goal": [1, 2]},
+                        {"kind": "station", "velocity": [1, 0]}, {"kind": "station", "goal": [1, 0]}):
                 async with http.post(base + "/api/command", json=bad) as r:
                     assert r.status == 400, bad
                     assert "error" in await r.json()
@@ -293,6 +313,110 @@ def test_page_in_headless_chromium(tmp_path):
     finally:
         close(drv)
     assert (tmp_path / "gcs_page_fake.png").stat().st_size > 10_000
+
+
+def test_page_goto_picked_on_the_map_station_and_migrate_drawn(tmp_path):
+    """Go to: the operator picks the goal on the map, the page draws it and asks first (a
+    cancel sends nothing), then every agent gets the GOTO with that goal and acknowledges it on
+    the page; the goal is drawn with the flock's distance to it. Station and a migration arrow
+    the same way."""
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    from .browser import browser_or_skip, close, wait_for
+
+    drv = browser_or_skip()
+
+    def click_map_at(e: float, n: float) -> None:
+        cv = drv.find_element("id", "map")
+        x, y, w, h = drv.execute_script(
+            # a fixed view that shows the flock and the goal (the page's own follow is off)
+            f"view.auto = false; view.cx = 15; view.cy = 10; view.scale = 8; draw();"
+            f" const p = toPx({e}, {n}); const r = arguments[0].getBoundingClientRect();"
+            " return [p[0], p[1], r.width, r.height];", cv)
+        ActionChains(drv).move_to_element_with_offset(cv, round(x - w / 2), round(y - h / 2)) \
+            .click().perform()
+
+    def gotos() -> list:
+        return [c for i in agents_ref[0].got for c in agents_ref[0].got[i] if c.kind is CommandKind.GOTO]
+
+    agents_ref: list = []
+
+    def yellow_near(e: float, n: float) -> bool:
+        return drv.execute_script(
+            f"const p = toPx({e}, {n}); const g = document.getElementById('map').getContext('2d');"
+            " const d = window.devicePixelRatio || 1;"
+            " const px = g.getImageData(Math.round(p[0] * d) - 3, Math.round(p[1] * d) - 3, 7, 7).data;"
+            " for (let k = 0; k < px.length; k += 4) if (px[k] > 200 && px[k + 1] > 150 && px[k + 2] < 120) return true;"
+            " return false;")
+
+    async def main():
+        _hub, agents, _station, web, stop = await started(3)
+        agents_ref.append(agents)
+        try:
+            await asyncio.to_thread(drv.get, web.url)
+            await asyncio.to_thread(wait_for, drv, "document.querySelectorAll('#agents tbody tr').length === 3",
+                                    10, "3 rows")
+            # pick, then cancel: nothing is sent, the dashed goal goes
+            await asyncio.to_thread(lambda: drv.find_element("id", "cmd-goto-pick").click())
+            assert "click the map" in drv.find_element("id", "maphelp").text
+            await asyncio.to_thread(click_map_at, 30.0, 20.0)
+            goal = drv.execute_script("return window.__flock.pendingGoal")
+            assert goal[0] == pytest.approx(30.0, abs=0.5) and goal[1] == pytest.approx(20.0, abs=0.5), goal
+            text = drv.find_element("id", "confirm-text").text
+            assert text.startswith("GO TO ") and "ALL agents" in text and "m from the flock" in text, text
+            await asyncio.to_thread(lambda: drv.find_element("id", "confirm-no").click())
+            await asyncio.sleep(0.5)
+            assert gotos() == [] and drv.execute_script("return window.__flock.pendingGoal") is None
+            # pick again and confirm: one GOTO to all, with the goal picked
+            await asyncio.to_thread(lambda: drv.find_element("id", "cmd-goto-pick").click())
+            await asyncio.to_thread(click_map_at, 30.0, 20.0)
+            goal = drv.execute_script("return window.__flock.pendingGoal")
+            await asyncio.to_thread(lambda: drv.find_element("id", "confirm-yes").click())
+            li = await asyncio.to_thread(
+                wait_for, drv, "(() => { const li = document.querySelector('#cmdlog li');"
+                " return li && li.querySelectorAll('.ack-received').length === 3 && li.textContent; })()",
+                5, "GOTO acknowledged by 3 agents on the page")
+            assert "GOTO to " in li and " N #" in li, li
+            got = gotos()
+            assert len({c.command_id for c in got}) == 1 and len(got) == 3
+            assert got[0].target is None
+            assert got[0].goal_enu_m[:2] == pytest.approx(tuple(goal), abs=1e-3)
+            steer = await asyncio.to_thread(wait_for, drv, "window.__flock.state.steering", 3, "steering")
+            assert steer["kind"] == "goto" and steer["distance_m"] > 10.0
+            await asyncio.sleep(0.3)
+            assert await asyncio.to_thread(yellow_near, goal[0], goal[1]), "the goal is drawn on the map"
+            # station: a 0 m/s migration to all, acknowledged, shown as the steering
+            await asyncio.to_thread(lambda: drv.find_element("id", "cmd-station").click())
+            await asyncio.to_thread(wait_for, drv, "window.__flock.state.steering.kind === 'station'", 3, "station")
+            assert all(agents.got[i][-1].kind is CommandKind.MIGRATE
+                       and agents.got[i][-1].vel_enu_m_s == (0.0, 0.0, 0.0) for i in range(3))
+            # a migration: drawn as an arrow from the centroid (10 s of its velocity)
+            drv.execute_script("document.getElementById('mig-vx').value = '1';"
+                               "document.getElementById('mig-vy').value = '0.5';")
+            await asyncio.to_thread(lambda: drv.find_element("id", "cmd-migrate").click())
+            steer = await asyncio.to_thread(wait_for, drv, "window.__flock.state.steering.kind === 'migrate'"
+                                            " && window.__flock.state.steering", 3, "migrate")
+            assert steer["velocity"] == [1.0, 0.5]
+            await asyncio.sleep(0.3)
+            c = drv.execute_script("return window.__flock.state.steering.centroid_enu_m")
+            assert await asyncio.to_thread(yellow_near, c[0] + 9.0, c[1] + 4.5), "the arrow's head is drawn"
+            # the timeline under the map marks the three commands, in order
+            marks = await asyncio.to_thread(
+                wait_for, drv, "(() => { const m = [...window.__flock.timeline.values()]"
+                ".filter(x => x.kind === 'command').map(x => x.text); return m.length === 3 && m; })()",
+                3, "3 commands on the timeline")
+            assert marks[0] == f"GOTO [{round(goal[0], 2)}, {round(goal[1], 2)}] -> all", (marks, goal)
+            assert marks[1] == "STATION -> all", marks
+            assert marks[2] == "MIGRATE [1.0, 0.5] -> all", marks
+            assert drv.execute_script("return window.__flock.errors") == 0
+            await asyncio.to_thread(drv.save_screenshot, str(tmp_path / "gcs_goto.png"))
+        finally:
+            await stop()
+
+    try:
+        asyncio.run(main())
+    finally:
+        close(drv)
 
 
 @pytest.mark.timeout(60)

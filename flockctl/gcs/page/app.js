@@ -16,7 +16,14 @@ const SERIES_S = 120;
 const flock = window.__flock = {
   state: null, updates: 0, latencies: [], lastSeq: {}, selected: new Set(), trails: {},
   series: { t: [], gamma: [], sep: [], disp: [], nb: [] }, rateTimes: [], errors: 0,
+  // the go-to goal being chosen (drawn dashed until confirmed or cancelled); picking: the next
+  // map click sets it
+  pendingGoal: null, picking: false,
+  // the timeline's marks by id (GET /api/timeline fills a gap; each state brings the newest)
+  timeline: new Map(), timelineFetching: false,
 };
+// the command waiting for the operator's confirmation (#confirm): {kind, text}
+let pendingConfirm = null;
 // auto: the view follows the flock until the operator zooms or pans (double-click: follow again)
 const view = { cx: 0, cy: 0, scale: 8, auto: true, drag: null };
 const $ = (id) => document.getElementById(id);
@@ -47,8 +54,74 @@ function apply(s) {
     ser.disp.push(m.velocity_dispersion_m_s ?? null); ser.nb.push(m.neighbors_mean ?? null);
     while (ser.t.length && s.t_unix_s - ser.t[0] > SERIES_S) for (const k in ser) ser[k].shift();
   }
+  mergeTimeline(s.timeline || []);
   renderHeader(s); renderTable(s); renderVehicles(s); renderAlerts(s); renderCommands(s); renderReplay(s);
   scheduleDraw();
+}
+
+// ------------------------------------------------------------------------- timeline
+function mergeTimeline(marks) {
+  const tl = flock.timeline;
+  let last = 0;
+  for (const id of tl.keys()) last = Math.max(last, id);
+  if (marks.length && marks[marks.length - 1].id < last) { tl.clear(); last = 0; } // a replay went back
+  if (marks.length && marks[0].id > last + 1 && !flock.timelineFetching) {
+    // marks we never saw (the page opened late, or many came at once): fetch them
+    flock.timelineFetching = true;
+    fetch("api/timeline?after=" + last, { headers: HEADERS }).then((r) => r.json())
+      .then((j) => { for (const m of j.marks) tl.set(m.id, m); scheduleDraw(); })
+      .catch(() => {}).finally(() => { flock.timelineFetching = false; });
+  }
+  for (const m of marks) tl.set(m.id, m);
+  if (tl.size > 5000) for (const id of [...tl.keys()].slice(0, tl.size - 5000)) tl.delete(id);
+}
+
+const TL_ROWS = { command: ["#6fb7ff", 9], lifecycle: ["#4fd17a", 22], alert: ["#ff7a6b", 35], run: ["#ffc857", 48] };
+let tlPoints = [];
+function drawTimeline() {
+  const cv = $("timeline"), s = flock.state;
+  const dpr = window.devicePixelRatio || 1, r = cv.getBoundingClientRect();
+  const w = r.width, h = r.height;
+  if (cv.width !== Math.round(w * dpr) || cv.height !== Math.round(h * dpr)) { cv.width = Math.round(w * dpr); cv.height = Math.round(h * dpr); }
+  const g = cv.getContext("2d");
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.fillStyle = "#0c1014"; g.fillRect(0, 0, w, h);
+  tlPoints = [];
+  const marks = [...flock.timeline.values()];
+  if (!s || !marks.length) return;
+  const t1 = Math.max(s.t_unix_s, marks[marks.length - 1].t_unix_s);
+  const t0 = Math.min(marks[0].t_unix_s, t1 - 10);
+  const x = (t) => 70 + (w - 80) * (t - t0) / Math.max(t1 - t0, 1e-6);
+  g.font = "10px sans-serif";
+  for (const [kind, [col, y]] of Object.entries(TL_ROWS)) { g.fillStyle = "#6b7785"; g.fillText(kind, 4, y + 3); }
+  const t0ep = s.epoch ? s.epoch.t0_unix_s : null;
+  const step = niceStep((t1 - t0) / 6);
+  g.fillStyle = "#4d5a68";
+  const ref = t0ep !== null ? t0ep : t0;
+  for (let t = Math.ceil((t0 - ref) / step) * step; ref + t <= t1; t += step) {
+    const px = x(ref + t); g.fillRect(px, 0, 1, 3); g.fillText((t0ep !== null ? "t=" : "+") + (+t.toFixed(1)) + " s", px + 2, h - 2);
+  }
+  for (const m of marks) {
+    const row = TL_ROWS[m.kind] || TL_ROWS.run;
+    const px = x(m.t_unix_s);
+    g.fillStyle = row[0]; g.fillRect(px - 1, row[1] - 5, 3, 10);
+    tlPoints.push([px, row[1], m]);
+  }
+}
+
+function setupTimeline() {
+  const cv = $("timeline"), tip = $("tl-tip");
+  cv.addEventListener("mousemove", (e) => {
+    const r = cv.getBoundingClientRect(), mx = e.clientX - r.left, my = e.clientY - r.top;
+    let best = null, bd = 8;
+    for (const [px, py, m] of tlPoints) { const d = Math.hypot(px - mx, (py - my) / 3); if (d < bd) { bd = d; best = m; } }
+    if (!best) { tip.classList.add("hidden"); return; }
+    const s = flock.state, ep = s && s.epoch ? s.epoch.t0_unix_s : null;
+    tip.textContent = (ep !== null ? "t=" + (best.t_unix_s - ep).toFixed(1) + " s  " : new Date(best.t_unix_s * 1000).toLocaleTimeString() + "  ") + best.text;
+    tip.style.left = Math.min(mx, r.width - 300) + "px";
+    tip.classList.remove("hidden");
+  });
+  cv.addEventListener("mouseleave", () => tip.classList.add("hidden"));
 }
 
 function loadHistory(h) {
@@ -153,6 +226,7 @@ function renderTable(s) {
     c[9].textContent = "";
     const flag = (cls, text) => { const f = document.createElement("span"); f.className = "flag " + cls; f.textContent = text; c[9].appendChild(f); };
     if (a.lost) flag("lost", "LOST " + (v ? v.mode || "?" : "?"));
+    if (v && lowBattery(v.battery_pct)) flag("battery", "BATTERY " + v.battery_pct + " %");
     if (a.left) flag("left", "left " + fmt(a.left_ago_s, 0) + " s ago");
     else if (a.stale) flag("stale", "STALE");
     if (a.fault) flag("fault", "FAULT");
@@ -160,6 +234,22 @@ function renderTable(s) {
     tr.children[0].firstChild.checked = flock.selected.has(a.id);
   }
   for (const tr of rows.values()) tr.remove();
+}
+
+// a vehicle's battery as its autopilot reports it ("78 % 15.9 V"), "-" where it says nothing
+function batteryText(pct, volts) {
+  const parts = [];
+  if (pct !== undefined && pct !== null) parts.push(pct + " %");
+  if (volts !== undefined && volts !== null) parts.push(fmt(volts, 1) + " V");
+  return parts.length ? parts.join(" ") : "-";
+}
+function lowBattery(pct) {
+  const lim = flock.state && flock.state.frame ? flock.state.frame.low_battery_pct : null;
+  return pct !== undefined && pct !== null && lim !== null && lim !== undefined && pct <= lim;
+}
+function gnssText(fix, sats) {
+  if (fix === undefined || fix === null) return "-";
+  return fix + (sats !== undefined && sats !== null ? " " + sats + " sats" : "");
 }
 
 // each heard vehicle: its status (agent / lost / down / no agent / silent), PX4 mode, and
@@ -172,12 +262,13 @@ function renderVehicles(s) {
     if (!tr) {
       tr = document.createElement("tr");
       tr.dataset.sysid = v.sysid;
-      for (let k = 0; k < 9; k++) tr.appendChild(document.createElement("td"));
+      for (let k = 0; k < 11; k++) tr.appendChild(document.createElement("td"));
+      tr.children[6].className = "battery"; tr.children[7].className = "gnss";
       for (const [kind, label] of [["land", "Land"], ["rtl", "RTL"]]) {
         const b = document.createElement("button");
         b.className = "small vcmd"; b.dataset.vkind = kind; b.textContent = label;
         b.addEventListener("click", () => askVehicle(kind, v.sysid));
-        tr.children[8].appendChild(b);
+        tr.children[10].appendChild(b);
       }
       tbody.appendChild(tr);
     }
@@ -189,8 +280,12 @@ function renderVehicles(s) {
     c[3].textContent = v.mode || "?";
     c[4].textContent = v.armed ? "armed" : "disarmed";
     c[5].textContent = v.in_air === true ? "yes" : v.in_air === false ? "no" : "?";
-    c[6].textContent = fmt(v.agent_last_heard_s, 1);
-    c[7].textContent = fmt(v.age_s, 1);
+    c[6].textContent = batteryText(v.battery_pct, v.battery_v);
+    c[6].classList.toggle("low", lowBattery(v.battery_pct));
+    c[7].textContent = gnssText(v.gnss_fix, v.satellites);
+    c[7].classList.toggle("low", v.gnss_fix_type !== undefined && v.gnss_fix_type !== null && v.gnss_fix_type < 3);
+    c[8].textContent = fmt(v.agent_last_heard_s, 1);
+    c[9].textContent = fmt(v.age_s, 1);
     tr.className = "veh-" + v.status.replace(" ", "");
   }
   for (const tr of rows.values()) tr.remove();
@@ -257,8 +352,10 @@ function renderCommands(s) {
     const li = document.createElement("li");
     li.dataset.id = c.id;
     const head = document.createElement("span");
-    head.textContent = new Date(c.issued_unix_s * 1000).toLocaleTimeString() + " " + c.kind.toUpperCase() +
-      (c.velocity ? " [" + c.velocity.join(", ") + "]" : "") + " #" + c.id + " -> " +
+    const station = c.kind === "migrate" && c.velocity && !c.velocity[0] && !c.velocity[1];
+    head.textContent = new Date(c.issued_unix_s * 1000).toLocaleTimeString() + " " + (station ? "STATION" : c.kind.toUpperCase()) +
+      (c.velocity && !station ? " [" + c.velocity.join(", ") + "]" : "") + (c.goal ? " to " + c.goal.map((x) => x.toFixed(1)).join(" E, ") + " N" : "") +
+      " #" + c.id + " -> " +
       (c.targets ? c.targets.join(",") : "all") + ":  ";
     li.appendChild(head);
     for (const [id, ack] of Object.entries(c.acks)) {
@@ -305,11 +402,12 @@ function setupReplay() {
 }
 
 // ------------------------------------------------------------------------- commands
-function sendCommand(kind) {
+function sendCommand(kind, goal) {
   const body = { kind, id: "p" + Date.now().toString(36) + Math.random().toString(36).slice(2, 8) };
   const sel = [...flock.selected];
   if (sel.length) body.targets = sel;
   if (kind === "migrate") body.velocity = [Number($("mig-vx").value), Number($("mig-vy").value)];
+  if (kind === "goto") body.goal = goal;
   $("cmd-error").textContent = "";
   return fetch("api/command", { method: "POST", headers: { ...HEADERS, "Content-Type": "application/json" }, body: JSON.stringify(body) })
     .then((r) => r.json().then((j) => { if (!r.ok) throw new Error(j.error || r.statusText); return j; }))
@@ -321,21 +419,62 @@ function ackAlerts(ids) {
     body: JSON.stringify(ids ? { ids } : {}) });
 }
 
+function whom() {
+  const sel = [...flock.selected];
+  return sel.length ? "agents " + sel.join(", ") : "ALL agents";
+}
+
+function ask(kind, text, goal) {
+  pendingConfirm = { kind, goal };
+  $("confirm-text").textContent = text;
+  $("confirm").classList.remove("hidden");
+}
+
+// a go-to: the goal drawn on the map (dashed) and a confirmation first
+function askGoto(e, n) {
+  if (!Number.isFinite(e) || !Number.isFinite(n)) { $("cmd-error").textContent = "go to: E and N must be numbers"; return; }
+  flock.pendingGoal = [e, n];
+  $("goto-e").value = e.toFixed(1); $("goto-n").value = n.toFixed(1);
+  const live = flock.state ? flock.state.agents.filter((a) => !a.left) : [];
+  let far = "";
+  if (live.length) {
+    const ce = live.reduce((x, a) => x + a.pos_enu_m[0], 0) / live.length, cn = live.reduce((x, a) => x + a.pos_enu_m[1], 0) / live.length;
+    far = ", " + Math.hypot(e - ce, n - cn).toFixed(0) + " m from the flock";
+  }
+  ask("goto", "GO TO " + e.toFixed(1) + " E, " + n.toFixed(1) + " N (" + whom() + far + ")?", [e, n]);
+  scheduleDraw();
+}
+
+function setPicking(on) {
+  flock.picking = on;
+  $("cmd-goto-pick").classList.toggle("armed", on);
+  $("maphelp").textContent = on ? "click the map where the flock should go (Esc: cancel)" : "wheel: zoom, drag: pan, double-click: fit";
+  $("map").style.cursor = on ? "crosshair" : "";
+}
+
 function setupControls() {
   for (const b of document.querySelectorAll("button[data-kind]")) {
     b.addEventListener("click", () => {
       const kind = b.dataset.kind;
       if (kind === "kill") {
-        const sel = [...flock.selected];
-        $("confirm-text").textContent = "KILL (motors off, vehicles fall) " + (sel.length ? "agents " + sel.join(", ") : "ALL agents") + "?";
-        $("confirm").classList.remove("hidden");
+        ask("kill", "KILL (motors off, vehicles fall) " + whom() + "?");
         return;
       }
       sendCommand(kind);
     });
   }
-  $("confirm-yes").addEventListener("click", () => { $("confirm").classList.add("hidden"); sendCommand("kill"); });
-  $("confirm-no").addEventListener("click", () => $("confirm").classList.add("hidden"));
+  $("cmd-goto-pick").addEventListener("click", () => setPicking(!flock.picking));
+  $("cmd-goto").addEventListener("click", () => askGoto(Number($("goto-e").value), Number($("goto-n").value)));
+  window.addEventListener("keydown", (e) => { if (e.key === "Escape") setPicking(false); });
+  $("confirm-yes").addEventListener("click", () => {
+    $("confirm").classList.add("hidden");
+    const p = pendingConfirm; pendingConfirm = null;
+    if (p) sendCommand(p.kind, p.goal);
+    flock.pendingGoal = null; scheduleDraw();
+  });
+  $("confirm-no").addEventListener("click", () => {
+    $("confirm").classList.add("hidden"); pendingConfirm = null; flock.pendingGoal = null; scheduleDraw();
+  });
   $("vconfirm-yes").addEventListener("click", () => {
     $("vconfirm").classList.add("hidden");
     if (vpending) sendVehicleCommand(vpending.kind, vpending.sysid);
@@ -352,7 +491,9 @@ function setupControls() {
   }, { passive: false });
   cv.addEventListener("mousedown", (e) => { view.drag = [e.clientX, e.clientY, view.cx, view.cy, false]; });
   window.addEventListener("mouseup", (e) => {
-    if (view.drag && !view.drag[4]) pickAgent(e);
+    if (view.drag && !view.drag[4]) {
+      if (flock.picking) { setPicking(false); askGoto(...fromPx(e)); } else pickAgent(e);
+    }
     view.drag = null;
   });
   window.addEventListener("mousemove", (e) => {
@@ -383,6 +524,47 @@ let drawPending = false;
 function scheduleDraw() { if (!drawPending) { drawPending = true; requestAnimationFrame(draw); } }
 let W = 800, H = 600;
 function toPx(e, n) { return [W / 2 + (e - view.cx) * view.scale, H / 2 - (n - view.cy) * view.scale]; }
+// a mouse event on the map -> (east, north) m
+function fromPx(ev) {
+  const r = $("map").getBoundingClientRect();
+  return [view.cx + (ev.clientX - r.left - W / 2) / view.scale, view.cy - (ev.clientY - r.top - H / 2) / view.scale];
+}
+
+// the flock's steering on the map: a go-to's goal (solid: sent; dashed: waiting for the
+// confirmation) with the centroid's way to it, a migration's velocity as an arrow (10 s of it)
+function drawSteering(g, s) {
+  const st = s.steering;
+  const c = st && st.centroid_enu_m;
+  const cross = (e, n, col, dashed, label) => {
+    const [x, y] = toPx(e, n);
+    g.strokeStyle = col; g.lineWidth = 2; g.setLineDash(dashed ? [4, 3] : []);
+    g.beginPath(); g.arc(x, y, 9, 0, 2 * Math.PI); g.moveTo(x - 13, y); g.lineTo(x + 13, y); g.moveTo(x, y - 13); g.lineTo(x, y + 13); g.stroke();
+    g.setLineDash([]); g.fillStyle = col; g.font = "11px sans-serif"; g.fillText(label, x + 12, y + 16);
+  };
+  if (st && st.kind === "goto" && st.goal_enu_m) {
+    const [ge, gn] = st.goal_enu_m;
+    if (c) {
+      const [x0, y0] = toPx(c[0], c[1]), [x1, y1] = toPx(ge, gn);
+      g.strokeStyle = "rgba(255,200,87,0.6)"; g.lineWidth = 1; g.setLineDash([2, 4]);
+      g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke(); g.setLineDash([]);
+    }
+    cross(ge, gn, "#ffc857", false, "go to " + ge.toFixed(0) + " E " + gn.toFixed(0) + " N" +
+      (st.distance_m !== null ? ": " + st.distance_m.toFixed(1) + " m to go" : ""));
+  } else if (st && st.kind === "migrate" && st.velocity && c) {
+    const [vx, vy] = st.velocity, [x0, y0] = toPx(c[0], c[1]), [x1, y1] = toPx(c[0] + 10 * vx, c[1] + 10 * vy);
+    const a = Math.atan2(y1 - y0, x1 - x0);
+    g.strokeStyle = "#ffc857"; g.fillStyle = "#ffc857"; g.lineWidth = 2;
+    g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke();
+    g.beginPath(); g.moveTo(x1, y1); g.lineTo(x1 - 10 * Math.cos(a - 0.4), y1 - 10 * Math.sin(a - 0.4));
+    g.lineTo(x1 - 10 * Math.cos(a + 0.4), y1 - 10 * Math.sin(a + 0.4)); g.closePath(); g.fill();
+    g.font = "11px sans-serif"; g.fillText("migrate " + vx.toFixed(1) + ", " + vy.toFixed(1) + " m/s", x1 + 6, y1 - 6);
+  } else if (st && st.kind === "station" && c) {
+    const [x, y] = toPx(c[0], c[1]);
+    g.strokeStyle = "#ffc857"; g.lineWidth = 1; g.strokeRect(x - 8, y - 8, 16, 16);
+    g.fillStyle = "#ffc857"; g.font = "11px sans-serif"; g.fillText("station", x + 11, y + 16);
+  }
+  if (flock.pendingGoal) cross(flock.pendingGoal[0], flock.pendingGoal[1], "#ffffff", true, "go to? (confirm)");
+}
 
 function niceStep(minM) {
   const p = Math.pow(10, Math.floor(Math.log10(minM)));
@@ -475,6 +657,8 @@ function draw() {
     g.fillStyle = a.left ? "#5d6671" : "#e6edf3"; g.font = "11px sans-serif";
     g.fillText(a.id + (a.left ? " (left)" : a.speed_m_s > 0.05 ? "  " + a.speed_m_s.toFixed(1) + " m/s" : ""), x + 9, y - 7);
   }
+  drawSteering(g, s);
+  drawTimeline();
   // scale bar
   const bar = niceStep(100 / view.scale), px = bar * view.scale;
   g.strokeStyle = "#d8dee6"; g.lineWidth = 2; g.beginPath(); g.moveTo(14, H - 22); g.lineTo(14 + px, H - 22); g.stroke();
@@ -526,5 +710,6 @@ function drawPlots() {
 
 window.addEventListener("resize", scheduleDraw);
 setupControls();
+setupTimeline();
 setupReplay();
 connect();
