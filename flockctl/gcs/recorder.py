@@ -11,7 +11,8 @@ stamp where the payload has one, else the receive time):
     flock/<swarm>/state/<id>, .../init/<id>, .../epoch, .../cmd, .../digest, and any other key
         the raw payload, byte for byte (encoding ``flockctl-v1``, no schema; the layout is in
         flockctl/transport/payloads.py and docs/zenoh.md); invalid payloads too
-    /agents/<id>/fix       foxglove.LocationFix (JSON): each valid agent state as WGS84
+    /agents/<id>/fix       foxglove.LocationFix (JSON): an agent's valid states as WGS84, at most
+                           5 a second (AGENT_FIX_PERIOD_S of its own clock)
     /vehicles/<sysid>/fix  foxglove.LocationFix: a vehicle's own autopilot position (GCS link)
     /vehicles/<sysid>/status  flockctl.VehicleStatus (JSON): what its autopilot reports - mode,
         armed, landed state, battery (percent, volts), GNSS fix and satellites - once a second
@@ -90,6 +91,8 @@ _AGENT_FIX = ('{"timestamp": {"sec": %d, "nsec": %d}, "frame_id": "agent_%d", "l
               '"longitude": %r, "altitude": %r, "position_covariance": [0.0, 0.0, 0.0, 0.0, 0.0, '
               '0.0, 0.0, 0.0, 0.0], "position_covariance_type": 0}')
 _UNDECODED = object()  # tap() without the bus's decoded message
+#: an agent's /agents/<id>/fix at most this often (5 Hz, as the vehicles' own fixes)
+AGENT_FIX_PERIOD_S = 0.2
 _AUTH_FLAG = 0x04  # security.auth.AUTH_FLAG (a wire constant; not imported: it needs cryptography)
 
 
@@ -145,6 +148,7 @@ class Recorder:
         }
         self._channels: dict[str, int] = {}
         self._fix_topics: dict[int, str] = {}
+        self._fix_t: dict[int, float] = {}  # each agent's last fix (its t_s)
         self._seq: dict[int, int] = {}
         self._queue: collections.deque = collections.deque()
         self._lock = threading.Lock()
@@ -253,9 +257,17 @@ class Recorder:
         t_s = msg.t_s
         self._write(key, RAW_ENCODING, None, data, t_ns,
                     int(t_s * 1e9) if math.isfinite(t_s) and t_s > 0 else None)
+        aid = msg.agent_id
+        # the fixes (for a map) at most AGENT_FIX_PERIOD_S apart per agent, on its own clock (the
+        # raw payloads above keep every state): at 100 agents x 20 Hz they were ~15 % of the
+        # station's CPU
+        t_fix = t_s if math.isfinite(t_s) else t_ns * 1e-9
+        last = self._fix_t.get(aid)
+        if last is not None and 0.0 <= t_fix - last < AGENT_FIX_PERIOD_S - 1e-6:
+            return
+        self._fix_t[aid] = t_fix
         p = msg.pos_enu_m
         lat, lon, alt = self._to_wgs84(p if len(p) == 3 else [*p, 0.0, 0.0, 0.0][:3])
-        aid = msg.agent_id
         topic = self._fix_topics.get(aid)
         if topic is None:
             topic = self._fix_topics[aid] = f"/agents/{aid}/fix"

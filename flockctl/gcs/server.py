@@ -37,7 +37,9 @@ log = logging.getLogger(__name__)
 
 __all__ = ["make_app", "WebServer", "is_loopback", "parse_bind"]
 
-MAX_RATE_HZ = 20.0
+#: the page's updates: at 100 agents a push costs ~2 ms of the station's core (the snapshot and
+#: its JSON), and the page needs 10 a second (benchmarks/bench_gcs.py)
+MAX_RATE_HZ = 12.5
 DEFAULT_PORT = 8470
 _STATIC = {"app.js": "application/javascript", "style.css": "text/css"}
 
@@ -164,7 +166,9 @@ def make_app(station: GroundStation, *, token: str | None = None) -> web.Applica
         return web.json_response({"acknowledged": station.monitor.acknowledge(ids)})
 
     async def ws(request: web.Request) -> web.WebSocketResponse:
-        sock = web.WebSocketResponse(heartbeat=10.0)
+        # uncompressed: per-message deflate of each push cost the station more CPU than the
+        # snapshot's JSON at 100 agents (py-spy); ~25 kB x 12.5 Hz is nothing on a LAN
+        sock = web.WebSocketResponse(heartbeat=10.0, compress=False)
         await sock.prepare(request)
         sender = asyncio.create_task(_push(sock))
         try:

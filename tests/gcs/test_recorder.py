@@ -50,7 +50,8 @@ async def test_bus_tap_records_everything_with_receive_times(tmp_path):
     assert abs(raw[0].log_time_ns * 1e-9 - t0) < 1.0
     assert [m.topic for m in msgs if m.topic == "flock/demo/epoch"]
     fixes = [json.loads(m.data) for m in msgs if m.topic == "/agents/3/fix"]
-    assert len(fixes) == 20 and abs(fixes[0]["latitude"] - DATUM.lat_deg - 2.0 / 111_200) < 1e-6
+    # 20 states 0.05 s apart (their t_s): a fix every 0.2 s of the agent's clock
+    assert len(fixes) == 5 and abs(fixes[0]["latitude"] - DATUM.lat_deg - 2.0 / 111_200) < 1e-6
     # the mcap library's own reader sees the same file (finished: summary and footer)
     from mcap.reader import make_reader
 
@@ -125,7 +126,7 @@ def test_a_decoded_tap_records_the_same_bytes_as_a_raw_one(tmp_path):
     assert files[0] == files[1]
     _, msgs = read_recording(tmp_path / "decoded.mcap")
     fixes = [m for m in msgs if m.topic == "/agents/0/fix"]
-    assert len(fixes) == 50
+    assert len(fixes) == 13  # 50 states 0.05 s apart: one fix each 0.2 s of the agent's clock
     body = json.loads(fixes[0].data)
     assert fixes[0].data == json.dumps(body).encode()  # json.dumps of the same dict, key order too
     assert body["frame_id"] == "agent_0" and body["position_covariance"] == [0.0] * 9
