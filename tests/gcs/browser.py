@@ -63,6 +63,17 @@ def close(drv) -> None:
         shutil.rmtree(getattr(drv, "_flockctl_profile", ""), ignore_errors=True)
 
 
+def run_page_test(drv, main) -> None:
+    """Run the coroutine function ``main`` (the test's swarm and clicks), then close ``drv``
+    whatever happened."""
+    import asyncio
+
+    try:
+        asyncio.run(main())
+    finally:
+        close(drv)
+
+
 def wait_for(drv, predicate_js: str, timeout_s: float, what: str, poll_s: float = 0.1):
     """Poll a JavaScript expression in the page until truthy; returns its value or fails."""
     import time

@@ -398,7 +398,7 @@ def test_page_shows_lost_vehicle_and_lands_it_after_confirmation(tmp_path):
     """Agent 1 silent (killed), its vehicle (system 2) holding in the air: the page lists it
     LOST with its mode; Land asks first, then sends NAV_LAND to system 2 and shows PX4's ACK.
     Every vehicle's battery and GNSS are on the page; system 3's 18 % is flagged and alerted."""
-    from .browser import browser_or_skip, close, wait_for
+    from .browser import browser_or_skip, run_page_test, wait_for
 
     drv = browser_or_skip()
     vrows = "[...document.querySelectorAll('#vehicles tbody tr')]"
@@ -460,10 +460,7 @@ def test_page_shows_lost_vehicle_and_lands_it_after_confirmation(tmp_path):
             transport.close()
             await stop()
 
-    try:
-        asyncio.run(main())
-    finally:
-        close(drv)
+    run_page_test(drv, main)
 
 
 async def test_cli_land_vehicle_without_a_station_on_its_own_mavlink_port():

@@ -258,7 +258,7 @@ async def test_cli_commands_go_through_a_running_ground_station(tmp_path):
 
 def test_page_in_headless_chromium(tmp_path):
     """The page with fake agents: table, map, selection, kill confirmation, hostile payloads."""
-    from .browser import browser_or_skip, close, wait_for
+    from .browser import browser_or_skip, run_page_test, wait_for
 
     drv = browser_or_skip()
     rows = "[...document.querySelectorAll('#agents tbody tr')]"
@@ -308,10 +308,7 @@ def test_page_in_headless_chromium(tmp_path):
         finally:
             await stop()
 
-    try:
-        asyncio.run(main())
-    finally:
-        close(drv)
+    run_page_test(drv, main)
     assert (tmp_path / "gcs_page_fake.png").stat().st_size > 10_000
 
 
@@ -322,7 +319,7 @@ def test_page_goto_picked_on_the_map_station_and_migrate_drawn(tmp_path):
     the same way."""
     from selenium.webdriver.common.action_chains import ActionChains
 
-    from .browser import browser_or_skip, close, wait_for
+    from .browser import browser_or_skip, run_page_test, wait_for
 
     drv = browser_or_skip()
 
@@ -413,10 +410,7 @@ def test_page_goto_picked_on_the_map_station_and_migrate_drawn(tmp_path):
         finally:
             await stop()
 
-    try:
-        asyncio.run(main())
-    finally:
-        close(drv)
+    run_page_test(drv, main)
 
 
 @pytest.mark.timeout(60)
