@@ -281,6 +281,23 @@ def test_page_in_headless_chromium(tmp_path):
             await asyncio.to_thread(
                 wait_for, drv, f"{rows}.filter(r => r.className.includes('fault')).length === 2", 5, "2 FAULT")
             assert [len(agents.got[i]) for i in range(5)] == [0, 1, 0, 1, 0]
+            # one agent's own actions on its row, each asked first, to that agent only (the
+            # selection of 1 and 3 does not matter): Leave = LAND, Home = RTL
+            for aid, kind, want, words in ((4, "land", CommandKind.LAND, "LEAVE the flock: agent 4"),
+                                           (0, "rtl", CommandKind.RTL, "HOME: agent 0")):
+                await asyncio.to_thread(lambda aid=aid, kind=kind: drv.find_element(
+                    "css selector", f"#agents tbody tr[data-id='{aid}'] button[data-akind='{kind}']").click())
+                await asyncio.sleep(0.5)
+                assert len(agents.got[aid]) == 0
+                assert drv.find_element("id", "confirm-text").text.startswith(words)
+                await asyncio.to_thread(lambda: drv.find_element("id", "confirm-yes").click())
+                life = {CommandKind.LAND: "LANDING", CommandKind.RTL: "RTL"}[want]
+                await asyncio.to_thread(
+                    wait_for, drv, f"{rows}.find(r => r.dataset.id === '{aid}').children[2].textContent"
+                    f" === '{life}'", 5, f"agent {aid} {life}")
+                assert [c.kind for c in agents.got[aid]] == [want]
+                assert agents.got[aid][0].target == aid
+            assert [len(agents.got[i]) for i in range(5)] == [1, 1, 0, 1, 1]
             # hostile payloads on the key space: counted, shown, the page keeps updating
             u0 = drv.execute_script("return window.__flock.updates")
             for data in (b"", b"\x00" * 300, b"<img src=x onerror=alert(1)>", bytes(range(40))):

@@ -200,7 +200,13 @@ function renderTable(s) {
     if (!tr) {
       tr = document.createElement("tr");
       tr.dataset.id = a.id;
-      for (let k = 0; k < 10; k++) tr.appendChild(document.createElement("td"));
+      for (let k = 0; k < 11; k++) tr.appendChild(document.createElement("td"));
+      for (const [kind, label] of [["land", "Leave"], ["rtl", "Home"]]) {
+        const b = document.createElement("button");
+        b.className = "small acmd"; b.dataset.akind = kind; b.textContent = label;
+        b.addEventListener("click", () => askAgent(kind, a.id));
+        tr.children[10].appendChild(b);
+      }
       const cb = document.createElement("input");
       cb.type = "checkbox"; cb.className = "sel";
       cb.addEventListener("change", () => { toggleSelect(a.id, cb.checked); });
@@ -223,6 +229,7 @@ function renderTable(s) {
     c[8].textContent = v ? (v.mode || "?") : "-";
     c[8].title = v ? "vehicle " + v.sysid + (v.armed ? ", armed" : ", disarmed") + ", heard " + fmt(v.age_s, 1) + " s ago" : "";
     c[8].className = v && !v.armed ? "disarmed" : "";
+    c[10].style.visibility = a.left ? "hidden" : "";  // no actions for an agent gone
     c[9].textContent = "";
     const flag = (cls, text) => { const f = document.createElement("span"); f.className = "flag " + cls; f.textContent = text; c[9].appendChild(f); };
     if (a.lost) flag("lost", "LOST " + (v ? v.mode || "?" : "?"));
@@ -402,9 +409,9 @@ function setupReplay() {
 }
 
 // ------------------------------------------------------------------------- commands
-function sendCommand(kind, goal) {
+function sendCommand(kind, goal, targets) {
   const body = { kind, id: "p" + Date.now().toString(36) + Math.random().toString(36).slice(2, 8) };
-  const sel = [...flock.selected];
+  const sel = targets || [...flock.selected];
   if (sel.length) body.targets = sel;
   if (kind === "migrate") body.velocity = [Number($("mig-vx").value), Number($("mig-vy").value)];
   if (kind === "goto") body.goal = goal;
@@ -445,6 +452,16 @@ function askGoto(e, n) {
   scheduleDraw();
 }
 
+// one agent's own action (its row's buttons), after a confirmation: LAND takes it out of the
+// flock (it lands; the others close the gap), RTL sends it home; to that agent only
+function askAgent(kind, id) {
+  const what = kind === "land" ? "LEAVE the flock: agent " + id + " lands where it is, the others close the gap"
+    : "HOME: agent " + id + " returns to its launch point and lands (RTL)";
+  pendingConfirm = { kind, targets: [id] };
+  $("confirm-text").textContent = what + "?";
+  $("confirm").classList.remove("hidden");
+}
+
 function setPicking(on) {
   flock.picking = on;
   $("cmd-goto-pick").classList.toggle("armed", on);
@@ -469,7 +486,7 @@ function setupControls() {
   $("confirm-yes").addEventListener("click", () => {
     $("confirm").classList.add("hidden");
     const p = pendingConfirm; pendingConfirm = null;
-    if (p) sendCommand(p.kind, p.goal);
+    if (p) sendCommand(p.kind, p.goal, p.targets);
     flock.pendingGoal = null; scheduleDraw();
   });
   $("confirm-no").addEventListener("click", () => {
