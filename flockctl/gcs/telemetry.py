@@ -132,8 +132,12 @@ class VehicleListener(asyncio.DatagramProtocol):
             self.bad += 1
             return
         for m in msgs:
-            if m.get_type() != "BAD_DATA" and m.get_srcComponent() == 1 and m.get_srcSystem() != GCS_SYSID:
-                self.addr[m.get_srcSystem()] = addr  # the autopilot's GCS link
+            # only the autopilot (component 1) speaks for its vehicle: a companion computer's
+            # messages forwarded on the same link (an agent's HEARTBEAT, its own SYS_STATUS)
+            # would otherwise pass for the vehicle's mode, battery or a vehicle of its own
+            if m.get_type() == "BAD_DATA" or m.get_srcComponent() != 1 or m.get_srcSystem() == GCS_SYSID:
+                continue
+            self.addr[m.get_srcSystem()] = addr  # the autopilot's GCS link
             self._handle(m)
 
     def send_command(self, sysid: int, command: int, params: tuple[float, ...] = (),

@@ -225,6 +225,19 @@ async def test_battery_gnss_and_link_age_per_vehicle_with_a_low_battery_alert(tm
         (al,) = [al for al in snap["alerts"] if al["kind"] == "battery"]
         assert al["agent"] == 1 and al["active"]
         assert "vehicle 2 (agent 1) battery 18 % (14.8 V)" in al["text"]
+        # a companion computer on vehicle 2's link (component 191, forwarded by the autopilot):
+        # its HEARTBEAT and SYS_STATUS are not the vehicle's, nor a vehicle of their own
+        t2.cancel()  # the autopilot silent meanwhile: nothing it says could hide what the other does
+        await asyncio.sleep(0.3)
+        companion = mavlink.MAVLink(None, srcSystem=2, srcComponent=191)
+        for msg in (mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3),
+                    mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)):
+            for _ in range(3):
+                low.transport.sendto(msg.pack(companion), ("127.0.0.1", port))
+        await asyncio.sleep(0.5)
+        assert (m.vehicles[2]["mode"], m.vehicles[2]["battery_pct"]) == ("HOLD", 18), m.vehicles[2]
+        assert set(m.vehicles) == {1, 2}
+        t2 = asyncio.create_task(low.beat())
         # a fresh battery: the alert clears (and no alert for vehicle 1 at 81 %)
         low.battery = (96, 16700)
         await wait_until(_true(lambda: m.vehicles[2]["battery_pct"] == 96), 3.0, "the new battery")
