@@ -69,7 +69,17 @@ def pytest_asyncio_loop_factories(config, item):
 # time; everything else picks free ports and its own Zenoh router.
 
 
+#: realtime tests whose verdict is a timing on the wall clock (a loop's rate, a latency, the
+#: MAVSDK server's threads keeping its stream): ``exclusive``, which ``.ci/run`` runs alone, in
+#: one process, after the rest of the realtime lane (on two workers they failed beside a PX4 or a
+#: browser flight on the other worker)
+_EXCLUSIVE = ("mavsdk", "test_flood_realtime.py", "test_bench_latency.py", "test_logs.py")
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("px4"):
             item.add_marker(pytest.mark.xdist_group("px4"))
+        if (item.get_closest_marker("realtime") or item.get_closest_marker("px4")) \
+                and any(k in item.nodeid for k in _EXCLUSIVE):
+            item.add_marker(pytest.mark.exclusive)
