@@ -402,8 +402,11 @@ def test_page_goto_picked_on_the_map_station_and_migrate_drawn(tmp_path):
             # station: a 0 m/s migration to all, acknowledged, shown as the steering
             await asyncio.to_thread(lambda: drv.find_element("id", "cmd-station").click())
             await asyncio.to_thread(wait_for, drv, "window.__flock.state.steering.kind === 'station'", 3, "station")
-            assert all(agents.got[i][-1].kind is CommandKind.MIGRATE
-                       and agents.got[i][-1].vel_enu_m_s == (0.0, 0.0, 0.0) for i in range(3))
+
+            async def stationed():  # the agents take it on their next poll (20 Hz)
+                return all(agents.got[i] and agents.got[i][-1].kind is CommandKind.MIGRATE
+                           and agents.got[i][-1].vel_enu_m_s == (0.0, 0.0, 0.0) for i in range(3))
+            await wait_until(stationed, 3.0, "every agent got the station command")
             # a migration: drawn as an arrow from the centroid (10 s of its velocity)
             drv.execute_script("document.getElementById('mig-vx').value = '1';"
                                "document.getElementById('mig-vy').value = '0.5';")
